@@ -1,0 +1,129 @@
+"""Controller interface, parameters and the shared step bookkeeping."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ..errors import ParameterError
+from ..problem import Problem
+from ..state import ServoContext, ServoState
+
+
+@dataclass(frozen=True)
+class Param:
+    """A controller parameter: default, type, allowed values and a one-line doc."""
+
+    default: Any
+    doc: str
+    choices: tuple | None = None
+    minimum: float | None = None
+
+    def coerce(self, controller: str, key: str, value: Any) -> Any:
+        kind = type(self.default)
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if self.default is not None and not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            raise ParameterError(controller, key, f"expected {kind.__name__}, got {value!r}")
+        if self.choices is not None and value not in self.choices:
+            raise ParameterError(controller, key, f"expected one of {', '.join(map(str, self.choices))}, "
+                                                  f"got {value!r}")
+        if self.minimum is not None and value < self.minimum:
+            raise ParameterError(controller, key, f"expected a value >= {self.minimum}, got {value!r}")
+        return value
+
+
+@dataclass
+class StepInfo:
+    """What a controller reports of its last step (recorded per step by the simulator)."""
+
+    failed: bool = False
+    message: str = ""
+    active: list[str] = field(default_factory=list)
+    relaxed: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+COMMON_PARAMS: dict[str, Param] = {
+    "max_failures": Param(5, "consecutive failed steps after which the run ends as solver_failed", minimum=1),
+}
+
+
+class Controller(ABC):
+    """A visual servo controller.
+
+    Use: ``c = make_controller("ibvs", gain=1.0); c.reset(problem)``; then each period
+    ``u = c.step(pixels, q, depths)`` returns joint velocities (the camera twist for the free camera).
+    """
+
+    name: ClassVar[str]
+    summary: ClassVar[str] = ""
+    PARAMS: ClassVar[dict[str, Param]] = {}
+
+    def __init__(self, **params: Any) -> None:
+        spec = self.param_spec()
+        for key in params:
+            if key not in spec:
+                raise ParameterError(self.name, key, f"unknown parameter (expected one of: {', '.join(spec)})")
+        self.params: dict[str, Any] = {k: p.coerce(self.name, k, params.get(k, p.default)) for k, p in spec.items()}
+        self.last_info = StepInfo()
+        self.ctx: ServoContext | None = None
+
+    @classmethod
+    def param_spec(cls) -> dict[str, Param]:
+        return {**cls.PARAMS, **COMMON_PARAMS}
+
+    @classmethod
+    def bench_variants(cls) -> dict[str, dict[str, Any]]:
+        """Rows this controller adds to ``vservo bench``: row name -> parameters."""
+        return {cls.name: {}}
+
+    def reset(self, problem: Problem) -> None:
+        """Set up for a problem (robot, camera, goal, limits); clears any internal state."""
+        self.problem = problem
+        self.ctx = ServoContext(problem)
+        self.robot = self.ctx.robot
+        self.last_info = StepInfo()
+        self.setup()
+
+    def setup(self) -> None:  # noqa: B027 (optional hook)
+        """Hook run by reset() once the context exists."""
+
+    def step(self, pixels: np.ndarray, q: np.ndarray, depths: np.ndarray | None = None) -> np.ndarray:
+        """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,)."""
+        if self.ctx is None:
+            raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
+        state = self.ctx.observe(pixels, q, depths)
+        u = self.compute(state)
+        self.ctx.commanded(state.J @ u)
+        return u
+
+    @abstractmethod
+    def compute(self, state: ServoState) -> np.ndarray:
+        """Velocity command (nv,) for this state; sets ``self.last_info``."""
+
+
+class TwistController(Controller):
+    """A law that computes a camera twist; arms realise it through the camera Jacobian."""
+
+    PARAMS: ClassVar[dict[str, Param]] = {
+        "joint_damping": Param(1e-3, "damping of the pseudo-inverse mapping the twist to the joints", minimum=0.0),
+    }
+
+    @classmethod
+    def param_spec(cls) -> dict[str, Param]:
+        return {**cls.PARAMS, **TwistController.PARAMS, **COMMON_PARAMS}
+
+    def compute(self, state: ServoState) -> np.ndarray:
+        twist = self.twist(state)
+        self.last_info = StepInfo(extra={"twist": twist})
+        if self.robot.is_free:
+            return twist
+        return self.robot.twist_to_velocity(state.q, twist, self.params["joint_damping"], state.J)
+
+    @abstractmethod
+    def twist(self, state: ServoState) -> np.ndarray:
+        """Camera twist (6,) in the camera frame."""

@@ -1,0 +1,43 @@
+"""Exception hierarchy: one root, subclasses that carry the data a caller needs."""
+
+from __future__ import annotations
+
+
+class VservoError(Exception):
+    """Root of every error vservo raises on purpose."""
+
+
+class ProblemError(VservoError, ValueError):
+    """A problem file (or a problem override) is invalid.
+
+    Attributes name the file, the key (dotted, e.g. ``robot.q0``) and what was expected.
+    """
+
+    def __init__(self, file: str | None, key: str | None, message: str) -> None:
+        self.file = file
+        self.key = key
+        self.detail = message
+        where = file or "<problem>"
+        if key:
+            where += f": key '{key}'"
+        super().__init__(f"{where}: {message}")
+
+
+class ParameterError(VservoError, ValueError):
+    """A controller name or controller parameter is invalid."""
+
+    def __init__(self, controller: str, key: str | None, message: str) -> None:
+        self.controller = controller
+        self.key = key
+        where = f"controller '{controller}'"
+        if key:
+            where += f", parameter '{key}'"
+        super().__init__(f"{where}: {message}")
+
+
+class SolverError(VservoError, RuntimeError):
+    """A numerical solver failed; the controller turns it into a safe stop."""
+
+    def __init__(self, solver: str, message: str) -> None:
+        self.solver = solver
+        super().__init__(f"solver '{solver}': {message}")

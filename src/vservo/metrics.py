@@ -1,0 +1,107 @@
+"""Trajectory -> Metrics: the run-metrics contract (DESIGN §4), exactly its keys."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from .features import interaction_matrix, perceptibility
+from .trajectory import Trajectory
+
+# A bound counts as violated only beyond these (DESIGN §4).
+RETREAT_TOL_M = 1e-3
+MARGIN_TOL_PX = 0.5
+JOINT_TOL_RAD = 1e-3
+
+
+@dataclass
+class Metrics:
+    """One run's metrics; ``to_dict()`` gives the JSON object of ``vservo run --json``."""
+
+    problem: str
+    controller: str
+    params: dict[str, Any]
+    status: str
+    converged: bool
+    time_to_converge_s: float | None
+    final_error_px: float
+    max_retreat_m: float
+    min_image_margin_px: float
+    visibility_violation_px: float
+    joint_limit_violation_rad: float
+    retreat_violation_m: float
+    camera_path_m: float
+    image_path_px: float
+    steps: int
+    step_time_us: dict[str, float]
+    min_perceptibility: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def keys(cls) -> list[str]:
+        return list(cls.__dataclass_fields__)
+
+
+def _finite_or(x: float, default: float) -> float:
+    return float(x) if math.isfinite(x) else default
+
+
+def joint_limit_violation(traj: Trajectory) -> float:
+    """How far any bounded joint went beyond its limit less ``joint_margin_rad`` (0 if never)."""
+    robot = traj.problem.robot
+    iq, _ = robot.bounded_joints
+    if iq.size == 0:
+        return 0.0
+    m = traj.problem.limits.joint_margin_rad
+    lo, hi = robot.position_lower[iq] + m, robot.position_upper[iq] - m
+    q = traj.q[:, iq]
+    return float(max(0.0, np.max(q - hi), np.max(lo - q)))
+
+
+def compute_metrics(traj: Trajectory) -> Metrics:
+    """Metrics of a finished run."""
+    p = traj.problem
+    err = traj.error_px
+    final_err = float(np.nanmax(err[-1])) if np.any(np.isfinite(err[-1])) else math.inf
+    margins = traj.margins_px
+    finite_margins = margins[np.isfinite(margins)]
+    min_margin = float(finite_margins.min()) if finite_margins.size else -math.inf
+    retreat = traj.retreat_m
+    max_retreat = float(np.nanmax(retreat)) if retreat.size else 0.0
+    vis_violation = max(0.0, p.limits.image_margin_px - min_margin)
+    retreat_violation = max(0.0, max_retreat - p.limits.retreat_max_m)
+    joint_violation = joint_limit_violation(traj)
+    bounds_ok = (vis_violation <= MARGIN_TOL_PX and retreat_violation <= RETREAT_TOL_M
+                 and joint_violation <= JOINT_TOL_RAD)
+    converged = traj.status == "converged" and bounds_ok
+    pos = traj.camera_position
+    camera_path = float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1))) if len(pos) > 1 else 0.0
+    px = traj.pixels
+    if len(px) > 1:
+        seg = np.linalg.norm(np.diff(px, axis=0), axis=-1)
+        image_path = float(np.max(np.nansum(seg, axis=0)))
+    else:
+        image_path = 0.0
+    st = traj.step_time_us
+    step_time = ({"median": float(np.median(st)), "p99": float(np.percentile(st, 99)), "max": float(st.max())}
+                 if st.size else {"median": 0.0, "p99": 0.0, "max": 0.0})
+    xy = p.camera.to_normalised(px)
+    rho = []
+    for k in range(len(xy)):
+        if np.all(np.isfinite(xy[k])) and np.all(traj.depth[k] > 0):
+            rho.append(perceptibility(interaction_matrix(xy[k], traj.depth[k])))
+    return Metrics(
+        problem=p.name, controller=traj.controller, params=dict(traj.params), status=traj.status,
+        converged=bool(converged),
+        time_to_converge_s=float(traj.t[-1]) if traj.status == "converged" else None,
+        final_error_px=_finite_or(final_err, 1e9), max_retreat_m=_finite_or(max_retreat, 1e9),
+        min_image_margin_px=_finite_or(min_margin, -1e9), visibility_violation_px=_finite_or(vis_violation, 1e9),
+        joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
+        camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),
+        steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
+    )

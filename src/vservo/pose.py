@@ -1,0 +1,80 @@
+"""Camera pose from image points and a known target model (PnP), by virtual visual servoing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from .features import interaction_matrix
+
+
+def _normalise_rows(A: np.ndarray) -> np.ndarray:
+    return A / np.linalg.norm(A, axis=-1, keepdims=True)
+
+
+def _initial_pose(xy: np.ndarray, points_o: np.ndarray) -> pin.SE3:
+    """Linear initial guess: plane homography for coplanar targets, DLT otherwise."""
+    centroid = points_o.mean(axis=0)
+    _, s, Vt = np.linalg.svd(points_o - centroid)
+    coplanar = s[-1] < 1e-6 * max(s[0], 1e-12)
+    if coplanar or len(points_o) < 6:
+        # plane frame oMp: origin at the centroid, z along the plane normal
+        Rp = Vt.T.copy()
+        if np.linalg.det(Rp) < 0:
+            Rp[:, 2] *= -1
+        ab = (points_o - centroid) @ Rp[:, :2]
+        rows = []
+        for (a, b), (x, y) in zip(ab, xy, strict=True):
+            rows.append([a, b, 1, 0, 0, 0, -x * a, -x * b, -x])
+            rows.append([0, 0, 0, a, b, 1, -y * a, -y * b, -y])
+        H = np.linalg.svd(np.asarray(rows))[2][-1].reshape(3, 3)
+        H /= np.linalg.norm(H[:, 0])
+        if H[2, 2] < 0:  # the target lies in front of the camera
+            H = -H
+        r1, r2, t = H[:, 0], H[:, 1], H[:, 2]
+        R = np.column_stack([r1, r2, np.cross(r1, r2)])
+        U, _, Vt2 = np.linalg.svd(R)
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt2)]) @ Vt2
+        cMp = pin.SE3(R, t * 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1])))
+        oMp = pin.SE3(Rp, centroid)
+        return oMp * cMp.inverse()
+    rows = []
+    for P, (x, y) in zip(points_o, xy, strict=True):
+        X = np.append(P, 1.0)
+        rows.append(np.concatenate([X, np.zeros(4), -x * X]))
+        rows.append(np.concatenate([np.zeros(4), X, -y * X]))
+    Pm = np.linalg.svd(np.asarray(rows))[2][-1].reshape(3, 4)
+    scale = np.cbrt(np.linalg.det(Pm[:, :3]))
+    Pm /= scale
+    U, _, Vt2 = np.linalg.svd(Pm[:, :3])
+    R = U @ Vt2
+    t = Pm[:, 3]
+    return pin.SE3(R, t).inverse()
+
+
+def estimate_pose(xy: np.ndarray, points_o: np.ndarray, guess: pin.SE3 | None = None,
+                  iterations: int = 20, tol: float = 1e-12) -> pin.SE3:
+    """oMc minimising the reprojection error of ``points_o`` onto the normalised points ``xy``.
+
+    Gauss-Newton on SE(3): the Jacobian of the projections with respect to a camera twist is the
+    interaction matrix, so each iteration is one IBVS step on a virtual camera.
+    """
+    points_o = np.asarray(points_o, dtype=float)
+    xy = np.asarray(xy, dtype=float)
+    oMc = _initial_pose(xy, points_o) if guess is None else guess.copy()
+    target = xy.ravel()
+    for _ in range(iterations):
+        pc = (points_o - oMc.translation) @ oMc.rotation
+        z = pc[:, 2]
+        if np.any(z <= 1e-9):
+            if guess is not None:
+                return estimate_pose(xy, points_o, None, iterations, tol)
+            break
+        proj = pc[:, :2] / z[:, None]
+        e = proj.ravel() - target
+        L = interaction_matrix(proj, z)
+        step = -np.linalg.lstsq(L, e, rcond=None)[0]
+        oMc = oMc * pin.exp6(pin.Motion(step))
+        if float(step @ step) < tol:
+            break
+    return oMc

@@ -1,0 +1,97 @@
+"""Trajectory: everything a closed-loop run recorded, and its metrics."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .metrics import Metrics
+    from .problem import Problem
+
+STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed")
+
+
+@dataclass
+class Trajectory:
+    """Samples k = 0..N of the state, and the N commands between them.
+
+    State arrays have N+1 rows (the last is the state the run ended in); command arrays (``qdot``,
+    ``twist``, ``step_time_us``, ``step_info``) have N rows, one per control step.
+    """
+
+    problem: Problem
+    controller: str
+    params: dict[str, Any]
+    t: np.ndarray  # (N+1,)
+    q: np.ndarray  # (N+1, nq)
+    oMc: np.ndarray  # (N+1, 4, 4)
+    pixels: np.ndarray  # (N+1, n, 2) true feature positions (NaN behind the camera)
+    measured_pixels: np.ndarray  # (N, n, 2) what the controller was given
+    depth: np.ndarray  # (N+1, n) true depths
+    depth_used: np.ndarray  # (N, n) depths the controller used in L
+    qdot: np.ndarray  # (N, nv)
+    twist: np.ndarray  # (N, 6) camera twist realised, camera frame
+    step_time_us: np.ndarray  # (N,)
+    step_info: list[dict[str, Any]]  # (N,) active / relaxed constraints, failures
+    status: str
+    message: str = ""
+    _metrics: Metrics | None = field(default=None, repr=False)
+
+    @property
+    def steps(self) -> int:
+        return len(self.qdot)
+
+    @property
+    def camera_position(self) -> np.ndarray:
+        return self.oMc[:, :3, 3]
+
+    @property
+    def error_px(self) -> np.ndarray:
+        """(N+1, n) pixel distance of each feature to its goal."""
+        return np.linalg.norm(self.pixels - self.problem.goal_pixels[None], axis=-1)
+
+    @property
+    def margins_px(self) -> np.ndarray:
+        """(N+1, n) image margin of each feature (NaN behind the camera)."""
+        return self.problem.camera.margins_px(self.pixels)
+
+    @property
+    def mean_depth(self) -> np.ndarray:
+        return self.depth.mean(axis=1)
+
+    @property
+    def retreat_m(self) -> np.ndarray:
+        """(N+1,) camera retreat (DESIGN §2)."""
+        return np.maximum(0.0, self.mean_depth - self.problem.retreat_reference_m)
+
+    @property
+    def metrics(self) -> Metrics:
+        """The run-metrics contract (DESIGN §4)."""
+        if self._metrics is None:
+            from .metrics import compute_metrics
+
+            self._metrics = compute_metrics(self)
+        return self._metrics
+
+    def save(self, path: str | Path) -> None:
+        """Write the arrays (and metrics as JSON) to an .npz file."""
+        np.savez_compressed(
+            path, t=self.t, q=self.q, oMc=self.oMc, pixels=self.pixels, measured_pixels=self.measured_pixels,
+            depth=self.depth, depth_used=self.depth_used, qdot=self.qdot, twist=self.twist,
+            step_time_us=self.step_time_us, goal_pixels=self.problem.goal_pixels,
+            error_px=self.error_px, margins_px=self.margins_px, retreat_m=self.retreat_m,
+            status=np.array(self.status), metrics=np.array(json.dumps(self.metrics.to_dict())),
+            step_info=np.array(json.dumps(self.step_info, default=_json_default)))
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
