@@ -14,7 +14,7 @@ from .controllers import available_controllers, make_controller
 from .problem import Problem, load_problem
 from .simulate import simulate
 
-DEFAULT_BENCH_PROBLEM = Path(__file__).resolve().parents[2] / "problems" / "arms" / "panda-rotz.toml"
+DEFAULT_BENCH_PROBLEM = Path(__file__).resolve().parents[2] / "problems" / "bench" / "panda-bench.toml"
 
 
 def record_states(problem: Problem, steps: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:

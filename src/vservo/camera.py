@@ -39,19 +39,23 @@ class PinholeCamera:
     cx: float
     cy: float
 
+    def __post_init__(self) -> None:
+        # precomputed for the per-step conversions
+        object.__setattr__(self, "_c", np.array([self.cx, self.cy]))
+        object.__setattr__(self, "_f", np.array([self.fx, self.fy]))
+        object.__setattr__(self, "_inv_f", np.array([1.0 / self.fx, 1.0 / self.fy]))
+
     @property
     def K(self) -> np.ndarray:  # noqa: N802 (the usual name)
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def to_pixels(self, xy: np.ndarray) -> np.ndarray:
         """Normalised (n, 2) -> pixels (n, 2)."""
-        xy = np.asarray(xy, dtype=float)
-        return np.stack([self.fx * xy[..., 0] + self.cx, self.fy * xy[..., 1] + self.cy], axis=-1)
+        return np.asarray(xy, dtype=float) * self._f + self._c
 
     def to_normalised(self, uv: np.ndarray) -> np.ndarray:
         """Pixels (n, 2) -> normalised (n, 2)."""
-        uv = np.asarray(uv, dtype=float)
-        return np.stack([(uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy], axis=-1)
+        return (np.asarray(uv, dtype=float) - self._c) * self._inv_f
 
     def px_per_unit(self) -> np.ndarray:
         """Scale (fx, fy) from normalised units to pixels, per image axis."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 
 def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -12,21 +13,34 @@ def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """
     x, y = xy[:, 0], xy[:, 1]
     iz = 1.0 / np.asarray(depth, dtype=float)
+    xy_ = x * y
     n = x.shape[0]
-    L = np.empty((n, 2, 6))
-    L[:, 0, 0] = -iz
-    L[:, 0, 1] = 0.0
-    L[:, 0, 2] = x * iz
-    L[:, 0, 3] = x * y
-    L[:, 0, 4] = -(1.0 + x * x)
-    L[:, 0, 5] = y
-    L[:, 1, 0] = 0.0
-    L[:, 1, 1] = -iz
-    L[:, 1, 2] = y * iz
+    L = np.zeros((n, 2, 6))
+    L[:, 0, 0] = L[:, 1, 1] = -iz
+    L[:, :, 2] = xy * iz[:, None]
+    L[:, 0, 3] = xy_
+    L[:, 1, 4] = -xy_
+    L[:, 0, 4] = -1.0 - x * x
     L[:, 1, 3] = 1.0 + y * y
-    L[:, 1, 4] = -x * y
+    L[:, 0, 5] = y
     L[:, 1, 5] = -x
     return L.reshape(2 * n, 6)
+
+
+def solve_least_squares(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """L^+ b: (L^T L)^-1 L^T b for a tall full-rank L (Cholesky), L^-1 b when square, and the
+    minimum-norm solution for a wide or rank-deficient L."""
+    k, m = L.shape
+    if k > m:
+        _, x, info = _dposv(L.T @ L, L.T @ b)
+        if info == 0:
+            return x
+    elif k == m:
+        try:
+            return np.linalg.solve(L, b)
+        except np.linalg.LinAlgError:
+            pass
+    return np.linalg.lstsq(L, b, rcond=None)[0]
 
 
 def depth_rates(points_c: np.ndarray, twist: np.ndarray) -> np.ndarray:

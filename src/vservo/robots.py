@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv as _dposv
 
 CAMERA_FRAME_NAME = "vservo_camera"
 
@@ -69,8 +70,12 @@ class Robot(ABC):
                           jacobian: np.ndarray | None = None) -> np.ndarray:
         """Joint velocities realising a camera twist: damped pseudo-inverse J^T (J J^T + d^2 I)^-1 twist."""
         J = self.camera_jacobian(q) if jacobian is None else jacobian
-        A = J @ J.T + (damping * damping) * np.eye(6)
-        return J.T @ np.linalg.solve(A, twist)
+        A = J @ J.T
+        A[np.diag_indices(6)] += damping * damping
+        _, y, info = _dposv(A, twist)
+        if info != 0:  # singular without damping: minimum-norm least squares
+            return np.linalg.lstsq(J, twist, rcond=None)[0]
+        return J.T @ y
 
 
 class FreeCamera(Robot):
@@ -141,7 +146,6 @@ class ArmCamera(Robot):
                     iq.append(k)
                     iv.append(self.model.idx_vs[j])
         self._bounded = (np.array(iq, dtype=int), np.array(iv, dtype=int))
-        self._cache_q: np.ndarray | None = None
 
     # -- construction -------------------------------------------------------------------------
     @classmethod
@@ -167,25 +171,18 @@ class ArmCamera(Robot):
         return ArmCamera(_without_camera_frame(base), self.mount_frame, eMc, self.source)
 
     # -- kinematics ---------------------------------------------------------------------------
-    def _update(self, q: np.ndarray) -> None:
-        if self._cache_q is not None and np.array_equal(q, self._cache_q):
-            return
-        pin.computeJointJacobians(self.model, self.data, q)
-        pin.updateFramePlacement(self.model, self.data, self.frame_id)
-        self._cache_q = np.array(q, dtype=float, copy=True)
-
+    # No caching on q: Pinocchio's full Jacobian pass (~1 us) is cheaper than comparing configurations.
     def camera_pose(self, q: np.ndarray) -> pin.SE3:
-        self._update(q)
-        return self.data.oMf[self.frame_id].copy()
+        pin.forwardKinematics(self.model, self.data, q)
+        return pin.updateFramePlacement(self.model, self.data, self.frame_id).copy()
 
     def camera_jacobian(self, q: np.ndarray) -> np.ndarray:
-        self._update(q)
-        return pin.getFrameJacobian(self.model, self.data, self.frame_id, pin.LOCAL)
+        return pin.computeFrameJacobian(self.model, self.data, q, self.frame_id, pin.LOCAL)
 
     def pose_and_jacobian(self, q: np.ndarray) -> tuple[pin.SE3, np.ndarray]:
-        self._update(q)
-        return (self.data.oMf[self.frame_id].copy(),
-                pin.getFrameJacobian(self.model, self.data, self.frame_id, pin.LOCAL))
+        pin.computeJointJacobians(self.model, self.data, q)
+        oMc = pin.updateFramePlacement(self.model, self.data, self.frame_id).copy()
+        return oMc, pin.getFrameJacobian(self.model, self.data, self.frame_id, pin.LOCAL)
 
     def integrate(self, q: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
         return pin.integrate(self.model, q, np.asarray(v, dtype=float) * dt)

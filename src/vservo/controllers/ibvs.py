@@ -7,6 +7,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..features import solve_least_squares
 from ..state import ServoState
 from . import register
 from .base import Param, TwistController
@@ -64,8 +65,12 @@ class IBVS(TwistController):
         gain = p["gain"]
         if p["adaptive"]:
             gain = adaptive_gain(float(np.linalg.norm(state.e)), p["gain_zero"], p["gain"], p["slope_zero"])
-        Linv = self._desired_inverse if self._desired_inverse is not None else self._inverse(self.interaction(state))
-        direction = Linv @ state.e
+        if self._desired_inverse is not None:
+            direction = self._desired_inverse @ state.e
+        elif p["inverse"] == "pinv":
+            direction = solve_least_squares(self.interaction(state), state.e)
+        else:
+            direction = self._inverse(self.interaction(state)) @ state.e
         twist = -gain * direction
         if p["smooth_start"] > 0:
             if self._twist0 is None:
