@@ -20,14 +20,14 @@ demo: $(STAMP)
 	$(BIN)/vservo compare --suite standard --out reports/standard
 
 test: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests $(wildcard benchmarks)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/vservo bench
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests $(wildcard benchmarks)
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info
