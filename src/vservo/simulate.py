@@ -89,7 +89,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             u = np.zeros(robot.nv)  # a failed step stops the robot
         else:
             failures = 0
-        dep_used = controller.ctx.estimator.depth if controller.ctx.estimator is not None else depth
+        dep_used = controller.ctx.last_depth if controller.ctx.last_depth is not None else depth
         _append_command(measured, used, qdots, twists, meas, dep_used, u, robot, q)
         if failures >= max_failures:
             status = "solver_failed"

@@ -57,6 +57,7 @@ class ServoContext:
 
     def reset(self) -> None:
         self.steps = 0
+        self.last_depth: np.ndarray | None = None
         if self.estimator is not None:
             self.estimator.reset()
 
@@ -69,12 +70,13 @@ class ServoContext:
                 raise ValueError("depth policy 'current' needs the measured depths (pass depths=...)")
             depth = np.asarray(depths, dtype=float)
         elif self.depth_policy == "desired":
-            depth = self.depth_star if depths is None else np.asarray(depths, dtype=float)
+            depth = self.depth_star  # the goal depths, whatever is measured
         else:
             assert self.estimator is not None
             depth = self.estimator.update(xy, self.dt)
         oMc, J = self.robot.pose_and_jacobian(q)
         L = interaction_matrix(xy, depth)
+        self.last_depth = depth
         state = ServoState(pixels=pixels, xy=xy, depth=depth, q=np.asarray(q, dtype=float), oMc=oMc, J=J,
                            L=L, e=xy.ravel() - self.s_star, t=self.steps * self.dt)
         self.steps += 1
