@@ -1,0 +1,138 @@
+"""Parametric sweeps: many closed-loop runs from one TOML spec, on local processes or a Dask cluster.
+
+::
+
+    import vservo.sweep
+    df = vservo.sweep.run("sweeps/retreat-vs-gain.toml", "results.sqlite", workers=2)
+    df.groupby(["controller", "controller.gain"])["converged"].mean()
+
+Results go to an SQLite store, one row per run, each committed as it arrives; running the same spec
+again skips the finished runs, so an interrupted sweep resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from .executors import DaskExecutor, LocalExecutor, RunFunction, execute_run, make_executor
+from .spec import RunSpec, SpecError, SweepSpec, expand, load_spec, parse_spec
+from .store import ERROR_STATUS, FAILED_STATUS, TIMING_COLUMNS, ResultsStore, metrics_row, read_results
+
+__all__ = ["DaskExecutor", "LocalExecutor", "ResultsStore", "RunSpec", "SpecError", "SweepSpec", "TIMING_COLUMNS",
+           "execute_run", "expand", "load_spec", "parse_spec", "read_results", "run"]
+
+
+def _version() -> str:
+    from .. import __version__
+
+    return __version__
+
+
+def as_spec(spec: str | Path | SweepSpec | dict[str, Any]) -> SweepSpec:
+    """A SweepSpec from a spec file path, a parsed dict (globs relative to the current folder) or a SweepSpec."""
+    if isinstance(spec, SweepSpec):
+        return spec
+    if isinstance(spec, dict):
+        return parse_spec(spec)
+    return load_spec(spec)
+
+
+def result_row(run: RunSpec, result: dict[str, Any], sweep: str, version: str) -> dict[str, Any]:
+    """The store row of one finished run."""
+    row: dict[str, Any] = {
+        "run_key": run.key, "sweep": sweep, "problem": run.problem, "problem_path": run.problem_path,
+        "problem_hash": run.problem_hash, "controller": run.controller, "params": run.params,
+        "overrides": run.overrides, "varied": run.varied, "status": result["status"], "error": result.get("error"),
+        "wall_time_s": result.get("wall_time_s"), "worker": result.get("worker"),
+        "attempts": result.get("attempts", 1), "vservo_version": version,
+    }
+    if result.get("metrics") is not None:
+        row.update(metrics_row(result["metrics"]))
+        row["status"] = result["status"]
+    return row
+
+
+def run(spec: str | Path | SweepSpec | dict[str, Any], out: str | Path | None = None, *, executor: str = "local",
+        workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+        retry_failed: bool = False, on_result: Callable[[dict[str, Any]], None] | None = None,
+        run_function: RunFunction = execute_run) -> pd.DataFrame:
+    """Run a sweep; return the results of all its runs (those found in ``out`` and the new ones).
+
+    ``spec``: a spec file, a parsed spec dict, or a SweepSpec (validated before anything runs).
+    ``out``: the SQLite results file (created if missing; a temporary one if None). Finished runs are
+    skipped; with ``retry_failed`` the runs stored as ``error`` or ``failed`` are run again.
+    ``executor``: ``local`` (``workers`` processes, default the core count) or ``dask`` (the cluster at
+    ``scheduler``, else a local cluster of ``workers`` processes). ``on_result(row)`` is called after each
+    run is committed. The returned DataFrame has one column per metrics-contract key (``step_time_us``
+    as ``step_time_us_median/_p99/_max``), one per varied key, and ``df.attrs["sweep"]`` statistics.
+    """
+    sweep = as_spec(spec)
+    ex = make_executor(executor, workers, scheduler, run_function)
+    runs = expand(sweep)
+    tmp = None
+    if out is None:
+        tmp = tempfile.TemporaryDirectory(prefix="vservo-sweep-")
+        out = Path(tmp.name) / "results.sqlite"
+    store = ResultsStore(out)
+    try:
+        store.set_meta("vservo_version", _version())
+        store.set_meta(f"sweep:{sweep.name}", json.dumps({"spec": str(sweep.path) if sweep.path else None,
+                                                          "varied_keys": sweep.varied_keys, "runs": len(runs)}))
+        retry = (ERROR_STATUS, FAILED_STATUS) if retry_failed else ()
+        stored = store.finished_keys()
+        finished = store.finished_keys(retry)
+        todo = [r for r in runs if r.key not in finished]
+        by_key = {r.key: r for r in todo}
+        stats = {"runs": len(runs), "skipped": len(runs) - len(todo), "ran": 0, "converged": 0, "errors": 0,
+                 "failed": 0, "executor": "", "wall_s": 0.0}
+        bar = _progress(len(todo), sweep.name, progress)
+        version = _version()
+
+        def handle(result: dict[str, Any]) -> None:
+            r = by_key[result["key"]]
+            row = result_row(r, result, sweep.name, version)
+            if store.add(row, replace=r.key in stored):
+                stats["ran"] += 1
+                stats["converged"] += int(bool(row.get("converged")))
+                stats["errors"] += int(row["status"] == ERROR_STATUS)
+                stats["failed"] += int(row["status"] == FAILED_STATUS)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(converged=f"{stats['converged']}/{stats['ran']}", errors=stats["errors"] +
+                                stats["failed"], refresh=False)
+            if on_result is not None:
+                on_result(row)
+
+        t0 = time.perf_counter()
+        try:
+            # A cluster's workers may not see the sweep's files: send the problem text along.
+            texts = isinstance(ex, DaskExecutor) and ex.scheduler is not None
+            ex.run([r.task(with_text=texts) for r in todo], handle)
+        finally:
+            stats["wall_s"] = time.perf_counter() - t0
+            stats["executor"] = ex.describe()
+            if bar is not None:
+                bar.close()
+        df = store.dataframe(keys=[r.key for r in runs])
+        df.attrs["sweep"] = stats
+        df.attrs["varied_keys"] = [k for k in sweep.varied_keys if k in df.columns]
+        return df
+    finally:
+        store.close()
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def _progress(total: int, name: str, enabled: bool) -> Any:
+    if not enabled or total == 0:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=name, unit="run", dynamic_ncols=True, smoothing=0.1)

@@ -1,0 +1,303 @@
+"""Where the runs execute: a local process pool, or a Dask (``dask.distributed``) cluster.
+
+Both executors hand every result back to the sweep process, which alone writes the store. The local
+pool gives each worker process one run at a time, so when a worker dies the run it was doing is known
+exactly: it is retried once on a fresh worker, then recorded as failed. Dask reschedules the runs of a
+lost worker itself; a run that keeps killing workers comes back as ``KilledWorker`` and is recorded as
+failed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing as mp
+import os
+import signal
+import socket
+import time
+import tomllib
+import traceback
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import Any
+
+from ..errors import VservoError
+from .spec import SpecError
+from .store import ERROR_STATUS, FAILED_STATUS
+
+Task = dict[str, Any]
+Result = dict[str, Any]
+RunFunction = Callable[[Task], Result]
+OnResult = Callable[[Result], None]
+MAX_ATTEMPTS = 2  # a run whose worker died is retried once
+ARGS = "sweep arguments"  # the "file" named by errors in the executor options
+
+
+def _worker_name() -> str:
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except (ImportError, ValueError):
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _load(task: Task) -> Any:
+    """The task's problem: from its file, or (a cluster worker without the sweep's files) from the text
+    the sweep process read."""
+    from .. import load_problem
+
+    path = Path(task["problem_path"])
+    if path.is_file() or not task.get("problem_text"):
+        return load_problem(path, task["overrides"] or None)
+    from ..problem import apply_overrides, problem_from_dict, validate_structure
+
+    data = tomllib.loads(task["problem_text"])
+    if task["overrides"]:
+        validate_structure(data, str(path))
+        data = apply_overrides(data, task["overrides"], str(path))
+    return problem_from_dict(data, path)
+
+
+def execute_run(task: Task) -> Result:
+    """Run one task (in a worker): load the problem with its overrides, build the controller, simulate.
+
+    Never raises for the run's own failure: an exception becomes ``status = "error"`` with its text.
+    """
+    from .. import make_controller, simulate
+
+    t0 = time.perf_counter()
+    out: Result = {"key": task["key"], "worker": _worker_name()}
+    try:
+        problem = _load(task)
+        controller = make_controller(task["controller"], **task["params"])
+        traj = simulate(problem, controller)
+        metrics = traj.metrics.to_dict()
+        out.update(status=metrics["status"], metrics=metrics,
+                   error=traj.message or None if metrics["status"] == "solver_failed" else None)
+    except Exception as exc:  # noqa: BLE001 (recorded with the run, the sweep goes on)
+        tb = traceback.format_exc(limit=6)
+        out.update(status=ERROR_STATUS, metrics=None, error=f"{type(exc).__name__}: {exc}\n{tb}")
+    out["wall_time_s"] = time.perf_counter() - t0
+    return out
+
+
+def failed_result(task: Task, message: str, attempts: int) -> Result:
+    return {"key": task["key"], "status": FAILED_STATUS, "metrics": None, "error": message, "worker": None,
+            "wall_time_s": None, "attempts": attempts}
+
+
+# --- local process pool -------------------------------------------------------------------------
+def _worker_main(conn: Connection, fn: RunFunction) -> None:
+    # Ctrl-C reaches the whole process group: the sweep process decides, workers keep quiet.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while True:
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):  # the sweep process is gone
+            return
+        if task is None:
+            return
+        result = fn(task)
+        try:
+            conn.send(result)
+        except (BrokenPipeError, OSError):
+            return
+
+
+@dataclass
+class _Slot:
+    process: Any
+    conn: Connection
+    task: Task | None = None
+
+
+@dataclass
+class LocalExecutor:
+    """A pool of ``workers`` processes (default: the core count), one run in flight per process."""
+
+    workers: int | None = None
+    run_function: RunFunction = execute_run
+    start_method: str = "spawn"  # a clean interpreter per worker (no inherited threads or solver state)
+    slots: list[_Slot] = field(default_factory=list, init=False)
+
+    @property
+    def n_workers(self) -> int:
+        return max(1, self.workers or os.cpu_count() or 1)
+
+    def describe(self) -> str:
+        return f"local ({self.n_workers} worker process{'es' if self.n_workers > 1 else ''})"
+
+    def _spawn(self) -> _Slot:
+        ctx = mp.get_context(self.start_method)
+        parent, child = ctx.Pipe(duplex=True)
+        proc = ctx.Process(target=_worker_main, args=(child, self.run_function), daemon=True,
+                           name="vservo-sweep-worker")
+        proc.start()
+        child.close()  # only the worker holds its end: its death shows up as EOF here
+        return _Slot(proc, parent)
+
+    def run(self, tasks: list[Task], on_result: OnResult) -> None:
+        """Execute ``tasks``; ``on_result`` is called in this process once per task."""
+        if not tasks:
+            return
+        queue: deque[Task] = deque(tasks)
+        attempts: dict[str, int] = {}
+        n = min(self.n_workers, len(tasks))
+        try:
+            self.slots = [self._spawn() for _ in range(n)]
+            while True:
+                for slot in self.slots:
+                    if slot.task is None and queue:
+                        slot.task = queue.popleft()
+                        attempts[slot.task["key"]] = attempts.get(slot.task["key"], 0) + 1
+                        slot.conn.send(slot.task)
+                busy = [s for s in self.slots if s.task is not None]
+                if not busy:
+                    break
+                ready = set(wait([s.conn for s in busy] + [s.process.sentinel for s in busy]))
+                for i, slot in enumerate(self.slots):
+                    if slot.task is None or (slot.conn not in ready and slot.process.sentinel not in ready):
+                        continue
+                    result = None
+                    if slot.conn in ready or slot.conn.poll():
+                        try:
+                            result = slot.conn.recv()
+                        except (EOFError, OSError):
+                            result = None
+                    task, slot.task = slot.task, None
+                    if result is not None:
+                        result["attempts"] = attempts[task["key"]]
+                        on_result(result)
+                        continue
+                    # The worker died during this task: replace it, retry the task once.
+                    slot.process.join(timeout=5)
+                    code = slot.process.exitcode
+                    slot.conn.close()
+                    self.slots[i] = self._spawn()
+                    if attempts[task["key"]] < MAX_ATTEMPTS:
+                        queue.appendleft(task)
+                    else:
+                        on_result(failed_result(task, f"worker process died (exit code {code}) on each of "
+                                                      f"{MAX_ATTEMPTS} attempts", attempts[task["key"]]))
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        for slot in self.slots:
+            if slot.task is None:  # idle: ask it to exit
+                with contextlib.suppress(OSError):
+                    slot.conn.send(None)
+        for slot in self.slots:
+            if slot.task is not None and slot.process.is_alive():
+                slot.process.terminate()  # interrupted mid-run: that run was not committed, a rerun does it
+            slot.process.join(timeout=5)
+            if slot.process.is_alive():
+                slot.process.kill()
+                slot.process.join(timeout=5)
+            slot.conn.close()
+        self.slots = []
+
+
+# --- Dask ---------------------------------------------------------------------------------------
+@dataclass
+class DaskExecutor:
+    """Runs on a ``dask.distributed`` cluster: the one at ``scheduler`` (``tcp://host:port``), or a
+    local cluster of ``workers`` single-threaded processes started for the sweep."""
+
+    scheduler: str | None = None
+    workers: int | None = None
+    run_function: RunFunction = execute_run
+    window: int | None = None  # futures in flight (default: 8 per worker thread, at least 32)
+    connect_timeout_s: float = 30.0
+    _n_threads: int = field(default=0, init=False)
+
+    def describe(self) -> str:
+        where = self.scheduler or "a local cluster"
+        return f"dask ({where}, {self._n_threads or '?'} worker thread(s))"
+
+    def run(self, tasks: list[Task], on_result: OnResult) -> None:
+        """Execute ``tasks`` on the cluster; ``on_result`` is called in this process once per task."""
+        if not tasks:
+            return
+        import dask
+        from distributed import Client, KilledWorker, LocalCluster, as_completed
+
+        cluster = None
+        # allowed-failures = 1: a run on a worker that dies is rescheduled once, then KilledWorker.
+        with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+            if self.scheduler:
+                try:
+                    client = Client(self.scheduler, timeout=self.connect_timeout_s)
+                except (OSError, TimeoutError) as exc:
+                    raise VservoError(f"--scheduler {self.scheduler}: cannot connect ({exc})") from exc
+            else:
+                n = max(1, self.workers or os.cpu_count() or 1)
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                       silence_logs=logging.ERROR)
+                client = Client(cluster)
+        futures: dict[Any, Task] = {}
+        try:
+            if self.scheduler and self.workers:
+                client.wait_for_workers(1, timeout=self.connect_timeout_s)
+            self._n_threads = sum(client.nthreads().values()) or 1
+            window = self.window or max(32, 8 * self._n_threads)
+            pending = deque(tasks)
+            done_keys: set[str] = set()
+
+            def submit(task: Task) -> Any:
+                fut = client.submit(self.run_function, task, key=f"vservo-run-{task['key']}", pure=False)
+                futures[fut] = task
+                return fut
+
+            ac = as_completed([submit(pending.popleft()) for _ in range(min(window, len(pending)))])
+            for fut in ac:
+                task = futures.pop(fut)
+                if fut.status == "finished":
+                    result = fut.result()
+                    result.setdefault("attempts", 1)
+                elif fut.status == "error":
+                    exc = fut.exception()
+                    if isinstance(exc, KilledWorker):
+                        result = failed_result(task, f"dask worker died on each of {MAX_ATTEMPTS} attempts "
+                                                     f"({exc})", MAX_ATTEMPTS)
+                    else:
+                        result = {**failed_result(task, f"{type(exc).__name__}: {exc}", 1), "status": ERROR_STATUS}
+                else:  # cancelled (e.g. the scheduler restarted): record nothing, a rerun does it
+                    fut.release()
+                    continue
+                fut.release()
+                if task["key"] not in done_keys:
+                    done_keys.add(task["key"])
+                    on_result(result)
+                if pending:
+                    ac.add(submit(pending.popleft()))
+        finally:
+            if futures:
+                with contextlib.suppress(Exception):
+                    client.cancel(list(futures))
+            with contextlib.suppress(Exception):
+                client.close()
+            if cluster is not None:
+                with contextlib.suppress(Exception):
+                    cluster.close()
+
+
+def make_executor(kind: str = "local", workers: int | None = None, scheduler: str | None = None,
+                  run_function: RunFunction = execute_run) -> LocalExecutor | DaskExecutor:
+    """``local`` or ``dask`` (``scheduler``: address of an existing cluster; default a local one)."""
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise SpecError(ARGS, "workers", f"expected an integer >= 1, got {workers!r}")
+    if kind == "local":
+        if scheduler:
+            raise SpecError(ARGS, "scheduler", "only with the dask executor")
+        return LocalExecutor(workers=workers, run_function=run_function)
+    if kind == "dask":
+        if scheduler is not None and "://" not in scheduler and ":" not in scheduler:
+            raise SpecError(ARGS, "scheduler", f"expected an address like tcp://HOST:PORT, got {scheduler!r}")
+        return DaskExecutor(scheduler=scheduler, workers=workers, run_function=run_function)
+    raise SpecError(ARGS, "executor", f"expected 'local' or 'dask', got {kind!r}")

@@ -1,0 +1,395 @@
+"""Sweep specifications (TOML): parsing, validation of every varied key, grid and random expansion.
+
+A spec names problems (globs or suite names, relative to the spec file), controllers, and the keys to
+vary: ``controller.<param>`` for a controller parameter (applied to every listed controller that has
+it), ``section.key`` for a problem override (``limits.retreat_max_m``, ``sim.noise_px``...).
+``[grid]`` is a Cartesian product; ``[random]`` draws ``count`` seeded samples, crossed with the grid.
+Everything is checked before anything runs; errors name the spec file and the key.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import itertools
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..controllers import available_controllers
+from ..errors import ParameterError, ProblemError
+from ..problem import Problem, apply_overrides, key_kind, load_problem
+
+CONTROLLER_PREFIX = "controller."
+SWEEP_KEYS = {"name": "a string", "description": "a string", "problems": "a list of globs or suite names",
+              "controllers": "a list of controller names"}
+# Beyond this many distinct override combinations per problem, each value is validated alone.
+MAX_FULL_VALIDATION = 500
+
+
+class SpecError(ProblemError):
+    """A sweep spec is invalid; names the spec file and the key (exit code 2 on the command line)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One closed-loop run of a sweep: a problem with overrides, a controller with parameters."""
+
+    key: str  # stable run key: hash of the problem's content, the controller and its parameters
+    problem_path: str
+    problem: str  # the problem's name
+    problem_hash: str
+    controller: str
+    params: dict[str, Any]  # every controller parameter (defaults filled in)
+    overrides: dict[str, Any]  # problem overrides (dotted keys)
+    varied: dict[str, Any]  # the varied keys that apply to this run, with their values
+
+    def task(self, with_text: bool = False) -> dict[str, Any]:
+        """What a worker needs (plain data, picklable); ``with_text`` adds the problem file's text, for
+        workers that do not share the sweep's file system."""
+        t = {"key": self.key, "problem_path": self.problem_path, "controller": self.controller,
+             "params": self.params, "overrides": self.overrides}
+        if with_text:
+            t["problem_text"] = Path(self.problem_path).read_text()
+        return t
+
+
+@dataclass
+class SweepSpec:
+    """A parsed, validated sweep specification."""
+
+    name: str
+    path: Path | None
+    problems: list[Path]
+    controllers: list[str]
+    grid: dict[str, list[Any]] = field(default_factory=dict)
+    random_count: int = 0
+    random_seed: int = 0
+    random: dict[str, dict[str, Any]] = field(default_factory=dict)  # key -> {"uniform": [a, b]} | {"choice": [...]}
+    description: str = ""
+
+    @property
+    def varied_keys(self) -> list[str]:
+        """Grid keys, then random keys (a key may appear in both: the random draw wins)."""
+        return list(dict.fromkeys([*self.grid, *self.random]))
+
+
+# --- parsing ------------------------------------------------------------------------------------
+def load_spec(path: str | Path) -> SweepSpec:
+    """Read and validate a sweep spec file (raises SpecError naming the file and key)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SpecError(str(path), None, f"cannot read the sweep spec ({exc.strerror or exc})") from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(str(path), None, f"not valid TOML: {exc}") from exc
+    return parse_spec(data, path)
+
+
+def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: str | Path | None = None) -> SweepSpec:
+    """Validate a spec given as a dict (as parsed from TOML); globs are relative to ``base_dir``
+    (default: the spec file's folder, else the current folder)."""
+    path = Path(path) if path is not None else None
+    file = str(path) if path else "<sweep spec>"
+    base = Path(base_dir) if base_dir is not None else (path.parent if path else Path.cwd())
+    for key in data:
+        if key not in ("sweep", "grid", "random"):
+            raise SpecError(file, key, "unknown section (expected [sweep], [grid], [random])")
+    sw = data.get("sweep")
+    if not isinstance(sw, dict):
+        raise SpecError(file, "sweep", "required: a [sweep] table with problems and controllers")
+    for key in sw:
+        if key not in SWEEP_KEYS:
+            raise SpecError(file, f"sweep.{key}", f"unknown key (expected one of: {', '.join(SWEEP_KEYS)})")
+    name = sw.get("name", path.stem if path else "sweep")
+    if not isinstance(name, str) or not name:
+        raise SpecError(file, "sweep.name", f"expected a non-empty string, got {name!r}")
+    desc = sw.get("description", "")
+    if not isinstance(desc, str):
+        raise SpecError(file, "sweep.description", f"expected a string, got {desc!r}")
+    problems = resolve_problems(sw.get("problems"), base, file)
+    controllers = _controllers(sw.get("controllers"), file)
+
+    grid_d = data.get("grid", {})
+    if not isinstance(grid_d, dict):
+        raise SpecError(file, "grid", "expected a table of key = [values] or {linspace|logspace = [a, b, n]}")
+    grid = {k: _grid_values(k, v, file) for k, v in grid_d.items()}
+
+    rnd = dict(data.get("random", {}))
+    if not isinstance(data.get("random", {}), dict):
+        raise SpecError(file, "random", "expected a table")
+    count, seed = 0, 0
+    random: dict[str, dict[str, Any]] = {}
+    if rnd:
+        count = rnd.pop("count", None)
+        if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+            raise SpecError(file, "random.count", f"required with [random]: an integer >= 1, got {count!r}")
+        seed = rnd.pop("seed", 0)
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+            raise SpecError(file, "random.seed", f"expected an integer >= 0, got {seed!r}")
+        if not rnd:
+            raise SpecError(file, "random", "no key to sample (add e.g. \"sim.noise_px\" = { uniform = [0.0, 1.0] })")
+        random = {k: _distribution(k, v, file) for k, v in rnd.items()}
+
+    spec = SweepSpec(name=name, path=path, problems=problems, controllers=controllers, grid=grid,
+                     random_count=count, random_seed=seed, random=random, description=desc)
+    validate(spec, file)
+    return spec
+
+
+def _controllers(value: Any, file: str) -> list[str]:
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not value or not all(isinstance(c, str) for c in value):
+        raise SpecError(file, "sweep.controllers", f"expected a non-empty list of controller names, got {value!r}")
+    known = available_controllers()
+    for c in value:
+        if c not in known:
+            raise SpecError(file, "sweep.controllers", f"unknown controller {c!r} (available: {', '.join(known)})")
+    if len(set(value)) != len(value):
+        raise SpecError(file, "sweep.controllers", f"a controller is listed twice: {value!r}")
+    return list(value)
+
+
+def _suites() -> dict[str, Any] | None:
+    try:
+        from ..suites import SUITES  # type: ignore[import-not-found]  # written by the problem-library issue
+    except ImportError:
+        return None
+    return dict(SUITES)
+
+
+def _suite_paths(entry: Any, base: Path) -> list[Path]:
+    """Problem files of a suite entry: a path, a glob or a list of them (relative paths are tried against
+    the spec's folder, the current folder and the repository root)."""
+    items = entry if isinstance(entry, list | tuple | set | frozenset) else [entry]
+    if hasattr(entry, "problems"):
+        items = list(entry.problems)
+    elif callable(entry):
+        items = list(entry())
+    repo_root = Path(__file__).resolve().parents[3]
+    out: list[Path] = []
+    for item in items:
+        p = Path(item)
+        roots = [Path("/")] if p.is_absolute() else [base, Path.cwd(), repo_root, repo_root / "problems"]
+        for root in roots:
+            hits = sorted(Path(h) for h in glob.glob(str(root / p), recursive=True))
+            if hits:
+                out.extend(hits)
+                break
+    return out
+
+
+def resolve_problems(value: Any, base: Path, file: str) -> list[Path]:
+    """``[sweep] problems``: globs relative to ``base``, or suite names from ``vservo.suites.SUITES``."""
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not value or not all(isinstance(p, str) for p in value):
+        raise SpecError(file, "sweep.problems", f"expected a non-empty list of globs or suite names, got {value!r}")
+    suites = _suites()
+    paths: list[Path] = []
+    for item in value:
+        pattern = Path(item) if Path(item).is_absolute() else base / item
+        hits = [Path(h) for h in sorted(glob.glob(str(pattern), recursive=True))]
+        hits = [h for h in hits if h.is_file()] + [p for h in hits if h.is_dir() for p in sorted(h.rglob("*.toml"))]
+        if not hits and suites is not None and item in suites:
+            hits = _suite_paths(suites[item], base)
+        if not hits:
+            hint = f"; suites: {', '.join(suites)}" if suites else ""
+            raise SpecError(file, "sweep.problems", f"{item!r} matches no problem file (relative to {base}){hint}")
+        paths.extend(hits)
+    unique = list(dict.fromkeys(p.resolve() for p in paths))
+    return unique
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _grid_values(key: str, value: Any, file: str) -> list[Any]:
+    where = f"grid.{key}"
+    if isinstance(value, list):
+        if not value:
+            raise SpecError(file, where, "expected a non-empty list of values")
+        return list(value)
+    if isinstance(value, dict) and len(value) == 1 and next(iter(value)) in ("linspace", "logspace"):
+        kind, args = next(iter(value.items()))
+        if not (isinstance(args, list) and len(args) == 3 and _is_num(args[0]) and _is_num(args[1])
+                and isinstance(args[2], int) and not isinstance(args[2], bool) and args[2] >= 1):
+            raise SpecError(file, where, f"expected {{{kind} = [a, b, n]}} with numbers a, b and an integer n >= 1, "
+                                         f"got {args!r}")
+        a, b, n = args
+        if kind == "logspace" and (a <= 0 or b <= 0):
+            raise SpecError(file, where, f"logspace bounds are values (not exponents) and must be > 0, got {a}, {b}")
+        arr = np.linspace(a, b, n) if kind == "linspace" else np.geomspace(a, b, n)
+        return [float(x) for x in arr]
+    if not isinstance(value, list | dict):
+        return [value]  # a single value: a fixed override for the whole sweep
+    raise SpecError(file, where, f"expected a list of values or {{linspace|logspace = [a, b, n]}}, got {value!r}")
+
+
+def _distribution(key: str, value: Any, file: str) -> dict[str, Any]:
+    where = f"random.{key}"
+    if isinstance(value, dict) and len(value) == 1:
+        kind, args = next(iter(value.items()))
+        if kind in ("uniform", "loguniform"):
+            if not (isinstance(args, list) and len(args) == 2 and all(_is_num(x) for x in args) and args[0] <= args[1]):
+                raise SpecError(file, where, f"expected {{{kind} = [low, high]}} with low <= high, got {args!r}")
+            if kind == "loguniform" and args[0] <= 0:
+                raise SpecError(file, where, f"loguniform needs low > 0, got {args[0]}")
+            return {kind: [float(args[0]), float(args[1])]}
+        if kind == "choice":
+            if not isinstance(args, list) or not args:
+                raise SpecError(file, where, f"expected {{choice = [v1, v2, ...]}} (non-empty), got {args!r}")
+            return {kind: list(args)}
+        if kind == "randint":
+            if not (isinstance(args, list) and len(args) == 2 and all(isinstance(x, int) and not isinstance(x, bool)
+                                                                     for x in args) and args[0] <= args[1]):
+                raise SpecError(file, where, f"expected {{randint = [low, high]}} (integers, inclusive), got {args!r}")
+            return {kind: list(args)}
+    raise SpecError(file, where, "expected {uniform = [a, b]}, {loguniform = [a, b]}, {randint = [a, b]} "
+                                 f"or {{choice = [...]}}, got {value!r}")
+
+
+def _candidate_values(spec: SweepSpec, key: str) -> list[Any]:
+    """Every value a key can take, for validation (a uniform range contributes its two ends)."""
+    vals = list(spec.grid.get(key, []))
+    dist = spec.random.get(key)
+    if dist is not None:
+        kind, args = next(iter(dist.items()))
+        vals.extend(args)
+    return vals
+
+
+# --- validation ---------------------------------------------------------------------------------
+def validate(spec: SweepSpec, file: str) -> None:
+    """Check every varied key and value, and that every problem loads with every override combination."""
+    classes = available_controllers()
+    for key in spec.varied_keys:
+        section = "grid" if key in spec.grid else "random"
+        if key.startswith(CONTROLLER_PREFIX):
+            pname = key[len(CONTROLLER_PREFIX):]
+            having = [c for c in spec.controllers if pname in classes[c].param_spec()]
+            if not having:
+                raise SpecError(file, f"{section}.{key}", f"no listed controller ({', '.join(spec.controllers)}) "
+                                                          f"has a parameter {pname!r}")
+            for c in having:
+                for v in _candidate_values(spec, key):
+                    try:
+                        classes[c].param_spec()[pname].coerce(c, pname, v)
+                    except ParameterError as exc:
+                        raise SpecError(file, f"{section}.{key}", str(exc)) from None
+        else:
+            if key_kind(key) is None:
+                raise SpecError(file, f"{section}.{key}", "unknown key: not a problem key (section.key, e.g. "
+                                                          "limits.retreat_max_m) nor controller.<parameter>")
+            for v in _candidate_values(spec, key):
+                try:
+                    apply_overrides({}, {key: v}, file)
+                except ProblemError as exc:
+                    raise SpecError(file, f"{section}.{key}", exc.detail) from None
+    # Combinations can still be invalid (e.g. sim.dt > sim.t_max): build each problem with them.
+    problem_keys = [k for k in spec.varied_keys if not k.startswith(CONTROLLER_PREFIX)]
+    combos = _problem_override_sets(spec, problem_keys)
+    for path in spec.problems:
+        try:
+            base = load_problem(path)
+        except ProblemError as exc:
+            raise SpecError(file, "sweep.problems", f"problem file does not load: {exc}") from None
+        for ov in combos:
+            try:
+                base.with_overrides(ov)
+            except ProblemError as exc:
+                raise SpecError(file, ", ".join(ov) or None,
+                                f"invalid for problem {path} with {json.dumps(ov)}: {exc.detail}") from None
+
+
+def _problem_override_sets(spec: SweepSpec, keys: list[str]) -> list[dict[str, Any]]:
+    if not keys:
+        return []
+    full = [{k: v for k, v in run.items() if k in keys} for run in _value_sets(spec)]
+    unique = list({json.dumps(o, sort_keys=True): o for o in full}.values())
+    if len(unique) <= MAX_FULL_VALIDATION:
+        return unique
+    return [{k: v} for k in keys for v in _candidate_values(spec, k)]
+
+
+# --- expansion ----------------------------------------------------------------------------------
+def random_samples(spec: SweepSpec) -> list[dict[str, Any]]:
+    """The ``count`` seeded random draws (the same draws for every grid point)."""
+    if not spec.random:
+        return [{}]
+    rng = np.random.default_rng(spec.random_seed)
+    cols: dict[str, list[Any]] = {}
+    for key, dist in spec.random.items():  # one column at a time, in spec order: reproducible
+        kind, args = next(iter(dist.items()))
+        if kind == "uniform":
+            cols[key] = [float(x) for x in rng.uniform(args[0], args[1], spec.random_count)]
+        elif kind == "loguniform":
+            cols[key] = [float(x) for x in np.exp(rng.uniform(math.log(args[0]), math.log(args[1]),
+                                                              spec.random_count))]
+        elif kind == "randint":
+            cols[key] = [int(x) for x in rng.integers(args[0], args[1] + 1, spec.random_count)]
+        else:
+            idx = rng.integers(0, len(args), spec.random_count)
+            cols[key] = [args[int(i)] for i in idx]
+    return [{k: cols[k][i] for k in cols} for i in range(spec.random_count)]
+
+
+def grid_points(spec: SweepSpec) -> list[dict[str, Any]]:
+    """The Cartesian product of the grid (one empty point when there is no grid)."""
+    keys = list(spec.grid)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(spec.grid[k] for k in keys))]
+
+
+def _value_sets(spec: SweepSpec) -> list[dict[str, Any]]:
+    return [{**g, **r} for g in grid_points(spec) for r in random_samples(spec)]
+
+
+def data_hash(data: dict[str, Any]) -> str:
+    """Hash of a problem's validated contents (the same text as ``Problem.content_hash``)."""
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def run_key(problem_hash: str, controller: str, params: dict[str, Any]) -> str:
+    """The stable key of a run: problem content (with overrides), controller, every parameter."""
+    text = json.dumps({"problem": problem_hash, "controller": controller, "params": params}, sort_keys=True,
+                      default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def expand(spec: SweepSpec) -> list[RunSpec]:
+    """Every run of the sweep, in a stable order, without duplicates.
+
+    A ``controller.<p>`` key applies only to the controllers that have ``p``; for the others the runs
+    that differ only in that key are the same run (same key) and appear once.
+    """
+    classes = available_controllers()
+    values = _value_sets(spec)
+    runs: dict[str, RunSpec] = {}
+    for path in spec.problems:
+        base: Problem = load_problem(path)
+        for vals in values:
+            overrides = {k: v for k, v in vals.items() if not k.startswith(CONTROLLER_PREFIX)}
+            data = apply_overrides(base.data, overrides, str(path)) if overrides else base.data
+            phash = data_hash(data)
+            for c in spec.controllers:
+                pspec = classes[c].param_spec()
+                given = {k[len(CONTROLLER_PREFIX):]: v for k, v in vals.items()
+                         if k.startswith(CONTROLLER_PREFIX) and k[len(CONTROLLER_PREFIX):] in pspec}
+                params = {k: p.coerce(c, k, given.get(k, p.default)) for k, p in pspec.items()}
+                varied = {k: v for k, v in vals.items()
+                          if not k.startswith(CONTROLLER_PREFIX) or k[len(CONTROLLER_PREFIX):] in pspec}
+                key = run_key(phash, c, params)
+                if key not in runs:
+                    runs[key] = RunSpec(key=key, problem_path=str(path), problem=base.name, problem_hash=phash,
+                                        controller=c, params=params, overrides=overrides, varied=varied)
+    return list(runs.values())
