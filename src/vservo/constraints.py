@@ -26,6 +26,7 @@ give ``box(state, dt) -> (lb, ub)`` over the whole of ``u`` (±inf where unbound
   ``lower``/``upper`` (m,) (±inf where one side is unbounded), meaning ``lower <= g <= upper``;
   ``expr_names`` names those m entries.
 
+``slack_unit`` (rows' unit per unit of slack) lets one slack weight serve every soft constraint.
 ``soft`` says whether a controller may relax the bound with a slack when the hard problem is
 infeasible: visibility and retreat are soft, joint position and velocity (and the camera twist
 bound) are hard.
@@ -80,6 +81,12 @@ def image_jacobian(state: ServoState) -> np.ndarray:
     return cached
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
 class Constraint(ABC):
     """A bound on the servo loop: linear rows for the QP, CasADi expressions for the MPC (module docstring)."""
 
@@ -89,6 +96,9 @@ class Constraint(ABC):
     soft: ClassVar[bool] = False
     #: bounds u component-wise (box(state, dt) available)
     is_box: ClassVar[bool] = False
+    #: a soft constraint's slack is counted in this unit of its rows (1 px; 1 mm for the retreat), so one
+    #: slack weight treats a pixel of visibility and a millimetre of retreat alike
+    slack_unit: ClassVar[float] = 1.0
 
     nv: int
 
@@ -112,11 +122,20 @@ class Constraint(ABC):
         return len(self.row_names)
 
     @abstractmethod
-    def rows(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """(G (m, nv), h (m,)): ``G @ u <= h`` keeps the bounded quantity inside over the next step."""
+    def rows(self, state: ServoState, dt: float, out: tuple[np.ndarray, np.ndarray] | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """(G (m, nv), h (m,)): ``G @ u <= h`` keeps the bounded quantity inside over the next step.
+
+        ``out``: optional (G, h) arrays of those shapes (e.g. views into a controller's stacked
+        matrices) written in place and returned, which saves a copy per step.
+        """
 
     def box(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """(lb, ub) (nv,) for box constraints; the same bounds as ``rows``."""
+        """(lb, ub) (nv,) for box constraints, ±inf off ``index``; the same bounds as ``rows``."""
+        raise NotImplementedError(f"{self.name} is not a box constraint")
+
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) over ``u[index]`` only, for box constraints (the cheap form of ``box``; do not modify)."""
         raise NotImplementedError(f"{self.name} is not a box constraint")
 
     @property
@@ -130,22 +149,40 @@ class Constraint(ABC):
 
 
 class _BoxConstraint(Constraint):
-    """Box on a subset ``index`` of u; rows = [upper rows; lower rows], named ``name[label.upper|lower]``."""
+    """Box on a subset ``index`` of u; rows = [upper rows; lower rows], named ``name[label.upper|lower]``.
+
+    Subclasses implement ``bounds`` (over ``index``); ``row_scale`` converts the rows to the bounded
+    quantity's unit (dt for the joint positions: rad rather than rad/s).
+    """
 
     is_box: ClassVar[bool] = True
     index: np.ndarray
     labels: list[str]
 
-    def _rows_from_box(self, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k = self.index.size
-        G = np.zeros((2 * k, self.nv))
-        r = np.arange(k)
-        G[r, self.index] = 1.0
-        G[k + r, self.index] = -1.0
-        return G, np.concatenate([ub[self.index], -lb[self.index]])
+    def _row_scale(self, dt: float) -> float:
+        return 1.0
 
-    def rows(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        return self._rows_from_box(*self.box(state, dt))
+    def rows(self, state: ServoState, dt: float, out: tuple[np.ndarray, np.ndarray] | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.bounds(state, dt)
+        k = self.index.size
+        G, h = out if out is not None else (np.empty((2 * k, self.nv)), np.empty(2 * k))
+        c = self._row_scale(dt)
+        G[:] = 0.0
+        r = np.arange(k)
+        G[r, self.index] = c
+        G[k + r, self.index] = -c
+        h[:k] = c * hi
+        h[k:] = -c * lo
+        return G, h
+
+    def box(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.bounds(state, dt)
+        lb = np.full(self.nv, -np.inf)
+        ub = np.full(self.nv, np.inf)
+        lb[self.index] = lo
+        ub[self.index] = hi
+        return lb, ub
 
     @property
     def row_names(self) -> list[str]:
@@ -180,6 +217,7 @@ class JointPositionLimit(_BoxConstraint):
         self.gain, self.recovery = float(gain), float(recovery)
         vlim = robot.velocity_limit[self.index]
         self._recovery_rate = self.recovery * vlim  # inf where the joint has no velocity limit
+        self._neg_recovery_rate = -self._recovery_rate
         names = robot.joint_names()
         by_v = {}
         model = getattr(robot, "model", None)
@@ -187,8 +225,6 @@ class JointPositionLimit(_BoxConstraint):
             for j in range(1, model.njoints):
                 by_v[model.idx_vs[j]] = model.names[j]
         self.labels = [by_v.get(int(v), names[i] if i < len(names) else f"v{v}") for i, v in enumerate(self.index)]
-        self._lb = np.full(self.nv, -np.inf)
-        self._ub = np.full(self.nv, np.inf)
 
     @classmethod
     def from_problem(cls, problem: Problem, **options: Any) -> JointPositionLimit:
@@ -198,20 +234,16 @@ class JointPositionLimit(_BoxConstraint):
     def applies_to(cls, problem: Problem) -> bool:
         return (not problem.controller_robot.is_free) and problem.controller_robot.bounded_joints[0].size > 0
 
-    def box(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
         q = state.q[self.iq]
         s = self.gain / dt
-        # Beyond the margin the rows ask to come back, but no faster than recovery x the velocity limit.
-        ub = np.maximum(s * (self.upper - q), -self._recovery_rate)
-        lb = np.minimum(s * (self.lower - q), self._recovery_rate)
-        self._lb[self.index] = lb
-        self._ub[self.index] = ub
-        return self._lb.copy(), self._ub.copy()
+        # Beyond the margin the bound asks to come back, but no faster than recovery x the velocity limit.
+        hi = np.maximum(s * (self.upper - q), self._neg_recovery_rate)
+        lo = np.minimum(s * (self.lower - q), self._recovery_rate)
+        return lo, hi
 
-    def rows(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        # In rad: dt·q̇ <= upper − q (the bounded quantity's unit).
-        G, h = self._rows_from_box(*self.box(state, dt))
-        return G * dt, h * dt
+    def _row_scale(self, dt: float) -> float:
+        return dt  # rows in rad: dt·q̇ <= (upper − q)·gain
 
     def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
         return q_k[self.iq.tolist()], self.lower.copy(), self.upper.copy()
@@ -238,6 +270,7 @@ class JointVelocityLimit(_BoxConstraint):
         self.labels = [by_v.get(int(v), f"v{v}") for v in self.index]
         self._ub = np.where(np.isfinite(vlim), vlim, np.inf)
         self._lb = -self._ub
+        self._lo, self._hi = _frozen(self._lb[self.index]), _frozen(self._ub[self.index])
 
     @classmethod
     def from_problem(cls, problem: Problem, **options: Any) -> JointVelocityLimit:
@@ -248,8 +281,8 @@ class JointVelocityLimit(_BoxConstraint):
         r = problem.controller_robot
         return (not r.is_free) and bool(np.any(np.isfinite(r.velocity_limit)))
 
-    def box(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        return self._lb.copy(), self._ub.copy()
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._lo, self._hi
 
     def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
         return u_k[self.index.tolist()], self._lb[self.index], self._ub[self.index]
@@ -269,6 +302,7 @@ class CameraTwistLimit(_BoxConstraint):
         self.labels = [["vx", "vy", "vz", "wx", "wy", "wz"][i] for i in self.index]
         self._ub = lim
         self._lb = -lim
+        self._lo, self._hi = _frozen(self._lb[self.index]), _frozen(self._ub[self.index])
 
     @classmethod
     def from_problem(cls, problem: Problem, **options: Any) -> CameraTwistLimit:
@@ -279,8 +313,8 @@ class CameraTwistLimit(_BoxConstraint):
         lim = problem.limits
         return problem.controller_robot.is_free and (np.isfinite(lim.v_max) or np.isfinite(lim.w_max))
 
-    def box(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        return self._lb.copy(), self._ub.copy()
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._lo, self._hi
 
     def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
         return u_k[self.index.tolist()], self._lb[self.index], self._ub[self.index]
@@ -311,6 +345,7 @@ class VisibilityLimit(Constraint):
         self._hi = np.tile([camera.width - margin_px, camera.height - margin_px], self.n)
         self._lo = np.full(2 * self.n, float(margin_px))
         self._c = np.tile([camera.cx, camera.cy], self.n)
+        self._dt, self._dtscale = None, None
 
     @classmethod
     def from_problem(cls, problem: Problem, **options: Any) -> VisibilityLimit:
@@ -323,16 +358,23 @@ class VisibilityLimit(Constraint):
         lo = [f"{self.name}[p{i}.{s}]" for i in range(self.n) for s in ("left", "top")]
         return hi + lo
 
-    def rows(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        A = (dt * self._scale)[:, None] * image_jacobian(state)  # pixel motion over the step per unit u
+    def rows(self, state: ServoState, dt: float, out: tuple[np.ndarray, np.ndarray] | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        m = 2 * self.n
+        G, h = out if out is not None else (np.empty((2 * m, self.nv)), np.empty(2 * m))
+        if self._dt != dt:
+            self._dt, self._dtscale = dt, (dt * self._scale)[:, None]
+        np.multiply(self._dtscale, image_jacobian(state), out=G[:m])  # pixel motion over the step per unit u
+        np.negative(G[:m], out=G[m:])
         uv = state.pixels.reshape(-1)
-        h_hi, h_lo = self._hi - uv, uv - self._lo
-        if np.isfinite(self.activation):
-            far = (np.minimum(h_hi, h_lo).reshape(-1, 2).min(axis=1) > self.activation - self.margin)
-            far2 = np.repeat(far, 2)
-            h_hi = np.where(far2, self.INACTIVE, h_hi)
-            h_lo = np.where(far2, self.INACTIVE, h_lo)
-        return np.vstack([A, -A]), np.concatenate([h_hi, h_lo])
+        np.subtract(self._hi, uv, out=h[:m])
+        np.subtract(uv, self._lo, out=h[m:])
+        if self.activation != np.inf:
+            # A feature's rows count only within activation_px of a border.
+            far = np.minimum(h[:m], h[m:]).reshape(-1, 2).min(axis=1) > self.activation - self.margin
+            far2 = np.tile(np.repeat(far, 2), 2)
+            h[far2] = self.INACTIVE
+        return G, h
 
     @property
     def expr_names(self) -> list[str]:
@@ -356,12 +398,14 @@ class RetreatLimit(Constraint):
 
     name = "retreat"
     soft = True
+    slack_unit = 1e-3
 
     def __init__(self, reference_m: float, retreat_max_m: float, nv: int) -> None:
         if not np.isfinite(retreat_max_m) or retreat_max_m < 0:
             raise ValueError(f"RetreatLimit: retreat_max_m must be finite and >= 0, got {retreat_max_m!r}")
         self.reference, self.retreat_max, self.nv = float(reference_m), float(retreat_max_m), int(nv)
         self.bound = self.reference + self.retreat_max
+        self._a = np.zeros(6)
 
     @classmethod
     def from_problem(cls, problem: Problem, **options: Any) -> RetreatLimit:
@@ -376,12 +420,21 @@ class RetreatLimit(Constraint):
     def row_names(self) -> list[str]:
         return [self.name]
 
-    def rows(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def rows(self, state: ServoState, dt: float, out: tuple[np.ndarray, np.ndarray] | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
         Z = state.depth
-        x, y = state.xy[:, 0], state.xy[:, 1]
-        a = np.array([0.0, 0.0, -1.0, -float(np.mean(Z * y)), float(np.mean(Z * x)), 0.0])
-        G = (dt * a) @ state.J
-        return G.reshape(1, -1), np.array([self.bound - float(np.mean(Z))])
+        n = Z.shape[0]
+        zxy = Z @ state.xy  # (sum Z x, sum Z y)
+        s = dt / n
+        G, h = out if out is not None else (np.empty((1, self.nv)), np.empty(1))
+        # dt·mean(Ż) per unit twist: (0, 0, −dt, −dt·mean(Z y), dt·mean(Z x), 0); then through J.
+        a = self._a
+        a[2] = -dt
+        a[3] = -s * float(zxy[1])
+        a[4] = s * float(zxy[0])
+        np.dot(a, state.J, out=G[0])
+        h[0] = self.bound - float(Z.sum()) / n
+        return G, h
 
     @property
     def expr_names(self) -> list[str]:
