@@ -78,6 +78,12 @@ class Robot(ABC):
         return J.T @ y
 
 
+def _unit_quaternion(q: np.ndarray) -> np.ndarray:
+    """q = (xyz, quaternion xyzw) with the quaternion scaled to unit norm, in place."""
+    q[3:] /= np.linalg.norm(q[3:])
+    return q
+
+
 class FreeCamera(Robot):
     """A 6-DOF camera flying freely; the twist is integrated on SE(3) by the exponential map."""
 
@@ -90,16 +96,20 @@ class FreeCamera(Robot):
 
     @staticmethod
     def configuration(oMc: pin.SE3) -> np.ndarray:
-        return pin.SE3ToXYZQUAT(oMc).copy()
+        return _unit_quaternion(pin.SE3ToXYZQUAT(oMc).copy())
 
     def camera_pose(self, q: np.ndarray) -> pin.SE3:
-        return pin.XYZQUATToSE3(q)
+        # XYZQUATToSE3 does not normalise: a quaternion off the unit sphere gives a non-orthonormal R
+        return pin.XYZQUATToSE3(_unit_quaternion(np.array(q, dtype=float)))
 
     def camera_jacobian(self, q: np.ndarray) -> np.ndarray:
         return np.eye(6)
 
     def integrate(self, q: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
-        return pin.SE3ToXYZQUAT(pin.XYZQUATToSE3(q) * pin.exp6(pin.Motion(np.asarray(v) * dt))).copy()
+        # Renormalised every step: the SE3 <-> XYZQUAT round trip amplifies a quaternion's norm error
+        # (from rounding to percent level within a few hundred steps once the rotation passes ~pi/2).
+        oMc = self.camera_pose(q) * pin.exp6(pin.Motion(np.asarray(v, dtype=float) * dt))
+        return _unit_quaternion(pin.SE3ToXYZQUAT(oMc).copy())
 
     @property
     def velocity_limit(self) -> np.ndarray:
