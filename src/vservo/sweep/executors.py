@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import VservoError
-from .spec import SpecError
+from .spec import SpecError, data_hash
 from .store import ERROR_STATUS, FAILED_STATUS
 
 Task = dict[str, Any]
@@ -74,6 +74,10 @@ def execute_run(task: Task) -> Result:
     out: Result = {"key": task["key"], "worker": _worker_name()}
     try:
         problem = _load(task)
+        if task.get("problem_hash") and data_hash(problem.data) != task["problem_hash"]:
+            # The run key names the content the sweep validated: never store another content's result under it.
+            raise VservoError(f"{task['problem_path']}: the problem file changed since the sweep started; "
+                              "run the sweep again")
         controller = make_controller(task["controller"], **task["params"])
         traj = simulate(problem, controller)
         metrics = traj.metrics.to_dict()

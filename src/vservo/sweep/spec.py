@@ -52,8 +52,8 @@ class RunSpec:
     def task(self, with_text: bool = False) -> dict[str, Any]:
         """What a worker needs (plain data, picklable); ``with_text`` adds the problem file's text, for
         workers that do not share the sweep's file system."""
-        t = {"key": self.key, "problem_path": self.problem_path, "controller": self.controller,
-             "params": self.params, "overrides": self.overrides}
+        t = {"key": self.key, "problem_path": self.problem_path, "problem_hash": self.problem_hash,
+             "controller": self.controller, "params": self.params, "overrides": self.overrides}
         if with_text:
             t["problem_text"] = Path(self.problem_path).read_text()
         return t
@@ -72,6 +72,8 @@ class SweepSpec:
     random_seed: int = 0
     random: dict[str, dict[str, Any]] = field(default_factory=dict)  # key -> {"uniform": [a, b]} | {"choice": [...]}
     description: str = ""
+    # The problems as loaded during validation: expansion hashes exactly what was validated.
+    loaded: dict[Path, Problem] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def varied_keys(self) -> list[str]:
@@ -167,6 +169,19 @@ def _suites() -> dict[str, Any] | None:
     return dict(SUITES)
 
 
+def _suite(name: str, base: Path, file: str) -> list[Path]:
+    """The files of a named suite, through ``vservo.suites.suite_files`` when it exists."""
+    try:
+        from ..suites import suite_files  # type: ignore[import-not-found]
+    except ImportError:
+        suites = _suites() or {}
+        return _suite_paths(suites[name], base)
+    try:
+        return list(suite_files(name))
+    except ProblemError as exc:
+        raise SpecError(file, "sweep.problems", f"suite {name!r}: {exc}") from None
+
+
 def _suite_paths(entry: Any, base: Path) -> list[Path]:
     """Problem files of a suite entry: a path, a glob or a list of them (relative paths are tried against
     the spec's folder, the current folder and the repository root)."""
@@ -201,7 +216,7 @@ def resolve_problems(value: Any, base: Path, file: str) -> list[Path]:
         hits = [Path(h) for h in sorted(glob.glob(str(pattern), recursive=True))]
         hits = [h for h in hits if h.is_file()] + [p for h in hits if h.is_dir() for p in sorted(h.rglob("*.toml"))]
         if not hits and suites is not None and item in suites:
-            hits = _suite_paths(suites[item], base)
+            hits = _suite(item, base, file)
         if not hits:
             hint = f"; suites: {', '.join(suites)}" if suites else ""
             raise SpecError(file, "sweep.problems", f"{item!r} matches no problem file (relative to {base}){hint}")
@@ -304,6 +319,7 @@ def validate(spec: SweepSpec, file: str) -> None:
             base = load_problem(path)
         except ProblemError as exc:
             raise SpecError(file, "sweep.problems", f"problem file does not load: {exc}") from None
+        spec.loaded[path] = base
         for ov in combos:
             try:
                 base.with_overrides(ov)
@@ -376,7 +392,7 @@ def expand(spec: SweepSpec) -> list[RunSpec]:
     values = _value_sets(spec)
     runs: dict[str, RunSpec] = {}
     for path in spec.problems:
-        base: Problem = load_problem(path)
+        base: Problem = spec.loaded.get(path) or load_problem(path)
         for vals in values:
             overrides = {k: v for k, v in vals.items() if not k.startswith(CONTROLLER_PREFIX)}
             data = apply_overrides(base.data, overrides, str(path)) if overrides else base.data
