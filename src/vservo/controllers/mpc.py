@@ -1,0 +1,618 @@
+"""Model predictive visual servoing: predicted image trajectories under the QP's constraint objects.
+
+Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over prediction periods of
+``Tp = period_steps·dt`` (q̇ for an arm, the camera twist for the free camera)::
+
+    minimise  Σ_{k=1}^{N-1} Tp‖s_k − s*‖² + w_T‖s_N − s*‖² + Σ_{k=0}^{N-1} Tp·r‖u_k‖²
+    s.t.      every constraint of vservo.constraints at every stage k = 1 … N
+              (``expr(q_k, u_{k-1}, {"xy": s_k, "depth": Z_k})``), the velocity boxes on every u_k
+
+with ``s`` the normalised features. Prediction models (``model``):
+
+- ``global``: the target points in the camera frame are rebuilt each step from the measured
+  features and the controller's depths, ``P_c0 = Z (x, y, 1)``; an arm moves them through its CasADi
+  kinematics (``c0Mck = oMc(q_0)⁻¹ oMc(q_k)``, ``q_{k+1} = q_k + Tp u_k``), the free camera
+  through the exact SE(3) exponential of the twist; then the full perspective projection.
+- ``local``: the interaction matrix (and the camera Jacobian) of the current step frozen over the
+  horizon: ``s_{k+1} = s_k + Tp L J u_k``, ``Z_{k+1} = Z_k + Tp Ż(u_k)``.
+
+Weights (LQR-consistent, so that ``gain`` keeps its meaning of a rate in 1/s): the error costs
+``Tp`` per stage, the terminal weight ``w_T = terminal_weight / gain`` is the cost-to-go of an
+error decaying at ``gain``, and the input weight ``r = input_weight·σ̄²/gain²``, with σ̄² the mean
+squared singular value of the current ``L J``; without constraints an error mode of that
+sensitivity then decays at about ``gain``.
+
+Solvers (``solver``):
+
+- ``sqp`` (default): a Gauss–Newton SQP written here. CasADi builds the prediction and every
+  constraint row with their Jacobians, generated as C and compiled (``vservo.mpc_codegen``, cached
+  on disk by the problem's structure); each iteration is one small dense QP (``qp_solver``: DAQP by
+  default). ``rti = true`` makes one iteration per control step from the shifted previous solution
+  (real-time iteration, as acados does); otherwise it iterates to convergence (``max_iter``, ``tol``).
+- ``ipopt`` and ``sqpmethod`` (CasADi's own SQP with a conic backend ``qp_solver``): CasADi's
+  ``nlpsol`` on the same expressions, warm-started from the shifted solution.
+
+Feasibility as for ``qp``: the hard problem first; when it is infeasible, the soft constraints
+(visibility, retreat) get one slack each over the whole horizon (``unit·s``, penalty
+``slack_weight·(s² + s)``) and ``StepInfo.relaxed`` records by how much each row is exceeded. A
+failure of the solver commands zero velocity with ``StepInfo(failed=True)``; nothing raises.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import casadi as cs
+import numpy as np
+
+from ..casadi_kinematics import camera_pose_expr
+from ..constraints import Constraint, constraints_for, image_jacobian
+from ..errors import ParameterError
+from ..mpc_codegen import CompiledFunction, load_or_compile, structure_key
+from ..robots import ArmCamera
+from ..state import ServoState
+from . import register
+from .base import Controller, Param, StepInfo
+
+BIG = 1e20  # stands for an infinite bound in the QP (some backends reject inf)
+SQP_QP_SOLVERS = ("daqp", "osqp", "proxqp", "clarabel")
+SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "qrqp")
+
+
+# ------------------------------------------------------------------------------------------------ prediction
+def _se3_exp(v: cs.SX, w: cs.SX) -> tuple[cs.SX, cs.SX]:
+    """(R, t) of exp6((v, w)): Rodrigues, with Taylor series of the coefficients near zero."""
+    th2 = cs.dot(w, w)
+    th = cs.sqrt(th2)
+    small = th2 < 1e-6
+    a = cs.if_else(small, 1 - th2 / 6 + th2 * th2 / 120, cs.sin(th) / th)
+    b = cs.if_else(small, 0.5 - th2 / 24 + th2 * th2 / 720, (1 - cs.cos(th)) / th2)
+    c = cs.if_else(small, 1.0 / 6 - th2 / 120 + th2 * th2 / 5040, (th - cs.sin(th)) / (th2 * th))
+    W = cs.skew(w)
+    W2 = W @ W
+    R = cs.SX.eye(3) + a * W + b * W2
+    V = cs.SX.eye(3) + b * W + c * W2
+    return R, V @ v
+
+
+def _project(P: cs.SX) -> tuple[cs.SX, cs.SX]:
+    """Points (3, n) in the camera frame -> stacked normalised features (2n, 1) and depths (n, 1)."""
+    Z = P[2, :]
+    xy = cs.vertcat(P[0, :] / Z, P[1, :] / Z)  # (2, n): column i = (x_i, y_i)
+    return cs.vec(xy), Z.T
+
+
+class _Structure:
+    """The symbolic MPC of one problem: parameters, predicted features, stage constraint rows."""
+
+    def __init__(self, ctrl: MPC) -> None:
+        self.ctrl = ctrl
+        robot = ctrl.robot
+        self.n = ctrl.ctx.n
+        self.N = ctrl.params["horizon"]
+        self.nv, self.nq = robot.nv, robot.nq
+        self.free = robot.is_free
+        self.model = ctrl.params["model"]
+        if not self.free and self.nq != self.nv:
+            raise ParameterError(ctrl.name, "model", f"the MPC predicts q_(k+1) = q_k + Tp u_k, which needs nq == nv; "
+                                                     f"this arm has nq={self.nq}, nv={self.nv} (continuous or "
+                                                     f"floating joints)")
+        # Split the constraints: boxes on u alone become simple bounds; the rest are stage rows.
+        self.stage_cons: list[Constraint] = []
+        self.lb_u = np.full(self.nv, -BIG)
+        self.ub_u = np.full(self.nv, BIG)
+        self.box_cons: list[Constraint] = []
+        q, u = cs.SX.sym("q", self.nq), cs.SX.sym("u", self.nv)
+        xy, Z = cs.SX.sym("xy", 2 * self.n), cs.SX.sym("Z", self.n)
+        for c in ctrl.constraints:
+            g, lo, hi = c.expr(q, u, {"xy": xy, "depth": Z})
+            if c.is_box and not cs.depends_on(g, cs.vertcat(q, xy, Z)):
+                idx = np.asarray(c.index, dtype=int)
+                self.lb_u[idx] = np.maximum(self.lb_u[idx], lo)
+                self.ub_u[idx] = np.minimum(self.ub_u[idx], hi)
+                self.box_cons.append(c)
+                continue
+            if self.free and cs.depends_on(g, q):
+                raise ParameterError(ctrl.name, "constraints", f"constraint '{c.name}' reads q_k, which the free "
+                                                               f"camera's MPC does not predict")
+            self.stage_cons.append(c)
+        names, lo_all, hi_all, soft_of, unit = [], [], [], [], []
+        for j, c in enumerate(self.stage_cons):
+            g, lo, hi = c.expr(q, u, {"xy": xy, "depth": Z})
+            names += c.expr_names
+            lo_all.append(np.asarray(lo, dtype=float))
+            hi_all.append(np.asarray(hi, dtype=float))
+            soft_of += [j if c.soft else -1] * int(g.numel())
+            unit += [getattr(c, "slack_unit", 1.0)] * int(g.numel())
+        self.m = len(names)
+        self.row_names = names
+        self.g_lo = np.clip(np.concatenate(lo_all) if lo_all else np.zeros(0), -BIG, BIG)
+        self.g_hi = np.clip(np.concatenate(hi_all) if hi_all else np.zeros(0), -BIG, BIG)
+        self.soft_of = np.asarray(soft_of, dtype=int)
+        self.slack_unit = np.asarray(unit, dtype=float)
+        self.soft_cons = [c for c in self.stage_cons if c.soft]
+        # Map constraint index -> soft slack index.
+        soft_index = {j: i for i, j in enumerate(j for j, c in enumerate(self.stage_cons) if c.soft)}
+        self.slack_col = np.array([soft_index.get(j, -1) for j in self.soft_of], dtype=int)
+        self.np_ = self._n_params()
+
+    # -- parameters -------------------------------------------------------------------------------
+    def _n_params(self) -> int:
+        n, nq, nv = self.n, self.nq, self.nv
+        if self.model == "global":
+            return (0 if self.free else nq) + 3 * n
+        return (0 if self.free else nq) + 2 * n + n + 2 * n * nv + n * nv
+
+    def params(self, state: ServoState) -> np.ndarray:
+        """The numeric parameter vector of this step (see ``_horizon``)."""
+        xy, Z = state.xy, state.depth
+        Pc = np.column_stack([xy * Z[:, None], Z])  # (n, 3) points in the current camera frame
+        if self.model == "global":
+            if self.free:
+                return Pc.ravel()
+            Pw = Pc @ state.oMc.rotation.T + state.oMc.translation  # the same points in the world frame
+            return np.concatenate([state.q, Pw.ravel()])
+        B = image_jacobian(state)  # (2n, nv)
+        x, y = xy[:, 0], xy[:, 1]
+        D6 = np.zeros((self.n, 6))  # Z' = -v_z - Z (w_x y - w_y x)
+        D6[:, 2] = -1.0
+        D6[:, 3] = -Z * y
+        D6[:, 4] = Z * x
+        D = D6 @ state.J
+        head = [] if self.free else [state.q]
+        return np.concatenate([*head, xy.ravel(), Z, B.ravel(order="F"), D.ravel(order="F")])
+
+    # -- symbolic prediction ----------------------------------------------------------------------
+    def stage(self, q: cs.SX, u: cs.SX, xy: cs.SX, Z: cs.SX) -> cs.SX:
+        """Stacked stage rows g_k (m, 1) of every stage constraint."""
+        gs = [c.expr(q, u, {"xy": xy, "depth": Z})[0] for c in self.stage_cons]
+        return cs.vertcat(*gs) if gs else cs.SX(0, 1)
+
+    def arm_stage_pred(self, q: cs.SX, Pw: cs.SX) -> tuple[cs.SX, cs.SX]:
+        """Arm, global model: features and depths at configuration q of world points Pw (3n, 1)."""
+        robot = self.ctrl.robot
+        assert isinstance(robot, ArmCamera)
+        R, p = camera_pose_expr(robot.model, robot.frame_id, None, q)
+        P = R.T @ (cs.reshape(Pw, 3, self.n) - cs.repmat(p, 1, self.n))
+        return _project(P)
+
+    def horizon(self, U: cs.SX, P: cs.SX) -> tuple[cs.SX, cs.SX]:
+        """Predicted features (2n, N) and stage rows (m, N) for inputs U (nv, N) and parameters P."""
+        n, N, nq, nv = self.n, self.N, self.nq, self.nv
+        Tp = self.ctrl.Tp
+        xs, gs = [], []
+        if self.model == "global" and not self.free:
+            q = P[:nq]
+            Pw = P[nq:]
+            for k in range(N):
+                q = q + Tp * U[:, k]
+                xy, Z = self.arm_stage_pred(q, Pw)
+                xs.append(xy)
+                gs.append(self.stage(q, U[:, k], xy, Z))
+        elif self.model == "global":
+            Pc = cs.reshape(P, 3, n)
+            dummy_q = cs.SX.zeros(nq)
+            for k in range(N):
+                R, t = _se3_exp(Tp * U[:3, k], Tp * U[3:, k])
+                Pc = R.T @ (Pc - cs.repmat(t, 1, n))
+                xy, Z = _project(Pc)
+                xs.append(xy)
+                gs.append(self.stage(dummy_q, U[:, k], xy, Z))
+        else:
+            o = 0 if self.free else nq
+            q = cs.SX.zeros(nq) if self.free else P[:nq]
+            xy = P[o:o + 2 * n]
+            Z = P[o + 2 * n:o + 3 * n]
+            B = cs.reshape(P[o + 3 * n:o + 3 * n + 2 * n * nv], 2 * n, nv)
+            D = cs.reshape(P[o + 3 * n + 2 * n * nv:], n, nv)
+            for k in range(N):
+                if not self.free:
+                    q = q + Tp * U[:, k]
+                xy = xy + Tp * (B @ U[:, k])
+                Z = Z + Tp * (D @ U[:, k])
+                xs.append(xy)
+                gs.append(self.stage(q, U[:, k], xy, Z))
+        return cs.horzcat(*xs), cs.horzcat(*gs)
+
+    # -- compiled evaluators ----------------------------------------------------------------------
+    def structure_parts(self) -> dict[str, Any]:
+        return {"n": self.n, "N": self.N, "nq": self.nq, "nv": self.nv, "model": self.model, "free": self.free,
+                "Tp": self.ctrl.Tp, "cons": [c.name for c in self.stage_cons], "m": self.m}
+
+    def build_evaluator(self, compile: bool) -> tuple[CompiledFunction, bool]:
+        """The compiled function of the SQP step; True when it is the per-stage (arm global) form."""
+        n, N, nq, nv = self.n, self.N, self.nq, self.nv
+        if self.model == "global" and not self.free:
+            # Per stage: q_k enters linearly in U (q_k = q_0 + Tp Σ u_j), so the Jacobians wrt q_k and
+            # u_{k-1} of one stage suffice; the map evaluates all stages in one call, numpy condenses.
+            q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+            xy, Z = self.arm_stage_pred(q, Pw)
+            g = self.stage(q, u, xy, Z)
+            base = cs.Function("mpc_stage", [q, u, Pw], [xy, g])
+            key = structure_key({**self.structure_parts(), "form": "stage", "f": base.serialize()})
+
+            def builder() -> cs.Function:
+                outs = [xy, g, cs.densify(cs.jacobian(xy, q)), cs.densify(cs.jacobian(g, q)),
+                        cs.densify(cs.jacobian(g, u))]
+                f = cs.Function("mpc_stage_jac", [q, u, Pw], [cs.densify(o) for o in outs])
+                fm = f.map(N, "serial")
+                Q, Us, Pm = cs.MX.sym("Q", nq, N), cs.MX.sym("U", nv, N), cs.MX.sym("Pw", 3 * n)
+                return cs.Function("mpc_stage_map", [Q, Us, Pm], fm(Q, Us, cs.repmat(Pm, 1, N)))
+
+            return load_or_compile("mpc_stage_map", key, builder, compile=compile), True
+        U, P = cs.SX.sym("U", nv, N), cs.SX.sym("P", self.np_)
+        xs, gs = self.horizon(U, P)
+        base = cs.Function("mpc_horizon", [U, P], [xs, gs])
+        key = structure_key({**self.structure_parts(), "form": "horizon", "f": base.serialize()})
+
+        def builder_h() -> cs.Function:
+            xv, gv, Uv = cs.vec(xs), cs.vec(gs), cs.vec(U)
+            outs = [xv, gv, cs.jacobian(xv, Uv), cs.jacobian(gv, Uv)]
+            return cs.Function("mpc_horizon_jac", [U, P], [cs.densify(o) for o in outs])
+
+        return load_or_compile("mpc_horizon_jac", key, builder_h, compile=compile), False
+
+
+# ------------------------------------------------------------------------------------------------ QP backends
+def _qp_solve(backend: str, H: np.ndarray, f: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
+    """min ½xᵀHx + fᵀx s.t. lo <= A x <= hi, lb <= x <= ub; None when infeasible or failed."""
+    if backend == "daqp":
+        import daqp
+
+        bu = np.concatenate([ub, hi])
+        bl = np.concatenate([lb, lo])
+        x, _, flag, _ = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.int32))
+        return np.asarray(x) if flag >= 1 else None
+    import qpsolvers
+
+    big = 1e19
+    up, dn = hi < big, lo > -big
+    G = np.vstack([A[up], -A[dn]])
+    h = np.concatenate([hi[up], -lo[dn]])
+    x = qpsolvers.solve_qp(H, f, G, h, lb=np.maximum(lb, -big), ub=np.minimum(ub, big), solver=backend)
+    return None if x is None else np.asarray(x)
+
+
+# ------------------------------------------------------------------------------------------------ controller
+@register
+class MPC(Controller):
+    """Predictive IBVS over a horizon, under the joint, velocity, visibility and retreat constraints."""
+
+    name = "mpc"
+    summary = "model predictive IBVS (CasADi, compiled Gauss-Newton SQP / RTI, or ipopt) under the qp constraints"
+    PARAMS: ClassVar[dict[str, Param]] = {
+        "gain": Param(1.0, "lambda, 1/s: sets the terminal and input weights (module docstring)", minimum=1e-6),
+        "horizon": Param(10, "prediction horizon N (stages)", minimum=1),
+        "period_steps": Param(1, "prediction period Tp as a multiple of the control period", minimum=1),
+        "model": Param("global", "prediction model", ("global", "local")),
+        "solver": Param("sqp", "sqp (compiled Gauss-Newton SQP), ipopt, or CasADi's sqpmethod",
+                        ("sqp", "ipopt", "sqpmethod")),
+        "qp_solver": Param("", "QP backend: sqp: daqp (default), osqp, proxqp, clarabel; sqpmethod: qpoases "
+                               "(default), osqp, hpipm, daqp, qrqp"),
+        "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
+        "max_iter": Param(10, "SQP iterations per step when rti is false", minimum=1),
+        "tol": Param(1e-6, "SQP stops when max |dU| < tol", minimum=0.0),
+        "input_weight": Param(1.0, "scale of the input weight r (module docstring)", minimum=0.0),
+        "terminal_weight": Param(1.0, "scale of the terminal weight w_T = terminal_weight / gain", minimum=0.0),
+        "slack_weight": Param(1e6, "penalty on a soft constraint's slack (px, or mm for the retreat)", minimum=0.0),
+        "compile": Param(True, "generate C code and compile it (cached); false: interpreted CasADi"),
+        "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |bound|)",
+                            minimum=0.0),
+    }
+
+    @classmethod
+    def bench_variants(cls) -> dict[str, dict[str, Any]]:
+        return {"mpc": {}, "mpc-rti": {"rti": True}}
+
+    # -- set-up -----------------------------------------------------------------------------------
+    def setup(self) -> None:
+        p = self.params
+        if p["rti"] and p["solver"] != "sqp":
+            raise ParameterError(self.name, "rti", f"real-time iteration needs solver='sqp', got {p['solver']!r}")
+        choices = SQP_QP_SOLVERS if p["solver"] == "sqp" else SQPMETHOD_QP_SOLVERS
+        self.qp_backend = p["qp_solver"] or choices[0]
+        if p["solver"] != "ipopt" and self.qp_backend not in choices:
+            raise ParameterError(self.name, "qp_solver", f"with solver={p['solver']!r} expected one of "
+                                                         f"{', '.join(choices)}, got {self.qp_backend!r}")
+        if p["solver"] == "sqp" and self.qp_backend != "daqp":
+            import qpsolvers
+
+            if self.qp_backend not in qpsolvers.available_solvers:
+                raise ParameterError(self.name, "qp_solver", f"backend {self.qp_backend!r} is not installed "
+                                                             f"(available: {', '.join(qpsolvers.available_solvers)})")
+        self.dt = self.ctx.dt
+        self.Tp = self.dt * p["period_steps"]
+        self.constraints = constraints_for(self.problem)
+        self.S = _Structure(self)
+        N, nv = self.S.N, self.S.nv
+        self.U = np.zeros((N, nv))
+        self.xy_star = self.ctx.s_star
+        self.codegen: dict[str, Any] = {"status": "none", "compile_time_s": 0.0, "build_time_s": 0.0}
+        t0 = time.perf_counter()
+        if p["solver"] == "sqp":
+            cf, self._stagewise = self.S.build_evaluator(p["compile"])
+            self._f = cf.function
+            self.codegen = {"status": cf.status, "compile_time_s": cf.compile_time_s,
+                            "build_time_s": cf.build_time_s, "key": cf.key, "path": str(cf.path or ""),
+                            "message": cf.message}
+            mask = np.tril(np.ones((N, N)))  # stage k depends on u_0 … u_k (state k+1)
+            self._mask = mask
+            self._lb = np.tile(self.S.lb_u, N)
+            self._ub = np.tile(self.S.ub_u, N)
+            self._glo = np.tile(self.S.g_lo, N)
+            self._ghi = np.tile(self.S.g_hi, N)
+            self._soft_rows = np.tile(self.S.slack_col, N)
+            self._units = np.tile(self.S.slack_unit, N)
+        else:
+            self._build_nlp()
+        self.codegen["setup_time_s"] = time.perf_counter() - t0
+
+    # -- evaluation -------------------------------------------------------------------------------
+    def _evaluate(self, U: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Predicted features (N, 2n), their Jacobian (2nN, nvN), stage rows (mN,), Jacobian (mN, nvN)."""
+        S = self.S
+        N, n, nv, m = S.N, S.n, S.nv, S.m
+        if self._stagewise:
+            nq = S.nq
+            Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
+            out = self._f(Q.T, U.T, P[nq:])
+            xy = np.asarray(out[0]).T  # (N, 2n)
+            g = np.asarray(out[1]).T.reshape(-1)  # (N m,)
+            Jxq = np.asarray(out[2]).reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
+            Jgq = np.asarray(out[3]).reshape(m, N, nq).transpose(1, 0, 2)
+            Jgu = np.asarray(out[4]).reshape(m, N, nv).transpose(1, 0, 2)
+            mask = self._mask[:, None, :, None]
+            Jx = (self.Tp * Jxq[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+            Jg4 = self.Tp * Jgq[:, :, None, :] * mask
+            idx = np.arange(N)
+            Jg4[idx, :, idx, :] += Jgu
+            return xy, Jx, g, Jg4.reshape(N * m, N * nv)
+        out = self._f(U.T, P)
+        xy = np.asarray(out[0]).reshape(N, 2 * n)
+        g = np.asarray(out[1]).reshape(-1)
+        # The horizon function's Jacobians are wrt vec(U) with U (nv, N): stage-major, as here.
+        return xy, np.asarray(out[2]), g, np.asarray(out[3])
+
+    def _weights(self, state: ServoState) -> tuple[float, np.ndarray, float]:
+        """(stage weight, terminal weight matrix (2n, 2n), input weight r) of this step.
+
+        LQR of the frozen model e' = B u (B = L J) with costs |e|² and r|u|²: r = input_weight·σ²/gain²
+        with σ the smallest of B's leading singular values (that mode then decays at ``gain``, stiffer
+        ones faster), and the cost-to-go P = √r (B Bᵀ)^(-1/2) on the range of B (1/gain elsewhere).
+        """
+        p = self.params
+        lam = p["gain"]
+        B = image_jacobian(state)
+        U_, sv, _ = np.linalg.svd(B, full_matrices=False)
+        rank = min(B.shape[0], B.shape[1], 6)
+        sv, U_ = sv[:rank], U_[:, :rank]
+        sigma = max(float(sv[-1]), 1e-3 * float(sv[0]))
+        r = p["input_weight"] * sigma * sigma / (lam * lam)
+        inv = np.sqrt(r) / np.maximum(sv, sigma)
+        P = (U_ * inv) @ U_.T + (np.eye(B.shape[0]) - U_ @ U_.T) / lam
+        return self.Tp, p["terminal_weight"] * P, r * self.Tp
+
+    def _shift(self) -> None:
+        m = self.params["period_steps"]
+        U = self.U
+        if m == 1:
+            U[:-1] = U[1:].copy()
+        else:  # shift by one control period = 1/m of a stage
+            a = 1.0 / m
+            U[:-1] = (1 - a) * U[:-1] + a * U[1:]
+
+    # -- one step ---------------------------------------------------------------------------------
+    def compute(self, state: ServoState) -> np.ndarray:
+        nv = self.S.nv
+        try:
+            self._shift()
+            if self.params["solver"] == "sqp":
+                info = self._solve_sqp(state)
+            else:
+                info = self._solve_nlp(state)
+        except Exception as exc:  # noqa: BLE001 (a solver error becomes a failed step, never a crash)
+            info = StepInfo(failed=True, message=f"mpc/{self.params['solver']}: {type(exc).__name__}: {exc}")
+        u = self.U[0].copy()
+        if info.failed or not np.all(np.isfinite(u)):
+            if not info.failed:
+                info = StepInfo(failed=True, message="mpc: non-finite solution")
+            self.U[:] = 0.0
+            u = np.zeros(nv)
+        self.last_info = info
+        return u
+
+    def _solve_sqp(self, state: ServoState) -> StepInfo:
+        p = self.params
+        S = self.S
+        P = S.params(state)
+        w, PT, r = self._weights(state)
+        n2 = 2 * S.n
+        iters = 1 if p["rti"] else p["max_iter"]
+        U = self.U
+        nU = U.size
+        soft_solve = False
+        relaxed: dict[str, float] = {}
+        it = 0
+        for it in range(1, iters + 1):  # noqa: B007 (it is reported)
+            xy, Jx, g, Jg = self._evaluate(U, P)
+            res = (xy.reshape(-1) - np.tile(self.xy_star, S.N))
+            Js, JN = Jx[:-n2], Jx[-n2:]
+            PJ = PT @ JN
+            H = w * (Js.T @ Js) + JN.T @ PJ
+            H[np.diag_indices(nU)] += r
+            f = w * (Js.T @ res[:-n2]) + PJ.T @ res[-n2:] + r * U.reshape(-1)
+            Uf = U.reshape(-1)
+            lb, ub = self._lb - Uf, self._ub - Uf
+            lo, hi = self._glo - g, self._ghi - g
+            dU = _qp_solve(self.qp_backend, H, f, Jg, lo, hi, lb, ub)
+            soft_solve = False
+            if dU is None and S.soft_cons:
+                dU, relaxed = self._solve_soft_qp(H, f, Jg, lo, hi, lb, ub)
+                soft_solve = True
+            if dU is None:
+                return StepInfo(failed=True, message=f"mpc/sqp: the {self.qp_backend} QP failed (iteration {it})")
+            dU = dU[:nU]
+            U += dU.reshape(U.shape)
+            if np.max(np.abs(dU)) < p["tol"]:
+                break
+        # Active rows at the linearised solution of the last QP.
+        active = self._active(g + Jg @ dU if Jg.size else g, U.reshape(-1))
+        return StepInfo(active=active, relaxed=relaxed,
+                        extra={"iterations": it, "soft_solve": soft_solve, "codegen": self.codegen["status"],
+                               "predicted_xy": xy})
+
+    def _solve_soft_qp(self, H, f, Jg, lo, hi, lb, ub) -> tuple[np.ndarray | None, dict[str, float]]:
+        S = self.S
+        ns = len(S.soft_cons)
+        w = self.params["slack_weight"]
+        nU = H.shape[0]
+        Hs = np.zeros((nU + ns, nU + ns))
+        Hs[:nU, :nU] = H
+        Hs[nU:, nU:] = 2.0 * w * np.eye(ns)
+        fs = np.concatenate([f, np.full(ns, w)])
+        soft = self._soft_rows >= 0
+        # A soft two-sided row becomes two one-sided rows, each loosened by unit·s.
+        E = np.zeros((Jg.shape[0], ns))
+        rows = np.flatnonzero(soft)
+        E[rows, self._soft_rows[rows]] = self._units[rows]
+        A = np.vstack([np.hstack([Jg, -E]), np.hstack([Jg[soft], E[soft]])])
+        hi2 = np.concatenate([hi, np.full(rows.size, BIG)])
+        lo2 = np.concatenate([np.where(soft, -BIG, lo), lo[soft]])
+        x = _qp_solve(self.qp_backend, Hs, fs, A, lo2, hi2, np.concatenate([lb, np.zeros(ns)]),
+                      np.concatenate([ub, np.full(ns, BIG)]))
+        if x is None:
+            return None, {}
+        dU, s = x[:nU], x[nU:]
+        relaxed: dict[str, float] = {}
+        lin = Jg @ dU
+        exceed = np.maximum(lin - hi, lo - lin)
+        names = self._row_names()
+        for i in rows[exceed[rows] > 1e-9]:
+            relaxed[names[i]] = max(relaxed.get(names[i], 0.0), float(exceed[i]))
+        for j, c in enumerate(S.soft_cons):
+            if s[j] > 1e-9 and not any(k.startswith(c.name) for k in relaxed):
+                relaxed[c.name] = float(s[j] * getattr(c, "slack_unit", 1.0))
+        return dU, relaxed
+
+    def _row_names(self) -> list[str]:
+        if not hasattr(self, "_names"):
+            self._names = [f"{nm}@{k + 1}" for k in range(self.S.N) for nm in self.S.row_names]
+        return self._names
+
+    def _active(self, g_lin: np.ndarray, Uf: np.ndarray) -> list[str]:
+        tol = self.params["active_tol"]
+        S = self.S
+        active: set[str] = set()
+        if g_lin.size:
+            up = g_lin >= self._ghi - tol * (1 + np.abs(self._ghi))
+            dn = g_lin <= self._glo + tol * (1 + np.abs(self._glo))
+            names = np.tile(np.array(S.row_names, dtype=object), S.N)
+            active.update(f"{nm}.upper" for nm in names[up])
+            active.update(f"{nm}.lower" for nm in names[dn])
+        for c in S.box_cons:
+            idx = np.asarray(c.index, dtype=int)
+            Uk = Uf.reshape(S.N, S.nv)[:, idx]
+            for j, lab in enumerate(c.labels):
+                if np.any(Uk[:, j] >= S.ub_u[idx[j]] - tol * (1 + abs(S.ub_u[idx[j]]))):
+                    active.add(f"{c.name}[{lab}.upper]")
+                if np.any(Uk[:, j] <= S.lb_u[idx[j]] + tol * (1 + abs(S.lb_u[idx[j]]))):
+                    active.add(f"{c.name}[{lab}.lower]")
+        return sorted(active)
+
+    # -- CasADi nlpsol (ipopt, sqpmethod) ---------------------------------------------------------
+    def _build_nlp(self) -> None:
+        S = self.S
+        p = self.params
+        N, nv, n = S.N, S.nv, S.n
+        ns = len(S.soft_cons)
+        U = cs.SX.sym("U", nv, N)
+        s = cs.SX.sym("s", ns)
+        P = cs.SX.sym("P", S.np_)
+        ref = cs.SX.sym("ref", 2 * n)
+        w = cs.SX.sym("w")  # stage weight
+        PT = cs.SX.sym("PT", 2 * n, 2 * n)  # terminal weight matrix
+        r = cs.SX.sym("r")
+        xs, gs = S.horizon(U, P)
+        E = xs - cs.repmat(ref, 1, N)
+        J = w * cs.sumsqr(E[:, :-1]) + cs.bilin(PT, E[:, -1], E[:, -1]) + r * cs.sumsqr(U)
+        J = 0.5 * J + p["slack_weight"] * (cs.sumsqr(s) + cs.sum1(s)) if ns else 0.5 * J
+        # Soft rows: lo - unit s <= g <= hi + unit s, written as two one-sided rows.
+        gv = cs.vec(gs)
+        soft = np.tile(S.slack_col, N)
+        units = np.tile(S.slack_unit, N)
+        rows_u, rows_l, lbg, ubg = [], [], [], []
+        glo, ghi = np.tile(S.g_lo, N), np.tile(S.g_hi, N)
+        for i in range(gv.numel()):
+            if soft[i] >= 0:
+                rows_u.append(gv[i] - units[i] * s[soft[i]])
+                rows_l.append(gv[i] + units[i] * s[soft[i]])
+                lbg += [-np.inf]
+                ubg += [ghi[i]]
+            else:
+                rows_u.append(gv[i])
+                lbg += [glo[i]]
+                ubg += [ghi[i]]
+        lb_extra = [glo[i] for i in range(gv.numel()) if soft[i] >= 0]
+        g_all = cs.vertcat(*rows_u, *rows_l)
+        self._lbg = np.array(lbg + lb_extra, dtype=float)
+        self._ubg = np.array(ubg + [np.inf] * len(lb_extra), dtype=float)
+        self._lbg[self._lbg <= -BIG] = -np.inf
+        self._ubg[self._ubg >= BIG] = np.inf
+        x = cs.vertcat(cs.vec(U), s)
+        nlp = {"x": x, "p": cs.vertcat(P, ref, w, cs.vec(PT), r), "f": J, "g": g_all}
+        if p["solver"] == "ipopt":
+            opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
+                    "ipopt.max_iter": 200, "ipopt.warm_start_init_point": "yes"}
+            self._nlp = cs.nlpsol("mpc_nlp", "ipopt", nlp, opts)
+        else:
+            qpo: dict[str, Any] = {"error_on_fail": False}
+            if self.qp_backend == "qpoases":
+                qpo.update({"printLevel": "none"})
+            elif self.qp_backend == "osqp":
+                qpo.update({"osqp": {"verbose": False}})
+            opts = {"qpsol": self.qp_backend, "qpsol_options": qpo, "print_time": False, "print_header": False,
+                    "print_iteration": False, "print_status": False, "max_iter": p["max_iter"] * 5,
+                    "hessian_approximation": "exact", "convexify_strategy": "regularize", "error_on_fail": False}
+            self._nlp = cs.nlpsol("mpc_nlp", "sqpmethod", nlp, opts)
+        self._ns = ns
+        self._lam_g: np.ndarray | None = None
+        self.codegen = {"status": "interpreted", "compile_time_s": 0.0, "build_time_s": 0.0,
+                        "message": f"{p['solver']} through casadi.nlpsol"}
+
+    def _solve_nlp(self, state: ServoState) -> StepInfo:
+        S = self.S
+        N, nv, ns = S.N, S.nv, self._ns
+        w, PT, r = self._weights(state)
+        pvec = np.concatenate([S.params(state), self.xy_star, [w], PT.ravel(order="F"), [r]])
+        lbx = np.concatenate([np.tile(S.lb_u, N), np.zeros(ns)])
+        ubx = np.concatenate([np.tile(S.ub_u, N), np.zeros(ns)])  # hard first: slacks fixed at 0
+        lbx[lbx <= -BIG] = -np.inf
+        ubx[ubx >= BIG] = np.inf
+        x0 = np.concatenate([self.U.reshape(-1), np.zeros(ns)])
+        sol = self._nlp(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+        stats = self._nlp.stats()
+        soft_solve = False
+        relaxed: dict[str, float] = {}
+        if not stats["success"] and ns:
+            ubx[N * nv:] = np.inf
+            sol = self._nlp(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+            stats = self._nlp.stats()
+            soft_solve = True
+        if not stats["success"]:
+            return StepInfo(failed=True, message=f"mpc/{self.params['solver']}: {stats.get('return_status', '')}")
+        xopt = np.asarray(sol["x"]).reshape(-1)
+        self.U[:] = xopt[:N * nv].reshape(N, nv)
+        if soft_solve:
+            for j, c in enumerate(S.soft_cons):
+                if xopt[N * nv + j] > 1e-9:
+                    relaxed[c.name] = float(xopt[N * nv + j] * getattr(c, "slack_unit", 1.0))
+        return StepInfo(relaxed=relaxed, extra={"iterations": stats.get("iter_count", 0), "soft_solve": soft_solve,
+                                                "return_status": stats.get("return_status", "")})
+
+
+def compile_info(controller: Controller) -> Mapping[str, Any]:
+    """How an ``mpc`` controller got its compiled functions (status, compile and build times, key)."""
+    return dict(getattr(controller, "codegen", {}))
