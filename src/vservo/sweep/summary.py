@@ -31,7 +31,7 @@ def _success(df: pd.DataFrame) -> pd.Series:
 def controller_table(df: pd.DataFrame) -> pd.DataFrame:
     """One row per controller: runs, success rate, status counts, medians of the main metrics."""
     rows = []
-    for name, g in df.groupby("controller", sort=False):
+    for name, g in df.groupby("controller", sort=True):
         ok = _success(g)
         counts = g["status"].value_counts()
         rows.append({
