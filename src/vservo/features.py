@@ -94,6 +94,9 @@ class DepthEstimator:
     For a point, s' - L_w(s) w = (1/Z) A(s) v with A = [[-1, 0, x], [0, -1, y]], so the inverse depth
     is a scalar least-squares unknown. A recursive least-squares estimate with forgetting starts from
     the prior (the desired depth) with weight ``prior_weight``; it is only informed by translation.
+    Between measurements the estimate is carried along with the known twist (the inverse depth rho
+    moves as rho' = rho^2 v_z + rho (w_x y - w_y x)), so it tracks a depth that changes, e.g. while
+    the camera approaches the target, instead of averaging the past depths.
     """
 
     def __init__(self, prior_depth: np.ndarray, prior_weight: float = 1e-4, forgetting: float = 0.995,
@@ -124,10 +127,17 @@ class DepthEstimator:
             Lw = interaction_matrix(xm, np.ones(len(xm)))[:, 3:].reshape(-1, 2, 3)
             b = (xy - self._prev_xy) / dt - Lw @ w
             a = np.stack([-v[0] + xm[:, 0] * v[2], -v[1] + xm[:, 1] * v[2]], axis=-1)
+            self._predict(self._prev_xy, v, w, 0.5 * dt)  # to the midpoint, where the sample applies
             self.info = self.forgetting * self.info + np.sum(a * a, axis=1)
             self.moment = self.forgetting * self.moment + np.sum(a * b, axis=1)
+            self._predict(xm, v, w, 0.5 * dt)
         self._prev_xy = xy.copy()
         return self.depth
+
+    def _predict(self, xy: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> None:
+        rho = self.moment / self.info
+        rho = rho + dt * rho * (rho * v[2] + w[0] * xy[:, 1] - w[1] * xy[:, 0])
+        self.moment = rho * self.info
 
     def commanded(self, twist: np.ndarray) -> None:
         """Record the camera twist applied until the next measurement."""

@@ -74,6 +74,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             infos.append({"failed": True, "message": message,
                           "traceback": traceback.format_exc(limit=3)})
             _append_command(measured, used, qdots, twists, meas, depth, u, robot, q)
+            record_state(q)  # stopped for this step: states keep one row more than commands
             break
         times.append((time.perf_counter_ns() - t0) / 1e3)
         info = asdict(controller.last_info)
@@ -83,6 +84,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         if not np.all(np.isfinite(u)) or np.max(np.abs(u)) > DIVERGED_COMMAND:
             status, message = "diverged", "non-finite or exploding command"
             _append_command(measured, used, qdots, twists, meas, depth, np.zeros(robot.nv), robot, q)
+            record_state(q)
             break
         if controller.last_info.failed:
             failures += 1
@@ -94,6 +96,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         if failures >= max_failures:
             status = "solver_failed"
             message = f"{failures} consecutive failed steps: {controller.last_info.message}"
+            record_state(q)
             break
         q = robot.integrate(q, u, sim.dt)
         if not np.all(np.isfinite(q)) or np.linalg.norm(robot.camera_pose(q).translation - centre) > \
