@@ -221,8 +221,10 @@ class _Structure:
         return {"n": self.n, "N": self.N, "nq": self.nq, "nv": self.nv, "model": self.model, "free": self.free,
                 "Tp": self.ctrl.Tp, "cons": [c.name for c in self.stage_cons], "m": self.m}
 
-    def build_evaluator(self, compile: bool) -> tuple[CompiledFunction, bool]:
-        """The compiled function of the SQP step; True when it is the per-stage (arm global) form."""
+    def build_evaluator(self, compile: bool) -> tuple[CompiledFunction, str]:
+        """The compiled function of the SQP step and its form: "stage" (arm, global model: one stage's
+        Jacobians mapped over the horizon), "accum" (free camera, global: a stage recursion) or
+        "horizon" (local models: the whole horizon with its Jacobian)."""
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         if self.model == "global" and not self.free:
             # Per stage: q_k enters linearly in U (q_k = q_0 + Tp Σ u_j), so the Jacobians wrt q_k and
@@ -241,7 +243,30 @@ class _Structure:
                 Q, Us, Pm = cs.MX.sym("Q", nq, N), cs.MX.sym("U", nv, N), cs.MX.sym("Pw", 3 * n)
                 return cs.Function("mpc_stage_map", [Q, Us, Pm], fm(Q, Us, cs.repmat(Pm, 1, N)))
 
-            return load_or_compile("mpc_stage_map", key, builder, compile=compile), True
+            return load_or_compile("mpc_stage_map", key, builder, compile=compile), "stage"
+        if self.model == "global":
+            # Free camera: the points' recursion P_(k+1) = f(P_k, u_k) per stage with its Jacobians,
+            # accumulated over the horizon in one call (mapaccum); numpy chains the sensitivities.
+            Pk, u = cs.SX.sym("P", 3 * n), cs.SX.sym("u", nv)
+            R, t = _se3_exp(self.ctrl.Tp * u[:3], self.ctrl.Tp * u[3:])
+            Pn = cs.vec(R.T @ (cs.reshape(Pk, 3, n) - cs.repmat(t, 1, n)))
+            Pn_s = cs.SX.sym("Pn", 3 * n)
+            xy, Z = _project(cs.reshape(Pn_s, 3, n))
+            g = self.stage(cs.SX.zeros(nq), u, xy, Z)
+            obs = cs.Function("obs", [Pn_s, u], [xy, g, cs.jacobian(xy, Pn_s), cs.jacobian(g, Pn_s),
+                                                 cs.jacobian(g, u)])
+            o = obs(Pn, u)
+            base = cs.Function("mpc_free_stage", [Pk, u], [Pn, o[0], o[1]])
+            key = structure_key({**self.structure_parts(), "form": "accum", "f": base.serialize()})
+
+            def builder_a() -> cs.Function:
+                outs = [Pn, o[0], o[1], cs.jacobian(Pn, Pk), cs.jacobian(Pn, u), o[2], o[3], o[4]]
+                f = cs.Function("mpc_free_jac", [Pk, u], [cs.densify(e) for e in outs])
+                fa = f.mapaccum("mpc_free_acc", N)
+                P0, Us = cs.MX.sym("P0", 3 * n), cs.MX.sym("U", nv, N)
+                return cs.Function("mpc_free_acc_h", [Us, P0], fa(P0, Us))
+
+            return load_or_compile("mpc_free_acc_h", key, builder_a, compile=compile), "accum"
         U, P = cs.SX.sym("U", nv, N), cs.SX.sym("P", self.np_)
         xs, gs = self.horizon(U, P)
         base = cs.Function("mpc_horizon", [U, P], [xs, gs])
@@ -252,7 +277,7 @@ class _Structure:
             outs = [xv, gv, cs.jacobian(xv, Uv), cs.jacobian(gv, Uv)]
             return cs.Function("mpc_horizon_jac", [U, P], [cs.densify(o) for o in outs])
 
-        return load_or_compile("mpc_horizon_jac", key, builder_h, compile=compile), False
+        return load_or_compile("mpc_horizon_jac", key, builder_h, compile=compile), "horizon"
 
 
 # ------------------------------------------------------------------------------------------------ QP backends
@@ -333,7 +358,7 @@ class MPC(Controller):
         self.codegen: dict[str, Any] = {"status": "none", "compile_time_s": 0.0, "build_time_s": 0.0}
         t0 = time.perf_counter()
         if p["solver"] == "sqp":
-            cf, self._stagewise = self.S.build_evaluator(p["compile"])
+            cf, self._form = self.S.build_evaluator(p["compile"])
             self._f = cf.function
             self.codegen = {"status": cf.status, "compile_time_s": cf.compile_time_s,
                             "build_time_s": cf.build_time_s, "key": cf.key, "path": str(cf.path or ""),
@@ -355,7 +380,27 @@ class MPC(Controller):
         """Predicted features (N, 2n), their Jacobian (2nN, nvN), stage rows (mN,), Jacobian (mN, nvN)."""
         S = self.S
         N, n, nv, m = S.N, S.n, S.nv, S.m
-        if self._stagewise:
+        if self._form == "accum":
+            out = self._f(U.T, P)
+            n3 = 3 * n
+            xy = np.asarray(out[1]).T
+            g = np.asarray(out[2]).T.reshape(-1)
+            A = np.asarray(out[3]).reshape(n3, N, n3)
+            Bm = np.asarray(out[4]).reshape(n3, N, nv)
+            Cx = np.asarray(out[5]).reshape(2 * n, N, n3)
+            Cg = np.asarray(out[6]).reshape(m, N, n3)
+            Dg = np.asarray(out[7]).reshape(m, N, nv)
+            Sens = np.zeros((n3, N * nv))  # d P_(k+1) / d U
+            Jx = np.zeros((N * 2 * n, N * nv))
+            Jg = np.zeros((N * m, N * nv))
+            for k in range(N):
+                Sens = A[:, k] @ Sens
+                Sens[:, k * nv:(k + 1) * nv] += Bm[:, k]
+                Jx[k * 2 * n:(k + 1) * 2 * n] = Cx[:, k] @ Sens
+                Jg[k * m:(k + 1) * m] = Cg[:, k] @ Sens
+                Jg[k * m:(k + 1) * m, k * nv:(k + 1) * nv] += Dg[:, k]
+            return xy, Jx, g, Jg
+        if self._form == "stage":
             nq = S.nq
             Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
             out = self._f(Q.T, U.T, P[nq:])

@@ -1,0 +1,213 @@
+"""MPC controller: prediction against the simulator, code-generation cache, closed-loop behaviour."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vservo import mpc_codegen
+from vservo.controllers import make_controller
+from vservo.errors import ParameterError
+from vservo.problem import load_problem, problem_from_dict
+from vservo.simulate import simulate
+
+ROTATIONS = (1.0, 2.0, 2.5, 3.1)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _cache(tmp_path_factory):
+    """One compile cache for this module (so the cache-hit test sees the libraries compiled here)."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("VSERVO_CACHE_DIR", str(tmp_path_factory.mktemp("vservo-cache")))
+    mpc_codegen.clear_memory_cache()
+    yield
+    mp.undo()
+    mpc_codegen.clear_memory_cache()
+
+
+def rotz_problem(angle: float, t_max: float = 3.0):
+    """0.5 m square at 2 m, 800 px, margin 10 px, retreat bound 0.1 m; goal: the view turned by ``angle``."""
+    return problem_from_dict({
+        "camera": {"width": 640, "height": 480, "fx": 800.0, "fy": 800.0},
+        "robot": {"type": "free"},
+        "target": {"points": [[-0.25, -0.25, 0.0], [0.25, -0.25, 0.0], [0.25, 0.25, 0.0], [-0.25, 0.25, 0.0]]},
+        "start": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, 0.0]}},
+        "goal": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, angle]}},
+        "limits": {"image_margin_px": 10.0, "retreat_max_m": 0.1},
+        "sim": {"dt": 0.01, "t_max": t_max, "tol_px": 0.5}}, name=f"rotz-{angle}")
+
+
+def radius_spread(traj) -> float:
+    """Largest relative spread (max − min) / mean of a feature's distance to the image centre: 0 on a circle."""
+    c = np.array([traj.problem.camera.cx, traj.problem.camera.cy])
+    r = np.linalg.norm(traj.pixels - c, axis=2)
+    return float(np.max((r.max(axis=0) - r.min(axis=0)) / r.mean(axis=0)))
+
+
+def no_bound_violated(m) -> bool:
+    return m.retreat_violation_m <= 1e-3 and m.visibility_violation_px <= 0.5 and m.joint_limit_violation_rad <= 1e-3
+
+
+# ------------------------------------------------------------------------------------------------ unit
+@pytest.mark.parametrize("model", ["global", "local"])
+def test_prediction_matches_the_simulated_motion(problems_dir, model):
+    """Stage 1 of the prediction equals one simulated step (global: exactly; local: to first order)."""
+    p = load_problem(problems_dir / "bench" / "panda-bench.toml")
+    c = make_controller("mpc", model=model, horizon=3)
+    c.reset(p)
+    q = p.q0
+    proj = p.camera.project(p.robot.camera_pose(q), p.target_points)
+    state = c.ctx.observe(p.camera.to_pixels(proj.xy), q, proj.depth)
+    rng = np.random.default_rng(1)
+    U = 0.2 * rng.standard_normal((3, p.robot.nv))
+    xy, Jx, g, Jg = c._evaluate(U, c.S.params(state))
+    qk = q.copy()
+    for k in range(3):
+        qk = p.robot.integrate(qk, U[k], c.Tp)
+        true = p.camera.project(p.robot.camera_pose(qk), p.target_points).xy.ravel()
+        tol = 1e-9 if model == "global" else 2e-3 * (k + 1) ** 2
+        assert np.max(np.abs(xy[k] - true)) < tol
+    # Jacobians against central finite differences.
+    eps = 1e-6
+    for j in rng.choice(U.size, 5, replace=False):
+        dU = np.zeros(U.size)
+        dU[j] = eps
+        xp, _, gp, _ = c._evaluate(U + dU.reshape(U.shape), c.S.params(state))
+        xm, _, gm, _ = c._evaluate(U - dU.reshape(U.shape), c.S.params(state))
+        np.testing.assert_allclose((xp - xm).ravel() / (2 * eps), Jx[:, j], atol=1e-6)
+        np.testing.assert_allclose((gp - gm) / (2 * eps), Jg[:, j], atol=1e-4 * (1 + np.abs(Jg[:, j]).max()))
+
+
+def test_free_camera_prediction_and_jacobian():
+    p = rotz_problem(1.0)
+    c = make_controller("mpc", horizon=4)
+    c.reset(p)
+    proj = p.camera.project(p.start_pose, p.target_points)
+    state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
+    U = np.array([[0.1, -0.2, 0.3, 0.5, -0.4, 1.2], [0.0] * 6, [0.2, 0.1, 0.0, 0.0, 0.3, -0.7],
+                  [0.0, 0.0, 0.0, 1e-9, 0.0, 0.0]])
+    xy, Jx, g, Jg = c._evaluate(U, c.S.params(state))
+    q = p.q0
+    for k in range(4):
+        q = p.robot.integrate(q, U[k], c.Tp)
+        true = p.camera.project(p.robot.camera_pose(q), p.target_points).xy.ravel()
+        assert np.max(np.abs(xy[k] - true)) < 1e-10
+    eps = 1e-6
+    for j in range(U.size):
+        dU = np.zeros(U.size)
+        dU[j] = eps
+        xp = c._evaluate(U + dU.reshape(U.shape), c.S.params(state))[0]
+        xm = c._evaluate(U - dU.reshape(U.shape), c.S.params(state))[0]
+        np.testing.assert_allclose((xp - xm).ravel() / (2 * eps), Jx[:, j], atol=1e-6)
+
+
+def test_codegen_cache_is_hit_on_the_second_run(problems_dir):
+    p = load_problem(problems_dir / "bench" / "panda-bench.toml")
+    mpc_codegen.clear_memory_cache()
+    first = make_controller("mpc", horizon=7)
+    first.reset(p)
+    if mpc_codegen.find_compiler() is None:
+        assert first.codegen["status"] == "interpreted"
+        pytest.skip("no C compiler: the interpreted fallback is used")
+    assert first.codegen["status"] in ("compiled", "cached")
+    mpc_codegen.clear_memory_cache()  # as a new process would: only the disk cache remains
+    second = make_controller("mpc", horizon=7, rti=True)
+    second.reset(p)
+    assert second.codegen["status"] == "cached"
+    assert second.codegen["compile_time_s"] == 0.0
+    assert second.codegen["key"] == first.codegen["key"]
+    other = make_controller("mpc", horizon=8)  # another structure: another key
+    other.reset(p)
+    assert other.codegen["key"] != first.codegen["key"]
+
+
+def test_interpreted_fallback_gives_the_same_step(problems_dir):
+    p = load_problem(problems_dir / "bench" / "panda-bench.toml")
+    proj = p.camera.project(p.start_pose, p.target_points)
+    px = p.camera.to_pixels(proj.xy)
+    out = []
+    for compile_ in (True, False):
+        c = make_controller("mpc", compile=compile_, horizon=5)
+        c.reset(p)
+        out.append(c.step(px, p.q0, proj.depth))
+    assert make_controller("mpc", compile=False, horizon=5).params["compile"] is False
+    np.testing.assert_allclose(out[0], out[1], atol=1e-9)
+
+
+def test_bad_parameters_are_rejected():
+    p = rotz_problem(1.0)
+    with pytest.raises(ParameterError, match="horizon"):
+        make_controller("mpc", horizon=0)
+    with pytest.raises(ParameterError, match="solver"):
+        make_controller("mpc", solver="acados")
+    c = make_controller("mpc", solver="ipopt", rti=True)
+    with pytest.raises(ParameterError, match="rti"):
+        c.reset(p)
+    c = make_controller("mpc", qp_solver="nope")
+    with pytest.raises(ParameterError, match="qp_solver"):
+        c.reset(p)
+
+
+def test_solver_failure_stops_the_robot(problems_dir, monkeypatch):
+    from vservo.controllers import mpc as mpc_module
+
+    p = load_problem(problems_dir / "bench" / "panda-bench.toml")
+    monkeypatch.setattr(mpc_module, "_qp_solve", lambda *a, **k: None)
+    c = make_controller("mpc", max_failures=3)
+    tr = simulate(p, c, t_max=0.5)
+    assert tr.status == "solver_failed"
+    assert all(info["failed"] for info in tr.step_info)
+    assert np.all(tr.qdot == 0.0)
+
+
+def test_infeasible_step_is_relaxed_and_recorded():
+    """A feature already inside the margin: the hard problem is infeasible, visibility gets a slack."""
+    p = rotz_problem(1.0).with_overrides({"limits.image_margin_px": 150.0, "limits.v_max": 0.05,
+                                          "limits.w_max": 0.05})
+    c = make_controller("mpc", horizon=5, rti=True)
+    c.reset(p)
+    proj = p.camera.project(p.start_pose, p.target_points)
+    u = c.step(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
+    assert np.all(np.isfinite(u))
+    assert not c.last_info.failed
+    assert c.last_info.extra["soft_solve"]
+    assert c.last_info.relaxed and all(k.startswith("visibility") for k in c.last_info.relaxed)
+
+
+# ------------------------------------------------------------------------------------------------ closed loop
+@pytest.mark.slow
+@pytest.mark.parametrize("angle", ROTATIONS)
+def test_rotation_about_the_optical_axis(angle):
+    """mpc converges within every bound, on image paths closer to circles than qp's."""
+    p = rotz_problem(angle, t_max=10.0)
+    tr = simulate(p, make_controller("mpc", rti=True))
+    m = tr.metrics
+    assert m.converged, (m.status, tr.message)
+    assert no_bound_violated(m)
+    qp = simulate(p, make_controller("qp"))
+    assert radius_spread(tr) < radius_spread(qp)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["panda", "ur5"])
+def test_arm_joint_limit_problems(problems_dir, robot):
+    """Converges with zero violations; the real-time iteration reaches the full solve's final error."""
+    p = load_problem(problems_dir / "arms-extra" / f"{robot}-joint-limit.toml")
+    finals = []
+    for rti in (False, True):
+        tr = simulate(p, make_controller("mpc", rti=rti))
+        m = tr.metrics
+        assert m.converged, (rti, m.status, tr.message)
+        assert m.joint_limit_violation_rad == 0.0
+        assert m.retreat_violation_m == 0.0 and m.visibility_violation_px == 0.0
+        finals.append(m.final_error_px)
+    assert abs(finals[0] - finals[1]) < 0.05
+
+
+@pytest.mark.slow
+def test_rti_and_full_solve_agree_on_a_rotation():
+    p = rotz_problem(2.0, t_max=3.0)
+    full = simulate(p, make_controller("mpc")).metrics
+    rti = simulate(p, make_controller("mpc", rti=True)).metrics
+    assert full.converged and rti.converged
+    assert abs(full.final_error_px - rti.final_error_px) < 0.05
