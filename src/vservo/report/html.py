@@ -1,0 +1,80 @@
+"""The HTML report (index.html): one self-contained page, styles inline, figures as PNG files beside it.
+
+No script and no external resource: the page works offline and from file://.
+"""
+
+from __future__ import annotations
+
+from html import escape
+
+from .tables import Table
+from .text import HOW_TO_READ, KNOWN_LIMITATIONS
+
+CSS = """
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 1.5em auto; max-width: 1400px;
+       padding: 0 1em; color: #222; }
+h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; margin-top: 2em; } h3 { margin-top: 1.5em; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.85em; }
+th, td { border: 1px solid #ccc; padding: 3px 7px; text-align: right; }
+th { background: #f0f0f0; position: sticky; top: 0; }
+td:first-child, td:nth-child(2), th:first-child { text-align: left; }
+table.meta td { text-align: left; } table.meta td:first-child { font-weight: 600; white-space: nowrap; }
+tr.fail td { background: #fdecea; } tr.ok td:nth-child(4) { color: #1a7f37; }
+p.note { font-size: 0.8em; color: #555; max-width: 70em; }
+nav ul { columns: 3; font-size: 0.9em; }
+.figs { display: flex; flex-wrap: wrap; gap: 10px; }
+figure { margin: 0; border: 1px solid #ddd; padding: 4px; background: #fff; }
+figure img { display: block; max-width: 100%; height: auto; }
+figcaption { font-size: 0.8em; color: #444; text-align: center; }
+"""
+
+
+def html_table(t: Table, table_id: str = "") -> str:
+    """A titled table (``<h3>`` title, ``<table>``, note)."""
+    ident = f' id="{escape(table_id)}"' if table_id else ""
+    head = "".join(f"<th>{escape(c)}</th>" for c in t.columns)
+    body = []
+    for i, row in enumerate(t.rows):
+        cls = f' class="{t.row_classes[i]}"' if i < len(t.row_classes) and t.row_classes[i] else ""
+        body.append(f"<tr{cls}>" + "".join(f"<td>{escape(str(c))}</td>" for c in row) + "</tr>")
+    if not t.rows:
+        body.append(f'<tr><td colspan="{len(t.columns)}">(none)</td></tr>')
+    note = f'<p class="note">{escape(t.note)}</p>' if t.note else ""
+    return (f"<h3>{escape(t.title)}</h3>\n<table{ident} data-title=\"{escape(t.title)}\">"
+            f"<thead><tr>{head}</tr></thead>\n<tbody>\n" + "\n".join(body) + f"\n</tbody></table>\n{note}\n")
+
+
+def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], runs: list[Table],
+                problems: list[dict]) -> str:
+    """index.html text. ``problems``: dicts with name, anchor, description, file, tags, table, figures
+    [(caption, relative path, width, height)]."""
+    parts = [f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+             f'<meta name="viewport" content="width=device-width, initial-scale=1">\n'
+             f"<title>{escape(title)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n<h1>{escape(title)}</h1>\n"]
+    parts.append('<section id="metadata"><h2>Metadata</h2>\n<table class="meta"><tbody>\n')
+    parts += [f"<tr><td>{escape(k)}</td><td>{escape(v)}</td></tr>\n" for k, v in meta]
+    parts.append("</tbody></table></section>\n")
+    parts.append(f'<section id="how-to-read"><h2>How to read this report</h2>\n<p>{escape(HOW_TO_READ)}</p>'
+                 "</section>\n")
+    parts.append('<section id="summary"><h2>Summary</h2>\n')
+    parts += [html_table(t, f"summary-{i}") for i, t in enumerate(summary)]
+    parts.append('</section>\n<section id="runs"><h2>Runs</h2>\n')
+    parts += [html_table(t, f"runs-{i}") for i, t in enumerate(runs)]
+    parts.append('</section>\n<section id="problems"><h2>Problems</h2>\n<nav><ul>\n')
+    parts += [f'<li><a href="#{escape(p["anchor"])}">{escape(p["name"])}</a></li>\n' for p in problems]
+    parts.append("</ul></nav>\n")
+    for p in problems:
+        tags = ", ".join(p["tags"])
+        parts.append(f'<article id="{escape(p["anchor"])}"><h3>{escape(p["name"])}</h3>\n'
+                     f'<p>{escape(p["description"])}<br><small>file: <code>{escape(p["file"])}</code>'
+                     f"{'; tags: ' + escape(tags) if tags else ''}</small></p>\n")
+        parts.append(html_table(p["table"]))
+        parts.append('<div class="figs">\n')
+        for caption, rel, w, h in p["figures"]:
+            parts.append(f'<figure><img src="{escape(rel)}" alt="{escape(p["name"])}: {escape(caption)}" '
+                         f'width="{w}" height="{h}"><figcaption>{escape(caption)}</figcaption></figure>\n')
+        parts.append("</div></article>\n")
+    parts.append('</section>\n<section id="limitations"><h2>Known limitations</h2>\n<ul>\n')
+    parts += [f"<li>{escape(x)}</li>\n" for x in KNOWN_LIMITATIONS]
+    parts.append("</ul></section>\n</body>\n</html>\n")
+    return "".join(parts)

@@ -1,0 +1,32 @@
+"""Prose shared by the HTML and Markdown reports."""
+
+HOW_TO_READ = (
+    "Every problem was run with every controller in a kinematic closed loop (DESIGN §4 metrics). "
+    "A run succeeds when every feature ends within the problem's tolerance of its goal and no [limits] bound "
+    "(image margin, camera retreat, joint limits less the margin) was violated on the way; a run that converged "
+    "but violated a bound is listed with status 'converged' and success 'no'. "
+    "The summary ranks controllers by success rate and by shifted geometric means of the time to converge and "
+    "of the per-step compute time, each divided by the best controller's (1.00 = best, 2.00 = twice as slow). "
+    "The figures of each problem overlay the controllers, one colour each: the feature paths in the image "
+    "(start o, goal x, the grey band is the image margin the features must stay out of), the largest feature "
+    "error against time (log scale), the camera's 3D path and its retreat along the optical axis (dashed: the "
+    "bound), the camera twist, and for arms each joint against its limits (solid) and the limits less the "
+    "margin (dashed)."
+)
+
+KNOWN_LIMITATIONS = (
+    "The simulation is kinematic: the commanded velocities are realised exactly, with no dynamics, "
+    "actuator saturation beyond the limits the controllers respect themselves, delay or collision checking "
+    "(the arm may pass through the target or the table).",
+    "Step times are the controller's own compute time measured inside the closed loop, with up to two runs "
+    "in parallel on a shared machine: they are indicative; `vservo bench` times every controller on the "
+    "same recorded states in one process.",
+    "Results are cached by problem content, controller and full parameter set, not by the code's version: "
+    "after changing a controller's code, run `vservo compare --rerun`.",
+    "Time to converge of a run that did not succeed counts as a penalty (a multiple of the problem's t_max), "
+    "so the normalised time mixes speed and reliability, as in qpbenchmark.",
+    "Features are points with known correspondences; most targets are planar squares. Depth is the true "
+    "depth unless a problem's sim.depth says otherwise.",
+    "The Monte-Carlo set is small (tens of starts), enough to compare controllers, not to estimate "
+    "success probabilities precisely.",
+)
