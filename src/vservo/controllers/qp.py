@@ -23,6 +23,7 @@ persistent interface: set up once with a fixed sparsity pattern, updated each st
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, ClassVar
 
 import numpy as np
@@ -93,7 +94,10 @@ class _QpsolversBackend(_Backend):
             from scipy import sparse
 
             P, G = sparse.csc_matrix(P), sparse.csc_matrix(G)
-        x = qpsolvers.solve_qp(P, q, G, h, lb=lb, ub=ub, solver=self.solver, initvals=x0, **self.kwargs)
+        with warnings.catch_warnings():
+            # An infeasible hard problem is expected (the soft one follows): no warning per step.
+            warnings.simplefilter("ignore")
+            x = qpsolvers.solve_qp(P, q, G, h, lb=lb, ub=ub, solver=self.solver, initvals=x0, **self.kwargs)
         if x is not None:
             self.x0 = x
         return x
@@ -156,7 +160,7 @@ class _OsqpNative(_Backend):
         else:
             solver, triu_idx = entry
             solver.update(q=q, l=l, u=u, Px=Pu.T[triu_idx], Ax=A.T.ravel())
-        res = solver.solve()
+        res = solver.solve(raise_error=False)  # a failure is a status here, not an exception
         status = res.info.status
         if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
             return None
@@ -184,7 +188,7 @@ class QP(Controller):
         "solver": Param(DEFAULT_SOLVER, "QP backend (qpsolvers name, or osqp-native / daqp-native)",
                         choices=SOLVERS or None),
         "damping": Param(1e-5, "weight of |u|^2 (regularises redundant arms and singular L)", minimum=0.0),
-        "slack_weight": Param(1e6, "penalty on a soft constraint's slack (px, or mm for the retreat)",
+        "slack_weight": Param(1e3, "penalty on a soft constraint's slack (px, or mm for the retreat)",
                               minimum=0.0),
         "constraints": Param("all", "comma-separated subset of joint_position, joint_velocity, visibility, "
                                     "retreat, camera_twist (or 'all')"),
@@ -318,6 +322,9 @@ class QP(Controller):
         u = np.asarray(x[: self.nv], dtype=float)
         if not np.all(np.isfinite(u)):
             return self._fail(f"{p['solver']}: non-finite solution")
+        # First-order backends (OSQP) meet the box only to their tolerance: project onto it, so the hard
+        # joint and twist bounds hold exactly whatever the backend (a change of the order of that tolerance).
+        np.clip(u, lb, ub, out=u)
         self.last_info = self._info(u, relaxed_solve, x[self.nv:] if relaxed_solve else None)
         return u
 

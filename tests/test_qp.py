@@ -1,0 +1,235 @@
+"""The qp controller: every backend through one test factory, relaxations, failures, closed-loop bounds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import qpsolvers
+
+from vservo.constraints import constraints_for
+from vservo.controllers import make_controller
+from vservo.controllers.qp import DEFAULT_SOLVER, NATIVE_BACKENDS, SOLVERS
+from vservo.errors import ParameterError
+from vservo.metrics import compute_metrics
+from vservo.problem import load_problem
+from vservo.simulate import simulate
+
+# One factory: every test taking `solver` runs once per installed qpsolvers backend and native interface.
+BACKENDS = [*qpsolvers.available_solvers, *NATIVE_BACKENDS]
+
+
+@pytest.fixture(params=BACKENDS)
+def solver(request) -> str:
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def rotz(problems_dir):
+    return {a: load_problem(problems_dir / "rotz" / f"rotz-{a}.toml") for a in ("1p0", "2p0", "2p5", "3p0")}
+
+
+def test_every_backend_is_a_choice_and_a_bench_row():
+    assert set(qpsolvers.available_solvers) <= set(SOLVERS)
+    rows = make_controller("qp").bench_variants()
+    assert rows["qp"] == {}
+    for s in SOLVERS:
+        assert rows[f"qp-{s}"] == {"solver": s}
+    assert make_controller("qp").params["solver"] == DEFAULT_SOLVER
+
+
+def state_of(problem, controller, q, pixels=None):
+    oMc = problem.robot.camera_pose(q)
+    proj = problem.camera.project(oMc, problem.target_points)
+    uv = problem.camera.to_pixels(proj.xy) if pixels is None else pixels
+    return controller.ctx.observe(uv, q, proj.depth)
+
+
+def test_unconstrained_step_is_damped_least_squares(solver, rotz):
+    problem = rotz["1p0"]
+    c = make_controller("qp", solver=solver, gain=0.7)
+    c.reset(problem)
+    # Near the start no bound is close, so the QP gives the unconstrained minimiser.
+    q = problem.q0.copy()
+    q[:3] += [0.01, -0.02, 0.0]
+    state = state_of(problem, c, q)
+    u = c.compute(state)
+    L = state.L
+    expected = -np.linalg.solve(L.T @ L + c.params["damping"] * np.eye(6), 0.7 * L.T @ state.e)
+    assert np.allclose(u, expected, rtol=0.0, atol=1e-5 * np.abs(expected).max())  # backends stop at ~1e-6
+    assert not c.last_info.failed and c.last_info.active == [] and c.last_info.relaxed == {}
+
+
+def test_retreat_row_is_active_on_a_large_rotation(solver, rotz):
+    problem = rotz["2p5"]
+    c = make_controller("qp", solver=solver)
+    c.reset(problem)
+    q = problem.q0.copy()
+    q[2] -= problem.limits.retreat_max_m  # camera at the retreat bound (it looks along +z)
+    u = c.compute(state_of(problem, c, q))
+    assert "retreat" in c.last_info.active
+    assert u[2] >= -1e-6  # it does not retreat further (the classic law would: v_z < 0 here)
+
+
+def test_infeasible_step_gets_its_slack_and_record(solver, rotz):
+    # Tight twist limits and a feature 5 px inside a 10 px margin: no admissible twist brings it back in
+    # one step, so the hard problem is infeasible and the visibility rows are relaxed.
+    problem = rotz["1p0"].with_overrides({"limits.v_max": 0.001, "limits.w_max": 0.001})
+    c = make_controller("qp", solver=solver)
+    c.reset(problem)
+    pixels = problem.camera.to_pixels(problem.camera.project(problem.start_pose, problem.target_points).xy)
+    pixels[0, 0] = 5.0  # 5 px from the left border
+    state = state_of(problem, c, problem.q0, pixels)
+    u = c.compute(state)
+    info = c.last_info
+    assert not info.failed, info.message
+    assert info.extra["soft_solve"] is True
+    assert set(info.relaxed) == {"visibility[p0.left]"}
+    # The record is the linearised excess over the bound, in px, and it matches the slack.
+    vis = next(k for k in constraints_for(problem) if k.name == "visibility")
+    G, h = vis.rows(state, problem.sim.dt)
+    row = vis.row_names.index("visibility[p0.left]")
+    excess = float(G[row] @ u - h[row])
+    assert info.relaxed["visibility[p0.left]"] == pytest.approx(excess, rel=1e-3, abs=1e-6)
+    assert 4.9 < excess <= 5.0 + 1e-6
+    assert info.extra["slack"]["visibility"] == pytest.approx(excess, rel=1e-2, abs=1e-4)
+    # The hard twist box holds, and the solver pushed the feature back as fast as it allows.
+    assert np.all(np.abs(u) <= 0.001 * (1 + 1e-5) + 1e-8)
+    assert G[row] @ u < 0.0
+
+
+def test_failed_solver_stops_the_robot_and_ends_the_run(rotz):
+    problem = rotz["1p0"]
+    c = make_controller("qp", max_failures=3)
+    c.reset(problem)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("backend exploded")
+
+    c.backend.solve = broken
+    u = c.compute(state_of(problem, c, problem.q0))
+    assert np.array_equal(u, np.zeros(6)) and c.last_info.failed
+    assert "backend exploded" in c.last_info.message
+    # In the closed loop: the setup() of simulate's reset builds a new backend, so patch after it.
+    original = type(c).setup
+
+    def setup_broken(self):
+        original(self)
+        self.backend.solve = broken
+
+    type(c).setup = setup_broken
+    try:
+        traj = simulate(problem, c)
+    finally:
+        type(c).setup = original
+    assert traj.status == "solver_failed" and traj.steps == 3
+    assert np.all(traj.qdot == 0.0)
+    assert all(i["failed"] for i in traj.step_info)
+
+
+def test_bad_parameters_are_named():
+    with pytest.raises(ParameterError, match="solver"):
+        make_controller("qp", solver="nope")
+    c = make_controller("qp", constraints="visibility,teleport")
+    with pytest.raises(ParameterError, match="constraints.*teleport"):
+        c.reset(load_problem_default())
+    c = make_controller("qp", joint_gain=2.0)
+    with pytest.raises(ParameterError, match="joint_gain"):
+        c.reset(load_problem_default())
+
+
+def load_problem_default():
+    from pathlib import Path
+
+    return load_problem(Path(__file__).resolve().parents[1] / "problems" / "rotz" / "rotz-1p0.toml")
+
+
+# -- closed loop ------------------------------------------------------------------------------------
+
+def run(problem, name="qp", **params):
+    traj = simulate(problem, make_controller(name, **params))
+    return traj, compute_metrics(traj)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("angle", ["1p0", "2p0", "2p5", "3p0"])
+def test_rotation_about_the_optical_axis_within_the_retreat_bound(angle, rotz):
+    problem = rotz[angle]
+    _, qp = run(problem)
+    _, classic = run(problem, "ibvs")
+    assert qp.status == "converged" and qp.converged
+    assert qp.retreat_violation_m <= 1e-3
+    assert qp.visibility_violation_px == 0.0
+    # The classic law reaches the goal by retreating far beyond the bound (metres for >= 2 rad).
+    assert classic.max_retreat_m > problem.limits.retreat_max_m + 0.15
+    if angle != "1p0":
+        assert classic.max_retreat_m > 1.0
+    assert classic.max_retreat_m > 2.5 * qp.max_retreat_m
+
+
+@pytest.mark.slow
+def test_every_backend_servoes_the_same_rotation(solver, rotz):
+    _, m = run(rotz["2p5"], solver=solver)
+    assert m.converged and m.retreat_violation_m <= 1e-3 and m.visibility_violation_px == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["panda-rotz", "ur5-elbow-fold"])
+def test_arm_joint_limit_problems(name, problems_dir):
+    problem = load_problem(problems_dir / "arms" / f"{name}.toml")
+    classic, _ = run(problem, "ibvs")
+    assert classic.status == "joint_limit"
+    traj, m = run(problem)
+    assert m.status == "converged" and m.converged
+    assert m.joint_limit_violation_rad <= 1e-9
+    assert m.retreat_violation_m <= 1e-3 and m.visibility_violation_px == 0.0
+    # Hard velocity limits hold on every step.
+    assert np.all(np.abs(traj.qdot) <= problem.robot.velocity_limit * (1 + 1e-9))
+
+
+def check_relaxations_recorded(controller):
+    """Wrap compute(): after each step, every soft row the command exceeds must be in info.relaxed."""
+    original = controller.compute
+    seen = {"relaxed_steps": 0, "steps": 0}
+
+    def compute(state):
+        u = original(state)
+        info = controller.last_info
+        seen["steps"] += 1
+        if info.failed:
+            return u
+        for con in constraints_for(controller.problem):
+            G, h = con.rows(state, controller.problem.sim.dt)
+            excess = G @ u - h
+            over = excess > 1e-5 * (1.0 + np.abs(h))
+            if con.soft:
+                for name, e in zip(np.array(con.row_names)[over], excess[over], strict=True):
+                    assert info.relaxed.get(name) == pytest.approx(e, rel=1e-3, abs=1e-6), (name, info.relaxed)
+            else:  # hard rows are never exceeded, noise or not
+                assert not over.any(), (con.name, excess.max())
+        seen["relaxed_steps"] += bool(info.relaxed)
+        return u
+
+    controller.compute = compute
+    return seen
+
+
+@pytest.mark.slow
+def test_pixel_noise_never_breaks_a_hard_limit_and_every_relaxation_is_recorded(problems_dir, rotz):
+    # Arm with noise: joint limits are hard.
+    panda = load_problem(problems_dir / "arms" / "panda-rotz.toml", {"sim.noise_px": 1.0})
+    c = make_controller("qp")
+    seen = check_relaxations_recorded(c)
+    traj = simulate(panda, c)
+    m = compute_metrics(traj)
+    assert seen["steps"] == traj.steps and m.joint_limit_violation_rad <= 1e-9
+    assert np.all(np.abs(traj.qdot) <= panda.robot.velocity_limit * (1 + 1e-9))
+    # Free camera, features started 1 px inside a wide margin and a slow camera: the noise pushes the
+    # measured features past the margin faster than the camera may bring them back, so steps get relaxed.
+    tight = rotz["1p0"].with_overrides({"sim.noise_px": 1.0, "limits.image_margin_px": 139.0,
+                                        "limits.v_max": 0.002, "limits.w_max": 0.002, "sim.t_max": 1.0})
+    c = make_controller("qp")
+    seen = check_relaxations_recorded(c)
+    traj = simulate(tight, c)
+    assert seen["relaxed_steps"] > 5
+    assert not any(i["failed"] for i in traj.step_info)
+    assert np.all(np.abs(traj.twist) <= 0.002 * (1 + 1e-6))
