@@ -173,7 +173,7 @@ def test_every_backend_servoes_the_same_rotation(solver, rotz):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["panda-rotz", "ur5-elbow-fold"])
+@pytest.mark.parametrize("name", ["panda-rotz", "panda-wrist-limit", "ur5-elbow-fold"])
 def test_arm_joint_limit_problems(name, problems_dir):
     problem = load_problem(problems_dir / "arms" / f"{name}.toml")
     classic, _ = run(problem, "ibvs")

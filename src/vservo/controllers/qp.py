@@ -193,8 +193,8 @@ class QP(Controller):
         "constraints": Param("all", "comma-separated subset of joint_position, joint_velocity, visibility, "
                                     "retreat, camera_twist (or 'all')"),
         "joint_gain": Param(1.0, "velocity-damper gain in (0, 1] of the joint-position rows"),
-        "visibility_activation_px": Param(math.inf, "visibility rows only for features closer than this to a "
-                                                    "border (inf: always)", minimum=0.0),
+        "visibility_activation_px": Param(0.0, "visibility rows only for features closer than this to a border "
+                                               "(0: always; finite so JSON records stay standard)", minimum=0.0),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |h|)",
                             minimum=0.0),
     }
@@ -227,7 +227,7 @@ class QP(Controller):
         if not 0.0 < p["joint_gain"] <= 1.0:
             raise ParameterError(self.name, "joint_gain", f"expected a value in (0, 1], got {p['joint_gain']!r}")
         opts = {"joint_position": {"gain": p["joint_gain"]},
-                "visibility": {"activation_px": p["visibility_activation_px"]}}
+                "visibility": {"activation_px": p["visibility_activation_px"] or math.inf}}
         cons = constraints_for(self.problem, self._constraint_names(), options=opts)
         self.constraints: list[Constraint] = cons
         self.boxes = [c for c in cons if c.is_box]
