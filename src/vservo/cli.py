@@ -80,9 +80,11 @@ def _cmd_problems(args: argparse.Namespace) -> int:
         except ProblemError as exc:
             print(f"{str(path):<50} INVALID: {exc}")
     try:
-        from .suites import SUITES
+        from .suites import suite_counts
 
-        print("\nsuites: " + ", ".join(SUITES))
+        counts = suite_counts()
+        print("\nsuites (problem files): " + ", ".join(
+            f"{name} ({n if n >= 0 else 'a named file is missing'})" for name, n in counts.items()))
     except ImportError:
         pass
     return 0
