@@ -9,9 +9,12 @@ camera), built from the step's :class:`~vservo.state.ServoState` by vectorised n
 bounded quantity's own units (rad for joints, rad/s for joint rates, px for visibility, m for
 retreat, m/s or rad/s for the twist), so a slack on a row is read in those units.
 ``row_names`` names the rows (fixed in number and order for a problem, so a solver's sparsity
-pattern never changes). Constraints that only bound ``u`` component-wise (``is_box = True``) also
-give ``box(state, dt) -> (lb, ub)`` over the whole of ``u`` (±inf where unbounded); their
-``rows`` are the same bounds written as ``[I; -I]`` rows.
+pattern never changes); ``rows(state, dt, out=(G, h))`` writes into given arrays (views of a
+controller's stacked matrices) instead of allocating. Constraints that only bound ``u``
+component-wise (``is_box = True``) also give ``bounds(state, dt) -> (lo, hi)`` over ``u[index]``
+and ``box(state, dt) -> (lb, ub)`` over the whole of ``u`` (±inf where unbounded); their ``rows``
+are the same bounds written as ``[I; -I]`` rows (joint positions: scaled by dt, so in rad).
+``image_jacobian(state)`` (``L @ J``, cached on the state) is shared by the rows and the cost.
 
 **MPC view (one prediction stage).** ``expr(q_k, u_k, pred) -> (g, lower, upper)`` with
 
@@ -33,10 +36,10 @@ bound) are hard.
 
 Linearisations of the QP rows (each keeps the *next* measured state inside the bound to first order):
 
-- ``JointPositionLimit``: the one-step form ``q + gain·dt·q̇ ∈ [lower + margin, upper − margin]``
-  (``gain`` ≤ 1 is a velocity damper); when ``q`` already lies beyond the margin the bound on the
-  way back is capped at ``recovery`` × the velocity limit, so the hard rows stay feasible together
-  with ``JointVelocityLimit``.
+- ``JointPositionLimit``: the one-step form ``gain·(lower + margin − q) <= dt·q̇ <= gain·(upper − margin − q)``,
+  so ``q + dt·q̇`` stays inside (``gain`` < 1 makes it a velocity damper); when ``q`` already lies
+  beyond the margin the bound on the way back is capped at ``recovery`` × the velocity limit, so
+  the hard rows stay feasible together with ``JointVelocityLimit``.
 - ``VisibilityLimit``: ``uv_{k+1} ≈ uv + dt·diag(fx, fy)·(L J u)`` per feature, kept
   ``image_margin_px`` inside every border (intrinsics of the controller's camera model).
 - ``RetreatLimit``: ``mean Z_{k+1} ≈ mean Z + dt·mean(Ż)``, ``Ż = −v_z − Z (w_x y − w_y x)``,
@@ -196,8 +199,9 @@ class _BoxConstraint(Constraint):
 class JointPositionLimit(_BoxConstraint):
     """Joint positions within the model's limits less ``joint_margin_rad`` (hard).
 
-    One-step form: ``lower + margin <= q + gain·dt·q̇ <= upper − margin`` for the one-dimensional
-    joints with finite limits (``Robot.bounded_joints``); ``gain`` in (0, 1] damps the approach.
+    One-step form: ``gain·(lower + margin − q) <= dt·q̇ <= gain·(upper − margin − q)`` for the
+    one-dimensional joints with finite limits (``Robot.bounded_joints``), so the next configuration
+    stays inside; ``gain`` in (0, 1] damps the approach.
     """
 
     name = "joint_position"
