@@ -233,3 +233,15 @@ def test_pixel_noise_never_breaks_a_hard_limit_and_every_relaxation_is_recorded(
     assert seen["relaxed_steps"] > 5
     assert not any(i["failed"] for i in traj.step_info)
     assert np.all(np.abs(traj.twist) <= 0.002 * (1 + 1e-6))
+
+
+@pytest.mark.slow
+def test_without_constraints_the_qp_is_the_classic_law(rotz):
+    # Like for like: with no bound to respect, the QP step is the least-squares IBVS step.
+    problem = rotz["1p0"]
+    # No v_max/w_max here, so "camera_twist" leaves no constraint at all; L has full rank: no damping needed.
+    traj_qp, m_qp = run(problem, constraints="camera_twist", damping=0.0)
+    traj_ibvs, m_ibvs = run(problem, "ibvs")
+    assert m_qp.status == m_ibvs.status == "converged" and m_qp.steps == m_ibvs.steps
+    assert np.allclose(traj_qp.twist, traj_ibvs.twist, atol=1e-4)
+    assert m_qp.max_retreat_m == pytest.approx(m_ibvs.max_retreat_m, rel=1e-4)
