@@ -224,7 +224,10 @@ class _Structure:
     def build_evaluator(self, compile: bool) -> tuple[CompiledFunction, str]:
         """The compiled function of the SQP step and its form: "stage" (arm, global model: one stage's
         Jacobians mapped over the horizon), "accum" (free camera, global: a stage recursion) or
-        "horizon" (local models: the whole horizon with its Jacobian)."""
+        "local" (the stage rows' Jacobians mapped; the frozen linear prediction is chained in numpy).
+
+        Only per-stage functions are compiled, never the whole horizon's Jacobian: that keeps the
+        generated code, and the compile time, small (under a second here)."""
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         if self.model == "global" and not self.free:
             # Per stage: q_k enters linearly in U (q_k = q_0 + Tp Σ u_j), so the Jacobians wrt q_k and
@@ -267,17 +270,25 @@ class _Structure:
                 return cs.Function("mpc_free_acc_h", [Us, P0], fa(P0, Us))
 
             return load_or_compile("mpc_free_acc_h", key, builder_a, compile=compile), "accum"
-        U, P = cs.SX.sym("U", nv, N), cs.SX.sym("P", self.np_)
-        xs, gs = self.horizon(U, P)
-        base = cs.Function("mpc_horizon", [U, P], [xs, gs])
-        key = structure_key({**self.structure_parts(), "form": "horizon", "f": base.serialize()})
+        if self.model == "local":
+            # Linear prediction: only the stage rows need CasADi (their Jacobians wrt q, u, xy, Z),
+            # mapped over the horizon; numpy chains them with the frozen L J.
+            q, u = cs.SX.sym("q", nq), cs.SX.sym("u", nv)
+            xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
+            g = self.stage(q, u, xy, Z)
+            base = cs.Function("mpc_local_stage", [q, u, xy, Z], [g])
+            key = structure_key({**self.structure_parts(), "form": "local", "f": base.serialize()})
 
-        def builder_h() -> cs.Function:
-            xv, gv, Uv = cs.vec(xs), cs.vec(gs), cs.vec(U)
-            outs = [xv, gv, cs.jacobian(xv, Uv), cs.jacobian(gv, Uv)]
-            return cs.Function("mpc_horizon_jac", [U, P], [cs.densify(o) for o in outs])
+            def builder_l() -> cs.Function:
+                outs = [g, cs.jacobian(g, q), cs.jacobian(g, u), cs.jacobian(g, xy), cs.jacobian(g, Z)]
+                f = cs.Function("mpc_local_jac", [q, u, xy, Z], [cs.densify(e) for e in outs])
+                fm = f.map(N, "serial")
+                ins = [cs.MX.sym(nm, d, N) for nm, d in (("Q", nq), ("U", nv), ("XY", 2 * n), ("Z", n))]
+                return cs.Function("mpc_local_map", ins, fm(*ins))
 
-        return load_or_compile("mpc_horizon_jac", key, builder_h, compile=compile), "horizon"
+            return load_or_compile("mpc_local_map", key, builder_l, compile=compile), "local"
+        raise AssertionError(self.model)  # pragma: no cover (the Param choices are global | local)
+
 
 
 # ------------------------------------------------------------------------------------------------ QP backends
@@ -400,6 +411,28 @@ class MPC(Controller):
                 Jg[k * m:(k + 1) * m] = Cg[:, k] @ Sens
                 Jg[k * m:(k + 1) * m, k * nv:(k + 1) * nv] += Dg[:, k]
             return xy, Jx, g, Jg
+        if self._form == "local":
+            o = 0 if S.free else S.nq
+            cum = self.Tp * np.cumsum(U, axis=0)  # (N, nv)
+            xy0, Z0 = P[o:o + 2 * n], P[o + 2 * n:o + 3 * n]
+            B = P[o + 3 * n:o + 3 * n + 2 * n * nv].reshape(nv, 2 * n).T
+            D = P[o + 3 * n + 2 * n * nv:].reshape(nv, n).T
+            xy = xy0[None, :] + cum @ B.T
+            Zs = Z0[None, :] + cum @ D.T
+            Q = np.zeros((N, S.nq)) if S.free else P[:S.nq][None, :] + cum
+            out = self._f(Q.T, U.T, xy.T, Zs.T)
+            g = np.asarray(out[0]).T.reshape(-1)
+            Gq = np.asarray(out[1]).reshape(m, N, S.nq).transpose(1, 0, 2)
+            Gu = np.asarray(out[2]).reshape(m, N, nv).transpose(1, 0, 2)
+            Gx = np.asarray(out[3]).reshape(m, N, 2 * n).transpose(1, 0, 2)
+            GZ = np.asarray(out[4]).reshape(m, N, n).transpose(1, 0, 2)
+            Geff = self.Tp * (Gx @ B + GZ @ D + (0.0 if S.free else Gq))  # (N, m, nv)
+            mask = self._mask[:, None, :, None]
+            Jx = (self.Tp * np.broadcast_to(B, (N, 2 * n, nv))[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+            Jg4 = Geff[:, :, None, :] * mask
+            idx = np.arange(N)
+            Jg4[idx, :, idx, :] += Gu
+            return xy, Jx, g, Jg4.reshape(N * m, N * nv)
         if self._form == "stage":
             nq = S.nq
             Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
@@ -415,11 +448,8 @@ class MPC(Controller):
             idx = np.arange(N)
             Jg4[idx, :, idx, :] += Jgu
             return xy, Jx, g, Jg4.reshape(N * m, N * nv)
-        out = self._f(U.T, P)
-        xy = np.asarray(out[0]).reshape(N, 2 * n)
-        g = np.asarray(out[1]).reshape(-1)
-        # The horizon function's Jacobians are wrt vec(U) with U (nv, N): stage-major, as here.
-        return xy, np.asarray(out[2]), g, np.asarray(out[3])
+        raise AssertionError(self._form)  # pragma: no cover
+
 
     def _weights(self, state: ServoState) -> tuple[float, np.ndarray, float]:
         """(stage weight, terminal weight matrix (2n, 2n), input weight r) of this step.
