@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -34,6 +35,8 @@ Result = dict[str, Any]
 RunFunction = Callable[[Task], Result]
 OnResult = Callable[[Result], None]
 MAX_ATTEMPTS = 2  # a run whose worker died is retried once
+STARTUP_TIMEOUT_S = 300.0
+_READY = "vservo-sweep-worker-ready"
 ARGS = "sweep arguments"  # the "file" named by errors in the executor options
 
 
@@ -99,6 +102,10 @@ def failed_result(task: Task, message: str, attempts: int) -> Result:
 def _worker_main(conn: Connection, fn: RunFunction) -> None:
     # Ctrl-C reaches the whole process group: the sweep process decides, workers keep quiet.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        conn.send(_READY)
+    except OSError:
+        return
     while True:
         try:
             task = conn.recv()
@@ -145,6 +152,18 @@ class LocalExecutor:
         child.close()  # only the worker holds its end: its death shows up as EOF here
         return _Slot(proc, parent)
 
+    def _await_ready(self, slot: _Slot) -> None:
+        """Wait for a new worker's hello; one that dies first cannot start at all: stop the sweep."""
+        try:
+            if slot.conn.poll(STARTUP_TIMEOUT_S) and slot.conn.recv() == _READY:
+                return
+        except (EOFError, OSError):
+            pass
+        slot.process.join(timeout=5)
+        raise VservoError(f"a sweep worker process failed to start (exit code {slot.process.exitcode}); with the "
+                          f"'{self.start_method}' start method the main module must be importable (run the sweep "
+                          "from a script file or `vservo sweep run`, not from stdin)")
+
     def run(self, tasks: list[Task], on_result: OnResult) -> None:
         """Execute ``tasks``; ``on_result`` is called in this process once per task."""
         if not tasks:
@@ -154,6 +173,8 @@ class LocalExecutor:
         n = min(self.n_workers, len(tasks))
         try:
             self.slots = [self._spawn() for _ in range(n)]
+            for slot in self.slots:  # they start in parallel
+                self._await_ready(slot)
             while True:
                 for slot in self.slots:
                     if slot.task is None and queue:
@@ -183,6 +204,7 @@ class LocalExecutor:
                     code = slot.process.exitcode
                     slot.conn.close()
                     self.slots[i] = self._spawn()
+                    self._await_ready(self.slots[i])
                     if attempts[task["key"]] < MAX_ATTEMPTS:
                         queue.appendleft(task)
                     else:
@@ -233,7 +255,10 @@ class DaskExecutor:
 
         cluster = None
         # allowed-failures = 1: a run on a worker that dies is rescheduled once, then KilledWorker.
-        with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+        # worker-saturation = inf (for the cluster started here): each worker gets its next runs ahead,
+        # instead of waiting a scheduler round trip after each one (runs last tens of ms).
+        with dask.config.set({"distributed.scheduler.allowed-failures": 1,
+                              "distributed.scheduler.worker-saturation": math.inf}):
             if self.scheduler:
                 try:
                     client = Client(self.scheduler, timeout=self.connect_timeout_s)
@@ -258,14 +283,16 @@ class DaskExecutor:
                 futures[fut] = task
                 return fut
 
-            ac = as_completed([submit(pending.popleft()) for _ in range(min(window, len(pending)))])
-            for fut in ac:
+            # with_results: results are gathered in the background as runs finish, not one round trip each.
+            ac = as_completed([submit(pending.popleft()) for _ in range(min(window, len(pending)))],
+                              with_results=True, raise_errors=False)
+            for fut, value in ac:
                 task = futures.pop(fut)
                 if fut.status == "finished":
-                    result = fut.result()
+                    result = value
                     result.setdefault("attempts", 1)
                 elif fut.status == "error":
-                    exc = fut.exception()
+                    exc = value
                     if isinstance(exc, KilledWorker):
                         result = failed_result(task, f"dask worker died on each of {MAX_ATTEMPTS} attempts "
                                                      f"({exc})", MAX_ATTEMPTS)
