@@ -123,13 +123,17 @@ def _drawn(args: tuple) -> dict[str, Path] | None:
         stamp = json.loads((folder / STAMP).read_text())
     except (OSError, ValueError):
         return None
-    if stamp.get("args") != json.loads(json.dumps(list(args[:3]))):
+    from .figures import FIGURES_VERSION
+
+    if stamp.get("args") != json.loads(json.dumps(list(args[:3]))) or stamp.get("version") != FIGURES_VERSION:
         return None
     paths = {k: folder / f"{k}.png" for k in stamp.get("kinds", [])}
     return paths if paths and all(p.is_file() for p in paths.values()) else None
 
 
 def _draw_all(jobs_args: list[tuple], jobs: int) -> list[dict[str, Path]]:
+    from .figures import FIGURES_VERSION
+
     results: list[dict[str, Path] | None] = [_drawn(a) for a in jobs_args]
     todo = [i for i, r in enumerate(results) if r is None]
     if jobs <= 1 or len(todo) <= 1:
@@ -143,7 +147,7 @@ def _draw_all(jobs_args: list[tuple], jobs: int) -> list[dict[str, Path]]:
             drawn = list(pool.map(_draw, *zip(*(jobs_args[i] for i in todo), strict=True)))
     for i, paths in zip(todo, drawn, strict=True):
         results[i] = paths
-        stamp = {"args": list(jobs_args[i][:3]), "kinds": list(paths)}
+        stamp = {"args": list(jobs_args[i][:3]), "kinds": list(paths), "version": FIGURES_VERSION}
         (Path(jobs_args[i][4]) / STAMP).write_text(json.dumps(stamp, sort_keys=True))
     return results  # type: ignore[return-value]
 

@@ -31,6 +31,7 @@ FIGURE_TITLES = {
     "joints": "Joint positions and limits",
 }
 DPI = 80
+FIGURES_VERSION = 3  # part of a figure folder's stamp: bump when a figure's drawing changes
 # Without a date or version in the PNG metadata the same data gives the same file.
 _PNG_META = {"Software": None}
 
@@ -144,6 +145,12 @@ def plot_camera(problem: Problem, runs: list[RunCurves], path: Path) -> Path:
     bound = problem.limits.retreat_max_m
     if np.isfinite(bound):
         ax.axhline(bound, color="k", ls="--", lw=1, label=f"bound {bound:g} m")
+    ref = bound if np.isfinite(bound) and bound > 0 else 0.1
+    peak = max((float(np.nanmax(r.data["retreat_m"])) for r in runs if r.data is not None
+                and len(r.data["retreat_m"])), default=0.0)
+    if peak > 20 * ref:  # a runaway camera: keep the bounded runs readable
+        ax.set_yscale("symlog", linthresh=ref)
+        ax.set_ylim(bottom=0.0)
     ax3.set_xlabel("x (m)", fontsize=8)
     ax3.set_ylabel("y (m)", fontsize=8)
     ax3.set_zlabel("z (m)", fontsize=8)
