@@ -245,3 +245,31 @@ def test_without_constraints_the_qp_is_the_classic_law(rotz):
     assert m_qp.status == m_ibvs.status == "converged" and m_qp.steps == m_ibvs.steps
     assert np.allclose(traj_qp.twist, traj_ibvs.twist, atol=1e-4)
     assert m_qp.max_retreat_m == pytest.approx(m_ibvs.max_retreat_m, rel=1e-4)
+
+
+def test_warm_start_does_not_change_the_steps(solver, problems_dir):
+    # Joint and retreat rows become active in the first second of this run. Replaying its states, a
+    # warm-started solve (previous solution, or previous active set for DAQP) reaches the same optimum as a
+    # cold one: same objective and same image-space motion (the arm's null-space motion, weighted by the
+    # damping only, is left to the backend's tolerance).
+    problem = load_problem(problems_dir / "arms" / "panda-rotz.toml")
+    traj = simulate(problem, make_controller("qp", solver=solver, warm_start=False), t_max=1.0)
+    assert any(i["active"] for i in traj.step_info)
+    warm = make_controller("qp", solver=solver, warm_start=True)
+    cold = make_controller("qp", solver=solver, warm_start=False)
+    warm.reset(problem)
+    cold.reset(problem)
+    rel = 1e-3 if solver.startswith("osqp") else 1e-5  # OSQP (first order) stops at eps 1e-6 on residuals
+    for k in range(traj.steps):
+        args = (traj.measured_pixels[k], traj.q[k], traj.depth[k])
+        sw, sc = warm.ctx.observe(*args), cold.ctx.observe(*args)
+        uw, uc = warm.compute(sw), cold.compute(sc)
+        assert warm.last_info.active == cold.last_info.active or solver in ("osqp", "osqp-native")
+
+        def objective(u, st=sc):
+            r = st.L @ st.J @ u + st.e
+            return 0.5 * r @ r + 0.5 * cold.params["damping"] * u @ u
+
+        assert objective(uw) == pytest.approx(objective(uc), rel=rel, abs=1e-10)
+        Lw, Lc = sc.L @ sc.J @ uw, sc.L @ sc.J @ uc
+        assert np.allclose(Lw, Lc, atol=1e-3 * np.abs(Lc).max() + 1e-9)

@@ -76,9 +76,9 @@ class _Backend:
 
 
 class _QpsolversBackend(_Backend):
-    def __init__(self, solver: str) -> None:
+    def __init__(self, solver: str, warm: bool = True) -> None:
         self.solver = solver
-        self.warm = solver in _WARM_START
+        self.warm = warm and solver in _WARM_START
         self.x0: np.ndarray | None = None
         self.kwargs: dict[str, Any] = {}
         # Backends that take sparse matrices get CSC ones (a dense matrix makes qpsolvers convert and warn).
@@ -104,35 +104,58 @@ class _QpsolversBackend(_Backend):
 
 
 class _DaqpNative(_Backend):
-    """DAQP's dense interface: bounds first (simple bounds on z), then the general rows."""
+    """DAQP's dense interface: bounds first (simple bounds on z), then the general rows.
 
-    def __init__(self) -> None:
-        import daqp
+    Warm start: DAQP is a dual active-set method, so it starts from the previous step's active set
+    (sense flags ACTIVE, plus LOWER for a lower bound, read from the signs of the multipliers); a warm
+    solve that fails is retried cold.
+    """
 
-        self._solve = daqp.solve
-        self._sense: dict[tuple[int, int], np.ndarray] = {}
+    _ACTIVE, _LOWER = 1, 2
 
-    def solve(self, P, q, G, h, lb, ub):
+    def __init__(self, warm: bool = True) -> None:
         from ctypes import c_int
 
+        import daqp
+
+        self.warm = warm
+        self._solve = daqp.solve
+        self._c_int = c_int
+        self._working_set: dict[tuple[int, int], np.ndarray] = {}
+
+    def solve(self, P, q, G, h, lb, ub):
         nz, m = q.size, h.size
         key = (nz, m)
-        sense = self._sense.get(key)
-        if sense is None:
-            sense = self._sense[key] = np.zeros(nz + m, dtype=c_int)
         bu = np.concatenate([ub, h])
         bl = np.concatenate([lb, np.full(m, -BIG)])
-        x, _, exitflag, _ = self._solve(P, q, G, bu, bl, sense.copy())
-        return x if exitflag >= 1 else None
+        ws = self._working_set.get(key) if self.warm else None
+        if ws is not None:
+            x, _, exitflag, info = self._solve(P, q, G, bu, bl, ws.copy())
+            if exitflag < 1:  # a stale working set can mislead DAQP: start cold once
+                ws = None
+        if ws is None:
+            x, _, exitflag, info = self._solve(P, q, G, bu, bl, np.zeros(nz + m, dtype=self._c_int))
+        if exitflag < 1:
+            self._working_set.pop(key, None)
+            return None
+        if not self.warm:
+            return x
+        lam = info["lam"]
+        ws = np.zeros(nz + m, dtype=self._c_int)
+        ws[lam != 0.0] = self._ACTIVE
+        ws[lam < 0.0] |= self._LOWER
+        self._working_set[key] = ws
+        return x
 
 
 class _OsqpNative(_Backend):
     """OSQP set up once per problem shape (dense sparsity pattern), then updated and warm-started each step."""
 
-    def __init__(self) -> None:
+    def __init__(self, warm: bool = True) -> None:
         import osqp
         from scipy import sparse
 
+        self.warm = warm
         self._osqp, self._sparse = osqp, sparse
         self._solvers: dict[tuple[int, int], Any] = {}
 
@@ -154,7 +177,7 @@ class _OsqpNative(_Backend):
             P_pat.data = Pu.T[np.triu(np.ones((nz, nz), dtype=bool)).T]
             A_pat.data = A.T.ravel()
             solver = self._osqp.OSQP()
-            solver.setup(P_pat, q, A_pat, l, u, verbose=False, warm_starting=True, **_OSQP_SETTINGS)
+            solver.setup(P_pat, q, A_pat, l, u, verbose=False, warm_starting=self.warm, **_OSQP_SETTINGS)
             triu_idx = np.triu(np.ones((nz, nz), dtype=bool)).T  # column-major order of the upper triangle
             entry = self._solvers[key] = (solver, triu_idx)
         else:
@@ -167,14 +190,14 @@ class _OsqpNative(_Backend):
         return np.asarray(res.x)
 
 
-def _make_backend(solver: str) -> _Backend:
+def _make_backend(solver: str, warm: bool = True) -> _Backend:
     if solver == "osqp-native":
-        return _OsqpNative()
+        return _OsqpNative(warm)
     if solver == "daqp-native":
-        return _DaqpNative()
+        return _DaqpNative(warm)
     if qpsolvers is None:  # pragma: no cover
         raise ImportError("qpsolvers is not installed (pip install qpsolvers)")
-    return _QpsolversBackend(solver)
+    return _QpsolversBackend(solver, warm)
 
 
 @register
@@ -195,6 +218,8 @@ class QP(Controller):
         "joint_gain": Param(1.0, "velocity-damper gain in (0, 1] of the joint-position rows"),
         "visibility_activation_px": Param(0.0, "visibility rows only for features closer than this to a border "
                                                "(0: always; finite so JSON records stay standard)", minimum=0.0),
+        "warm_start": Param(True, "start each solve from the previous step's solution (OSQP, ProxQP) or active "
+                                  "set (DAQP)"),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |h|)",
                             minimum=0.0),
     }
@@ -275,7 +300,7 @@ class QP(Controller):
         self.lb = np.empty(nv)
         self.ub = np.empty(nv)
         self.eye = np.eye(nv)
-        self.backend = _make_backend(p["solver"])
+        self.backend = _make_backend(p["solver"], p["warm_start"])
 
     # -- one step ---------------------------------------------------------------------------------
     def _build(self, state: ServoState) -> tuple[np.ndarray, np.ndarray]:
