@@ -130,7 +130,7 @@ class _DaqpNative(_Backend):
         bl = np.concatenate([lb, np.full(m, -BIG)])
         ws = self._working_set.get(key) if self.warm else None
         if ws is not None:
-            x, _, exitflag, info = self._solve(P, q, G, bu, bl, ws.copy())
+            x, _, exitflag, info = self._solve(P, q, G, bu, bl, ws)  # the binding leaves sense unchanged
             if exitflag < 1:  # a stale working set can mislead DAQP: start cold once
                 ws = None
         if ws is None:
@@ -141,9 +141,8 @@ class _DaqpNative(_Backend):
         if not self.warm:
             return x
         lam = info["lam"]
-        ws = np.zeros(nz + m, dtype=self._c_int)
-        ws[lam != 0.0] = self._ACTIVE
-        ws[lam < 0.0] |= self._LOWER
+        ws = (lam != 0.0).astype(self._c_int)  # ACTIVE
+        ws[lam < 0.0] = self._ACTIVE | self._LOWER
         self._working_set[key] = ws
         return x
 
