@@ -65,11 +65,14 @@ SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "qrqp")
 def _se3_exp(v: cs.SX, w: cs.SX) -> tuple[cs.SX, cs.SX]:
     """(R, t) of exp6((v, w)): Rodrigues, with Taylor series of the coefficients near zero."""
     th2 = cs.dot(w, w)
-    th = cs.sqrt(th2)
     small = th2 < 1e-6
+    # Derivatives flow through both branches of if_else: evaluate the closed forms at a safe angle
+    # when the series is the one used, or their gradients at w = 0 are NaN.
+    th2s = cs.if_else(small, 1.0, th2)
+    th = cs.sqrt(th2s)
     a = cs.if_else(small, 1 - th2 / 6 + th2 * th2 / 120, cs.sin(th) / th)
-    b = cs.if_else(small, 0.5 - th2 / 24 + th2 * th2 / 720, (1 - cs.cos(th)) / th2)
-    c = cs.if_else(small, 1.0 / 6 - th2 / 120 + th2 * th2 / 5040, (th - cs.sin(th)) / (th2 * th))
+    b = cs.if_else(small, 0.5 - th2 / 24 + th2 * th2 / 720, (1 - cs.cos(th)) / th2s)
+    c = cs.if_else(small, 1.0 / 6 - th2 / 120 + th2 * th2 / 5040, (th - cs.sin(th)) / (th2s * th))
     W = cs.skew(w)
     W2 = W @ W
     R = cs.SX.eye(3) + a * W + b * W2
@@ -650,7 +653,8 @@ class MPC(Controller):
                 qpo.update({"osqp": {"verbose": False}})
             opts = {"qpsol": self.qp_backend, "qpsol_options": qpo, "print_time": False, "print_header": False,
                     "print_iteration": False, "print_status": False, "max_iter": p["max_iter"] * 5,
-                    "hessian_approximation": "exact", "convexify_strategy": "regularize", "error_on_fail": False}
+                    "hessian_approximation": "exact", "convexify_strategy": "regularize", "error_on_fail": False,
+                    "tol_du": 1e-6, "tol_pr": 1e-8}
             self._nlp = cs.nlpsol("mpc_nlp", "sqpmethod", nlp, opts)
         self._ns = ns
         self._lam_g: np.ndarray | None = None
