@@ -15,9 +15,14 @@ commands zero velocity and sets ``StepInfo.failed``; the simulator ends the run 
 ``max_failures`` consecutive failures.
 
 Backends: every ``qpsolvers.available_solvers`` entry through ``qpsolvers.solve_qp`` (warm-started
-from the previous step where the backend takes a start), plus ``osqp-native`` (OSQP's own
-persistent interface: set up once with a fixed sparsity pattern, updated each step) and
-``daqp-native`` (DAQP's dense call without the qpsolvers conversion layer).
+from the previous step's solution where the backend takes a start), plus ``osqp-native`` (OSQP's
+own persistent interface: set up once with a fixed sparsity pattern, updated and warm-started each
+step) and ``daqp-native`` (DAQP's dense call without the qpsolvers conversion layer, warm-started
+from the previous active set). The solution is finally projected onto the box bounds, so the hard
+joint and twist bounds hold exactly whatever the backend's tolerance.
+
+Per step: the matrices are filled in place (each constraint writes its rows into views of one
+stacked G, h), so the work is a handful of small numpy operations plus the backend's solve.
 """
 
 from __future__ import annotations
@@ -54,14 +59,15 @@ NATIVE_BACKENDS: tuple[str, ...] = tuple(n for n, m in (("osqp-native", "osqp"),
 SOLVERS: tuple[str, ...] = (*QPSOLVERS_BACKENDS, *NATIVE_BACKENDS)
 # Backends whose qpsolvers interface uses a primal start (the others ignore or warn about it).
 _WARM_START = {"osqp", "proxqp", "daqp", "qpoases", "highs", "piqp", "qpalm", "scs"}
-# Measured on this machine with `vservo bench` (see the README): the fastest installed backend.
+# Fastest first, as measured with `vservo bench` on the development machine (2 cores): the default is
+# the first one installed.
 _PREFERENCE = ("daqp-native", "daqp", "proxqp", "osqp-native", "osqp", "clarabel")
 DEFAULT_SOLVER = next((s for s in _PREFERENCE if s in SOLVERS), SOLVERS[0] if SOLVERS else "daqp")
 
 # qpsolvers backends that expect scipy.sparse matrices.
 _SPARSE = {"osqp", "clarabel", "scs", "qpalm", "piqp", "highs", "mosek", "gurobi", "ecos", "cvxopt"}
-# OSQP accuracy: tight enough for an exact active set without polishing (whose C code prints a line
-# every step it finds nothing to polish, whatever `verbose` says).
+# OSQP accuracy, without polishing (its C code prints a line each step it finds nothing to polish,
+# whatever `verbose` says).
 _OSQP_SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False, "max_iter": 20000}
 # Infinite bounds are passed as this (some backends reject inf); far beyond any physical bound.
 BIG = 1e20
