@@ -127,29 +127,41 @@ class _DaqpNative(_Backend):
         self.warm = warm
         self._solve = daqp.solve
         self._c_int = c_int
-        self._working_set: dict[tuple[int, int], np.ndarray] = {}
+        # Per problem shape (hard, soft): bound buffers [ub; h], [lb; -BIG], the working set, and
+        # whether that working set is valid.
+        self._buffers: dict[tuple[int, int], list] = {}
+
+    def _buffer(self, nz: int, m: int) -> list:
+        buf = self._buffers.get((nz, m))
+        if buf is None:
+            buf = self._buffers[(nz, m)] = [np.empty(nz + m), np.full(nz + m, -BIG),
+                                            np.zeros(nz + m, dtype=self._c_int), False]
+        return buf
 
     def solve(self, P, q, G, h, lb, ub):
-        nz, m = q.size, h.size
-        key = (nz, m)
-        bu = np.concatenate([ub, h])
-        bl = np.concatenate([lb, np.full(m, -BIG)])
-        ws = self._working_set.get(key) if self.warm else None
-        if ws is not None:
+        nz = q.size
+        buf = self._buffer(nz, h.size)
+        bu, bl, ws, warm = buf
+        bu[:nz] = ub
+        bu[nz:] = h
+        bl[:nz] = lb
+        if warm and self.warm:
             x, _, exitflag, info = self._solve(P, q, G, bu, bl, ws)  # the binding leaves sense unchanged
             if exitflag < 1:  # a stale working set can mislead DAQP: start cold once
-                ws = None
-        if ws is None:
-            x, _, exitflag, info = self._solve(P, q, G, bu, bl, np.zeros(nz + m, dtype=self._c_int))
+                warm = False
+        else:
+            warm = False
+        if not warm:
+            ws.fill(0)
+            x, _, exitflag, info = self._solve(P, q, G, bu, bl, ws)
         if exitflag < 1:
-            self._working_set.pop(key, None)
+            buf[3] = False
             return None
-        if not self.warm:
-            return x
-        lam = info["lam"]
-        ws = (lam != 0.0).astype(self._c_int)  # ACTIVE
-        ws[lam < 0.0] = self._ACTIVE | self._LOWER
-        self._working_set[key] = ws
+        if self.warm:
+            lam = info["lam"]
+            ws[:] = lam != 0.0  # ACTIVE
+            ws[lam < 0.0] = self._ACTIVE | self._LOWER
+            buf[3] = True
         return x
 
 
