@@ -350,6 +350,9 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
     if "target" not in data or "points" not in data["target"]:
         raise ProblemError(file, "target.points", "required: the target points in the world frame")
     points = np.asarray(data["target"]["points"], dtype=float)
+    spread = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    if spread[1] < 1e-6:  # coincident or collinear: no pose, no interaction matrix of full rank
+        raise ProblemError(file, "target.points", "expected at least 3 distinct, non-collinear points")
 
     start = data.get("start", {})
     if robot.is_free:
@@ -382,7 +385,16 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
         if len(uv) != len(points):
             raise ProblemError(file, "goal.pixels", f"expected {len(points)} points (one per target point), "
                                                     f"got {len(uv)}")
-        goal_pose = estimate_pose(camera.to_normalised(uv), points)
+        xy_goal = camera.to_normalised(uv)
+        try:
+            goal_pose = estimate_pose(xy_goal, points)
+            residual = camera.project(goal_pose, points)
+            bad_fit = not residual.all_in_front or np.max(np.abs(camera.to_pixels(residual.xy) - uv)) > 1.0
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError):
+            bad_fit = True
+        if bad_fit:
+            raise ProblemError(file, "goal.pixels", "no camera pose projects target.points onto these pixels "
+                                                    "(within 1 px); expected the image of the target at the goal")
     goal_depth = _in_front(camera, goal_pose, points, file, f"goal.{given[0]}")
     goal_pixels = (np.asarray(goal["pixels"], dtype=float) if given[0] == "pixels"
                    else camera.to_pixels(camera.project(goal_pose, points).xy))
