@@ -16,16 +16,19 @@ from .errors import ProblemError
 # controllers in a few minutes on two cores.
 STANDARD: tuple[str, ...] = (
     "seed/rotz-90.toml",
-    "gans/gans-rotz-045.toml",
-    "gans/gans-rotz-150.toml",
-    "gans/gans-rotz-180.toml",
+    "seed/rotz-180.toml",
+    "visp/complex.toml",
+    "visp/trans-x-pure.toml",
+    "rvc/rotz-2rad.toml",
+    "rotz/rotz-2p5.toml",
     "gans/gans-tz-040cm.toml",
     "montecarlo/free-mc-00.toml",
     "montecarlo/panda-mc-00.toml",
     "montecarlo/ur5-mc-00.toml",
     "arms/panda-rotz.toml",
-    "arms-extra/panda-joint-limit.toml",
-    "arms-extra/ur5-image-border.toml",
+    "arms/panda-wrist-limit.toml",
+    "arms/ur5-elbow-fold.toml",
+    "arms-extra/panda-image-border.toml",
     "arms-extra/xarm7-joint-limit.toml",
 )
 
