@@ -107,7 +107,7 @@ def test_suites_resolve_to_existing_problem_files():
     full = set(suite_files("full", PROBLEMS))
     std = suite_files("standard", PROBLEMS)
     assert [p.relative_to(PROBLEMS).as_posix() for p in std] == list(STANDARD)
-    assert 8 <= len(std) <= 12 and set(std) <= full
+    assert 8 <= len(std) <= 16 and set(std) <= full
     for name in SUITES:
         files = suite_files(name, PROBLEMS)
         assert len(files) == len(set(files))

@@ -1,10 +1,11 @@
 """The comparison grid: every problem x controller, run once and kept in the output folder.
 
 Each run is identified by a key hashed from the problem's content (after overrides), the controller's
-name and its full parameter set (defaults included), so a second ``compare`` with the same arguments
-finds every result in ``OUT/runs/<key>.json`` and runs nothing; a changed problem file, parameter or
-default gets a new key. A run writes its trajectory (``<key>.npz``, compact: what the figures need)
-before its record (``<key>.json``), so a record on disk always has its data. A run that raises is
+name, its full parameter set (defaults included) and a fingerprint of the vservo code, so a second
+``compare`` with the same arguments finds every result in ``OUT/runs/<key>.json`` and runs nothing; a
+changed problem file, parameter, default or line of code gets a new key. A run writes its trajectory
+(``<key>.npz``, compact: what the figures need) before its record (``<key>.json``), so a record on disk
+always has its data. A run that raises is
 recorded with status ``error`` and the exception, never dropped.
 """
 
@@ -27,6 +28,7 @@ import numpy as np
 
 from ..controllers import available_controllers, make_controller
 from ..errors import ParameterError, ProblemError
+from ..fingerprint import code_fingerprint
 from ..metrics import Metrics
 from ..problem import Problem, find_problems, load_problem
 
@@ -48,9 +50,9 @@ class RunSpec:
 
     @property
     def key(self) -> str:
-        """Cache key: problem content, controller, parameters."""
-        text = json.dumps({"problem": self.problem_hash, "controller": self.controller, "params": self.params},
-                          sort_keys=True, default=str)
+        """Cache key: problem content, controller, parameters, code."""
+        text = json.dumps({"problem": self.problem_hash, "controller": self.controller, "params": self.params,
+                           "code": code_fingerprint()}, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
