@@ -40,8 +40,10 @@ failure of the solver commands zero velocity with ``StepInfo(failed=True)``; not
 
 from __future__ import annotations
 
+import contextlib
+import io
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any, ClassVar
 
 import casadi as cs
@@ -313,6 +315,69 @@ def _qp_solve(backend: str, H: np.ndarray, f: np.ndarray, A: np.ndarray, lo: np.
     h = np.concatenate([hi[up], -lo[dn]])
     x = qpsolvers.solve_qp(H, f, G, h, lb=np.maximum(lb, -big), ub=np.minimum(ub, big), solver=backend)
     return None if x is None else np.asarray(x)
+
+
+# ------------------------------------------------------------------------------------------------ nlpsol
+NLP_TOL_PR = 1e-6  # primal feasibility of nlpsol solutions, in the rows' units (px, m, rad)
+IPOPT_ITER_PER_SQP_ITER = 10  # ipopt's iteration budget per unit of max_iter (interior point takes more)
+#: nlpsol statuses after which the last iterate may still be used (see MPC._usable)
+INEXACT_OK = ("Maximum_Iterations_Exceeded", "Search_Direction_Becomes_Too_Small")
+
+
+def _horizon_mx(S: _Structure, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
+    """``S.horizon`` as an MX graph over one stage's SX function, mapped over the stages (arm, local
+    model) or accumulated (free camera, global): predicted features (2n, N), stage rows (m, N)."""
+    n, N, nq, nv = S.n, S.N, S.nq, S.nv
+    Tp = S.ctrl.Tp
+    acc = cs.DM(np.triu(np.ones((N, N))))  # (U @ acc)[:, k] = Σ_{j<=k} u_j
+    if S.model == "global" and not S.free:
+        q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+        xy, Z = S.arm_stage_pred(q, Pw)
+        F = cs.Function("mpc_nlp_stage", [q, u, Pw], [xy, S.stage(q, u, xy, Z)])
+        Q = cs.repmat(P[:nq], 1, N) + Tp * (U @ acc)  # q_1 … q_N
+        xs, gs = F.map(N)(Q, U, cs.repmat(P[nq:], 1, N))
+        return xs, gs
+    if S.model == "global":
+        Pk, u = cs.SX.sym("P", 3 * n), cs.SX.sym("u", nv)
+        R, t = _se3_exp(Tp * u[:3], Tp * u[3:])
+        Pn = cs.vec(R.T @ (cs.reshape(Pk, 3, n) - cs.repmat(t, 1, n)))
+        xy, Z = _project(cs.reshape(Pn, 3, n))
+        F = cs.Function("mpc_nlp_step", [Pk, u], [Pn, xy, S.stage(cs.SX.zeros(nq), u, xy, Z)])
+        _, xs, gs = F.mapaccum(N)(P, U)
+        return xs, gs
+    o = 0 if S.free else nq
+    xy0, Z0 = P[o:o + 2 * n], P[o + 2 * n:o + 3 * n]
+    B = cs.reshape(P[o + 3 * n:o + 3 * n + 2 * n * nv], 2 * n, nv)
+    D = cs.reshape(P[o + 3 * n + 2 * n * nv:], n, nv)
+    cum = Tp * (U @ acc)
+    xs = cs.repmat(xy0, 1, N) + B @ cum
+    Zs = cs.repmat(Z0, 1, N) + D @ cum
+    q, u, xy, Z = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
+    if S.free:
+        F = cs.Function("mpc_nlp_local", [u, xy, Z], [S.stage(cs.SX.zeros(nq), u, xy, Z)])
+        return xs, F.map(N)(U, xs, Zs)
+    F = cs.Function("mpc_nlp_local", [q, u, xy, Z], [S.stage(q, u, xy, Z)])
+    return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs)
+
+
+def _conic_options(backend: str) -> dict[str, Any]:
+    """Options of sqpmethod's QP backend: silent, and accurate enough for the SQP's tolerances."""
+    if backend == "qpoases":
+        return {"printLevel": "none", "error_on_fail": False}
+    if backend == "osqp":
+        return {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polish": True},
+                "warm_start_primal": True, "warm_start_dual": True, "error_on_fail": False}
+    if backend == "qrqp":
+        return {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+    return {"error_on_fail": False}
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Discard what CasADi's plugins print (it goes through Python's sys.stdout)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        yield
+
 
 
 # ------------------------------------------------------------------------------------------------ controller
@@ -602,94 +667,218 @@ class MPC(Controller):
 
     # -- CasADi nlpsol (ipopt, sqpmethod) ---------------------------------------------------------
     def _build_nlp(self) -> None:
+        """The horizon's NLP for ``casadi.nlpsol``: the ``sqp`` path's cost and rows, scaled, with a
+        Gauss–Newton Hessian, its functions generated as C and compiled (cached like the ``sqp`` path's).
+
+        - The cost is multiplied by a per-step factor ``c`` (a parameter, ``_nlp_scale``) that gives its
+          Hessian a mean diagonal of one on the frozen model of the step: in normalised image units the
+          cost is O(1e-3), so absolute tolerances and an identity initial Hessian are meaningless.
+        - The Hessian of the Lagrangian is the Gauss–Newton matrix ``c·JᵣᵀJᵣ`` of the least-squares
+          residuals (``hess_lag``): positive definite, no second derivatives of the kinematics, the
+          ``sqp`` path's local model. (The exact Hessian is indefinite away from the optimum and, with
+          ``regularize``, sqpmethod's iterates crawl; for ipopt it costs ~10× more per iteration.)
+        - The prediction is an MX graph over one stage's SX function, mapped over the horizon (arms,
+          local model) or accumulated (free camera), so the derivatives CasADi builds, and their
+          generated code, keep the stage structure: small functions, compiled in seconds.
+        """
         S = self.S
         p = self.params
-        N, nv, n = S.N, S.nv, S.n
+        solver = p["solver"]
+        N, nv, n, m = S.N, S.nv, S.n, S.m
         ns = len(S.soft_cons)
-        U = cs.SX.sym("U", nv, N)
-        s = cs.SX.sym("s", ns)
-        P = cs.SX.sym("P", S.np_)
-        ref = cs.SX.sym("ref", 2 * n)
-        w = cs.SX.sym("w")  # stage weight
-        PT = cs.SX.sym("PT", 2 * n, 2 * n)  # terminal weight matrix
-        r = cs.SX.sym("r")
-        xs, gs = S.horizon(U, P)
+        nU = N * nv
+        npar = S.np_ + 2 * n + 1 + 4 * n * n + 1 + 1
+        x = cs.MX.sym("x", nU + ns)
+        par = cs.MX.sym("p", npar)
+        U, s = cs.reshape(x[:nU], nv, N), x[nU:]
+        o = S.np_
+        P, ref = par[:o], par[o:o + 2 * n]
+        sw = par[o + 2 * n]  # √(stage weight)
+        Ph = cs.reshape(par[o + 2 * n + 1:o + 2 * n + 1 + 4 * n * n], 2 * n, 2 * n)  # √(terminal weight matrix)
+        sr, c = par[npar - 2], par[npar - 1]  # √(input weight), cost scale
+        xs, gs = _horizon_mx(S, U, P)
         E = xs - cs.repmat(ref, 1, N)
-        J = w * cs.sumsqr(E[:, :-1]) + cs.bilin(PT, E[:, -1], E[:, -1]) + r * cs.sumsqr(U)
-        J = 0.5 * J + p["slack_weight"] * (cs.sumsqr(s) + cs.sum1(s)) if ns else 0.5 * J
-        # Soft rows: lo - unit s <= g <= hi + unit s, written as two one-sided rows.
+        # ½|res|² is the sqp path's cost: (w Σ_{k<N} |e_k|² + e_Nᵀ P_T e_N + r |U|²) / 2.
+        res = cs.vertcat(sw * cs.vec(E[:, :-1]), Ph @ E[:, -1], sr * cs.vec(U))
+        sweight = p["slack_weight"]
+        f = c * (0.5 * cs.sumsqr(res) + sweight * (cs.sumsqr(s) + cs.sum1(s)))
+        # Soft rows: lo - unit·s <= g <= hi + unit·s, as two one-sided rows (the lower ones appended).
         gv = cs.vec(gs)
-        soft = np.tile(S.slack_col, N)
-        units = np.tile(S.slack_unit, N)
-        rows_u, rows_l, lbg, ubg = [], [], [], []
+        cols = np.tile(S.slack_col, N)
         glo, ghi = np.tile(S.g_lo, N), np.tile(S.g_hi, N)
-        for i in range(gv.numel()):
-            if soft[i] >= 0:
-                rows_u.append(gv[i] - units[i] * s[soft[i]])
-                rows_l.append(gv[i] + units[i] * s[soft[i]])
-                lbg += [-np.inf]
-                ubg += [ghi[i]]
-            else:
-                rows_u.append(gv[i])
-                lbg += [glo[i]]
-                ubg += [ghi[i]]
-        lb_extra = [glo[i] for i in range(gv.numel()) if soft[i] >= 0]
-        g_all = cs.vertcat(*rows_u, *rows_l)
-        self._lbg = np.array(lbg + lb_extra, dtype=float)
-        self._ubg = np.array(ubg + [np.inf] * len(lb_extra), dtype=float)
+        soft_rows = np.flatnonzero(cols >= 0)
+        if soft_rows.size:
+            Es = np.zeros((N * m, ns))
+            Es[soft_rows, cols[soft_rows]] = np.tile(S.slack_unit, N)[soft_rows]
+            loosen = cs.DM(Es) @ s
+            g = cs.vertcat(gv - loosen, (gv + loosen)[soft_rows.tolist()])
+        else:
+            g = gv
+        lbg = np.where(cols >= 0, -np.inf, glo)
+        self._lbg = np.concatenate([lbg, glo[soft_rows]])
+        self._ubg = np.concatenate([ghi, np.full(soft_rows.size, np.inf)])
         self._lbg[self._lbg <= -BIG] = -np.inf
         self._ubg[self._ubg >= BIG] = np.inf
-        x = cs.vertcat(cs.vec(U), s)
-        nlp = {"x": x, "p": cs.vertcat(P, ref, w, cs.vec(PT), r), "f": J, "g": g_all}
-        if p["solver"] == "ipopt":
-            opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.tol": 1e-8,
-                    "ipopt.max_iter": 200, "ipopt.warm_start_init_point": "yes"}
-            self._nlp = cs.nlpsol("mpc_nlp", "ipopt", nlp, opts)
+        # Gauss–Newton Hessian (a tiny Levenberg term keeps the QP strictly convex when input_weight = 0).
+        lam_f, lam_g = cs.MX.sym("lam_f"), cs.MX.sym("lam_g", g.numel())
+        Jr = cs.jacobian(res, x)[:, :nU]
+        H_U = c * (Jr.T @ Jr + 1e-9 * cs.MX.eye(nU))
+        H = lam_f * (cs.diagcat(H_U, c * 2.0 * sweight * cs.MX.eye(ns)) if ns else H_U)
+        if solver == "ipopt":
+            H = cs.triu(H)  # ipopt takes the upper triangle
+        io_x = ["x", "p"]
+        funcs = {
+            "mpc_nlp_fg": cs.Function("mpc_nlp_fg", [x, par], [f, g], io_x, ["f", "g"]),
+            # cost and stage rows at a point: the inexact-iterate check and the active set
+            "mpc_nlp_eval": cs.Function("mpc_nlp_eval", [x, par], [f, gv], io_x, ["f", "g_stage"]),
+            "mpc_nlp_hess": cs.Function("mpc_nlp_hess", [x, par, lam_f, lam_g], [H], [*io_x, "lam_f", "lam_g"],
+                                        ["hess"]),
+        }
+        grad, jac = cs.gradient(f, x), cs.jacobian(g, x)
+        if solver == "ipopt":
+            funcs["mpc_nlp_grad_f"] = cs.Function("mpc_nlp_grad_f", [x, par], [f, grad], io_x, ["f", "grad_f"])
+            funcs["mpc_nlp_jac_g"] = cs.Function("mpc_nlp_jac_g", [x, par], [g, jac], io_x, ["g", "jac_g"])
         else:
-            qpo: dict[str, Any] = {"error_on_fail": False}
-            if self.qp_backend == "qpoases":
-                qpo.update({"printLevel": "none"})
-            elif self.qp_backend == "osqp":
-                qpo.update({"osqp": {"verbose": False}})
-            opts = {"qpsol": self.qp_backend, "qpsol_options": qpo, "print_time": False, "print_header": False,
-                    "print_iteration": False, "print_status": False, "max_iter": p["max_iter"] * 5,
-                    "hessian_approximation": "exact", "convexify_strategy": "regularize", "error_on_fail": False,
-                    "tol_du": 1e-6, "tol_pr": 1e-8}
-            self._nlp = cs.nlpsol("mpc_nlp", "sqpmethod", nlp, opts)
+            funcs["mpc_nlp_jac_fg"] = cs.Function("mpc_nlp_jac_fg", [x, par], [f, grad, g, jac], io_x,
+                                                  ["f", "grad_f", "g", "jac_g"])
+        self.codegen = {"status": "none", "compile_time_s": 0.0, "build_time_s": 0.0, "functions": {}}
+        ready: dict[str, cs.Function] = {}
+        statuses = []
+        for name, fn in funcs.items():
+            key = structure_key({**S.structure_parts(), "form": "nlp", "solver": solver, "f": fn.serialize()})
+            cf = load_or_compile(name, key, lambda fn=fn: fn, compile=p["compile"])
+            ready[name] = cf.function
+            statuses.append(cf.status)
+            self.codegen["compile_time_s"] += cf.compile_time_s
+            self.codegen["build_time_s"] += cf.build_time_s
+            self.codegen["functions"][name] = {"status": cf.status, "key": cf.key, "path": str(cf.path or ""),
+                                               "message": cf.message}
+        # One status for the set: the least ready of its functions.
+        order = ("interpreted", "compiled", "cached", "memory")
+        self.codegen["status"] = min(statuses, key=order.index)
+        self.codegen["message"] = f"{solver} through casadi.nlpsol, Gauss-Newton Hessian"
+        self._nlp_eval = ready["mpc_nlp_eval"]
+        common = {"print_time": False, "calc_lam_p": False, "error_on_fail": False, "hess_lag": ready["mpc_nlp_hess"]}
+        if solver == "ipopt":
+            opts = {**common, "grad_f": ready["mpc_nlp_grad_f"], "jac_g": ready["mpc_nlp_jac_g"],
+                    "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": max(p["tol"], 1e-12),
+                    "ipopt.max_iter": IPOPT_ITER_PER_SQP_ITER * p["max_iter"],
+                    "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-3,
+                    "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
+                    "ipopt.nlp_scaling_method": "none"}
+        else:
+            opts = {**common, "jac_fg": ready["mpc_nlp_jac_fg"], "qpsol": self.qp_backend,
+                    "qpsol_options": _conic_options(self.qp_backend),
+                    "hessian_approximation": "exact", "convexify_strategy": "none",
+                    "max_iter": p["max_iter"], "tol_du": max(p["tol"], 1e-12), "tol_pr": NLP_TOL_PR,
+                    "print_header": False, "print_iteration": False, "print_status": False}
+        with _quiet():  # qpOASES prints its licence banner on every construction, whatever printLevel
+            # The oracle stays symbolic (nlpsol differentiates it at set-up); the solves call the compiled
+            # derivatives given in opts, and the oracle only for the line search's f and g.
+            self._nlp = cs.nlpsol("mpc_nlp", solver, funcs["mpc_nlp_fg"], opts)
         self._ns = ns
-        self._lam_g: np.ndarray | None = None
-        self.codegen = {"status": "interpreted", "compile_time_s": 0.0, "build_time_s": 0.0,
-                        "message": f"{p['solver']} through casadi.nlpsol"}
+        self._lam: tuple[np.ndarray, np.ndarray] | None = None  # last multipliers, shifted by one stage
+        self._glo, self._ghi = glo, ghi
+
+    def _nlp_scale(self, state: ServoState, w: float, PT: np.ndarray, r: float) -> float:
+        """Factor giving the cost's Gauss–Newton Hessian a mean diagonal of one on the frozen model.
+
+        With s_k ≈ s_0 + Tp B Σ_{j<k} u_j (B = L J), trace(JᵣᵀJᵣ) has a closed form:
+        stages w Tp² |B|²_F N(N−1)/2, terminal N Tp² tr(Bᵀ P_T B), inputs r N nv.
+        """
+        S = self.S
+        N = S.N
+        B = image_jacobian(state)
+        Tp2 = self.Tp * self.Tp
+        trace = (w * Tp2 * float(np.sum(B * B)) * N * (N - 1) / 2 + N * Tp2 * float(np.sum(B * (PT @ B)))
+                 + r * N * S.nv)
+        return N * S.nv / trace if trace > 0 and np.isfinite(trace) else 1.0
 
     def _solve_nlp(self, state: ServoState) -> StepInfo:
         S = self.S
         N, nv, ns = S.N, S.nv, self._ns
         w, PT, r = self._weights(state)
-        pvec = np.concatenate([S.params(state), self.xy_star, [w], PT.ravel(order="F"), [r]])
+        d, V = np.linalg.eigh(0.5 * (PT + PT.T))
+        Ph = (V * np.sqrt(np.maximum(d, 0.0))) @ V.T
+        c = self._nlp_scale(state, w, PT, r)
+        pvec = np.concatenate([S.params(state), self.xy_star, [np.sqrt(w)], Ph.ravel(order="F"), [np.sqrt(r)], [c]])
         lbx = np.concatenate([np.tile(S.lb_u, N), np.zeros(ns)])
         ubx = np.concatenate([np.tile(S.ub_u, N), np.zeros(ns)])  # hard first: slacks fixed at 0
         lbx[lbx <= -BIG] = -np.inf
         ubx[ubx >= BIG] = np.inf
         x0 = np.concatenate([self.U.reshape(-1), np.zeros(ns)])
-        sol = self._nlp(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+        warm = {} if self._lam is None else {"lam_x0": self._lam[0], "lam_g0": self._lam[1]}
+        sol = self._nlp(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg, **warm)
         stats = self._nlp.stats()
         soft_solve = False
-        relaxed: dict[str, float] = {}
-        if not stats["success"] and ns:
+        if not self._usable(sol, stats, x0, pvec, lbx, ubx) and ns:
             ubx[N * nv:] = np.inf
             sol = self._nlp(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
             stats = self._nlp.stats()
             soft_solve = True
-        if not stats["success"]:
-            return StepInfo(failed=True, message=f"mpc/{self.params['solver']}: {stats.get('return_status', '')}")
+        status = stats.get("return_status", "")
+        solver = self.params["solver"]
+        iters = int(stats.get("iter_count", 0))
+        if not self._usable(sol, stats, x0, pvec, lbx, ubx):
+            self._lam = None
+            return StepInfo(failed=True, message=f"mpc/{solver}: {status} after {iters} iterations")
         xopt = np.asarray(sol["x"]).reshape(-1)
         self.U[:] = xopt[:N * nv].reshape(N, nv)
+        self._lam = self._shift_multipliers(np.asarray(sol["lam_x"]).reshape(-1), np.asarray(sol["lam_g"]).reshape(-1))
+        relaxed: dict[str, float] = {}
         if soft_solve:
-            for j, c in enumerate(S.soft_cons):
+            for j, cn in enumerate(S.soft_cons):
                 if xopt[N * nv + j] > 1e-9:
-                    relaxed[c.name] = float(xopt[N * nv + j] * getattr(c, "slack_unit", 1.0))
-        return StepInfo(relaxed=relaxed, extra={"iterations": stats.get("iter_count", 0), "soft_solve": soft_solve,
-                                                "return_status": stats.get("return_status", "")})
+                    relaxed[cn.name] = float(xopt[N * nv + j] * getattr(cn, "slack_unit", 1.0))
+        _, g_stage = self._nlp_eval(xopt, pvec)
+        active = self._active(np.asarray(g_stage).reshape(-1), xopt[:N * nv])
+        return StepInfo(active=active, relaxed=relaxed,
+                        extra={"iterations": iters, "soft_solve": soft_solve, "return_status": status,
+                               "inexact": not stats["success"], "cost": float(sol["f"]),
+                               "cost_scale": c, "codegen": self.codegen["status"]})
+
+    def _usable(self, sol: Mapping[str, Any], stats: Mapping[str, Any], x0: np.ndarray, pvec: np.ndarray,
+                lbx: np.ndarray, ubx: np.ndarray) -> bool:
+        """A converged solution, or (iteration limit, short step) a finite feasible iterate that improves the
+        cost of the warm start (or makes an infeasible warm start feasible)."""
+        if stats["success"]:
+            return True
+        if stats.get("return_status", "") not in INEXACT_OK:
+            return False
+        x = np.asarray(sol["x"]).reshape(-1)
+        if not np.all(np.isfinite(x)):
+            return False
+        f_x, g_x = (np.asarray(v).reshape(-1) for v in self._nlp_eval(x, pvec))
+        f0, g0 = (np.asarray(v).reshape(-1) for v in self._nlp_eval(x0, pvec))
+        if self._violation(x, g_x, lbx, ubx) > NLP_TOL_PR:
+            return False
+        return bool(f_x[0] < f0[0]) or self._violation(x0, g0, lbx, ubx) > NLP_TOL_PR
+
+    def _violation(self, x: np.ndarray, g_stage: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> float:
+        """Largest bound violation of x (boxes and stage rows, each soft row loosened by its slack)."""
+        S = self.S
+        nU = S.N * S.nv
+        v = max(float(np.max(lbx - x, initial=0.0)), float(np.max(x - ubx, initial=0.0)))
+        if g_stage.size:
+            cols = np.tile(S.slack_col, S.N)
+            slack = np.where(cols >= 0, x[nU:][np.maximum(cols, 0)] if self._ns else 0.0, 0.0)
+            loosen = slack * np.tile(S.slack_unit, S.N)
+            v = max(v, float(np.max(g_stage - self._ghi - loosen)), float(np.max(self._glo - g_stage - loosen)))
+        return v
+
+    def _shift_multipliers(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The multipliers of the next step's warm start: shifted by one stage like U, the last one repeated."""
+        S = self.S
+        N, nv, m = S.N, S.nv, S.m
+        if self.params["period_steps"] != 1:
+            return lam_x, lam_g
+        lx = lam_x.copy()
+        lx[:(N - 1) * nv] = lam_x[nv:N * nv]
+        lg = lam_g.copy()
+        lg[:(N - 1) * m] = lam_g[m:N * m]  # one row per stage row, stage-major
+        ms = int(np.sum(S.slack_col >= 0))  # then the lower rows of the soft ones, stage-major
+        lg[N * m:N * m + (N - 1) * ms] = lam_g[N * m + ms:N * m + N * ms]
+        return lx, lg
 
 
 def compile_info(controller: Controller) -> Mapping[str, Any]:
