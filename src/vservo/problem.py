@@ -213,17 +213,22 @@ def apply_overrides(data: dict, overrides: dict[str, Any], file: str | None = No
 
 
 # --- loading ------------------------------------------------------------------------------------
-def load_problem(path: str | Path, overrides: dict[str, Any] | None = None) -> Problem:
-    """Load and validate a problem file; ``overrides`` are dotted keys applied before validation."""
-    path = Path(path)
+def read_toml(path: Path, error: type[ProblemError] = ProblemError, what: str = "the file") -> dict:
+    """Parse a TOML file; an unreadable or invalid file raises ``error`` naming it."""
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ProblemError(str(path), None, f"cannot read the file ({exc.strerror or exc})") from exc
+        raise error(str(path), None, f"cannot read {what} ({exc.strerror or exc})") from exc
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ProblemError(str(path), None, f"not valid TOML: {exc}") from exc
+        raise error(str(path), None, f"not valid TOML: {exc}") from exc
+
+
+def load_problem(path: str | Path, overrides: dict[str, Any] | None = None) -> Problem:
+    """Load and validate a problem file; ``overrides`` are dotted keys applied before validation."""
+    path = Path(path)
+    data = read_toml(path)
     if overrides:
         validate_structure(data, str(path))
         data = apply_overrides(data, overrides, str(path))

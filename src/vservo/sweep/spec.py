@@ -14,7 +14,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ import numpy as np
 
 from ..controllers import available_controllers
 from ..errors import ParameterError, ProblemError
-from ..problem import Problem, apply_overrides, key_kind, load_problem
+from ..problem import Problem, apply_overrides, key_kind, load_problem, read_toml
 
 CONTROLLER_PREFIX = "controller."
 SWEEP_KEYS = {"name": "a string", "description": "a string", "problems": "a list of globs or suite names",
@@ -85,15 +84,7 @@ class SweepSpec:
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and validate a sweep spec file (raises SpecError naming the file and key)."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SpecError(str(path), None, f"cannot read the sweep spec ({exc.strerror or exc})") from exc
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(str(path), None, f"not valid TOML: {exc}") from exc
-    return parse_spec(data, path)
+    return parse_spec(read_toml(path, SpecError, "the sweep spec"), path)
 
 
 def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: str | Path | None = None) -> SweepSpec:
