@@ -29,12 +29,23 @@ Solvers (``solver``):
   on disk by the problem's structure); each iteration is one small dense QP (``qp_solver``: DAQP by
   default). ``rti = true`` makes one iteration per control step from the shifted previous solution
   (real-time iteration, as acados does); otherwise it iterates to convergence (``max_iter``, ``tol``).
-- ``ipopt`` and ``sqpmethod`` (CasADi's own SQP with a conic backend ``qp_solver``): CasADi's
-  ``nlpsol`` on the same expressions, warm-started from the shifted solution.
+- ``ipopt`` and ``sqpmethod`` (CasADi's own SQP with a conic backend ``qp_solver``: qpOASES by
+  default, OSQP, DAQP or qrqp): CasADi's ``nlpsol`` on the same NLP, from the shifted solution
+  (sqpmethod also from the shifted multipliers; ipopt starts cold, its warm starts did not pay).
+  The cost is multiplied by a per-step factor that gives its Hessian a unit mean diagonal on the
+  frozen model (in normalised image units it is O(1e-3): absolute tolerances and an identity
+  initial Hessian would be meaningless), and both solvers get the Gauss–Newton Hessian of the
+  residuals as ``hess_lag`` (the exact Hessian is indefinite away from the optimum and needs the
+  kinematics' second derivatives). Their functions (cost and rows with derivatives, the Hessian)
+  are MX graphs over one stage's SX function, compiled and cached like the ``sqp`` path's. When the
+  iteration limit is hit (or the step vanishes), the last iterate is used only if it is finite,
+  within every bound and lowers the cost of the warm start (``StepInfo.extra["inexact"]``).
 
 Feasibility as for ``qp``: the hard problem first; when it is infeasible, the soft constraints
 (visibility, retreat) get one slack each over the whole horizon (``unit·s``, penalty
-``slack_weight·(s² + s)``) and ``StepInfo.relaxed`` records by how much each row is exceeded. A
+``slack_weight·(s² + s)``) and ``StepInfo.relaxed`` records by how much each row is exceeded. (The
+nlpsol paths keep two NLPs, without and with the slacks; after a step that needed slack the soft
+one goes first, since its ℓ1 penalty is exact and an NLP solver is slow to prove infeasibility.) A
 failure of the solver commands zero velocity with ``StepInfo(failed=True)``; nothing raises.
 """
 
@@ -42,8 +53,11 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
+import sys
 import time
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import casadi as cs
@@ -60,7 +74,9 @@ from .base import Controller, Param, StepInfo
 
 BIG = 1e20  # stands for an infinite bound in the QP (some backends reject inf)
 SQP_QP_SOLVERS = ("daqp", "osqp", "proxqp", "clarabel")
-SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "hpipm", "daqp", "qrqp")
+# sqpmethod's conic backends for the condensed (dense) QP; hpipm is absent: CasADi's interface takes only
+# QPs with an optimal-control (multiple-shooting) structure.
+SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "daqp", "qrqp")
 
 
 # ------------------------------------------------------------------------------------------------ prediction
@@ -329,7 +345,7 @@ def _horizon_mx(S: _Structure, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
     model) or accumulated (free camera, global): predicted features (2n, N), stage rows (m, N)."""
     n, N, nq, nv = S.n, S.N, S.nq, S.nv
     Tp = S.ctrl.Tp
-    acc = cs.DM(np.triu(np.ones((N, N))))  # (U @ acc)[:, k] = Σ_{j<=k} u_j
+    acc = cs.sparsify(cs.DM(np.triu(np.ones((N, N)))))  # (U @ acc)[:, k] = Σ_{j<=k} u_j (structurally)
     if S.model == "global" and not S.free:
         q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
         xy, Z = S.arm_stage_pred(q, Pw)
@@ -363,9 +379,12 @@ def _horizon_mx(S: _Structure, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
 def _conic_options(backend: str) -> dict[str, Any]:
     """Options of sqpmethod's QP backend: silent, and accurate enough for the SQP's tolerances."""
     if backend == "qpoases":
-        return {"printLevel": "none", "error_on_fail": False}
+        # Stage-1 joint rows are parallel to the velocity boxes: without the hardened linear-independence
+        # tests qpOASES divides by zero when both enter its working set (arms at their velocity limits).
+        return {"printLevel": "none", "enableFullLITests": True, "error_on_fail": False}
     if backend == "osqp":
-        return {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polish": True},
+        # ADMM is slow to high accuracy here; polishing makes the solution exact once the active set is right.
+        return {"osqp": {"verbose": False, "eps_abs": 1e-5, "eps_rel": 1e-5, "max_iter": 4000, "polish": True},
                 "warm_start_primal": True, "warm_start_dual": True, "error_on_fail": False}
     if backend == "qrqp":
         return {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
@@ -377,6 +396,27 @@ def _quiet() -> Iterator[None]:
     """Discard what CasADi's plugins print (it goes through Python's sys.stdout)."""
     with contextlib.redirect_stdout(io.StringIO()):
         yield
+
+
+@contextlib.contextmanager
+def _quiet_fd1() -> Iterator[None]:
+    """Discard what C code prints to file descriptor 1 meanwhile (OSQP prints a polishing note with
+    ``verbose`` off). Process-wide: another thread's output to fd 1 in this window is lost too."""
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    libc.fflush(None)
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        libc.fflush(None)  # what the C code buffered goes to /dev/null, not to the restored stdout
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
 
 
 
@@ -395,7 +435,7 @@ class MPC(Controller):
         "solver": Param("sqp", "sqp (compiled Gauss-Newton SQP), ipopt, or CasADi's sqpmethod",
                         ("sqp", "ipopt", "sqpmethod")),
         "qp_solver": Param("", "QP backend: sqp: daqp (default), osqp, proxqp, clarabel; sqpmethod: qpoases "
-                               "(default), osqp, hpipm, daqp, qrqp"),
+                               "(default), osqp, daqp, qrqp"),
         "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
         "max_iter": Param(10, "SQP iterations per step when rti is false", minimum=1),
         "tol": Param(1e-6, "SQP stops when max |dU| < tol", minimum=0.0),
@@ -667,8 +707,22 @@ class MPC(Controller):
 
     # -- CasADi nlpsol (ipopt, sqpmethod) ---------------------------------------------------------
     def _build_nlp(self) -> None:
-        """The horizon's NLP for ``casadi.nlpsol``: the ``sqp`` path's cost and rows, scaled, with a
-        Gauss–Newton Hessian, its functions generated as C and compiled (cached like the ``sqp`` path's).
+        """Two NLPs of the horizon for ``casadi.nlpsol``: the hard one, solved every step, and the soft
+        one (one slack per soft constraint), solved when the hard one is infeasible (module docstring)."""
+        self.codegen = {"status": "none", "compile_time_s": 0.0, "build_time_s": 0.0, "functions": {}}
+        self._nlps = {"hard": self._make_nlp(soft=False)}
+        if self.S.soft_cons:
+            self._nlps["soft"] = self._make_nlp(soft=True)
+        order = ("interpreted", "compiled", "cached", "memory")  # the set's status: its least ready function
+        self.codegen["status"] = min((f["status"] for f in self.codegen["functions"].values()), key=order.index)
+        self.codegen["message"] = f"{self.params['solver']} through casadi.nlpsol, Gauss-Newton Hessian"
+        self._glo, self._ghi = np.tile(self.S.g_lo, self.S.N), np.tile(self.S.g_hi, self.S.N)
+        self._soft_first = False
+        self._c_prints = self.params["solver"] == "sqpmethod" and self.qp_backend == "osqp"
+
+    def _make_nlp(self, soft: bool) -> _Nlp:
+        """One NLP: the ``sqp`` path's cost and rows, scaled, with a Gauss–Newton Hessian, its functions
+        generated as C and compiled (cached on disk like the ``sqp`` path's).
 
         - The cost is multiplied by a per-step factor ``c`` (a parameter, ``_nlp_scale``) that gives its
           Hessian a mean diagonal of one on the frozen model of the step: in normalised image units the
@@ -676,16 +730,18 @@ class MPC(Controller):
         - The Hessian of the Lagrangian is the Gauss–Newton matrix ``c·JᵣᵀJᵣ`` of the least-squares
           residuals (``hess_lag``): positive definite, no second derivatives of the kinematics, the
           ``sqp`` path's local model. (The exact Hessian is indefinite away from the optimum and, with
-          ``regularize``, sqpmethod's iterates crawl; for ipopt it costs ~10× more per iteration.)
+          ``regularize``, sqpmethod's iterates crawl; for ipopt it costs far more per iteration.)
         - The prediction is an MX graph over one stage's SX function, mapped over the horizon (arms,
           local model) or accumulated (free camera), so the derivatives CasADi builds, and their
-          generated code, keep the stage structure: small functions, compiled in seconds.
+          generated code, keep the stage structure.
+        - The hard NLP has no slack variables at all (fixing them at zero instead would leave QP
+          multipliers of size ``slack_weight`` in the dual residual, which OSQP cannot resolve).
         """
         S = self.S
         p = self.params
         solver = p["solver"]
         N, nv, n, m = S.N, S.nv, S.n, S.m
-        ns = len(S.soft_cons)
+        ns = len(S.soft_cons) if soft else 0
         nU = N * nv
         npar = S.np_ + 2 * n + 1 + 4 * n * n + 1 + 1
         x = cs.MX.sym("x", nU + ns)
@@ -702,23 +758,22 @@ class MPC(Controller):
         res = cs.vertcat(sw * cs.vec(E[:, :-1]), Ph @ E[:, -1], sr * cs.vec(U))
         sweight = p["slack_weight"]
         f = c * (0.5 * cs.sumsqr(res) + sweight * (cs.sumsqr(s) + cs.sum1(s)))
-        # Soft rows: lo - unit·s <= g <= hi + unit·s, as two one-sided rows (the lower ones appended).
         gv = cs.vec(gs)
-        cols = np.tile(S.slack_col, N)
         glo, ghi = np.tile(S.g_lo, N), np.tile(S.g_hi, N)
-        soft_rows = np.flatnonzero(cols >= 0)
+        cols = np.tile(S.slack_col, N)
+        soft_rows = np.flatnonzero(cols >= 0) if soft else np.zeros(0, dtype=int)
         if soft_rows.size:
+            # lo - unit·s <= g <= hi + unit·s, as two one-sided rows (the lower ones appended).
             Es = np.zeros((N * m, ns))
             Es[soft_rows, cols[soft_rows]] = np.tile(S.slack_unit, N)[soft_rows]
             loosen = cs.DM(Es) @ s
             g = cs.vertcat(gv - loosen, (gv + loosen)[soft_rows.tolist()])
+            lbg = np.concatenate([np.where(cols >= 0, -np.inf, glo), glo[soft_rows]])
+            ubg = np.concatenate([ghi, np.full(soft_rows.size, np.inf)])
         else:
-            g = gv
-        lbg = np.where(cols >= 0, -np.inf, glo)
-        self._lbg = np.concatenate([lbg, glo[soft_rows]])
-        self._ubg = np.concatenate([ghi, np.full(soft_rows.size, np.inf)])
-        self._lbg[self._lbg <= -BIG] = -np.inf
-        self._ubg[self._ubg >= BIG] = np.inf
+            g, lbg, ubg = gv, glo.copy(), ghi.copy()
+        lbg[lbg <= -BIG] = -np.inf
+        ubg[ubg >= BIG] = np.inf
         # Gauss–Newton Hessian (a tiny Levenberg term keeps the QP strictly convex when input_weight = 0).
         lam_f, lam_g = cs.MX.sym("lam_f"), cs.MX.sym("lam_g", g.numel())
         Jr = cs.jacobian(res, x)[:, :nU]
@@ -726,59 +781,52 @@ class MPC(Controller):
         H = lam_f * (cs.diagcat(H_U, c * 2.0 * sweight * cs.MX.eye(ns)) if ns else H_U)
         if solver == "ipopt":
             H = cs.triu(H)  # ipopt takes the upper triangle
+        tag = "soft" if soft else "hard"
         io_x = ["x", "p"]
         funcs = {
-            "mpc_nlp_fg": cs.Function("mpc_nlp_fg", [x, par], [f, g], io_x, ["f", "g"]),
-            # cost and stage rows at a point: the inexact-iterate check and the active set
-            "mpc_nlp_eval": cs.Function("mpc_nlp_eval", [x, par], [f, gv], io_x, ["f", "g_stage"]),
-            "mpc_nlp_hess": cs.Function("mpc_nlp_hess", [x, par, lam_f, lam_g], [H], [*io_x, "lam_f", "lam_g"],
-                                        ["hess"]),
+            "eval": cs.Function(f"mpc_nlp_{tag}_eval", [x, par], [f, gv], io_x, ["f", "g_stage"]),
+            "hess": cs.Function(f"mpc_nlp_{tag}_hess", [x, par, lam_f, lam_g], [H], [*io_x, "lam_f", "lam_g"],
+                                ["hess"]),
         }
         grad, jac = cs.gradient(f, x), cs.jacobian(g, x)
         if solver == "ipopt":
-            funcs["mpc_nlp_grad_f"] = cs.Function("mpc_nlp_grad_f", [x, par], [f, grad], io_x, ["f", "grad_f"])
-            funcs["mpc_nlp_jac_g"] = cs.Function("mpc_nlp_jac_g", [x, par], [g, jac], io_x, ["g", "jac_g"])
+            funcs["grad_f"] = cs.Function(f"mpc_nlp_{tag}_grad_f", [x, par], [f, grad], io_x, ["f", "grad_f"])
+            funcs["jac_g"] = cs.Function(f"mpc_nlp_{tag}_jac_g", [x, par], [g, jac], io_x, ["g", "jac_g"])
         else:
-            funcs["mpc_nlp_jac_fg"] = cs.Function("mpc_nlp_jac_fg", [x, par], [f, grad, g, jac], io_x,
-                                                  ["f", "grad_f", "g", "jac_g"])
-        self.codegen = {"status": "none", "compile_time_s": 0.0, "build_time_s": 0.0, "functions": {}}
+            funcs["jac_fg"] = cs.Function(f"mpc_nlp_{tag}_jac_fg", [x, par], [f, grad, g, jac], io_x,
+                                          ["f", "grad_f", "g", "jac_g"])
         ready: dict[str, cs.Function] = {}
-        statuses = []
-        for name, fn in funcs.items():
+        for role, fn in funcs.items():
             key = structure_key({**S.structure_parts(), "form": "nlp", "solver": solver, "f": fn.serialize()})
-            cf = load_or_compile(name, key, lambda fn=fn: fn, compile=p["compile"])
-            ready[name] = cf.function
-            statuses.append(cf.status)
+            cf = load_or_compile(fn.name(), key, lambda fn=fn: fn, compile=p["compile"])
+            ready[role] = cf.function
             self.codegen["compile_time_s"] += cf.compile_time_s
             self.codegen["build_time_s"] += cf.build_time_s
-            self.codegen["functions"][name] = {"status": cf.status, "key": cf.key, "path": str(cf.path or ""),
-                                               "message": cf.message}
-        # One status for the set: the least ready of its functions.
-        order = ("interpreted", "compiled", "cached", "memory")
-        self.codegen["status"] = min(statuses, key=order.index)
-        self.codegen["message"] = f"{solver} through casadi.nlpsol, Gauss-Newton Hessian"
-        self._nlp_eval = ready["mpc_nlp_eval"]
-        common = {"print_time": False, "calc_lam_p": False, "error_on_fail": False, "hess_lag": ready["mpc_nlp_hess"]}
+            self.codegen["functions"][fn.name()] = {"status": cf.status, "key": cf.key, "path": str(cf.path or ""),
+                                                    "compile_time_s": cf.compile_time_s, "message": cf.message}
+        common = {"print_time": False, "calc_lam_p": False, "error_on_fail": False, "hess_lag": ready["hess"]}
         if solver == "ipopt":
-            opts = {**common, "grad_f": ready["mpc_nlp_grad_f"], "jac_g": ready["mpc_nlp_jac_g"],
+            opts = {**common, "grad_f": ready["grad_f"], "jac_g": ready["jac_g"],
                     "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.tol": max(p["tol"], 1e-12),
-                    "ipopt.max_iter": IPOPT_ITER_PER_SQP_ITER * p["max_iter"],
-                    "ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-3,
-                    "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_mult_bound_push": 1e-6,
-                    "ipopt.nlp_scaling_method": "none"}
+                    # A cold start each step: interior-point warm starts took as many iterations here and
+                    # failed on the soft NLP (slacks start at their bound, far from the relaxation needed).
+                    "ipopt.max_iter": IPOPT_ITER_PER_SQP_ITER * p["max_iter"], "ipopt.mu_strategy": "adaptive"}
         else:
-            opts = {**common, "jac_fg": ready["mpc_nlp_jac_fg"], "qpsol": self.qp_backend,
+            opts = {**common, "jac_fg": ready["jac_fg"], "qpsol": self.qp_backend,
                     "qpsol_options": _conic_options(self.qp_backend),
                     "hessian_approximation": "exact", "convexify_strategy": "none",
                     "max_iter": p["max_iter"], "tol_du": max(p["tol"], 1e-12), "tol_pr": NLP_TOL_PR,
                     "print_header": False, "print_iteration": False, "print_status": False}
+        oracle = cs.Function(f"mpc_nlp_{tag}", [x, par], [f, g], io_x, ["f", "g"])
         with _quiet():  # qpOASES prints its licence banner on every construction, whatever printLevel
             # The oracle stays symbolic (nlpsol differentiates it at set-up); the solves call the compiled
-            # derivatives given in opts, and the oracle only for the line search's f and g.
-            self._nlp = cs.nlpsol("mpc_nlp", solver, funcs["mpc_nlp_fg"], opts)
-        self._ns = ns
-        self._lam: tuple[np.ndarray, np.ndarray] | None = None  # last multipliers, shifted by one stage
-        self._glo, self._ghi = glo, ghi
+            # derivatives given in opts, and the oracle only for f and g.
+            solver_fn = cs.nlpsol(f"mpc_nlp_{tag}", solver, oracle, opts)
+        lbx = np.concatenate([np.tile(S.lb_u, N), np.zeros(ns)])
+        ubx = np.concatenate([np.tile(S.ub_u, N), np.full(ns, np.inf)])
+        lbx[lbx <= -BIG] = -np.inf
+        ubx[ubx >= BIG] = np.inf
+        return _Nlp(solver_fn, ready["eval"], lbx, ubx, lbg, ubg, ns, int(soft_rows.size))
 
     def _nlp_scale(self, state: ServoState, w: float, PT: np.ndarray, r: float) -> float:
         """Factor giving the cost's Gauss–Newton Hessian a mean diagonal of one on the frozen model.
@@ -796,51 +844,53 @@ class MPC(Controller):
 
     def _solve_nlp(self, state: ServoState) -> StepInfo:
         S = self.S
-        N, nv, ns = S.N, S.nv, self._ns
+        N, nv = S.N, S.nv
+        nU = N * nv
         w, PT, r = self._weights(state)
         d, V = np.linalg.eigh(0.5 * (PT + PT.T))
         Ph = (V * np.sqrt(np.maximum(d, 0.0))) @ V.T
         c = self._nlp_scale(state, w, PT, r)
         pvec = np.concatenate([S.params(state), self.xy_star, [np.sqrt(w)], Ph.ravel(order="F"), [np.sqrt(r)], [c]])
-        lbx = np.concatenate([np.tile(S.lb_u, N), np.zeros(ns)])
-        ubx = np.concatenate([np.tile(S.ub_u, N), np.zeros(ns)])  # hard first: slacks fixed at 0
-        lbx[lbx <= -BIG] = -np.inf
-        ubx[ubx >= BIG] = np.inf
-        x0 = np.concatenate([self.U.reshape(-1), np.zeros(ns)])
-        warm = {} if self._lam is None else {"lam_x0": self._lam[0], "lam_g0": self._lam[1]}
-        sol = self._nlp(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg, **warm)
-        stats = self._nlp.stats()
-        soft_solve = False
-        if not self._usable(sol, stats, x0, pvec, lbx, ubx) and ns:
-            ubx[N * nv:] = np.inf
-            sol = self._nlp(x0=x0, p=pvec, lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
-            stats = self._nlp.stats()
-            soft_solve = True
-        status = stats.get("return_status", "")
         solver = self.params["solver"]
-        iters = int(stats.get("iter_count", 0))
-        if not self._usable(sol, stats, x0, pvec, lbx, ubx):
-            self._lam = None
-            return StepInfo(failed=True, message=f"mpc/{solver}: {status} after {iters} iterations")
-        xopt = np.asarray(sol["x"]).reshape(-1)
-        self.U[:] = xopt[:N * nv].reshape(N, nv)
-        self._lam = self._shift_multipliers(np.asarray(sol["lam_x"]).reshape(-1), np.asarray(sol["lam_g"]).reshape(-1))
-        relaxed: dict[str, float] = {}
-        if soft_solve:
-            for j, cn in enumerate(S.soft_cons):
-                if xopt[N * nv + j] > 1e-9:
-                    relaxed[cn.name] = float(xopt[N * nv + j] * getattr(cn, "slack_unit", 1.0))
-        _, g_stage = self._nlp_eval(xopt, pvec)
-        active = self._active(np.asarray(g_stage).reshape(-1), xopt[:N * nv])
-        return StepInfo(active=active, relaxed=relaxed,
-                        extra={"iterations": iters, "soft_solve": soft_solve, "return_status": status,
-                               "inexact": not stats["success"], "cost": float(sol["f"]),
-                               "cost_scale": c, "codegen": self.codegen["status"]})
+        tried = []
+        # After a step that needed slack, the soft NLP goes first: its ℓ1 penalty is exact, so it returns
+        # the hard solution once that exists, and an NLP solver spends many iterations proving infeasibility.
+        order = ("soft", "hard") if self._soft_first else ("hard", "soft")
+        for tag in order:
+            if tag not in self._nlps:
+                continue
+            nlp = self._nlps[tag]
+            x0 = np.concatenate([self.U.reshape(-1), np.zeros(nlp.ns)])
+            warm = {} if nlp.lam is None else {"lam_x0": nlp.lam[0], "lam_g0": nlp.lam[1]}
+            with _quiet_fd1() if self._c_prints else contextlib.nullcontext():
+                sol = nlp.solver(x0=x0, p=pvec, lbx=nlp.lbx, ubx=nlp.ubx, lbg=nlp.lbg, ubg=nlp.ubg, **warm)
+            stats = nlp.solver.stats()
+            status, iters = stats.get("return_status", ""), int(stats.get("iter_count", 0))
+            tried.append(f"{tag}: {status} after {iters} iterations")
+            usable = self._usable(nlp, sol, stats, x0, pvec)
+            if not usable:
+                nlp.lam = None
+                continue
+            xopt = np.asarray(sol["x"]).reshape(-1)
+            self.U[:] = xopt[:nU].reshape(N, nv)
+            nlp.lam = self._shift_multipliers(nlp, np.asarray(sol["lam_x"]).reshape(-1),
+                                              np.asarray(sol["lam_g"]).reshape(-1))
+            relaxed: dict[str, float] = {}
+            for j, cn in enumerate(S.soft_cons[:nlp.ns]):
+                if xopt[nU + j] > 1e-9:
+                    relaxed[cn.name] = float(xopt[nU + j] * getattr(cn, "slack_unit", 1.0))
+            self._soft_first = bool(relaxed)
+            g_stage = np.asarray(nlp.eval(xopt, pvec)[1]).reshape(-1)
+            return StepInfo(active=self._active(g_stage, xopt[:nU]), relaxed=relaxed,
+                            extra={"iterations": iters, "soft_solve": tag == "soft", "return_status": status,
+                                   "inexact": not stats["success"], "cost": float(sol["f"]), "cost_scale": c,
+                                   "codegen": self.codegen["status"]})
+        return StepInfo(failed=True, message=f"mpc/{solver}: " + "; ".join(tried))
 
-    def _usable(self, sol: Mapping[str, Any], stats: Mapping[str, Any], x0: np.ndarray, pvec: np.ndarray,
-                lbx: np.ndarray, ubx: np.ndarray) -> bool:
-        """A converged solution, or (iteration limit, short step) a finite feasible iterate that improves the
-        cost of the warm start (or makes an infeasible warm start feasible)."""
+    def _usable(self, nlp: _Nlp, sol: Mapping[str, Any], stats: Mapping[str, Any], x0: np.ndarray,
+                pvec: np.ndarray) -> bool:
+        """A converged solution or, after an iteration limit or a vanishing step, a finite iterate within the
+        bounds that lowers the cost of the warm start (or is feasible where the warm start is not)."""
         if stats["success"]:
             return True
         if stats.get("return_status", "") not in INEXACT_OK:
@@ -848,26 +898,28 @@ class MPC(Controller):
         x = np.asarray(sol["x"]).reshape(-1)
         if not np.all(np.isfinite(x)):
             return False
-        f_x, g_x = (np.asarray(v).reshape(-1) for v in self._nlp_eval(x, pvec))
-        f0, g0 = (np.asarray(v).reshape(-1) for v in self._nlp_eval(x0, pvec))
-        if self._violation(x, g_x, lbx, ubx) > NLP_TOL_PR:
+        f_x, g_x = (np.asarray(v).reshape(-1) for v in nlp.eval(x, pvec))
+        if self._violation(nlp, x, g_x) > NLP_TOL_PR:
             return False
-        return bool(f_x[0] < f0[0]) or self._violation(x0, g0, lbx, ubx) > NLP_TOL_PR
+        f0, g0 = (np.asarray(v).reshape(-1) for v in nlp.eval(x0, pvec))
+        return bool(f_x[0] < f0[0]) or self._violation(nlp, x0, g0) > NLP_TOL_PR
 
-    def _violation(self, x: np.ndarray, g_stage: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> float:
-        """Largest bound violation of x (boxes and stage rows, each soft row loosened by its slack)."""
+    def _violation(self, nlp: _Nlp, x: np.ndarray, g_stage: np.ndarray) -> float:
+        """Largest bound violation of x: boxes, and stage rows (soft rows loosened by their slack)."""
         S = self.S
         nU = S.N * S.nv
-        v = max(float(np.max(lbx - x, initial=0.0)), float(np.max(x - ubx, initial=0.0)))
+        v = max(float(np.max(nlp.lbx - x, initial=0.0)), float(np.max(x - nlp.ubx, initial=0.0)))
         if g_stage.size:
-            cols = np.tile(S.slack_col, S.N)
-            slack = np.where(cols >= 0, x[nU:][np.maximum(cols, 0)] if self._ns else 0.0, 0.0)
-            loosen = slack * np.tile(S.slack_unit, S.N)
+            loosen = np.zeros(g_stage.size)
+            if nlp.ns:
+                cols = np.tile(S.slack_col, S.N)
+                rows = cols >= 0
+                loosen[rows] = x[nU:][cols[rows]] * np.tile(S.slack_unit, S.N)[rows]
             v = max(v, float(np.max(g_stage - self._ghi - loosen)), float(np.max(self._glo - g_stage - loosen)))
         return v
 
-    def _shift_multipliers(self, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The multipliers of the next step's warm start: shifted by one stage like U, the last one repeated."""
+    def _shift_multipliers(self, nlp: _Nlp, lam_x: np.ndarray, lam_g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next step's warm-start multipliers: shifted by one stage like U, the last stage's kept."""
         S = self.S
         N, nv, m = S.N, S.nv, S.m
         if self.params["period_steps"] != 1:
@@ -876,10 +928,24 @@ class MPC(Controller):
         lx[:(N - 1) * nv] = lam_x[nv:N * nv]
         lg = lam_g.copy()
         lg[:(N - 1) * m] = lam_g[m:N * m]  # one row per stage row, stage-major
-        ms = int(np.sum(S.slack_col >= 0))  # then the lower rows of the soft ones, stage-major
+        ms = nlp.n_soft_rows // N  # then the lower rows of the soft ones, stage-major
         lg[N * m:N * m + (N - 1) * ms] = lam_g[N * m + ms:N * m + N * ms]
         return lx, lg
 
+
+@dataclass
+class _Nlp:
+    """One nlpsol problem of the MPC and its numeric data."""
+
+    solver: cs.Function
+    eval: cs.Function  # (x, p) -> (cost, stage rows)
+    lbx: np.ndarray
+    ubx: np.ndarray
+    lbg: np.ndarray
+    ubg: np.ndarray
+    ns: int  # slack variables
+    n_soft_rows: int  # lower rows appended for the soft rows
+    lam: tuple[np.ndarray, np.ndarray] | None = None  # warm start (lam_x, lam_g)
 
 def compile_info(controller: Controller) -> Mapping[str, Any]:
     """How an ``mpc`` controller got its compiled functions (status, compile and build times, key)."""

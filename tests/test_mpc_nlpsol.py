@@ -1,0 +1,160 @@
+"""MPC through CasADi's nlpsol (sqpmethod with a conic backend, ipopt): same NLP as the sqp path, same optimum."""
+
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+import pytest
+
+from vservo import mpc_codegen
+from vservo.controllers import make_controller
+from vservo.problem import load_problem, problem_from_dict
+from vservo.simulate import simulate
+
+# (solver, qp_solver) of the nlpsol paths under test
+NLPSOL = [("sqpmethod", "qpoases"), ("sqpmethod", "osqp"), ("ipopt", "")]
+IDS = ["sqpmethod-qpoases", "sqpmethod-osqp", "ipopt"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _cache(tmp_path_factory):
+    """A compile cache of this module's own (the compiled-path test must compile, then hit it)."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("VSERVO_CACHE_DIR", str(tmp_path_factory.mktemp("vservo-nlp-cache")))
+    mpc_codegen.clear_memory_cache()
+    yield
+    mp.undo()
+    mpc_codegen.clear_memory_cache()
+
+
+def rotz_problem(angle: float = 1.0, t_max: float = 0.6):
+    """0.5 m square 2 m away, 800 px, margin 10 px, retreat bound 0.1 m; goal: the view turned by ``angle``."""
+    return problem_from_dict({
+        "camera": {"width": 640, "height": 480, "fx": 800.0, "fy": 800.0},
+        "robot": {"type": "free"},
+        "target": {"points": [[-0.25, -0.25, 0.0], [0.25, -0.25, 0.0], [0.25, 0.25, 0.0], [-0.25, 0.25, 0.0]]},
+        "start": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, 0.0]}},
+        "goal": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, angle]}},
+        "limits": {"image_margin_px": 10.0, "retreat_max_m": 0.1},
+        "sim": {"dt": 0.01, "t_max": t_max, "tol_px": 0.5}}, name=f"rotz-{angle}")
+
+
+def first_step(problem, **params):
+    c = make_controller("mpc", **params)
+    c.reset(problem)
+    proj = problem.camera.project(problem.start_pose, problem.target_points)
+    u = c.step(problem.camera.to_pixels(proj.xy), problem.q0, proj.depth)
+    return c, u
+
+
+def no_bound_violated(m) -> bool:
+    return m.retreat_violation_m <= 1e-3 and m.visibility_violation_px <= 0.5 and m.joint_limit_violation_rad <= 1e-3
+
+
+# ------------------------------------------------------------------------------------------------ one step
+@pytest.mark.parametrize(("solver", "qp"), NLPSOL, ids=IDS)
+@pytest.mark.parametrize("where", ["free", "panda"])
+def test_first_input_matches_the_sqp_path(problems_dir, solver, qp, where):
+    """Same NLP, same optimum: the first input of each nlpsol solver equals the sqp path's full solve."""
+    p = rotz_problem() if where == "free" else load_problem(problems_dir / "bench" / "panda-bench.toml")
+    _, u_ref = first_step(p, compile=False, tol=1e-9, max_iter=50)
+    c, u = first_step(p, solver=solver, qp_solver=qp, compile=False)
+    info = c.last_info
+    assert not info.failed, info.message
+    assert not info.extra["inexact"], info.extra["return_status"]
+    assert np.linalg.norm(u_ref) > 0.1  # a real move, not two zeros
+    np.testing.assert_allclose(u, u_ref, atol=1e-4 * np.abs(u_ref).max())
+
+
+@pytest.mark.parametrize("qp", ["qpoases", "osqp"])
+def test_the_qp_backends_print_nothing(capfd, qp):
+    """qpOASES prints a licence banner for every QP it builds, OSQP a note when it has nothing to polish
+    (near the goal: no active set), whatever their verbosity options."""
+    for angle in (1.0, 0.01):
+        first_step(rotz_problem(angle), solver="sqpmethod", qp_solver=qp, compile=False, horizon=3)
+    ctypes.CDLL(None).fflush(None)  # what C code buffered, or capfd would not see it
+    out, err = capfd.readouterr()
+    assert out + err == ""
+
+
+def test_infeasible_step_is_relaxed_and_recorded():
+    """A feature already inside a 150 px margin: the hard NLP is infeasible, the soft one relaxes visibility."""
+    p = rotz_problem().with_overrides({"limits.image_margin_px": 150.0, "limits.v_max": 0.05, "limits.w_max": 0.05})
+    for solver in ("sqpmethod", "ipopt"):
+        c, u = first_step(p, solver=solver, compile=False, horizon=5)
+        assert np.all(np.isfinite(u))
+        assert not c.last_info.failed, c.last_info.message
+        assert c.last_info.extra["soft_solve"]
+        assert c.last_info.relaxed and all(k.startswith("visibility") for k in c.last_info.relaxed)
+        assert np.all(np.abs(u[:3]) <= 0.05 + 1e-6) and np.all(np.abs(u[3:]) <= 0.05 + 1e-6)
+
+
+def test_an_inexact_iterate_is_used_only_when_it_is_feasible_and_better():
+    c, _ = first_step(rotz_problem(), solver="sqpmethod", compile=False)
+    nlp = c._nlps["hard"]
+    state = c.ctx.observe(*_start_measurement(c.problem))
+    w, PT, r = c._weights(state)
+    d, V = np.linalg.eigh(PT)
+    pvec = np.concatenate([c.S.params(state), c.xy_star, [np.sqrt(w)], ((V * np.sqrt(d)) @ V.T).ravel(order="F"),
+                           [np.sqrt(r)], [c._nlp_scale(state, w, PT, r)]])
+    x0 = np.zeros(nlp.lbx.size)
+    x_good = c.U.reshape(-1)  # the converged solution of this state (feasible, lower cost than zero input)
+    limit = {"success": False, "return_status": "Maximum_Iterations_Exceeded"}
+    assert c._usable(nlp, {"x": x_good}, limit, x0, pvec)
+    assert not c._usable(nlp, {"x": x0}, limit, x0, pvec)  # no improvement
+    assert not c._usable(nlp, {"x": np.full_like(x0, np.nan)}, limit, x0, pvec)
+    assert not c._usable(nlp, {"x": x_good}, {"success": False, "return_status": "Infeasible_Problem_Detected"},
+                         x0, pvec)
+    # With max_iter = 1 the iteration limit is hit at every step: an improving iterate keeps the loop going.
+    c1, u1 = first_step(rotz_problem(), solver="sqpmethod", compile=False, max_iter=1)
+    assert not c1.last_info.failed
+    assert c1.last_info.extra["inexact"] and c1.last_info.extra["return_status"] == "Maximum_Iterations_Exceeded"
+    assert np.linalg.norm(u1) > 0
+
+
+def _start_measurement(problem):
+    proj = problem.camera.project(problem.start_pose, problem.target_points)
+    return problem.camera.to_pixels(proj.xy), problem.q0, proj.depth
+
+
+def test_compiled_functions_match_and_are_cached():
+    """The generated C gives the interpreted step; a second controller of the same structure compiles nothing."""
+    p = rotz_problem()
+    if mpc_codegen.find_compiler() is None:
+        pytest.skip("no C compiler: the interpreted fallback is used")
+    c_cmp, u_cmp = first_step(p, solver="sqpmethod", horizon=2)
+    assert c_cmp.codegen["status"] == "compiled"
+    assert c_cmp.codegen["compile_time_s"] > 0
+    _, u_int = first_step(p, solver="sqpmethod", horizon=2, compile=False)
+    np.testing.assert_allclose(u_cmp, u_int, atol=1e-9)
+    mpc_codegen.clear_memory_cache()  # as a new process would: only the disk cache remains
+    again, _ = first_step(p, solver="sqpmethod", horizon=2)
+    assert again.codegen["status"] == "cached" and again.codegen["compile_time_s"] == 0.0
+
+
+# ------------------------------------------------------------------------------------------------ closed loop
+@pytest.mark.slow
+@pytest.mark.parametrize(("solver", "qp"), NLPSOL, ids=IDS)
+def test_rotation_converges_like_the_sqp_path(solver, qp):
+    p = rotz_problem(1.0, t_max=0.6)
+    ref = simulate(p, make_controller("mpc", compile=False)).metrics
+    tr = simulate(p, make_controller("mpc", solver=solver, qp_solver=qp, compile=False))
+    m = tr.metrics
+    assert m.converged, (m.status, tr.message)
+    assert no_bound_violated(m)
+    assert not any(i["failed"] for i in tr.step_info)
+    assert abs(m.final_error_px - ref.final_error_px) < 0.05
+
+
+@pytest.mark.slow
+def test_panda_rotation_within_the_joint_limits(problems_dir):
+    """The 150° turn of panda-rotz: velocity limits saturate at the start (a degenerate working set for
+    qpOASES), the joint margin binds later; converges with no bound violated, to the sqp path's final error."""
+    p = load_problem(problems_dir / "arms" / "panda-rotz.toml")
+    ref = simulate(p, make_controller("mpc", compile=False)).metrics
+    tr = simulate(p, make_controller("mpc", solver="sqpmethod", compile=False))
+    m = tr.metrics
+    assert m.converged, (m.status, tr.message)
+    assert no_bound_violated(m) and m.joint_limit_violation_rad == 0.0
+    assert abs(m.final_error_px - ref.final_error_px) < 0.05
