@@ -1,0 +1,30 @@
+"""`vservo bench`: every row timed on the same recorded states, in the documented JSON shape."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from vservo.bench import DEFAULT_BENCH_PROBLEM, record_states, time_controllers
+from vservo.cli import main
+from vservo.problem import load_problem
+
+
+def test_bench_json_shape(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--steps", "15", "--controllers", "ibvs,qp,pbvs", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["problem"] == "panda-bench" and out["states"] == 15
+    assert set(out["controllers"]) == {"ibvs", "qp", "pbvs"}
+    for row in out["controllers"].values():
+        assert row["steps"] == 15 and 0 < row["median_us"] <= row["p99_us"]
+    assert out["controllers"]["ibvs"]["ratio_to_ibvs"] == pytest.approx(1.0)
+
+
+def test_a_failing_row_reports_its_error_and_the_others_still_run() -> None:
+    problem = load_problem(DEFAULT_BENCH_PROBLEM)
+    states = record_states(problem, 10)
+    rows = time_controllers(problem, {"ibvs": ("ibvs", {}), "broken": ("qp", {"solver": "no-such-solver"})},
+                            states, block=4)
+    assert rows["ibvs"]["steps"] == 10
+    assert "error" in rows["broken"] and "no-such-solver" in rows["broken"]["error"]
