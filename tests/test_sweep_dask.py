@@ -114,3 +114,30 @@ def test_killed_dask_worker_loses_nothing(tmp_path: Path, local_reference: pd.Da
     after = df.set_index("run_key").loc[seen[5:], "worker"]
     assert (after == killed[0]).sum() <= 2 and (after != killed[0]).sum() >= len(after) - 2
     compare_frames(local_reference, read_results(db))
+
+
+def test_dask_retries_a_dead_worker_once_then_records_failed(tmp_path: Path) -> None:
+    """The local pool's rule on Dask: a run whose worker died is retried once, then recorded as failed.
+
+    Enough runs that the scheduler queues them (a worker holds only the batch it runs), so a death
+    charges the runs of that batch and no other.
+    """
+    import cloudpickle
+
+    import test_sweep
+    from vservo.sweep.executors import DaskExecutor
+
+    cloudpickle.register_pickle_by_value(test_sweep)  # the workers cannot import the tests folder
+    ok = [{"key": f"ok{i}", "mode": "ok"} for i in range(10)]
+    tasks = [{"key": "b", "mode": "once", "marker": str(tmp_path / "m")}, *ok, {"key": "c", "mode": "always"}]
+    results: list[dict] = []
+    try:
+        DaskExecutor(workers=2, run_function=test_sweep.crashing_run, batch=1).run(tasks, results.append)
+    finally:
+        cloudpickle.unregister_pickle_by_value(test_sweep)
+    by_key = {r["key"]: r for r in results}
+    assert len(results) == len(tasks) and set(by_key) == {t["key"] for t in tasks}
+    assert by_key["c"]["status"] == "failed" and by_key["c"]["attempts"] == 2
+    assert "died" in by_key["c"]["error"]
+    assert by_key["b"]["status"] == "converged" and by_key["b"]["attempts"] == 2
+    assert all(by_key[t["key"]]["status"] == "converged" and by_key[t["key"]]["attempts"] == 1 for t in ok)

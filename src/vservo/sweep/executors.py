@@ -10,8 +10,8 @@ failed.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
-import math
 import multiprocessing as mp
 import os
 import signal
@@ -91,6 +91,11 @@ def execute_run(task: Task) -> Result:
         out.update(status=ERROR_STATUS, metrics=None, error=f"{type(exc).__name__}: {exc}\n{tb}")
     out["wall_time_s"] = time.perf_counter() - t0
     return out
+
+
+def execute_batch(run_function: RunFunction, tasks: list[Task]) -> list[Result]:
+    """Run several tasks in one worker call (one scheduler round trip for all of them)."""
+    return [run_function(task) for task in tasks]
 
 
 def failed_result(task: Task, message: str, attempts: int) -> Result:
@@ -238,7 +243,8 @@ class DaskExecutor:
     scheduler: str | None = None
     workers: int | None = None
     run_function: RunFunction = execute_run
-    window: int | None = None  # futures in flight (default: 8 per worker thread, at least 32)
+    window: int | None = None  # batches in flight (default: 4 per worker thread, at least 8)
+    batch: int | None = None  # runs per task (default: from the sweep's size, at most 8)
     connect_timeout_s: float = 30.0
     _n_threads: int = field(default=0, init=False)
 
@@ -254,11 +260,12 @@ class DaskExecutor:
         from distributed import Client, KilledWorker, LocalCluster, as_completed
 
         cluster = None
-        # allowed-failures = 1: a run on a worker that dies is rescheduled once, then KilledWorker.
-        # worker-saturation = inf (for the cluster started here): each worker gets its next runs ahead,
-        # instead of waiting a scheduler round trip after each one (runs last tens of ms).
-        with dask.config.set({"distributed.scheduler.allowed-failures": 1,
-                              "distributed.scheduler.worker-saturation": math.inf}):
+        # For the cluster started here: allowed-failures = 0, so a batch on a worker that dies comes back
+        # at once as KilledWorker and this loop retries each of its runs alone, once (the local pool's
+        # rule); worker-saturation = 1, so a worker holds only the batch it runs and a death charges no
+        # queued batch (batching, not queueing ahead, hides the scheduler's round trip).
+        with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                              "distributed.scheduler.worker-saturation": 1.0}):
             if self.scheduler:
                 try:
                     client = Client(self.scheduler, timeout=self.connect_timeout_s)
@@ -269,43 +276,69 @@ class DaskExecutor:
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                        silence_logs=logging.ERROR)
                 client = Client(cluster)
-        futures: dict[Any, Task] = {}
+        futures: dict[Any, list[Task]] = {}
+        attempts: dict[str, int] = {}  # worker deaths each run has been through
         try:
             if self.scheduler and self.workers:
                 client.wait_for_workers(1, timeout=self.connect_timeout_s)
             self._n_threads = sum(client.nthreads().values()) or 1
-            window = self.window or max(32, 8 * self._n_threads)
-            pending = deque(tasks)
+            window = self.window or max(8, 4 * self._n_threads)
+            # Runs last tens of ms: batching them amortises the scheduler's per-task cost, while
+            # keeping enough batches (>= 8 per worker thread) for the load to stay balanced.
+            size = self.batch or max(1, min(8, len(tasks) // (8 * self._n_threads)))
+            pending: deque[list[Task]] = deque(tasks[i:i + size] for i in range(0, len(tasks), size))
             done_keys: set[str] = set()
 
-            def submit(task: Task) -> Any:
-                fut = client.submit(self.run_function, task, key=f"vservo-run-{task['key']}", pure=False)
-                futures[fut] = task
+            submitted = itertools.count()
+
+            def submit(batch: list[Task]) -> Any:
+                # One task group for every batch (the tuple's first item), so the scheduler queues them
+                # as siblings and hands a worker its next batch only when it is free.
+                key = ("vservo-runs", next(submitted))
+                fut = client.submit(execute_batch, self.run_function, batch, key=key, pure=False)
+                futures[fut] = batch
                 return fut
 
-            # with_results: results are gathered in the background as runs finish, not one round trip each.
-            ac = as_completed([submit(pending.popleft()) for _ in range(min(window, len(pending)))],
-                              with_results=True, raise_errors=False)
+            def deliver(result: Result) -> None:
+                if result["key"] not in done_keys:  # never twice, whatever the cluster did
+                    done_keys.add(result["key"])
+                    on_result(result)
+
+            # The first window goes in one message, so the scheduler sees the group's size (and queues
+            # it) before it places any batch. with_results: results are gathered in the background.
+            first = [pending.popleft() for _ in range(min(window, len(pending)))]
+            first_futures = client.map(execute_batch, [self.run_function] * len(first), first,
+                                       key=[("vservo-runs", next(submitted)) for _ in first], pure=False)
+            futures.update(zip(first_futures, first, strict=True))
+            ac = as_completed(first_futures, with_results=True, raise_errors=False)
             for fut, value in ac:
-                task = futures.pop(fut)
+                batch = futures.pop(fut)
                 if fut.status == "finished":
-                    result = value
-                    result.setdefault("attempts", 1)
+                    for result in value:
+                        result["attempts"] = attempts.get(result["key"], 0) + 1
+                        deliver(result)
                 elif fut.status == "error":
-                    exc = value
+                    # as_completed(raise_errors=False) hands over (type, exception, traceback)
+                    exc = value[1] if isinstance(value, tuple) and len(value) == 3 else value
                     if isinstance(exc, KilledWorker):
-                        result = failed_result(task, f"dask worker died on each of {MAX_ATTEMPTS} attempts "
-                                                     f"({exc})", MAX_ATTEMPTS)
+                        # Which run killed the worker is unknown: each run of the batch is retried alone.
+                        retry = []
+                        for task in batch:
+                            n = attempts[task["key"]] = attempts.get(task["key"], 0) + 1
+                            if n < MAX_ATTEMPTS:
+                                retry.append([task])
+                            else:
+                                deliver(failed_result(task, f"dask worker died on each of {n} attempts ({exc})", n))
+                        pending.extendleft(reversed(retry))
                     else:
-                        result = {**failed_result(task, f"{type(exc).__name__}: {exc}", 1), "status": ERROR_STATUS}
+                        for task in batch:
+                            deliver({**failed_result(task, f"{type(exc).__name__}: {exc}", 1),
+                                     "status": ERROR_STATUS})
                 else:  # cancelled (e.g. the scheduler restarted): record nothing, a rerun does it
                     fut.release()
                     continue
                 fut.release()
-                if task["key"] not in done_keys:
-                    done_keys.add(task["key"])
-                    on_result(result)
-                if pending:
+                while pending and len(futures) < window:
                     ac.add(submit(pending.popleft()))
         finally:
             if futures:
