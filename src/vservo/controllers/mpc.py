@@ -18,9 +18,10 @@ with ``s`` the normalised features. Prediction models (``model``):
 
 Weights (LQR-consistent, so that ``gain`` keeps its meaning of a rate in 1/s): the error costs
 ``Tp`` per stage, the terminal weight ``w_T = terminal_weight / gain`` is the cost-to-go of an
-error decaying at ``gain``, and the input weight ``r = input_weight·σ̄²/gain²``, with σ̄² the mean
-squared singular value of the current ``L J``; without constraints an error mode of that
-sensitivity then decays at about ``gain``.
+error decaying at ``gain``, and the input weight ``r = input_weight·σ²/gain²``, with σ the smallest
+leading singular value of the current ``L J`` (floored at 1e-3 of the largest); without constraints
+that error mode then decays at about ``gain`` and stiffer modes faster, so ``mpc`` converges sooner
+than the classic laws at the same ``gain`` (raise ``input_weight`` to slow it down).
 
 Solvers (``solver``):
 
