@@ -108,7 +108,10 @@ def plot_error(problem: Problem, runs: list[RunCurves], path: Path) -> Path:
     for run in runs:
         if run.data is None:
             continue
-        err = np.nanmax(run.data["error_px"], axis=1)
+        e = run.data["error_px"]
+        # a state with every feature behind the camera (the last of a lost run) has no error to plot
+        err = np.max(np.where(np.isnan(e), -np.inf, e), axis=1)
+        err[~np.isfinite(err)] = np.nan
         ax.plot(run.data["t"], np.maximum(err, 1e-3), color=run.color, label=_label(run))
     ax.axhline(problem.sim.tol_px, color="k", ls=":", lw=1, label=f"tolerance {problem.sim.tol_px:g} px")
     ax.set_yscale("log")
