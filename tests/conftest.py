@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from vservo.problem import Problem, problem_from_dict
+
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"
 
@@ -13,3 +15,15 @@ PROBLEMS = ROOT / "problems"
 @pytest.fixture(scope="session")
 def problems_dir() -> Path:
     return PROBLEMS
+
+
+def free_rotation_problem(angle: float, t_max: float) -> Problem:
+    """0.5 m square at 2 m, 800 px, margin 10 px, retreat bound 0.1 m; goal: the view turned by ``angle``."""
+    return problem_from_dict({
+        "camera": {"width": 640, "height": 480, "fx": 800.0, "fy": 800.0},
+        "robot": {"type": "free"},
+        "target": {"points": [[-0.25, -0.25, 0.0], [0.25, -0.25, 0.0], [0.25, 0.25, 0.0], [-0.25, 0.25, 0.0]]},
+        "start": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, 0.0]}},
+        "goal": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, angle]}},
+        "limits": {"image_margin_px": 10.0, "retreat_max_m": 0.1},
+        "sim": {"dt": 0.01, "t_max": t_max, "tol_px": 0.5}}, name=f"rotz-{angle}")

@@ -7,9 +7,10 @@ import ctypes
 import numpy as np
 import pytest
 
+from conftest import free_rotation_problem
 from vservo import mpc_codegen
 from vservo.controllers import make_controller
-from vservo.problem import load_problem, problem_from_dict
+from vservo.problem import load_problem
 from vservo.simulate import simulate
 
 # (solver, qp_solver) of the nlpsol paths under test
@@ -30,14 +31,7 @@ def _cache(tmp_path_factory):
 
 def rotz_problem(angle: float = 1.0, t_max: float = 0.6):
     """0.5 m square 2 m away, 800 px, margin 10 px, retreat bound 0.1 m; goal: the view turned by ``angle``."""
-    return problem_from_dict({
-        "camera": {"width": 640, "height": 480, "fx": 800.0, "fy": 800.0},
-        "robot": {"type": "free"},
-        "target": {"points": [[-0.25, -0.25, 0.0], [0.25, -0.25, 0.0], [0.25, 0.25, 0.0], [-0.25, 0.25, 0.0]]},
-        "start": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, 0.0]}},
-        "goal": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, angle]}},
-        "limits": {"image_margin_px": 10.0, "retreat_max_m": 0.1},
-        "sim": {"dt": 0.01, "t_max": t_max, "tol_px": 0.5}}, name=f"rotz-{angle}")
+    return free_rotation_problem(angle, t_max)
 
 
 def first_step(problem, **params):
