@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -27,3 +29,18 @@ def free_rotation_problem(angle: float, t_max: float) -> Problem:
         "goal": {"camera": {"xyz": [0.0, 0.0, -2.0], "rpy": [0.0, 0.0, angle]}},
         "limits": {"image_margin_px": 10.0, "retreat_max_m": 0.1},
         "sim": {"dt": 0.01, "t_max": t_max, "tol_px": 0.5}}, name=f"rotz-{angle}")
+
+
+@contextmanager
+def compile_cache(directory: Path) -> Iterator[None]:
+    """Point the MPC's code-generation cache at ``directory`` (memory cache cleared on entry and exit)."""
+    from vservo import mpc_codegen
+
+    mp = pytest.MonkeyPatch()
+    mp.setenv("VSERVO_CACHE_DIR", str(directory))
+    mpc_codegen.clear_memory_cache()
+    try:
+        yield
+    finally:
+        mp.undo()
+        mpc_codegen.clear_memory_cache()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import free_rotation_problem
+from conftest import compile_cache, free_rotation_problem
 from vservo import mpc_codegen
 from vservo.controllers import make_controller
 from vservo.errors import ParameterError
@@ -18,12 +18,8 @@ ROTATIONS = (1.0, 2.0, 2.5, 3.1)
 @pytest.fixture(autouse=True, scope="module")
 def _cache(tmp_path_factory):
     """One compile cache for this module (so the cache-hit test sees the libraries compiled here)."""
-    mp = pytest.MonkeyPatch()
-    mp.setenv("VSERVO_CACHE_DIR", str(tmp_path_factory.mktemp("vservo-cache")))
-    mpc_codegen.clear_memory_cache()
-    yield
-    mp.undo()
-    mpc_codegen.clear_memory_cache()
+    with compile_cache(tmp_path_factory.mktemp("vservo-cache")):
+        yield
 
 
 def rotz_problem(angle: float, t_max: float = 3.0):

@@ -7,7 +7,7 @@ import ctypes
 import numpy as np
 import pytest
 
-from conftest import free_rotation_problem
+from conftest import compile_cache, free_rotation_problem
 from vservo import mpc_codegen
 from vservo.controllers import make_controller
 from vservo.problem import load_problem
@@ -21,12 +21,8 @@ IDS = ["sqpmethod-qpoases", "sqpmethod-osqp", "ipopt"]
 @pytest.fixture(autouse=True, scope="module")
 def _cache(tmp_path_factory):
     """A compile cache of this module's own (the compiled-path test must compile, then hit it)."""
-    mp = pytest.MonkeyPatch()
-    mp.setenv("VSERVO_CACHE_DIR", str(tmp_path_factory.mktemp("vservo-nlp-cache")))
-    mpc_codegen.clear_memory_cache()
-    yield
-    mp.undo()
-    mpc_codegen.clear_memory_cache()
+    with compile_cache(tmp_path_factory.mktemp("vservo-nlp-cache")):
+        yield
 
 
 def rotz_problem(angle: float = 1.0, t_max: float = 0.6):

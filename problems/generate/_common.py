@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -123,3 +124,11 @@ def pose(xyz, rpy_deg) -> dict[str, list[float]]:
 def free_camera() -> dict[str, Any]:
     """The benchmark camera: 640x480, f = 800 px, principal point at the centre."""
     return {"width": 640, "height": 480, "fx": 800.0, "fy": 800.0}
+
+
+def generator_main(description: str, make: Callable[[], dict[str, dict[str, Any]]], folder: str, script: str,
+                   argv: list[str] | None = None) -> None:
+    """Command line of a generator: write its problems under ``--out``/``folder`` and print the paths."""
+    args = argument_parser(description).parse_args(argv)
+    for path in write_problems(make(), args.out / folder, script):
+        print(path)

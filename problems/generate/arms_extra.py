@@ -16,7 +16,7 @@ Run ``python problems/generate/arms_extra.py`` to rewrite ``problems/arms-extra/
 from __future__ import annotations
 
 import numpy as np
-from _common import argument_parser, check_valid, free_camera, num, write_problems
+from _common import check_valid, free_camera, generator_main, num
 
 SEED = 7
 ARMS = {
@@ -114,9 +114,7 @@ def problems() -> dict[str, dict]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = argument_parser(__doc__.splitlines()[0]).parse_args(argv)
-    for path in write_problems(problems(), args.out / "arms-extra", "arms_extra.py"):
-        print(path)
+    generator_main(__doc__.splitlines()[0], problems, "arms-extra", "arms_extra.py", argv)
 
 
 if __name__ == "__main__":

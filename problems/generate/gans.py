@@ -14,7 +14,7 @@ Run ``python problems/generate/gans.py`` to rewrite ``problems/gans/``.
 
 from __future__ import annotations
 
-from _common import argument_parser, free_camera, pose, square, write_problems
+from _common import free_camera, generator_main, pose, square
 
 ROTATIONS_DEG = list(range(0, 181, 15))
 START_DEPTHS_CM = [40, 60, 80, 125, 150, 200, 300]
@@ -50,9 +50,7 @@ def problems() -> dict[str, dict]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = argument_parser(__doc__.splitlines()[0]).parse_args(argv)
-    for path in write_problems(problems(), args.out / "gans", "gans.py"):
-        print(path)
+    generator_main(__doc__.splitlines()[0], problems, "gans", "gans.py", argv)
 
 
 if __name__ == "__main__":

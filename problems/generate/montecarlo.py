@@ -16,7 +16,7 @@ Run ``python problems/generate/montecarlo.py`` to rewrite ``problems/montecarlo/
 from __future__ import annotations
 
 import numpy as np
-from _common import argument_parser, check_valid, free_camera, num, pose, square, write_problems
+from _common import check_valid, free_camera, generator_main, num, pose, square
 
 SEED = 20240611
 N_FREE = 8
@@ -108,9 +108,7 @@ def problems() -> dict[str, dict]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = argument_parser(__doc__.splitlines()[0]).parse_args(argv)
-    for path in write_problems(problems(), args.out / "montecarlo", "montecarlo.py"):
-        print(path)
+    generator_main(__doc__.splitlines()[0], problems, "montecarlo", "montecarlo.py", argv)
 
 
 if __name__ == "__main__":

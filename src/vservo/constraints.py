@@ -76,12 +76,8 @@ __all__ = [
 
 
 def image_jacobian(state: ServoState) -> np.ndarray:
-    """``L @ J`` (2n, nv): the feature velocities per unit ``u``; computed once per state and cached on it."""
-    cached = state.__dict__.get("_vservo_LJ")
-    if cached is None:
-        cached = state.L @ state.J
-        state.__dict__["_vservo_LJ"] = cached
-    return cached
+    """``L @ J`` (2n, nv): the feature velocities per unit ``u`` (``ServoState.LJ``, computed once per state)."""
+    return state.LJ
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

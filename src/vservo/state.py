@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pinocchio as pin
@@ -30,6 +31,11 @@ class ServoState:
     L: np.ndarray  # (2n, 6) at (xy, depth)
     e: np.ndarray  # (2n,) xy - xy*, normalised
     t: float  # time since reset, s
+
+    @cached_property
+    def LJ(self) -> np.ndarray:  # noqa: N802 (the matrix's usual name)
+        """``L @ J`` (2n, nv): feature velocities per unit of the velocity command, computed once."""
+        return self.L @ self.J
 
 
 class ServoContext:
