@@ -30,7 +30,11 @@ class Projection:
 
 @dataclass(frozen=True)
 class PinholeCamera:
-    """Pinhole camera with pixel intrinsics (no distortion)."""
+    """Pinhole camera with pixel intrinsics.
+
+    ``distortion`` (k1 k2 p1 p2 k3, OpenCV's order) is the lens calibration; projection here is the
+    ideal pinhole, and the perception package applies or removes the distortion on real images.
+    """
 
     width: int
     height: int
@@ -38,6 +42,7 @@ class PinholeCamera:
     fy: float
     cx: float
     cy: float
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         # precomputed for the per-step conversions
@@ -91,4 +96,4 @@ class PinholeCamera:
                     ) -> PinholeCamera:
         """A miscalibrated copy: focal lengths scaled, principal point shifted (for robustness studies)."""
         return PinholeCamera(self.width, self.height, self.fx * focal_scale, self.fy * focal_scale,
-                             self.cx + principal_offset_px[0], self.cy + principal_offset_px[1])
+                             self.cx + principal_offset_px[0], self.cy + principal_offset_px[1], self.distortion)

@@ -16,6 +16,7 @@ import numpy as np
 import pinocchio as pin
 
 from .camera import PinholeCamera
+from .datasheets import datasheet_for
 from .errors import ProblemError
 from .pose import estimate_pose
 from .robots import ArmCamera, FreeCamera, Robot, se3_from_xyz_rpy
@@ -25,9 +26,10 @@ from .robots import ArmCamera, FreeCamera, Robot, se3_from_xyz_rpy
 SCHEMA: dict[str, dict[str, str]] = {
     "": {"name": "str", "description": "str", "tags": "str_list"},
     "camera": {"width": "pos_int", "height": "pos_int", "fx": "pos_float", "fy": "pos_float",
-               "cx": "float", "cy": "float"},
+               "cx": "float", "cy": "float", "distortion": "float5"},
     "robot": {"type": "str", "name": "str", "urdf": "str", "camera_frame": "str", "camera_mount": "pose",
-              "q0": "float_list", "locked_joints": "str_list"},
+              "q0": "float_list", "locked_joints": "str_list", "velocity_max": "pos_float_list",
+              "acceleration_max": "pos_float_list", "jerk_max": "pos_float_list"},
     "target": {"points": "points3"},
     "start": {"camera": "pose"},
     "goal": {"camera": "pose", "q": "float_list", "pixels": "points2"},
@@ -35,14 +37,30 @@ SCHEMA: dict[str, dict[str, str]] = {
                "joint_margin_rad": "nonneg_float", "v_max": "pos_float", "w_max": "pos_float"},
     "sim": {"dt": "pos_float", "t_max": "pos_float", "tol_px": "pos_float", "noise_px": "nonneg_float",
             "depth": "str", "seed": "int", "focal_error": "float", "principal_error_px": "float2",
-            "mount_error": "pose"},
+            "mount_error": "pose", "max_missing_frames": "pos_int"},
+    "plant": {"actuator": "str", "latency_steps": "nonneg_int", "tracking_time_constant_s": "nonneg_float",
+              "substeps": "pos_int", "model": "str"},
+    "perception": {"mode": "str", "pattern": "str", "dictionary": "str", "marker_id": "nonneg_int",
+                   "dot_radius_m": "pos_float", "detector": "str", "image_noise": "nonneg_float",
+                   "blur_px": "nonneg_float", "exposure_s": "nonneg_float", "distortion": "float5"},
 }
 ROBOT_TYPES = ("free", "example-robot-data", "urdf")
 DEPTH_POLICIES = ("current", "desired", "estimated")
+ACTUATOR_MODES = ("ideal", "clip", "fault")
+PLANT_MODELS = ("kinematic", "mujoco")
+PERCEPTION_MODES = ("ideal", "rendered")
+PATTERNS = ("aruco", "dots")
+DETECTORS = ("aruco", "dots", "corners")
+# Choices of string keys, checked at load time with the allowed values in the message.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "sim.depth": DEPTH_POLICIES, "plant.actuator": ACTUATOR_MODES, "plant.model": PLANT_MODELS,
+    "perception.mode": PERCEPTION_MODES, "perception.pattern": PATTERNS, "perception.detector": DETECTORS,
+}
 _KIND_TEXT = {
     "str": "a string", "str_list": "a list of strings", "pos_int": "a positive integer",
-    "int": "an integer", "float": "a number", "pos_float": "a positive number",
+    "int": "an integer", "nonneg_int": "an integer >= 0", "float": "a number", "pos_float": "a positive number",
     "nonneg_float": "a number >= 0", "float_list": "a list of numbers", "float2": "a list of 2 numbers",
+    "float5": "a list of 5 numbers", "pos_float_list": "a list of positive numbers (inf: unbounded)",
     "points3": "a list of [x, y, z] points (at least 3)", "points2": "a list of [u, v] pixel points",
     "pose": "a table {xyz = [x, y, z], rpy = [r, p, y]} (or rpy_deg)",
 }
@@ -57,16 +75,20 @@ def _check(kind: str, v: Any) -> bool:
         return isinstance(v, str)
     if kind == "str_list":
         return isinstance(v, list) and all(isinstance(x, str) for x in v)
-    if kind in ("int", "pos_int"):
-        return isinstance(v, int) and not isinstance(v, bool) and (kind == "int" or v > 0)
+    if kind in ("int", "pos_int", "nonneg_int"):
+        return isinstance(v, int) and not isinstance(v, bool) and (
+            kind == "int" or (v > 0 if kind == "pos_int" else v >= 0))
     if kind in ("float", "pos_float", "nonneg_float"):
         if not _is_num(v):
             return kind == "nonneg_float" and v == math.inf
         return kind == "float" or (v > 0 if kind == "pos_float" else v >= 0)
     if kind == "float_list":
         return isinstance(v, list) and all(_is_num(x) for x in v)
-    if kind == "float2":
-        return isinstance(v, list) and len(v) == 2 and all(_is_num(x) for x in v)
+    if kind in ("float2", "float5"):
+        return isinstance(v, list) and len(v) == int(kind[-1]) and all(_is_num(x) for x in v)
+    if kind == "pos_float_list":
+        return isinstance(v, list) and len(v) > 0 and all(
+            isinstance(x, int | float) and not isinstance(x, bool) and not math.isnan(x) and x > 0 for x in v)
     if kind in ("points3", "points2"):
         d = 3 if kind == "points3" else 2
         return (isinstance(v, list) and len(v) >= (3 if d == 3 else 1)
@@ -124,6 +146,52 @@ class SimSettings:
     focal_error: float = 0.0  # relative error of the controller's fx, fy
     principal_error_px: tuple[float, float] = (0.0, 0.0)
     mount_error: pin.SE3 | None = None  # the controller believes eMc * mount_error
+    max_missing_frames: int = 10  # consecutive unusable frames that end a run as feature_lost
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """How the simulated robot executes commands (DESIGN §3b [plant])."""
+
+    actuator: str = "clip"  # "ideal" | "clip" | "fault"
+    latency_steps: int = 0
+    tracking_time_constant_s: float = 0.0
+    substeps: int = 1
+    model: str = "kinematic"  # "kinematic" | "mujoco"
+
+
+@dataclass(frozen=True)
+class PerceptionSettings:
+    """How features are measured (DESIGN §3c [perception]); ``distortion`` is the true lens."""
+
+    mode: str = "ideal"  # "ideal" | "rendered"
+    pattern: str = "aruco"
+    dictionary: str = "DICT_APRILTAG_36h11"
+    marker_id: int = 0
+    dot_radius_m: float = 0.01
+    detector: str = "aruco"
+    image_noise: float = 0.0
+    blur_px: float = 0.0
+    exposure_s: float = 0.0
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ActuatorLimits:
+    """Per velocity component limits the plant enforces and the controllers respect (inf: unbounded).
+
+    ``source`` says where the defaults came from (URDF, data sheet, the problem file).
+    """
+
+    velocity: np.ndarray  # (nv,) rad/s or m/s, rad/s
+    acceleration: np.ndarray  # (nv,) per s
+    jerk: np.ndarray  # (nv,) per s^2
+    source: str = ""
+
+    @property
+    def bounded(self) -> bool:
+        return bool(np.isfinite(self.velocity).any() or np.isfinite(self.acceleration).any()
+                    or np.isfinite(self.jerk).any())
 
 
 @dataclass
@@ -145,6 +213,9 @@ class Problem:
     goal_depth: np.ndarray  # (n,)
     limits: Limits
     sim: SimSettings
+    actuator_limits: ActuatorLimits
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    perception: PerceptionSettings = field(default_factory=PerceptionSettings)
     _controller_robot: Robot | None = field(default=None, repr=False)
 
     @property
@@ -350,7 +421,8 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
     cam_d = data.get("camera", {})
     width, height = cam_d.get("width", 640), cam_d.get("height", 480)
     camera = PinholeCamera(width, height, float(cam_d.get("fx", 800.0)), float(cam_d.get("fy", 800.0)),
-                           float(cam_d.get("cx", width / 2)), float(cam_d.get("cy", height / 2)))
+                           float(cam_d.get("cx", width / 2)), float(cam_d.get("cy", height / 2)),
+                           tuple(float(x) for x in cam_d.get("distortion", (0.0,) * 5)))
     robot = _build_robot(data.get("robot", {}), file, base)
     if "target" not in data or "points" not in data["target"]:
         raise ProblemError(file, "target.points", "required: the target points in the world frame")
@@ -408,9 +480,22 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
     limits = Limits(**{k: float(v) for k, v in lim.items()})
     if robot.is_free:
         robot = FreeCamera(limits.v_max, limits.w_max)
+    for dotted, allowed in CHOICES.items():
+        section, key = dotted.split(".")
+        value = data.get(section, {}).get(key)
+        if value is not None and value not in allowed:
+            raise ProblemError(file, dotted, f"expected one of {', '.join(allowed)}, got {value!r}")
+    actuator_limits = _actuator_limits(robot, data.get("robot", {}), file)
+    plant = PlantSettings(**{k: (float(v) if k == "tracking_time_constant_s" else v)
+                             for k, v in data.get("plant", {}).items()})
+    perc_d = dict(data.get("perception", {}))
+    perc_d.setdefault("distortion", list(camera.distortion))  # the true lens defaults to the calibration
+    perc_d["distortion"] = tuple(float(x) for x in perc_d["distortion"])
+    for k in ("dot_radius_m", "image_noise", "blur_px", "exposure_s"):
+        if k in perc_d:
+            perc_d[k] = float(perc_d[k])
+    perception = PerceptionSettings(**perc_d)
     sim_d = dict(data.get("sim", {}))
-    if sim_d.get("depth", "current") not in DEPTH_POLICIES:
-        raise ProblemError(file, "sim.depth", f"expected one of {', '.join(DEPTH_POLICIES)}, got {sim_d['depth']!r}")
     if "principal_error_px" in sim_d:
         sim_d["principal_error_px"] = tuple(float(x) for x in sim_d["principal_error_px"])
     if "mount_error" in sim_d:
@@ -428,7 +513,33 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
         name=name or data.get("name") or (path.stem if path else "problem"),
         description=data.get("description", ""), tags=list(data.get("tags", [])), path=path, data=data,
         camera=camera, robot=robot, target_points=points, q0=q0, goal_pose=goal_pose, goal_q=goal_q,
-        goal_pixels=goal_pixels, goal_depth=goal_depth, limits=limits, sim=sim)
+        goal_pixels=goal_pixels, goal_depth=goal_depth, limits=limits, sim=sim, actuator_limits=actuator_limits,
+        plant=plant, perception=perception)
+
+
+def _actuator_limits(robot: Robot, r: dict, file: str) -> ActuatorLimits:
+    """[robot] velocity_max / acceleration_max / jerk_max, defaulting to the URDF and the data sheets."""
+    nv = robot.nv
+    sheet = None if robot.is_free else datasheet_for(robot.joint_names())
+    sources = []
+    resolved = {}
+    for key, attr in (("velocity_max", "velocity"), ("acceleration_max", "acceleration"), ("jerk_max", "jerk")):
+        if key in r:
+            values = r[key]
+            if len(values) != nv:
+                what = "vx vy vz wx wy wz" if robot.is_free else f"one per joint: {', '.join(robot.joint_names())}"
+                raise ProblemError(file, f"robot.{key}", f"expected {nv} values ({what}), got {len(values)}")
+            resolved[attr] = np.asarray(values, dtype=float)
+            sources.append(f"{attr}: problem file")
+        elif attr == "velocity" and not robot.is_free:
+            resolved[attr] = np.asarray(robot.velocity_limit, dtype=float).copy()
+            sources.append("velocity: URDF")
+        elif sheet is not None and getattr(sheet, attr) is not None:
+            resolved[attr] = np.asarray(getattr(sheet, attr), dtype=float)
+            sources.append(f"{attr}: {sheet.source}")
+        else:
+            resolved[attr] = np.full(nv, np.inf)
+    return ActuatorLimits(**resolved, source="; ".join(sources) or "unbounded")
 
 
 def find_problems(root: str | Path) -> list[Path]:
