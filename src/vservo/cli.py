@@ -10,7 +10,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from .errors import ParameterError, ProblemError, VservoError
+from .errors import ParameterError, ProblemError, UsageError, VservoError
+from .safety import check_output_path
 
 # Modules that add subcommands: each has add_parser(subparsers).
 _EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli")
@@ -110,6 +111,18 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from .schema import json_schema
+
+    text = json.dumps(json_schema(), indent=2, sort_keys=True) + "\n"
+    if args.out:
+        check_output_path(args.out, "--out")
+        Path(args.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vservo", description="Constrained visual servoing: run, compare, sweep.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -138,6 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
 
+    p = sub.add_parser("schema", help="print the JSON Schema of problem files (for editors)")
+    p.add_argument("--out", "-o", metavar="FILE.json", help="write it to a file instead")
+    p.set_defaults(func=_cmd_schema)
+
     for mod in _EXTENSIONS:
         try:
             importlib.import_module(mod).add_parser(sub)
@@ -153,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ProblemError, ParameterError) as exc:
+    except (ProblemError, ParameterError, UsageError) as exc:
         print(f"vservo: error: {exc}", file=sys.stderr)
         return 2
     except VservoError as exc:

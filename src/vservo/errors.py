@@ -41,3 +41,24 @@ class SolverError(VservoError, RuntimeError):
     def __init__(self, solver: str, message: str) -> None:
         self.solver = solver
         super().__init__(f"solver '{solver}': {message}")
+
+
+class UsageError(VservoError, ValueError):
+    """A command-line argument is invalid (the CLI exits 2): names the argument and what was expected."""
+
+    def __init__(self, argument: str, message: str) -> None:
+        self.argument = argument
+        self.detail = message
+        super().__init__(f"{argument}: {message}")
+
+
+class InsufficientFeatures(VservoError):
+    """Fewer usable features than a controller needs in this frame (the robot is stopped for the step).
+
+    ``found`` is how many usable features the frame has, ``needed`` the minimum.
+    """
+
+    def __init__(self, found: int, needed: int, message: str = "") -> None:
+        self.found = found
+        self.needed = needed
+        super().__init__(message or f"{found} usable feature(s) in this frame; at least {needed} needed")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -19,161 +20,46 @@ from .camera import PinholeCamera
 from .datasheets import datasheet_for
 from .errors import ProblemError
 from .pose import estimate_pose
-from .robots import ArmCamera, FreeCamera, Robot, se3_from_xyz_rpy
+from .robots import ArmCamera, FreeCamera, Robot
+from .schema import (
+    ROBOT_CLASSES,
+    ErdRobot,
+    FreeRobot,
+    Limits,
+    PerceptionSettings,
+    PlantSettings,
+    Pose,
+    ProblemFile,
+    SimSettings,
+    UrdfRobot,
+    check_value,
+    choices,
+    key_kind,
+    schema_table,
+    validate_file,
+)
 
-# --- schema -------------------------------------------------------------------------------------
-# Each key maps to a kind checked by _check. "pose" is a table {xyz = [3], rpy = [3] | rpy_deg = [3]}.
-SCHEMA: dict[str, dict[str, str]] = {
-    "": {"name": "str", "description": "str", "tags": "str_list"},
-    "camera": {"width": "pos_int", "height": "pos_int", "fx": "pos_float", "fy": "pos_float",
-               "cx": "float", "cy": "float", "distortion": "float5"},
-    "robot": {"type": "str", "name": "str", "urdf": "str", "camera_frame": "str", "camera_mount": "pose",
-              "q0": "float_list", "locked_joints": "str_list", "velocity_max": "pos_float_list",
-              "acceleration_max": "pos_float_list", "jerk_max": "pos_float_list"},
-    "target": {"points": "points3"},
-    "start": {"camera": "pose"},
-    "goal": {"camera": "pose", "q": "float_list", "pixels": "points2"},
-    "limits": {"image_margin_px": "nonneg_float", "retreat_max_m": "nonneg_float",
-               "joint_margin_rad": "nonneg_float", "v_max": "pos_float", "w_max": "pos_float"},
-    "sim": {"dt": "pos_float", "t_max": "pos_float", "tol_px": "pos_float", "noise_px": "nonneg_float",
-            "depth": "str", "seed": "int", "focal_error": "float", "principal_error_px": "float2",
-            "mount_error": "pose", "max_missing_frames": "pos_int"},
-    "plant": {"actuator": "str", "latency_steps": "nonneg_int", "tracking_time_constant_s": "nonneg_float",
-              "substeps": "pos_int", "model": "str"},
-    "perception": {"mode": "str", "pattern": "str", "dictionary": "str", "marker_id": "nonneg_int",
-                   "dot_radius_m": "pos_float", "detector": "str", "image_noise": "nonneg_float",
-                   "blur_px": "nonneg_float", "exposure_s": "nonneg_float", "distortion": "float5"},
-}
-ROBOT_TYPES = ("free", "example-robot-data", "urdf")
-DEPTH_POLICIES = ("current", "desired", "estimated")
-ACTUATOR_MODES = ("ideal", "clip", "fault")
-PLANT_MODELS = ("kinematic", "mujoco")
-PERCEPTION_MODES = ("ideal", "rendered")
-PATTERNS = ("aruco", "dots")
-DETECTORS = ("aruco", "dots", "corners")
-# Choices of string keys, checked at load time with the allowed values in the message.
-CHOICES: dict[str, tuple[str, ...]] = {
-    "sim.depth": DEPTH_POLICIES, "plant.actuator": ACTUATOR_MODES, "plant.model": PLANT_MODELS,
-    "perception.mode": PERCEPTION_MODES, "perception.pattern": PATTERNS, "perception.detector": DETECTORS,
-}
-_KIND_TEXT = {
-    "str": "a string", "str_list": "a list of strings", "pos_int": "a positive integer",
-    "int": "an integer", "nonneg_int": "an integer >= 0", "float": "a number", "pos_float": "a positive number",
-    "nonneg_float": "a number >= 0", "float_list": "a list of numbers", "float2": "a list of 2 numbers",
-    "float5": "a list of 5 numbers", "pos_float_list": "a list of positive numbers (inf: unbounded)",
-    "points3": "a list of [x, y, z] points (at least 3)", "points2": "a list of [u, v] pixel points",
-    "pose": "a table {xyz = [x, y, z], rpy = [r, p, y]} (or rpy_deg)",
-}
+__all__ = ["CHOICES", "SCHEMA", "ActuatorLimits", "Limits", "PerceptionSettings", "PlantSettings", "Pose", "Problem",
+           "SimSettings", "apply_overrides", "check_value", "find_problems", "key_kind", "load_problem",
+           "problem_from_dict", "read_toml"]
 
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _check(kind: str, v: Any) -> bool:
-    if kind == "str":
-        return isinstance(v, str)
-    if kind == "str_list":
-        return isinstance(v, list) and all(isinstance(x, str) for x in v)
-    if kind in ("int", "pos_int", "nonneg_int"):
-        return isinstance(v, int) and not isinstance(v, bool) and (
-            kind == "int" or (v > 0 if kind == "pos_int" else v >= 0))
-    if kind in ("float", "pos_float", "nonneg_float"):
-        if not _is_num(v):
-            return kind == "nonneg_float" and v == math.inf
-        return kind == "float" or (v > 0 if kind == "pos_float" else v >= 0)
-    if kind == "float_list":
-        return isinstance(v, list) and all(_is_num(x) for x in v)
-    if kind in ("float2", "float5"):
-        return isinstance(v, list) and len(v) == int(kind[-1]) and all(_is_num(x) for x in v)
-    if kind == "pos_float_list":
-        return isinstance(v, list) and len(v) > 0 and all(
-            isinstance(x, int | float) and not isinstance(x, bool) and not math.isnan(x) and x > 0 for x in v)
-    if kind in ("points3", "points2"):
-        d = 3 if kind == "points3" else 2
-        return (isinstance(v, list) and len(v) >= (3 if d == 3 else 1)
-                and all(isinstance(p, list) and len(p) == d and all(_is_num(x) for x in p) for p in v))
-    if kind == "pose":
-        if not isinstance(v, dict) or set(v) - {"xyz", "rpy", "rpy_deg"} or ("rpy" in v and "rpy_deg" in v):
-            return False
-        return all(isinstance(v.get(k, [0, 0, 0]), list) and len(v.get(k, [0, 0, 0])) == 3
-                   and all(_is_num(x) for x in v.get(k, [0, 0, 0])) for k in ("xyz", "rpy", "rpy_deg"))
-    raise AssertionError(kind)
-
-
-def key_kind(dotted: str) -> str | None:
-    """Schema kind of a dotted problem key (``limits.retreat_max_m``), None if there is no such key."""
-    section, _, key = dotted.rpartition(".")
-    return SCHEMA.get(section, {}).get(key)
-
-
-def check_value(dotted: str, value: Any, file: str | None = None) -> None:
-    """Raise ProblemError unless ``value`` fits the schema at ``dotted``."""
-    kind = key_kind(dotted)
-    if kind is None:
-        raise ProblemError(file, dotted, "unknown key")
-    if not _check(kind, value):
-        raise ProblemError(file, dotted, f"expected {_KIND_TEXT[kind]}, got {value!r}")
-
-
-def _pose(v: dict) -> pin.SE3:
-    rpy = v.get("rpy", [math.radians(a) for a in v.get("rpy_deg", [0.0, 0.0, 0.0])])
-    return se3_from_xyz_rpy(v.get("xyz", [0.0, 0.0, 0.0]), rpy)
-
-
-# --- settings -----------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Limits:
-    """The bounds every controller is judged by (DESIGN §3 [limits])."""
-
-    image_margin_px: float = 0.0
-    retreat_max_m: float = math.inf
-    joint_margin_rad: float = 0.0
-    v_max: float = math.inf
-    w_max: float = math.inf
-
-
-@dataclass(frozen=True)
-class SimSettings:
-    """Closed-loop settings (DESIGN §3 [sim]) plus calibration errors seen only by the controller."""
-
-    dt: float = 0.01
-    t_max: float = 10.0
-    tol_px: float = 0.5
-    noise_px: float = 0.0
-    depth: str = "current"
-    seed: int = 0
-    focal_error: float = 0.0  # relative error of the controller's fx, fy
-    principal_error_px: tuple[float, float] = (0.0, 0.0)
-    mount_error: pin.SE3 | None = None  # the controller believes eMc * mount_error
-    max_missing_frames: int = 10  # consecutive unusable frames that end a run as feature_lost
-
-
-@dataclass(frozen=True)
-class PlantSettings:
-    """How the simulated robot executes commands (DESIGN §3b [plant])."""
-
-    actuator: str = "clip"  # "ideal" | "clip" | "fault"
-    latency_steps: int = 0
-    tracking_time_constant_s: float = 0.0
-    substeps: int = 1
-    model: str = "kinematic"  # "kinematic" | "mujoco"
-
-
-@dataclass(frozen=True)
-class PerceptionSettings:
-    """How features are measured (DESIGN §3c [perception]); ``distortion`` is the true lens."""
-
-    mode: str = "ideal"  # "ideal" | "rendered"
-    pattern: str = "aruco"
-    dictionary: str = "DICT_APRILTAG_36h11"
-    marker_id: int = 0
-    dot_radius_m: float = 0.01
-    detector: str = "aruco"
-    image_noise: float = 0.0
-    blur_px: float = 0.0
-    exposure_s: float = 0.0
-    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+# --- schema: declared once, in schema.py ------------------------------------------------------
+# SCHEMA: every key by section ("" = top level) with its expectation in words; CHOICES: string keys
+# with a fixed set of values. Both are derived from the model, for listings and tests.
+SCHEMA: dict[str, dict[str, str]] = schema_table()
+CHOICES: dict[str, tuple[str, ...]] = choices()
+ROBOT_TYPES = tuple(ROBOT_CLASSES)
+DEPTH_POLICIES = CHOICES["sim.depth"]
+ACTUATOR_MODES = CHOICES["plant.actuator"]
+PLANT_MODELS = CHOICES["plant.model"]
+PERCEPTION_MODES = CHOICES["perception.mode"]
+PATTERNS = CHOICES["perception.pattern"]
+DETECTORS = CHOICES["perception.detector"]
+# No run can hang or exhaust memory: control steps (t_max / dt), plant integrations (steps x substeps)
+# and the trajectory's estimated size are capped at load time.
+MAX_STEPS = 1_000_000
+MAX_INTEGRATIONS = 10_000_000
+MAX_TRAJECTORY_BYTES = 2 * 1024**3
 
 
 @dataclass(frozen=True)
@@ -252,7 +138,7 @@ class Problem:
                 self._controller_robot = self.robot
             else:
                 assert isinstance(self.robot, ArmCamera)
-                self._controller_robot = self.robot.with_mount(self.robot.eMc * err)
+                self._controller_robot = self.robot.with_mount(self.robot.eMc * err.se3)
         return self._controller_robot
 
     def content_hash(self) -> str:
@@ -274,22 +160,36 @@ def apply_overrides(data: dict, overrides: dict[str, Any], file: str | None = No
     """Copy of ``data`` with dotted keys set; each key and value checked against the schema."""
     out = copy.deepcopy(data)
     for dotted, value in overrides.items():
-        if isinstance(value, int) and not isinstance(value, bool) and key_kind(dotted) in (
-                "float", "pos_float", "nonneg_float"):
-            value = float(value)
-        check_value(dotted, value, file)
+        checked = check_value(dotted, value, file)
+        if isinstance(checked, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)  # stored as the file would hold it (stable hashes)
         section, _, key = dotted.rpartition(".")
-        (out.setdefault(section, {}) if section else out)[key] = value
+        if section and not isinstance(out.setdefault(section, {}), dict):
+            raise ProblemError(file, section, "expected a table")
+        (out[section] if section else out)[key] = value
     return out
 
 
 # --- loading ------------------------------------------------------------------------------------
-def read_toml(path: Path, error: type[ProblemError] = ProblemError, what: str = "the file") -> dict:
-    """Parse a TOML file; an unreadable or invalid file raises ``error`` naming it."""
+def _decode(raw: bytes, path: Path, error: type[ProblemError]) -> str:
+    """UTF-8 (a byte-order mark is accepted); a bad byte is reported with its line, column and offset."""
     try:
-        text = path.read_text()
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        start = exc.start
+        line = raw.count(b"\n", 0, start) + 1
+        column = start - (raw.rfind(b"\n", 0, start) + 1) + 1
+        raise error(str(path), None, f"not UTF-8: byte 0x{raw[start]:02x} at line {line}, column {column} "
+                                     f"(byte offset {start}); expected UTF-8 text") from None
+
+
+def read_toml(path: Path, error: type[ProblemError] = ProblemError, what: str = "the file") -> dict:
+    """Parse a UTF-8 TOML file; an unreadable, undecodable or invalid file raises ``error`` naming it."""
+    try:
+        raw = Path(path).read_bytes()
     except OSError as exc:
         raise error(str(path), None, f"cannot read {what} ({exc.strerror or exc})") from exc
+    text = _decode(raw, path, error)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -301,24 +201,13 @@ def load_problem(path: str | Path, overrides: dict[str, Any] | None = None) -> P
     path = Path(path)
     data = read_toml(path)
     if overrides:
-        validate_structure(data, str(path))
         data = apply_overrides(data, overrides, str(path))
     return problem_from_dict(data, path)
 
 
-def validate_structure(data: dict, file: str) -> None:
-    """Unknown sections and keys, and values of the wrong kind."""
-    for key, value in data.items():
-        if key in SCHEMA[""]:
-            check_value(key, value, file)
-        elif key in SCHEMA and key != "":
-            if not isinstance(value, dict):
-                raise ProblemError(file, key, "expected a table")
-            for sub, v in value.items():
-                check_value(f"{key}.{sub}", v, file)
-        else:
-            raise ProblemError(file, key, f"unknown key (expected one of: {', '.join(k for k in SCHEMA if k)}"
-                                          f", {', '.join(SCHEMA[''])})")
+def validate_structure(data: dict, file: str) -> ProblemFile:
+    """Unknown sections and keys, values of the wrong kind or out of range (the declarative model)."""
+    return validate_file(data, file)
 
 
 @lru_cache(maxsize=32)
@@ -340,44 +229,30 @@ def _known_erd_robots() -> list[str]:
         return []
 
 
-def _build_robot(r: dict, file: str, base: Path | None) -> Robot:
-    rtype = r.get("type", "free")
-    if rtype not in ROBOT_TYPES:
-        raise ProblemError(file, "robot.type", f"expected one of {', '.join(ROBOT_TYPES)}, got {rtype!r}")
-    if rtype == "free":
-        for k in ("name", "urdf", "camera_frame", "camera_mount", "q0", "locked_joints"):
-            if k in r:
-                raise ProblemError(file, f"robot.{k}", "only for arms (robot.type is 'free')")
+def _build_robot(r: FreeRobot | ErdRobot | UrdfRobot, file: str, base: Path | None) -> Robot:
+    if isinstance(r, FreeRobot):
         return FreeCamera()
-    frame = r.get("camera_frame")
-    if frame is None:
-        raise ProblemError(file, "robot.camera_frame", "required for an arm: the frame the camera is mounted on")
-    mount = tuple(pin.SE3ToXYZQUAT(_pose(r.get("camera_mount", {}))))
-    locked = tuple(r.get("locked_joints", []))
-    if rtype == "example-robot-data":
-        if "urdf" in r:
-            raise ProblemError(file, "robot.urdf", "only with robot.type = 'urdf'")
-        name = r.get("name")
-        if name is None:
-            raise ProblemError(file, "robot.name", "required: an example-robot-data robot name (e.g. 'panda')")
+    frame = r.camera_frame
+    mount = tuple(pin.SE3ToXYZQUAT(r.camera_mount.se3))
+    dupes = sorted({j for j in r.locked_joints if r.locked_joints.count(j) > 1})
+    if dupes:
+        raise ProblemError(file, "robot.locked_joints", f"expected each joint once, got {', '.join(dupes)} twice")
+    locked = tuple(r.locked_joints)
+    if isinstance(r, ErdRobot):
         known = _known_erd_robots()
-        if known and name not in known:
-            raise ProblemError(file, "robot.name", f"unknown example-robot-data robot {name!r}")
+        if known and r.name not in known:
+            raise ProblemError(file, "robot.name", f"unknown example-robot-data robot {r.name!r}")
         loader = _erd_arm
-        args: tuple = (name,)
+        args: tuple = (r.name,)
     else:
-        if "name" in r:
-            raise ProblemError(file, "robot.name", "only with robot.type = 'example-robot-data'")
-        if "urdf" not in r:
-            raise ProblemError(file, "robot.urdf", "required: a URDF path relative to the problem file")
-        urdf = Path(r["urdf"])
+        urdf = Path(r.urdf)
         if not urdf.is_absolute() and base is not None:
             urdf = base / urdf
         if not urdf.is_file():
             raise ProblemError(file, "robot.urdf", f"no such file: {urdf}")
         loader, args = _urdf_arm, (str(urdf.resolve()),)
     try:
-        return loader(*args, frame, mount, locked)
+        robot = loader(*args, frame, mount, locked)
     except KeyError as exc:
         name = exc.args[0]
         if name == frame:
@@ -386,8 +261,11 @@ def _build_robot(r: dict, file: str, base: Path | None) -> Robot:
     except ProblemError:
         raise
     except Exception as exc:  # loaders raise assorted errors on a bad model or name
-        key = "robot.urdf" if rtype == "urdf" else "robot.name"
+        key = "robot.urdf" if isinstance(r, UrdfRobot) else "robot.name"
         raise ProblemError(file, key, f"could not load the robot model: {exc}") from exc
+    if robot.nv == 0:
+        raise ProblemError(file, "robot.locked_joints", "locks every joint; expected at least one joint to move")
+    return robot
 
 
 def _in_front(camera: PinholeCamera, oMc: pin.SE3, points: np.ndarray, file: str, key: str) -> np.ndarray:
@@ -413,119 +291,143 @@ def _check_q(robot: Robot, q: list, file: str, key: str) -> np.ndarray:
     return qa
 
 
+def _camera(c: Any, file: str) -> PinholeCamera:
+    cx = c.cx if c.cx is not None else c.width / 2
+    cy = c.cy if c.cy is not None else c.height / 2
+    for key, v, size in (("cx", cx, c.width), ("cy", cy, c.height)):
+        if not 0.0 <= v <= size:
+            raise ProblemError(file, f"camera.{key}", f"expected a principal point inside the image "
+                                                      f"(0 <= {key} <= {size}), got {v!r}")
+    return PinholeCamera(c.width, c.height, float(c.fx), float(c.fy), float(cx), float(cy),
+                         tuple(float(x) for x in c.distortion))
+
+
+def _check_feasible(f: ProblemFile, camera: PinholeCamera, robot: Robot, n_points: int, file: str) -> None:
+    """Cross-key ranges: what each key may hold given the others (DESIGN §3, issue 11.2-11.3)."""
+    lim, sim = f.limits, f.sim
+    half = min(camera.width, camera.height) / 2
+    if lim.image_margin_px >= half:
+        raise ProblemError(file, "limits.image_margin_px", f"expected a margin below half the image ({half:g} px "
+                                                           f"on {camera.width}x{camera.height}), got "
+                                                           f"{lim.image_margin_px!r}")
+    if not robot.is_free:
+        for key in ("v_max", "w_max"):
+            if math.isfinite(getattr(lim, key)):
+                raise ProblemError(file, f"limits.{key}", "only for the free camera; an arm's speed limits are "
+                                                          "robot.velocity_max (per joint; default: the URDF)")
+        iq, _ = robot.bounded_joints
+        if iq.size:
+            halves = (robot.position_upper[iq] - robot.position_lower[iq]) / 2
+            j = int(np.argmin(halves))
+            if lim.joint_margin_rad >= halves[j]:
+                name = robot.joint_names()[j] if j < len(robot.joint_names()) else str(j)
+                raise ProblemError(file, "limits.joint_margin_rad",
+                                   f"expected a margin below every joint's half-range (smallest: {name}, "
+                                   f"{halves[j]:.4f} rad), got {lim.joint_margin_rad!r}")
+    for i, (key, size) in enumerate((("cx", camera.width), ("cy", camera.height))):
+        if abs(sim.principal_error_px[i]) > size:
+            raise ProblemError(file, "sim.principal_error_px", f"expected |error| <= the image size ({size} px "
+                                                               f"for {key}), got {sim.principal_error_px[i]!r}")
+    if sim.dt > sim.t_max:
+        raise ProblemError(file, "sim.dt", f"expected dt <= t_max ({sim.t_max}), got {sim.dt}")
+    steps = math.ceil(sim.t_max / sim.dt - 1e-9)
+    if steps > MAX_STEPS:
+        raise ProblemError(file, "sim.t_max", f"expected t_max / dt <= {MAX_STEPS} control steps, got {steps:.3g} "
+                                              f"(sim.t_max = {sim.t_max:g} s, sim.dt = {sim.dt:g} s)")
+    if steps * f.plant.substeps > MAX_INTEGRATIONS:
+        raise ProblemError(file, "plant.substeps", f"expected t_max / dt * substeps <= {MAX_INTEGRATIONS}, got "
+                                                   f"{steps * f.plant.substeps:.3g}")
+    # per step the trajectory keeps pixels (true and measured), depths, q, command, executed velocity,
+    # pose and twist, in float64
+    per_step = 8 * (5 * n_points + robot.nq + 3 * robot.nv + 7 + 12 + 4)
+    if steps * per_step > MAX_TRAJECTORY_BYTES:
+        raise ProblemError(file, "sim.t_max", f"the trajectory would need about {steps * per_step / 1e9:.1f} GB "
+                                              f"({steps} steps x {n_points} points); expected at most "
+                                              f"{MAX_TRAJECTORY_BYTES / 1e9:.1f} GB (reduce sim.t_max or "
+                                              f"increase sim.dt)")
+
+
 def problem_from_dict(data: dict, path: Path | None = None, name: str | None = None) -> Problem:
     """Validate a problem's contents (as parsed from TOML) and resolve it."""
     file = str(path) if path else "<problem>"
-    validate_structure(data, file)
+    f = validate_file(data, file)
     base = path.parent if path else None
-    cam_d = data.get("camera", {})
-    width, height = cam_d.get("width", 640), cam_d.get("height", 480)
-    camera = PinholeCamera(width, height, float(cam_d.get("fx", 800.0)), float(cam_d.get("fy", 800.0)),
-                           float(cam_d.get("cx", width / 2)), float(cam_d.get("cy", height / 2)),
-                           tuple(float(x) for x in cam_d.get("distortion", (0.0,) * 5)))
-    robot = _build_robot(data.get("robot", {}), file, base)
-    if "target" not in data or "points" not in data["target"]:
-        raise ProblemError(file, "target.points", "required: the target points in the world frame")
-    points = np.asarray(data["target"]["points"], dtype=float)
+    camera = _camera(f.camera, file)
+    robot = _build_robot(f.robot, file, base)
+    points = np.asarray(f.target.points, dtype=float)
     spread = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
-    if spread[1] < 1e-6:  # coincident or collinear: no pose, no interaction matrix of full rank
+    if spread[1] < 1e-6 * max(1.0, spread[0]):  # coincident or collinear: no pose, no full-rank L
         raise ProblemError(file, "target.points", "expected at least 3 distinct, non-collinear points")
 
-    start = data.get("start", {})
     if robot.is_free:
-        if "camera" not in start:
+        if f.start.camera is None:
             raise ProblemError(file, "start.camera", "required for the free camera: the initial oMc")
-        q0 = FreeCamera.configuration(_pose(start["camera"]))
+        q0 = FreeCamera.configuration(f.start.camera.se3)
     else:
-        if start:
+        if f.start.camera is not None:
             raise ProblemError(file, "start.camera", "only for the free camera; an arm starts at robot.q0")
-        if "q0" not in data["robot"]:
-            raise ProblemError(file, "robot.q0", "required for an arm: the initial joint configuration")
-        q0 = _check_q(robot, data["robot"]["q0"], file, "robot.q0")
+        assert isinstance(f.robot, ErdRobot | UrdfRobot)
+        q0 = _check_q(robot, f.robot.q0, file, "robot.q0")
     _in_front(camera, robot.camera_pose(q0), points, file, "robot.q0" if not robot.is_free else "start.camera")
 
-    goal = data.get("goal", {})
-    given = [k for k in ("camera", "q", "pixels") if k in goal]
+    goal = f.goal
+    given = [k for k in ("camera", "q", "pixels") if getattr(goal, k) is not None]
     if len(given) != 1:
         raise ProblemError(file, "goal", f"expected exactly one of goal.camera, goal.q, goal.pixels; "
                                          f"got {len(given)}" + (f" ({', '.join(given)})" if given else ""))
     goal_q = None
-    if given[0] == "camera":
-        goal_pose = _pose(goal["camera"])
-    elif given[0] == "q":
+    if goal.camera is not None:
+        goal_pose = goal.camera.se3
+    elif goal.q is not None:
         if robot.is_free:
             raise ProblemError(file, "goal.q", "only for arms; the free camera's goal is goal.camera")
-        goal_q = _check_q(robot, goal["q"], file, "goal.q")
+        goal_q = _check_q(robot, goal.q, file, "goal.q")
         goal_pose = robot.camera_pose(goal_q)
     else:
-        uv = np.asarray(goal["pixels"], dtype=float)
+        uv = np.asarray(goal.pixels, dtype=float)
         if len(uv) != len(points):
             raise ProblemError(file, "goal.pixels", f"expected {len(points)} points (one per target point), "
                                                     f"got {len(uv)}")
         xy_goal = camera.to_normalised(uv)
         try:
-            goal_pose = estimate_pose(xy_goal, points)
-            residual = camera.project(goal_pose, points)
-            bad_fit = not residual.all_in_front or np.max(np.abs(camera.to_pixels(residual.xy) - uv)) > 1.0
+            with np.errstate(all="ignore"):
+                goal_pose = estimate_pose(xy_goal, points)
+                residual = camera.project(goal_pose, points)
+                bad_fit = (not residual.all_in_front
+                           or not np.max(np.abs(camera.to_pixels(residual.xy) - uv)) <= 1.0)
         except (np.linalg.LinAlgError, FloatingPointError, ValueError):
             bad_fit = True
         if bad_fit:
             raise ProblemError(file, "goal.pixels", "no camera pose projects target.points onto these pixels "
                                                     "(within 1 px); expected the image of the target at the goal")
     goal_depth = _in_front(camera, goal_pose, points, file, f"goal.{given[0]}")
-    goal_pixels = (np.asarray(goal["pixels"], dtype=float) if given[0] == "pixels"
+    goal_pixels = (np.asarray(goal.pixels, dtype=float) if goal.pixels is not None
                    else camera.to_pixels(camera.project(goal_pose, points).xy))
 
-    lim = data.get("limits", {})
-    limits = Limits(**{k: float(v) for k, v in lim.items()})
+    _check_feasible(f, camera, robot, len(points), file)
     if robot.is_free:
-        robot = FreeCamera(limits.v_max, limits.w_max)
-    for dotted, allowed in CHOICES.items():
-        section, key = dotted.split(".")
-        value = data.get(section, {}).get(key)
-        if value is not None and value not in allowed:
-            raise ProblemError(file, dotted, f"expected one of {', '.join(allowed)}, got {value!r}")
-    actuator_limits = _actuator_limits(robot, data.get("robot", {}), file)
-    plant = PlantSettings(**{k: (float(v) if k == "tracking_time_constant_s" else v)
-                             for k, v in data.get("plant", {}).items()})
-    perc_d = dict(data.get("perception", {}))
-    perc_d.setdefault("distortion", list(camera.distortion))  # the true lens defaults to the calibration
-    perc_d["distortion"] = tuple(float(x) for x in perc_d["distortion"])
-    for k in ("dot_radius_m", "image_noise", "blur_px", "exposure_s"):
-        if k in perc_d:
-            perc_d[k] = float(perc_d[k])
-    perception = PerceptionSettings(**perc_d)
-    sim_d = dict(data.get("sim", {}))
-    if "principal_error_px" in sim_d:
-        sim_d["principal_error_px"] = tuple(float(x) for x in sim_d["principal_error_px"])
-    if "mount_error" in sim_d:
-        sim_d["mount_error"] = _pose(sim_d["mount_error"])
-    for k in ("dt", "t_max", "tol_px", "noise_px", "focal_error"):
-        if k in sim_d:
-            sim_d[k] = float(sim_d[k])
-    sim = SimSettings(**sim_d)
-    if sim.dt > sim.t_max:
-        raise ProblemError(file, "sim.dt", f"expected dt <= t_max ({sim.t_max}), got {sim.dt}")
-    if sim.focal_error <= -1.0:
-        raise ProblemError(file, "sim.focal_error", "expected a relative error > -1")
-
+        robot = FreeCamera(f.limits.v_max, f.limits.w_max)
+    actuator_limits = _actuator_limits(robot, f.robot, file)
+    perception = f.perception
+    if perception.distortion is None:  # the true lens defaults to the calibration
+        perception = dataclasses.replace(perception, distortion=camera.distortion)
     return Problem(
-        name=name or data.get("name") or (path.stem if path else "problem"),
-        description=data.get("description", ""), tags=list(data.get("tags", [])), path=path, data=data,
+        name=name or f.name or (path.stem if path else "problem"),
+        description=f.description, tags=list(f.tags), path=path, data=data,
         camera=camera, robot=robot, target_points=points, q0=q0, goal_pose=goal_pose, goal_q=goal_q,
-        goal_pixels=goal_pixels, goal_depth=goal_depth, limits=limits, sim=sim, actuator_limits=actuator_limits,
-        plant=plant, perception=perception)
+        goal_pixels=goal_pixels, goal_depth=goal_depth, limits=f.limits, sim=f.sim,
+        actuator_limits=actuator_limits, plant=f.plant, perception=perception)
 
 
-def _actuator_limits(robot: Robot, r: dict, file: str) -> ActuatorLimits:
+def _actuator_limits(robot: Robot, r: FreeRobot | ErdRobot | UrdfRobot, file: str) -> ActuatorLimits:
     """[robot] velocity_max / acceleration_max / jerk_max, defaulting to the URDF and the data sheets."""
     nv = robot.nv
     sheet = None if robot.is_free else datasheet_for(robot.joint_names())
     sources = []
     resolved = {}
     for key, attr in (("velocity_max", "velocity"), ("acceleration_max", "acceleration"), ("jerk_max", "jerk")):
-        if key in r:
-            values = r[key]
+        values = getattr(r, key)
+        if values is not None:
             if len(values) != nv:
                 what = "vx vy vz wx wy wz" if robot.is_free else f"one per joint: {', '.join(robot.joint_names())}"
                 raise ProblemError(file, f"robot.{key}", f"expected {nv} values ({what}), got {len(values)}")

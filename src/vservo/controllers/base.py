@@ -10,30 +10,34 @@ import numpy as np
 
 from ..errors import ParameterError
 from ..problem import Problem
+from ..schema import check_param, value_expectation
 from ..state import ServoContext, ServoState
 
 
 @dataclass(frozen=True)
 class Param:
-    """A controller parameter: default, type, allowed values and a one-line doc."""
+    """A controller parameter: default, type, allowed values or range, and a one-line doc.
+
+    A float parameter must be finite (NaN and inf are refused), and within [minimum, maximum].
+    """
 
     default: Any
     doc: str
     choices: tuple | None = None
     minimum: float | None = None
+    maximum: float | None = None
 
     def coerce(self, controller: str, key: str, value: Any) -> Any:
-        kind = type(self.default)
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if self.default is not None and not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise ParameterError(controller, key, f"expected {kind.__name__}, got {value!r}")
-        if self.choices is not None and value not in self.choices:
-            raise ParameterError(controller, key, f"expected one of {', '.join(map(str, self.choices))}, "
-                                                  f"got {value!r}")
-        if self.minimum is not None and value < self.minimum:
-            raise ParameterError(controller, key, f"expected a value >= {self.minimum}, got {value!r}")
-        return value
+        """The validated value (an int is taken for a float); ParameterError says what was expected."""
+        try:
+            return check_param(self.default, value, self.choices, self.minimum, self.maximum)
+        except ValueError as exc:
+            raise ParameterError(controller, key, str(exc)) from None
+
+    @property
+    def expectation(self) -> str:
+        """What a value must be, in words."""
+        return value_expectation(self.default, self.choices, self.minimum, self.maximum)
 
 
 @dataclass
