@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
+import signal
 import sys
 import tomllib
 from pathlib import Path
 from typing import Any
 
-from .errors import ParameterError, ProblemError, UsageError, VservoError
-from .safety import check_output_path
+from .errors import InputError, ProblemError, UsageError, VservoError
+from .safety import check_output_path, dumps
 
 # Modules that add subcommands: each has add_parser(subparsers).
 _EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli")
@@ -20,7 +22,7 @@ _EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli")
 def parse_param(text: str) -> tuple[str, Any]:
     """``key=value`` with the value parsed as TOML (a bare word is taken as a string)."""
     if "=" not in text:
-        raise ParameterError("?", text, "expected key=value")
+        raise UsageError("--param", f"expected key=value, got {text!r}")
     key, raw = text.split("=", 1)
     key = key.strip()
     try:
@@ -34,9 +36,18 @@ def parse_params(items: list[str] | None) -> dict[str, Any]:
     return dict(parse_param(p) for p in items or [])
 
 
+def _num(v: Any, spec: str, unit: str = "") -> str:
+    """A metric for the summary: formatted, or "n/a" where the JSON holds null."""
+    return "n/a" if v is None else f"{v:{spec}}" + (f" {unit}" if unit else "")
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from . import load_problem, make_controller, simulate
 
+    # Every argument is checked before the run: a bad output path costs no simulation.
+    for path, flag in ((args.save, "--save"), (args.plot, "--plot")):
+        if path:
+            check_output_path(path, flag)
     problem = load_problem(args.problem)
     controller = make_controller(args.controller, **parse_params(args.param))
     traj = simulate(problem, controller)
@@ -48,23 +59,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         plot_run(traj, args.plot)
     if args.json:
-        print(json.dumps(m))
-    else:
-        print(f"{m['problem']} / {m['controller']}: {m['status']}"
-              + (f" in {m['time_to_converge_s']:.2f} s" if m["time_to_converge_s"] is not None else "")
-              + ("" if m["converged"] or m["status"] != "converged" else " (but a [limits] bound was violated)"))
-        if traj.message:
-            print(f"  {traj.message}")
-        rows = [("final error", f"{m['final_error_px']:.3f} px"), ("max retreat", f"{m['max_retreat_m']:.4f} m"),
-                ("min image margin", f"{m['min_image_margin_px']:.1f} px"),
-                ("violations", f"visibility {m['visibility_violation_px']:.2f} px, joints "
-                               f"{m['joint_limit_violation_rad']:.4f} rad, retreat {m['retreat_violation_m']:.4f} m"),
-                ("camera path", f"{m['camera_path_m']:.3f} m"), ("image path", f"{m['image_path_px']:.1f} px"),
-                ("steps", str(m["steps"])),
-                ("step time", f"median {m['step_time_us']['median']:.1f} us, p99 {m['step_time_us']['p99']:.1f} us"),
-                ("min perceptibility", f"{m['min_perceptibility']:.4g}")]
-        for k, v in rows:
-            print(f"  {k:<20} {v}")
+        print(dumps(m))
+        return 0
+    print(f"{m['problem']} / {m['controller']}: {m['status']}"
+          + (f" in {m['time_to_converge_s']:.2f} s" if m["time_to_converge_s"] is not None else "")
+          + ("" if m["converged"] or m["status"] != "converged" else " (but a [limits] bound was violated)"))
+    if traj.message:
+        print(f"  {traj.message}")
+    final = (_num(m["final_error_px"], ".3f", "px") if m["final_error_px"] is not None
+             else f"none ({m.get('final_error_reason')})")
+    st = m["step_time_us"]
+    rows = [("final error", final), ("max retreat", _num(m["max_retreat_m"], ".4f", "m")),
+            ("min image margin", _num(m["min_image_margin_px"], ".1f", "px")),
+            ("violations", f"visibility {_num(m['visibility_violation_px'], '.2f', 'px')}, joints "
+                           f"{_num(m['joint_limit_violation_rad'], '.4f', 'rad')}, retreat "
+                           f"{_num(m['retreat_violation_m'], '.4f', 'm')}"),
+            ("camera path", _num(m["camera_path_m"], ".3f", "m")),
+            ("image path", _num(m["image_path_px"], ".1f", "px")),
+            ("steps", str(m["steps"])),
+            ("step time", f"median {_num(st['median'], '.1f', 'us')}, p99 {_num(st['p99'], '.1f', 'us')}"),
+            ("min perceptibility", _num(m["min_perceptibility"], ".4g"))]
+    for k, v in rows:
+        print(f"  {k:<20} {v}")
     return 0
 
 
@@ -102,12 +118,33 @@ def _cmd_controllers(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_rows() -> list[str]:
+    from .controllers import available_controllers
+
+    return [row for cls in available_controllers().values() for row in cls.bench_variants()]
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
+    # bench's arguments are checked here, before any state is recorded
+    for flag, value in (("--steps", args.steps), ("--repeat", args.repeat)):
+        if value < 1:
+            raise UsageError(flag, f"expected an integer >= 1, got {value}")
+    only = None
+    if args.controllers is not None:
+        only = [c.strip() for c in args.controllers.split(",") if c.strip()]
+        rows = _bench_rows()
+        unknown = [c for c in only if c not in rows]
+        if unknown or not only:
+            raise UsageError("--controllers", f"unknown row(s) {', '.join(unknown) or repr(args.controllers)} "
+                                              f"(expected a comma-separated subset of: {', '.join(rows)})")
+    if args.problem:
+        from .problem import load_problem
+
+        load_problem(args.problem)  # a bad file: exit 2 naming it, before the bench starts
     from .bench import DEFAULT_BENCH_PROBLEM, format_table, run_bench
 
-    only = args.controllers.split(",") if args.controllers else None
     result = run_bench(args.problem or DEFAULT_BENCH_PROBLEM, steps=args.steps, only=only, repeat=args.repeat)
-    print(json.dumps(result, indent=1) if args.json else format_table(result))
+    print(dumps(result, indent=1) if args.json else format_table(result))
     return 0
 
 
@@ -164,18 +201,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _is_bad_input(exc: VservoError) -> bool:
+    """Errors that mean bad input (exit 2): InputError, and a results file that is not one."""
+    if isinstance(exc, InputError):
+        return True
+    try:
+        from .sweep.store import StoreError
+    except ImportError:  # pragma: no cover (the sweep extras are part of the package)
+        return False
+    return isinstance(exc, StoreError)
+
+
+def _broken_pipe() -> int:
+    """The reader of our output went away (``vservo problems | head -1``): stop quietly, as Unix tools do."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush must not raise again
+    except (OSError, ValueError):  # stdout without a file descriptor (captured in tests)
+        pass
+    return 128 + signal.SIGPIPE
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit 0 when the command completed, 2 for bad input, 1 for an internal error."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
-    except (ProblemError, ParameterError, UsageError) as exc:
-        print(f"vservo: error: {exc}", file=sys.stderr)
-        return 2
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        return _broken_pipe()
     except VservoError as exc:
         print(f"vservo: error: {exc}", file=sys.stderr)
-        return 1
+        return 2 if _is_bad_input(exc) else 1
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # noqa: BLE001

@@ -7,23 +7,31 @@ class VservoError(Exception):
     """Root of every error vservo raises on purpose."""
 
 
-class ProblemError(VservoError, ValueError):
+class InputError(VservoError, ValueError):
+    """Bad input from the user (a file, a key, an argument): the command line exits 2."""
+
+
+class ProblemError(InputError):
     """A problem file (or a problem override) is invalid.
 
-    Attributes name the file, the key (dotted, e.g. ``robot.q0``) and what was expected.
+    Attributes name the file, the key (dotted, e.g. ``robot.q0``) and what was expected. A key that
+    starts with ``-`` is a command-line argument (``--suite``) and is named as such.
     """
 
     def __init__(self, file: str | None, key: str | None, message: str) -> None:
         self.file = file
         self.key = key
         self.detail = message
-        where = file or "<problem>"
-        if key:
-            where += f": key '{key}'"
+        if key and key.startswith("-") and file is None:
+            where = key
+        else:
+            where = file or "<problem>"
+            if key:
+                where += f": key '{key}'"
         super().__init__(f"{where}: {message}")
 
 
-class ParameterError(VservoError, ValueError):
+class ParameterError(InputError):
     """A controller name or controller parameter is invalid."""
 
     def __init__(self, controller: str, key: str | None, message: str) -> None:
@@ -43,7 +51,7 @@ class SolverError(VservoError, RuntimeError):
         super().__init__(f"solver '{solver}': {message}")
 
 
-class UsageError(VservoError, ValueError):
+class UsageError(InputError):
     """A command-line argument is invalid (the CLI exits 2): names the argument and what was expected."""
 
     def __init__(self, argument: str, message: str) -> None:

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from .features import interaction_matrix, perceptibility
+from .safety import json_safe
 from .trajectory import Trajectory
 
 # A bound counts as violated only beyond these (DESIGN §4).
@@ -27,7 +28,7 @@ class Metrics:
     status: str
     converged: bool
     time_to_converge_s: float | None
-    final_error_px: float
+    final_error_px: float | None  # None when no feature is measurable at the end: see final_error_reason
     max_retreat_m: float
     min_image_margin_px: float
     visibility_violation_px: float
@@ -38,9 +39,11 @@ class Metrics:
     steps: int
     step_time_us: dict[str, float]
     min_perceptibility: float
+    final_error_reason: str | None = None  # why final_error_px is None
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The JSON object of ``vservo run --json``: strict JSON (non-finite values become None)."""
+        return json_safe(asdict(self))
 
     @classmethod
     def keys(cls) -> list[str]:
@@ -99,7 +102,10 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         problem=p.name, controller=traj.controller, params=dict(traj.params), status=traj.status,
         converged=bool(converged),
         time_to_converge_s=float(traj.t[-1]) if traj.status == "converged" else None,
-        final_error_px=_finite_or(final_err, 1e9), max_retreat_m=_finite_or(max_retreat, 1e9),
+        final_error_px=final_err if math.isfinite(final_err) else None,
+        final_error_reason=None if math.isfinite(final_err) else "no feature measurable in the last frame "
+                                                                  "(behind the camera or not found)",
+        max_retreat_m=_finite_or(max_retreat, 1e9),
         min_image_margin_px=_finite_or(min_margin, -1e9), visibility_violation_px=_finite_or(vis_violation, 1e9),
         joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
         camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),

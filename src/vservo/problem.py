@@ -60,6 +60,10 @@ DETECTORS = CHOICES["perception.detector"]
 MAX_STEPS = 1_000_000
 MAX_INTEGRATIONS = 10_000_000
 MAX_TRAJECTORY_BYTES = 2 * 1024**3
+# Per-step Python overhead of the recording (arrays' headers, the step-info dict); with the payload the
+# estimate gives 2.6 kB per step for 4 points on the free camera, where tracemalloc measured a peak of
+# 2.3 kB per step (visp/trans-x-pure, 1000 steps).
+STEP_OVERHEAD_BYTES = 1500
 
 
 @dataclass(frozen=True)
@@ -337,9 +341,10 @@ def _check_feasible(f: ProblemFile, camera: PinholeCamera, robot: Robot, n_point
     if steps * f.plant.substeps > MAX_INTEGRATIONS:
         raise ProblemError(file, "plant.substeps", f"expected t_max / dt * substeps <= {MAX_INTEGRATIONS}, got "
                                                    f"{steps * f.plant.substeps:.3g}")
-    # per step the trajectory keeps pixels (true and measured), depths, q, command, executed velocity,
-    # pose and twist, in float64
-    per_step = 8 * (5 * n_points + robot.nq + 3 * robot.nv + 7 + 12 + 4)
+    # per step the trajectory keeps, in float64, pixels (true and measured), depths (true and used), q,
+    # the command, the pose (4x4), the twist, times, and a step-info record; while the run lasts these
+    # are lists of small arrays (twice the payload, plus per-object overhead)
+    per_step = 2 * 8 * (6 * n_points + robot.nq + 2 * robot.nv + 24) + STEP_OVERHEAD_BYTES
     if steps * per_step > MAX_TRAJECTORY_BYTES:
         raise ProblemError(file, "sim.t_max", f"the trajectory would need about {steps * per_step / 1e9:.1f} GB "
                                               f"({steps} steps x {n_points} points); expected at most "
