@@ -79,9 +79,12 @@ def test_consecutive_failed_steps_end_the_run_and_stop_the_robot() -> None:
     assert np.allclose(traj.qdot[2:], 0.0) and not np.allclose(traj.qdot[:2], 0.0)
 
 
-def test_non_finite_command_is_diverged() -> None:
+def test_non_finite_command_stops_the_robot_as_failed_steps() -> None:
+    # Controller.step never returns a non-finite command (issue 11.9): it stops the robot and counts
+    # the step as failed, so the run ends as solver_failed after max_failures such steps
     traj = simulate(_short(), Constant([np.nan, 0, 0, 0, 0, 0]))
-    assert traj.status == "diverged"
+    assert traj.status == "solver_failed" and "non-finite command" in traj.message
+    assert np.all(np.isfinite(traj.qdot)) and np.allclose(traj.qdot, 0.0)
     _layout_ok(traj)
 
 

@@ -112,6 +112,7 @@ class DepthEstimator:
         self.info = np.full(n, self.prior_weight)
         self.moment = self.prior * self.prior_weight
         self._prev_xy: np.ndarray | None = None
+        self._last_xy = np.full((n, 2), np.nan)  # last position each point was seen at
         self._prev_twist: np.ndarray | None = None
 
     @property
@@ -120,25 +121,39 @@ class DepthEstimator:
         return 1.0 / np.clip(inv, 1.0 / self.max_depth, 1.0 / self.min_depth)
 
     def update(self, xy: np.ndarray, dt: float) -> np.ndarray:
-        """Fold in the motion from the previous measurement under the previous twist; return depths."""
+        """Fold in the motion from the previous measurement under the previous twist; return depths.
+
+        A NaN row is a point not seen in this frame: it gives no sample (nor does the frame after it),
+        and its estimate is carried along with the twist from where it was last seen.
+        """
+        xy = np.asarray(xy, dtype=float)
+        seen = np.isfinite(xy).all(axis=1)
         if self._prev_xy is not None and self._prev_twist is not None and dt > 0:
-            xm = 0.5 * (xy + self._prev_xy)  # midpoint: second-order accurate over the step
             v, w = self._prev_twist[:3], self._prev_twist[3:]
-            Lw = interaction_matrix(xm, np.ones(len(xm)))[:, 3:].reshape(-1, 2, 3)
-            b = (xy - self._prev_xy) / dt - Lw @ w
-            a = np.stack([-v[0] + xm[:, 0] * v[2], -v[1] + xm[:, 1] * v[2]], axis=-1)
-            self._predict(self._prev_xy, v, w, 0.5 * dt)  # to the midpoint, where the sample applies
-            self.info = self.forgetting * self.info + np.sum(a * a, axis=1)
-            self.moment = self.forgetting * self.moment + np.sum(a * b, axis=1)
-            self._predict(xm, v, w, 0.5 * dt)
+            both = seen & np.isfinite(self._prev_xy).all(axis=1)
+            if both.any():
+                prev, cur = self._prev_xy[both], xy[both]
+                xm = 0.5 * (cur + prev)  # midpoint: second-order accurate over the step
+                Lw = interaction_matrix(xm, np.ones(len(xm)))[:, 3:].reshape(-1, 2, 3)
+                b = (cur - prev) / dt - Lw @ w
+                a = np.stack([-v[0] + xm[:, 0] * v[2], -v[1] + xm[:, 1] * v[2]], axis=-1)
+                self._predict(prev, v, w, 0.5 * dt, both)  # to the midpoint, where the sample applies
+                self.info[both] = self.forgetting * self.info[both] + np.sum(a * a, axis=1)
+                self.moment[both] = self.forgetting * self.moment[both] + np.sum(a * b, axis=1)
+                self._predict(xm, v, w, 0.5 * dt, both)
+            others = ~both & np.isfinite(self._last_xy).all(axis=1)
+            if others.any():  # not seen in both frames: carried along from the last known position
+                self._predict(self._last_xy[others], v, w, dt, others)
         self._prev_xy = xy.copy()
+        self._last_xy[seen] = xy[seen]
         return self.depth
 
-    def _predict(self, xy: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> None:
-        rho = self.moment / self.info
+    def _predict(self, xy: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float, rows: np.ndarray) -> None:
+        rho = self.moment[rows] / self.info[rows]
         rho = rho + dt * rho * (rho * v[2] + w[0] * xy[:, 1] - w[1] * xy[:, 0])
-        self.moment = rho * self.info
+        self.moment[rows] = rho * self.info[rows]
 
     def commanded(self, twist: np.ndarray) -> None:
-        """Record the camera twist applied until the next measurement."""
-        self._prev_twist = np.asarray(twist, dtype=float).copy()
+        """Record the camera twist applied until the next measurement (a non-finite twist counts as zero)."""
+        tw = np.asarray(twist, dtype=float).copy()
+        self._prev_twist = tw if np.all(np.isfinite(tw)) else np.zeros_like(tw)

@@ -61,6 +61,11 @@ def estimate_pose(xy: np.ndarray, points_o: np.ndarray, guess: pin.SE3 | None = 
     """
     points_o = np.asarray(points_o, dtype=float)
     xy = np.asarray(xy, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2 or points_o.shape != (len(xy), 3) or len(xy) < 3:
+        raise ValueError(f"estimate_pose: expected xy (m, 2) and points (m, 3) with m >= 3, got {xy.shape} "
+                         f"and {points_o.shape}")
+    if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(points_o))):
+        raise ValueError("estimate_pose: expected finite image points and target points (drop the missing ones)")
     oMc = _initial_pose(xy, points_o) if guess is None else guess.copy()
     target = xy.ravel()
     for _ in range(iterations):
@@ -73,7 +78,12 @@ def estimate_pose(xy: np.ndarray, points_o: np.ndarray, guess: pin.SE3 | None = 
         proj = pc[:, :2] / z[:, None]
         e = proj.ravel() - target
         L = interaction_matrix(proj, z)
-        step = -np.linalg.lstsq(L, e, rcond=None)[0]
+        try:
+            step = -np.linalg.lstsq(L, e, rcond=None)[0]
+        except np.linalg.LinAlgError:  # a degenerate view: keep the last pose
+            break
+        if not np.all(np.isfinite(step)):
+            break
         oMc = oMc * pin.exp6(pin.Motion(step))
         if float(step @ step) < tol:
             break

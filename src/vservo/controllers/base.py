@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..errors import ParameterError
+from ..errors import InsufficientFeatures, ParameterError
 from ..problem import Problem
 from ..schema import check_param, value_expectation
 from ..state import ServoContext, ServoState
@@ -46,6 +46,7 @@ class StepInfo:
 
     failed: bool = False
     message: str = ""
+    unusable: bool = False  # too few features in this frame: the controller stopped the robot
     active: list[str] = field(default_factory=list)
     relaxed: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -100,8 +101,15 @@ class Controller(ABC):
         """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,)."""
         if self.ctx is None:
             raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
-        state = self.ctx.observe(pixels, q, depths)
-        u = self.compute(state)
+        try:
+            state = self.ctx.observe(pixels, q, depths)
+        except InsufficientFeatures as exc:  # stop the robot for this frame
+            self.last_info = StepInfo(unusable=True, message=str(exc))
+            return np.zeros(self.robot.nv)
+        u = np.asarray(self.compute(state), dtype=float)
+        if not np.all(np.isfinite(u)):  # never command a non-finite velocity: stop, count as failed
+            self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
+            u = np.zeros(self.robot.nv)
         self.ctx.commanded(state.J @ u)
         return u
 

@@ -56,16 +56,17 @@ class IBVS(TwistController):
         mode = self.params["interaction"]
         if mode == "current":
             return state.L
+        L_star = self.ctx.desired_interaction(state.index)  # the goal's rows of the features in this frame
         if mode == "desired":
-            return self.ctx.L_star
-        return 0.5 * (state.L + self.ctx.L_star)
+            return L_star
+        return 0.5 * (state.L + L_star)
 
     def twist(self, state: ServoState) -> np.ndarray:
         p = self.params
         gain = p["gain"]
         if p["adaptive"]:
             gain = adaptive_gain(float(np.linalg.norm(state.e)), p["gain_zero"], p["gain"], p["slope_zero"])
-        if self._desired_inverse is not None:
+        if self._desired_inverse is not None and state.index.size == self.ctx.n:
             direction = self._desired_inverse @ state.e
         elif p["inverse"] == "pinv":
             direction = solve_least_squares(self.interaction(state), state.e)

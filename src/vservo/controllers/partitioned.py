@@ -56,6 +56,8 @@ class Partitioned(TwistController):
         self.sigma_star = polygon_sigma(self.ctx.xy_star)
         self._pair: tuple[int, int] | None = None
         self._angle_error: float | None = None
+        self._index: np.ndarray | None = None  # the features of the last step (pair indices refer to them)
+        self._xy_star = self.ctx.xy_star
 
     def select_pair(self, xy: np.ndarray) -> tuple[int, int]:
         """The longest segment between two features, kept until another is longer by ``hysteresis``."""
@@ -70,8 +72,14 @@ class Partitioned(TwistController):
 
     def z_twist(self, state: ServoState) -> tuple[float, float, tuple[int, int]]:
         """(v_z, w_z, segment pair) of the z-part of the law."""
+        if self._index is None or not np.array_equal(self._index, state.index):
+            # another subset of features: the goal's segment and polygon of the same subset
+            self._index = state.index.copy()
+            self._xy_star = self.ctx.goal_xy(state.index)
+            self.sigma_star = polygon_sigma(self._xy_star)
+            self._pair, self._angle_error = None, None
         pair = self.select_pair(state.xy)
-        raw = segment_angle(state.xy, pair) - segment_angle(self.ctx.xy_star, pair)
+        raw = segment_angle(state.xy, pair) - segment_angle(self._xy_star, pair)
         if self._angle_error is None:
             err = wrap_angle(raw)
         else:  # continuous in time: a step never jumps between +pi and -pi

@@ -30,7 +30,10 @@ class PBVS(TwistController):
         self._estimate: pin.SE3 | None = None
 
     def twist(self, state: ServoState) -> np.ndarray:
-        oMc = estimate_pose(state.xy, self.problem.target_points, self._estimate)
+        guess = self._estimate
+        if guess is None and state.index.size < 4:  # too few points for the linear initial pose
+            guess = self.oMc_star
+        oMc = estimate_pose(state.xy, self.problem.target_points[state.index], guess)
         self._estimate = oMc
         cdMc = self.oMc_star.actInv(oMc)
         t, R = cdMc.translation, cdMc.rotation
