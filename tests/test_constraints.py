@@ -31,9 +31,9 @@ def free(problems_dir):
                         {"limits.v_max": 0.5, "limits.w_max": 1.0})
 
 
-def observe(problem, q) -> ServoState:
-    """The controller's state at configuration q (true projection, current depths)."""
-    oMc = problem.robot.camera_pose(q)
+def observe(problem, q, view_q=None) -> ServoState:
+    """The controller's state at configuration q (true projection at ``view_q``, default q; current depths)."""
+    oMc = problem.robot.camera_pose(q if view_q is None else view_q)
     proj = problem.camera.project(oMc, problem.target_points)
     return ServoContext(problem).observe(problem.camera.to_pixels(proj.xy), q, proj.depth)
 
@@ -131,7 +131,8 @@ def test_joint_position_beyond_margin_asks_back_within_velocity_limits(panda):
     con = JointPositionLimit.from_problem(panda, gain=0.5)
     q = panda.q0.copy()
     q[3] = panda.robot.position_upper[3] - 0.001  # inside the model's limit, beyond the 0.05 rad margin
-    lo, hi = con.bounds(observe(panda, q), 0.01)
+    # (the target is behind the camera there: the features are those seen from q0, only q matters here)
+    lo, hi = con.bounds(observe(panda, q, view_q=panda.q0), 0.01)
     vlim = panda.robot.velocity_limit
     assert hi[3] < 0.0 and hi[3] >= -0.5 * vlim[3]  # must come back, and can within the velocity limit
     assert lo[3] <= hi[3]

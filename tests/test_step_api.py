@@ -60,6 +60,8 @@ def test_q_of_the_wrong_length_or_type_is_a_clear_value_error() -> None:
         c.step(px, ["x"] * 7, d)
     with pytest.raises(ValueError, match="q: expected finite"):
         c.step(px, [np.nan] * 7, d)
+    with pytest.raises(ValueError, match="non-zero quaternion"):
+        controller("ibvs", FREE).step(*measure(FREE, FREE.q0)[:1], [0.0] * 7, measure(FREE, FREE.q0)[1])
     with pytest.raises(ValueError, match=r"\(7,\) \(x, y, z, quaternion\)"):
         controller("ibvs", FREE).step(*measure(FREE, FREE.q0)[:1], FREE.q0[:6], measure(FREE, FREE.q0)[1])
 

@@ -107,6 +107,8 @@ class ServoContext:
         qa = _array(q, (nq,), "q", "(nq,)" if not self.robot.is_free else "(7,) (x, y, z, quaternion)")
         if not np.all(np.isfinite(qa)):
             raise ValueError(f"q: expected finite values, got {qa.tolist()}")
+        if self.robot.is_free and not np.linalg.norm(qa[3:]) > 1e-9:
+            raise ValueError(f"q: expected a non-zero quaternion in q[3:] (x, y, z, w), got {qa[3:].tolist()}")
         return qa
 
     def observe(self, pixels: np.ndarray, q: np.ndarray, depths: np.ndarray | None = None) -> ServoState:
