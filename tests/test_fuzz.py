@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from vservo import load_problem, make_controller
@@ -109,7 +109,9 @@ def test_fuzz_problem_files_load_sane_or_raise_problem_error_naming_a_key(tmp_pa
         assert exc.file == str(path)
         assert exc.key is None or exc.key.split(".")[0] in SCHEMA or exc.key in SCHEMA[""] or "." not in exc.key
         assert exc.detail
+        event("refused")
         return
+    event("loaded")
     assert np.all(np.isfinite(p.goal_pixels)) and np.all(p.goal_depth > 0) and np.all(np.isfinite(p.q0))
     assert p.sim.t_max / p.sim.dt <= MAX_STEPS + 1
     assert p.limits.image_margin_px < min(p.camera.width, p.camera.height) / 2
@@ -228,12 +230,16 @@ def test_fuzz_step_api_returns_finite_commands_or_a_value_error(name: str, frame
         u = c.step(px, q, depth)
     except ValueError as exc:
         assert "expected" in str(exc)
+        event("ValueError")
         return
+    event("unusable frame" if c.last_info.unusable else "command")
     assert u.shape == (p.robot.nv,) and np.all(np.isfinite(u))
-    if p.sim.depth == "estimated":  # the estimate carries history: a good frame gives a finite command
+    if p.sim.depth == "estimated" or name == "partitioned":
+        # the depth estimate and the partitioned law's segment (hysteresis) carry history: a good frame
+        # gives a finite command
         proj = p.camera.project(p.start_pose, p.target_points)
-        assert np.all(np.isfinite(c.step(p.camera.to_pixels(proj.xy), p.q0, None)))
-        assert np.all(np.isfinite(c.ctx.estimator.depth))
+        assert np.all(np.isfinite(c.step(p.camera.to_pixels(proj.xy), p.q0, proj.depth)))
+        assert c.ctx.estimator is None or np.all(np.isfinite(c.ctx.estimator.depth))
         return
     # a good frame after this one gives the command of a fresh controller on that frame
     proj = p.camera.project(p.start_pose, p.target_points)

@@ -125,7 +125,8 @@ class ServoContext:
         xy = self.camera.to_normalised(pixels)
         if self.depth_policy == "current":
             if depths is None:
-                raise ValueError("depth policy 'current' needs the measured depths (pass depths=...)")
+                raise ValueError("depths: expected the measured depths (n,) under depth policy 'current' "
+                                 "(pass depths=...)")
             depth_all = _array(depths, (n,), "depths", "(n,)")
             with np.errstate(invalid="ignore"):
                 usable &= np.isfinite(depth_all) & (depth_all > 0)
