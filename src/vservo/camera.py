@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
@@ -43,6 +43,9 @@ class PinholeCamera:
     cx: float
     cy: float
     distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    _c: np.ndarray = field(init=False, repr=False, compare=False)
+    _f: np.ndarray = field(init=False, repr=False, compare=False)
+    _inv_f: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # precomputed for the per-step conversions

@@ -23,7 +23,7 @@ def _initial_pose(xy: np.ndarray, points_o: np.ndarray) -> pin.SE3:
         if np.linalg.det(Rp) < 0:
             Rp[:, 2] *= -1
         ab = (points_o - centroid) @ Rp[:, :2]
-        rows = []
+        rows: list = []
         for (a, b), (x, y) in zip(ab, xy, strict=True):
             rows.append([a, b, 1, 0, 0, 0, -x * a, -x * b, -x])
             rows.append([0, 0, 0, a, b, 1, -y * a, -y * b, -y])
@@ -38,12 +38,12 @@ def _initial_pose(xy: np.ndarray, points_o: np.ndarray) -> pin.SE3:
         cMp = pin.SE3(R, t * 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1])))
         oMp = pin.SE3(Rp, centroid)
         return oMp * cMp.inverse()
-    rows = []
+    rows_dlt: list = []
     for P, (x, y) in zip(points_o, xy, strict=True):
         X = np.append(P, 1.0)
-        rows.append(np.concatenate([X, np.zeros(4), -x * X]))
-        rows.append(np.concatenate([np.zeros(4), X, -y * X]))
-    Pm = np.linalg.svd(np.asarray(rows))[2][-1].reshape(3, 4)
+        rows_dlt.append(np.concatenate([X, np.zeros(4), -x * X]))
+        rows_dlt.append(np.concatenate([np.zeros(4), X, -y * X]))
+    Pm = np.linalg.svd(np.asarray(rows_dlt))[2][-1].reshape(3, 4)
     scale = np.cbrt(np.linalg.det(Pm[:, :3]))
     Pm /= scale
     U, _, Vt2 = np.linalg.svd(Pm[:, :3])

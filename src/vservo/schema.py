@@ -30,16 +30,9 @@ class Expect:
     text: str
 
 
-def _num(text: str, **bounds: Any) -> Any:
-    finite = bounds.pop("finite", True)
-    return Annotated[float, Strict(), Field(allow_inf_nan=not finite, **bounds), Expect(text)]
-
-
-def _int(text: str, **bounds: Any) -> Any:
-    return Annotated[int, Strict(), Field(**bounds), Expect(text)]
-
-
-_F = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+F = Annotated[float, Strict(), Field(allow_inf_nan=False)]  # a finite number (an int is taken)
+FI = Annotated[float, Strict()]  # a number, inf allowed (NaN fails every bound)
+I = Annotated[int, Strict()]  # noqa: E741 (an integer, not a bool)
 Str = Annotated[str, Strict(), Expect("a string")]
 StrList = Annotated[list[Annotated[str, Strict()]], Expect("a list of strings")]
 Coordinate = Annotated[float, Strict(), Field(allow_inf_nan=False, ge=-1e4, le=1e4)]
@@ -84,10 +77,13 @@ class Pose:
 PoseField = Annotated[Pose, Expect(_POSE_TEXT)]
 
 
-def _doc(text: str, default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING) -> Any:
+def _doc(text: str, default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING,
+         expect: str | None = None) -> Any:
+    """A field with its doc (for the JSON Schema) and, for numbers, its expectation in words (for errors)."""
+    meta = {"doc": text} if expect is None else {"doc": text, "expect": expect}
     if factory is not dataclasses.MISSING:
-        return field(default_factory=factory, metadata={"doc": text})
-    return field(default=default, metadata={"doc": text})
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 # --- sections -----------------------------------------------------------------------------------
@@ -95,14 +91,15 @@ def _doc(text: str, default: Any = dataclasses.MISSING, factory: Any = dataclass
 class CameraSection:
     """[camera]: pinhole intrinsics in pixels and the lens calibration."""
 
-    width: _int("a positive integer (<= 100000)", gt=0, le=100_000) = _doc("image width, px", 640)
-    height: _int("a positive integer (<= 100000)", gt=0, le=100_000) = _doc("image height, px", 480)
-    fx: _num("a positive number (<= 1e7)", gt=0, le=1e7) = _doc("focal length, px", 800.0)
-    fy: _num("a positive number (<= 1e7)", gt=0, le=1e7) = _doc("focal length, px", 800.0)
-    cx: _num("a number inside the image: 0 <= cx <= width", ge=0, le=100_000) | None = _doc(
-        "principal point, px (width / 2)", None)
-    cy: _num("a number inside the image: 0 <= cy <= height", ge=0, le=100_000) | None = _doc(
-        "principal point, px (height / 2)", None)
+    width: Annotated[I, Field(gt=0, le=100_000)] = _doc("image width, px", 640, expect="a positive integer (<= 100000)")
+    height: Annotated[I, Field(gt=0, le=100_000)] = _doc(
+        "image height, px", 480, expect="a positive integer (<= 100000)")
+    fx: Annotated[F, Field(gt=0, le=1e7)] = _doc("focal length, px", 800.0, expect="a positive number (<= 1e7)")
+    fy: Annotated[F, Field(gt=0, le=1e7)] = _doc("focal length, px", 800.0, expect="a positive number (<= 1e7)")
+    cx: Annotated[F, Field(ge=0, le=100_000)] | None = _doc(
+        "principal point, px (width / 2)", None, expect="a number inside the image: 0 <= cx <= width")
+    cy: Annotated[F, Field(ge=0, le=100_000)] | None = _doc(
+        "principal point, px (height / 2)", None, expect="a number inside the image: 0 <= cy <= height")
     distortion: Distortion = _doc("k1 k2 p1 p2 k3 (OpenCV order): the calibration", (0.0,) * 5)
 
 
@@ -183,34 +180,39 @@ class GoalSection:
 class Limits:
     """The bounds every controller is judged by (DESIGN §3 [limits])."""
 
-    image_margin_px: _num("a number >= 0, below half the image", ge=0) = _doc("visibility bound, px", 0.0)
-    retreat_max_m: _num("a number >= 0 (inf: unbounded)", ge=0, finite=False) = _doc(
-        "camera retreat bound, m", math.inf)
-    joint_margin_rad: _num("a number >= 0, below every joint's half-range", ge=0) = _doc(
-        "keep this far inside the model's position limits, rad", 0.0)
-    v_max: _num("a positive number (inf: unbounded)", gt=0, finite=False) = _doc(
-        "free camera linear speed bound, m/s (free camera only)", math.inf)
-    w_max: _num("a positive number (inf: unbounded)", gt=0, finite=False) = _doc(
-        "free camera angular speed bound, rad/s (free camera only)", math.inf)
+    image_margin_px: Annotated[F, Field(ge=0)] = _doc(
+        "visibility bound, px", 0.0, expect="a number >= 0, below half the image")
+    retreat_max_m: Annotated[FI, Field(ge=0)] = _doc(
+        "camera retreat bound, m", math.inf, expect="a number >= 0 (inf: unbounded)")
+    joint_margin_rad: Annotated[F, Field(ge=0)] = _doc(
+        "keep this far inside the model's position limits, rad", 0.0,
+        expect="a number >= 0, below every joint's half-range")
+    v_max: Annotated[FI, Field(gt=0)] = _doc(
+        "free camera linear speed bound, m/s (free camera only)", math.inf,
+        expect="a positive number (inf: unbounded)")
+    w_max: Annotated[FI, Field(gt=0)] = _doc(
+        "free camera angular speed bound, rad/s (free camera only)", math.inf,
+        expect="a positive number (inf: unbounded)")
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class SimSettings:
     """Closed-loop settings (DESIGN §3 [sim]) plus calibration errors seen only by the controller."""
 
-    dt: _num("a control period >= 1e-5 s", ge=1e-5, le=1e3) = _doc("control period, s", 0.01)
-    t_max: _num("a positive number of seconds", gt=0) = _doc("run length, s", 10.0)
-    tol_px: _num("a positive number (<= 1e4)", gt=0, le=1e4) = _doc(
-        "converged when every feature is within tol_px of its goal", 0.5)
-    noise_px: _num("a number >= 0 (<= 1e4)", ge=0, le=1e4) = _doc("Gaussian pixel noise, sigma in px", 0.0)
+    dt: Annotated[F, Field(ge=1e-5, le=1e3)] = _doc("control period, s", 0.01, expect="a control period >= 1e-5 s")
+    t_max: Annotated[F, Field(gt=0)] = _doc("run length, s", 10.0, expect="a positive number of seconds")
+    tol_px: Annotated[F, Field(gt=0, le=1e4)] = _doc(
+        "converged when every feature is within tol_px of its goal", 0.5, expect="a positive number (<= 1e4)")
+    noise_px: Annotated[F, Field(ge=0, le=1e4)] = _doc(
+        "Gaussian pixel noise, sigma in px", 0.0, expect="a number >= 0 (<= 1e4)")
     depth: Literal["current", "desired", "estimated"] = _doc("depth used in L", "current")
-    seed: _int("an integer >= 0", ge=0, le=2**63 - 1) = _doc("random seed", 0)
-    focal_error: _num("a relative error in (-1, 1)", gt=-1.0, lt=1.0) = _doc(
-        "relative error of the controller's fx, fy", 0.0)
-    principal_error_px: tuple[_F, _F] = _doc("error of the controller's (cx, cy), px", (0.0, 0.0))
+    seed: Annotated[I, Field(ge=0, le=2**63 - 1)] = _doc("random seed", 0, expect="an integer >= 0")
+    focal_error: Annotated[F, Field(gt=-1.0, lt=1.0)] = _doc(
+        "relative error of the controller's fx, fy", 0.0, expect="a relative error in (-1, 1)")
+    principal_error_px: tuple[F, F] = _doc("error of the controller's (cx, cy), px", (0.0, 0.0))
     mount_error: PoseField | None = _doc("hand-eye error: the controller believes eMc * mount_error", None)
-    max_missing_frames: _int("a positive integer", gt=0, le=1_000_000) = _doc(
-        "consecutive unusable frames that end a run as feature_lost", 10)
+    max_missing_frames: Annotated[I, Field(gt=0, le=1_000_000)] = _doc(
+        "consecutive unusable frames that end a run as feature_lost", 10, expect="a positive integer")
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
@@ -218,11 +220,12 @@ class PlantSettings:
     """How the simulated robot executes commands (DESIGN §3b [plant])."""
 
     actuator: Literal["ideal", "clip", "fault"] = _doc("ideal | clip | fault", "clip")
-    latency_steps: _int("an integer in [0, 1000]", ge=0, le=1000) = _doc(
-        "the image used at step k was taken at step k - latency_steps", 0)
-    tracking_time_constant_s: _num("a number in [0, 1000]", ge=0, le=1e3) = _doc(
-        "first-order lag of the robot's velocity loop, s", 0.0)
-    substeps: _int("an integer in [1, 1000]", gt=0, le=1000) = _doc("integration substeps per dt", 1)
+    latency_steps: Annotated[I, Field(ge=0, le=1000)] = _doc(
+        "the image used at step k was taken at step k - latency_steps", 0, expect="an integer in [0, 1000]")
+    tracking_time_constant_s: Annotated[F, Field(ge=0, le=1e3)] = _doc(
+        "first-order lag of the robot's velocity loop, s", 0.0, expect="a number in [0, 1000]")
+    substeps: Annotated[I, Field(gt=0, le=1000)] = _doc(
+        "integration substeps per dt", 1, expect="an integer in [1, 1000]")
     model: Literal["kinematic", "mujoco"] = _doc("kinematic | mujoco", "kinematic")
 
 
@@ -233,12 +236,13 @@ class PerceptionSettings:
     mode: Literal["ideal", "rendered"] = _doc("ideal | rendered", "ideal")
     pattern: Literal["aruco", "dots"] = _doc("what the target looks like", "aruco")
     dictionary: Str = _doc("ArUco dictionary", "DICT_APRILTAG_36h11")
-    marker_id: _int("an integer >= 0", ge=0, le=1_000_000) = _doc("marker id", 0)
-    dot_radius_m: _num("a positive number (<= 1000)", gt=0, le=1e3) = _doc("dot radius, m", 0.01)
+    marker_id: Annotated[I, Field(ge=0, le=1_000_000)] = _doc("marker id", 0, expect="an integer >= 0")
+    dot_radius_m: Annotated[F, Field(gt=0, le=1e3)] = _doc("dot radius, m", 0.01, expect="a positive number (<= 1000)")
     detector: Literal["aruco", "dots", "corners"] = _doc("feature detector", "aruco")
-    image_noise: _num("a number in [0, 255]", ge=0, le=255) = _doc("sensor noise, grey levels", 0.0)
-    blur_px: _num("a number in [0, 1000]", ge=0, le=1e3) = _doc("defocus blur sigma, px", 0.0)
-    exposure_s: _num("a number in [0, 10]", ge=0, le=10) = _doc("motion blur exposure, s", 0.0)
+    image_noise: Annotated[F, Field(ge=0, le=255)] = _doc(
+        "sensor noise, grey levels", 0.0, expect="a number in [0, 255]")
+    blur_px: Annotated[F, Field(ge=0, le=1e3)] = _doc("defocus blur sigma, px", 0.0, expect="a number in [0, 1000]")
+    exposure_s: Annotated[F, Field(ge=0, le=10)] = _doc("motion blur exposure, s", 0.0, expect="a number in [0, 10]")
     distortion: Distortion | None = _doc("the true lens (default: camera.distortion)", None)
 
 
@@ -274,16 +278,14 @@ def _fields(cls: type) -> dict[str, Any]:
 def _section_fields(section: str) -> dict[str, Any]:
     if section == "":
         return {k: v for k, v in _fields(ProblemFile).items() if k in TOP_KEYS}
-    if section == "robot":
-        out: dict[str, Any] = {}
-        for cls in ROBOT_CLASSES.values():
-            out.update(_fields(cls))
-        return out
-    cls = SECTIONS.get(section)
-    return _fields(cls) if cls else {}
+    if section == "robot":  # the keys of every robot type
+        return {k: v for cls in ROBOT_CLASSES.values() for k, v in _fields(cls).items()}
+    return _fields(SECTIONS[section]) if section in SECTIONS else {}
 
 
-def _expectation(info: Any) -> str:
+def _expectation(info: Any, meta: Any = None) -> str:
+    if meta is not None and "expect" in meta:
+        return str(meta["expect"])
     for m in info.metadata:
         if isinstance(m, Expect):
             return m.text
@@ -312,9 +314,12 @@ def _literal_values(ann: Any) -> tuple[str, ...]:
 @cache
 def schema_table() -> dict[str, dict[str, str]]:
     """Every key by section ("" for the top level): its expectation in words."""
-    out = {"": {k: _expectation(v) for k, v in _section_fields("").items()}}
-    for section in ("camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception"):
-        out[section] = {k: _expectation(v) for k, v in _section_fields(section).items()}
+    out = {}
+    for section in ("", "camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception"):
+        classes = [ProblemFile] if not section else (
+            list(ROBOT_CLASSES.values()) if section == "robot" else [SECTIONS[section]])
+        meta = {f.name: f.metadata for cls in classes for f in dataclasses.fields(cls)}
+        out[section] = {k: _expectation(v, meta.get(k)) for k, v in _section_fields(section).items()}
     out["robot"]["type"] = "one of " + ", ".join(ROBOT_CLASSES)
     return out
 
@@ -340,7 +345,8 @@ def key_kind(dotted: str) -> str | None:
 def _adapter(dotted: str) -> TypeAdapter:
     section, _, key = dotted.rpartition(".")
     info = _section_fields(section)[key]
-    return TypeAdapter(Annotated[(info.annotation, *info.metadata)] if info.metadata else info.annotation)
+    tp: Any = Annotated[(info.annotation, *info.metadata)] if info.metadata else info.annotation
+    return TypeAdapter(tp)
 
 
 def check_value(dotted: str, value: Any, file: str | None = None) -> Any:
@@ -459,8 +465,6 @@ def json_schema() -> dict[str, Any]:
         docs[cls.__name__] = {f.name: str(f.metadata["doc"]) for f in dataclasses.fields(cls) if "doc" in f.metadata}
 
     def annotate(name: str, node: dict) -> None:
-        if node.get("description") is None and name in docs:
-            pass
         for k, prop in node.get("properties", {}).items():
             if k in docs.get(name, {}):
                 prop["description"] = docs[name][k]
@@ -492,41 +496,3 @@ def _toml_only(node: Any) -> Any:
     if out.get("default", 0) is None or (isinstance(out.get("default"), float) and not math.isfinite(out["default"])):
         out.pop("default")
     return out
-
-
-# --- single values outside problem files (controller parameters) -------------------------------
-def value_expectation(default: Any, choices: tuple | None = None, minimum: float | None = None,
-                      maximum: float | None = None) -> str:
-    """A value like ``default`` (same type) within the bounds, in words: "float (finite, >= 0)"."""
-    if choices is not None:
-        return "one of " + ", ".join(map(str, choices))
-    kind = type(default)
-    extra = ["finite"] if kind is float else []
-    extra += [f">= {minimum}"] if minimum is not None else []
-    extra += [f"<= {maximum}"] if maximum is not None else []
-    return kind.__name__ + (f" ({', '.join(extra)})" if extra else "")
-
-
-@cache
-def value_adapter(kind: type, choices: tuple | None = None, minimum: float | None = None,
-                  maximum: float | None = None) -> TypeAdapter:
-    """The validator of a value of type ``kind`` (an int is taken for a float): finite, in range, or a choice."""
-    if choices is not None:
-        return TypeAdapter(Literal[choices])  # type: ignore[valid-type]
-    if kind is type(None):
-        return TypeAdapter(Any)
-    bounds = {k: v for k, v in (("ge", minimum), ("le", maximum)) if v is not None}
-    if kind is float:
-        return TypeAdapter(Annotated[float, Strict(), Field(allow_inf_nan=False, **bounds)])
-    if kind in (int, bool, str):
-        return TypeAdapter(Annotated[kind, Strict(), Field(**bounds)] if bounds else Annotated[kind, Strict()])
-    return TypeAdapter(kind)
-
-
-def check_param(default: Any, value: Any, choices: tuple | None = None, minimum: float | None = None,
-                maximum: float | None = None) -> Any:
-    """Validated ``value`` (ints become floats where ``default`` is a float); ValueError says what was expected."""
-    try:
-        return value_adapter(type(default), choices, minimum, maximum).validate_python(value)
-    except ValidationError:
-        raise ValueError(f"expected {value_expectation(default, choices, minimum, maximum)}, got {value!r}") from None

@@ -10,8 +10,8 @@ import numpy as np
 
 from ..errors import InsufficientFeatures, ParameterError
 from ..problem import Problem
-from ..schema import check_param, value_expectation
 from ..state import ServoContext, ServoState
+from ..values import check_param, value_expectation
 
 
 @dataclass(frozen=True)
