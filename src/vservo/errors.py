@@ -7,23 +7,31 @@ class VservoError(Exception):
     """Root of every error vservo raises on purpose."""
 
 
-class ProblemError(VservoError, ValueError):
+class InputError(VservoError, ValueError):
+    """Bad input from the user (a file, a key, an argument): the command line exits 2."""
+
+
+class ProblemError(InputError):
     """A problem file (or a problem override) is invalid.
 
-    Attributes name the file, the key (dotted, e.g. ``robot.q0``) and what was expected.
+    Attributes name the file, the key (dotted, e.g. ``robot.q0``) and what was expected. A key that
+    starts with ``-`` is a command-line argument (``--suite``) and is named as such.
     """
 
     def __init__(self, file: str | None, key: str | None, message: str) -> None:
         self.file = file
         self.key = key
         self.detail = message
-        where = file or "<problem>"
-        if key:
-            where += f": key '{key}'"
+        if key and key.startswith("-") and file is None:
+            where = key
+        else:
+            where = file or "<problem>"
+            if key:
+                where += f": key '{key}'"
         super().__init__(f"{where}: {message}")
 
 
-class ParameterError(VservoError, ValueError):
+class ParameterError(InputError):
     """A controller name or controller parameter is invalid."""
 
     def __init__(self, controller: str, key: str | None, message: str) -> None:
@@ -41,3 +49,24 @@ class SolverError(VservoError, RuntimeError):
     def __init__(self, solver: str, message: str) -> None:
         self.solver = solver
         super().__init__(f"solver '{solver}': {message}")
+
+
+class UsageError(InputError):
+    """A command-line argument is invalid (the CLI exits 2): names the argument and what was expected."""
+
+    def __init__(self, argument: str, message: str) -> None:
+        self.argument = argument
+        self.detail = message
+        super().__init__(f"{argument}: {message}")
+
+
+class InsufficientFeatures(VservoError):
+    """Fewer usable features than a controller needs in this frame (the robot is stopped for the step).
+
+    ``found`` is how many usable features the frame has, ``needed`` the minimum.
+    """
+
+    def __init__(self, found: int, needed: int, message: str = "") -> None:
+        self.found = found
+        self.needed = needed
+        super().__init__(message or f"{found} usable feature(s) in this frame; at least {needed} needed")

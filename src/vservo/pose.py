@@ -23,7 +23,7 @@ def _initial_pose(xy: np.ndarray, points_o: np.ndarray) -> pin.SE3:
         if np.linalg.det(Rp) < 0:
             Rp[:, 2] *= -1
         ab = (points_o - centroid) @ Rp[:, :2]
-        rows = []
+        rows: list = []
         for (a, b), (x, y) in zip(ab, xy, strict=True):
             rows.append([a, b, 1, 0, 0, 0, -x * a, -x * b, -x])
             rows.append([0, 0, 0, a, b, 1, -y * a, -y * b, -y])
@@ -38,12 +38,12 @@ def _initial_pose(xy: np.ndarray, points_o: np.ndarray) -> pin.SE3:
         cMp = pin.SE3(R, t * 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1])))
         oMp = pin.SE3(Rp, centroid)
         return oMp * cMp.inverse()
-    rows = []
+    rows_dlt: list = []
     for P, (x, y) in zip(points_o, xy, strict=True):
         X = np.append(P, 1.0)
-        rows.append(np.concatenate([X, np.zeros(4), -x * X]))
-        rows.append(np.concatenate([np.zeros(4), X, -y * X]))
-    Pm = np.linalg.svd(np.asarray(rows))[2][-1].reshape(3, 4)
+        rows_dlt.append(np.concatenate([X, np.zeros(4), -x * X]))
+        rows_dlt.append(np.concatenate([np.zeros(4), X, -y * X]))
+    Pm = np.linalg.svd(np.asarray(rows_dlt))[2][-1].reshape(3, 4)
     scale = np.cbrt(np.linalg.det(Pm[:, :3]))
     Pm /= scale
     U, _, Vt2 = np.linalg.svd(Pm[:, :3])
@@ -61,6 +61,11 @@ def estimate_pose(xy: np.ndarray, points_o: np.ndarray, guess: pin.SE3 | None = 
     """
     points_o = np.asarray(points_o, dtype=float)
     xy = np.asarray(xy, dtype=float)
+    if xy.ndim != 2 or xy.shape[1] != 2 or points_o.shape != (len(xy), 3) or len(xy) < 3:
+        raise ValueError(f"estimate_pose: expected xy (m, 2) and points (m, 3) with m >= 3, got {xy.shape} "
+                         f"and {points_o.shape}")
+    if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(points_o))):
+        raise ValueError("estimate_pose: expected finite image points and target points (drop the missing ones)")
     oMc = _initial_pose(xy, points_o) if guess is None else guess.copy()
     target = xy.ravel()
     for _ in range(iterations):
@@ -73,7 +78,12 @@ def estimate_pose(xy: np.ndarray, points_o: np.ndarray, guess: pin.SE3 | None = 
         proj = pc[:, :2] / z[:, None]
         e = proj.ravel() - target
         L = interaction_matrix(proj, z)
-        step = -np.linalg.lstsq(L, e, rcond=None)[0]
+        try:
+            step = -np.linalg.lstsq(L, e, rcond=None)[0]
+        except np.linalg.LinAlgError:  # a degenerate view: keep the last pose
+            break
+        if not np.all(np.isfinite(step)):
+            break
         oMc = oMc * pin.exp6(pin.Motion(step))
         if float(step @ step) < tol:
             break

@@ -8,32 +8,36 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..errors import ParameterError
+from ..errors import InsufficientFeatures, ParameterError
 from ..problem import Problem
 from ..state import ServoContext, ServoState
+from ..values import check_param, value_expectation
 
 
 @dataclass(frozen=True)
 class Param:
-    """A controller parameter: default, type, allowed values and a one-line doc."""
+    """A controller parameter: default, type, allowed values or range, and a one-line doc.
+
+    A float parameter must be finite (NaN and inf are refused), and within [minimum, maximum].
+    """
 
     default: Any
     doc: str
     choices: tuple | None = None
     minimum: float | None = None
+    maximum: float | None = None
 
     def coerce(self, controller: str, key: str, value: Any) -> Any:
-        kind = type(self.default)
-        if kind is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if self.default is not None and not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-            raise ParameterError(controller, key, f"expected {kind.__name__}, got {value!r}")
-        if self.choices is not None and value not in self.choices:
-            raise ParameterError(controller, key, f"expected one of {', '.join(map(str, self.choices))}, "
-                                                  f"got {value!r}")
-        if self.minimum is not None and value < self.minimum:
-            raise ParameterError(controller, key, f"expected a value >= {self.minimum}, got {value!r}")
-        return value
+        """The validated value (an int is taken for a float); ParameterError says what was expected."""
+        try:
+            return check_param(self.default, value, self.choices, self.minimum, self.maximum)
+        except ValueError as exc:
+            raise ParameterError(controller, key, str(exc)) from None
+
+    @property
+    def expectation(self) -> str:
+        """What a value must be, in words."""
+        return value_expectation(self.default, self.choices, self.minimum, self.maximum)
 
 
 @dataclass
@@ -42,6 +46,7 @@ class StepInfo:
 
     failed: bool = False
     message: str = ""
+    unusable: bool = False  # too few features in this frame: the controller stopped the robot
     active: list[str] = field(default_factory=list)
     relaxed: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -96,8 +101,15 @@ class Controller(ABC):
         """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,)."""
         if self.ctx is None:
             raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
-        state = self.ctx.observe(pixels, q, depths)
-        u = self.compute(state)
+        try:
+            state = self.ctx.observe(pixels, q, depths)
+        except InsufficientFeatures as exc:  # stop the robot for this frame
+            self.last_info = StepInfo(unusable=True, message=str(exc))
+            return np.zeros(self.robot.nv)
+        u = np.asarray(self.compute(state), dtype=float)
+        if not np.all(np.isfinite(u)):  # never command a non-finite velocity: stop, count as failed
+            self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
+            u = np.zeros(self.robot.nv)
         self.ctx.commanded(state.J @ u)
         return u
 
