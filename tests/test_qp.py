@@ -76,7 +76,7 @@ def test_infeasible_step_gets_its_slack_and_record(solver, rotz):
     problem = rotz["1p0"].with_overrides({"limits.v_max": 0.001, "limits.w_max": 0.001})
     c = make_controller("qp", solver=solver)
     c.reset(problem)
-    pixels = problem.camera.to_pixels(problem.camera.project(problem.start_pose, problem.target_points).xy)
+    pixels, _ = problem.measure(problem.q0)
     pixels[0, 0] = 5.0  # 5 px from the left border
     state = state_of(problem, c, problem.q0, pixels)
     u = c.compute(state)
@@ -99,7 +99,7 @@ def test_infeasible_step_gets_its_slack_and_record(solver, rotz):
 
 def test_failed_solver_stops_the_robot_and_ends_the_run(rotz):
     problem = rotz["1p0"]
-    c = make_controller("qp", max_failures=3)
+    c = make_controller("qp")
     c.reset(problem)
 
     def broken(*args, **kwargs):
@@ -118,7 +118,7 @@ def test_failed_solver_stops_the_robot_and_ends_the_run(rotz):
 
     type(c).setup = setup_broken
     try:
-        traj = simulate(problem, c)
+        traj = simulate(problem, c, max_failures=3)
     finally:
         type(c).setup = original
     assert traj.status == "solver_failed" and traj.steps == 3
@@ -176,8 +176,12 @@ def test_every_backend_servoes_the_same_rotation(solver, rotz):
 @pytest.mark.parametrize("name", ["panda-rotz", "panda-wrist-limit", "ur5-elbow-fold"])
 def test_arm_joint_limit_problems(name, problems_dir):
     problem = load_problem(problems_dir / "arms" / f"{name}.toml")
-    classic, _ = run(problem, "ibvs")
-    assert classic.status == "joint_limit"
+    # The classic law, blind to the limits (ideal plant, no saturation), drives a joint into its limit;
+    # saturated to the robot's velocity and acceleration limits it still never reaches the goal.
+    raw, _ = run(problem.with_overrides({"plant.actuator": "ideal"}), "ibvs", saturate=False)
+    assert raw.status == "joint_limit"
+    _, classic = run(problem, "ibvs")
+    assert not classic.converged
     traj, m = run(problem)
     assert m.status == "converged" and m.converged
     assert m.joint_limit_violation_rad <= 1e-9

@@ -71,8 +71,8 @@ def test_a_raising_controller_stops_the_robot_as_solver_failed() -> None:
 
 
 def test_consecutive_failed_steps_end_the_run_and_stop_the_robot() -> None:
-    ctrl = Constant(np.full(6, 0.01), fail_after=2, max_failures=3)
-    traj = simulate(_short(), ctrl)
+    ctrl = Constant(np.full(6, 0.01), fail_after=2)
+    traj = simulate(_short(), ctrl, max_failures=3)
     assert traj.status == "solver_failed" and "3 consecutive failed steps" in traj.message
     _layout_ok(traj)
     assert traj.steps == 5
@@ -138,11 +138,9 @@ def test_controller_works_outside_the_simulator() -> None:
     ctrl.reset(p)
     q = p.q0.copy()
     for _ in range(50):
-        proj = p.camera.project(p.robot.camera_pose(q), p.target_points)
-        u = ctrl.step(p.camera.to_pixels(proj.xy), q, proj.depth)
+        pixels, depth = p.measure(q)
+        u = ctrl.step(pixels, q, depth)
         q = p.robot.integrate(q, u, 0.01)
-    err = np.linalg.norm(p.camera.to_pixels(p.camera.project(p.robot.camera_pose(q), p.target_points).xy)
-                         - p.goal_pixels, axis=1)
-    start = np.linalg.norm(p.camera.to_pixels(p.camera.project(p.start_pose, p.target_points).xy) - p.goal_pixels,
-                           axis=1)
+    err = np.linalg.norm(p.measure(q)[0] - p.goal_pixels, axis=1)
+    start = np.linalg.norm(p.measure(p.q0)[0] - p.goal_pixels, axis=1)
     assert np.all(err < 0.5 * start)

@@ -41,3 +41,7 @@ class SolverError(VservoError, RuntimeError):
     def __init__(self, solver: str, message: str) -> None:
         self.solver = solver
         super().__init__(f"solver '{solver}': {message}")
+
+
+class InsufficientFeatures(VservoError):
+    """Too few usable features in a frame for the task; ``Controller.step`` turns it into a stop."""

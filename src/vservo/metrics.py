@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .features import interaction_matrix, perceptibility
-from .trajectory import Trajectory
+
+if TYPE_CHECKING:  # annotations only: trajectory imports this module, never the other way round
+    from .trajectory import Trajectory
+
+#: how a run can end (DESIGN §4 ``status``)
+STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault")
 
 # A bound counts as violated only beyond these (DESIGN §4).
 RETREAT_TOL_M = 1e-3
@@ -38,6 +43,11 @@ class Metrics:
     steps: int
     step_time_us: dict[str, float]
     min_perceptibility: float
+    peak_velocity_ratio: float
+    peak_acceleration_ratio: float
+    peak_speed_m_s: float
+    peak_angular_speed_rad_s: float
+    saturated_fraction: float
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -61,6 +71,37 @@ def joint_limit_violation(traj: Trajectory) -> float:
     lo, hi = robot.position_lower[iq] + m, robot.position_upper[iq] - m
     q = traj.q[:, iq]
     return float(max(0.0, np.max(q - hi), np.max(lo - q)))
+
+
+def _peak_ratio(values: np.ndarray, limit: np.ndarray) -> float:
+    """max |values_ki| / limit_i over the components with a finite limit (0 when none, or no steps)."""
+    limit = np.asarray(limit, dtype=float)
+    finite = np.isfinite(limit)
+    if values.size == 0 or not finite.any():
+        return 0.0
+    return float(np.max(np.abs(values[:, finite]) / limit[finite]))
+
+
+def plant_metrics(traj: Trajectory) -> dict[str, float]:
+    """The commanded-against-limits and executed-motion keys of DESIGN §4.
+
+    Ratios compare the controller's commands with ``problem.actuator_limits``: velocity per
+    component, and acceleration as the change of the command per period (from rest before the first
+    step). Speeds are norms of the camera twist the plant executed.
+    """
+    lim = traj.problem.actuator_limits
+    u = np.asarray(traj.qdot, dtype=float)
+    rate = np.diff(np.vstack([np.zeros((1, u.shape[1])), u]), axis=0) / traj.problem.sim.dt if len(u) else u
+    tw = np.asarray(traj.twist_executed, dtype=float)
+    sat = np.asarray(traj.saturated, dtype=bool)
+    return {
+        "peak_velocity_ratio": _finite_or(_peak_ratio(u, lim.velocity), 1e9),
+        "peak_acceleration_ratio": _finite_or(_peak_ratio(rate, lim.acceleration), 1e9),
+        "peak_speed_m_s": _finite_or(float(np.max(np.linalg.norm(tw[:, :3], axis=1))) if len(tw) else 0.0, 1e9),
+        "peak_angular_speed_rad_s": _finite_or(float(np.max(np.linalg.norm(tw[:, 3:], axis=1))) if len(tw) else 0.0,
+                                               1e9),
+        "saturated_fraction": float(sat.mean()) if sat.size else 0.0,
+    }
 
 
 def compute_metrics(traj: Trajectory) -> Metrics:
@@ -104,4 +145,5 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
         camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
+        **plant_metrics(traj),
     )

@@ -1,14 +1,32 @@
-"""The robot as it executes commands (DESIGN §3b): actuator limits, latency, velocity-loop lag, substeps.
+"""The robot as it executes commands (DESIGN §3b): actuator limits, velocity-loop lag, substeps.
 
-A ``Body`` integrates the executed joint velocity (the kinematic body here; the MuJoCo twin in
-``vservo.twin`` implements the same protocol with rigid-body dynamics).
+One control period of the plant: the controller's command goes through the :class:`Actuator`
+(``ideal``: as given; ``clip``: scaled down as a whole to the velocity limits, then its change
+rate-limited per component to the acceleration and jerk limits, as libfranka's ``limitRate`` does on
+a Franka; ``fault``: a command beyond a limit stops the robot, as Franka's reflexes do), and the
+:class:`Body` integrates what the actuator passes on. The kinematic body here follows that
+velocity with a first-order lag (``tracking_time_constant_s``) over ``substeps`` integration
+steps; the MuJoCo twin (``vservo.twin.MujocoBody``) implements the same protocol with rigid-body
+dynamics. Latency (the image of step k - d) is the simulator's measurement buffer.
 """
 
 from __future__ import annotations
 
-from typing import Protocol
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+from .errors import ProblemError
+from .problem import ACTUATOR_MODES
+
+if TYPE_CHECKING:
+    from .problem import ActuatorLimits, Problem
+    from .robots import Robot
+
+# A command counts as beyond a limit only past this relative excess (rounding of a command scaled to it).
+FAULT_TOLERANCE = 1e-6
 
 
 class Body(Protocol):
@@ -22,3 +40,177 @@ class Body(Protocol):
     def advance(self, command: np.ndarray, dt: float) -> None:
         """Hold ``command`` (nv,) for ``dt`` seconds (in the plant's substeps)."""
         ...
+
+
+@dataclass(frozen=True)
+class ActuatorFault:
+    """Why the ``fault`` actuator stopped the robot: which component, which limit, by how much."""
+
+    component: str  # joint name (or vx … wz for the free camera)
+    limit: str  # "velocity" | "acceleration" | "jerk"
+    value: float  # commanded magnitude
+    bound: float  # the robot's limit
+    unit: str
+
+    @property
+    def message(self) -> str:
+        return (f"actuator fault: {self.component} commanded {self.limit} {self.value:.4g} {self.unit} exceeds "
+                f"its limit {self.bound:.4g} {self.unit}")
+
+
+class Actuator:
+    """The robot's own command handling: ``ideal``, ``clip`` or ``fault`` (DESIGN §3b).
+
+    ``apply(command)`` returns the velocity the robot is asked to track this period and sets
+    ``saturated`` (clip changed the command) and ``fault`` (an :class:`ActuatorFault`, fault mode).
+    The previous command and its rate start at rest after ``reset()``.
+    """
+
+    def __init__(self, mode: str, limits: ActuatorLimits, dt: float, labels: list[str] | None = None,
+                 rotational: np.ndarray | None = None) -> None:
+        if mode not in ACTUATOR_MODES:
+            raise ValueError(f"Actuator: mode must be one of {', '.join(ACTUATOR_MODES)}, got {mode!r}")
+        if not dt > 0:
+            raise ValueError(f"Actuator: dt must be > 0, got {dt!r}")
+        self.mode, self.dt = mode, float(dt)
+        self.v_max = np.asarray(limits.velocity, dtype=float)
+        self.a_max = np.asarray(limits.acceleration, dtype=float)
+        self.j_max = np.asarray(limits.jerk, dtype=float)
+        nv = self.v_max.size
+        self.labels = list(labels) if labels and len(labels) == nv else [f"v{i}" for i in range(nv)]
+        self._rot = np.ones(nv, dtype=bool) if rotational is None else np.asarray(rotational, dtype=bool)
+        self.reset()
+
+    @classmethod
+    def from_problem(cls, problem: Problem) -> Actuator:
+        """The actuator of ``problem.plant.actuator`` under ``problem.actuator_limits``, one period ``sim.dt``."""
+        robot = problem.robot
+        rot = np.array([False, False, False, True, True, True]) if robot.is_free else None
+        return cls(problem.plant.actuator, problem.actuator_limits, problem.sim.dt, robot.joint_names(), rot)
+
+    def reset(self) -> None:
+        nv = self.v_max.size
+        self.previous = np.zeros(nv)  # last command passed on, (nv,)
+        self.previous_rate = np.zeros(nv)  # its change per second over the last period
+        self.saturated = False
+        self.fault: ActuatorFault | None = None
+
+    def apply(self, command: np.ndarray) -> np.ndarray:
+        """The velocity the robot tracks this period for the controller's ``command`` (nv,)."""
+        u = np.asarray(command, dtype=float)
+        self.saturated = False
+        self.fault = None
+        if self.mode == "ideal":
+            out = u.copy()
+        elif self.mode == "fault":
+            self.fault = self._check(u)
+            out = np.zeros_like(u) if self.fault is not None else u.copy()
+        else:
+            out = self._clip(u)
+            self.saturated = bool(np.any(np.abs(out - u) > FAULT_TOLERANCE * (1.0 + np.abs(u))))
+        self.previous_rate = (out - self.previous) / self.dt
+        self.previous = out
+        return out
+
+    def _unit(self, i: int, per: str) -> str:
+        base = "rad" if self._rot[i] else "m"
+        return f"{base}/{per}"
+
+    def _check(self, u: np.ndarray) -> ActuatorFault | None:
+        """The first limit the command breaks (velocity, then acceleration, then jerk), if any."""
+        rate = (u - self.previous) / self.dt
+        jerk = (rate - self.previous_rate) / self.dt
+        for what, value, bound, per in (("velocity", u, self.v_max, "s"), ("acceleration", rate, self.a_max, "s^2"),
+                                        ("jerk", jerk, self.j_max, "s^3")):
+            excess = np.abs(value) - bound * (1.0 + FAULT_TOLERANCE) - 1e-12
+            bad = np.flatnonzero(excess > 0)
+            if bad.size:
+                i = int(bad[np.argmax(excess[bad])])
+                return ActuatorFault(self.labels[i], what, float(abs(value[i])), float(bound[i]), self._unit(i, per))
+        return None
+
+    def _clip(self, u: np.ndarray) -> np.ndarray:
+        """Scale to the velocity limits (direction kept), then rate-limit per component (jerk, acceleration)."""
+        out = u * velocity_scale(u, self.v_max)
+        dt = self.dt
+        rate = (out - self.previous) / dt
+        # Jerk: the rate may change by at most j_max dt from the last period's.
+        rate = np.clip(rate, self.previous_rate - self.j_max * dt, self.previous_rate + self.j_max * dt)
+        rate = np.clip(rate, -self.a_max, self.a_max)
+        out = self.previous + rate * dt
+        return np.clip(out, -self.v_max, self.v_max)
+
+
+def velocity_scale(u: np.ndarray, v_max: np.ndarray) -> float:
+    """The largest s in (0, 1] with |s u_i| <= v_max_i for every component (1 when within the limits)."""
+    a = np.abs(u)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(a > 0, a / v_max, 0.0)
+    worst = float(np.max(ratio)) if ratio.size else 0.0
+    return 1.0 / worst if worst > 1.0 else 1.0
+
+
+def rate_scale(u: np.ndarray, previous: np.ndarray, max_change: np.ndarray) -> float:
+    """The largest s in (0, 1] with |s (u - previous)_i| <= max_change_i (the change's direction kept)."""
+    return velocity_scale(np.asarray(u) - np.asarray(previous), max_change)
+
+
+class KinematicBody:
+    """Integrates the executed joint velocity; the robot's velocity loop is a first-order lag.
+
+    Each of ``substeps`` integration steps of ``dt / substeps`` moves the executed velocity toward the
+    held command, ``v += (command - v) (1 - exp(-h / tau))`` (exactly ``v = command`` when
+    ``tau = 0``), then integrates ``q`` with it. ``velocity`` is the mean velocity over the period.
+    """
+
+    def __init__(self, robot: Robot, tracking_time_constant_s: float = 0.0, substeps: int = 1) -> None:
+        if tracking_time_constant_s < 0:
+            raise ValueError(f"KinematicBody: tracking_time_constant_s must be >= 0, got {tracking_time_constant_s}")
+        if substeps < 1:
+            raise ValueError(f"KinematicBody: substeps must be >= 1, got {substeps}")
+        self.robot = robot
+        self.tau = float(tracking_time_constant_s)
+        self.substeps = int(substeps)
+        self.q = np.zeros(robot.nq)
+        self.velocity = np.zeros(robot.nv)
+        self._v = np.zeros(robot.nv)  # the velocity loop's state
+
+    def reset(self, q0: np.ndarray) -> None:
+        self.q = np.array(q0, dtype=float)
+        self.velocity = np.zeros(self.robot.nv)
+        self._v = np.zeros(self.robot.nv)
+
+    def advance(self, command: np.ndarray, dt: float) -> None:
+        command = np.asarray(command, dtype=float)
+        if self.tau == 0.0 and self.substeps == 1:  # the textbook loop, bit for bit
+            self.q = self.robot.integrate(self.q, command, dt)
+            self.velocity = command.copy()
+            self._v = command.copy()
+            return
+        h = dt / self.substeps
+        alpha = 1.0 if self.tau == 0.0 else 1.0 - math.exp(-h / self.tau)
+        total = np.zeros_like(command)
+        for _ in range(self.substeps):
+            self._v = self._v + alpha * (command - self._v)
+            self.q = self.robot.integrate(self.q, self._v, h)
+            total += self._v
+        self.velocity = total / self.substeps
+
+
+def make_body(problem: Problem) -> Body:
+    """The body of ``problem.plant.model``: kinematic, or the MuJoCo twin (needs ``vservo.twin`` and mujoco)."""
+    plant = problem.plant
+    if plant.model == "kinematic":
+        return KinematicBody(problem.robot, plant.tracking_time_constant_s, plant.substeps)
+    if plant.model == "mujoco":
+        try:
+            import mujoco  # noqa: F401  (checked here for a clear message)
+
+            from .twin import MujocoBody  # type: ignore[attr-defined]
+        except ImportError as exc:
+            raise ProblemError(problem.source, "plant.model",
+                               f"model 'mujoco' needs the MuJoCo twin and the mujoco package "
+                               f"(pip install mujoco): {exc}") from None
+        body: Body = MujocoBody(problem)
+        return body
+    raise ProblemError(problem.source, "plant.model", f"expected one of kinematic, mujoco, got {plant.model!r}")

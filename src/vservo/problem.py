@@ -255,6 +255,15 @@ class Problem:
                 self._controller_robot = self.robot.with_mount(self.robot.eMc * err)
         return self._controller_robot
 
+    def measure(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(pixels (n, 2), depths (n,)) of the target seen by the true camera at configuration ``q``.
+
+        Exact pinhole projection (NaN pixels for points behind the camera); what a controller is fed
+        in a loop of your own: ``pixels, depth = problem.measure(q); controller.step(pixels, q, depth)``.
+        """
+        proj = self.camera.project(self.robot.camera_pose(q), self.target_points)
+        return self.camera.to_pixels(proj.xy), proj.depth
+
     def content_hash(self) -> str:
         """Stable hash of the problem's content (not of its path)."""
         text = json.dumps(self.data, sort_keys=True, default=str)

@@ -8,10 +8,13 @@ its own scene. A feature that was not found is NaN in ``Measurement.pixels`` (DE
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import pinocchio as pin
+
+if TYPE_CHECKING:
+    from .problem import Problem
 
 
 @dataclass
@@ -30,3 +33,43 @@ class Sensor(Protocol):
     def reset(self) -> None: ...
 
     def measure(self, oMc: pin.SE3, twist: np.ndarray) -> Measurement: ...
+
+
+class IdealSensor:
+    """Exact projection of the target points plus Gaussian pixel noise of ``sim.noise_px`` (seed ``sim.seed``).
+
+    The noise generator is re-seeded by ``reset()``, and one draw of shape (n, 2) is made per measured
+    frame, so a run's noise sequence depends only on the seed and the frame index.
+    """
+
+    def __init__(self, problem: Problem) -> None:
+        self.camera = problem.camera
+        self.points = problem.target_points
+        self.noise_px = float(problem.sim.noise_px)
+        self.seed = problem.sim.seed
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+
+    def measure(self, oMc: pin.SE3, twist: np.ndarray) -> Measurement:
+        proj = self.camera.project(oMc, self.points)
+        uv = self.camera.to_pixels(proj.xy)
+        pixels = uv + self.rng.normal(0.0, self.noise_px, uv.shape) if self.noise_px > 0 else uv
+        return Measurement(pixels=pixels, true_pixels=uv, depth=proj.depth, time_us=0.0)
+
+
+def make_sensor(problem: Problem) -> Sensor:
+    """The sensor of ``problem.perception.mode``: ideal, or the rendered sensor of ``vservo.perception``."""
+    if problem.perception.mode == "rendered":
+        from .errors import ProblemError
+
+        try:
+            from .perception import RenderedSensor  # type: ignore[attr-defined]
+        except ImportError as exc:
+            raise ProblemError(problem.source, "perception.mode",
+                               f"mode 'rendered' needs vservo.perception and OpenCV (pip install "
+                               f"opencv-python): {exc}") from None
+        sensor: Sensor = RenderedSensor(problem)
+        return sensor
+    return IdealSensor(problem)

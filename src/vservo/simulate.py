@@ -1,15 +1,26 @@
-"""The kinematic closed loop (seed §11.5: the arm as a positioning device)."""
+"""The closed loop (seed §11.5): sensor -> controller -> actuator -> body, once per ``sim.dt``.
+
+Each period the sensor measures the target from the body's true pose; the controller gets the
+measurement of ``plant.latency_steps`` periods ago (the first frame until the delay has passed) and
+the current joint configuration; the actuator turns its command into what the robot executes
+(ideal, clip or fault, DESIGN §3b); the body integrates it over the period.
+"""
 
 from __future__ import annotations
 
 import time
 import traceback
-from dataclasses import asdict
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
+from .camera import MIN_DEPTH_M
 from .controllers.base import Controller
+from .plant import Actuator, Body, make_body
 from .problem import Problem
+from .sensing import Measurement, Sensor, make_sensor
 from .trajectory import Trajectory
 
 # A state this far from the target, or a command this large, counts as diverged.
@@ -17,115 +28,184 @@ DIVERGED_DISTANCE_M = 1e3
 DIVERGED_COMMAND = 1e4
 
 
-def simulate(problem: Problem, controller: Controller, *, t_max: float | None = None) -> Trajectory:
+@dataclass
+class _Record:
+    """The per-step lists a run fills (states: one row more than commands)."""
+
+    qs: list = field(default_factory=list)
+    poses: list = field(default_factory=list)
+    pixels: list = field(default_factory=list)
+    depths: list = field(default_factory=list)
+    measured: list = field(default_factory=list)
+    used: list = field(default_factory=list)
+    qdots: list = field(default_factory=list)
+    twists: list = field(default_factory=list)
+    executed: list = field(default_factory=list)
+    executed_twists: list = field(default_factory=list)
+    saturated: list = field(default_factory=list)
+    perception_us: list = field(default_factory=list)
+    times: list = field(default_factory=list)
+    infos: list = field(default_factory=list)
+
+    def state(self, q: np.ndarray, oMc: Any, meas: Measurement) -> None:
+        self.qs.append(q.copy())
+        self.poses.append(oMc.homogeneous)
+        self.pixels.append(meas.true_pixels)
+        self.depths.append(meas.depth)
+
+    def command(self, given: Measurement, depth_used: np.ndarray, u: np.ndarray, executed: np.ndarray,
+                J: np.ndarray, saturated: bool, perception_us: float) -> None:
+        self.measured.append(given.pixels)
+        self.used.append(depth_used)
+        self.qdots.append(u)
+        self.twists.append(J @ u)
+        self.executed.append(executed)
+        self.executed_twists.append(J @ executed)
+        self.saturated.append(saturated)
+        self.perception_us.append(perception_us)
+
+    def stopped(self, given: Measurement, depth_used: np.ndarray, u: np.ndarray, J: np.ndarray, q: np.ndarray,
+                oMc: Any, meas: Measurement) -> None:
+        """The last command of a run that ends with the robot stopped where it is (nothing executed)."""
+        self.command(given, depth_used, u, np.zeros_like(u), J, False, meas.time_us)
+        self.state(q, oMc, meas)
+
+
+def simulate(problem: Problem, controller: Controller, *, t_max: float | None = None, max_failures: int = 5,
+             sensor: Sensor | None = None, body: Body | None = None) -> Trajectory:
     """Run ``controller`` on ``problem`` until convergence, ``t_max`` or a physical failure.
 
     Never raises for a controller's failure: an exception inside the controller stops the robot and
-    ends the run as ``solver_failed``; so does ``max_failures`` consecutive failed steps.
+    ends the run as ``solver_failed``; so do ``max_failures`` consecutive failed steps.
+    ``sim.max_missing_frames`` consecutive frames the controller could not use end it as
+    ``feature_lost``; a command the ``fault`` actuator rejects ends it as ``actuator_fault``.
+    ``sensor`` and ``body`` default to the problem's (``[perception] mode``, ``[plant] model``).
     """
+    if max_failures < 1:
+        raise ValueError(f"simulate: max_failures must be >= 1, got {max_failures!r}")
     sim = problem.sim
     robot, camera = problem.robot, problem.camera
-    points = problem.target_points
     goal_px = problem.goal_pixels
-    rng = np.random.default_rng(sim.seed)
     n_steps = int(round((sim.t_max if t_max is None else t_max) / sim.dt))
     lo, hi = robot.position_lower, robot.position_upper
-    max_failures = int(controller.params.get("max_failures", 5))
-    centre = points.mean(axis=0)
+    centre = problem.target_points.mean(axis=0)
+    sensor = make_sensor(problem) if sensor is None else sensor
+    body = make_body(problem) if body is None else body
+    actuator = Actuator.from_problem(problem)
+    delay = problem.plant.latency_steps
 
     controller.reset(problem)
-    q = problem.q0.copy()
-    qs, poses, pixels, depths = [], [], [], []
-    measured, used, qdots, twists, times, infos = [], [], [], [], [], []
+    sensor.reset()
+    body.reset(problem.q0)
+    frames: deque[Measurement] = deque(maxlen=delay + 1)
+    rec = _Record()
     status, message = "timeout", ""
-    failures = 0
-
-    def record_state(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        oMc = robot.camera_pose(q)
-        proj = camera.project(oMc, points)
-        uv = camera.to_pixels(proj.xy)
-        qs.append(q.copy())
-        poses.append(oMc.homogeneous)
-        pixels.append(uv)
-        depths.append(proj.depth)
-        return oMc.translation, uv, proj.depth, proj.all_in_front
+    failures = missing = 0
+    zero = np.zeros(robot.nv)
+    twist_now = np.zeros(6)
 
     for k in range(n_steps + 1):
-        position, uv, depth, in_front = record_state(q)
-        if not in_front or np.min(camera.margins_px(uv)) < 0.0:
+        q = np.array(body.q, dtype=float)
+        oMc = robot.camera_pose(q)
+        meas = sensor.measure(oMc, twist_now)
+        rec.state(q, oMc, meas)
+        in_front = bool(np.all(meas.depth > MIN_DEPTH_M))
+        if not in_front or np.min(camera.margins_px(meas.true_pixels)) < 0.0:
             status, message = "feature_lost", ("a feature went behind the camera" if not in_front
                                                else "a feature left the image")
             break
-        if np.max(np.linalg.norm(uv - goal_px, axis=1)) <= sim.tol_px:
+        if np.max(np.linalg.norm(meas.true_pixels - goal_px, axis=1)) <= sim.tol_px:
             status = "converged"
             break
         if k == n_steps:
             status = "timeout"
             break
-        meas = uv + rng.normal(0.0, sim.noise_px, uv.shape) if sim.noise_px > 0 else uv
+        frames.append(meas)
+        given = frames[0]  # the frame of step k - delay (the first one until then)
+
+        J = robot.camera_jacobian(q)
         t0 = time.perf_counter_ns()
         try:
-            u = controller.step(meas, q, depth)
+            u = controller.step(given.pixels, q, given.depth)
         except Exception as exc:  # noqa: BLE001 (a failing controller must not crash the run)
-            times.append((time.perf_counter_ns() - t0) / 1e3)
-            u = np.zeros(robot.nv)
-            status = "solver_failed"
-            message = f"{type(exc).__name__}: {exc}"
-            infos.append({"failed": True, "message": message,
-                          "traceback": traceback.format_exc(limit=3)})
-            _append_command(measured, used, qdots, twists, meas, depth, u, robot, q)
-            record_state(q)  # stopped for this step: states keep one row more than commands
+            rec.times.append((time.perf_counter_ns() - t0) / 1e3)
+            status, message = "solver_failed", f"{type(exc).__name__}: {exc}"
+            rec.infos.append({"failed": True, "message": message, "traceback": traceback.format_exc(limit=3)})
+            rec.stopped(given, given.depth, zero, J, q, oMc, meas)
             break
-        times.append((time.perf_counter_ns() - t0) / 1e3)
+        rec.times.append((time.perf_counter_ns() - t0) / 1e3)
         info = asdict(controller.last_info)
         info.pop("extra", None)
-        infos.append(info)
         u = np.asarray(u, dtype=float)
         if not np.all(np.isfinite(u)) or np.max(np.abs(u)) > DIVERGED_COMMAND:
             status, message = "diverged", "non-finite or exploding command"
-            _append_command(measured, used, qdots, twists, meas, depth, np.zeros(robot.nv), robot, q)
-            record_state(q)
+            rec.infos.append(info)
+            rec.stopped(given, given.depth, zero, J, q, oMc, meas)
             break
+        rec.infos.append(info)
         if controller.last_info.failed:
             failures += 1
             u = np.zeros(robot.nv)  # a failed step stops the robot
         else:
             failures = 0
-        dep_used = controller.ctx.last_depth if controller.ctx.last_depth is not None else depth
-        _append_command(measured, used, qdots, twists, meas, dep_used, u, robot, q)
-        if failures >= max_failures:
-            status = "solver_failed"
-            message = f"{failures} consecutive failed steps: {controller.last_info.message}"
-            record_state(q)
+        missing = missing + 1 if controller.last_info.unusable else 0
+        depth_used = controller.depth_used
+        used = given.depth if depth_used is None else depth_used
+        executed = actuator.apply(u)
+        if actuator.fault is not None:
+            rec.infos[-1] = {**info, "fault": actuator.fault.message}
+            status, message = "actuator_fault", actuator.fault.message
+            rec.stopped(given, used, u, J, q, oMc, meas)
             break
-        q = robot.integrate(q, u, sim.dt)
+        if failures >= max_failures or missing >= sim.max_missing_frames:
+            if failures >= max_failures:
+                status = "solver_failed"
+                message = f"{failures} consecutive failed steps: {controller.last_info.message}"
+            else:
+                status = "feature_lost"
+                message = f"{missing} consecutive frames with too few features: {controller.last_info.message}"
+            rec.stopped(given, used, u, J, q, oMc, meas)
+            break
+        body.advance(executed, sim.dt)
+        rec.command(given, used, u, np.asarray(body.velocity, dtype=float).copy(), J, actuator.saturated,
+                    meas.time_us)
+        twist_now = rec.executed_twists[-1]
+        q = np.array(body.q, dtype=float)
         if not np.all(np.isfinite(q)) or np.linalg.norm(robot.camera_pose(q).translation - centre) > \
                 DIVERGED_DISTANCE_M:
-            record_state(q)
+            _final_state(rec, robot, q, sensor, twist_now)
             status, message = "diverged", "the camera ran away"
             break
         out = np.flatnonzero((q < lo) | (q > hi))
         if out.size:
-            record_state(q)
+            _final_state(rec, robot, q, sensor, twist_now)
             names = robot.joint_names()
             status = "joint_limit"
             message = "joint(s) " + ", ".join(names[i] if i < len(names) else str(i) for i in out) + \
                 " passed the model's position limit"
             break
 
-    nv = robot.nv
-    n = problem.n_points
+    nv, n = robot.nv, problem.n_points
     return Trajectory(
         problem=problem, controller=controller.name, params=dict(controller.params),
-        t=np.arange(len(qs)) * sim.dt, q=np.array(qs), oMc=np.array(poses), pixels=np.array(pixels),
-        measured_pixels=np.array(measured).reshape(-1, n, 2), depth=np.array(depths),
-        depth_used=np.array(used).reshape(-1, n), qdot=np.array(qdots).reshape(-1, nv),
-        twist=np.array(twists).reshape(-1, 6), step_time_us=np.array(times), step_info=infos,
-        status=status, message=message)
+        t=np.arange(len(rec.qs)) * sim.dt, q=np.array(rec.qs), oMc=np.array(rec.poses),
+        pixels=np.array(rec.pixels), measured_pixels=np.array(rec.measured).reshape(-1, n, 2),
+        depth=np.array(rec.depths), depth_used=np.array(rec.used).reshape(-1, n),
+        qdot=np.array(rec.qdots).reshape(-1, nv), twist=np.array(rec.twists).reshape(-1, 6),
+        step_time_us=np.array(rec.times), step_info=rec.infos, status=status, message=message,
+        qdot_executed=np.array(rec.executed).reshape(-1, nv),
+        twist_executed=np.array(rec.executed_twists).reshape(-1, 6),
+        saturated=np.array(rec.saturated, dtype=bool), perception_time_us=np.array(rec.perception_us, dtype=float))
 
 
-def _append_command(measured, used, qdots, twists, meas, depth, u, robot, q) -> None:
-    measured.append(meas)
-    used.append(depth)
-    qdots.append(u)
-    twists.append(robot.camera_jacobian(q) @ u)
+def _final_state(rec: _Record, robot: Any, q: np.ndarray, sensor: Sensor, twist: np.ndarray) -> None:
+    """The state a run ended in, after the last command (its pose may be non-finite)."""
+    try:
+        oMc = robot.camera_pose(q)
+        rec.state(q, oMc, sensor.measure(oMc, twist))
+    except Exception:  # noqa: BLE001 (a non-finite configuration: record it without a measurement)
+        n = len(rec.pixels[-1])
+        rec.qs.append(q.copy())
+        rec.poses.append(np.full((4, 4), np.nan))
+        rec.pixels.append(np.full((n, 2), np.nan))
+        rec.depths.append(np.full(n, np.nan))

@@ -9,11 +9,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .metrics import STATUSES, Metrics, compute_metrics
+
 if TYPE_CHECKING:
-    from .metrics import Metrics
     from .problem import Problem
 
-STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed")
+__all__ = ["STATUSES", "Trajectory"]
 
 
 @dataclass
@@ -34,13 +35,29 @@ class Trajectory:
     measured_pixels: np.ndarray  # (N, n, 2) what the controller was given
     depth: np.ndarray  # (N+1, n) true depths
     depth_used: np.ndarray  # (N, n) depths the controller used in L
-    qdot: np.ndarray  # (N, nv)
-    twist: np.ndarray  # (N, 6) camera twist realised, camera frame
+    qdot: np.ndarray  # (N, nv) commanded by the controller
+    twist: np.ndarray  # (N, 6) camera twist commanded (J(q_k) qdot), camera frame
     step_time_us: np.ndarray  # (N,)
     step_info: list[dict[str, Any]]  # (N,) active / relaxed constraints, failures
     status: str
     message: str = ""
+    # What the plant did with the commands (DESIGN §3b); default: executed as commanded.
+    qdot_executed: np.ndarray | None = None  # (N, nv) mean velocity the robot executed over each period
+    twist_executed: np.ndarray | None = None  # (N, 6) the camera twist it realised (J(q_k) qdot_executed)
+    saturated: np.ndarray | None = None  # (N,) bool: the actuator scaled the command down
+    perception_time_us: np.ndarray | None = None  # (N,) the sensor's compute time of each step's frame
     _metrics: Metrics | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        n = len(self.qdot)
+        if self.qdot_executed is None:
+            self.qdot_executed = np.array(self.qdot, dtype=float)
+        if self.twist_executed is None:
+            self.twist_executed = np.array(self.twist, dtype=float)
+        if self.saturated is None:
+            self.saturated = np.zeros(n, dtype=bool)
+        if self.perception_time_us is None:
+            self.perception_time_us = np.zeros(n)
 
     @property
     def steps(self) -> int:
@@ -73,8 +90,6 @@ class Trajectory:
     def metrics(self) -> Metrics:
         """The run-metrics contract (DESIGN §4)."""
         if self._metrics is None:
-            from .metrics import compute_metrics
-
             self._metrics = compute_metrics(self)
         return self._metrics
 
@@ -83,7 +98,8 @@ class Trajectory:
         np.savez_compressed(
             path, t=self.t, q=self.q, oMc=self.oMc, pixels=self.pixels, measured_pixels=self.measured_pixels,
             depth=self.depth, depth_used=self.depth_used, qdot=self.qdot, twist=self.twist,
-            step_time_us=self.step_time_us, goal_pixels=self.problem.goal_pixels,
+            step_time_us=self.step_time_us, qdot_executed=self.qdot_executed, twist_executed=self.twist_executed,
+            saturated=self.saturated, perception_time_us=self.perception_time_us, goal_pixels=self.problem.goal_pixels,
             error_px=self.error_px, margins_px=self.margins_px, retreat_m=self.retreat_m,
             status=np.array(self.status), metrics=np.array(json.dumps(self.metrics.to_dict())),
             step_info=np.array(json.dumps(self.step_info, default=_json_default)))

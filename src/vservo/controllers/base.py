@@ -8,7 +8,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..errors import ParameterError
+from ..errors import InsufficientFeatures, ParameterError
+from ..plant import rate_scale, velocity_scale
 from ..problem import Problem
 from ..state import ServoContext, ServoState
 
@@ -42,14 +43,13 @@ class StepInfo:
 
     failed: bool = False
     message: str = ""
+    unusable: bool = False  # too few features in this frame: the controller stopped the robot
     active: list[str] = field(default_factory=list)
     relaxed: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-COMMON_PARAMS: dict[str, Param] = {
-    "max_failures": Param(5, "consecutive failed steps after which the run ends as solver_failed", minimum=1),
-}
+COMMON_PARAMS: dict[str, Param] = {}
 
 
 class Controller(ABC):
@@ -71,6 +71,8 @@ class Controller(ABC):
         self.params: dict[str, Any] = {k: p.coerce(self.name, k, params.get(k, p.default)) for k, p in spec.items()}
         self.last_info = StepInfo()
         self.ctx: ServoContext | None = None
+        self.last_state: ServoState | None = None
+        self.last_command: np.ndarray | None = None
 
     @classmethod
     def param_spec(cls) -> dict[str, Param]:
@@ -87,18 +89,63 @@ class Controller(ABC):
         self.ctx = ServoContext(problem)
         self.robot = self.ctx.robot
         self.last_info = StepInfo()
+        self.last_state = None
+        self.last_command = np.zeros(self.robot.nv)
         self.setup()
 
     def setup(self) -> None:  # noqa: B027 (optional hook)
         """Hook run by reset() once the context exists."""
 
     def step(self, pixels: np.ndarray, q: np.ndarray, depths: np.ndarray | None = None) -> np.ndarray:
-        """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,)."""
+        """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,).
+
+        A frame with too few usable features (``InsufficientFeatures``) commands zero velocity and sets
+        ``last_info.unusable``; the simulator ends the run after ``sim.max_missing_frames`` such frames.
+        """
         if self.ctx is None:
             raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
-        state = self.ctx.observe(pixels, q, depths)
+        try:
+            state = self.ctx.observe(pixels, q, depths)
+        except InsufficientFeatures as exc:
+            self.last_state = None
+            self.last_info = StepInfo(unusable=True, message=str(exc))
+            u = np.zeros(self.robot.nv)
+            self.last_command = u
+            return u.copy()
+        self.last_state = state
         u = self.compute(state)
         self.ctx.commanded(state.J @ u)
+        self.last_command = np.array(u, dtype=float)
+        return u
+
+    @property
+    def depth_used(self) -> np.ndarray | None:
+        """(n,) the depths the last step used in L, NaN for features it did not use (None before a step)."""
+        state = self.last_state
+        if state is None:
+            return None
+        index = getattr(state, "index", None)
+        if index is None:
+            return np.asarray(state.depth, dtype=float).copy()
+        out = np.full(self.problem.n_points, np.nan)
+        out[np.asarray(index, dtype=int)] = state.depth
+        return out
+
+    def limit_command(self, u: np.ndarray) -> np.ndarray:
+        """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
+        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept).
+
+        Both limits come from ``problem.actuator_limits``; unbounded components never scale.
+        """
+        limits = self.problem.actuator_limits
+        u = np.asarray(u, dtype=float)
+        s = velocity_scale(u, limits.velocity)
+        if s < 1.0:
+            u = u * s
+        prev = self.last_command if self.last_command is not None else np.zeros_like(u)
+        a = rate_scale(u, prev, np.asarray(limits.acceleration) * self.problem.sim.dt)
+        if a < 1.0:
+            u = prev + a * (u - prev)
         return u
 
     @abstractmethod
@@ -111,6 +158,8 @@ class TwistController(Controller):
 
     PARAMS: ClassVar[dict[str, Param]] = {
         "joint_damping": Param(1e-3, "damping of the pseudo-inverse mapping the twist to the joints", minimum=0.0),
+        "saturate": Param(True, "scale the command to the robot's velocity limits and limit its change to the "
+                                "acceleration limits, directions kept (the robot's [robot] limits)"),
     }
 
     @classmethod
@@ -121,8 +170,10 @@ class TwistController(Controller):
         twist = self.twist(state)
         self.last_info = StepInfo(extra={"twist": twist})
         if self.robot.is_free:
-            return twist
-        return self.robot.twist_to_velocity(state.q, twist, self.params["joint_damping"], state.J)
+            u = twist
+        else:
+            u = self.robot.twist_to_velocity(state.q, twist, self.params["joint_damping"], state.J)
+        return self.limit_command(u) if self.params["saturate"] else u
 
     @abstractmethod
     def twist(self, state: ServoState) -> np.ndarray:
