@@ -7,7 +7,11 @@ import numpy as np
 import pytest
 
 from vservo.constraints import (
+    CONSTRAINT_TYPES,
+    DEFAULT_CONSTRAINTS,
+    BoxConstraint,
     CameraTwistLimit,
+    JointAccelerationLimit,
     JointPositionLimit,
     JointVelocityLimit,
     RetreatLimit,
@@ -194,9 +198,13 @@ def test_casadi_expressions_evaluate_the_bounded_quantities(panda):
         val = np.array(cs.Function("g", [q, u, xy, depth], [g])(
             values["q"], values["u"], values["xy"], values["depth"])).ravel()
         if con.name == "joint_position":
-            assert np.allclose(val, panda.q0[con.iq])
-            assert np.allclose(lower, panda.robot.position_lower[con.iq] + m)
-            assert np.allclose(upper, panda.robot.position_upper[con.iq] - m)
+            k = con.index.size
+            qj, rec = panda.q0[con.iq], 0.5 * panda.robot.velocity_limit[con.index]
+            uu = values["u"][con.index]
+            dt = panda.sim.dt
+            assert np.allclose(val[:k], np.minimum((qj - (panda.robot.position_upper[con.iq] - m)) / dt, uu + rec))
+            assert np.allclose(val[k:], np.maximum((qj - (panda.robot.position_lower[con.iq] + m)) / dt, uu - rec))
+            assert np.all(upper[:k] == 0.0) and np.all(lower[k:] == 0.0)
         elif con.name == "joint_velocity":
             assert np.allclose(val, values["u"][con.index]) and np.allclose(upper, panda.robot.velocity_limit)
         elif con.name == "visibility":
@@ -214,3 +222,114 @@ def test_constraint_construction_errors(panda):
         VisibilityLimit(panda.camera, 4, 7, margin_px=300.0)
     with pytest.raises(ValueError, match="retreat_max_m must be finite"):
         RetreatLimit(1.0, np.inf, 7)
+
+
+def _expr_function(con, problem):
+    q, u = cs.SX.sym("q", problem.robot.nq), cs.SX.sym("u", problem.robot.nv)
+    up = cs.SX.sym("u_prev", problem.robot.nv)
+    g, lower, upper = con.expr(q, u, {"u_prev": up, "dt": 0.01})
+    f = cs.Function("g", [q, u, up], [g])
+    return (lambda qv, uv, pv: np.array(f(qv, uv, pv)).ravel()), lower, upper
+
+
+def test_joint_position_rows_and_expressions_mean_the_same(panda):
+    """At gain 1, u passes the QP bounds at q exactly when the stage it ends (q + dt u) passes the MPC form."""
+    con = JointPositionLimit.from_problem(panda)
+    g, lower, upper = _expr_function(con, panda)
+    rng = np.random.default_rng(5)
+    dt, agree = 0.01, 0
+    for _ in range(400):
+        q = panda.q0.copy()
+        # joint 6 (the wrist) near, at, or beyond its upper margin, inside the model's limit
+        q[6] = panda.robot.position_upper[6] - panda.limits.joint_margin_rad + rng.uniform(-0.02, 0.045)
+        u = rng.normal(0.0, 1.5, panda.robot.nv)
+        lo, hi = con.bounds(observe(panda, q), dt)
+        qp_ok = bool(np.all(u[con.index] <= hi + 1e-12) and np.all(u[con.index] >= lo - 1e-12))
+        val = g(panda.robot.integrate(q, u, dt), u, np.zeros_like(u))
+        mpc_ok = bool(np.all(val >= lower - 1e-12) and np.all(val <= upper + 1e-12))
+        assert qp_ok == mpc_ok
+        agree += qp_ok
+    assert 50 < agree < 350  # both outcomes were exercised
+
+
+def test_acceleration_box_bounds_the_change_of_the_command(panda):
+    con = JointAccelerationLimit.from_problem(panda)
+    a = panda.actuator_limits.acceleration
+    state = observe(panda, panda.q0)
+    prev = np.linspace(-0.5, 0.5, panda.robot.nv)
+    con.set_previous(prev)
+    lb, ub = con.box(state, 0.01)
+    np.testing.assert_allclose(ub, prev + a * 0.01)
+    np.testing.assert_allclose(lb, prev - a * 0.01)
+    G, h = con.rows(state, 0.01)
+    assert np.all(G @ prev <= h) and not np.all(G @ (prev + 1.01 * a * 0.01) <= h)
+    g, lower, upper = _expr_function(con, panda)
+    u = prev + 0.5 * a * 0.01
+    np.testing.assert_allclose(g(panda.q0, u, prev), u - prev)
+    np.testing.assert_allclose(upper, a * 0.01) and np.testing.assert_allclose(lower, -a * 0.01)
+    # a previous command beyond the velocity box: the acceleration box still reaches the velocity box
+    v = panda.actuator_limits.velocity
+    con.set_previous(v + 1.0)
+    lb, _ = con.box(state, 0.01)
+    assert np.all(lb <= v)
+
+
+def test_hard_boxes_stay_feasible_together_beyond_the_margin(panda):
+    """Joint beyond its margin, robot moving the wrong way at speed: position, velocity and acceleration
+    boxes still intersect (the recovery asks back no faster than the acceleration limit allows)."""
+    names = ["joint_position", "joint_velocity", "joint_acceleration"]
+    cons = constraints_for(panda, names, options={"joint_position": {"brake": True}})
+    rng = np.random.default_rng(2)
+    v = panda.actuator_limits.velocity
+    for _ in range(200):
+        q = panda.q0 + rng.uniform(-0.3, 0.3, panda.robot.nq)
+        j = int(rng.integers(panda.robot.nq))
+        q[j] = panda.robot.position_upper[j] - rng.uniform(0.0, 0.05)  # within the margin band or beyond
+        prev = rng.uniform(-v, v)
+        lb, ub = np.full(panda.robot.nv, -np.inf), np.full(panda.robot.nv, np.inf)
+        state = observe(panda, q)
+        for c in cons:
+            c.set_previous(prev)
+            lo, hi = c.box(state, 0.01)
+            lb, ub = np.maximum(lb, lo), np.minimum(ub, hi)
+        assert np.all(lb <= ub + 1e-12)
+
+
+def test_braking_keeps_the_joint_inside_under_the_acceleration_limit(panda):
+    """Driving a joint at full speed toward its limit: braking rows stop it at the margin within a."""
+    con = JointPositionLimit.from_problem(panda, brake=True)
+    acc = JointAccelerationLimit.from_problem(panda)
+    upper = panda.robot.position_upper[3] - panda.limits.joint_margin_rad
+    q = panda.q0.copy()
+    q[3] = upper - 0.3
+    u = np.zeros(panda.robot.nv)
+    a = panda.actuator_limits.acceleration[3]
+    for _ in range(300):
+        state = observe(panda, q)
+        con.set_previous(u)
+        acc.set_previous(u)
+        lo1, hi1 = con.box(state, 0.01)
+        lo2, hi2 = acc.box(state, 0.01)
+        new = u.copy()
+        new[3] = min(2.0, hi1[3], hi2[3])  # as fast as allowed toward the limit
+        assert new[3] >= max(lo1[3], lo2[3]) - 1e-12
+        assert abs(new[3] - u[3]) <= a * 0.01 + 1e-12
+        u = new
+        q = panda.robot.integrate(q, u, 0.01)
+        assert q[3] <= upper + 1e-9
+
+
+def test_registry_kinds_and_defaults():
+    assert all(issubclass(c, BoxConstraint) == (c.name not in ("visibility", "retreat"))
+               for c in CONSTRAINT_TYPES.values())
+    assert "joint_acceleration" in CONSTRAINT_TYPES and "joint_acceleration" not in DEFAULT_CONSTRAINTS
+    from vservo.controllers.qp import CONSTRAINT_CHOICES
+
+    assert CONSTRAINT_CHOICES == tuple(CONSTRAINT_TYPES)
+
+
+def test_labels_come_from_the_robot(panda, free):
+    assert JointVelocityLimit.from_problem(panda).labels == panda.robot.velocity_labels()
+    assert JointPositionLimit.from_problem(panda).labels == [f"panda_joint{i}" for i in range(1, 8)]
+    p = free.with_overrides({"robot.acceleration_max": [2.0, 2.0, 2.0, 6.0, 6.0, 6.0]})
+    assert JointAccelerationLimit.from_problem(p).labels == ["vx", "vy", "vz", "wx", "wy", "wz"]

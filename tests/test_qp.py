@@ -266,6 +266,8 @@ def test_warm_start_does_not_change_the_steps(solver, problems_dir):
     rel = 1e-3 if solver.startswith("osqp") else 1e-5  # OSQP (first order) stops at eps 1e-6 on residuals
     for k in range(traj.steps):
         args = (traj.measured_pixels[k], traj.q[k], traj.depth[k])
+        # the command sent before this step (the acceleration rows are relative to it)
+        warm.last_command = cold.last_command = traj.qdot[k - 1] if k else np.zeros(problem.robot.nv)
         sw, sc = warm.ctx.observe(*args), cold.ctx.observe(*args)
         uw, uc = warm.compute(sw), cold.compute(sc)
         assert warm.last_info.active == cold.last_info.active or solver in ("osqp", "osqp-native")
@@ -277,3 +279,24 @@ def test_warm_start_does_not_change_the_steps(solver, problems_dir):
         assert objective(uw) == pytest.approx(objective(uc), rel=rel, abs=1e-10)
         Lw, Lc = sc.L @ sc.J @ uw, sc.L @ sc.J @ uc
         assert np.allclose(Lw, Lc, atol=1e-3 * np.abs(Lc).max() + 1e-9)
+
+
+def _wrist_beyond_margin(problems_dir):
+    """panda-wrist-limit with the wrist 0.045 rad beyond its 0.05 rad margin (inside the model's limit)."""
+    p = load_problem(problems_dir / "arms" / "panda-wrist-limit.toml")
+    q0 = p.q0.copy()
+    q0[6] = p.robot.position_upper[6] - p.limits.joint_margin_rad + 0.045
+    return p.with_overrides({"robot.q0": q0.tolist()})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["qp", "mpc"])
+def test_a_joint_beyond_its_margin_comes_back_and_the_run_converges(name, problems_dir):
+    """The same recovery cap in the QP rows and the MPC's expressions (issue 9.3): neither fails."""
+    p = _wrist_beyond_margin(problems_dir)
+    traj, m = run(p, name)
+    assert m.status == "converged", traj.message
+    upper = p.robot.position_upper[6] - p.limits.joint_margin_rad
+    assert traj.q[-1, 6] <= upper + 1e-9  # back inside the margin
+    assert np.max(traj.q[:, 6]) <= p.q0[6] + 1e-12  # never further out than it started
+    assert m.joint_limit_violation_rad == pytest.approx(0.045)  # the start's own excess, nothing more

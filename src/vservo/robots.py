@@ -66,6 +66,10 @@ class Robot(ABC):
     def joint_names(self) -> list[str]:
         return []
 
+    def velocity_labels(self) -> list[str]:
+        """(nv,) a name per velocity component: the joint's name (``name.k`` for a multi-DOF joint's k-th)."""
+        return [f"v{i}" for i in range(self.nv)]
+
     def twist_to_velocity(self, q: np.ndarray, twist: np.ndarray, damping: float = 1e-3,
                           jacobian: np.ndarray | None = None) -> np.ndarray:
         """Joint velocities realising a camera twist: damped pseudo-inverse J^T (J J^T + d^2 I)^-1 twist."""
@@ -120,6 +124,9 @@ class FreeCamera(Robot):
 
     def joint_names(self) -> list[str]:
         return ["vx", "vy", "vz", "wx", "wy", "wz"]
+
+    def velocity_labels(self) -> list[str]:
+        return self.joint_names()
 
 
 class ArmCamera(Robot):
@@ -215,6 +222,14 @@ class ArmCamera(Robot):
 
     def joint_names(self) -> list[str]:
         return [self.model.names[j] for j in range(1, self.model.njoints)]
+
+    def velocity_labels(self) -> list[str]:
+        labels = [f"v{i}" for i in range(self.nv)]
+        m = self.model
+        for j in range(1, m.njoints):
+            for k in range(m.nvs[j]):
+                labels[m.idx_vs[j] + k] = m.names[j] if m.nvs[j] == 1 else f"{m.names[j]}.{k}"
+        return labels
 
     def frame_names(self) -> list[str]:
         return [f.name for f in self.model.frames if f.name != CAMERA_FRAME_NAME]

@@ -4,7 +4,7 @@ Each step solves, over u (q̇ for an arm, the camera twist for the free camera):
 
     minimise  ½‖L J u + gain·e‖² + ½·damping·‖u‖²
     s.t.      G u <= h          (the rows of every constraint object, vservo.constraints)
-              lb <= u <= ub     (the box constraints: joint position, joint velocity, camera twist)
+              lb <= u <= ub     (the box constraints: joint position, velocity and acceleration, camera twist)
 
 Without constraints the minimiser is the damped least-squares IBVS law, so the comparison with
 ``ibvs`` is like for like. When that (hard) problem is infeasible, the soft constraints
@@ -33,7 +33,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..constraints import Constraint, VisibilityLimit, constraints_for, image_jacobian
+from ..constraints import (
+    CONSTRAINT_TYPES,
+    BoxConstraint,
+    Constraint,
+    JointAccelerationLimit,
+    VisibilityLimit,
+    constraints_for,
+    image_jacobian,
+)
 from ..state import ServoState
 from . import register
 from .base import Controller, Param, StepInfo
@@ -71,7 +79,8 @@ _SPARSE = {"osqp", "clarabel", "scs", "qpalm", "piqp", "highs", "mosek", "gurobi
 _OSQP_SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False, "max_iter": 20000}
 # Infinite bounds are passed as this (some backends reject inf); far beyond any physical bound.
 BIG = 1e20
-CONSTRAINT_CHOICES = ("joint_position", "joint_velocity", "visibility", "retreat", "camera_twist")
+#: the constraints qp can be asked for: the whole registry
+CONSTRAINT_CHOICES: tuple[str, ...] = tuple(CONSTRAINT_TYPES)
 
 
 class _Backend:
@@ -230,9 +239,11 @@ class QP(Controller):
         "damping": Param(1e-5, "weight of |u|^2 (regularises redundant arms and singular L)", minimum=0.0),
         "slack_weight": Param(1e3, "penalty on a soft constraint's slack (px, or mm for the retreat)",
                               minimum=0.0),
-        "constraints": Param("all", "comma-separated subset of joint_position, joint_velocity, visibility, "
-                                    "retreat, camera_twist (or 'all')"),
+        "constraints": Param("all", f"comma-separated subset of {', '.join(CONSTRAINT_CHOICES)} (or 'all')"),
         "joint_gain": Param(1.0, "velocity-damper gain in (0, 1] of the joint-position rows"),
+        "damper_time_s": Param(0.2, "with acceleration rows: the visibility and retreat rows let a feature or the "
+                                    "mean depth close its distance to the bound with this time constant (a velocity "
+                                    "damper: the robot cannot stop at once); 0: within one step", minimum=0.0),
         "visibility_activation_px": Param(0.0, "visibility rows only for features closer than this to a border "
                                                "(0: always; finite so JSON records stay standard)", minimum=0.0),
         "warm_start": Param(True, "start each solve from the previous step's solution (OSQP, ProxQP) or active "
@@ -249,10 +260,10 @@ class QP(Controller):
         return rows
 
     # -- set-up -----------------------------------------------------------------------------------
-    def _constraint_names(self) -> list[str] | None:
+    def _constraint_names(self) -> list[str]:
         spec = self.params["constraints"].strip()
         if spec == "all":
-            return None
+            return list(CONSTRAINT_CHOICES)
         names = [s.strip() for s in spec.split(",") if s.strip()]
         bad = [s for s in names if s not in CONSTRAINT_CHOICES]
         if bad:
@@ -268,13 +279,21 @@ class QP(Controller):
         p = self.params
         if not 0.0 < p["joint_gain"] <= 1.0:
             raise ParameterError(self.name, "joint_gain", f"expected a value in (0, 1], got {p['joint_gain']!r}")
-        opts = {"joint_position": {"gain": p["joint_gain"]},
-                "visibility": {"activation_px": p["visibility_activation_px"] or math.inf}}
-        cons = constraints_for(self.problem, self._constraint_names(), options=opts)
+        names = self._constraint_names()
+        # Joint-position rows that know the acceleration limit brake in time and never ask for more
+        # than the acceleration rows allow (constraints.joints: the hard boxes stay feasible together).
+        brake = "joint_acceleration" in names and JointAccelerationLimit.applies_to(self.problem)
+        # Under acceleration limits a one-step bound on the soft rows comes too late to stop in time.
+        damper = min(1.0, self.ctx.dt / p["damper_time_s"]) if brake and p["damper_time_s"] > 0 else 1.0
+        opts = {"joint_position": {"gain": p["joint_gain"], "brake": brake},
+                "visibility": {"activation_px": p["visibility_activation_px"] or math.inf,
+                               "gain": damper},
+                "retreat": {"gain": damper}}
+        cons = constraints_for(self.problem, names, options=opts)
         self.constraints: list[Constraint] = cons
-        self.boxes = [c for c in cons if c.is_box]
-        self.hard = [c for c in cons if not c.is_box and not c.soft]
-        self.soft = [c for c in cons if not c.is_box and c.soft]
+        self.boxes: list[BoxConstraint] = [c for c in cons if isinstance(c, BoxConstraint)]
+        self.hard = [c for c in cons if not isinstance(c, BoxConstraint) and not c.soft]
+        self.soft = [c for c in cons if not isinstance(c, BoxConstraint) and c.soft]
         nv = self.nv = self.robot.nv
         self.dt = self.ctx.dt
         general = self.hard + self.soft
@@ -323,6 +342,9 @@ class QP(Controller):
     def _build(self, state: ServoState) -> tuple[np.ndarray, np.ndarray]:
         """Fill G, h (general rows) and return lb, ub (the intersection of the boxes) for this state."""
         dt = self.dt
+        prev = self.last_command if self.last_command is not None else np.zeros(self.nv)
+        for c in self.constraints:
+            c.set_previous(prev)
         for c, out in self.row_views:
             c.rows(state, dt, out=out)
         lb, ub = self.lb, self.ub

@@ -1,0 +1,256 @@
+"""Boxes on the velocity command: joint positions, velocities, accelerations, and the free camera's twist.
+
+All four are hard. They stay feasible together by construction (each bound is an interval that
+meets every other one; in one dimension pairwise overlap is enough):
+
+- the velocity box ``[-v, v]`` and the twist box contain 0;
+- the acceleration box ``[u_prev - a·dt, u_prev + a·dt]`` contains the previous command, which
+  the controller kept inside the velocity box (widened to touch the velocity box if it was not);
+- the joint-position bound asks a joint beyond its margin to come back, but no faster than
+  ``recovery`` × its velocity limit, and (when it knows the acceleration limit) never slower than
+  the acceleration box allows: ``hi >= u_prev - a·dt``, ``lo <= u_prev + a·dt``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from .base import BoxConstraint, frozen
+
+if TYPE_CHECKING:
+    from ..problem import Problem
+    from ..robots import Robot
+    from ..state import ServoState
+
+# Stand-in for an unbounded rate inside CasADi expressions (fmin/fmax with it are the identity).
+_BIG = 1e20
+
+
+class JointPositionLimit(BoxConstraint):
+    """Joint positions within the model's limits less ``joint_margin_rad`` (hard).
+
+    QP form, per bounded joint (``Robot.bounded_joints``): ``dt·q̇ <= gain·(upper − margin − q)`` and
+    ``dt·q̇ >= gain·(lower + margin − q)``, so ``q + dt·q̇`` stays inside (``gain`` < 1: a velocity
+    damper). Beyond the margin the bound asks to come back, capped at ``recovery`` × the velocity
+    limit. With ``acceleration`` (the robot's limits, given when the controller also bounds the
+    acceleration) the approach speed is also bounded by the braking distance,
+    ``dt·q̇ + q̇²/(2a) <= upper − margin − q``, and the bound never asks for a change of velocity the
+    acceleration box forbids.
+
+    MPC form (the same meaning at gain 1, stage by stage): ``q_k <= upper`` or ``u_k <= −recovery·v``
+    (and the mirror for the lower bound), written ``fmin((q_k − upper)/dt, u_k + recovery·v) <= 0``:
+    a stage may end beyond the margin only while it comes back at the recovery rate.
+    """
+
+    name = "joint_position"
+
+    def __init__(self, robot: Robot, margin_rad: float = 0.0, gain: float = 1.0, recovery: float = 0.5,
+                 velocity: np.ndarray | None = None, acceleration: np.ndarray | None = None) -> None:
+        if not 0.0 < gain <= 1.0:
+            raise ValueError(f"JointPositionLimit: gain must be in (0, 1], got {gain!r}")
+        if not 0.0 < recovery <= 1.0:
+            raise ValueError(f"JointPositionLimit: recovery must be in (0, 1], got {recovery!r}")
+        iq, iv = robot.bounded_joints
+        self.nv = robot.nv
+        self.iq, self.index = np.asarray(iq, dtype=int), np.asarray(iv, dtype=int)
+        self.lower = robot.position_lower[self.iq] + margin_rad
+        self.upper = robot.position_upper[self.iq] - margin_rad
+        if np.any(self.lower > self.upper):
+            raise ValueError(f"JointPositionLimit: joint_margin_rad={margin_rad} leaves no room for some joint")
+        self.gain, self.recovery = float(gain), float(recovery)
+        vlim = np.asarray(robot.velocity_limit if velocity is None else velocity, dtype=float)[self.index]
+        self._recovery_rate = self.recovery * vlim  # inf where the joint has no velocity limit
+        self._neg_recovery_rate = -self._recovery_rate
+        self.acceleration = None if acceleration is None else np.asarray(acceleration, dtype=float)[self.index]
+        self._prev = np.zeros(self.index.size)
+        labels = robot.velocity_labels()
+        self.labels = [labels[int(v)] for v in self.index]
+        self.dt = 0.0  # the stage length of the MPC form when pred has no "dt" (from_problem: sim.dt)
+
+    @classmethod
+    def from_problem(cls, problem: Problem, *, brake: bool = False, **options: Any) -> JointPositionLimit:
+        """``brake``: also bound the approach by the braking distance under the robot's acceleration limits."""
+        lim = problem.actuator_limits
+        con = cls(problem.controller_robot, problem.limits.joint_margin_rad, velocity=lim.velocity,
+                  acceleration=lim.acceleration if brake else None, **options)
+        con.dt = problem.sim.dt
+        return con
+
+    @classmethod
+    def applies_to(cls, problem: Problem) -> bool:
+        return (not problem.controller_robot.is_free) and problem.controller_robot.bounded_joints[0].size > 0
+
+    def set_previous(self, u_prev: np.ndarray) -> None:
+        self._prev = np.asarray(u_prev, dtype=float)[self.index]
+
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        q = state.q[self.iq]
+        s = self.gain / dt
+        up, dn = s * (self.upper - q), s * (self.lower - q)
+        a = self.acceleration
+        if a is not None:
+            fin = np.isfinite(a)
+            af = np.where(fin, a, 0.0)
+            ad = af * dt
+            brake_up = -ad + np.sqrt(ad * ad + 2.0 * af * np.maximum(self.upper - q, 0.0))
+            brake_dn = -ad + np.sqrt(ad * ad + 2.0 * af * np.maximum(q - self.lower, 0.0))
+            up = np.where(fin, np.minimum(up, brake_up), up)
+            dn = np.where(fin, np.maximum(dn, -brake_dn), dn)
+        # Beyond the margin the bound asks to come back, but no faster than recovery x the velocity limit.
+        hi = np.maximum(up, self._neg_recovery_rate)
+        lo = np.minimum(dn, self._recovery_rate)
+        if a is not None:  # ... nor faster than the acceleration limit allows from the last command
+            reach = np.where(np.isfinite(a), a * dt, np.inf)
+            hi = np.maximum(hi, self._prev - reach)
+            lo = np.minimum(lo, self._prev + reach)
+        return lo, hi
+
+    def _row_scale(self, dt: float) -> float:
+        return dt  # rows in rad: dt·q̇ <= (upper − q)·gain
+
+    @property
+    def expr_names(self) -> list[str]:
+        return [f"{self.name}[{s}.upper]" for s in self.labels] + [f"{self.name}[{s}.lower]" for s in self.labels]
+
+    def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
+        import casadi as cs
+
+        k = self.index.size
+        q = q_k[self.iq.tolist()]
+        u = u_k[self.index.tolist()]
+        rate = cs.DM(np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG))
+        # Both sides in rad/s: the position excess per stage length. Which side is the smaller one depends
+        # only on where the stage starts (q_k - dt u_k), so a linearisation (the MPC's SQP) keeps the side
+        # that is feasible: the position bound within recovery·dt of the margin, the recovery rate beyond.
+        dt = float(pred.get("dt", self.dt))
+        inv_dt = 1.0 / dt if dt > 0 else 1.0
+        upper = cs.fmin((q - cs.DM(self.upper)) * inv_dt, u + rate)  # <= 0: inside, or coming back down
+        lower = cs.fmax((q - cs.DM(self.lower)) * inv_dt, u - rate)  # >= 0: inside, or coming back up
+        return (cs.vertcat(upper, lower), np.concatenate([np.full(k, -np.inf), np.zeros(k)]),
+                np.concatenate([np.zeros(k), np.full(k, np.inf)]))
+
+
+class JointVelocityLimit(BoxConstraint):
+    """|u_i| <= scale × the robot's velocity limit, for every component with a finite limit (hard).
+
+    The limits are the robot's (``problem.actuator_limits.velocity``: the URDF's, or ``[robot]
+    velocity_max``; for the free camera its twist components when given).
+    """
+
+    name = "joint_velocity"
+
+    def __init__(self, robot: Robot, scale: float = 1.0, limit: np.ndarray | None = None) -> None:
+        if not scale > 0.0:
+            raise ValueError(f"JointVelocityLimit: scale must be > 0, got {scale!r}")
+        self.nv = robot.nv
+        vlim = np.asarray(robot.velocity_limit if limit is None else limit, dtype=float) * scale
+        self.index = np.flatnonzero(np.isfinite(vlim))
+        self.limit = vlim
+        labels = robot.velocity_labels()
+        self.labels = [labels[int(v)] for v in self.index]
+        self._ub = np.where(np.isfinite(vlim), vlim, np.inf)
+        self._lb = -self._ub
+        self._lo, self._hi = frozen(self._lb[self.index]), frozen(self._ub[self.index])
+
+    @classmethod
+    def from_problem(cls, problem: Problem, **options: Any) -> JointVelocityLimit:
+        return cls(problem.controller_robot, limit=problem.actuator_limits.velocity, **options)
+
+    @classmethod
+    def applies_to(cls, problem: Problem) -> bool:
+        return bool(np.any(np.isfinite(problem.actuator_limits.velocity)))
+
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._lo, self._hi
+
+    def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
+        return u_k[self.index.tolist()], self._lb[self.index], self._ub[self.index]
+
+
+class JointAccelerationLimit(BoxConstraint):
+    """|u − u_prev|_i <= a_i·dt: the command changes no faster than the robot's acceleration limits (hard).
+
+    ``u_prev`` is the command sent the period before (``set_previous``; zero, the robot at rest, until
+    then). The box is widened, if needed, to touch the velocity box, so the two always overlap even
+    after a command outside the velocity limits. MPC form: ``u_k − pred["u_prev"]`` within
+    ``±a·pred["dt"]`` (the stage length; ``sim.dt`` by default). Not in the default set of
+    ``constraints_for``: a controller asks for it by name (it needs the previous command).
+    """
+
+    name = "joint_acceleration"
+    reads: ClassVar[frozenset[str]] = frozenset({"u_prev"})
+    default: ClassVar[bool] = False
+
+    def __init__(self, robot: Robot, limit: np.ndarray, dt: float, velocity: np.ndarray | None = None) -> None:
+        a = np.asarray(limit, dtype=float)
+        if a.shape != (robot.nv,) or np.any(a <= 0):
+            raise ValueError(f"JointAccelerationLimit: expected {robot.nv} limits > 0, got {limit!r}")
+        if not dt > 0:
+            raise ValueError(f"JointAccelerationLimit: dt must be > 0, got {dt!r}")
+        self.nv, self.dt = robot.nv, float(dt)
+        self.index = np.flatnonzero(np.isfinite(a))
+        self.limit = a
+        labels = robot.velocity_labels()
+        self.labels = [labels[int(v)] for v in self.index]
+        v = np.asarray(robot.velocity_limit if velocity is None else velocity, dtype=float)[self.index]
+        self._v = np.where(np.isfinite(v), v, np.inf)
+        self._a = a[self.index]
+        self._prev = np.zeros(self.index.size)
+
+    @classmethod
+    def from_problem(cls, problem: Problem, **options: Any) -> JointAccelerationLimit:
+        lim = problem.actuator_limits
+        return cls(problem.controller_robot, lim.acceleration, problem.sim.dt, velocity=lim.velocity, **options)
+
+    @classmethod
+    def applies_to(cls, problem: Problem) -> bool:
+        return bool(np.any(np.isfinite(problem.actuator_limits.acceleration)))
+
+    def set_previous(self, u_prev: np.ndarray) -> None:
+        self._prev = np.asarray(u_prev, dtype=float)[self.index]
+
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        step = self._a * dt
+        lo = np.minimum(self._prev - step, self._v)
+        hi = np.maximum(self._prev + step, -self._v)
+        return lo, hi
+
+    def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
+        idx = self.index.tolist()
+        step = self._a * float(pred.get("dt", self.dt))
+        return u_k[idx] - pred["u_prev"][idx], -step, step.copy()
+
+
+class CameraTwistLimit(BoxConstraint):
+    """Free camera: |v_i| <= v_max and |w_i| <= w_max component-wise (``[limits]``, hard)."""
+
+    name = "camera_twist"
+
+    def __init__(self, v_max: float = np.inf, w_max: float = np.inf) -> None:
+        self.nv = 6
+        lim = np.array([v_max] * 3 + [w_max] * 3, dtype=float)
+        if np.any(lim <= 0):
+            raise ValueError(f"CameraTwistLimit: v_max and w_max must be > 0, got {v_max!r}, {w_max!r}")
+        self.index = np.flatnonzero(np.isfinite(lim))
+        self.labels = [["vx", "vy", "vz", "wx", "wy", "wz"][i] for i in self.index]
+        self._ub = lim
+        self._lb = -lim
+        self._lo, self._hi = frozen(self._lb[self.index]), frozen(self._ub[self.index])
+
+    @classmethod
+    def from_problem(cls, problem: Problem, **options: Any) -> CameraTwistLimit:
+        return cls(problem.limits.v_max, problem.limits.w_max, **options)
+
+    @classmethod
+    def applies_to(cls, problem: Problem) -> bool:
+        lim = problem.limits
+        return problem.controller_robot.is_free and bool(np.isfinite(lim.v_max) or np.isfinite(lim.w_max))
+
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._lo, self._hi
+
+    def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
+        return u_k[self.index.tolist()], self._lb[self.index], self._ub[self.index]
