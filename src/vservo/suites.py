@@ -3,14 +3,34 @@
 A suite is a list of glob patterns relative to the problems folder (the repository's ``problems/``).
 Patterns with a wildcard may match nothing (a folder another part of the library has not filled yet);
 a plain file name must exist, so a suite never silently loses a problem it names.
+
+Some suites also set problem keys (:func:`suite_overrides`): the ``standard`` and ``latency``
+suites compare every controller under equal physical limits (issue 10.6): the ``clip`` actuator,
+the arms' own limits (the URDF's velocities and the makers' data sheets, ``datasheets.py``), and
+the free camera limited as a typical small arm carries a camera, :data:`FREE_CAMERA_LIMITS`. The
+problem files themselves keep the textbook's ideal plant.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from .errors import ProblemError
+
+if TYPE_CHECKING:
+    from .problem import Problem
+
+#: The free camera's limits under the ``standard`` and ``latency`` suites: 0.5 m/s and 1.5 rad/s per
+#: twist component, 2 m/s^2 and 6 rad/s^2 of change (about what a 7-DOF arm such as the panda gives
+#: a hand camera at moderate speed scaling: its Cartesian limits are 1.7 m/s, 2.5 rad/s, 13 m/s^2).
+FREE_CAMERA_LIMITS: dict[str, Any] = {
+    "robot.velocity_max": [0.5, 0.5, 0.5, 1.5, 1.5, 1.5],
+    "robot.acceleration_max": [2.0, 2.0, 2.0, 6.0, 6.0, 6.0],
+}
+#: What every problem of a suite runs with (keys of the problem files); arms keep their own limits.
+PHYSICAL: dict[str, Any] = {"plant.actuator": "clip"}
 
 # The representative set `make demo` runs: every kind of problem once, short enough to run all
 # controllers in a few minutes on two cores.
@@ -32,6 +52,9 @@ STANDARD: tuple[str, ...] = (
     "arms-extra/xarm7-joint-limit.toml",
 )
 
+# Delayed images at 30 Hz (a common camera): 2 to 4 periods of latency (problems/latency/).
+LATENCY: tuple[str, ...] = ("latency/*.toml",)
+
 SUITES: dict[str, tuple[str, ...]] = {
     "seed": ("seed/*.toml",),
     "visp": ("visp/*.toml",),
@@ -39,9 +62,45 @@ SUITES: dict[str, tuple[str, ...]] = {
     "gans": ("gans/*.toml",),
     "montecarlo": ("montecarlo/*.toml",),
     "standard": STANDARD,
+    "latency": LATENCY,
     "arms": ("arms/*.toml", "arms-extra/*.toml", "montecarlo/panda-*.toml", "montecarlo/ur5-*.toml"),
     "full": ("**/*.toml",),
 }
+
+
+#: suites whose problems run under equal physical limits (PHYSICAL, FREE_CAMERA_LIMITS)
+PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency")
+
+
+def suite_overrides(name: str, problem: Problem) -> dict[str, Any]:
+    """The problem keys suite ``name`` sets on ``problem`` (empty for the suites that take files as they are).
+
+    Keys the problem file gives itself win: a file that states its own ``[robot] velocity_max`` or
+    ``[plant] actuator`` keeps it.
+    """
+    if name not in PHYSICAL_SUITES:
+        return {}
+    wanted = dict(PHYSICAL)
+    if problem.robot.is_free:
+        wanted.update(FREE_CAMERA_LIMITS)
+    out = {}
+    for dotted, value in wanted.items():
+        section, _, key = dotted.partition(".")
+        if key not in problem.data.get(section, {}):
+            out[dotted] = value
+    return out
+
+
+def load_suite(name: str, root: str | Path | None = None) -> list[Problem]:
+    """The problems of suite ``name``, loaded with the suite's overrides (:func:`suite_overrides`)."""
+    from .problem import load_problem
+
+    problems = []
+    for path in suite_files(name, root):
+        p = load_problem(path)
+        extra = suite_overrides(name, p)
+        problems.append(p.with_overrides(extra) if extra else p)
+    return problems
 
 
 def problems_root() -> Path:
