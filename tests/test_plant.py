@@ -259,3 +259,25 @@ def test_max_failures_is_an_argument_of_simulate() -> None:
     with pytest.raises(ValueError, match="max_failures"):
         simulate(load_problem(ROTZ), make_controller("ibvs"), max_failures=0)
     assert "max_failures" not in make_controller("ibvs").params
+
+
+@pytest.mark.parametrize("name", ["ibvs", "partitioned", "pbvs"])
+def test_classic_laws_scale_to_the_velocity_limits_and_limit_their_change(name) -> None:
+    v = np.array([0.5, 0.5, 0.5, 1.5, 1.5, 1.5])
+    a = np.array([2.0, 2.0, 2.0, 6.0, 6.0, 6.0])
+    p = load_problem(ROOT / "problems/visp/complex.toml", {"robot.velocity_max": v.tolist(),
+                                                          "robot.acceleration_max": a.tolist(),
+                                                          "plant.actuator": "fault", "sim.t_max": 2.0})
+    traj = simulate(p, make_controller(name, gain=2.0))
+    assert traj.status != "actuator_fault", traj.message
+    u = traj.qdot
+    assert np.all(np.abs(u) <= v * (1 + 1e-9))
+    change = np.diff(np.vstack([np.zeros(6), u]), axis=0)
+    assert np.all(np.abs(change) <= a * p.sim.dt * (1 + 1e-9))
+    assert traj.metrics.peak_velocity_ratio <= 1 + 1e-9 and traj.metrics.peak_acceleration_ratio <= 1 + 1e-9
+    # Unsaturated, the same law asks for more than the robot can do; saturated, the first step keeps
+    # the direction of the law's own twist (a scaled change from rest).
+    raw = simulate(p.with_overrides({"plant.actuator": "ideal"}), make_controller(name, gain=2.0, saturate=False))
+    assert raw.metrics.peak_acceleration_ratio > 1.0
+    first = raw.qdot[0]
+    assert np.allclose(u[0] / np.linalg.norm(u[0]), first / np.linalg.norm(first))

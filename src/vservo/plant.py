@@ -79,6 +79,14 @@ class Actuator:
         nv = self.v_max.size
         self.labels = list(labels) if labels and len(labels) == nv else [f"v{i}" for i in range(nv)]
         self._rot = np.ones(nv, dtype=bool) if rotational is None else np.asarray(rotational, dtype=bool)
+        # Precomputed for the per-step path: 1 / v_max (0 where unbounded), a_max dt, j_max dt.
+        self._inv_v = np.where(np.isfinite(self.v_max), 1.0 / self.v_max, 0.0)
+        self._a_dt = self.a_max * self.dt
+        self._jj = self.j_max * self.dt * self.dt
+        self._neg_a_dt = -self._a_dt
+        self._neg_v = -self.v_max
+        self._has_a = bool(np.isfinite(self.a_max).any())
+        self._has_j = bool(np.isfinite(self.j_max).any())
         self.reset()
 
     @classmethod
@@ -91,7 +99,7 @@ class Actuator:
     def reset(self) -> None:
         nv = self.v_max.size
         self.previous = np.zeros(nv)  # last command passed on, (nv,)
-        self.previous_rate = np.zeros(nv)  # its change per second over the last period
+        self._last_change = np.zeros(nv)  # its change over the last period
         self.saturated = False
         self.fault: ActuatorFault | None = None
 
@@ -107,10 +115,16 @@ class Actuator:
             out = np.zeros_like(u) if self.fault is not None else u.copy()
         else:
             out = self._clip(u)
-            self.saturated = bool(np.any(np.abs(out - u) > FAULT_TOLERANCE * (1.0 + np.abs(u))))
-        self.previous_rate = (out - self.previous) / self.dt
+            self.saturated = bool((np.abs(out - u) - FAULT_TOLERANCE * np.abs(u)).max() > FAULT_TOLERANCE)
+        if self._has_j or self.mode == "fault":
+            self._last_change = out - self.previous
         self.previous = out
         return out
+
+    @property
+    def previous_rate(self) -> np.ndarray:
+        """The last command's change per second (its acceleration) over the last period."""
+        return self._last_change / self.dt
 
     def _unit(self, i: int, per: str) -> str:
         base = "rad" if self._rot[i] else "m"
@@ -130,23 +144,32 @@ class Actuator:
         return None
 
     def _clip(self, u: np.ndarray) -> np.ndarray:
-        """Scale to the velocity limits (direction kept), then rate-limit per component (jerk, acceleration)."""
-        out = u * velocity_scale(u, self.v_max)
-        dt = self.dt
-        rate = (out - self.previous) / dt
-        # Jerk: the rate may change by at most j_max dt from the last period's.
-        rate = np.clip(rate, self.previous_rate - self.j_max * dt, self.previous_rate + self.j_max * dt)
-        rate = np.clip(rate, -self.a_max, self.a_max)
-        out = self.previous + rate * dt
-        return np.clip(out, -self.v_max, self.v_max)
+        """Scale to the velocity limits (direction kept), then rate-limit per component (jerk, acceleration).
+
+        Written with in-place ufuncs (``np.clip`` costs a few µs per call on arrays this small).
+        """
+        worst = float((np.abs(u) * self._inv_v).max())
+        out = u / worst if worst > 1.0 else u.copy()
+        if not (self._has_a or self._has_j):
+            return out
+        change = np.subtract(out, self.previous, out=out)  # per period
+        if self._has_j:  # the change may differ from the last period's by at most j_max dt^2
+            last = self._last_change
+            np.minimum(change, last + self._jj, out=change)
+            np.maximum(change, last - self._jj, out=change)
+        np.minimum(change, self._a_dt, out=change)
+        np.maximum(change, self._neg_a_dt, out=change)
+        out = np.add(self.previous, change, out=change)
+        if self._has_j:  # a jerk-limited change can overshoot the velocity box
+            np.minimum(out, self.v_max, out=out)
+            np.maximum(out, self._neg_v, out=out)
+        return out
 
 
 def velocity_scale(u: np.ndarray, v_max: np.ndarray) -> float:
     """The largest s in (0, 1] with |s u_i| <= v_max_i for every component (1 when within the limits)."""
-    a = np.abs(u)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(a > 0, a / v_max, 0.0)
-    worst = float(np.max(ratio)) if ratio.size else 0.0
+    ratio = np.abs(u) / v_max  # limits are > 0 (inf: unbounded, ratio 0)
+    worst = float(ratio.max()) if ratio.size else 0.0
     return 1.0 / worst if worst > 1.0 else 1.0
 
 
@@ -184,8 +207,7 @@ class KinematicBody:
         command = np.asarray(command, dtype=float)
         if self.tau == 0.0 and self.substeps == 1:  # the textbook loop, bit for bit
             self.q = self.robot.integrate(self.q, command, dt)
-            self.velocity = command.copy()
-            self._v = command.copy()
+            self.velocity = self._v = command
             return
         h = dt / self.substeps
         alpha = 1.0 if self.tau == 0.0 else 1.0 - math.exp(-h / self.tau)
