@@ -97,14 +97,16 @@ def test_small_report_files_tables_and_figures(small_report):
     for key in ("vservo", "date (UTC)", "CPU", "Python", "packages"):
         assert f"<td>{key}</td>" in html
 
-    # The failed run (ibvs on panda-rotz stretches the arm into a joint limit) is shown with its status.
+    # The run that does not succeed (ibvs on panda-rotz) is shown with its status.
     by_cell = {(r["problem"], r["controller"]): r for r in result.records}
     failed = by_cell[("panda-rotz", "ibvs")]
-    assert failed["status"] == "joint_limit"
+    # Saturated to the panda's velocity and acceleration limits the classic law no longer drives the wrist
+    # into its limit; it stalls short of the goal until t_max (not a "failed run" of that table).
+    assert failed["status"] == "timeout"
     row = next(r for r in runs if r[0] == "panda-rotz" and r[1] == "ibvs")
-    assert row[2] == "joint_limit" and row[3] == "no"
-    assert re.search(r'<tr class="fail"><td>panda-rotz</td><td>ibvs</td><td>joint_limit</td>', html)
-    assert any(r[:3] == ["panda-rotz", "ibvs", "joint_limit"] for r in tables["Failed runs and their messages"])
+    assert row[2] == "timeout" and row[3] == "no"
+    assert re.search(r'<tr class="fail"><td>panda-rotz</td><td>ibvs</td><td>timeout</td>', html)
+    assert not any(r[:2] == ["panda-rotz", "ibvs"] for r in tables.get("Failed runs and their messages", []))
     # Status counts add up to the runs of each controller.
     for r in tables["Run status counts per controller"]:
         assert sum(int(x) for x in r[1:]) == len(SMALL)

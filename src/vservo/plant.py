@@ -226,9 +226,9 @@ def make_body(problem: Problem) -> Body:
         return KinematicBody(problem.robot, plant.tracking_time_constant_s, plant.substeps)
     if plant.model == "mujoco":
         try:
-            import mujoco  # noqa: F401  (checked here for a clear message)
+            import mujoco  # type: ignore[import-untyped]  # noqa: F401  (checked here for a clear message)
 
-            from .twin import MujocoBody  # type: ignore[attr-defined]
+            from .twin import MujocoBody  # type: ignore[import-not-found,attr-defined,unused-ignore]
         except ImportError as exc:
             raise ProblemError(problem.source, "plant.model",
                                f"model 'mujoco' needs the MuJoCo twin and the mujoco package "

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-import pinocchio as pin
+import pinocchio as pin  # type: ignore[import-untyped,unused-ignore]
 
 if TYPE_CHECKING:
     from .problem import Problem
@@ -65,7 +65,7 @@ def make_sensor(problem: Problem) -> Sensor:
         from .errors import ProblemError
 
         try:
-            from .perception import RenderedSensor  # type: ignore[attr-defined]
+            from .perception import RenderedSensor  # type: ignore[import-not-found,attr-defined,unused-ignore]
         except ImportError as exc:
             raise ProblemError(problem.source, "perception.mode",
                                f"mode 'rendered' needs vservo.perception and OpenCV (pip install "

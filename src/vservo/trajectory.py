@@ -42,10 +42,10 @@ class Trajectory:
     status: str
     message: str = ""
     # What the plant did with the commands (DESIGN §3b); default: executed as commanded.
-    qdot_executed: np.ndarray | None = None  # (N, nv) mean velocity the robot executed over each period
-    twist_executed: np.ndarray | None = None  # (N, 6) the camera twist it realised (J(q_k) qdot_executed)
-    saturated: np.ndarray | None = None  # (N,) bool: the actuator scaled the command down
-    perception_time_us: np.ndarray | None = None  # (N,) the sensor's compute time of each step's frame
+    qdot_executed: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N, nv) mean velocity the robot executed over each period
+    twist_executed: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N, 6) the camera twist it realised (J(q_k) qdot_executed)
+    saturated: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N,) bool: the actuator scaled the command down
+    perception_time_us: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N,) the sensor's compute time of each step's frame
     _metrics: Metrics | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:

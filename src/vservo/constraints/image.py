@@ -55,7 +55,8 @@ class VisibilityLimit(RowConstraint):
         self._hi = np.tile([camera.width - margin_px, camera.height - margin_px], self.n)
         self._lo = np.full(2 * self.n, float(margin_px))
         self._c = np.tile([camera.cx, camera.cy], self.n)
-        self._dt, self._dtscale = None, None
+        self._dt: float | None = None
+        self._dtscale = np.zeros((0, 1))
 
     @classmethod
     def from_problem(cls, problem: Problem, **options: Any) -> VisibilityLimit:
