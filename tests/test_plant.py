@@ -281,3 +281,39 @@ def test_classic_laws_scale_to_the_velocity_limits_and_limit_their_change(name) 
     assert raw.metrics.peak_acceleration_ratio > 1.0
     first = raw.qdot[0]
     assert np.allclose(u[0] / np.linalg.norm(u[0]), first / np.linalg.norm(first))
+
+
+def test_detection_metrics_of_the_ideal_sensor_are_its_noise() -> None:
+    clean = simulate(load_problem(ROTZ, {"sim.t_max": 0.2}), make_controller("ibvs"))
+    assert clean.metrics.detection_error_px == {"median": 0.0, "p99": 0.0, "max": 0.0}
+    assert clean.metrics.frames_missing == 0
+    noisy = simulate(load_problem(ROTZ, {"sim.t_max": 0.5, "sim.noise_px": 0.5}), make_controller("ibvs"))
+    d = noisy.metrics.detection_error_px
+    # |N(0, 0.5^2 I_2)| is Rayleigh: median 0.5 sqrt(2 ln 2) = 0.589 px
+    assert d["median"] == pytest.approx(0.589, rel=0.15) and d["max"] >= d["p99"] >= d["median"]
+    np.testing.assert_array_equal(noisy.detected_pixels, noisy.measured_pixels)  # no latency: the same frames
+
+
+def test_latency_keeps_each_frames_detection_apart_from_what_the_controller_got() -> None:
+    p = load_problem(ROTZ, {"plant.latency_steps": 2, "sim.t_max": 0.1, "sim.noise_px": 0.3})
+    traj = simulate(p, make_controller("ibvs"))
+    np.testing.assert_array_equal(traj.measured_pixels[2:], traj.detected_pixels[:-2])
+
+
+def test_a_body_with_its_own_sensor_renders_when_perception_is_rendered() -> None:
+    """The MuJoCo twin's body brings the sensor that renders its scene (``body.sensor()``)."""
+    p = load_problem(ROTZ, {"perception.mode": "rendered", "sim.t_max": 0.05})
+
+    class Seen(IdealSensor):
+        frames = 0
+
+        def measure(self, oMc, twist):
+            Seen.frames += 1
+            return super().measure(oMc, twist)
+
+    class OwnSensorBody(KinematicBody):
+        def sensor(self):
+            return Seen(p)
+
+    traj = simulate(p, make_controller("ibvs"), body=OwnSensorBody(p.robot))
+    assert Seen.frames == traj.steps + 1

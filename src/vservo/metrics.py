@@ -48,6 +48,8 @@ class Metrics:
     peak_speed_m_s: float
     peak_angular_speed_rad_s: float
     saturated_fraction: float
+    detection_error_px: dict[str, float]
+    frames_missing: int
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -104,6 +106,25 @@ def plant_metrics(traj: Trajectory) -> dict[str, float]:
     }
 
 
+def _distribution(x: np.ndarray) -> dict[str, float]:
+    if x.size == 0:
+        return {"median": 0.0, "p99": 0.0, "max": 0.0}
+    return {"median": float(np.median(x)), "p99": float(np.percentile(x, 99)), "max": float(x.max())}
+
+
+def perception_metrics(traj: Trajectory) -> dict[str, Any]:
+    """``detection_error_px`` (distance of the features found in each step's frame to their true
+    projections; pixel noise for the ideal sensor) and ``frames_missing`` (frames with a feature not found)."""
+    det = np.asarray(traj.detected_pixels, dtype=float)
+    true = np.asarray(traj.pixels, dtype=float)[: len(det)]
+    if det.size == 0:
+        return {"detection_error_px": _distribution(np.zeros(0)), "frames_missing": 0}
+    err = np.linalg.norm(det - true, axis=-1)
+    found = np.isfinite(det).all(axis=-1)
+    return {"detection_error_px": _distribution(err[found & np.isfinite(err)]),
+            "frames_missing": int(np.sum(~found.all(axis=1)))}
+
+
 def compute_metrics(traj: Trajectory) -> Metrics:
     """Metrics of a finished run."""
     p = traj.problem
@@ -145,5 +166,5 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
         camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
-        **plant_metrics(traj),
+        **plant_metrics(traj), **perception_metrics(traj),
     )

@@ -225,14 +225,12 @@ def make_body(problem: Problem) -> Body:
     if plant.model == "kinematic":
         return KinematicBody(problem.robot, plant.tracking_time_constant_s, plant.substeps)
     if plant.model == "mujoco":
-        try:
-            import mujoco  # type: ignore[import-untyped]  # noqa: F401  (checked here for a clear message)
-
+        try:  # vservo.twin first: it picks MuJoCo's GL backend before mujoco is imported
             from .twin import MujocoBody  # type: ignore[import-not-found,attr-defined,unused-ignore]
         except ImportError as exc:
             raise ProblemError(problem.source, "plant.model",
-                               f"model 'mujoco' needs the MuJoCo twin and the mujoco package "
+                               f"model 'mujoco' needs the MuJoCo twin (vservo.twin) and the mujoco package "
                                f"(pip install mujoco): {exc}") from None
-        body: Body = MujocoBody(problem)
+        body: Body = MujocoBody(problem)  # raises ProblemError naming plant.model without mujoco
         return body
     raise ProblemError(problem.source, "plant.model", f"expected one of kinematic, mujoco, got {plant.model!r}")

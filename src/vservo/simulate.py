@@ -40,6 +40,7 @@ class _Record:
     used: list = field(default_factory=list)
     qdots: list = field(default_factory=list)
     twists: list = field(default_factory=list)
+    detected: list = field(default_factory=list)
     executed: list = field(default_factory=list)
     executed_twists: list = field(default_factory=list)
     saturated: list = field(default_factory=list)
@@ -54,20 +55,21 @@ class _Record:
         self.depths.append(meas.depth)
 
     def command(self, given: Measurement, depth_used: np.ndarray, u: np.ndarray, executed: np.ndarray,
-                J: np.ndarray, saturated: bool, perception_us: float) -> None:
+                J: np.ndarray, saturated: bool, fresh: Measurement) -> None:
         self.measured.append(given.pixels)
+        self.detected.append(fresh.pixels)
         self.used.append(depth_used)
         self.qdots.append(u)
         self.twists.append(J @ u)
         self.executed.append(executed)
         self.executed_twists.append(J @ executed)
         self.saturated.append(saturated)
-        self.perception_us.append(perception_us)
+        self.perception_us.append(fresh.time_us)
 
     def stopped(self, given: Measurement, depth_used: np.ndarray, u: np.ndarray, J: np.ndarray, q: np.ndarray,
                 oMc: Any, meas: Measurement) -> None:
         """The last command of a run that ends with the robot stopped where it is (nothing executed)."""
-        self.command(given, depth_used, u, np.zeros_like(u), J, False, meas.time_us)
+        self.command(given, depth_used, u, np.zeros_like(u), J, False, meas)
         self.state(q, oMc, meas)
 
 
@@ -89,8 +91,10 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     n_steps = int(round((sim.t_max if t_max is None else t_max) / sim.dt))
     lo, hi = robot.position_lower, robot.position_upper
     centre = problem.target_points.mean(axis=0)
-    sensor = make_sensor(problem) if sensor is None else sensor
     body = make_body(problem) if body is None else body
+    if sensor is None:  # the MuJoCo twin renders its own scene; otherwise the problem's perception mode
+        own = getattr(body, "sensor", None)
+        sensor = own() if callable(own) and problem.perception.mode == "rendered" else make_sensor(problem)
     actuator = Actuator.from_problem(problem)
     delay = problem.plant.latency_steps
 
@@ -167,8 +171,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             rec.stopped(given, used, u, J, q, oMc, meas)
             break
         body.advance(executed, sim.dt)
-        rec.command(given, used, u, np.asarray(body.velocity, dtype=float).copy(), J, actuator.saturated,
-                    meas.time_us)
+        rec.command(given, used, u, np.asarray(body.velocity, dtype=float).copy(), J, actuator.saturated, meas)
         twist_now = rec.executed_twists[-1]
         q = np.array(body.q, dtype=float)
         if not np.all(np.isfinite(q)) or np.linalg.norm(robot.camera_pose(q).translation - centre) > \
@@ -195,7 +198,8 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         step_time_us=np.array(rec.times), step_info=rec.infos, status=status, message=message,
         qdot_executed=np.array(rec.executed).reshape(-1, nv),
         twist_executed=np.array(rec.executed_twists).reshape(-1, 6),
-        saturated=np.array(rec.saturated, dtype=bool), perception_time_us=np.array(rec.perception_us, dtype=float))
+        saturated=np.array(rec.saturated, dtype=bool), perception_time_us=np.array(rec.perception_us, dtype=float),
+        detected_pixels=np.array(rec.detected).reshape(-1, n, 2))
 
 
 def _final_state(rec: _Record, robot: Any, q: np.ndarray, sensor: Sensor, twist: np.ndarray) -> None:

@@ -45,7 +45,9 @@ class Trajectory:
     qdot_executed: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N, nv) mean velocity the robot executed over each period
     twist_executed: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N, 6) the camera twist it realised (J(q_k) qdot_executed)
     saturated: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N,) bool: the actuator scaled the command down
-    perception_time_us: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N,) the sensor's compute time of each step's frame
+    perception_time_us: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__
+    # (N, n, 2) the sensor's pixels of each step's own frame (before the latency buffer; NaN: not found)
+    detected_pixels: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N,) the sensor's compute time of each step's frame
     _metrics: Metrics | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -58,6 +60,8 @@ class Trajectory:
             self.saturated = np.zeros(n, dtype=bool)
         if self.perception_time_us is None:
             self.perception_time_us = np.zeros(n)
+        if self.detected_pixels is None:
+            self.detected_pixels = np.array(self.measured_pixels, dtype=float)
 
     @property
     def steps(self) -> int:
@@ -99,7 +103,8 @@ class Trajectory:
             path, t=self.t, q=self.q, oMc=self.oMc, pixels=self.pixels, measured_pixels=self.measured_pixels,
             depth=self.depth, depth_used=self.depth_used, qdot=self.qdot, twist=self.twist,
             step_time_us=self.step_time_us, qdot_executed=self.qdot_executed, twist_executed=self.twist_executed,
-            saturated=self.saturated, perception_time_us=self.perception_time_us, goal_pixels=self.problem.goal_pixels,
+            saturated=self.saturated, perception_time_us=self.perception_time_us,
+            detected_pixels=self.detected_pixels, goal_pixels=self.problem.goal_pixels,
             error_px=self.error_px, margins_px=self.margins_px, retreat_m=self.retreat_m,
             status=np.array(self.status), metrics=np.array(json.dumps(self.metrics.to_dict())),
             step_info=np.array(json.dumps(self.step_info, default=_json_default)))
