@@ -12,7 +12,14 @@ Without constraints the minimiser is the damped least-squares IBVS law, so the c
 ``slack_weight·(s² + s)``) and the step records, per relaxed row, by how much the linearised bound
 is exceeded (``StepInfo.relaxed``, in the row's units: px, m). Joint limits stay hard. A failed solve
 commands zero velocity and sets ``StepInfo.failed``; the simulator ends the run after
-``max_failures`` consecutive failures.
+``max_failures`` consecutive failures (an argument of ``simulate``).
+
+Under the robot's acceleration limits (``[robot] acceleration_max``, the data sheets' defaults) the
+``joint_acceleration`` rows bound the change of the command from the last one sent,
+``|u − u_prev| <= a·dt``. A one-step bound then comes too late to stop in time, so with those rows
+the joint-position rows also bound the approach by the braking distance, and the visibility and
+retreat rows become velocity dampers with time constant ``damper_time_s`` (a feature, or the mean
+depth, closes at most ``dt / damper_time_s`` of its distance to the bound per step).
 
 Backends: every ``qpsolvers.available_solvers`` entry through ``qpsolvers.solve_qp`` (warm-started
 from the previous step's solution where the backend takes a start), plus ``osqp-native`` (OSQP's
