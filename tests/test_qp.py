@@ -76,7 +76,7 @@ def test_infeasible_step_gets_its_slack_and_record(solver, rotz):
     problem = rotz["1p0"].with_overrides({"limits.v_max": 0.001, "limits.w_max": 0.001})
     c = make_controller("qp", solver=solver)
     c.reset(problem)
-    pixels = problem.camera.to_pixels(problem.camera.project(problem.start_pose, problem.target_points).xy)
+    pixels, _ = problem.measure(problem.q0)
     pixels[0, 0] = 5.0  # 5 px from the left border
     state = state_of(problem, c, problem.q0, pixels)
     u = c.compute(state)
@@ -99,7 +99,7 @@ def test_infeasible_step_gets_its_slack_and_record(solver, rotz):
 
 def test_failed_solver_stops_the_robot_and_ends_the_run(rotz):
     problem = rotz["1p0"]
-    c = make_controller("qp", max_failures=3)
+    c = make_controller("qp")
     c.reset(problem)
 
     def broken(*args, **kwargs):
@@ -118,7 +118,7 @@ def test_failed_solver_stops_the_robot_and_ends_the_run(rotz):
 
     type(c).setup = setup_broken
     try:
-        traj = simulate(problem, c)
+        traj = simulate(problem, c, max_failures=3)
     finally:
         type(c).setup = original
     assert traj.status == "solver_failed" and traj.steps == 3
@@ -176,8 +176,12 @@ def test_every_backend_servoes_the_same_rotation(solver, rotz):
 @pytest.mark.parametrize("name", ["panda-rotz", "panda-wrist-limit", "ur5-elbow-fold"])
 def test_arm_joint_limit_problems(name, problems_dir):
     problem = load_problem(problems_dir / "arms" / f"{name}.toml")
-    classic, _ = run(problem, "ibvs")
-    assert classic.status == "joint_limit"
+    # The classic law, blind to the limits (ideal plant, no saturation), drives a joint into its limit;
+    # saturated to the robot's velocity and acceleration limits it still never reaches the goal.
+    raw, _ = run(problem.with_overrides({"plant.actuator": "ideal"}), "ibvs", saturate=False)
+    assert raw.status == "joint_limit"
+    _, classic = run(problem, "ibvs")
+    assert not classic.converged
     traj, m = run(problem)
     assert m.status == "converged" and m.converged
     assert m.joint_limit_violation_rad <= 1e-9
@@ -262,6 +266,8 @@ def test_warm_start_does_not_change_the_steps(solver, problems_dir):
     rel = 1e-3 if solver.startswith("osqp") else 1e-5  # OSQP (first order) stops at eps 1e-6 on residuals
     for k in range(traj.steps):
         args = (traj.measured_pixels[k], traj.q[k], traj.depth[k])
+        # the command sent before this step (the acceleration rows are relative to it)
+        warm.last_command = cold.last_command = traj.qdot[k - 1] if k else np.zeros(problem.robot.nv)
         sw, sc = warm.ctx.observe(*args), cold.ctx.observe(*args)
         uw, uc = warm.compute(sw), cold.compute(sc)
         assert warm.last_info.active == cold.last_info.active or solver in ("osqp", "osqp-native")
@@ -273,3 +279,24 @@ def test_warm_start_does_not_change_the_steps(solver, problems_dir):
         assert objective(uw) == pytest.approx(objective(uc), rel=rel, abs=1e-10)
         Lw, Lc = sc.L @ sc.J @ uw, sc.L @ sc.J @ uc
         assert np.allclose(Lw, Lc, atol=1e-3 * np.abs(Lc).max() + 1e-9)
+
+
+def _wrist_beyond_margin(problems_dir):
+    """panda-wrist-limit with the wrist 0.045 rad beyond its 0.05 rad margin (inside the model's limit)."""
+    p = load_problem(problems_dir / "arms" / "panda-wrist-limit.toml")
+    q0 = p.q0.copy()
+    q0[6] = p.robot.position_upper[6] - p.limits.joint_margin_rad + 0.045
+    return p.with_overrides({"robot.q0": q0.tolist()})
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["qp", "mpc"])
+def test_a_joint_beyond_its_margin_comes_back_and_the_run_converges(name, problems_dir):
+    """The same recovery cap in the QP rows and the MPC's expressions (issue 9.3): neither fails."""
+    p = _wrist_beyond_margin(problems_dir)
+    traj, m = run(p, name)
+    assert m.status == "converged", traj.message
+    upper = p.robot.position_upper[6] - p.limits.joint_margin_rad
+    assert traj.q[-1, 6] <= upper + 1e-9  # back inside the margin
+    assert np.max(traj.q[:, 6]) <= p.q0[6] + 1e-12  # never further out than it started
+    assert m.joint_limit_violation_rad == pytest.approx(0.045)  # the start's own excess, nothing more
