@@ -288,7 +288,7 @@ def test_hard_boxes_stay_feasible_together_beyond_the_margin(panda):
         q[j] = panda.robot.position_upper[j] - rng.uniform(0.0, 0.05)  # within the margin band or beyond
         prev = rng.uniform(-v, v)
         lb, ub = np.full(panda.robot.nv, -np.inf), np.full(panda.robot.nv, np.inf)
-        state = observe(panda, q)
+        state = observe(panda, q, view_q=panda.q0)  # joint boxes do not read the features
         for c in cons:
             c.set_previous(prev)
             lo, hi = c.box(state, 0.01)
@@ -306,7 +306,7 @@ def test_braking_keeps_the_joint_inside_under_the_acceleration_limit(panda):
     u = np.zeros(panda.robot.nv)
     a = panda.actuator_limits.acceleration[3]
     for _ in range(300):
-        state = observe(panda, q)
+        state = observe(panda, q, view_q=panda.q0)  # joint boxes do not read the features
         con.set_previous(u)
         acc.set_previous(u)
         lo1, hi1 = con.box(state, 0.01)

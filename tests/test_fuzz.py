@@ -234,9 +234,9 @@ def test_fuzz_step_api_returns_finite_commands_or_a_value_error(name: str, frame
         return
     event("unusable frame" if c.last_info.unusable else "command")
     assert u.shape == (p.robot.nv,) and np.all(np.isfinite(u))
-    if p.sim.depth == "estimated" or name == "partitioned":
-        # the depth estimate and the partitioned law's segment (hysteresis) carry history: a good frame
-        # gives a finite command
+    if p.sim.depth == "estimated" or name == "partitioned" or np.isfinite(p.actuator_limits.acceleration).any():
+        # the depth estimate, the partitioned law's segment (hysteresis) and the acceleration limit (the
+        # change from the last command) carry history: a good frame gives a finite command
         proj = p.camera.project(p.start_pose, p.target_points)
         assert np.all(np.isfinite(c.step(p.camera.to_pixels(proj.xy), p.q0, proj.depth)))
         assert c.ctx.estimator is None or np.all(np.isfinite(c.ctx.estimator.depth))

@@ -242,7 +242,7 @@ def test_unusable_frames_end_the_run_as_feature_lost(monkeypatch) -> None:
         def flaky(*args, **kwargs):
             calls["n"] += 1
             if calls["n"] > 3:
-                raise InsufficientFeatures("2 usable features, 3 needed")
+                raise InsufficientFeatures(2, 3)
             return observe(*args, **kwargs)
 
         self.ctx.observe = flaky

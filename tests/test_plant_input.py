@@ -28,11 +28,11 @@ CASES = [
     (FREE, "robot", "velocity_max = [0.5, 0.5, 0.0, 1.0, 1.0, 1.0]", "robot.velocity_max", "positive numbers"),
     (ARM, "robot", "acceleration_max = [10.0, -1.0, 10.0, 10.0, 10.0, 10.0, 10.0]", "robot.acceleration_max",
      "positive numbers"),
-    (FREE, "plant", 'actuator = "saturate"', "plant.actuator", "expected one of ideal, clip, fault"),
-    (FREE, "plant", "latency_steps = -1", "plant.latency_steps", "an integer >= 0"),
-    (FREE, "plant", "substeps = 0", "plant.substeps", "a positive integer"),
-    (FREE, "plant", "tracking_time_constant_s = -0.01", "plant.tracking_time_constant_s", "a number >= 0"),
-    (FREE, "plant", 'model = "bullet"', "plant.model", "expected one of kinematic, mujoco"),
+    (FREE, "plant", 'actuator = "saturate"', "plant.actuator", "expected one of 'ideal', 'clip', 'fault'"),
+    (FREE, "plant", "latency_steps = -1", "plant.latency_steps", "expected an integer in [0, 1000]"),
+    (FREE, "plant", "substeps = 0", "plant.substeps", "expected an integer in [1, 1000]"),
+    (FREE, "plant", "tracking_time_constant_s = -0.01", "plant.tracking_time_constant_s", "expected a number in [0, 1000]"),
+    (FREE, "plant", 'model = "bullet"', "plant.model", "expected one of 'kinematic', 'mujoco'"),
 ]
 
 
