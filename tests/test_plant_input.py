@@ -31,7 +31,8 @@ CASES = [
     (FREE, "plant", 'actuator = "saturate"', "plant.actuator", "expected one of 'ideal', 'clip', 'fault'"),
     (FREE, "plant", "latency_steps = -1", "plant.latency_steps", "expected an integer in [0, 1000]"),
     (FREE, "plant", "substeps = 0", "plant.substeps", "expected an integer in [1, 1000]"),
-    (FREE, "plant", "tracking_time_constant_s = -0.01", "plant.tracking_time_constant_s", "expected a number in [0, 1000]"),
+    (FREE, "plant", "tracking_time_constant_s = -0.01", "plant.tracking_time_constant_s",
+     "expected a number in [0, 1000]"),
     (FREE, "plant", 'model = "bullet"', "plant.model", "expected one of 'kinematic', 'mujoco'"),
 ]
 
