@@ -1,0 +1,22 @@
+"""The MuJoCo digital twin (DESIGN §3b ``plant.model = "mujoco"``, §3c rendered perception).
+
+``MujocoBody(problem)`` is the plant's ``Body`` on rigid-body dynamics (the arm from the problem's
+URDF, a joint velocity servo with gravity compensation, joint and torque limits), in a scene with
+the target drawn as a textured plane; ``MujocoBody.sensor()`` (a ``TwinSensor``) renders the
+camera at the control rate and runs the perception stream's detector on the image.
+
+Rendering is offscreen; ``MUJOCO_GL`` defaults to ``osmesa`` (CPU, Debian's ``libosmesa6``). MuJoCo
+picks its GL backend when it is first imported, so import ``vservo.twin`` before ``mujoco``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+from .body import MujocoBody  # noqa: E402
+from .model import require_mujoco  # noqa: E402
+from .sensor import TwinSensor  # noqa: E402
+
+__all__ = ["MujocoBody", "TwinSensor", "require_mujoco"]
