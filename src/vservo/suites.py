@@ -40,6 +40,7 @@ SUITES: dict[str, tuple[str, ...]] = {
     "montecarlo": ("montecarlo/*.toml",),
     "standard": STANDARD,
     "arms": ("arms/*.toml", "arms-extra/*.toml", "montecarlo/panda-*.toml", "montecarlo/ur5-*.toml"),
+    "twin": ("twin/*.toml",),  # plant.model = "mujoco", rendered perception: needs the twin extra
     "full": ("**/*.toml",),
 }
 

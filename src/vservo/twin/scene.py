@@ -40,17 +40,8 @@ def _wxyz(R: np.ndarray) -> list[float]:
     return [q.w, q.x, q.y, q.z]
 
 
-def check_planar(problem: Problem) -> None:
-    """A rendered target is a plane: refuse target points that are not coplanar (ProblemError)."""
-    pts = problem.target_points
-    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
-    if sv[-1] > 1e-6 * max(1.0, sv[0]):
-        raise ProblemError(problem.source, "target.points", f"the twin renders a planar target; these points are "
-                                                            f"{sv[-1]:.2g} m off their best plane (expected coplanar)")
-
-
 def default_texture(problem: Problem, px_per_m: float) -> tuple[np.ndarray, pin.SE3, tuple[float, float]]:
-    """The perception stream's pattern drawing (§3c)."""
+    """The perception stream's pattern drawing (§3c); a target that is not planar is a ProblemError there."""
     from ..perception.patterns import target_texture
 
     image, oMp, size = target_texture(problem, px_per_m=px_per_m)
@@ -99,7 +90,6 @@ def add_camera(spec: Any, body: Any, bMc: pin.SE3, window: CameraWindow) -> None
 def add_environment(spec: Any, problem: Problem, texture: TextureFn | None = None) -> None:
     """Floor, lights and the textured target plane."""
     mj = require_mujoco()
-    check_planar(problem)
     image, oMp, (w, h) = (texture or default_texture)(problem, TEXTURE_PX_PER_M)
     image = np.asarray(image)
     if image.ndim != 2 or image.dtype != np.uint8:

@@ -1,0 +1,130 @@
+"""The twin's body: the MuJoCo arm agrees with Pinocchio, its velocity loop lags like a robot's, limits hold."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from test_twin_support import aruco_texture, small_problem
+from vservo.twin import MujocoBody
+from vservo.twin.model import POSITION_CORNER_RAD_S, VELOCITY_TIME_CONSTANT_S
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def panda() -> MujocoBody:
+    return MujocoBody(small_problem("panda-look-down"), texture=aruco_texture)
+
+
+@pytest.fixture(scope="module")
+def ur5() -> MujocoBody:
+    return MujocoBody(small_problem("ur5-approach"), texture=aruco_texture)
+
+
+@pytest.mark.parametrize("which", ["panda", "ur5"])
+def test_camera_kinematics_agree_with_pinocchio(which: str, request: pytest.FixtureRequest) -> None:
+    body: MujocoBody = request.getfixturevalue(which)
+    robot = body.problem.robot
+    rng = np.random.default_rng(3)
+    lo, hi = robot.position_lower, robot.position_upper
+    configurations = [body.problem.q0, body.problem.goal_q] + [rng.uniform(np.maximum(lo, -3), np.minimum(hi, 3))
+                                                              for _ in range(4)]
+    for q in configurations:
+        body.reset(q)
+        assert np.allclose(body.q, q, atol=1e-12)
+        mj, ref = body.camera_pose, robot.camera_pose(q)
+        assert np.max(np.abs(mj.homogeneous - ref.homogeneous)) < 1e-6
+
+
+def test_locked_joints_and_mount_error_follow_the_problem() -> None:
+    # the controller's believed mount is off by 1 cm; the twin's camera sits at the true mount
+    problem = small_problem("panda-look-down", **{"sim.mount_error": {"xyz": [0.01, 0.0, 0.0]}})
+    body = MujocoBody(problem, texture=aruco_texture)
+    assert body.joint_names == problem.robot.joint_names()  # the fingers are welded, as Pinocchio locks them
+    true, believed = problem.robot.camera_pose(problem.q0), problem.controller_robot.camera_pose(problem.q0)
+    assert np.linalg.norm(true.translation - believed.translation) == pytest.approx(0.01, abs=1e-9)
+    assert np.max(np.abs(body.camera_pose.homogeneous - true.homogeneous)) < 1e-6
+
+
+def _time_constant(body: MujocoBody, joint: int, speed: float) -> tuple[float, np.ndarray]:
+    """Time for the joint to reach 63.2 % of a commanded velocity step, and the velocity history (1 ms)."""
+    body.reset(body.problem.q0)
+    command = np.zeros(len(body.joint_names))
+    command[joint] = speed
+    history = []
+    for _ in range(300):
+        body.advance(command, 0.001)
+        history.append(body.joint_velocity)
+    v = np.array(history)
+    k = int(np.argmax(v[:, joint] >= 0.632 * speed))
+    assert v[k, joint] >= 0.632 * speed
+    return 0.001 * (k + 1), v
+
+
+@pytest.mark.parametrize("which", ["panda", "ur5"])
+def test_velocity_loop_time_constant_is_10_to_30_ms(which: str, request: pytest.FixtureRequest) -> None:
+    body: MujocoBody = request.getfixturevalue(which)
+    taus = []
+    for joint in range(len(body.joint_names)):
+        tau, v = _time_constant(body, joint, 0.2)
+        taus.append(tau)
+        assert v[-1, joint] == pytest.approx(0.2, rel=0.03)  # tracks the command after 0.3 s
+        assert np.max(v[:, joint]) < 0.2 * 1.15  # no large overshoot
+    assert all(0.010 <= t <= 0.030 for t in taus), taus
+    # the gains are the stated ones: Kd = M_ii / tau_v, Kp = Kd * corner
+    assert np.allclose(body.kp, body.kd * POSITION_CORNER_RAD_S)
+    assert VELOCITY_TIME_CONSTANT_S == 0.015
+
+
+def test_joint_range_is_enforced(panda: MujocoBody) -> None:
+    problem = panda.problem
+    hi = problem.robot.position_upper
+    panda.reset(problem.q0)
+    command = np.zeros(7)
+    command[6] = 2.0  # joint 7 towards its upper limit (2.9 rad), for 2.5 s: 5 rad asked
+    for _ in range(75):
+        panda.advance(command, 1 / 30)
+    assert panda.q[6] <= hi[6] + 0.01
+    assert panda.q[6] >= hi[6] - 0.05  # it got there and stopped
+    assert abs(panda.velocity[6]) < 0.05
+
+
+def test_torque_stays_within_the_effort_limit(panda: MujocoBody) -> None:
+    effort = panda.problem.robot.model.effortLimit
+    panda.reset(panda.problem.q0)
+    command = np.array([2.0, -2.0, 2.0, 2.0, 2.5, -2.5, 2.5])  # a violent step on every joint
+    peak = np.zeros(7)
+    for _ in range(100):
+        panda.advance(command, 0.001)
+        peak = np.maximum(peak, np.abs(panda.torque))
+    assert np.all(peak <= effort + 1e-9)
+    assert np.any(peak >= effort - 1e-6)  # the step is large enough to saturate a joint
+
+
+def test_body_holds_still_at_rest(ur5: MujocoBody) -> None:
+    # gravity compensation: a zero command keeps the arm where it is
+    ur5.reset(ur5.problem.q0)
+    for _ in range(30):
+        ur5.advance(np.zeros(6), 1 / 30)
+    assert np.max(np.abs(ur5.q - ur5.problem.q0)) < 1e-3
+    assert np.max(np.abs(ur5.velocity)) < 1e-3
+
+
+def test_free_camera_is_a_floating_body_following_the_twist() -> None:
+    from vservo.problem import problem_from_dict
+
+    problem = problem_from_dict({
+        "camera": {"width": 320, "height": 240, "fx": 300.0, "fy": 300.0},
+        "robot": {"type": "free"},
+        "target": {"points": [[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]]},
+        "start": {"camera": {"xyz": [0.0, 0.0, -1.0]}},
+        "goal": {"camera": {"xyz": [0.0, 0.0, -0.8]}}})
+    body = MujocoBody(problem, texture=aruco_texture)
+    twist = np.array([0.0, 0.0, 0.1, 0.0, 0.0, 0.2])
+    for _ in range(30):
+        body.advance(twist, 1 / 30)
+    assert np.allclose(body.velocity, twist, atol=1e-3)  # settled after 1 s
+    pose = problem.robot.camera_pose(body.q)
+    assert pose.translation[2] == pytest.approx(-1.0 + 0.1 * (1.0 - VELOCITY_TIME_CONSTANT_S), abs=2e-3)
+    assert np.max(np.abs(body.camera_pose.homogeneous - pose.homogeneous)) < 1e-9
