@@ -35,8 +35,8 @@ class _Lens:
         u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
         distorted = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
         # where each recorded (distorted) pixel's ray lands in the pinhole image
-        ideal = cv2.undistortPointsIter(distorted, K, dist, None, K,
-                                        (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6))
+        ideal = cv2.undistortPoints(distorted, K, dist, R=None, P=K,
+                                    criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-6))
         ideal = ideal.reshape(height, width, 2)
         self.map_x, self.map_y = ideal[..., 0].astype(np.float32), ideal[..., 1].astype(np.float32)
 

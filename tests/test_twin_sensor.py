@@ -1,0 +1,95 @@
+"""The twin's camera: rendered with the problem's intrinsics and lens, detected, hidden features missing; bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from test_twin_support import ArucoDetector, aruco_texture, mujoco, small_problem
+from vservo.errors import ProblemError
+from vservo.sensing import Measurement
+from vservo.twin import MujocoBody, TwinSensor
+
+pytestmark = pytest.mark.slow
+
+
+def _measure(problem, q=None) -> tuple[Measurement, TwinSensor]:
+    body = MujocoBody(problem)  # the perception stream's target texture
+    sensor = body.sensor(detector=ArucoDetector())
+    q = problem.q0 if q is None else q
+    body.reset(q)
+    sensor.reset()
+    return sensor.measure(problem.robot.camera_pose(q), np.zeros(problem.robot.nv)), sensor
+
+
+@pytest.mark.parametrize("name", ["panda-look-down", "ur5-approach"])
+def test_rendered_target_is_detected_where_it_projects(name: str) -> None:
+    problem = small_problem(name)
+    for q in (problem.q0, problem.goal_q):
+        m, sensor = _measure(problem, q)
+        assert sensor.last_image is not None and sensor.last_image.shape == (240, 320)
+        assert sensor.last_image.dtype == np.uint8
+        assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
+        assert np.allclose(m.depth, problem.camera.transform(problem.robot.camera_pose(q),
+                                                             problem.target_points)[:, 2])
+
+
+def test_principal_point_off_centre_is_rendered_by_cropping() -> None:
+    problem = small_problem("panda-look-down", **{"camera.cx": 150.5, "camera.cy": 131.0})
+    m, sensor = _measure(problem)
+    assert sensor.renderer.window.render_width > 320 and sensor.renderer.window.render_height > 240
+    assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
+
+
+def test_true_lens_distorts_and_the_calibration_undistorts() -> None:
+    lens = [-0.2, 0.05, 0.0, 0.0, 0.0]
+    problem = small_problem("ur5-approach", **{"perception.distortion": lens, "camera.distortion": lens})
+    m, sensor = _measure(problem)
+    assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
+    # the image itself is distorted: the raw detection sits away from the pinhole projection
+    raw = ArucoDetector().detect(sensor.last_image)
+    assert np.max(np.linalg.norm(raw - m.true_pixels, axis=1)) > 1.0
+
+
+def test_feature_hidden_by_the_arm_is_reported_missing() -> None:
+    # The camera on the hand's axis looks past the (locked, closed) fingers: they hide the marker.
+    problem = small_problem("panda-look-down", **{"robot.camera_mount": {"xyz": [0.0, 0.0, 0.0]}})
+    m, sensor = _measure(problem)
+    inside = problem.camera.margins_px(m.true_pixels) > 5.0
+    assert np.all(inside) and np.all(m.depth > 0)  # in the field of view, in front of the camera
+    assert np.all(np.isnan(m.pixels))  # yet not found
+    # The same frame with the fingers drawn transparent: every corner is found where it projects.
+    body = sensor.body
+    fingers = [mujoco.mj_name2id(body.model, mujoco.mjtObj.mjOBJ_BODY, n)
+               for n in ("panda_leftfinger", "panda_rightfinger")]
+    geoms = np.isin(body.model.geom_bodyid, fingers)
+    assert geoms.any()
+    body.model.geom_rgba[geoms, 3] = 0.0
+    m2 = sensor.measure(problem.start_pose, np.zeros(7))
+    assert np.max(np.linalg.norm(m2.pixels - m2.true_pixels, axis=1)) < 0.5
+
+
+def test_non_planar_rendered_target_is_refused() -> None:
+    problem = small_problem("ur5-approach", **{"target.points": [[0.3996, 0.1591, 0.0091], [0.3996, 0.0591, 0.05],
+                                                                 [0.2996, 0.0591, 0.0091], [0.2996, 0.1591, 0.0091]]})
+    with pytest.raises(ProblemError) as err:
+        MujocoBody(problem)
+    assert err.value.key == "target.points" and "coplanar" in str(err.value)
+
+
+def test_camera_the_twin_cannot_render_is_refused() -> None:
+    with pytest.raises(ProblemError) as err:
+        MujocoBody(small_problem("panda-look-down", **{"camera.fx": 310.0}), texture=aruco_texture)
+    assert err.value.key == "camera.fx"
+    with pytest.raises(ProblemError) as err:
+        MujocoBody(small_problem("panda-look-down", **{"camera.cx": 150.3}), texture=aruco_texture)
+    assert err.value.key == "camera.cx" and "half-pixel" in str(err.value)
+
+
+def test_without_mujoco_the_plant_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    import vservo.twin.model as model
+
+    monkeypatch.setattr(model, "mujoco", None)
+    with pytest.raises(ProblemError) as err:
+        MujocoBody(small_problem("panda-look-down"))
+    assert err.value.key == "plant.model" and "pip install mujoco" in str(err.value)
