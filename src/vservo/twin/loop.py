@@ -1,0 +1,119 @@
+"""The real-robot loop on the twin: image -> detect -> ``controller.step`` -> joint velocities -> the arm.
+
+``run_twin(problem, controller)`` is what a program on a real arm does each period (the README's
+loop): the twin's camera is rendered and the target detected in it, the controller gets the
+measured pixels and the measured joint configuration, and its command is held for one period by
+the MuJoCo arm. A frame in which a feature was not found stops the robot (zero command) for that
+period; ``sim.max_missing_frames`` such frames in a row end the run as ``feature_lost``.
+
+It is the twin's own small driver (tests, benchmark, rendered frames for reports); ``vservo.simulate``
+with ``[plant] model = "mujoco"`` is the full loop with the plant's actuator model and the metrics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..problem import Problem
+from .body import MujocoBody
+
+
+@dataclass
+class TwinRun:
+    """What a twin run recorded, one row per control period (``q``, ``pixels``: one row more)."""
+
+    status: str  # "converged" | "timeout" | "feature_lost"
+    goal_pixels: np.ndarray  # (n, 2)
+    t: np.ndarray  # (k+1,) s
+    q: np.ndarray  # (k+1, nq) measured configurations
+    pixels: np.ndarray  # (k+1, n, 2) measured (NaN = not found)
+    true_pixels: np.ndarray  # (k+1, n, 2)
+    command: np.ndarray  # (k, nv) what the controller asked
+    velocity: np.ndarray  # (k, nv) what the arm did over each period
+    frames: dict[int, np.ndarray] = field(default_factory=dict)  # step -> image (first, middle, last)
+    wall_s: float = 0.0  # wall-clock time of the whole loop
+    sensor_s: float = 0.0  # of which rendering and detection
+    frames_missing: int = 0
+
+    @property
+    def simulated_s(self) -> float:
+        return float(self.t[-1]) if len(self.t) else 0.0
+
+    @property
+    def real_time_factor(self) -> float:
+        """Simulated seconds per wall-clock second."""
+        return self.simulated_s / self.wall_s if self.wall_s > 0 else float("nan")
+
+    @property
+    def final_error_px(self) -> float:
+        """Largest distance of a feature's true projection to its goal at the end, px."""
+        return float(np.max(np.linalg.norm(self.true_pixels[-1] - self.goal_pixels, axis=1)))
+
+
+def _within_velocity_limits(u: np.ndarray, problem: Problem) -> np.ndarray:
+    """The command scaled down as a whole (direction kept) to the velocity limits, unless the actuator is ideal.
+
+    A stand-in for the plant's ``Actuator`` (velocity part only) in this small driver.
+    """
+    if problem.plant.actuator == "ideal":
+        return u
+    ratio = float(np.max(np.abs(u) / problem.actuator_limits.velocity, initial=0.0))
+    return u / ratio if ratio > 1.0 else u
+
+
+def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, body: MujocoBody | None = None,
+             detector: Any = None, keep_frames: bool = True) -> TwinRun:
+    """Drive the twin with ``controller`` (reset here) until convergence (true pixels within tol), t_max or loss."""
+    body = MujocoBody(problem) if body is None else body
+    sensor = body.sensor(detector)
+    body.reset(problem.q0)
+    sensor.reset()
+    controller.reset(problem)
+    sim = problem.sim
+    n_steps = int(round((sim.t_max if t_max is None else t_max) / sim.dt))
+    nv = problem.robot.nv
+    qs, meas, true, cmds, vels = [], [], [], [], []
+    images: list[np.ndarray] = []
+    status, missing, missing_run, sensor_s = "timeout", 0, 0, 0.0
+    twist = np.zeros(6)
+    t0 = time.perf_counter()
+    for k in range(n_steps + 1):
+        q = body.q
+        oMc = problem.robot.camera_pose(q)
+        ts = time.perf_counter()
+        m = sensor.measure(oMc, twist)
+        sensor_s += time.perf_counter() - ts
+        qs.append(q)
+        meas.append(m.pixels)
+        true.append(m.true_pixels)
+        if keep_frames and sensor.last_image is not None:
+            images.append(sensor.last_image.copy())
+        if np.max(np.linalg.norm(m.true_pixels - problem.goal_pixels, axis=1)) <= sim.tol_px:
+            status = "converged"
+            break
+        if k == n_steps:
+            break
+        if not np.all(np.isfinite(m.pixels)):
+            missing += 1
+            missing_run += 1
+            u = np.zeros(nv)
+            if missing_run >= sim.max_missing_frames:
+                status = "feature_lost"
+                break
+        else:
+            missing_run = 0
+            u = np.asarray(controller.step(m.pixels, q, m.depth), dtype=float)
+        body.advance(_within_velocity_limits(u, problem), sim.dt)
+        cmds.append(u)
+        vels.append(body.velocity.copy())
+        twist = problem.robot.camera_jacobian(body.q) @ body.velocity
+    frames = {i: images[i] for i in sorted({0, len(images) // 2, len(images) - 1})} if images else {}
+    wall = time.perf_counter() - t0
+    return TwinRun(status=status, goal_pixels=problem.goal_pixels.copy(), t=np.arange(len(qs)) * sim.dt,
+                   q=np.array(qs), pixels=np.array(meas), true_pixels=np.array(true),
+                   command=np.array(cmds).reshape(-1, nv), velocity=np.array(vels).reshape(-1, nv), frames=frames,
+                   wall_s=wall, sensor_s=sensor_s, frames_missing=missing)
