@@ -37,6 +37,8 @@ class TwinRun:
     frames: dict[int, np.ndarray] = field(default_factory=dict)  # step -> image (first, middle, last)
     wall_s: float = 0.0  # wall-clock time of the whole loop
     sensor_s: float = 0.0  # of which rendering and detection
+    physics_s: float = 0.0  # the arm's dynamics (body.advance)
+    controller_s: float = 0.0  # controller.step
     frames_missing: int = 0
 
     @property
@@ -78,7 +80,8 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
     nv = problem.robot.nv
     qs, meas, true, cmds, vels = [], [], [], [], []
     images: list[np.ndarray] = []
-    status, missing, missing_run, sensor_s = "timeout", 0, 0, 0.0
+    status, missing, missing_run = "timeout", 0, 0
+    sensor_s = physics_s = controller_s = 0.0
     twist = np.zeros(6)
     t0 = time.perf_counter()
     for k in range(n_steps + 1):
@@ -106,8 +109,12 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
                 break
         else:
             missing_run = 0
+            tc = time.perf_counter()
             u = np.asarray(controller.step(m.pixels, q, m.depth), dtype=float)
+            controller_s += time.perf_counter() - tc
+        tp = time.perf_counter()
         body.advance(_within_velocity_limits(u, problem), sim.dt)
+        physics_s += time.perf_counter() - tp
         cmds.append(u)
         vels.append(body.velocity.copy())
         twist = problem.robot.camera_jacobian(body.q) @ body.velocity
@@ -116,4 +123,5 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
     return TwinRun(status=status, goal_pixels=problem.goal_pixels.copy(), t=np.arange(len(qs)) * sim.dt,
                    q=np.array(qs), pixels=np.array(meas), true_pixels=np.array(true),
                    command=np.array(cmds).reshape(-1, nv), velocity=np.array(vels).reshape(-1, nv), frames=frames,
-                   wall_s=wall, sensor_s=sensor_s, frames_missing=missing)
+                   wall_s=wall, sensor_s=sensor_s, physics_s=physics_s, controller_s=controller_s,
+                   frames_missing=missing)
