@@ -48,33 +48,33 @@ class MujocoBody:
         self.problem = problem
         self.window = camera_window(problem)
         self.is_free = problem.robot.is_free
-        if self.is_free:
+        arm = problem.robot if isinstance(problem.robot, ArmCamera) else None
+        if arm is None:
             spec = mj.MjSpec()
             spec.modelname = "vservo_free_camera"
             body = spec.worldbody.add_body(name=FREE_BODY_NAME, mocap=True)
             add_camera(spec, body, pin.SE3.Identity(), self.window)
             names: list[str] = []
         else:
-            robot = problem.robot
-            assert isinstance(robot, ArmCamera)
             spec, names = arm_spec(problem)
-            effort = np.where(robot.model.effortLimit > 0, robot.model.effortLimit, np.inf)
+            effort = np.where(arm.model.effortLimit > 0, arm.model.effortLimit, np.inf)
             add_velocity_servo(spec, names, np.asarray(effort, dtype=float))
         add_environment(spec, problem, texture)
         spec.option.timestep = PHYSICS_STEP_S
         spec.option.integrator = mj.mjtIntegrator.mjINT_IMPLICITFAST
         self.joint_names = names
-        if not self.is_free:
+        if arm is not None:
             model = spec.compile()
             self._index(model)
             data = mj.MjData(model)
             self._set_q(model, data, problem.q0)
             mj.mj_forward(model, data)
             self.kp, self.kd = gains_from_inertia(model, data, self._dof)
-            cam_joint = robot.model.frames[robot.frame_id].parentJoint
-            body_id = model.jnt_bodyid[self._jid[cam_joint - 1]]
+            # The camera rides on the body that the camera frame's joint moves (the world if none).
+            cam_joint = arm.model.frames[arm.frame_id].parentJoint
+            body_id = int(model.jnt_bodyid[self._jid[cam_joint - 1]]) if cam_joint > 0 else 0
             oMb = pin.SE3(data.xmat[body_id].reshape(3, 3).copy(), data.xpos[body_id].copy())
-            bMc = oMb.actInv(robot.camera_pose(problem.q0))
+            bMc = oMb.actInv(arm.camera_pose(problem.q0))  # the true mount (the problem's eMc)
             add_camera(spec, spec.body(model.body(body_id).name), bMc, self.window)
         else:
             self.kp = self.kd = np.zeros(0)

@@ -3,8 +3,8 @@
 ``run_twin(problem, controller)`` is what a program on a real arm does each period (the README's
 loop): the twin's camera is rendered and the target detected in it, the controller gets the
 measured pixels and the measured joint configuration, and its command is held for one period by
-the MuJoCo arm. A frame in which a feature was not found stops the robot (zero command) for that
-period; ``sim.max_missing_frames`` such frames in a row end the run as ``feature_lost``.
+the MuJoCo arm. A frame with too few features stops the robot (zero command) for that period;
+``sim.max_missing_frames`` such frames in a row end the run as ``feature_lost``.
 
 It is the twin's own small driver (tests, benchmark, rendered frames for reports); ``vservo.simulate``
 with ``[plant] model = "mujoco"`` is the full loop with the plant's actuator model and the metrics.
@@ -18,8 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from ..controllers.base import StepInfo
 from ..problem import Problem
 from .body import MujocoBody
+
+# Controllers report a frame with too few features as StepInfo.unusable (and command zero) once the
+# servo context accepts NaN rows; before that, this loop stops the arm on any incomplete frame itself.
+_PARTIAL_FRAMES = "unusable" in StepInfo.__dataclass_fields__
 
 
 @dataclass
@@ -100,18 +105,19 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
             break
         if k == n_steps:
             break
-        if not np.all(np.isfinite(m.pixels)):
-            missing += 1
-            missing_run += 1
-            u = np.zeros(nv)
-            if missing_run >= sim.max_missing_frames:
-                status = "feature_lost"
-                break
-        else:
-            missing_run = 0
+        complete = bool(np.all(np.isfinite(m.pixels)))
+        missing += not complete
+        if complete or _PARTIAL_FRAMES:  # controllers that work on the features they have get every frame
             tc = time.perf_counter()
             u = np.asarray(controller.step(m.pixels, q, m.depth), dtype=float)
             controller_s += time.perf_counter() - tc
+            unusable = bool(getattr(controller.last_info, "unusable", False))
+        else:
+            u, unusable = np.zeros(nv), True
+        missing_run = missing_run + 1 if unusable else 0
+        if missing_run >= sim.max_missing_frames:
+            status = "feature_lost"
+            break
         tp = time.perf_counter()
         body.advance(_within_velocity_limits(u, problem), sim.dt)
         physics_s += time.perf_counter() - tp
