@@ -39,6 +39,9 @@ FREE_BODY_NAME = "vservo_free_camera"
 class MujocoBody:
     """The robot as MuJoCo simulates it: ``q``, ``velocity``, ``reset(q0)``, ``advance(command, dt)``.
 
+    ``q`` (the configuration, Pinocchio's order) and ``velocity`` (the mean velocity executed over the
+    last ``advance``) are refreshed by ``reset`` and ``advance``; edit them through those only.
+
     ``texture`` replaces the perception stream's target drawing (tests); the scene holds the target
     plane, floor and lights, so ``sensor()`` can render what the camera sees, arm included.
     """
@@ -89,8 +92,7 @@ class MujocoBody:
         self.reset(problem.q0)
 
     # -- the Body protocol --------------------------------------------------------------------
-    @property
-    def q(self) -> np.ndarray:
+    def _read_q(self) -> np.ndarray:
         """Configuration in the Pinocchio model's order (nq,); the free camera: xyz + quaternion xyzw."""
         if self.is_free:
             return FreeCamera.configuration(self._free_pose)
@@ -110,6 +112,7 @@ class MujocoBody:
             self._set_q(self.model, self.data, q0)
             self.data.act[:] = q0  # intvelocity actuators: their activation is the position reference
         mj.mj_forward(self.model, self.data)
+        self.q = self._read_q()
 
     def advance(self, command: np.ndarray, dt: float) -> None:
         """Hold ``command`` (nv,) for ``dt`` s in equal physics substeps of at most ``PHYSICS_STEP_S``."""
@@ -125,6 +128,7 @@ class MujocoBody:
                 self._free_pose = self._free_pose * pin.exp6(pin.Motion(self._twist * h))
             self._write_mocap()
             mj.mj_forward(self.model, self.data)
+            self.q = self._read_q()
             self.velocity = pin.log6(start.actInv(self._free_pose)).vector / dt
             return
         q_start = self.q
@@ -134,6 +138,7 @@ class MujocoBody:
         self.data.ctrl[n_j:2 * n_j] = command
         mj.mj_step(self.model, self.data, nstep=n)
         mj.mj_forward(self.model, self.data)  # camera and geoms at the final state, for rendering
+        self.q = self._read_q()
         self.velocity = (self.q - q_start) / dt
 
     # -- what tests, sensors and reports read -------------------------------------------------
