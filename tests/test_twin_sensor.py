@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
-from test_twin_support import ArucoDetector, aruco_texture, mujoco, small_problem
+from test_twin_support import ROOT, ArucoDetector, aruco_texture, mujoco, small_problem
 from vservo.errors import ProblemError
 from vservo.sensing import Measurement
 from vservo.twin import MujocoBody, TwinSensor
@@ -93,3 +95,27 @@ def test_without_mujoco_the_plant_says_how_to_install_it(monkeypatch: pytest.Mon
     with pytest.raises(ProblemError) as err:
         MujocoBody(small_problem("panda-look-down"))
     assert err.value.key == "plant.model" and "pip install mujoco" in str(err.value)
+    assert err.value.file is not None and err.value.file.endswith("panda-look-down.toml")
+
+
+def test_renders_offscreen_when_mujoco_was_imported_first(tmp_path) -> None:
+    # MuJoCo picks its GL backend at import; without MUJOCO_GL and a display, the twin still renders.
+    import subprocess
+    import sys
+
+    script = tmp_path / "first.py"
+    script.write_text(
+        "import mujoco\n"
+        "import sys\n"
+        f"sys.path.insert(0, {str(ROOT / 'tests')!r})\n"
+        "import numpy as np\n"
+        "from test_twin_support import ArucoDetector, small_problem\n"
+        "from vservo.twin import MujocoBody\n"
+        "p = small_problem('panda-look-down')\n"
+        "m = MujocoBody(p).sensor(detector=ArucoDetector()).measure(p.start_pose, np.zeros(7))\n"
+        "print(float(np.max(np.abs(m.pixels - m.true_pixels))))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM")}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "src"), env.get("PYTHONPATH", "")])
+    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert float(out.stdout.strip().splitlines()[-1]) < 0.5

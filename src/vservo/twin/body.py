@@ -47,7 +47,7 @@ class MujocoBody:
     """
 
     def __init__(self, problem: Problem, texture: TextureFn | None = None) -> None:
-        mj = require_mujoco()
+        mj = require_mujoco(problem.source)
         self.problem = problem
         self.window = camera_window(problem)
         self.is_free = problem.robot.is_free

@@ -43,10 +43,10 @@ ARMATURE_KG_M2 = 0.1  # reflected rotor inertia added to every arm joint (URDFs 
 PHYSICS_STEP_S = 0.001  # largest physics substep; a control period is split into equal substeps <= this
 
 
-def require_mujoco() -> Any:
-    """The ``mujoco`` module, or ProblemError naming ``plant.model`` and how to install it."""
+def require_mujoco(file: str | None = None) -> Any:
+    """The ``mujoco`` module, or ProblemError naming ``file``, ``plant.model`` and how to install it."""
     if mujoco is None:
-        raise ProblemError(None, "plant.model", "'mujoco' needs the mujoco package: pip install mujoco "
+        raise ProblemError(file, "plant.model", "'mujoco' needs the mujoco package: pip install mujoco "
                                                 "(or pip install 'vservo[twin]')")
     return mujoco
 
@@ -156,7 +156,7 @@ def _weld(spec: Any, joint: Any, value: float) -> None:
 
 def arm_spec(problem: Problem) -> tuple[Any, list[str]]:
     """The arm's MjSpec (locked joints welded) and its joint names in the Pinocchio model's order."""
-    mj = require_mujoco()
+    mj = require_mujoco(problem.source)
     src = arm_source(problem)
     try:
         spec = mj.MjSpec.from_string(urdf_for_mujoco(src))

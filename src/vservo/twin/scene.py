@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import atexit
 import math
+import os
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -127,6 +128,25 @@ def add_environment(spec: Any, problem: Problem, texture: TextureFn | None = Non
 _OPEN_RENDERERS: weakref.WeakSet = weakref.WeakSet()
 
 
+def _offscreen_backend() -> None:
+    """Use OSMesa when mujoco was imported before MUJOCO_GL was set and there is no display.
+
+    MuJoCo picks its OpenGL backend once, at import, from MUJOCO_GL; unset, it picks GLFW, which
+    needs a display. The twin sets MUJOCO_GL=osmesa on import, which is too late if the caller
+    imported mujoco first: then the renderer module is pointed at the OSMesa context here.
+    """
+    if os.environ.get("DISPLAY") or os.environ.get("MUJOCO_GL", "osmesa").lower() != "osmesa":
+        return
+    try:
+        from mujoco.rendering.classic import gl_context, renderer
+    except ImportError:  # another layout of the bindings: leave MuJoCo's own choice
+        return
+    if getattr(gl_context, "_MUJOCO_GL", "osmesa") == "":
+        import mujoco.osmesa
+
+        renderer.gl_context.GLContext = mujoco.osmesa.GLContext
+
+
 @atexit.register
 def _close_all() -> None:  # before the GL library unloads at exit
     for r in list(_OPEN_RENDERERS):
@@ -138,6 +158,7 @@ class TwinRenderer:
 
     def __init__(self, model: Any, problem: Problem) -> None:
         mj = require_mujoco()
+        _offscreen_backend()
         self.window = camera_window(problem)
         self.width, self.height = problem.camera.width, problem.camera.height
         self._renderer = mj.Renderer(model, self.window.render_height, self.window.render_width)
