@@ -16,10 +16,11 @@ from vservo.twin.loop import run_twin
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("name", ["panda-look-down", "ur5-approach"])
-def test_ibvs_drives_the_twin_to_the_goal(name: str) -> None:
+@pytest.mark.parametrize("name, controller", [("panda-look-down", "ibvs"), ("ur5-approach", "ibvs"),
+                                              ("panda-rotz-90", "qp")])
+def test_controller_drives_the_twin_to_the_goal(name: str, controller: str) -> None:
     problem = small_problem(name)
-    run = run_twin(problem, vservo.make_controller("ibvs", gain=2.0), detector=ArucoDetector())
+    run = run_twin(problem, vservo.make_controller(controller, gain=2.0), detector=ArucoDetector())
     assert run.status == "converged", (run.status, run.final_error_px)
     assert run.final_error_px <= problem.sim.tol_px
     assert run.frames_missing == 0
