@@ -119,3 +119,32 @@ def test_renders_offscreen_when_mujoco_was_imported_first(tmp_path) -> None:
     out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert float(out.stdout.strip().splitlines()[-1]) < 0.5
+
+
+def test_free_camera_sees_the_target_in_front_of_its_backdrop() -> None:
+    from vservo.problem import problem_from_dict
+
+    problem = problem_from_dict({
+        "camera": {"width": 320, "height": 240, "fx": 300.0, "fy": 300.0},
+        "robot": {"type": "free"},
+        "target": {"points": [[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]]},
+        "start": {"camera": {"xyz": [0.05, 0.0, -1.0], "rpy_deg": [5.0, 0.0, 30.0]}},
+        "goal": {"camera": {"xyz": [0.0, 0.0, -0.8]}},
+        "perception": {"mode": "rendered"}})
+    m, sensor = _measure(problem)
+    assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
+
+
+def test_sensor_noise_and_blur_apply_and_motion_blur_is_refused() -> None:
+    problem = small_problem("panda-look-down", **{"perception.image_noise": 3.0, "perception.blur_px": 0.8})
+    m, sensor = _measure(problem)
+    first = sensor.last_image.copy()
+    assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 1.0  # still found, a little less exactly
+    sensor.measure(problem.start_pose, np.zeros(7))
+    assert np.any(sensor.last_image != first)  # fresh noise every frame
+    sensor.reset()
+    sensor.measure(problem.start_pose, np.zeros(7))
+    assert np.array_equal(sensor.last_image, first)  # seeded by sim.seed
+    with pytest.raises(ProblemError) as err:
+        _measure(small_problem("panda-look-down", **{"perception.exposure_s": 0.01}))
+    assert err.value.key == "perception.exposure_s"

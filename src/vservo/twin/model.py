@@ -171,6 +171,10 @@ def arm_spec(problem: Problem) -> tuple[Any, list[str]]:
     robot = problem.robot
     assert isinstance(robot, ArmCamera)
     names = robot.joint_names()
+    multi = [names[j - 1] for j in range(1, robot.model.njoints) if robot.model.nqs[j] != 1]
+    if multi:
+        raise ProblemError(problem.source, "robot.urdf", f"the twin handles 1-DOF joints (revolute with limits, "
+                                                         f"prismatic); these are not: {', '.join(multi)}")
     have = {j.name for j in spec.joints}
     missing = [n for n in names if n not in have]
     extra = sorted(have - set(names))

@@ -1,5 +1,8 @@
 """The twin's scene: floor, lights, the target as a textured plane, the camera with the problem's intrinsics.
 
+Arms stand on a floor at z = 0 (lowered below the target if it is lower); the free camera's target
+hangs 2 cm in front of a backdrop parallel to it.
+
 The target texture is the §3c pattern of ``vservo.perception.patterns.target_texture``: an image,
 the plane's pose ``oMp`` and its size. The plane frame has its x axis along the image's columns,
 y along its rows (downwards in the picture) and the printed side towards -z (the side a camera at
@@ -106,17 +109,22 @@ def add_environment(spec: Any, problem: Problem, texture: TextureFn | None = Non
     spec.worldbody.add_geom(name="vservo_target", type=mj.mjtGeom.mjGEOM_PLANE, size=[w / 2, h / 2, 0.01],
                             pos=geom_pose.translation, quat=_wxyz(geom_pose.rotation), material="vservo_target",
                             contype=0, conaffinity=0)
-    # The floor lies under the lowest point of the target plane (and at the arm's base, z = 0, if lower).
-    corners = np.array([[sx * w / 2, sy * h / 2, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
-    lowest = float(np.min((oMp.rotation @ corners.T).T[:, 2] + oMp.translation[2]))
-    floor_z = min(0.0, lowest - 0.02)
     floor = spec.add_texture(name="vservo_floor", type=mj.mjtTexture.mjTEXTURE_2D,
                              builtin=mj.mjtBuiltin.mjBUILTIN_CHECKER, width=64, height=64,
                              rgb1=[0.35, 0.35, 0.38], rgb2=[0.45, 0.45, 0.48])
     fmat = spec.add_material(name="vservo_floor", texrepeat=[8.0, 8.0], texuniform=True, reflectance=0.0)
     fmat.textures[mj.mjtTextureRole.mjTEXROLE_RGB] = floor.name
-    spec.worldbody.add_geom(name="vservo_floor", type=mj.mjtGeom.mjGEOM_PLANE, size=[4.0, 4.0, 0.05],
-                            pos=[0.0, 0.0, floor_z], material="vservo_floor", contype=1, conaffinity=1)
+    if problem.robot.is_free:
+        # No floor for a camera flying anywhere: a backdrop 2 cm behind the target, parallel to it.
+        back = geom_pose * pin.SE3(np.eye(3), np.array([0.0, 0.0, -0.02]))
+        pos, quat = back.translation, _wxyz(back.rotation)
+    else:
+        # The floor lies under the lowest point of the target plane (and at the arm's base, z = 0, if lower).
+        corners = np.array([[sx * w / 2, sy * h / 2, 0.0] for sx in (-1, 1) for sy in (-1, 1)])
+        lowest = float(np.min((oMp.rotation @ corners.T).T[:, 2] + oMp.translation[2]))
+        pos, quat = np.array([0.0, 0.0, min(0.0, lowest - 0.02)]), [1.0, 0.0, 0.0, 0.0]
+    spec.worldbody.add_geom(name="vservo_floor", type=mj.mjtGeom.mjGEOM_PLANE, size=[4.0, 4.0, 0.05], pos=pos,
+                            quat=quat, material="vservo_floor", contype=1, conaffinity=1)
     centre = problem.target_points.mean(axis=0)
     spec.worldbody.add_light(name="vservo_key", pos=centre + np.array([0.3, -0.3, 2.5]), dir=[-0.1, 0.1, -1.0],
                              diffuse=[0.6, 0.6, 0.6], specular=[0.0, 0.0, 0.0], castshadow=False)

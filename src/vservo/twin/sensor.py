@@ -2,9 +2,11 @@
 
 Each period it renders the MuJoCo scene as the body left it (so the arm, or anything else in the
 scene, can hide the target), applies the true lens (``[perception] distortion``) to the pinhole
-render, runs the perception stream's detector (``vservo.perception.Detector.from_problem``) and
-undistorts what it found with the controller's calibration (``problem.controller_camera``,
-``[camera] distortion``). A feature the detector did not find is a NaN row.
+render, then defocus blur and sensor noise (``blur_px``, ``image_noise``; motion blur,
+``exposure_s > 0``, is not modelled and is refused), runs the perception stream's detector
+(``vservo.perception.Detector.from_problem``) and undistorts what it found with the controller's
+calibration (``problem.controller_camera``, ``[camera] distortion``). A feature the detector did not
+find is a NaN row.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from ..errors import ProblemError
 from ..sensing import Measurement
 from .scene import TwinRenderer
 
@@ -55,6 +58,9 @@ class TwinSensor:
 
     def __init__(self, body: Any, detector: Any = None) -> None:
         problem = body.problem
+        if problem.perception.exposure_s > 0:
+            raise ProblemError(problem.source, "perception.exposure_s", "the MuJoCo twin renders the camera at "
+                                                                        "one instant (no motion blur); expected 0")
         self.body = body
         self.problem = problem
         self.detector = default_detector(problem) if detector is None else detector
@@ -67,18 +73,32 @@ class TwinSensor:
         self._ctrl_dist = np.asarray(ctrl.distortion, dtype=float)
         self.last_image: np.ndarray | None = None
         self._previous: np.ndarray | None = None
+        self._rng = np.random.default_rng(problem.sim.seed)
 
     def reset(self) -> None:
         """Forget the tracked features (a tracking detector starts from the first frame again)."""
         self._previous = None
         self.last_image = None
+        self._rng = np.random.default_rng(self.problem.sim.seed)
         if hasattr(self.detector, "reset"):
             self.detector.reset()
 
     def image(self) -> np.ndarray:
         """The camera's current frame: grey uint8 (height, width), through the true lens."""
         img = self.renderer.render(self.body.data)
-        return self._lens.apply(img) if self._lens is not None else img
+        if self._lens is not None:
+            img = self._lens.apply(img)
+        p = self.problem.perception
+        if p.blur_px > 0 or p.image_noise > 0:
+            import cv2
+
+            f = img.astype(np.float32)
+            if p.blur_px > 0:
+                f = cv2.GaussianBlur(f, (0, 0), p.blur_px)
+            if p.image_noise > 0:
+                f += self._rng.normal(0.0, p.image_noise, f.shape).astype(np.float32)
+            img = np.clip(f + 0.5, 0, 255).astype(np.uint8)
+        return img
 
     def measure(self, oMc: pin.SE3, twist: np.ndarray) -> Measurement:
         """Render, detect, undistort; ``oMc`` (the true pose) gives the true pixels and depths."""
