@@ -37,6 +37,18 @@ def test_camera_kinematics_agree_with_pinocchio(which: str, request: pytest.Fixt
         assert np.max(np.abs(mj.homogeneous - ref.homogeneous)) < 1e-6
 
 
+@pytest.mark.parametrize("which", ["panda", "ur5"])
+def test_joint_ranges_and_torque_limits_are_the_urdf_s(which: str, request: pytest.FixtureRequest) -> None:
+    body: MujocoBody = request.getfixturevalue(which)
+    robot = body.problem.robot
+    jid = body._jid
+    assert np.all(body.model.jnt_limited[jid] == 1)
+    assert np.allclose(body.model.jnt_range[jid, 0], robot.position_lower)
+    assert np.allclose(body.model.jnt_range[jid, 1], robot.position_upper)
+    assert np.allclose(body.model.jnt_actfrcrange[jid, 1], robot.model.effortLimit)
+    assert body.model.opt.timestep <= 0.001
+
+
 def test_locked_joints_and_mount_error_follow_the_problem() -> None:
     # the controller's believed mount is off by 1 cm; the twin's camera sits at the true mount
     problem = small_problem("panda-look-down", **{"sim.mount_error": {"xyz": [0.01, 0.0, 0.0]}})

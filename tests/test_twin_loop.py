@@ -33,6 +33,7 @@ def test_controller_drives_the_twin_to_the_goal(name: str, controller: str) -> N
     assert np.nanmax(err) < 1.0
     assert set(run.frames) == {0, len(run.t) // 2, len(run.t) - 1}
     assert all(f.shape == (240, 320) and f.dtype == np.uint8 for f in run.frames.values())
+    assert run.frame_strip().shape == (240, 3 * 320 + 2 * 4)
 
 
 def test_lost_target_stops_the_arm_and_ends_the_run() -> None:

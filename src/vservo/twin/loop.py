@@ -55,6 +55,14 @@ class TwinRun:
         """Simulated seconds per wall-clock second."""
         return self.simulated_s / self.wall_s if self.wall_s > 0 else float("nan")
 
+    def frame_strip(self) -> np.ndarray:
+        """The kept frames (first, middle, last) side by side, one grey uint8 image (for reports)."""
+        if not self.frames:
+            return np.zeros((0, 0), dtype=np.uint8)
+        images = [self.frames[k] for k in sorted(self.frames)]
+        gap = np.full((images[0].shape[0], 4), 255, dtype=np.uint8)
+        return np.hstack([part for img in images for part in (img, gap)][:-1])
+
     @property
     def final_error_px(self) -> float:
         """Largest distance of a feature's true projection to its goal at the end, px."""

@@ -31,7 +31,8 @@ from ..errors import ProblemError
 from ..problem import Problem
 from .model import require_mujoco
 
-TEXTURE_PX_PER_M = 2000.0  # resolution of the target texture handed to MuJoCo
+TEXTURE_PX_PER_M = 2000.0  # resolution of the target texture handed to MuJoCo...
+TEXTURE_MAX_TEXELS = 2048  # ...unless its longer side would exceed this many texels
 CAMERA_NAME = "vservo_camera"
 # vservo's camera frame has z forward and y down; MuJoCo's looks along -z with y up.
 CV_TO_GL = pin.SE3(np.diag([1.0, -1.0, -1.0]), np.zeros(3))
@@ -94,7 +95,10 @@ def add_camera(spec: Any, body: Any, bMc: pin.SE3, window: CameraWindow) -> None
 def add_environment(spec: Any, problem: Problem, texture: TextureFn | None = None) -> None:
     """Floor, lights and the textured target plane."""
     mj = require_mujoco()
-    image, oMp, (w, h) = (texture or default_texture)(problem, TEXTURE_PX_PER_M)
+    pts = problem.target_points
+    span = float(np.max(np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)))
+    ppm = min(TEXTURE_PX_PER_M, TEXTURE_MAX_TEXELS / (2.0 * span))  # the pattern's border adds < 1 span
+    image, oMp, (w, h) = (texture or default_texture)(problem, ppm)
     image = np.asarray(image)
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ProblemError(problem.source, "perception.pattern", "the target texture must be a grey uint8 image")
