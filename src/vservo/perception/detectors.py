@@ -1,0 +1,288 @@
+"""Feature detectors that work on any grey or colour numpy image, a real camera's frame included.
+
+``Detector.from_problem(problem).detect(image)`` gives the (n, 2) image pixels of the target's
+points in [target] order, NaN for a point not found (DESIGN §3c). The pixels are where the points
+are in *this* image (through the lens); the sensor undistorts them with the controller's calibration.
+
+- ``aruco``: OpenCV's aruco module finds the marker by its id; its 4 corners come in OpenCV's order
+  (top-left, top-right, bottom-right, bottom-left), which is the [target] order. Subpixel refinement:
+  ``cv2.cornerSubPix`` with a dead zone, then a line fit to each side (``refine.py``).
+- ``dots``: dark blobs on the light border, their grey-level weighted centroids, each matched to the
+  nearest prediction.
+- ``corners``: the seed's structure-tensor corners (``corners.py``), tracked frame to frame.
+
+Detectors keep the last frame's result and search near it (a missing point is predicted from the
+others by the affine map that takes the expected start view onto them); with no history they start
+from the start view that the calibrated model expects. A point whose prediction lies outside the
+image, or which is not found near it, is NaN: never guessed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from ..errors import ProblemError
+from ..problem import Problem
+from .lens import distort_pixels
+from .patterns import _marker_cells, planar_target
+from .refine import refine_quad, subpix, windows_for
+
+BORDER_PX = 2  # features nearer the image border than this are not trusted
+
+
+def as_grey(image: np.ndarray) -> np.ndarray:
+    """A uint8 single-channel view/copy of ``image`` (H×W grey, or H×W×3 BGR / ×4 BGRA; other dtypes clipped)."""
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        if img.dtype != np.uint8:
+            img = np.clip(img, 0, 255).astype(np.uint8)
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.ndim != 2:
+        raise ValueError(f"image: expected an H×W grey or H×W×3 colour array, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+class Detector:
+    """Finds the target's points in camera images; build it with ``Detector.from_problem(problem)``."""
+
+    name = "base"
+
+    def __init__(self, problem: Problem) -> None:
+        self.problem = problem
+        self.n = problem.n_points
+        self.width, self.height = int(problem.camera.width), int(problem.camera.height)
+        self.calibration = problem.controller_camera
+        self.blur_px = problem.perception.blur_px  # what the detector's windows are tuned for
+        cam = self.calibration
+        start = problem.controller_robot.camera_pose(problem.q0)
+        self.reference = distort_pixels(cam.to_pixels(cam.project(start, problem.target_points).xy), cam)
+        self.last: np.ndarray | None = None
+
+    @classmethod
+    def from_problem(cls, problem: Problem) -> Detector:
+        """The detector ``problem.perception.detector`` names, set up for the problem's target and camera."""
+        kind = problem.perception.detector
+        if kind == "aruco":
+            return ArucoMarkerDetector(problem)
+        if kind == "dots":
+            return DotsDetector(problem)
+        if kind == "corners":
+            from .corners import CornerDetector
+
+            return CornerDetector(problem)
+        raise ProblemError(problem.source, "perception.detector",
+                           f"expected one of aruco, dots, corners, got {kind!r}")
+
+    def reset(self) -> None:
+        """Forget the previous frames (the next detection starts from the expected start view)."""
+        self.last = None
+
+    def detect(self, image: np.ndarray, predicted: np.ndarray | None = None) -> np.ndarray:
+        """(n, 2) pixels of the target's points in ``image``, [target] order, NaN rows for points not found.
+
+        ``predicted`` (n, 2; NaN rows allowed) says where to look; by default near the last result.
+        """
+        grey = as_grey(image)
+        if grey.shape != (self.height, self.width):
+            raise ValueError(f"image: expected {self.height}x{self.width} pixels (the problem's camera), "
+                             f"got {grey.shape[0]}x{grey.shape[1]}")
+        if predicted is not None:
+            predicted = np.asarray(predicted, dtype=float)
+            if predicted.shape != (self.n, 2):
+                raise ValueError(f"predicted: expected ({self.n}, 2) pixels, got shape {predicted.shape}")
+        guesses = self._complete(self._guesses(grey, predicted))
+        out = self._detect(grey, guesses)
+        self._after(grey, out)
+        self.last = out.copy()
+        return out
+
+    # --- for subclasses ---------------------------------------------------------------------------
+    def _guesses(self, grey: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
+        if predicted is not None:
+            return predicted.copy()
+        if self.last is not None:
+            return self.last.copy()
+        return self.reference.copy()
+
+    def _complete(self, guesses: np.ndarray) -> np.ndarray:
+        """Predict missing rows from the others: the affine map that takes the reference view onto them."""
+        ok = np.all(np.isfinite(guesses), axis=1)
+        if ok.all() or ok.sum() < 3:
+            return guesses
+        ref = np.column_stack([self.reference, np.ones(self.n)])
+        A, *_ = np.linalg.lstsq(ref[ok], guesses[ok], rcond=None)
+        guesses[~ok] = ref[~ok] @ A
+        return guesses
+
+    def _inside(self, uv: np.ndarray, margin: float) -> np.ndarray:
+        return (np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= margin) & (uv[:, 1] >= margin)
+                & (uv[:, 0] <= self.width - 1 - margin) & (uv[:, 1] <= self.height - 1 - margin))
+
+    def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _after(self, grey: np.ndarray, found: np.ndarray) -> None:
+        """Hook after each frame (trackers keep the frame)."""
+
+    def _box(self, pts: np.ndarray, pad: float) -> tuple[int, int, int, int]:
+        lo, hi = np.nanmin(pts, axis=0) - pad, np.nanmax(pts, axis=0) + pad
+        return (max(0, math.floor(lo[0])), max(0, math.floor(lo[1])),
+                min(self.width, math.ceil(hi[0]) + 1), min(self.height, math.ceil(hi[1]) + 1))
+
+
+def _marker_side(quad: np.ndarray) -> float:
+    return float(np.mean(np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1)))
+
+
+def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells: int,
+                  corner_subpix: bool = True) -> np.ndarray:
+    """Subpixel corners of a marker found at pixel precision: cornerSubPix with a dead zone, then side lines."""
+    cell = _marker_side(quad) / cells
+    if corner_subpix:
+        window, zero = windows_for(cell, detector.blur_px)
+        quad = subpix(grey, quad, window, zero)
+    x0, y0, x1, y1 = detector._box(quad, 0.3 * cell + 8)
+    crop = grey[y0:y1, x0:x1].astype(np.float32)
+    shift = np.array([x0, y0], dtype=float)
+    # the calibration's principal point moves with the crop
+    cam = detector.calibration
+    crop_cam = type(cam)(x1 - x0, y1 - y0, cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, cam.distortion)
+    return refine_quad(crop, quad - shift, crop_cam, cells) + shift
+
+
+class ArucoMarkerDetector(Detector):
+    """The marker ``perception.marker_id`` of ``perception.dictionary``, found by OpenCV's aruco module."""
+
+    name = "aruco"
+
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem)
+        if problem.perception.pattern != "aruco" or self.n != 4:
+            raise ProblemError(problem.source, "perception.detector",
+                               "'aruco' needs perception.pattern = 'aruco' and 4 target points (its corners)")
+        self.cells = int(_marker_cells(problem).shape[0])
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # refined here, without the inward bias
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, problem.perception.dictionary))
+        self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
+        self.marker_id = problem.perception.marker_id
+
+    def _find(self, grey: np.ndarray, box: tuple[int, int, int, int], near: np.ndarray) -> np.ndarray | None:
+        x0, y0, x1, y1 = box
+        corners, ids, _ = self._aruco.detectMarkers(grey[y0:y1, x0:x1])
+        if ids is None or len(corners) == 0:
+            return None
+        quads = [c.reshape(4, 2).astype(float) + (x0, y0) for c, i in zip(corners, ids.ravel(), strict=True)
+                 if int(i) == self.marker_id]
+        if not quads:
+            return None
+        centre = np.nanmean(near, axis=0) if np.isfinite(near).any() else np.array([x1 + x0, y1 + y0]) / 2
+        return min(quads, key=lambda q: float(np.linalg.norm(q.mean(axis=0) - centre)))
+
+    def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
+        full = (0, 0, self.width, self.height)
+        quad = None
+        if np.isfinite(guesses).all() and self.last is not None:
+            size = max(_marker_side(guesses), 8.0)
+            quad = self._find(grey, self._box(guesses, 0.4 * size + 16), guesses)
+        if quad is None:
+            quad = self._find(grey, full, guesses)
+        if quad is None:
+            return np.full((self.n, 2), np.nan)
+        quad = refine_marker(grey, quad, self, self.cells)
+        quad[~self._inside(quad, BORDER_PX)] = np.nan
+        return quad
+
+
+class DotsDetector(Detector):
+    """Dark discs on a light ground: blob centroids (grey-level weighted), matched by nearest prediction."""
+
+    name = "dots"
+
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem)
+        if problem.perception.pattern != "dots":
+            raise ProblemError(problem.source, "perception.detector", "'dots' needs perception.pattern = 'dots'")
+        self.radius_m = problem.perception.dot_radius_m
+        pts = planar_target(problem).points_p
+        self._plane_dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+
+    def _scale(self, guesses: np.ndarray) -> float:
+        """Pixels per metre on the target near the guesses (median over the pairs of points)."""
+        ok = np.all(np.isfinite(guesses), axis=1)
+        idx = np.flatnonzero(ok)
+        if idx.size >= 2:
+            d = np.linalg.norm(guesses[idx][:, None] - guesses[idx][None], axis=2)
+            iu = np.triu_indices(idx.size, 1)
+            return float(np.median(d[iu] / self._plane_dist[np.ix_(idx, idx)][iu]))
+        d = np.linalg.norm(self.reference[:, None] - self.reference[None], axis=2)
+        iu = np.triu_indices(self.n, 1)
+        return float(np.median(d[iu] / self._plane_dist[iu]))
+
+    def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
+        out = np.full((self.n, 2), np.nan)
+        usable = self._inside(guesses, BORDER_PX)
+        if not usable.any():
+            return out
+        r_px = max(self.radius_m * self._scale(guesses), 1.0)
+        x0, y0, x1, y1 = self._box(guesses[usable], 3.0 * r_px + 8)
+        patch = grey[y0:y1, x0:x1].astype(np.float32)
+        sample = patch[::2, ::2]
+        lo, hi = float(np.percentile(sample, 1)), float(np.percentile(sample, 99))
+        if hi - lo < 20.0:
+            return out
+        thr = 0.5 * (lo + hi)
+        count, labels, stats, _ = cv2.connectedComponentsWithStats((patch < thr).astype(np.uint8), connectivity=8)
+        area_ok = np.pi * r_px * r_px * np.array([0.3, 3.0])
+        ph, pw = patch.shape
+        cands = []
+        for k in range(1, count):
+            x, y, w, h, area = (int(v) for v in stats[k])
+            if not area_ok[0] <= area <= area_ok[1] or x == 0 or y == 0 or x + w >= pw or y + h >= ph:
+                continue  # not a whole dot: too small or large, or cut by the search region
+            if x0 + x < BORDER_PX or y0 + y < BORDER_PX or x0 + x + w > self.width - BORDER_PX \
+                    or y0 + y + h > self.height - BORDER_PX:
+                continue  # cut by the image border: its centroid would be biased
+            sl = (slice(max(0, y - 2), min(ph, y + h + 2)), slice(max(0, x - 2), min(pw, x + w + 2)))
+            mask = cv2.dilate((labels[sl] == k).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            wgt = np.where(mask, np.clip(hi - patch[sl], 0.0, hi - lo), 0.0)
+            total = float(wgt.sum())
+            if total <= 0.0:
+                continue
+            jj, ii = np.mgrid[sl[0], sl[1]]
+            cands.append((float((wgt * ii).sum() / total) + x0, float((wgt * jj).sum() / total) + y0))
+        if not cands:
+            return out
+        return _match_nearest(guesses, np.array(cands), usable, _gate(guesses, usable))
+
+
+def _gate(guesses: np.ndarray, usable: np.ndarray) -> float:
+    """How far a feature may be from its prediction: under half the smallest gap between predictions."""
+    g = guesses[np.all(np.isfinite(guesses), axis=1)]
+    if len(g) < 2:
+        return 20.0
+    d = np.linalg.norm(g[:, None] - g[None], axis=2)
+    return 0.45 * float(np.min(d[np.triu_indices(len(g), 1)]))
+
+
+def _match_nearest(guesses: np.ndarray, cands: np.ndarray, usable: np.ndarray, gate: float) -> np.ndarray:
+    """Greedy one-to-one matching of candidates to predictions, nearest pairs first, within ``gate`` px."""
+    out = np.full((len(guesses), 2), np.nan)
+    d = np.linalg.norm(guesses[:, None, :] - cands[None, :, :], axis=2)
+    d[~usable] = np.inf
+    d[~np.isfinite(d)] = np.inf
+    while True:
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        if not d[i, j] <= gate:
+            break
+        out[i] = cands[j]
+        d[i, :] = np.inf
+        d[:, j] = np.inf
+    return out

@@ -1,0 +1,322 @@
+"""The 8-bit grey image the true camera sees of a planar target (DESIGN §3c).
+
+Exact for planar targets: every image pixel looks up the pattern through the plane-to-image
+homography, after the true lens's distortion (k1 k2 p1 p2 k3, OpenCV's model) has been undone for
+that pixel by a map computed once per camera. Only the region the target covers is drawn; the rest
+of the frame is a uniform background. Then, in this order: motion blur (the average of the images
+seen from the poses the camera passes through during the exposure, centred on the frame's instant),
+defocus blur (Gaussian, sigma ``blur_px``), sensor noise (Gaussian, sigma ``image_noise`` grey
+levels) and rounding to 8 bits.
+
+The pattern is sampled from a box-filtered texture whose texels project to between 0.7 and 1 pixel
+where the target is nearest to the camera (textures are cached by resolution), so edges are
+anti-aliased and sit where the geometry puts them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+
+import cv2
+import numpy as np
+import pinocchio as pin
+
+from ..problem import Problem
+from .lens import distort_normalised, distort_pixels
+from .patterns import PlanarTarget, draw_texture, planar_target
+
+BLACK_LEVEL = 30.0  # grey level of the pattern's black parts
+WHITE_LEVEL = 220.0  # ... of its white parts (below 255, so noise is not clipped)
+BACKGROUND_LEVEL = 110.0  # everything that is not the target's plane
+MIN_DEPTH_M = 1e-3  # a pattern corner nearer than this (or behind) switches to the per-pixel ray test
+MAX_TEXELS = 8192  # cap on a texture's side
+MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
+UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge this well show background
+SUPERSAMPLE = 3  # each pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
+_COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
+
+
+def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
+    return oMc * pin.exp6(pin.Motion(np.asarray(twist, dtype=float) * tau))
+
+
+class Renderer:
+    """Draws the true camera's images of one problem's planar target; reuse it across frames.
+
+    Raises ProblemError (exit 2) for a target that is not planar or a pattern that does not fit it.
+    """
+
+    def __init__(self, problem: Problem, supersample: int = SUPERSAMPLE) -> None:
+        self.problem = problem
+        self.supersample = int(supersample)
+        self.camera = problem.camera
+        self.settings = problem.perception
+        self.target: PlanarTarget = planar_target(problem)
+        self.K = self.camera.K
+        self.dist = np.asarray(self.settings.distortion, dtype=float)
+        self.distorted = bool(np.any(self.dist != 0.0))
+        self.width, self.height = int(self.camera.width), int(self.camera.height)
+        self._base_ppm = 1024.0 / max(self.target.extent_m)
+        self._textures: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._background = np.full((self.height, self.width), BACKGROUND_LEVEL, np.float32)
+        self._noise = np.empty((self.height, self.width), np.float32)
+        off = (np.arange(self.supersample, dtype=np.float32) + 0.5) / self.supersample - 0.5
+        self._offsets = np.stack(np.meshgrid(off, off), axis=-1).reshape(-1, 2)  # subpixel offsets (s², 2)
+        self._weights = np.full(len(self._offsets), 1.0 / len(self._offsets), np.float32)
+        self._kernel = np.ones((3, 3), np.uint8)
+        self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
+        self._coarse: np.ndarray | None = None
+        self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
+        w, h = self.target.extent_m
+        s = np.linspace(-0.5, 0.5, 9)
+        edge = np.concatenate([np.column_stack([s, np.full(9, -0.5)]), np.column_stack([np.full(9, 0.5), s]),
+                               np.column_stack([-s, np.full(9, 0.5)]), np.column_stack([np.full(9, -0.5), -s])])
+        self._outline_p = edge * np.array([w, h])  # samples of the pattern's outline on the plane, m
+
+    # --- geometry ---------------------------------------------------------------------------------
+    def _cMp(self, oMc: pin.SE3) -> pin.SE3:
+        return oMc.actInv(self.target.oMp)
+
+    def _texture(self, cMp: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
+        """The cached texture (float32 grey levels) fine enough for this view, and its texel -> plane map."""
+        pts = self._outline_p[::9]
+        z = (pts @ cMp.rotation[:, :2].T + cMp.translation)[:, 2]
+        z_near = max(float(np.min(z)), MIN_DEPTH_M)
+        needed = self.supersample * max(self.camera.fx, self.camera.fy) / z_near  # one texel per subpixel
+        level = math.ceil(2.0 * math.log2(needed / self._base_ppm) - 1e-9)
+        level = min(level, math.floor(2.0 * math.log2(MAX_TEXELS / max(self.target.extent_m) / self._base_ppm)))
+        if level not in self._textures:
+            ppm = self._base_ppm * 2.0 ** (level / 2.0)
+            tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self.target, ppm)
+            self._textures[level] = (tex.astype(np.float32), self.target.texel_to_plane(ppm))
+        return self._textures[level]
+
+    def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
+        """3×3 map from plane (x, y) in m (or texels, given their map to the plane) to ideal pixels at ``oMc``."""
+        cMp = self._cMp(oMc)
+        Hp = self.K @ np.column_stack([cMp.rotation[:, 0], cMp.rotation[:, 1], cMp.translation])
+        return Hp if texel_to_plane is None else Hp @ texel_to_plane
+
+    def undistorted_grid(self) -> np.ndarray:
+        """(H, W, 2) float32: for every pixel of the true (distorted) image, the ideal pinhole pixel it sees."""
+        if self._undistorted is None:
+            vv, uu = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
+            uv = np.column_stack([uu.ravel(), vv.ravel()])
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+            ideal = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
+                                        criteria=crit).reshape(-1, 2)
+            back = self.camera.to_pixels(distort_normalised(self.camera.to_normalised(ideal), self.dist))
+            bad = ~(np.linalg.norm(back - uv, axis=1) <= UNDISTORT_TOLERANCE_PX)
+            ideal[bad] = -1e7  # never inside a pattern: these pixels show background
+            self._undistorted = ideal.reshape(self.height, self.width, 2).astype(np.float32)
+            self._coarse = self._undistorted[::_COARSE, ::_COARSE]
+            valid = ideal[~bad]
+            self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
+        return self._undistorted
+
+    def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Ideal pinhole pixels (n, 2) -> where the true lens puts them in the image."""
+        return distort_pixels(uv, self.camera, tuple(self.dist))
+
+    def _region(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
+        """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
+        cMp = self._cMp(oMc)
+        pc = self._outline_p @ cMp.rotation[:, :2].T + cMp.translation
+        if np.any(pc[:, 2] <= MIN_DEPTH_M):
+            if np.all(pc[:, 2] <= MIN_DEPTH_M):
+                return None
+            return (0, 0, self.width, self.height)
+        uv = self.camera.to_pixels(pc[:, :2] / pc[:, 2:3])
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+        if self.distorted:
+            self.undistorted_grid()
+            assert self._coarse is not None
+            c = self._coarse
+            g = _COARSE
+            inside = ((c[..., 0] >= lo[0] - g) & (c[..., 0] <= hi[0] + g)
+                      & (c[..., 1] >= lo[1] - g) & (c[..., 1] <= hi[1] + g))
+            rows, cols = np.nonzero(inside)
+            if rows.size == 0:
+                return None
+            lo = np.array([cols.min() - 1, rows.min() - 1]) * _COARSE
+            hi = np.array([cols.max() + 1, rows.max() + 1]) * _COARSE
+        pad = 2 + math.ceil(3.0 * self.settings.blur_px)
+        x0, y0 = max(0, math.floor(lo[0]) - pad), max(0, math.floor(lo[1]) - pad)
+        x1, y1 = min(self.width, math.ceil(hi[0]) + pad + 1), min(self.height, math.ceil(hi[1]) + pad + 1)
+        if x0 >= x1 or y0 >= y1:
+            return None
+        return (x0, y0, x1, y1)
+
+    def _ideal_box(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
+        """The box of the ideal (undistorted) image that the pattern covers and the camera's pixels see."""
+        self.undistorted_grid()
+        assert self._ideal_range is not None
+        cMp = self._cMp(oMc)
+        pc = self._outline_p @ cMp.rotation[:, :2].T + cMp.translation
+        uv = self.camera.to_pixels(pc[:, :2] / pc[:, 2:3])
+        lo = np.maximum(self._ideal_range[0], uv.min(axis=0)) - 2.0
+        hi = np.minimum(self._ideal_range[1], uv.max(axis=0)) + 2.0
+        if np.any(lo >= hi):
+            return None
+        return (math.floor(lo[0]), math.floor(lo[1]), math.ceil(hi[0]) + 1, math.ceil(hi[1]) + 1)
+
+    def _draw(self, oMc: pin.SE3, roi: tuple[int, int, int, int]) -> np.ndarray:
+        """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels).
+
+        Samples the pattern at s² points per pixel (texels of at most 1/s px, s = ``supersample``) and
+        averages them over each pixel's area; with a lens, over the area of the ideal pixel each image
+        pixel sees (an s×s box on the supersampled ideal image, sampled where the lens map points).
+        """
+        x0, y0, x1, y1 = roi
+        s = self.supersample
+        cMp = self._cMp(oMc)
+        tex, texel_to_plane = self._texture(cMp)
+        H = self.homography(oMc, texel_to_plane)
+        pc = self._outline_p[::9] @ cMp.rotation[:, :2].T + cMp.translation
+        horizon = bool(np.any(pc[:, 2] <= MIN_DEPTH_M))
+        size = (x1 - x0, y1 - y0)
+        bg = (BACKGROUND_LEVEL,) * 4
+        if not horizon:
+            Hinv = np.linalg.inv(H)
+            if not self.distorted:
+                shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+                coarse = cv2.warpPerspective(tex, shift @ H, size, flags=cv2.INTER_LINEAR,
+                                             borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+            else:
+                box = self._ideal_box(oMc)
+                if box is None:
+                    return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
+                X0, Y0, X1, Y1 = box
+                shift = np.array([[1.0, 0.0, -X0], [0.0, 1.0, -Y0], [0.0, 0.0, 1.0]])
+                ideal_img = cv2.warpPerspective(tex, shift @ H, (X1 - X0, Y1 - Y0), flags=cv2.INTER_LINEAR,
+                                                borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+                grid = self.undistorted_grid()[y0:y1, x0:x1]
+                coarse = cv2.remap(ideal_img, grid[..., 0] - np.float32(X0), grid[..., 1] - np.float32(Y0),
+                                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+            # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
+            edges = cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel) > 0.25
+            ys, xs = np.nonzero(edges)
+            if xs.size:
+                sub = (np.column_stack([xs + x0, ys + y0]).astype(np.float32)[:, None, :] + self._offsets[None])
+                if self.distorted:
+                    grid = self.undistorted_grid()
+                    sub = cv2.remap(grid, sub[..., 0], sub[..., 1], cv2.INTER_LINEAR)
+                tc = cv2.perspectiveTransform(np.ascontiguousarray(sub), Hinv)
+                vals = cv2.remap(tex, tc[..., 0], tc[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                 borderValue=bg)
+                coarse[ys, xs] = vals @ self._weights
+            return coarse
+        # The target's plane passes behind the camera: per-subpixel rays, those meeting it behind see background.
+        big = (size[0] * s, size[1] * s)
+        if self.distorted:
+            ideal = cv2.resize(self.undistorted_grid()[y0:y1, x0:x1], big, interpolation=cv2.INTER_LINEAR)
+        else:
+            vv, uu = np.mgrid[0:big[1], 0:big[0]].astype(np.float32)
+            ideal = np.dstack([(uu + 0.5) / s - 0.5 + x0, (vv + 0.5) / s - 0.5 + y0]).astype(np.float32)
+        Hinv = np.linalg.inv(H)
+        maps = cv2.perspectiveTransform(np.ascontiguousarray(ideal), Hinv)
+        w = Hinv[2, 0] * ideal[..., 0] + Hinv[2, 1] * ideal[..., 1] + Hinv[2, 2]
+        maps[w <= 0] = -1e7
+        fine = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                         borderValue=bg)
+        return cv2.resize(fine, size, interpolation=cv2.INTER_AREA)
+
+    def exposure_poses(self, oMc: pin.SE3, twist: np.ndarray | None) -> list[pin.SE3]:
+        """The camera poses averaged over the exposure: enough that the image moves < 1 px between them."""
+        T = self.settings.exposure_s
+        if twist is None or T <= 0.0 or not np.any(np.asarray(twist) != 0.0):
+            return [oMc]
+        twist = np.asarray(twist, dtype=float)
+        a, b = _se3_exp(oMc, twist, -0.5 * T), _se3_exp(oMc, twist, 0.5 * T)
+        ends = [self.camera.project(p, self.problem.target_points) for p in (a, b)]
+        if not (ends[0].all_in_front and ends[1].all_in_front):
+            n = MAX_EXPOSURE_SAMPLES
+        else:
+            move = np.max(np.linalg.norm(self.camera.to_pixels(ends[1].xy) - self.camera.to_pixels(ends[0].xy),
+                                         axis=1))
+            n = int(min(MAX_EXPOSURE_SAMPLES, max(1, math.ceil(move))))
+        return [_se3_exp(oMc, twist, T * ((i + 0.5) / n - 0.5)) for i in range(n)]
+
+    # --- images -----------------------------------------------------------------------------------
+    def render_float(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> np.ndarray:
+        """The noiseless image (float32 grey levels, H×W): pattern, lens, motion and defocus blur."""
+        poses = self.exposure_poses(oMc, twist)
+        regions = [r for r in (self._region(p) for p in poses) if r is not None]
+        img = self._background.copy()
+        if not regions:
+            return img
+        roi = (min(r[0] for r in regions), min(r[1] for r in regions),
+               max(r[2] for r in regions), max(r[3] for r in regions))
+        x0, y0, x1, y1 = roi
+        acc = self._draw(poses[0], roi)
+        for p in poses[1:]:
+            acc += self._draw(p, roi)
+        if len(poses) > 1:
+            acc *= 1.0 / len(poses)
+        if self.settings.blur_px > 0.0:
+            acc = cv2.GaussianBlur(acc, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE)
+        img[y0:y1, x0:x1] = acc
+        return img
+
+    def finish(self, image: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Sensor noise and 8-bit rounding of a float image (H×W grey levels)."""
+        sigma = self.settings.image_noise
+        image = np.asarray(image, dtype=np.float32)
+        if sigma <= 0.0:
+            return cv2.add(image, 0.0, dtype=cv2.CV_8U)
+        gen = rng if rng is not None else np.random.default_rng(self.problem.sim.seed)
+        cv2.setRNGSeed(int(gen.integers(0, 2**31 - 1)))
+        noise = self._noise if image.shape == self._noise.shape else np.empty(image.shape, np.float32)
+        cv2.randn(noise, 0.0, sigma)
+        return cv2.add(image, noise, dtype=cv2.CV_8U)
+
+    def render(self, oMc: pin.SE3, twist: np.ndarray | None = None,
+               rng: np.random.Generator | None = None) -> np.ndarray:
+        """The 8-bit grey image (H×W uint8) the true camera takes at pose ``oMc`` moving with ``twist``."""
+        return self.finish(self.render_float(oMc, twist), rng)
+
+    def apply_camera(self, ideal: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """Turn an ideal pinhole image rendered elsewhere (the MuJoCo twin's) into this camera's frame.
+
+        Applies the true lens distortion, the defocus blur and the sensor noise; ``ideal`` is H×W grey
+        (uint8 or float) from a pinhole camera with the problem's intrinsics.
+        """
+        img = np.asarray(ideal, dtype=np.float32)
+        if img.shape != (self.height, self.width):
+            raise ValueError(f"expected an image of {self.height}x{self.width} pixels, got {img.shape}")
+        if self.distorted:
+            grid = self.undistorted_grid()
+            img = cv2.remap(img, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=(BACKGROUND_LEVEL,) * 4)
+        if self.settings.blur_px > 0.0:
+            img = cv2.GaussianBlur(img, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE)
+        return self.finish(img, rng)
+
+
+_CACHE: OrderedDict[int, tuple[Problem, Renderer]] = OrderedDict()
+
+
+def renderer_for(problem: Problem) -> Renderer:
+    """A cached Renderer for this problem object (its texture and lens maps are reused)."""
+    key = id(problem)
+    hit = _CACHE.get(key)
+    if hit is not None and hit[0] is problem:
+        _CACHE.move_to_end(key)
+        return hit[1]
+    r = Renderer(problem)
+    _CACHE[key] = (problem, r)
+    while len(_CACHE) > 8:
+        _CACHE.popitem(last=False)
+    return r
+
+
+def render(problem: Problem, oMc: pin.SE3, *, twist: np.ndarray | None = None,
+           rng: np.random.Generator | None = None) -> np.ndarray:
+    """The 8-bit grey image (H×W uint8) the true camera sees of the problem's target from pose ``oMc``.
+
+    ``twist`` (v, ω in the camera frame) is the camera's velocity during the exposure
+    (``perception.exposure_s``; motion blur); ``rng`` draws the sensor noise (default: seeded from
+    ``sim.seed``, so repeated calls give the same image). A non-planar target is a ProblemError.
+    """
+    return renderer_for(problem).render(oMc, twist, rng)

@@ -1,0 +1,88 @@
+"""``RenderedSensor``: the ``vservo.sensing.Sensor`` of ``perception.mode = "rendered"`` (DESIGN §3c).
+
+Each frame: render the true camera's image (true intrinsics, true lens, blur, noise), detect the
+target's points in it, undistort them with the controller's own calibration
+(``problem.controller_camera``: its intrinsics and ``[camera] distortion``) and hand over the
+result with NaN rows for points not found. The truth rides along for the metrics: the exact pinhole
+projections, the true depths, and per frame the detection error.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pinocchio as pin
+
+from ..problem import Problem
+from ..sensing import Measurement
+from .detectors import Detector
+from .lens import undistort_pixels
+from .render import Renderer
+
+
+class RenderedSensor:
+    """Renders, detects and undistorts; implements ``vservo.sensing.Sensor`` (``reset``, ``measure``).
+
+    ``seed`` seeds the sensor noise (default ``sim.seed``). ``measure_image`` takes an image rendered
+    elsewhere (the MuJoCo twin's; ``renderer.apply_camera`` adds this problem's lens, blur and noise
+    to an ideal pinhole image first). After a run, ``detection_error_px()`` and ``frames_missing``
+    give the DESIGN §4 metrics and ``errors`` the per-frame distances.
+    """
+
+    def __init__(self, problem: Problem, seed: int | None = None) -> None:
+        self.problem = problem
+        self.renderer = Renderer(problem)
+        self.detector = Detector.from_problem(problem)
+        self.calibration = problem.controller_camera
+        self.camera = problem.camera
+        self.seed = problem.sim.seed if seed is None else int(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new run: fresh noise stream, detector history and statistics."""
+        self.rng = np.random.default_rng(self.seed)
+        self.detector.reset()
+        self.frames = 0
+        self.frames_missing = 0
+        self.errors: list[np.ndarray] = []  # per frame (n,): |pixels - true_pixels|, NaN where not found
+        self.image_errors: list[np.ndarray] = []  # per frame (n,): detected vs true, in the lens-distorted image
+        self.times_us: list[float] = []
+        self.last_image: np.ndarray | None = None
+        self.last_detected: np.ndarray | None = None
+
+    def measure(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> Measurement:
+        """Render the frame the true camera takes at ``oMc`` (moving with ``twist``) and measure it."""
+        t0 = time.perf_counter_ns()
+        image = self.renderer.render(oMc, twist, self.rng)
+        return self._measure(image, oMc, t0)
+
+    def measure_image(self, image: np.ndarray, oMc: pin.SE3) -> Measurement:
+        """Measure an image taken at ``oMc`` (for the truth and the metrics); ``time_us`` is detection only."""
+        return self._measure(image, oMc, time.perf_counter_ns())
+
+    def _measure(self, image: np.ndarray, oMc: pin.SE3, t0: int) -> Measurement:
+        detected = self.detector.detect(image)
+        pixels = undistort_pixels(detected, self.calibration)
+        time_us = (time.perf_counter_ns() - t0) / 1e3
+        proj = self.camera.project(oMc, self.problem.target_points)
+        true = self.camera.to_pixels(proj.xy)
+        self.frames += 1
+        found = np.all(np.isfinite(pixels), axis=1)
+        if not found.all():
+            self.frames_missing += 1
+        self.errors.append(np.linalg.norm(pixels - true, axis=1))
+        self.image_errors.append(np.linalg.norm(detected - self.renderer.distort_pixels(true), axis=1))
+        self.times_us.append(time_us)
+        self.last_image, self.last_detected = image, detected
+        return Measurement(pixels=pixels, true_pixels=true, depth=proj.depth.copy(), time_us=time_us)
+
+    def detection_error_px(self) -> dict[str, float] | None:
+        """{"median", "p99", "max"} distance of the features found to their true projections; None if none."""
+        if not self.errors:
+            return None
+        e = np.concatenate(self.errors)
+        e = e[np.isfinite(e)]
+        if e.size == 0:
+            return None
+        return {"median": float(np.median(e)), "p99": float(np.percentile(e, 99)), "max": float(np.max(e))}
