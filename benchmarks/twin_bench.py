@@ -7,7 +7,7 @@ Each problem (default: the ``twin`` suite, 320x240 images at 30 Hz) runs ``ibvs`
 otherwise), one detection, one controller step and 1 ms physics substeps. Reported per problem: the
 median over the repeats of the real-time factor (simulated s / wall s; the goal is >= 0.5) and
 of the time per period spent rendering + detecting, in the arm's physics and in the controller.
-The detector is the perception stream's ``Detector`` when it exists, else OpenCV's ArUco detector.
+The detector is the perception stream's (``Detector.from_problem``).
 """
 
 from __future__ import annotations
@@ -23,48 +23,17 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 
-import numpy as np  # noqa: E402
-
 from vservo.controllers import make_controller  # noqa: E402
 from vservo.problem import load_problem  # noqa: E402
 from vservo.suites import suite_files  # noqa: E402
 from vservo.twin.loop import run_twin  # noqa: E402
 
 
-class _ArucoDetector:
-    """OpenCV's ArUco detector on the problem's marker (stand-in until the perception Detector exists)."""
-
-    def __init__(self) -> None:
-        import cv2
-
-        params = cv2.aruco.DetectorParameters()
-        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        self._d = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), params)
-
-    def detect(self, image: np.ndarray, predicted: np.ndarray | None = None) -> np.ndarray:
-        corners, ids, _ = self._d.detectMarkers(image)
-        out = np.full((4, 2), np.nan)
-        for c, i in zip(corners, [] if ids is None else ids.ravel(), strict=True):
-            if i == 0:
-                out = c.reshape(4, 2).astype(float)
-        return out
-
-
-def _detector(problem: Any) -> tuple[Any, str]:
-    try:
-        from vservo.perception import Detector  # type: ignore[attr-defined]
-    except ImportError:
-        return _ArucoDetector(), "cv2.aruco (stand-in)"
-    return Detector.from_problem(problem), "vservo.perception.Detector"
-
-
 def bench(paths: list[Path], repeat: int) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     for path in paths:
         problem = load_problem(path)
-        detector, detector_name = _detector(problem)
-        runs = [run_twin(problem, make_controller("ibvs", gain=2.0), detector=detector, keep_frames=False)
-                for _ in range(repeat)]
+        runs = [run_twin(problem, make_controller("ibvs", gain=2.0), keep_frames=False) for _ in range(repeat)]
         periods = [len(r.t) for r in runs]
         rows[problem.name] = {
             "status": [r.status for r in runs],
@@ -77,7 +46,7 @@ def bench(paths: list[Path], repeat: int) -> dict[str, Any]:
                                                        for r, n in zip(runs, periods, strict=True)),
             "controller_ms_per_period": statistics.median(1e3 * r.controller_s / max(1, n - 1)
                                                           for r, n in zip(runs, periods, strict=True)),
-            "detector": detector_name,
+            "detector": problem.perception.detector,
         }
     return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
             "MUJOCO_GL": os.environ.get("MUJOCO_GL"), "rows": rows}
@@ -97,8 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:<18} {r['status'][0]:<10} {r['simulated_s']:6.2f} {r['real_time_factor']:11.2f} "
               f"{r['sensor_ms_per_period']:9.2f} {r['physics_ms_per_period']:10.2f} "
               f"{r['controller_ms_per_period']:7.2f}")
-    print(f"detector: {next(iter(out['rows'].values()))['detector']}; MUJOCO_GL={out['MUJOCO_GL']}; medians of "
-          f"{args.repeat} runs per problem")
+    detector = next(iter(out["rows"].values()))["detector"]
+    print(f"detector: vservo.perception {detector}; MUJOCO_GL={out['MUJOCO_GL']}; "
+          f"medians of {args.repeat} runs per problem")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

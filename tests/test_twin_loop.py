@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import vservo
-from test_twin_support import ROOT, ArucoDetector, small_problem
+from test_twin_support import ROOT, small_problem
 from vservo.twin import MujocoBody
 from vservo.twin.loop import run_twin
 
@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
                                               ("panda-rotz-90", "qp")])
 def test_controller_drives_the_twin_to_the_goal(name: str, controller: str) -> None:
     problem = small_problem(name)
-    run = run_twin(problem, vservo.make_controller(controller, gain=2.0), detector=ArucoDetector())
+    run = run_twin(problem, vservo.make_controller(controller, gain=2.0))  # the perception stream's detector
     assert run.status == "converged", (run.status, run.final_error_px)
     assert run.final_error_px <= problem.sim.tol_px
     assert run.frames_missing == 0
@@ -30,7 +30,7 @@ def test_controller_drives_the_twin_to_the_goal(name: str, controller: str) -> N
     assert lag[0] > 0.05 * np.max(np.abs(run.command[0]))
     # the detections agree with the true projections all along
     err = np.linalg.norm(run.pixels - run.true_pixels, axis=2)
-    assert np.nanmax(err) < 1.0
+    assert np.nanmax(err) < 0.5
     assert set(run.frames) == {0, len(run.t) // 2, len(run.t) - 1}
     assert all(f.shape == (240, 320) and f.dtype == np.uint8 for f in run.frames.values())
     assert run.frame_strip().shape == (240, 3 * 320 + 2 * 4)
@@ -40,7 +40,7 @@ def test_lost_target_stops_the_arm_and_ends_the_run() -> None:
     # the camera on the hand's axis: the fingers hide the marker from the first frame
     problem = small_problem("panda-look-down", **{"robot.camera_mount": {"xyz": [0.0, 0.0, 0.0]},
                                                  "sim.max_missing_frames": 3})
-    run = run_twin(problem, vservo.make_controller("ibvs", gain=2.0), detector=ArucoDetector())
+    run = run_twin(problem, vservo.make_controller("ibvs", gain=2.0))
     assert run.status == "feature_lost" and run.frames_missing == 3
     assert np.all(run.command == 0.0)
     assert np.max(np.abs(run.q - problem.q0)) < 1e-3  # stopped: the arm held still
@@ -63,7 +63,7 @@ def test_readme_real_robot_loop_runs_against_the_twin() -> None:
     controller, qdot = namespace["controller"], namespace["qdot"]
     assert qdot.shape == (problem.robot.nv,)
     body = MujocoBody(problem)
-    sensor = body.sensor(detector=ArucoDetector())
+    sensor = body.sensor()
     errors = []
     for _ in range(45):  # 1.5 s at 30 Hz
         body.advance(qdot, problem.sim.dt)  # the robot executes the command for one period

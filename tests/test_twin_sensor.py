@@ -15,9 +15,9 @@ from vservo.twin import MujocoBody, TwinSensor
 pytestmark = pytest.mark.slow
 
 
-def _measure(problem, q=None) -> tuple[Measurement, TwinSensor]:
+def _measure(problem, q=None, detector=None) -> tuple[Measurement, TwinSensor]:
     body = MujocoBody(problem)  # the perception stream's target texture
-    sensor = body.sensor(detector=ArucoDetector())
+    sensor = body.sensor(detector=detector)  # default: the perception stream's detector for the problem
     q = problem.q0 if q is None else q
     body.reset(q)
     sensor.reset()
@@ -31,9 +31,12 @@ def test_rendered_target_is_detected_where_it_projects(name: str) -> None:
         m, sensor = _measure(problem, q)
         assert sensor.last_image is not None and sensor.last_image.shape == (240, 320)
         assert sensor.last_image.dtype == np.uint8
-        assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
+        assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.25
         assert np.allclose(m.depth, problem.camera.transform(problem.robot.camera_pose(q),
                                                              problem.target_points)[:, 2])
+    # the same with OpenCV's own ArUco detector (independent of the perception stream's)
+    m, _ = _measure(problem, detector=ArucoDetector())
+    assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
 
 
 def test_principal_point_off_centre_is_rendered_by_cropping() -> None:
@@ -54,21 +57,34 @@ def test_true_lens_distorts_and_the_calibration_undistorts() -> None:
 
 
 def test_feature_hidden_by_the_arm_is_reported_missing() -> None:
-    # The camera on the hand's axis looks past the (locked, closed) fingers: they hide the marker.
-    problem = small_problem("panda-look-down", **{"robot.camera_mount": {"xyz": [0.0, 0.0, 0.0]}})
+    # Dots at the 4 target points; the camera 1 cm off the hand's axis looks past the (locked, closed)
+    # fingers, which hide the two dots on the left of the image.
+    problem = small_problem("panda-look-down", **{"robot.camera_mount": {"xyz": [0.01, 0.0, 0.0]},
+                                                 "perception.pattern": "dots", "perception.detector": "dots"})
     m, sensor = _measure(problem)
-    inside = problem.camera.margins_px(m.true_pixels) > 5.0
-    assert np.all(inside) and np.all(m.depth > 0)  # in the field of view, in front of the camera
-    assert np.all(np.isnan(m.pixels))  # yet not found
-    # The same frame with the fingers drawn transparent: every corner is found where it projects.
+    assert np.all(problem.camera.margins_px(m.true_pixels) > 5.0) and np.all(m.depth > 0)  # all in view
+    missing = np.isnan(m.pixels).any(axis=1)
+    assert missing.tolist() == [True, False, False, True]
+    assert np.max(np.linalg.norm(m.pixels[~missing] - m.true_pixels[~missing], axis=1)) < 0.25
+    assert sensor.frames_missing == 1
+    # The same frame with the fingers drawn transparent: every dot is found where it projects.
     body = sensor.body
     fingers = [mujoco.mj_name2id(body.model, mujoco.mjtObj.mjOBJ_BODY, n)
                for n in ("panda_leftfinger", "panda_rightfinger")]
     geoms = np.isin(body.model.geom_bodyid, fingers)
     assert geoms.any()
     body.model.geom_rgba[geoms, 3] = 0.0
+    sensor.reset()
     m2 = sensor.measure(problem.start_pose, np.zeros(7))
-    assert np.max(np.linalg.norm(m2.pixels - m2.true_pixels, axis=1)) < 0.5
+    assert np.max(np.linalg.norm(m2.pixels - m2.true_pixels, axis=1)) < 0.25
+
+
+def test_marker_hidden_by_the_arm_is_missing_as_a_whole() -> None:
+    # On the hand's axis the fingers cover the marker's middle: no corner of it can be read.
+    problem = small_problem("panda-look-down", **{"robot.camera_mount": {"xyz": [0.0, 0.0, 0.0]}})
+    m, _ = _measure(problem)
+    assert np.all(problem.camera.margins_px(m.true_pixels) > 5.0)
+    assert np.all(np.isnan(m.pixels))
 
 
 def test_non_planar_rendered_target_is_refused() -> None:

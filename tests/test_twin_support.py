@@ -50,6 +50,9 @@ class ArucoDetector:
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
 
+    def reset(self) -> None:
+        """Nothing to forget: every frame is detected on its own."""
+
     def detect(self, image: np.ndarray, predicted: np.ndarray | None = None) -> np.ndarray:
         corners, ids, _ = self._detector.detectMarkers(image)
         out = np.full((4, 2), np.nan)
