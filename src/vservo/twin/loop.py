@@ -2,12 +2,14 @@
 
 ``run_twin(problem, controller)`` is what a program on a real arm does each period (the README's
 loop): the twin's camera is rendered and the target detected in it, the controller gets the
-measured pixels and the measured joint configuration, and its command is held for one period by
-the MuJoCo arm. A frame with too few features stops the robot (zero command) for that period;
-``sim.max_missing_frames`` such frames in a row end the run as ``feature_lost``.
+measured pixels and the measured joint configuration, and its command passes the robot's actuator
+(the plant's ``Actuator``: ideal, clip or fault; velocity scaling where it does not exist) and is
+held for one period by the MuJoCo arm. A frame with too few features stops the robot (zero command)
+for that period; ``sim.max_missing_frames`` such frames in a row end the run as ``feature_lost``.
 
 It is the twin's own small driver (tests, benchmark, rendered frames for reports); ``vservo.simulate``
-with ``[plant] model = "mujoco"`` is the full loop with the plant's actuator model and the metrics.
+with the twin's body and sensor (``simulate(problem, c, body=b, sensor=b.sensor())``) is the full
+loop with latency, the Trajectory and the metrics.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import plant as _plant
 from ..controllers.base import StepInfo
 from ..problem import Problem
 from .body import MujocoBody
@@ -31,7 +34,7 @@ _PARTIAL_FRAMES = "unusable" in StepInfo.__dataclass_fields__
 class TwinRun:
     """What a twin run recorded, one row per control period (``q``, ``pixels``: one row more)."""
 
-    status: str  # "converged" | "timeout" | "feature_lost"
+    status: str  # "converged" | "timeout" | "feature_lost" | "actuator_fault"
     goal_pixels: np.ndarray  # (n, 2)
     t: np.ndarray  # (k+1,) s
     q: np.ndarray  # (k+1, nq) measured configurations
@@ -69,15 +72,25 @@ class TwinRun:
         return float(np.max(np.linalg.norm(self.true_pixels[-1] - self.goal_pixels, axis=1)))
 
 
-def _within_velocity_limits(u: np.ndarray, problem: Problem) -> np.ndarray:
-    """The command scaled down as a whole (direction kept) to the velocity limits, unless the actuator is ideal.
+class _VelocityScaling:
+    """Stand-in for the plant's ``Actuator`` where it does not exist yet: velocity scaling only."""
 
-    A stand-in for the plant's ``Actuator`` (velocity part only) in this small driver.
-    """
-    if problem.plant.actuator == "ideal":
-        return u
-    ratio = float(np.max(np.abs(u) / problem.actuator_limits.velocity, initial=0.0))
-    return u / ratio if ratio > 1.0 else u
+    def __init__(self, problem: Problem) -> None:
+        self.mode, self.v_max = problem.plant.actuator, problem.actuator_limits.velocity
+        self.fault = None
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def apply(self, u: np.ndarray) -> np.ndarray:
+        """The command scaled down as a whole (direction kept) to the velocity limits, unless ideal."""
+        ratio = 0.0 if self.mode == "ideal" else float(np.max(np.abs(u) / self.v_max, initial=0.0))
+        return u / ratio if ratio > 1.0 else u
+
+
+def _actuator(problem: Problem) -> Any:
+    cls = getattr(_plant, "Actuator", None)  # the plant's ideal / clip / fault (DESIGN §3b)
+    return cls.from_problem(problem) if cls is not None else _VelocityScaling(problem)
 
 
 def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, body: MujocoBody | None = None,
@@ -88,6 +101,8 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
     body.reset(problem.q0)
     sensor.reset()
     controller.reset(problem)
+    actuator = _actuator(problem)
+    actuator.reset()
     sim = problem.sim
     n_steps = int(round((sim.t_max if t_max is None else t_max) / sim.dt))
     nv = problem.robot.nv
@@ -126,8 +141,12 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
         if missing_run >= sim.max_missing_frames:
             status = "feature_lost"
             break
+        executed = actuator.apply(u)
+        if actuator.fault is not None:
+            status = "actuator_fault"
+            break
         tp = time.perf_counter()
-        body.advance(_within_velocity_limits(u, problem), sim.dt)
+        body.advance(executed, sim.dt)
         physics_s += time.perf_counter() - tp
         cmds.append(u)
         vels.append(body.velocity.copy())
