@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,25 @@ class ArmSource:
     locked: dict[str, float]  # joint name -> value Pinocchio fixed it at
 
 
+@lru_cache(maxsize=16)
+def _full_model(kind: str, ident: str) -> tuple[Path, list[Path], pin.Model, np.ndarray]:
+    """URDF, mesh package directories, full Pinocchio model and reference configuration of an arm.
+
+    Cached: example-robot-data's loader reads every mesh, which takes seconds.
+    """
+    if kind == "example-robot-data":
+        import example_robot_data as erd
+
+        wrapper = erd.load(ident)
+        urdf = Path(wrapper.urdf).resolve()
+        # the loader's package dir: <share>/example-robot-data/robots/... -> <share>
+        package_dirs = [p.parent for p in urdf.parents if p.name == "example-robot-data"]
+        return urdf, package_dirs, wrapper.model, np.array(wrapper.q0)
+    urdf = Path(ident)
+    full = pin.buildModelFromUrdf(str(urdf))
+    return urdf, list(urdf.parents), full, pin.neutral(full)
+
+
 def arm_source(problem: Problem) -> ArmSource:
     """The URDF behind ``problem.robot`` and the values of its locked joints (as Pinocchio fixed them)."""
     robot = problem.robot
@@ -68,22 +88,9 @@ def arm_source(problem: Problem) -> ArmSource:
     rdata = problem.data.get("robot", {})
     locked_names = list(rdata.get("locked_joints", []))
     kind, _, ident = robot.source.partition(":")
-    if kind == "example-robot-data":
-        import example_robot_data as erd
-
-        wrapper = erd.load(ident)
-        urdf = Path(wrapper.urdf).resolve()
-        full, q_ref = wrapper.model, wrapper.q0
-        # the loader's package dir: <share>/example-robot-data/robots/... -> <share>
-        dirs = [p for p in urdf.parents if p.name == "example-robot-data"]
-        package_dirs = [d.parent for d in dirs]
-    elif kind == "urdf":
-        urdf = Path(ident)
-        full = pin.buildModelFromUrdf(str(urdf))
-        q_ref = pin.neutral(full)
-        package_dirs = list(urdf.parents)
-    else:
+    if kind not in ("example-robot-data", "urdf"):
         raise ProblemError(problem.source, "robot.type", f"no URDF behind robot source {robot.source!r}")
+    urdf, package_dirs, full, q_ref = _full_model(kind, ident)
     locked = {}
     for name in locked_names:
         j = full.getJointId(name)
