@@ -7,6 +7,8 @@ Each problem (default: the ``twin`` suite, 320x240 images at 30 Hz) runs ``ibvs`
 otherwise), one detection, one controller step and 1 ms physics substeps. Reported per problem: the
 median over the repeats of the real-time factor (simulated s / wall s; the goal is >= 0.5) and
 of the time per period spent rendering + detecting, in the arm's physics and in the controller.
+``--compare ibvs,qp,mpc`` adds, per problem and controller, the kinematic plant beside the twin:
+times to converge, peak joint speeds, the twin's velocity tracking error (rad/s).
 The detector is the perception stream's (``Detector.from_problem``).
 """
 
@@ -52,14 +54,29 @@ def bench(paths: list[Path], repeat: int) -> dict[str, Any]:
             "MUJOCO_GL": os.environ.get("MUJOCO_GL"), "rows": rows}
 
 
+def compare(paths: list[Path], controllers: list[str]) -> list[dict[str, Any]]:
+    """Kinematic plant vs twin per problem and controller (``vservo.twin.report.compare_plants``)."""
+    from vservo.twin.report import compare_plants
+
+    return [compare_plants(load_problem(p), c, gain=2.0).as_dict() for p in paths for c in controllers]
+
+
+def _s(t: float | None) -> str:
+    return "-" if t is None else f"{t:.2f}"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problem", action="append", type=Path, help="problem file (repeatable; default: twin suite)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", type=Path, help="write the results here too")
+    ap.add_argument("--compare", default="", help="also compare with the kinematic plant for these controllers "
+                                                  "(comma-separated, e.g. ibvs,qp,mpc; gain 2)")
     args = ap.parse_args(argv)
     paths = args.problem or suite_files("twin")
     out = bench(paths, args.repeat)
+    if args.compare:
+        out["compare"] = compare(paths, [c for c in args.compare.split(",") if c])
     print(f"{'problem':<18} {'status':<10} {'sim s':>6} {'x real time':>11} {'sensor ms':>9} {'physics ms':>10} "
           f"{'ctrl ms':>7}")
     for name, r in out["rows"].items():
@@ -69,6 +86,14 @@ def main(argv: list[str] | None = None) -> int:
     detector = next(iter(out["rows"].values()))["detector"]
     print(f"detector: vservo.perception {detector}; MUJOCO_GL={out['MUJOCO_GL']}; "
           f"medians of {args.repeat} runs per problem")
+    if args.compare:
+        print(f"\n{'problem':<18} {'ctrl':<5} {'t_conv kin':>10} {'t_conv twin':>11} {'peak qd kin':>11} "
+              f"{'peak qd twin':>12} {'track max':>9} {'track rms':>9}")
+        for r in out["compare"]:
+            tk, tt = r["time_to_converge_s_kinematic"], r["time_to_converge_s_twin"]
+            print(f"{r['problem']:<18} {r['controller']:<5} {_s(tk):>10} {_s(tt):>11} "
+                  f"{r['peak_joint_speed_kinematic']:11.3f} {r['peak_joint_speed_twin']:12.3f} "
+                  f"{r['tracking_error_max']:9.3f} {r['tracking_error_rms']:9.3f}")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

@@ -74,3 +74,18 @@ def test_readme_real_robot_loop_runs_against_the_twin() -> None:
         errors.append(np.max(np.linalg.norm(m.true_pixels - problem.goal_pixels, axis=1)))
     assert errors[-1] < 0.5 * errors[0]
     assert np.all(np.diff(errors[5:]) < 0.5)  # the error keeps falling once the arm is moving
+
+
+def test_twin_beside_the_kinematic_plant() -> None:
+    from vservo.twin.report import compare_plants
+
+    problem = small_problem("ur5-approach")
+    c = compare_plants(problem, "ibvs", gain=2.0)
+    assert c.status == ("converged", "converged")
+    kin_t, twin_t = c.time_to_converge_s
+    assert kin_t is not None and twin_t is not None
+    assert abs(twin_t - kin_t) < 0.5  # same law, same gain: the twin's lag and detection change little
+    assert c.peak_joint_speed[0] > 0 and c.peak_joint_speed[1] > 0
+    assert 0 < c.tracking_error_rms <= c.tracking_error_max
+    assert c.frames.shape == (240, 3 * 320 + 8) and c.frames.dtype == np.uint8
+    assert set(c.as_dict()) >= {"time_to_converge_s_kinematic", "time_to_converge_s_twin", "tracking_error_max"}
