@@ -140,3 +140,20 @@ def test_free_camera_is_a_floating_body_following_the_twist() -> None:
     pose = problem.robot.camera_pose(body.q)
     assert pose.translation[2] == pytest.approx(-1.0 + 0.1 * (1.0 - VELOCITY_TIME_CONSTANT_S), abs=2e-3)
     assert np.max(np.abs(body.camera_pose.homogeneous - pose.homogeneous)) < 1e-9
+
+
+def test_arm_from_a_urdf_file_builds_with_its_meshes() -> None:
+    import example_robot_data as erd
+
+    from vservo.problem import problem_from_dict
+
+    urdf = erd.load("ur5").urdf  # a URDF file with package:// mesh paths, named by path
+    problem = small_problem("ur5-approach")
+    data = dict(problem.data)
+    data["robot"] = {k: v for k, v in data["robot"].items() if k != "name"} | {"type": "urdf", "urdf": urdf}
+    p = problem_from_dict(data, problem.path)
+    body = MujocoBody(p, texture=aruco_texture)
+    assert body.model.nmesh > 0  # the collision meshes were found and loaded
+    for q in (p.q0, p.goal_q):
+        body.reset(q)
+        assert np.max(np.abs(body.camera_pose.homogeneous - p.robot.camera_pose(q).homogeneous)) < 1e-6
