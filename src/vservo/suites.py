@@ -40,6 +40,8 @@ SUITES: dict[str, tuple[str, ...]] = {
     "montecarlo": ("montecarlo/*.toml",),
     "standard": STANDARD,
     "arms": ("arms/*.toml", "arms-extra/*.toml", "montecarlo/panda-*.toml", "montecarlo/ur5-*.toml"),
+    "perception": ("perception/*.toml",),  # the standard cases rendered (DESIGN §3c)
+    "perception-harsh": ("perception-harsh/*.toml",),
     "full": ("**/*.toml",),
 }
 

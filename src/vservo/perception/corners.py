@@ -19,9 +19,9 @@ import numpy as np
 
 from ..errors import ProblemError
 from ..problem import Problem
-from .detectors import BORDER_PX, Detector, _marker_side, refine_marker
+from .detectors import BORDER_PX, Detector, refine_marker
 from .patterns import _marker_cells
-from .refine import subpix, windows_for
+from .refine import border_widths, subpix, windows_for
 
 QUALITY = 0.1  # a peak must reach this fraction of the strongest response near the prediction
 MIN_RESPONSE = 1e-4  # ... and this absolute λ_min (image in [0, 1], OpenCV's scaling)
@@ -116,7 +116,7 @@ class CornerDetector(Detector):
 
     def _cell_px(self, guesses: np.ndarray) -> float:
         ref = guesses if np.isfinite(guesses).all() else self.reference
-        return max(_marker_side(ref) / self.cells, 2.0)
+        return max(float(np.min(border_widths(ref, self.cells))), 2.0)
 
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
         out = np.full((self.n, 2), np.nan)
@@ -141,7 +141,7 @@ class CornerDetector(Detector):
             j = int(np.argmin(d))
             if d[j] <= radius:
                 out[i] = uv[j]
-        out = subpix(grey, out, window, zero)
+        out, _ = subpix(grey, out, window, zero)
         moved = np.linalg.norm(out - guesses, axis=1)
         out[~(moved <= radius + 1.0)] = np.nan
         if np.isfinite(out).all():

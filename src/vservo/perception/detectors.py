@@ -28,7 +28,7 @@ from ..errors import ProblemError
 from ..problem import Problem
 from .lens import distort_pixels
 from .patterns import _marker_cells, planar_target
-from .refine import refine_quad, subpix, windows_for
+from .refine import border_widths, refine_quad, subpix, windows_for
 
 BORDER_PX = 2  # features nearer the image border than this are not trusted
 
@@ -143,18 +143,31 @@ def _marker_side(quad: np.ndarray) -> float:
 
 def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells: int,
                   corner_subpix: bool = True) -> np.ndarray:
-    """Subpixel corners of a marker found at pixel precision: cornerSubPix with a dead zone, then side lines."""
-    cell = _marker_side(quad) / cells
+    """Subpixel corners of a marker found at pixel precision: cornerSubPix with a dead zone, then side lines.
+
+    The side lines win where they fit; else cornerSubPix's corner if it stayed within 1.5 px of the
+    pixel-level one; else NaN (a corner too near the image border, or a view too oblique: its
+    pixel-level estimate is not a measurement).
+    """
+    cell = float(np.min(border_widths(quad, cells)))
+    start = np.asarray(quad, dtype=float)
     if corner_subpix:
         window, zero = windows_for(cell, detector.blur_px)
-        quad = subpix(grey, quad, window, zero)
-    x0, y0, x1, y1 = detector._box(quad, 0.3 * cell + 8)
+        sub, ok_sub = subpix(grey, start, window, zero)
+        ok_sub &= np.linalg.norm(sub - start, axis=1) <= 1.5
+    else:
+        sub, ok_sub = start, np.ones(len(start), dtype=bool)
+    x0, y0, x1, y1 = detector._box(start, 0.3 * cell + 8)
     crop = grey[y0:y1, x0:x1].astype(np.float32)
     shift = np.array([x0, y0], dtype=float)
     # the calibration's principal point moves with the crop
     cam = detector.calibration
     crop_cam = type(cam)(x1 - x0, y1 - y0, cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, cam.distortion)
-    return refine_quad(crop, quad - shift, crop_cam, cells) + shift
+    lines, ok_lines = refine_quad(crop, np.where(ok_sub[:, None], sub, start) - shift, crop_cam, cells)
+    lines += shift
+    ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(1.5, 0.5 * cell)
+    out = np.where(ok_lines[:, None], lines, np.where(ok_sub[:, None], sub, np.nan))
+    return out
 
 
 class ArucoMarkerDetector(Detector):
@@ -170,6 +183,9 @@ class ArucoMarkerDetector(Detector):
         self.cells = int(_marker_cells(problem).shape[0])
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # refined here, without the inward bias
+        # The light border's outline around the marker is a candidate too; OpenCV's default (0.125) merges
+        # the two when the border is narrow and may keep the wrong one.
+        params.minMarkerDistanceRate = 0.02
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, problem.perception.dictionary))
         self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
         self.marker_id = problem.perception.marker_id

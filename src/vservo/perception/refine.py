@@ -24,8 +24,11 @@ _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
 MIN_EDGE_CONTRAST = 20.0  # grey levels between the two sides of an edge for a profile to count
 
 
-def subpix(grey: np.ndarray, points: np.ndarray, window: int, zero_zone: int) -> np.ndarray:
-    """``cv2.cornerSubPix`` on the finite rows of ``points`` (n, 2) that lie at least ``window`` px inside."""
+def subpix(grey: np.ndarray, points: np.ndarray, window: int, zero_zone: int) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.cornerSubPix`` on the finite rows of ``points`` (n, 2) that lie at least ``window`` px inside.
+
+    Returns the points (rows not refined unchanged) and which rows were refined.
+    """
     out = np.asarray(points, dtype=float).copy()
     h, w = grey.shape
     ok = np.all(np.isfinite(out), axis=1)
@@ -35,7 +38,7 @@ def subpix(grey: np.ndarray, points: np.ndarray, window: int, zero_zone: int) ->
         pts = out[ok].astype(np.float32).reshape(-1, 1, 2)
         zz = zero_zone if 0 < zero_zone < window else -1
         out[ok] = cv2.cornerSubPix(grey, pts, (window, window), (zz, zz), _SUBPIX_CRITERIA).reshape(-1, 2)
-    return out
+    return out, ok
 
 
 def windows_for(cell_px: float, blur_px: float) -> tuple[int, int]:
@@ -45,23 +48,47 @@ def windows_for(cell_px: float, blur_px: float) -> tuple[int, int]:
     return window, zero
 
 
-def _edge_points(img: np.ndarray, corners: np.ndarray, half: float) -> list[np.ndarray]:
-    """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it."""
+def border_widths(corners: np.ndarray, cells: int) -> np.ndarray:
+    """(4,) width in pixels of one marker cell across each side i (corner i to i + 1), foreshortening included.
+
+    The quad's height over side i (the mean distance of the other two corners from its line) over the
+    number of cells.
+    """
+    a, b = corners, np.roll(corners, -1, axis=0)
+    t = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1), 1e-9)[:, None]
+    n = np.column_stack([-t[:, 1], t[:, 0]])
+    far = 0.5 * (np.abs(np.sum((np.roll(corners, -2, axis=0) - a) * n, axis=1))
+                 + np.abs(np.sum((np.roll(corners, -3, axis=0) - a) * n, axis=1)))
+    return far / cells
+
+
+def _edge_points(img: np.ndarray, corners: np.ndarray, cells: int) -> list[np.ndarray]:
+    """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
+
+    Each profile reaches 0.45 of a cell to either side of the edge (the black border's inner edge and
+    the data cells stay out of it) and starts far enough from the corners to miss the other sides.
+    """
     a, b = corners, np.roll(corners, -1, axis=0)
     d = b - a
     length = np.linalg.norm(d, axis=1)
-    if np.min(length) < 6.0 or (half + 2.0) / np.min(length) >= 0.4:
+    if np.min(length) < 6.0:
         return [np.zeros((0, 2))] * 4
     t = d / length[:, None]
     n = np.column_stack([t[:, 1], -t[:, 0]])
     n *= np.sign(np.sum(n * (0.5 * (a + b) - corners.mean(axis=0)), axis=1))[:, None]  # outward
-    n_prof = int(np.clip(np.min(length) - 2 * (half + 2.0), 6, 40))
-    s = np.linspace(0.0, 1.0, n_prof)[None, :] * (length - 2 * (half + 2.0))[:, None] + (half + 2.0)
-    n_tau = int(2.0 * half / 0.25) + 1
-    tau = np.linspace(-half, half, n_tau)
+    half = np.clip(0.45 * border_widths(corners, cells), 1.0, 6.0)  # (4,)
+    sines = np.abs(t[:, 0] * np.roll(t, 1, axis=0)[:, 1] - t[:, 1] * np.roll(t, 1, axis=0)[:, 0])  # at corner i
+    keep = (half + 2.0) / np.maximum(np.minimum(sines, np.roll(sines, -1)), 0.3)
+    span = length - 2.0 * keep
+    if np.min(span) < 4.0:
+        return [np.zeros((0, 2))] * 4
+    n_prof = int(np.clip(np.min(span), 6, 40))
+    s = np.linspace(0.0, 1.0, n_prof)[None, :] * span[:, None] + keep[:, None]
+    n_tau = 25
+    unit = np.linspace(-1.0, 1.0, n_tau)
+    tau = unit[None, :] * half[:, None]  # (4, T)
     q = a[:, None, :] + s[..., None] * t[:, None, :]  # (4, P, 2)
-    pts = (q[:, :, None, :] + tau[None, None, :, None] * n[:, None, None, :]).reshape(4 * n_prof, n_tau, 2)
-    h, w = img.shape
+    pts = (q[:, :, None, :] + tau[:, None, :, None] * n[:, None, None, :]).reshape(4 * n_prof, n_tau, 2)
     maps = pts.astype(np.float32)
     prof = cv2.remap(img, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=(float("nan"),) * 4)
@@ -70,9 +97,10 @@ def _edge_points(img: np.ndarray, corners: np.ndarray, half: float) -> list[np.n
     contrast = light - dark
     good = contrast > MIN_EDGE_CONTRAST  # False for NaN: profiles leaving the image
     g = (prof - dark[:, None]) / np.where(good, contrast, 1.0)[:, None]
-    integral = (tau[1] - tau[0]) * (g.sum(axis=1) - 0.5 * (g[:, 0] + g[:, -1]))
+    h = np.repeat(half, n_prof)
+    integral = (2.0 * h / (n_tau - 1)) * (g.sum(axis=1) - 0.5 * (g[:, 0] + g[:, -1]))
     good &= np.isfinite(integral)
-    e = half - integral  # a step at e integrates to half - e over [-half, half]
+    e = h - integral  # a step at e integrates to half - e over [-half, half]
     edge = q.reshape(-1, 2) + np.where(good, e, 0.0)[:, None] * np.repeat(n, n_prof, axis=0)
     good4, edge4 = good.reshape(4, n_prof), edge.reshape(4, n_prof, 2)
     return [edge4[i][good4[i]] for i in range(4)]
@@ -90,23 +118,22 @@ def _fit_line(points: np.ndarray) -> np.ndarray | None:
     return np.array([normal[0], normal[1], -float(normal @ c)])
 
 
-def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cells: int) -> np.ndarray:
+def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cells: int
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Refine the 4 outer corners (4, 2) of a dark square marker on a light border by fitting its sides.
 
     ``img`` is the grey image (float32 preferred), ``camera`` the calibration (intrinsics and
     ``distortion``) used to straighten the sides, ``cells`` the marker's width in cells (the black
-    border included). Rows that cannot be refined (a NaN corner, a side too short or leaving the
-    image) keep their input value.
+    border included). Returns the corners and which were refined; rows that cannot be (a NaN
+    corner, a side too short or leaving the image) keep their input value.
     """
     corners = np.asarray(corners, dtype=float)
     out = corners.copy()
     if corners.shape != (4, 2) or not np.all(np.isfinite(corners)):
-        return out
+        return out, np.zeros(len(corners), dtype=bool)
     img = np.asarray(img, dtype=np.float32)
-    side = float(np.mean(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))
-    cell = side / cells
-    half = float(np.clip(0.45 * cell, 1.5, 6.0))
-    sides = _edge_points(img, corners, half)
+    cell = float(np.min(border_widths(corners, cells)))
+    sides = _edge_points(img, corners, cells)
     counts = [len(p) for p in sides]
     flat = undistort_pixels(np.concatenate(sides), camera) if sum(counts) else np.zeros((0, 2))
     lines = [_fit_line(part) for part in np.split(flat, np.cumsum(counts)[:-1])]
@@ -124,4 +151,4 @@ def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cel
         found[ok] = distort_pixels(found[ok], camera)
         ok &= np.linalg.norm(found - corners, axis=1) <= max(1.5, 0.5 * cell)
         out[ok] = found[ok]
-    return out
+    return out, ok

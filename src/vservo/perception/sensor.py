@@ -47,7 +47,9 @@ class RenderedSensor:
         self.frames_missing = 0
         self.errors: list[np.ndarray] = []  # per frame (n,): |pixels - true_pixels|, NaN where not found
         self.image_errors: list[np.ndarray] = []  # per frame (n,): detected vs true, in the lens-distorted image
-        self.times_us: list[float] = []
+        self.times_us: list[float] = []  # per frame: render (measure only) + detect + undistort
+        self.render_us: list[float] = []
+        self.detect_us: list[float] = []  # detect + undistort
         self.last_image: np.ndarray | None = None
         self.last_detected: np.ndarray | None = None
 
@@ -55,6 +57,7 @@ class RenderedSensor:
         """Render the frame the true camera takes at ``oMc`` (moving with ``twist``) and measure it."""
         t0 = time.perf_counter_ns()
         image = self.renderer.render(oMc, twist, self.rng)
+        self.render_us.append((time.perf_counter_ns() - t0) / 1e3)
         return self._measure(image, oMc, t0)
 
     def measure_image(self, image: np.ndarray, oMc: pin.SE3) -> Measurement:
@@ -62,9 +65,12 @@ class RenderedSensor:
         return self._measure(image, oMc, time.perf_counter_ns())
 
     def _measure(self, image: np.ndarray, oMc: pin.SE3, t0: int) -> Measurement:
+        t1 = time.perf_counter_ns()
         detected = self.detector.detect(image)
         pixels = undistort_pixels(detected, self.calibration)
-        time_us = (time.perf_counter_ns() - t0) / 1e3
+        t2 = time.perf_counter_ns()
+        self.detect_us.append((t2 - t1) / 1e3)
+        time_us = (t2 - t0) / 1e3
         proj = self.camera.project(oMc, self.problem.target_points)
         true = self.camera.to_pixels(proj.xy)
         self.frames += 1

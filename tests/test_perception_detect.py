@@ -1,0 +1,170 @@
+"""Detectors: corners where the true projection is, missing features reported missing, any numpy image."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from test_perception_render import SQUARE, make_problem, true_pixels
+from vservo.errors import ProblemError
+from vservo.perception import Detector, RenderedSensor, Renderer, undistort_pixels
+
+# Static views of the marker: turned about the optical axis, tilted, nearer and farther.
+VIEWS = [np.r_[0.01, 0.02, 0.1 * np.sin(3 * a), 0.2 * np.sin(a), 0.15 * np.cos(2 * a), a]
+         for a in np.linspace(0.0, 3.0, 12)]
+
+
+def view(problem, twist) -> pin.SE3:
+    return problem.start_pose * pin.exp6(pin.Motion(np.asarray(twist, dtype=float)))
+
+
+def static_errors(problem, detector_name: str, noise: float, seed: int = 0) -> np.ndarray:
+    """Distances (px) of the detected corners to the true (lens-distorted) projections over VIEWS."""
+    problem = problem.with_overrides({"perception.detector": detector_name, "perception.image_noise": noise})
+    renderer = Renderer(problem)
+    rng = np.random.default_rng(seed)
+    errs = []
+    for twist in VIEWS:
+        oMc = view(problem, twist)
+        img = renderer.render(oMc, rng=rng)
+        det = Detector.from_problem(problem)
+        truth = renderer.distort_pixels(true_pixels(problem, oMc))
+        # the detector starts from a prediction ~1 px off (the last frame's result in a loop)
+        found = det.detect(img, predicted=truth + rng.uniform(-1.0, 1.0, truth.shape))
+        assert np.isfinite(found).all(), f"{detector_name}: not found at {twist}"
+        errs.extend(np.linalg.norm(found - truth, axis=1))
+    return np.array(errs)
+
+
+@pytest.mark.parametrize("detector", ["aruco", "corners"])
+def test_static_marker_corners_agree_with_the_true_projection(detector):
+    problem = make_problem()
+    assert np.median(static_errors(problem, detector, 0.0)) <= 0.1
+    assert np.median(static_errors(problem, detector, 2.0)) <= 0.3
+
+
+@pytest.mark.parametrize("detector", ["aruco", "corners"])
+def test_corners_with_defocus_blur_and_a_lens(detector):
+    dist = [-0.06, 0.02, 0.0005, -0.0003, 0.0]
+    problem = make_problem(distortion=dist, perception={"blur_px": 0.7})
+    e = static_errors(problem, detector, 2.0, seed=1)
+    assert np.median(e) <= 0.1 and np.max(e) < 0.5
+
+
+def test_sensor_undistorts_with_the_controllers_calibration():
+    dist = [-0.25, 0.08, 0.001, -0.001, 0.0]
+    problem = make_problem(distortion=dist, perception={"image_noise": 2.0, "blur_px": 0.7})
+    sensor = RenderedSensor(problem)
+    for twist in VIEWS[:6]:
+        oMc = view(problem, twist)
+        m = sensor.measure(oMc)
+        assert np.isfinite(m.pixels).all()
+        assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.3  # the ideal pinhole pixels
+        assert np.allclose(m.depth, problem.camera.transform(oMc, problem.target_points)[:, 2])
+        assert m.time_us > 0.0
+    stats = sensor.detection_error_px()
+    assert stats is not None and stats["median"] < 0.1 and sensor.frames_missing == 0
+    # with a calibration 5 % off, the pixels are the detections undistorted with the wrong model
+    off = make_problem(distortion=[1.05 * d for d in dist], perception={"distortion": dist, "image_noise": 2.0,
+                                                                         "blur_px": 0.7})
+    sensor_off = RenderedSensor(off)
+    oMc = view(off, np.r_[0.2, 0.15, -0.2, 0.0, 0.0, 0.5])  # the corners far off-centre, where the lens bends
+    m_off = sensor_off.measure(oMc)
+    expected = undistort_pixels(sensor_off.renderer.distort_pixels(m_off.true_pixels), off.controller_camera)
+    assert np.max(np.linalg.norm(expected - m_off.true_pixels, axis=1)) > 0.25  # the miscalibration matters
+    assert np.max(np.linalg.norm(m_off.pixels - expected, axis=1)) < 0.1
+
+
+def test_dots_are_found_at_the_projected_centres():
+    pts = [[-0.1, -0.08, 0.0], [0.1, -0.08, 0.0], [0.1, 0.08, 0.0], [-0.1, 0.08, 0.0], [0.0, 0.0, 0.0]]
+    problem = make_problem(points=pts, perception={"pattern": "dots", "detector": "dots", "dot_radius_m": 0.012,
+                                                   "image_noise": 2.0, "blur_px": 0.7})
+    e = static_errors(problem, "dots", 2.0)
+    assert np.median(e) < 0.15 and np.max(e) < 0.5
+
+
+def _leaving_sequence(problem, steps=60):
+    """The camera slides right until the marker's left corners leave the image (0.4 m at 1 m)."""
+    return [problem.start_pose * pin.SE3(np.eye(3), np.array([-0.4 * k / steps, 0.0, 0.0]))
+            for k in range(steps + 1)]
+
+
+def test_corner_leaving_the_image_is_missing_not_guessed():
+    problem = make_problem(perception={"detector": "corners", "image_noise": 2.0})
+    sensor = RenderedSensor(problem)
+    seen_partial = False
+    for oMc in _leaving_sequence(problem):
+        m = sensor.measure(oMc)
+        truth = m.true_pixels
+        inside = problem.camera.margins_px(truth) > 12.0  # nearer the border, corners cannot be refined
+        outside = problem.camera.margins_px(truth) < 0.0
+        found = np.isfinite(m.pixels).all(axis=1)
+        assert not np.any(found & outside), "a corner outside the image was reported"
+        assert np.all(found[inside]), "a corner well inside the image was lost"
+        assert np.all(np.linalg.norm(m.pixels[found] - truth[found], axis=1) < 0.5)
+        seen_partial |= bool(outside.any() and found.any())
+    assert seen_partial  # the corners still inside kept being tracked
+
+
+def test_marker_leaving_the_image_is_missing_as_a_whole():
+    problem = make_problem(perception={"detector": "aruco"})
+    sensor = RenderedSensor(problem)
+    for oMc in _leaving_sequence(problem):
+        m = sensor.measure(oMc)
+        outside = problem.camera.margins_px(m.true_pixels) < 0.0
+        if outside.any():
+            assert np.isnan(m.pixels[outside]).all()
+        found = np.isfinite(m.pixels).all(axis=1)
+        assert np.all(np.linalg.norm(m.pixels[found] - m.true_pixels[found], axis=1) < 0.5)
+    assert sensor.frames_missing > 0
+
+
+def test_dot_cut_by_the_image_border_is_missing():
+    pts = [[-0.1, -0.08, 0.0], [0.1, -0.08, 0.0], [0.1, 0.08, 0.0], [-0.1, 0.08, 0.0]]
+    problem = make_problem(points=pts, perception={"pattern": "dots", "detector": "dots", "dot_radius_m": 0.012})
+    sensor = RenderedSensor(problem)
+    r_px = 0.012 * 800.0
+    for oMc in _leaving_sequence(problem):
+        m = sensor.measure(oMc)
+        margin = problem.camera.margins_px(m.true_pixels)
+        found = np.isfinite(m.pixels).all(axis=1)
+        assert not np.any(found & (margin < r_px)), "a dot touching the border was reported"
+        assert np.all(found[margin > r_px + 10])
+        assert np.all(np.linalg.norm(m.pixels[found] - m.true_pixels[found], axis=1) < 0.5)
+
+
+def test_detect_on_a_plain_numpy_image():
+    """A marker pasted into an array by hand (not rendered): corners at the pasted square's corners."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    cell = 20
+    marker = cv2.aruco.generateImageMarker(dictionary, 0, 8 * cell)
+    img = np.full((480, 640), 200, np.uint8)
+    x0, y0 = 250, 150
+    img[y0 - 2 * cell:y0 + 10 * cell, x0 - 2 * cell:x0 + 10 * cell] = 255
+    img[y0:y0 + 8 * cell, x0:x0 + 8 * cell] = marker
+    side = 8 * cell
+    expected = np.array([[x0, y0], [x0 + side, y0], [x0 + side, y0 + side], [x0, y0 + side]], float) - 0.5
+    problem = make_problem()
+    for name in ("aruco", "corners"):
+        det = Detector.from_problem(problem.with_overrides({"perception.detector": name}))
+        found = det.detect(img, predicted=expected + 1.0)
+        assert np.max(np.linalg.norm(found - expected, axis=1)) < 0.05, name
+    colour = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    det = Detector.from_problem(problem)
+    assert np.max(np.linalg.norm(det.detect(colour) - expected, axis=1)) < 0.05
+    assert np.max(np.linalg.norm(det.detect(img.astype(np.float64)) - expected, axis=1)) < 0.05
+    with pytest.raises(ValueError, match="480x640"):
+        det.detect(img[:100])
+    # an image without the marker: every row NaN
+    assert np.isnan(Detector.from_problem(problem).detect(np.full((480, 640), 128, np.uint8))).all()
+
+
+def test_detector_and_pattern_must_fit():
+    with pytest.raises(ProblemError) as info:
+        Detector.from_problem(make_problem(perception={"detector": "dots"}))
+    assert info.value.key == "perception.detector"
+    pts = [p for p in SQUARE]
+    with pytest.raises(ProblemError):
+        Detector.from_problem(make_problem(points=pts, perception={"pattern": "dots", "detector": "corners"}))
