@@ -9,7 +9,7 @@ import pytest
 
 from vservo.errors import ProblemError
 from vservo.perception import Renderer, planar_target, render, target_texture
-from vservo.perception.render import BACKGROUND_LEVEL, BLACK_LEVEL, WHITE_LEVEL
+from vservo.perception.rendering import BACKGROUND_LEVEL, BLACK_LEVEL, WHITE_LEVEL
 from vservo.problem import Problem, problem_from_dict
 
 SQUARE = [[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]]

@@ -1,0 +1,84 @@
+"""The seed's structure-tensor corner response against OpenCV's, and the corner tracker over a sequence."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from test_perception_render import make_problem
+from vservo.perception import RenderedSensor, Renderer, local_maxima, min_eigenvalue, structure_tensor
+
+
+def _images() -> list[np.ndarray]:
+    problem = make_problem(perception={"image_noise": 2.0, "blur_px": 0.7})
+    r = Renderer(problem)
+    rng = np.random.default_rng(0)
+    oMc = problem.start_pose * pin.exp6(pin.Motion(np.r_[0.02, 0.01, 0.1, 0.2, -0.1, 0.6]))
+    checker = np.kron(np.indices((6, 8)).sum(axis=0) % 2 * 200 + 20, np.ones((10, 10))).astype(np.uint8)
+    return [r.render(problem.start_pose, rng=rng), r.render(oMc, rng=rng),
+            rng.integers(0, 256, (60, 80), dtype=np.uint8), checker]
+
+
+@pytest.mark.parametrize("block", [3, 5, 7])
+def test_min_eigenvalue_matches_opencv(block):
+    for img in _images():
+        ours = min_eigenvalue(img, block)
+        ref = cv2.cornerMinEigenVal(img, block, ksize=3).astype(np.float64)
+        scale = float(np.abs(ref).max())
+        assert scale > 0.0
+        assert np.max(np.abs(ours - ref)) <= 1e-5 * scale
+        # ... and the same peaks
+        thr = 0.2 * scale
+        a = {tuple(p) for p in local_maxima(ours, thr)}
+        b = {tuple(p) for p in local_maxima(ref, thr)}
+        assert len(a ^ b) <= 0.02 * max(len(a), 1)
+
+
+def test_structure_tensor_is_the_windowed_gradient_outer_product():
+    rng = np.random.default_rng(1)
+    img = rng.normal(100.0, 30.0, (20, 24))
+    a, b, c = structure_tensor(img, 3)
+    gx = cv2.Sobel(img, cv2.CV_64F, 1, 0, ksize=3) / 12.0  # 1 / (4 * block) for a float image
+    gy = cv2.Sobel(img, cv2.CV_64F, 0, 1, ksize=3) / 12.0
+    box = lambda x: cv2.boxFilter(x, -1, (3, 3), normalize=False)  # noqa: E731
+    assert np.allclose(a, box(gx * gx)) and np.allclose(b, box(gx * gy)) and np.allclose(c, box(gy * gy))
+    # an edge gives one large eigenvalue and a small one; a corner two large ones
+    edge = np.zeros((21, 21))
+    edge[:, 10:] = 255.0
+    corner = np.zeros((21, 21))
+    corner[10:, 10:] = 255.0
+    assert min_eigenvalue(edge, 3)[10, 10] < 1e-9
+    assert min_eigenvalue(corner, 3)[10, 10] > 1.0
+    with pytest.raises(ValueError, match="block_size"):
+        structure_tensor(img, 4)
+
+
+def test_corner_tracker_follows_a_moving_marker():
+    problem = make_problem(perception={"detector": "corners", "image_noise": 2.0, "blur_px": 0.7})
+    sensor = RenderedSensor(problem)
+    twist = np.r_[0.05, -0.03, 0.02, 0.1, 0.05, 1.5]  # about 3 px per frame at the corners
+    for k in range(80):
+        oMc = problem.start_pose * pin.exp6(pin.Motion(twist * 0.01 * k))
+        m = sensor.measure(oMc, twist)
+        assert np.isfinite(m.pixels).all(), k
+    e = sensor.detection_error_px()
+    assert e is not None and e["median"] < 0.05 and e["max"] < 0.3
+    assert sensor.frames_missing == 0
+
+
+def test_corner_tracker_recovers_a_corner_that_comes_back():
+    """A corner that left the image is predicted from the other three when it returns."""
+    problem = make_problem(perception={"detector": "corners"})
+    sensor = RenderedSensor(problem)
+    path = list(np.linspace(0.0, -0.4, 40)) + list(np.linspace(-0.4, 0.0, 40))
+    lost = back = False
+    for x in path:
+        m = sensor.measure(problem.start_pose * pin.SE3(np.eye(3), np.array([x, 0.0, 0.0])))
+        missing = ~np.isfinite(m.pixels).all(axis=1)
+        lost |= bool(missing.any())
+        if lost and not missing.any():
+            back = True
+    assert lost and back
+    assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.1
