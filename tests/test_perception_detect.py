@@ -168,3 +168,20 @@ def test_detector_and_pattern_must_fit():
     pts = [p for p in SQUARE]
     with pytest.raises(ProblemError):
         Detector.from_problem(make_problem(points=pts, perception={"pattern": "dots", "detector": "corners"}))
+
+
+def test_an_image_rendered_elsewhere_goes_through_the_same_camera_and_sensor():
+    """The MuJoCo twin's path: an ideal pinhole image, the true lens/blur/noise added, then measure_image."""
+    dist = [-0.2, 0.05, 0.0, 0.0, 0.0]
+    lens = make_problem(distortion=dist, perception={"image_noise": 2.0, "blur_px": 0.7})
+    pinhole = make_problem()
+    oMc = view(lens, VIEWS[4])
+    ideal = Renderer(pinhole).render(oMc)  # what a pinhole renderer (MuJoCo) would give, 8-bit
+    sensor = RenderedSensor(lens)
+    image = sensor.renderer.apply_camera(ideal, np.random.default_rng(0))
+    assert image.dtype == np.uint8 and image.shape == ideal.shape
+    m = sensor.measure_image(image, oMc)
+    assert np.isfinite(m.pixels).all()
+    assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.15
+    with pytest.raises(ValueError, match="480x640"):
+        sensor.renderer.apply_camera(ideal[:10])

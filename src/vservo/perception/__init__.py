@@ -14,7 +14,7 @@ from .corners import CornerDetector, local_maxima, min_eigenvalue, structure_ten
 from .detectors import ArucoMarkerDetector, Detector, DotsDetector, as_grey
 from .lens import distort_pixels, undistort_pixels
 from .patterns import PlanarTarget, planar_target, target_texture
-from .render import Renderer, render, renderer_for
+from .rendering import Renderer, render, renderer_for
 from .sensor import RenderedSensor
 
 __all__ = ["ArucoMarkerDetector", "CornerDetector", "Detector", "DotsDetector", "PlanarTarget", "RenderedSensor",

@@ -25,8 +25,9 @@ from .refine import border_widths, subpix, windows_for
 
 QUALITY = 0.1  # a peak must reach this fraction of the strongest response near the prediction
 MIN_RESPONSE = 1e-4  # ... and this absolute λ_min (image in [0, 1], OpenCV's scaling)
-_LK = {"winSize": (15, 15), "maxLevel": 2,
-       "criteria": (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)}
+LK_WINDOW = (15, 15)  # pyramidal Lucas-Kanade: window, pyramid levels, stopping rule
+LK_LEVELS = 2
+LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
 LK_BACKTRACK_PX = 0.5  # forward-backward tracking must return within this of where it started
 
 
@@ -107,8 +108,10 @@ class CornerDetector(Detector):
         if ok.size == 0:
             return self.reference.copy()
         p0 = self.last[ok].astype(np.float32).reshape(-1, 1, 2)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev, grey, p0, None, **_LK)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self.prev, p1, None, **_LK)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev, grey, p0, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS,
+                                             criteria=LK_CRITERIA)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self.prev, p1, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS,
+                                                criteria=LK_CRITERIA)
         good = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
                                                          <= LK_BACKTRACK_PX)
         guesses[ok[good]] = p1.reshape(-1, 2)[good]

@@ -112,9 +112,22 @@ class Detector:
         return self.reference.copy()
 
     def _complete(self, guesses: np.ndarray) -> np.ndarray:
-        """Predict missing rows from the others: the affine map that takes the reference view onto them."""
+        """Predict missing rows from the others: the map that takes the reference view onto them.
+
+        Affine from 3 or more points, a similarity (turn, scale, shift) from 2; nothing from fewer.
+        """
         ok = np.all(np.isfinite(guesses), axis=1)
-        if ok.all() or ok.sum() < 3:
+        if ok.all() or ok.sum() < 2:
+            return guesses
+        if ok.sum() == 2:
+            i, j = np.flatnonzero(ok)
+            r = complex(*self.reference[i]), complex(*self.reference[j])
+            g = complex(*guesses[i]), complex(*guesses[j])
+            if abs(r[1] - r[0]) < 1e-9:
+                return guesses
+            a = (g[1] - g[0]) / (r[1] - r[0])
+            z = [a * (complex(*p) - r[0]) + g[0] for p in self.reference[~ok]]
+            guesses[~ok] = [(w.real, w.imag) for w in z]
             return guesses
         ref = np.column_stack([self.reference, np.ones(self.n)])
         A, *_ = np.linalg.lstsq(ref[ok], guesses[ok], rcond=None)
@@ -145,8 +158,8 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
                   corner_subpix: bool = True) -> np.ndarray:
     """Subpixel corners of a marker found at pixel precision: cornerSubPix with a dead zone, then side lines.
 
-    The side lines win where they fit; else cornerSubPix's corner if it stayed within 1.5 px of the
-    pixel-level one; else NaN (a corner too near the image border, or a view too oblique: its
+    The side lines win where they fit; else cornerSubPix's corner if it stayed near the pixel-level one
+    (1.5 px, or 0.3 of a cell); else NaN (a corner too near the image border, or a view too oblique: its
     pixel-level estimate is not a measurement).
     """
     cell = float(np.min(border_widths(quad, cells)))
@@ -154,7 +167,7 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
     if corner_subpix:
         window, zero = windows_for(cell, detector.blur_px)
         sub, ok_sub = subpix(grey, start, window, zero)
-        ok_sub &= np.linalg.norm(sub - start, axis=1) <= 1.5
+        ok_sub &= np.linalg.norm(sub - start, axis=1) <= max(1.5, 0.3 * cell)
     else:
         sub, ok_sub = start, np.ones(len(start), dtype=bool)
     x0, y0, x1, y1 = detector._box(start, 0.3 * cell + 8)
@@ -190,13 +203,18 @@ class ArucoMarkerDetector(Detector):
         self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
         self.marker_id = problem.perception.marker_id
 
-    def _find(self, grey: np.ndarray, box: tuple[int, int, int, int], near: np.ndarray) -> np.ndarray | None:
+    def _find(self, grey: np.ndarray, box: tuple[int, int, int, int], near: np.ndarray,
+              scale: int = 1) -> np.ndarray | None:
+        """The marker's pixel-level corners in ``box``, searched on the box shrunk ``scale`` times."""
         x0, y0, x1, y1 = box
-        corners, ids, _ = self._aruco.detectMarkers(grey[y0:y1, x0:x1])
+        crop = grey[y0:y1, x0:x1]
+        if scale > 1:
+            crop = cv2.resize(crop, ((x1 - x0) // scale, (y1 - y0) // scale), interpolation=cv2.INTER_AREA)
+        corners, ids, _ = self._aruco.detectMarkers(crop)
         if ids is None or len(corners) == 0:
             return None
-        quads = [c.reshape(4, 2).astype(float) + (x0, y0) for c, i in zip(corners, ids.ravel(), strict=True)
-                 if int(i) == self.marker_id]
+        quads = [(c.reshape(4, 2).astype(float) + 0.5) * scale - 0.5 + (x0, y0)
+                 for c, i in zip(corners, ids.ravel(), strict=True) if int(i) == self.marker_id]
         if not quads:
             return None
         centre = np.nanmean(near, axis=0) if np.isfinite(near).any() else np.array([x1 + x0, y1 + y0]) / 2
@@ -207,7 +225,10 @@ class ArucoMarkerDetector(Detector):
         quad = None
         if np.isfinite(guesses).all() and self.last is not None:
             size = max(_marker_side(guesses), 8.0)
-            quad = self._find(grey, self._box(guesses, 0.4 * size + 16), guesses)
+            # a large marker is found as well, and faster, in a shrunk image (cells stay >= 8 px)
+            cell = float(np.min(border_widths(guesses, self.cells)))
+            scale = int(np.clip(cell // 8, 1, 4))
+            quad = self._find(grey, self._box(guesses, 0.4 * size + 16), guesses, scale)
         if quad is None:
             quad = self._find(grey, full, guesses)
         if quad is None:

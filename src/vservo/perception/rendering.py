@@ -33,7 +33,8 @@ MIN_DEPTH_M = 1e-3  # a pattern corner nearer than this (or behind) switches to 
 MAX_TEXELS = 8192  # cap on a texture's side
 MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
 UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge this well show background
-SUPERSAMPLE = 3  # each pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
+SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
+_NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
 _COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
 
 
@@ -65,7 +66,9 @@ class Renderer:
         self._offsets = np.stack(np.meshgrid(off, off), axis=-1).reshape(-1, 2)  # subpixel offsets (s², 2)
         self._weights = np.full(len(self._offsets), 1.0 / len(self._offsets), np.float32)
         self._kernel = np.ones((3, 3), np.uint8)
-        self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
+        self._undistorted: np.ndarray | None = None
+        self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+        self._jacobian: tuple[np.ndarray, ...] = ()  # (H, W, 2) ideal pixel of each image pixel
         self._coarse: np.ndarray | None = None
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
@@ -108,8 +111,14 @@ class Renderer:
                                         criteria=crit).reshape(-1, 2)
             back = self.camera.to_pixels(distort_normalised(self.camera.to_normalised(ideal), self.dist))
             bad = ~(np.linalg.norm(back - uv, axis=1) <= UNDISTORT_TOLERANCE_PX)
-            ideal[bad] = -1e7  # never inside a pattern: these pixels show background
-            self._undistorted = ideal.reshape(self.height, self.width, 2).astype(np.float32)
+            ideal[bad] = _NOWHERE  # never inside a pattern: these pixels show background
+            grid = ideal.reshape(self.height, self.width, 2).astype(np.float32)
+            self._undistorted = grid
+            # fixed-point copy for cv2.remap (converted once, not per call) and the map's Jacobian
+            self._fixed = cv2.convertMaps(grid[..., 0], grid[..., 1], cv2.CV_16SC2)
+            dx_dv, dx_du = np.gradient(grid[..., 0])
+            dy_dv, dy_du = np.gradient(grid[..., 1])
+            self._jacobian = tuple(np.asarray(a, dtype=np.float32) for a in (dx_du, dx_dv, dy_du, dy_dv))
             self._coarse = self._undistorted[::_COARSE, ::_COARSE]
             valid = ideal[~bad]
             self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
@@ -191,17 +200,22 @@ class Renderer:
                 shift = np.array([[1.0, 0.0, -X0], [0.0, 1.0, -Y0], [0.0, 0.0, 1.0]])
                 ideal_img = cv2.warpPerspective(tex, shift @ H, (X1 - X0, Y1 - Y0), flags=cv2.INTER_LINEAR,
                                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
-                grid = self.undistorted_grid()[y0:y1, x0:x1]
-                coarse = cv2.remap(ideal_img, grid[..., 0] - np.float32(X0), grid[..., 1] - np.float32(Y0),
+                self.undistorted_grid()
+                fixed, frac = self._fixed
+                coarse = cv2.remap(ideal_img, fixed[y0:y1, x0:x1] - np.array([X0, Y0], np.int16), frac[y0:y1, x0:x1],
                                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
             # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
             edges = cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel) > 0.25
             ys, xs = np.nonzero(edges)
             if xs.size:
-                sub = (np.column_stack([xs + x0, ys + y0]).astype(np.float32)[:, None, :] + self._offsets[None])
-                if self.distorted:
-                    grid = self.undistorted_grid()
-                    sub = cv2.remap(grid, sub[..., 0], sub[..., 1], cv2.INTER_LINEAR)
+                if self.distorted:  # the lens map, linearised over each pixel
+                    gy, gx = ys + y0, xs + x0
+                    base = self.undistorted_grid()[gy, gx]
+                    xu, xv, yu, yv = (j[gy, gx][:, None] for j in self._jacobian)
+                    ou, ov = self._offsets[:, 0][None], self._offsets[:, 1][None]
+                    sub = np.stack([base[:, :1] + xu * ou + xv * ov, base[:, 1:] + yu * ou + yv * ov], axis=-1)
+                else:
+                    sub = (np.column_stack([xs + x0, ys + y0]).astype(np.float32)[:, None, :] + self._offsets[None])
                 tc = cv2.perspectiveTransform(np.ascontiguousarray(sub), Hinv)
                 vals = cv2.remap(tex, tc[..., 0], tc[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                  borderValue=bg)
@@ -217,7 +231,7 @@ class Renderer:
         Hinv = np.linalg.inv(H)
         maps = cv2.perspectiveTransform(np.ascontiguousarray(ideal), Hinv)
         w = Hinv[2, 0] * ideal[..., 0] + Hinv[2, 1] * ideal[..., 1] + Hinv[2, 2]
-        maps[w <= 0] = -1e7
+        maps[w <= 0] = _NOWHERE
         fine = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=bg)
         return cv2.resize(fine, size, interpolation=cv2.INTER_AREA)
@@ -267,8 +281,8 @@ class Renderer:
             return cv2.add(image, 0.0, dtype=cv2.CV_8U)
         gen = rng if rng is not None else np.random.default_rng(self.problem.sim.seed)
         cv2.setRNGSeed(int(gen.integers(0, 2**31 - 1)))
-        noise = self._noise if image.shape == self._noise.shape else np.empty(image.shape, np.float32)
-        cv2.randn(noise, 0.0, sigma)
+        noise: np.ndarray = self._noise if image.shape == self._noise.shape else np.empty(image.shape, np.float32)
+        cv2.randn(noise, 0.0, sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
         return cv2.add(image, noise, dtype=cv2.CV_8U)
 
     def render(self, oMc: pin.SE3, twist: np.ndarray | None = None,
@@ -282,15 +296,16 @@ class Renderer:
         Applies the true lens distortion, the defocus blur and the sensor noise; ``ideal`` is H×W grey
         (uint8 or float) from a pinhole camera with the problem's intrinsics.
         """
-        img = np.asarray(ideal, dtype=np.float32)
+        img: np.ndarray = np.asarray(ideal, dtype=np.float32)
         if img.shape != (self.height, self.width):
             raise ValueError(f"expected an image of {self.height}x{self.width} pixels, got {img.shape}")
         if self.distorted:
-            grid = self.undistorted_grid()
-            img = cv2.remap(img, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=(BACKGROUND_LEVEL,) * 4)
+            self.undistorted_grid()
+            fixed, frac = self._fixed
+            img = np.asarray(cv2.remap(img, fixed, frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                       borderValue=(BACKGROUND_LEVEL,) * 4))
         if self.settings.blur_px > 0.0:
-            img = cv2.GaussianBlur(img, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE)
+            img = np.asarray(cv2.GaussianBlur(img, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE))
         return self.finish(img, rng)
 
 

@@ -18,7 +18,7 @@ from ..problem import Problem
 from ..sensing import Measurement
 from .detectors import Detector
 from .lens import undistort_pixels
-from .render import Renderer
+from .rendering import Renderer
 
 
 class RenderedSensor:
