@@ -157,3 +157,14 @@ def test_arm_from_a_urdf_file_builds_with_its_meshes() -> None:
     for q in (p.q0, p.goal_q):
         body.reset(q)
         assert np.max(np.abs(body.camera_pose.homogeneous - p.robot.camera_pose(q).homogeneous)) < 1e-6
+
+
+def test_advance_refuses_a_non_finite_or_misshapen_command(panda: MujocoBody) -> None:
+    panda.reset(panda.problem.q0)
+    with pytest.raises(ValueError, match="finite"):
+        panda.advance(np.full(7, np.nan), 0.01)
+    with pytest.raises(ValueError, match="7 finite"):
+        panda.advance(np.zeros(6), 0.01)
+    with pytest.raises(ValueError, match="dt"):
+        panda.advance(np.zeros(7), 0.0)
+    assert np.array_equal(panda.q, panda.problem.q0)  # nothing moved

@@ -118,6 +118,10 @@ class MujocoBody:
         """Hold ``command`` (nv,) for ``dt`` s in equal physics substeps of at most ``PHYSICS_STEP_S``."""
         mj = require_mujoco()
         command = np.asarray(command, dtype=float)
+        if command.shape != (self.problem.robot.nv,) or not np.all(np.isfinite(command)):
+            raise ValueError(f"MujocoBody.advance: expected {self.problem.robot.nv} finite velocities, got {command!r}")
+        if not dt > 0:
+            raise ValueError(f"MujocoBody.advance: dt must be > 0, got {dt!r}")
         n = max(1, math.ceil(dt / PHYSICS_STEP_S - 1e-9))
         h = dt / n
         if self.is_free:

@@ -134,7 +134,9 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
             tc = time.perf_counter()
             u = np.asarray(controller.step(m.pixels, q, m.depth), dtype=float)
             controller_s += time.perf_counter() - tc
-            unusable = bool(getattr(controller.last_info, "unusable", False))
+            unusable = bool(getattr(controller.last_info, "unusable", False)) or not np.all(np.isfinite(u))
+            if unusable:
+                u = np.zeros(nv)  # no usable command from this frame: the robot stops
         else:
             u, unusable = np.zeros(nv), True
         missing_run = missing_run + 1 if unusable else 0
