@@ -173,7 +173,7 @@ class TwinRenderer:
         _offscreen_backend()
         self.window = camera_window(problem)
         self.width, self.height = problem.camera.width, problem.camera.height
-        self._renderer = mj.Renderer(model, self.window.render_height, self.window.render_width)
+        self._renderer: Any = mj.Renderer(model, self.window.render_height, self.window.render_width)
         self._camera = mj.mj_name2id(model, mj.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         _OPEN_RENDERERS.add(self)
 
@@ -190,7 +190,7 @@ class TwinRenderer:
         """Free the OpenGL context."""
         if self._renderer is not None:
             self._renderer.close()
-            self._renderer = None  # type: ignore[assignment]
+            self._renderer = None
 
     def __del__(self) -> None:
         try:
