@@ -159,6 +159,15 @@ def test_arm_from_a_urdf_file_builds_with_its_meshes() -> None:
         assert np.max(np.abs(body.camera_pose.homogeneous - p.robot.camera_pose(q).homogeneous)) < 1e-6
 
 
+@pytest.mark.parametrize("key, value", [("plant.tracking_time_constant_s", 0.05), ("plant.substeps", 4)])
+def test_kinematic_plant_settings_are_refused(key: str, value: object) -> None:
+    from vservo.errors import ProblemError
+
+    with pytest.raises(ProblemError) as err:
+        MujocoBody(small_problem("panda-look-down", **{key: value}), texture=aruco_texture)
+    assert err.value.key == key and "own velocity loop" in str(err.value)
+
+
 def test_advance_refuses_a_non_finite_or_misshapen_command(panda: MujocoBody) -> None:
     panda.reset(panda.problem.q0)
     with pytest.raises(ValueError, match="finite"):

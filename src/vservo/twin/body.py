@@ -3,7 +3,9 @@
 An arm tracks the commanded joint velocities through the joint-space PD with gravity compensation
 of ``twin.model`` (gains ``kp``, ``kd`` per joint, stated there), physics in substeps of at most
 1 ms (``PHYSICS_STEP_S``), joint ranges enforced by MuJoCo's joint limits and by clamping the
-integrated reference, torques bounded by the URDF's effort limits. The velocity, acceleration and
+integrated reference (a joint driven into its limit at speed overshoots it by about 0.01 rad before
+the limit stops it: the loop reports ``joint_limit`` as on the kinematic plant), torques bounded by
+the URDF's effort limits. The velocity, acceleration and
 jerk limits of ``problem.actuator_limits`` are applied to the command before it reaches the body
 (the plant's ``Actuator``). The camera sits at the problem's true mount (the controller sees the
 mount error, the twin does not).
@@ -20,6 +22,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from ..errors import ProblemError
 from ..problem import Problem
 from ..robots import ArmCamera, FreeCamera
 from .model import (
@@ -48,6 +51,12 @@ class MujocoBody:
 
     def __init__(self, problem: Problem, texture: TextureFn | None = None) -> None:
         mj = require_mujoco(problem.source)
+        plant = problem.plant
+        if plant.tracking_time_constant_s > 0 or plant.substeps != 1:
+            key = "plant.tracking_time_constant_s" if plant.tracking_time_constant_s > 0 else "plant.substeps"
+            raise ProblemError(problem.source, key, "the MuJoCo twin has its own velocity loop (about 15 ms) and "
+                                                    "physics steps (<= 1 ms); expected the default with "
+                                                    "plant.model = 'mujoco'")
         self.problem = problem
         self.window = camera_window(problem)
         self.is_free = problem.robot.is_free
