@@ -1,0 +1,154 @@
+"""Subpixel refinement of a square marker's outer corners.
+
+Two stages. ``subpix`` runs OpenCV's ``cornerSubPix`` with a dead zone at the window's centre: the
+pixels nearest an outer (L-shaped) corner see a rounded corner whose gradients pull the estimate
+about 0.1-0.2 px into the marker; excluding them removes that bias on axis-aligned corners.
+``refine_quad`` then locates each side of the marker's black square along many profiles across
+it (the edge is where the profile's normalised integral says, which averages noise and is
+unbiased under symmetric blur), undoes the lens with the detector's calibration so the sides are
+straight, fits a line to each side and intersects neighbouring sides. On rotated and
+foreshortened markers ``cornerSubPix`` alone stays 0.1-0.3 px off (its gradient directions alias on
+slanted edges); the line fit brings the median to a few hundredths of a pixel on rendered images
+(tests/test_perception_detect.py).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..camera import PinholeCamera
+from .lens import distort_pixels, undistort_pixels
+
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
+MIN_EDGE_CONTRAST = 20.0  # grey levels between the two sides of an edge for a profile to count
+
+
+def subpix(grey: np.ndarray, points: np.ndarray, window: int, zero_zone: int) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.cornerSubPix`` on the finite rows of ``points`` (n, 2) that lie at least ``window`` px inside.
+
+    Returns the points (rows not refined unchanged) and which rows were refined.
+    """
+    out = np.asarray(points, dtype=float).copy()
+    h, w = grey.shape
+    ok = np.all(np.isfinite(out), axis=1)
+    ok &= (out[:, 0] >= window + 1) & (out[:, 0] <= w - window - 2)
+    ok &= (out[:, 1] >= window + 1) & (out[:, 1] <= h - window - 2)
+    if ok.any():
+        pts = out[ok].astype(np.float32).reshape(-1, 1, 2)
+        zz = zero_zone if 0 < zero_zone < window else -1
+        out[ok] = cv2.cornerSubPix(grey, pts, (window, window), (zz, zz), _SUBPIX_CRITERIA).reshape(-1, 2)
+    return out, ok
+
+
+def windows_for(cell_px: float, blur_px: float) -> tuple[int, int]:
+    """(window, zero zone) half-sizes for ``subpix`` on a marker corner with cells of ``cell_px`` pixels."""
+    window = int(np.clip(np.floor(0.7 * cell_px), 2, 8))
+    zero = int(np.clip(round(1.0 + 2.0 * blur_px), 1, window - 1)) if window > 2 else -1
+    return window, zero
+
+
+def border_widths(corners: np.ndarray, cells: int) -> np.ndarray:
+    """(4,) width in pixels of one marker cell across each side i (corner i to i + 1), foreshortening included.
+
+    The quad's height over side i (the mean distance of the other two corners from its line) over the
+    number of cells.
+    """
+    a, b = corners, np.roll(corners, -1, axis=0)
+    t = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1), 1e-9)[:, None]
+    n = np.column_stack([-t[:, 1], t[:, 0]])
+    far = 0.5 * (np.abs(np.sum((np.roll(corners, -2, axis=0) - a) * n, axis=1))
+                 + np.abs(np.sum((np.roll(corners, -3, axis=0) - a) * n, axis=1)))
+    return far / cells
+
+
+def _edge_points(img: np.ndarray, corners: np.ndarray, cells: int) -> list[np.ndarray]:
+    """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
+
+    Each profile reaches 0.45 of a cell to either side of the edge (the black border's inner edge and
+    the data cells stay out of it) and starts far enough from the corners to miss the other sides.
+    """
+    a, b = corners, np.roll(corners, -1, axis=0)
+    d = b - a
+    length = np.linalg.norm(d, axis=1)
+    if np.min(length) < 6.0:
+        return [np.zeros((0, 2))] * 4
+    t = d / length[:, None]
+    n = np.column_stack([t[:, 1], -t[:, 0]])
+    n *= np.sign(np.sum(n * (0.5 * (a + b) - corners.mean(axis=0)), axis=1))[:, None]  # outward
+    half = np.clip(0.45 * border_widths(corners, cells), 1.0, 6.0)  # (4,)
+    sines = np.abs(t[:, 0] * np.roll(t, 1, axis=0)[:, 1] - t[:, 1] * np.roll(t, 1, axis=0)[:, 0])  # at corner i
+    keep = (half + 2.0) / np.maximum(np.minimum(sines, np.roll(sines, -1)), 0.3)
+    span = length - 2.0 * keep
+    if np.min(span) < 4.0:
+        return [np.zeros((0, 2))] * 4
+    n_prof = int(np.clip(np.min(span), 6, 40))
+    s = np.linspace(0.0, 1.0, n_prof)[None, :] * span[:, None] + keep[:, None]
+    n_tau = 25
+    unit = np.linspace(-1.0, 1.0, n_tau)
+    tau = unit[None, :] * half[:, None]  # (4, T)
+    q = a[:, None, :] + s[..., None] * t[:, None, :]  # (4, P, 2)
+    pts = (q[:, :, None, :] + tau[:, None, :, None] * n[:, None, None, :]).reshape(4 * n_prof, n_tau, 2)
+    maps = pts.astype(np.float32)
+    prof = cv2.remap(img, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=(float("nan"),) * 4)
+    k = max(2, n_tau // 6)
+    dark, light = prof[:, :k].mean(axis=1), prof[:, -k:].mean(axis=1)
+    contrast = light - dark
+    good = contrast > MIN_EDGE_CONTRAST  # False for NaN: profiles leaving the image
+    g = (prof - dark[:, None]) / np.where(good, contrast, 1.0)[:, None]
+    h = np.repeat(half, n_prof)
+    integral = (2.0 * h / (n_tau - 1)) * (g.sum(axis=1) - 0.5 * (g[:, 0] + g[:, -1]))
+    good &= np.isfinite(integral)
+    e = h - integral  # a step at e integrates to half - e over [-half, half]
+    edge = q.reshape(-1, 2) + np.where(good, e, 0.0)[:, None] * np.repeat(n, n_prof, axis=0)
+    good4, edge4 = good.reshape(4, n_prof), edge.reshape(4, n_prof, 2)
+    return [edge4[i][good4[i]] for i in range(4)]
+
+
+def _fit_line(points: np.ndarray) -> np.ndarray | None:
+    """Total-least-squares line through (k, 2) points as homogeneous (a, b, c), a x + b y + c = 0."""
+    if len(points) < 4:
+        return None
+    c = points.mean(axis=0)
+    d = points - c
+    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of largest spread
+    normal = np.array([-np.sin(theta), np.cos(theta)])
+    return np.array([normal[0], normal[1], -float(normal @ c)])
+
+
+def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cells: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Refine the 4 outer corners (4, 2) of a dark square marker on a light border by fitting its sides.
+
+    ``img`` is the grey image (float32 preferred), ``camera`` the calibration (intrinsics and
+    ``distortion``) used to straighten the sides, ``cells`` the marker's width in cells (the black
+    border included). Returns the corners and which were refined; rows that cannot be (a NaN
+    corner, a side too short or leaving the image) keep their input value.
+    """
+    corners = np.asarray(corners, dtype=float)
+    out = corners.copy()
+    if corners.shape != (4, 2) or not np.all(np.isfinite(corners)):
+        return out, np.zeros(len(corners), dtype=bool)
+    img = np.asarray(img, dtype=np.float32)
+    cell = float(np.min(border_widths(corners, cells)))
+    sides = _edge_points(img, corners, cells)
+    counts = [len(p) for p in sides]
+    flat = undistort_pixels(np.concatenate(sides), camera) if sum(counts) else np.zeros((0, 2))
+    lines = [_fit_line(part) for part in np.split(flat, np.cumsum(counts)[:-1])]
+    found = np.full((4, 2), np.nan)
+    for i in range(4):
+        before, after = lines[(i - 1) % 4], lines[i]
+        if before is None or after is None:
+            continue
+        (a1, b1, c1), (a2, b2, c2) = before, after
+        w = a1 * b2 - a2 * b1
+        if abs(w) > 1e-9:
+            found[i] = ((b1 * c2 - b2 * c1) / w, (a2 * c1 - a1 * c2) / w)
+    ok = np.all(np.isfinite(found), axis=1)
+    if ok.any():
+        found[ok] = distort_pixels(found[ok], camera)
+        ok &= np.linalg.norm(found - corners, axis=1) <= max(1.5, 0.5 * cell)
+        out[ok] = found[ok]
+    return out, ok
