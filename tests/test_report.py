@@ -6,6 +6,7 @@ import csv
 import json
 import re
 import shutil
+import sqlite3
 from pathlib import Path
 
 import pytest
@@ -124,6 +125,16 @@ def test_results_csv_has_a_row_per_run_with_the_metrics_columns(small_report):
     for r in rows:
         assert r["status"] in ALL_STATUSES
         assert float(r["step_time_us_p99"]) >= float(r["step_time_us_median"]) > 0
+        # Each column holds what it is named for: converged = the status, success = converged within the bounds.
+        assert r["converged"] == str(r["status"] == "converged").lower()
+        rec = next(x for x in result.records if x["key"] == r["key"])
+        assert r["success"] == str(bool(rec["converged"])).lower()
+        assert r["success"] == "false" or r["converged"] == "true"
+        # The single-process timing pass: a median within the range of its passes' medians.
+        assert float(r["bench_step_us_min"]) <= float(r["bench_step_us_median"]) <= float(r["bench_step_us_max"])
+    # ibvs on gans-rotz-045 converges but retreats past its bound: converged, not a success.
+    cell = next(r for r in rows if r["problem"] == "gans-rotz-045" and r["controller"] == "ibvs")
+    assert (cell["status"], cell["converged"], cell["success"]) == ("converged", "true", "false")
 
 
 @pytest.mark.slow
@@ -133,14 +144,21 @@ def test_second_compare_runs_nothing_and_rerun_runs_all(small_report, tmp_path, 
     args = ["compare", *map(str, SMALL), "--controllers", ",".join(CONTROLLERS), "--param", "ibvs.gain=2.0",
             "--t-max", "3", "--out", str(out), "--no-progress"]
     runs_before = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    timings_before = _timings(out)
     assert main(args) == 0
     assert "6 runs (0 run now, 6 reused)" in capsys.readouterr().err
     assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()} == runs_before
+    assert _timings(out) == timings_before  # the step-time pass is reused too
     # A changed parameter is a new cell: only those runs.
     assert main([*args, "--param", "partitioned.gain=0.5"]) == 0
     assert "6 runs (3 run now, 3 reused)" in capsys.readouterr().err
     assert main([*args, "--rerun"]) == 0
     assert "6 runs (6 run now, 0 reused)" in capsys.readouterr().err
+
+
+def _timings(out: Path) -> dict:
+    with sqlite3.connect(out / "results.sqlite") as conn:
+        return {r[0]: r[1:] for r in conn.execute("SELECT run_key, median_us, measured_at FROM step_timings")}
 
 
 class _Exploding(IBVS):
@@ -181,7 +199,10 @@ def test_a_parameter_that_makes_a_controller_fail_shows_its_status(tmp_path):
     md = (tmp_path / "README.md").read_text()
     assert "| gans-rotz-045 | ibvs | diverged | no |" in md
     assert "| gans-rotz-045 | ibvs | diverged | non-finite or exploding command |" in md
-    assert "| ibvs | 0 | 0 | 0 | 0 | 1 | 0 | 0 |" in md  # status counts: diverged = 1
+    counts = _md_tables(md)["Run status counts per controller"]
+    header = next(line for line in md.splitlines() if line.startswith("| controller | converged"))
+    cols = [c.strip() for c in header.strip("|").split(" | ")]
+    assert dict(zip(cols, counts[0], strict=True)) == {**{c: "0" for c in cols}, "controller": "ibvs", "diverged": "1"}
 
 
 @pytest.mark.parametrize("argv, fragment", [

@@ -4,7 +4,10 @@ Python use::
 
     from vservo.report import compare
     result = compare(["problems/seed"], controllers=["ibvs", "partitioned"], out="reports/seed")
-    print(result.ran, result.reused)   # keys run now / found in reports/seed/runs
+    print(result.ran, result.reused)   # keys run now / found in reports/seed/results.sqlite
+
+A comparison is a sweep without varied keys (:mod:`vservo.sweep`): its results are one typed table,
+``OUT/results.sqlite``, one row per (problem, controller, settings), that later calls resume.
 """
 
 from __future__ import annotations
@@ -12,59 +15,108 @@ from __future__ import annotations
 import csv
 import io
 import json
-import re
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import pandas as pd
+
 from ..metrics import Metrics
 from ..problem import Problem
-from .compare import CompareResult, RunSpec, build_grid, default_jobs, load_trajectory, run_grid
-from .tables import PENALTY_FACTOR, Table, failures_table, metadata, runs_table, summary_tables
+from ..sweep.paths import output_dir, slug
+from ..sweep.store import ERROR_STATUS, FAILED_STATUS, STAT_METRICS, STATS, ResultsStore
+from .compare import (
+    CompareResult,
+    ProblemItem,
+    compare_spec,
+    default_jobs,
+    frame_records,
+    results_path,
+    run_grid,
+    spec_problems,
+    start_method,
+)
+from .tables import PENALTY_FACTOR, failures_table, metadata, runs_table, summary_tables
 
 # figures (matplotlib), html and markdown are imported when a report is written: `vservo --help` stays fast.
 
-__all__ = ["CompareResult", "RunSpec", "build_grid", "compare", "run_grid", "write_report", "csv_columns"]
+__all__ = ["CompareResult", "compare", "compare_spec", "csv_columns", "frame_records", "run_grid", "write_report"]
 
 
-def compare(problem_files: Sequence[str | Path], controllers: Sequence[str] | None = None,
+def compare(problem_files: Sequence[ProblemItem], controllers: Sequence[str] | None = None,
             params: dict[str, dict] | None = None, out: str | Path = "reports/compare", *, rerun: bool = False,
             jobs: int | None = None, overrides: dict[str, Any] | None = None, progress: bool = True,
             suite: str | None = None) -> CompareResult:
-    """Run the grid (reusing finished runs in ``out`` unless ``rerun``) and write the report there."""
-    from .compare import resolve_problem_files
+    """Run the grid (reusing finished runs in ``out`` unless ``rerun``), time the controllers in a
+    separate single-process pass, and write the report there.
 
-    files = resolve_problem_files(problem_files)
-    problems, specs = build_grid(files, controllers, params, overrides)
-    names = list(dict.fromkeys(s.controller for s in specs)) or list(controllers or [])
-    result = run_grid(specs, out, rerun=rerun, jobs=jobs, progress=progress)
+    ``problem_files``: files or folders, or ``(file, overrides)`` pairs for problems that carry their own
+    overrides (a suite's settings); ``overrides`` apply to every problem, after a problem's own.
+    """
+    from .timing import time_runs
+
+    spec = compare_spec(problem_files, controllers, params, overrides, name=suite or "compare")
+    out = output_dir(out, "--out")
+    problems = spec_problems(spec)
+    names = list(spec.controllers)
+    result = run_grid(spec, out, rerun=rerun, jobs=jobs, progress=progress)
+    by_hash: dict[str, list] = {}
+    ok = {r["key"] for r in result.records if r["status"] not in (ERROR_STATUS, FAILED_STATUS)}
+    for s in result.specs:
+        by_hash.setdefault(s.problem_hash, []).append(s)
+    with ResultsStore(results_path(out)) as store:
+        timings, timing = time_runs([(p, [s for s in by_hash.get(p.content_hash(), []) if s.key in ok])
+                                     for p in problems], store, rerun=rerun, progress=progress)
+    result.records = [{**r, **_timing_columns(timings.get(r["key"]))} for r in result.records]
+    result.timing = {"timed": timing.timed, "reused": timing.reused, "others_cores": timing.others_cores,
+                     "loaded": timing.loaded, "failed": timing.failed}
+    params_of = {s.controller: s.params for s in reversed(result.specs)}
     settings = {
         "suite": suite or "(files given)", "problems": str(len(problems)),
-        "controllers": "; ".join(f"{c} {json.dumps(next(s.params for s in specs if s.controller == c), sort_keys=True)}"
-                                 for c in names) if specs else ", ".join(names),
-        "problem overrides": json.dumps(overrides or {}, sort_keys=True),
-        "runs": f"{len(specs)} ({len(result.ran)} run now, {len(result.reused)} reused from {Path(out) / 'runs'})",
+        "controllers": "; ".join(f"{c} {json.dumps(params_of[c], sort_keys=True)}" for c in names)
+                       if len(params_of) == len(names) else ", ".join(names),
+        "problem overrides": json.dumps(overrides or {}, sort_keys=True)
+                             + (f"; per problem: {len(spec.problem_overrides)} problem(s) with the suite's own"
+                                if spec.problem_overrides else ""),
+        "runs": f"{len(result.specs)} ({len(result.ran)} run now, {len(result.reused)} reused from "
+                f"{results_path(out)})",
         "worker processes": str(jobs if jobs is not None else default_jobs()),
+        "step times": timing.describe(),
         "penalty": f"a run that did not succeed counts {PENALTY_FACTOR:g} x t_max in time to converge",
     }
     write_report(out, problems, names, result.records, settings, jobs=jobs)
     return result
 
 
+def _timing_columns(row: dict[str, Any] | None) -> dict[str, Any]:
+    if row is None:
+        return {"bench_step_us_median": None, "bench_step_us_min": None, "bench_step_us_max": None}
+    return {"bench_step_us_median": row["median_us"], "bench_step_us_min": row["min_us"],
+            "bench_step_us_max": row["max_us"]}
+
+
 # --- results.csv ---------------------------------------------------------------------------------
+# Beyond the metrics contract: what each column holds is in its name (``converged``: the run ended with
+# status converged; ``success``: it did, and respected every [limits] bound, the contract's flag).
+PLANT_METRICS = ("peak_velocity_ratio", "peak_acceleration_ratio", "peak_speed_m_s", "peak_angular_speed_rad_s",
+                 "saturated_fraction", "detection_error_px", "frames_missing")
+TIMING_CSV = ["bench_step_us_median", "bench_step_us_min", "bench_step_us_max"]
 EXTRA_COLUMNS = ["min_joint_margin_rad", "message", "problem_file", "problem_hash", "key", "wall_time_s"]
 
 
 def csv_columns() -> list[str]:
-    """Metrics-contract columns (step_time_us flattened to median/p99/max, params as JSON), then extras."""
-    cols = []
-    for k in Metrics.keys():
-        if k == "step_time_us":
-            cols += ["step_time_us_median", "step_time_us_p99", "step_time_us_max"]
+    """Metrics-contract columns (``step_time_us`` and ``detection_error_px`` flattened to median/p99/max,
+    params as JSON; ``success`` beside ``converged``), the step-time pass, then extras."""
+    cols: list[str] = []
+    for k in dict.fromkeys([*Metrics.keys(), *PLANT_METRICS]):
+        if k in STAT_METRICS:
+            cols += [f"{k}_{s}" for s in STATS]
+        elif k == "converged":
+            cols += ["success", "converged"]
         else:
             cols.append(k)
-    return cols + EXTRA_COLUMNS
+    return cols + TIMING_CSV + EXTRA_COLUMNS
 
 
 def csv_text(records: list[dict]) -> str:
@@ -74,15 +126,17 @@ def csv_text(records: list[dict]) -> str:
     cols = csv_columns()
     w.writerow(cols)
     for r in records:
-        st = r.get("step_time_us") or {}
         row = []
         for c in cols:
-            if c.startswith("step_time_us_"):
-                v = st.get(c.removeprefix("step_time_us_"))
-            elif c == "params":
-                v = json.dumps(r.get("params", {}), sort_keys=True)
+            if c == "params":
+                p = r.get("params", {})
+                v = p if isinstance(p, str) else json.dumps(p, sort_keys=True)
             elif c == "message":
                 v = (r.get("message") or "").replace("\n", " ")
+            elif c == "success":
+                v = None if r["status"] in (ERROR_STATUS, FAILED_STATUS) else bool(r.get("converged"))
+            elif c == "converged":
+                v = None if r["status"] in (ERROR_STATUS, FAILED_STATUS) else r["status"] == "converged"
             else:
                 v = r.get(c)
             row.append("" if v is None else (str(v).lower() if isinstance(v, bool) else v))
@@ -91,65 +145,11 @@ def csv_text(records: list[dict]) -> str:
 
 
 # --- the report ----------------------------------------------------------------------------------
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-") or "problem"
-
-
 def _problem_ids(problems: list[Problem]) -> dict[str, str]:
     """Folder / anchor name per problem hash: the problem's name, disambiguated when two share it."""
-    names = [_slug(p.name) for p in problems]
+    names = [slug(p.name, "problem") for p in problems]
     return {p.content_hash(): (n if names.count(n) == 1 else f"{n}-{p.content_hash()[:8]}")
             for p, n in zip(problems, names, strict=True)}
-
-
-def _draw(problem_file: str, overrides: dict, runs: list[tuple[str, str, str, str]], out: str, folder: str
-          ) -> dict[str, Path]:
-    # Runs in a worker: reload the problem (cheap, cached robots) rather than pickling Pinocchio models.
-    from ..problem import load_problem
-    from .figures import RunCurves, draw_problem
-
-    problem = load_problem(problem_file, overrides or None)
-    curves = [RunCurves(c, color, status, load_trajectory(out, key)) for c, color, status, key in runs]
-    return draw_problem(problem, curves, folder)
-
-
-STAMP = "drawn-from.json"  # what a figure folder was drawn from: redraw only when it changes
-
-
-def _drawn(args: tuple) -> dict[str, Path] | None:
-    """The figures of a folder if they were drawn from the same runs (and all still exist)."""
-    folder = Path(args[4])
-    try:
-        stamp = json.loads((folder / STAMP).read_text())
-    except (OSError, ValueError):
-        return None
-    from .figures import FIGURES_VERSION
-
-    if stamp.get("args") != json.loads(json.dumps(list(args[:3]))) or stamp.get("version") != FIGURES_VERSION:
-        return None
-    paths = {k: folder / f"{k}.png" for k in stamp.get("kinds", [])}
-    return paths if paths and all(p.is_file() for p in paths.values()) else None
-
-
-def _draw_all(jobs_args: list[tuple], jobs: int) -> list[dict[str, Path]]:
-    from .figures import FIGURES_VERSION
-
-    results: list[dict[str, Path] | None] = [_drawn(a) for a in jobs_args]
-    todo = [i for i, r in enumerate(results) if r is None]
-    if jobs <= 1 or len(todo) <= 1:
-        drawn = [_draw(*jobs_args[i]) for i in todo]
-    else:
-        from concurrent.futures import ProcessPoolExecutor
-
-        from .compare import _pool_context
-
-        with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), mp_context=_pool_context()) as pool:
-            drawn = list(pool.map(_draw, *zip(*(jobs_args[i] for i in todo), strict=True)))
-    for i, paths in zip(todo, drawn, strict=True):
-        results[i] = paths
-        stamp = {"args": list(jobs_args[i][:3]), "kinds": list(paths), "version": FIGURES_VERSION}
-        (Path(jobs_args[i][4]) / STAMP).write_text(json.dumps(stamp, sort_keys=True))
-    return results  # type: ignore[return-value]
 
 
 def write_report(out: str | Path, problems: list[Problem], controllers: list[str], records: list[dict],
@@ -157,6 +157,7 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
     """Figures, index.html, README.md and results.csv in ``out`` from finished records."""
     from PIL import Image
 
+    from .draw import draw_all
     from .figures import FIGURE_TITLES
     from .html import render_html
     from .markdown import render_markdown
@@ -169,32 +170,33 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
         for d in fig_root.iterdir():
             if d.name not in ids.values():
                 shutil.rmtree(d) if d.is_dir() else d.unlink()
-    t_max = {p.content_hash(): p.sim.t_max for p in problems}
     by_problem: dict[str, list[dict]] = {h: [] for h in ids}
     for r in records:
         by_problem.setdefault(r["problem_hash"], []).append(r)
-    draw_args = []
+    tasks = []
     for p in problems:
         h = p.content_hash()
         recs = by_problem[h]
-        file = recs[0]["problem_file"] if recs else str(p.path)
-        overrides = recs[0].get("overrides", {}) if recs else {}
-        draw_args.append((file, overrides, [(r["controller"], colors[r["controller"]], r["status"], r["key"])
-                                            for r in recs], str(out), str(fig_root / ids[h])))
-    drawn = _draw_all(draw_args, default_jobs() if jobs is None else jobs)
+        overrides = recs[0].get("overrides") if recs else {}
+        tasks.append({"key": h, "problem_path": recs[0]["problem_file"] if recs else str(p.path),
+                      "overrides": json.loads(overrides) if isinstance(overrides, str) else (overrides or {}),
+                      "runs": [(r["controller"], colors[r["controller"]], r["status"], r["key"]) for r in recs],
+                      "out": str(out), "folder": str(fig_root / ids[h])})
+    figures, draw_errors = draw_all(tasks, default_jobs() if jobs is None else jobs, start_method())
     sections = []
-    for p, paths in zip(problems, drawn, strict=True):
+    for p in problems:
         h = p.content_hash()
         recs = by_problem[h]
-        figures = []
-        for kind, path in paths.items():
+        figs = []
+        for kind, path in figures.get(h, {}).items():
             with Image.open(path) as im:
                 w, hgt = im.size
-            figures.append((FIGURE_TITLES[kind], path.relative_to(out).as_posix(), w, hgt))
-        sections.append({"name": p.name, "anchor": ids[h], "description": p.description, "tags": p.tags,
-                         "file": str(p.path) if p.path else "", "figures": figures,
+            figs.append((FIGURE_TITLES[kind], path.relative_to(out).as_posix(), w, hgt))
+        description = p.description + (f" [{draw_errors[h]}]" if h in draw_errors else "")
+        sections.append({"name": p.name, "anchor": ids[h], "description": description, "tags": p.tags,
+                         "file": str(p.path) if p.path else "", "figures": figs,
                          "table": runs_table(recs, title=f"Runs of {p.name}")})
-    summary = summary_tables(records, controllers, t_max)
+    summary = summary_tables(pd.DataFrame(records) if records else _empty_frame(), controllers)
     runs = [runs_table(records), failures_table(records)]
     meta = metadata(settings)
     title = title or f"vservo comparison: {settings.get('suite', '')}".rstrip(": ")
@@ -206,7 +208,6 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
     return files
 
 
-def tables_of(records: list[dict], problems: list[Problem], controllers: list[str]) -> list[Table]:
-    """Every table of a report (summary, status counts, runs, failures), for programmatic use."""
-    t_max = {p.content_hash(): p.sim.t_max for p in problems}
-    return [*summary_tables(records, controllers, t_max), runs_table(records), failures_table(records)]
+def _empty_frame() -> pd.DataFrame:
+    return pd.DataFrame(columns=["controller", "status", "converged", "time_to_converge_s", "t_max"])
+

@@ -13,6 +13,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from ..cli import parse_param
     from ..controllers import available_controllers
     from ..suites import suite_files
+    from ..sweep.paths import output_dir
+    from ..sweep.spec import suite_overrides
     from . import compare
     from .compare import parse_controller_params
 
@@ -20,7 +22,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         raise ProblemError(None, "--suite", "give either --suite NAME or problem files, not both")
     if not args.suite and not args.problems:
         raise ProblemError(None, "--suite", "expected --suite NAME or one or more problem files / folders")
-    files = suite_files(args.suite) if args.suite else list(args.problems)
+    files: list = list(args.problems)
+    if args.suite:
+        own = suite_overrides(args.suite)  # the suite's own settings, per problem file
+        files = [(f, own.get(f.resolve(), {})) for f in suite_files(args.suite)]
     if not files:
         raise ProblemError(None, "--suite", f"suite {args.suite!r} has no problem files yet")
     if args.controllers:
@@ -38,12 +43,19 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.jobs is not None and args.jobs < 1:
         raise ParameterError("compare", "--jobs", f"expected an integer >= 1, got {args.jobs}")
     out = Path(args.out) if args.out else Path("reports") / (args.suite or "compare")
+    output_dir(out, "--out", create=False)  # a bad path fails before anything runs
     result = compare(files, controllers, params, out, rerun=args.rerun, jobs=args.jobs, overrides=overrides,
                      progress=not args.no_progress, suite=args.suite)
-    failed = sum(r["status"] == "error" for r in result.records)
+    raised = sum(r["status"] == "error" for r in result.records)
+    lost = sum(r["status"] == "failed" for r in result.records)
     print(f"{len(result.records)} runs ({len(result.ran)} run now, {len(result.reused)} reused) in "
           f"{result.wall_time_s:.1f} s; report: {out / 'index.html'}"
-          + (f"; {failed} run(s) raised (status 'error')" if failed else ""), file=sys.stderr)
+          + (f"; {raised} run(s) raised (status 'error')" if raised else "")
+          + (f"; {lost} run(s) lost by the harness (status 'failed': run the same command again to retry them)"
+             if lost else ""), file=sys.stderr)
+    if result.timing.get("loaded"):
+        print(f"note: the machine was loaded while the step times were measured (other processes kept "
+              f"{result.timing['others_cores']:.2f} cores busy): they are inflated", file=sys.stderr)
     return 0
 
 
@@ -59,7 +71,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--param", "-p", action="append", metavar="CONTROLLER.KEY=VALUE",
                    help="a controller parameter, value parsed as TOML (repeatable)")
     p.add_argument("--out", "-o", help="output folder (default: reports/<suite> or reports/compare)")
-    p.add_argument("--rerun", action="store_true", help="run every cell again, ignoring finished results")
+    p.add_argument("--rerun", action="store_true",
+                   help="run every cell again and re-time the controllers, ignoring finished results")
     p.add_argument("--jobs", "-j", type=int, help="worker processes (default: min(2, CPU count))")
     p.add_argument("--t-max", type=float, help="override every problem's sim.t_max (s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -17,18 +17,23 @@ from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
-import numpy as np
+import pandas as pd
 
-from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
-from ..trajectory import STATUSES
-from .compare import ERROR_STATUS
+from ..sweep.summary import (
+    ALL_STATUSES,
+    NO_METRICS,
+    PENALTY_FACTOR,
+    STEP_SHIFT_US,
+    TIME_SHIFT_S,
+    controller_table,
+    shifted_geometric_mean,
+)
 
-PENALTY_FACTOR = 2.0  # a run that did not succeed counts as PENALTY_FACTOR * t_max in time to converge
-TIME_SHIFT_S = 1.0  # shift of the geometric mean of times to converge
-STEP_SHIFT_US = 10.0  # shift of the geometric mean of step times
+__all__ = ["ALL_STATUSES", "PENALTY_FACTOR", "Table", "failures_table", "metadata", "runs_table",
+           "shifted_geometric_mean", "summary_tables"]
+
 PACKAGES = ("numpy", "scipy", "pin", "example-robot-data-loaders", "casadi", "qpsolvers", "osqp", "daqp",
             "proxsuite", "clarabel", "matplotlib", "pandas", "tqdm")
-ALL_STATUSES = (*STATUSES, ERROR_STATUS)
 
 
 @dataclass
@@ -40,14 +45,6 @@ class Table:
     rows: list[list[str]]
     row_classes: list[str] = field(default_factory=list)
     note: str = ""
-
-
-def shifted_geometric_mean(values: list[float] | np.ndarray, shift: float) -> float:
-    """exp(mean(log(x + shift))) - shift: a mean of ratios that small values cannot dominate."""
-    x = np.asarray(values, dtype=float)
-    if x.size == 0:
-        return math.nan
-    return float(np.exp(np.mean(np.log(x + shift))) - shift)
 
 
 def fmt(x: Any, digits: int = 3) -> str:
@@ -68,88 +65,95 @@ def succeeded(rec: dict) -> bool:
     return bool(rec.get("converged"))
 
 
-def violations(rec: dict) -> dict[str, bool]:
-    """Which bounds a run violated beyond the numerical tolerance of the metrics contract."""
-    if rec["status"] == ERROR_STATUS:
-        return {"visibility": False, "retreat": False, "joints": False}
-    return {"visibility": (rec["visibility_violation_px"] or 0.0) > MARGIN_TOL_PX,
-            "retreat": (rec["retreat_violation_m"] or 0.0) > RETREAT_TOL_M,
-            "joints": (rec["joint_limit_violation_rad"] or 0.0) > JOINT_TOL_RAD}
+# Plant and perception metrics (DESIGN §4): (summary column, summary title, runs-table title, record key, digits).
+PLANT_COLUMNS = (
+    ("peak_velocity_ratio_max", "peak velocity / limit, max", "peak velocity / limit", "peak_velocity_ratio", 2),
+    ("peak_acceleration_ratio_max", "peak accel. / limit, max", "peak accel. / limit", "peak_acceleration_ratio", 2),
+    ("peak_speed_m_s_max", "peak speed, max (m/s)", "peak speed (m/s)", "peak_speed_m_s", 3),
+    ("peak_angular_speed_rad_s_max", "peak angular speed, max (rad/s)", "peak angular speed (rad/s)",
+     "peak_angular_speed_rad_s", 3),
+    ("saturated_fraction_mean", "saturated steps, mean (%)", "saturated steps (%)", "saturated_fraction", 1),
+    ("detection_error_px_p99_max", "detection error p99, max (px)", "detection error p99 (px)",
+     "detection_error_px_p99", 2),
+    ("frames_missing_sum", "frames missing, total", "frames missing", "frames_missing", 0),
+)
 
 
-def penalised_time(rec: dict, t_max: float) -> float:
-    """Time to converge of a successful run, else the penalty time."""
-    if succeeded(rec) and rec.get("time_to_converge_s") is not None:
-        return float(rec["time_to_converge_s"])
-    return PENALTY_FACTOR * t_max
+def _plant_cell(value: Any, key: str, digits: int) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "—"
+    if key.startswith("saturated_fraction"):
+        return fmt(100.0 * float(value), digits)
+    if digits == 0:
+        return str(int(value))
+    return fmt(float(value), digits)
 
 
-def controller_summary(records: list[dict], controllers: list[str], t_max: dict[str, float]) -> dict[str, dict]:
-    """Per controller: counts, success rate, violation counts and the shifted geometric means."""
-    out: dict[str, dict] = {}
-    for c in controllers:
-        recs = [r for r in records if r["controller"] == c]
-        times = [penalised_time(r, t_max[r["problem_hash"]]) for r in recs]
-        steps = [r["step_time_us"]["median"] for r in recs
-                 if r["status"] != ERROR_STATUS and r.get("steps") and r.get("step_time_us")]
-        v = [violations(r) for r in recs]
-        out[c] = {
-            "runs": len(recs), "success": sum(succeeded(r) for r in recs),
-            "status": {s: sum(r["status"] == s for r in recs) for s in ALL_STATUSES},
-            "visibility": sum(x["visibility"] for x in v), "retreat": sum(x["retreat"] for x in v),
-            "joints": sum(x["joints"] for x in v),
-            "sgm_time_s": shifted_geometric_mean(times, TIME_SHIFT_S),
-            "sgm_step_us": shifted_geometric_mean(steps, STEP_SHIFT_US) if steps else math.nan,
-        }
-    for key in ("sgm_time_s", "sgm_step_us"):
-        vals = [s[key] for s in out.values() if math.isfinite(s[key])]
-        best = min(vals) if vals else math.nan
-        for s in out.values():
-            s[key + "_norm"] = s[key] / best if math.isfinite(s[key]) and best > 0 else math.nan
-    return out
+def step_column(df: pd.DataFrame) -> str:
+    """The step-time column the report ranks by: the single-process pass's, else the runs' own."""
+    return "bench_step_us_median" if "bench_step_us_median" in df and df["bench_step_us_median"].notna().any() \
+        else "step_time_us_median"
 
 
-def summary_tables(records: list[dict], controllers: list[str], t_max: dict[str, float]) -> list[Table]:
-    """The per-controller summary and the status counts."""
-    summ = controller_summary(records, controllers, t_max)
+def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
+    """The per-controller summary and the status counts, from the results table."""
+    steps = step_column(df)
+    summ = controller_table(df, controllers, step_column=steps)
     rows, counts = [], []
+    statuses = [s for s in ALL_STATUSES if s not in NO_METRICS[1:] or (df["status"] == s).any()]
     for c in controllers:
-        s = summ[c]
-        rate = 100.0 * s["success"] / s["runs"] if s["runs"] else math.nan
-        rows.append([c, f"{s['success']}/{s['runs']}", fmt(rate, 1), str(s["visibility"]), str(s["retreat"]),
-                     str(s["joints"]), fmt(s["sgm_time_s"], 2), fmt(s["sgm_time_s_norm"], 2),
-                     fmt(s["sgm_step_us"], 1), fmt(s["sgm_step_us_norm"], 2)])
-        counts.append([c, *(str(s["status"][st]) for st in ALL_STATUSES)])
+        s = summ.loc[c]
+        rate = 100.0 * s["success_rate"] if s["runs"] else math.nan
+        rows.append([c, f"{int(s['success'])}/{int(s['runs'])}", fmt(rate, 1), str(int(s["visibility_violations"])),
+                     str(int(s["retreat_violations"])), str(int(s["joint_violations"])), fmt(s["sgm_time_s"], 2),
+                     fmt(s["sgm_time_s_norm"], 2), fmt(s["sgm_step_us"], 1), fmt(s["sgm_step_us_norm"], 2),
+                     *(_plant_cell(s[col], col, d) for col, _, _, _, d in PLANT_COLUMNS)])
+        counts.append([c, *(str(int(s.get(f"n_{st}", 0))) for st in statuses)])
+    timed = ("the single-process timing pass's median step time of each run" if steps.startswith("bench")
+             else "each run's median controller compute time inside the closed loop")
     note = (f"success = converged with every [limits] bound respected; time to converge: shifted geometric mean "
             f"(shift {TIME_SHIFT_S:g} s) over all runs, a run that did not succeed counting as "
-            f"{PENALTY_FACTOR:g} x its t_max; step time: shifted geometric mean (shift {STEP_SHIFT_US:g} us) of each "
-            "run's median controller compute time; 'norm.' = ratio to the best controller (1.00 = best).")
+            f"{PENALTY_FACTOR:g} x its t_max; step time: shifted geometric mean (shift {STEP_SHIFT_US:g} us) of "
+            f"{timed}; 'norm.' = ratio to the best controller (1.00 = best). Peak ratios: the largest commanded "
+            "velocity (acceleration) component over its limit, above 1 the robot was asked for more than it can "
+            "do; saturated steps: the share of steps in which the plant scaled the command down; '—': not "
+            "measured (no limit, or ideal perception).")
     return [
         Table("Summary per controller",
               ["controller", "success", "success rate (%)", "visibility violations", "retreat violations",
                "joint-limit violations", "time to converge, sgm (s)", "time norm.", "step time, sgm (us)",
-               "step time norm."], rows, note=note),
-        Table("Run status counts per controller", ["controller", *ALL_STATUSES], counts,
+               "step time norm.", *(t for _, t, _, _, _ in PLANT_COLUMNS)], rows, note=note),
+        Table("Run status counts per controller", ["controller", *statuses], counts,
               note="status: how each run ended (metrics contract); 'error': the run raised before or outside "
-                   "the controller's steps (see the run's message)."),
+                   "the controller's steps (see the run's message); 'failed': the harness lost the run (its "
+                   "worker died on every attempt), a plain rerun runs it again."),
     ]
 
 
 RUN_COLUMNS = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
                "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)",
                "visibility violation (px)", "retreat violation (m)", "joint violation (rad)",
-               "step median (us)", "step p99 (us)"]
+               *(t for _, _, t, _, _ in PLANT_COLUMNS), "step median (us)", "step spread (%)"]
+
+
+def step_cells(rec: dict) -> list[str]:
+    """Median step time and the spread of the timing passes' medians (range / median, %)."""
+    med = rec.get("bench_step_us_median")
+    if med is None:  # not timed: the closed-loop figure, no spread
+        return [fmt(rec.get("step_time_us_median"), 1), "—"]
+    lo, hi = rec.get("bench_step_us_min"), rec.get("bench_step_us_max")
+    spread = 100.0 * (hi - lo) / med if lo is not None and hi is not None and med > 0 else None
+    return [fmt(med, 1), fmt(spread, 1)]
 
 
 def run_row(rec: dict) -> list[str]:
     """One run as a table row (RUN_COLUMNS)."""
-    st = rec.get("step_time_us") or {}
     return [rec["problem"], rec["controller"], rec["status"], "yes" if succeeded(rec) else "no",
             fmt(rec.get("time_to_converge_s"), 2), fmt(rec.get("final_error_px"), 2),
             fmt(rec.get("max_retreat_m"), 4), fmt(rec.get("min_image_margin_px"), 1),
             fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("visibility_violation_px"), 2),
             fmt(rec.get("retreat_violation_m"), 4), fmt(rec.get("joint_limit_violation_rad"), 4),
-            fmt(st.get("median"), 1), fmt(st.get("p99"), 1)]
+            *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in PLANT_COLUMNS), *step_cells(rec)]
 
 
 def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller") -> Table:
@@ -157,14 +161,18 @@ def runs_table(records: list[dict], title: str = "Runs: one row per problem and 
     return Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
                  ["ok" if succeeded(r) else "fail" for r in records],
                  note="joint-limit margin: smallest distance of any joint to the model's limits over the run "
-                      "(— for the free camera); violations: how far a [limits] bound was exceeded (0 if never).")
+                      "(— for the free camera); violations: how far a [limits] bound was exceeded (0 if never); "
+                      "step median: the controller's step time in the single-process timing pass (median of the "
+                      "passes' medians), spread: the range of the passes' medians over their median.")
 
 
 def failures_table(records: list[dict]) -> Table:
     """The message of every run that ended in a failure status or an error."""
-    rows = [[r["problem"], r["controller"], r["status"], (r.get("message") or "").splitlines()[0][:200]
-             if r.get("message") else ""]
-            for r in records if r["status"] not in ("converged", "timeout")]
+    rows = []
+    for r in records:
+        if r["status"] not in ("converged", "timeout"):
+            text = r.get("message") or r.get("error") or ""
+            rows.append([r["problem"], r["controller"], r["status"], text.splitlines()[0][:200] if text else ""])
     return Table("Failed runs and their messages", ["problem", "controller", "status", "message"], rows,
                  ["fail"] * len(rows))
 

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from .paths import output_dir, output_file
 from .spec import SpecError
 
 
@@ -14,6 +15,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .spec import expand
 
     spec = load_spec(args.spec)
+    output_file(args.out, "--out", create_parents=True)
     if args.dry_run:
         runs = expand(spec)
         print(f"{spec.name}: {len(runs)} runs ({len(spec.problems)} problem(s) x {len(spec.controllers)} "
@@ -31,6 +33,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"{spec.name}: {s['runs']} runs, {s['skipped']} already in {args.out}, ran {s['ran']} on {s['executor']} "
           f"in {s['wall_s']:.1f} s ({rate:.2f} runs/s): {s['converged']} converged, {s['errors']} error(s), "
           f"{s['failed']} failed")
+    if s["claimed_elsewhere"]:
+        print(f"{s['claimed_elsewhere']} run(s) were being run by another sweep process on {args.out} and were "
+              "left to it; run the same command again once it has finished to collect them", file=sys.stderr)
     return 0
 
 
@@ -41,6 +46,7 @@ def _cmd_summary(args: argparse.Namespace) -> int:
     df = read_results(_results(args.results))
     out = Path(args.out) if args.out else Path(args.results).with_suffix("").with_name(
         Path(args.results).stem + "-summary")
+    output_dir(out, "--out")
     index = write_summary(df, out, title=Path(args.results).stem)
     print(controller_table(df).to_string())
     print(f"summary of {len(df)} runs written to {index}")
@@ -50,6 +56,7 @@ def _cmd_summary(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from .export import export
 
+    output_file(args.output, "--output")
     n = export(_results(args.results), args.output, args.format)
     print(f"{n} runs written to {args.output}")
     return 0
@@ -73,7 +80,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="local process pool (default) or dask.distributed")
     r.add_argument("--workers", "-j", type=int, help="worker processes (default: the core count)")
     r.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="Dask scheduler (default: start a local cluster)")
-    r.add_argument("--retry-failed", action="store_true", help="run again the runs stored as error or failed")
+    r.add_argument("--retry-failed", action="store_true",
+                   help="also run again the runs stored as error (runs that raised); runs the harness failed "
+                        "(status failed: a worker died) are always run again")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--dry-run", action="store_true", help="validate the spec and count its runs, run nothing")
     r.set_defaults(func=_cmd_run)

@@ -26,14 +26,18 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..errors import VservoError
-from .spec import SpecError, data_hash
+from ..problem import Problem, load_problem, problem_from_dict
+from .spec import SpecError
 from .store import ERROR_STATUS, FAILED_STATUS
 
 Task = dict[str, Any]
 Result = dict[str, Any]
 RunFunction = Callable[[Task], Result]
 OnResult = Callable[[Result], None]
+Claim = Callable[[Task], bool]
 MAX_ATTEMPTS = 2  # a run whose worker died is retried once
 STARTUP_TIMEOUT_S = 300.0
 _READY = "vservo-sweep-worker-ready"
@@ -49,27 +53,52 @@ def _worker_name() -> str:
         return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _load(task: Task) -> Any:
-    """The task's problem: from its file, or (a cluster worker without the sweep's files) from the text
-    the sweep process read."""
-    from .. import load_problem
-
+def _load(task: Task) -> Problem:
+    """The task's problem with its overrides: from its file, or (a cluster worker without the sweep's
+    files) from the text the sweep process read."""
     path = Path(task["problem_path"])
     if path.is_file() or not task.get("problem_text"):
         return load_problem(path, task["overrides"] or None)
-    from ..problem import apply_overrides, problem_from_dict, validate_structure
+    problem = problem_from_dict(tomllib.loads(task["problem_text"]), path)
+    return problem.with_overrides(task["overrides"]) if task["overrides"] else problem
 
-    data = tomllib.loads(task["problem_text"])
-    if task["overrides"]:
-        validate_structure(data, str(path))
-        data = apply_overrides(data, task["overrides"], str(path))
-    return problem_from_dict(data, path)
+
+def min_joint_margin(problem: Problem, q: np.ndarray) -> float | None:
+    """Smallest distance (rad) of any bounded joint to the model's position limits over a run (None: no joints)."""
+    iq, _ = problem.robot.bounded_joints
+    if iq.size == 0 or len(q) == 0:
+        return None
+    lo, hi = problem.robot.position_lower[iq], problem.robot.position_upper[iq]
+    qq = q[:, iq]
+    return float(np.min(np.minimum(qq - lo, hi - qq)))
+
+
+def trajectory_path(folder: str | Path, key: str) -> Path:
+    """The compact trajectory file of a run (written when the task names a ``trajectory_dir``)."""
+    return Path(folder) / f"{key}.npz"
+
+
+def save_compact(path: Path, traj: Any) -> None:
+    """What a report's figures need, in float32 where precision does not matter; written atomically."""
+    problem = traj.problem
+    iq, _ = problem.robot.bounded_joints
+    names = problem.robot.joint_names()
+    tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}.npz")
+    np.savez_compressed(
+        tmp, t=traj.t, pixels=traj.pixels.astype(np.float32), error_px=traj.error_px.astype(np.float32),
+        camera_position=traj.camera_position.astype(np.float32), retreat_m=traj.retreat_m.astype(np.float32),
+        twist=traj.twist.astype(np.float32), q=traj.q[:, iq].astype(np.float32), joint_index=iq,
+        joint_names=np.array([names[i] if i < len(names) else str(i) for i in iq]),
+        step_time_us=traj.step_time_us.astype(np.float32))
+    tmp.replace(path)
 
 
 def execute_run(task: Task) -> Result:
     """Run one task (in a worker): load the problem with its overrides, build the controller, simulate.
 
-    Never raises for the run's own failure: an exception becomes ``status = "error"`` with its text.
+    With ``task["trajectory_dir"]`` the compact trajectory is written there (before the result is
+    returned, so a stored result always has its file). Never raises for the run's own failure: an
+    exception becomes ``status = "error"`` with its text.
     """
     from .. import make_controller, simulate
 
@@ -77,7 +106,7 @@ def execute_run(task: Task) -> Result:
     out: Result = {"key": task["key"], "worker": _worker_name()}
     try:
         problem = _load(task)
-        if task.get("problem_hash") and data_hash(problem.data) != task["problem_hash"]:
+        if task.get("problem_hash") and problem.content_hash() != task["problem_hash"]:
             # The run key names the content the sweep validated: never store another content's result under it.
             raise VservoError(f"{task['problem_path']}: the problem file changed since the sweep started; "
                               "run the sweep again")
@@ -85,10 +114,15 @@ def execute_run(task: Task) -> Result:
         traj = simulate(problem, controller)
         metrics = traj.metrics.to_dict()
         out.update(status=metrics["status"], metrics=metrics,
-                   error=traj.message or None if metrics["status"] == "solver_failed" else None)
+                   error=traj.message or None if metrics["status"] == "solver_failed" else None,
+                   message=traj.message or None, t_max=problem.sim.t_max,
+                   min_joint_margin_rad=min_joint_margin(problem, traj.q))
+        if task.get("trajectory_dir"):
+            save_compact(trajectory_path(task["trajectory_dir"], task["key"]), traj)
     except Exception as exc:  # noqa: BLE001 (recorded with the run, the sweep goes on)
         tb = traceback.format_exc(limit=6)
-        out.update(status=ERROR_STATUS, metrics=None, error=f"{type(exc).__name__}: {exc}\n{tb}")
+        out.update(status=ERROR_STATUS, metrics=None, error=f"{type(exc).__name__}: {exc}\n{tb}",
+                   message=f"{type(exc).__name__}: {exc}")
     out["wall_time_s"] = time.perf_counter() - t0
     return out
 
@@ -99,6 +133,7 @@ def execute_batch(run_function: RunFunction, tasks: list[Task]) -> list[Result]:
 
 
 def failed_result(task: Task, message: str, attempts: int) -> Result:
+    """The result of a task the harness could not run (its worker died): status ``failed``."""
     return {"key": task["key"], "status": FAILED_STATUS, "metrics": None, "error": message, "worker": None,
             "wall_time_s": None, "attempts": attempts}
 
@@ -138,7 +173,9 @@ class LocalExecutor:
 
     workers: int | None = None
     run_function: RunFunction = execute_run
-    start_method: str = "spawn"  # a clean interpreter per worker (no inherited threads or solver state)
+    # spawn: a clean interpreter per worker (no inherited threads or solver state); fork (where the
+    # platform has it) starts faster and keeps controllers registered at run time (plug-ins, tests).
+    start_method: str = "spawn"
     slots: list[_Slot] = field(default_factory=list, init=False)
 
     @property
@@ -169,8 +206,12 @@ class LocalExecutor:
                           f"'{self.start_method}' start method the main module must be importable (run the sweep "
                           "from a script file or `vservo sweep run`, not from stdin)")
 
-    def run(self, tasks: list[Task], on_result: OnResult) -> None:
-        """Execute ``tasks``; ``on_result`` is called in this process once per task."""
+    def run(self, tasks: list[Task], on_result: OnResult, claim: Claim | None = None) -> None:
+        """Execute ``tasks``; ``on_result`` is called in this process once per task that ran.
+
+        ``claim(task)``, when given, is asked just before a task starts; a task it refuses (another
+        process took it) is skipped.
+        """
         if not tasks:
             return
         queue: deque[Task] = deque(tasks)
@@ -182,10 +223,13 @@ class LocalExecutor:
                 self._await_ready(slot)
             while True:
                 for slot in self.slots:
-                    if slot.task is None and queue:
-                        slot.task = queue.popleft()
-                        attempts[slot.task["key"]] = attempts.get(slot.task["key"], 0) + 1
-                        slot.conn.send(slot.task)
+                    while slot.task is None and queue:
+                        task = queue.popleft()
+                        if task["key"] not in attempts and claim is not None and not claim(task):
+                            continue
+                        slot.task = task
+                        attempts[task["key"]] = attempts.get(task["key"], 0) + 1
+                        slot.conn.send(task)
                 busy = [s for s in self.slots if s.task is not None]
                 if not busy:
                     break
@@ -331,9 +375,8 @@ class DaskExecutor:
                                 deliver(failed_result(task, f"dask worker died on each of {n} attempts ({exc})", n))
                         pending.extendleft(reversed(retry))
                     else:
-                        for task in batch:
-                            deliver({**failed_result(task, f"{type(exc).__name__}: {exc}", 1),
-                                     "status": ERROR_STATUS})
+                        for task in batch:  # the harness failed (not the run): a plain rerun retries it
+                            deliver(failed_result(task, f"{type(exc).__name__}: {exc}", 1))
                 else:  # cancelled (e.g. the scheduler restarted): record nothing, a rerun does it
                     fut.release()
                     continue
@@ -352,14 +395,15 @@ class DaskExecutor:
 
 
 def make_executor(kind: str = "local", workers: int | None = None, scheduler: str | None = None,
-                  run_function: RunFunction = execute_run) -> LocalExecutor | DaskExecutor:
+                  run_function: RunFunction = execute_run, start_method: str = "spawn"
+                  ) -> LocalExecutor | DaskExecutor:
     """``local`` or ``dask`` (``scheduler``: address of an existing cluster; default a local one)."""
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise SpecError(ARGS, "workers", f"expected an integer >= 1, got {workers!r}")
     if kind == "local":
         if scheduler:
             raise SpecError(ARGS, "scheduler", "only with the dask executor")
-        return LocalExecutor(workers=workers, run_function=run_function)
+        return LocalExecutor(workers=workers, run_function=run_function, start_method=start_method)
     if kind == "dask":
         if scheduler is not None and "://" not in scheduler and ":" not in scheduler:
             raise SpecError(ARGS, "scheduler", f"expected an address like tcp://HOST:PORT, got {scheduler!r}")

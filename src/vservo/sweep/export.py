@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from .paths import output_file
 from .spec import SpecError
 from .store import read_results
 
@@ -27,9 +28,8 @@ def export(results: str | Path, output: str | Path, fmt: str) -> int:
     """Write every run of ``results`` to ``output`` as ``csv`` or ``parquet``; returns the row count."""
     if fmt not in FORMATS:
         raise SpecError("sweep arguments", "format", f"expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    output = output_file(output, "--output")  # its folder must exist: never created here
     df = flat_table(read_results(results))
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "csv":
         df.to_csv(output, index=False)
     else:

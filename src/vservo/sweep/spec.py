@@ -20,9 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from ..controllers import available_controllers
+from ..controllers import available_controllers, make_controller
 from ..errors import ParameterError, ProblemError
-from ..problem import Problem, apply_overrides, key_kind, load_problem, read_toml
+from ..fingerprint import code_fingerprint
+from ..problem import Problem, check_value, key_kind, load_problem, read_toml
+from ..suites import SUITES, suite_files
 
 CONTROLLER_PREFIX = "controller."
 SWEEP_KEYS = {"name": "a string", "description": "a string", "problems": "a list of globs or suite names",
@@ -37,15 +39,17 @@ class SpecError(ProblemError):
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One closed-loop run of a sweep: a problem with overrides, a controller with parameters."""
+    """One closed-loop run of a sweep (or a comparison): a problem with overrides, a controller with
+    parameters. ``key`` (:func:`run_key`) names the problem's content, the controller, every parameter and
+    the code, so a result is reused only by the same run of the same code."""
 
-    key: str  # stable run key: hash of the problem's content, the controller and its parameters
+    key: str
     problem_path: str
     problem: str  # the problem's name
-    problem_hash: str
+    problem_hash: str  # Problem.content_hash() after the overrides
     controller: str
     params: dict[str, Any]  # every controller parameter (defaults filled in)
-    overrides: dict[str, Any]  # problem overrides (dotted keys)
+    overrides: dict[str, Any]  # every problem override applied to the file (dotted keys)
     varied: dict[str, Any]  # the varied keys that apply to this run, with their values
 
     def task(self, with_text: bool = False) -> dict[str, Any]:
@@ -60,7 +64,12 @@ class RunSpec:
 
 @dataclass
 class SweepSpec:
-    """A parsed, validated sweep specification."""
+    """A parsed, validated sweep specification.
+
+    A comparison report is a sweep without varied keys: its ``controller_params`` fix parameters per
+    controller, ``overrides`` fix problem keys for every problem, and ``problem_overrides`` per problem
+    file (a suite's own settings). Varied keys win over fixed overrides, which win over a problem's own.
+    """
 
     name: str
     path: Path | None
@@ -71,13 +80,22 @@ class SweepSpec:
     random_seed: int = 0
     random: dict[str, dict[str, Any]] = field(default_factory=dict)  # key -> {"uniform": [a, b]} | {"choice": [...]}
     description: str = ""
-    # The problems as loaded during validation: expansion hashes exactly what was validated.
+    overrides: dict[str, Any] = field(default_factory=dict)
+    problem_overrides: dict[Path, dict[str, Any]] = field(default_factory=dict)
+    controller_params: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # The problems as loaded during validation (fixed overrides applied; then per override set):
+    # expansion hashes exactly what was validated.
     loaded: dict[Path, Problem] = field(default_factory=dict, repr=False, compare=False)
+    built: dict[tuple[Path, str], Problem] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def varied_keys(self) -> list[str]:
         """Grid keys, then random keys (a key may appear in both: the random draw wins)."""
         return list(dict.fromkeys([*self.grid, *self.random]))
+
+    def fixed_overrides(self, path: Path) -> dict[str, Any]:
+        """The overrides every run of one problem file gets: the problem's own, then the sweep's."""
+        return {**self.problem_overrides.get(path, {}), **self.overrides}
 
 
 # --- parsing ------------------------------------------------------------------------------------
@@ -108,7 +126,8 @@ def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: s
     desc = sw.get("description", "")
     if not isinstance(desc, str):
         raise SpecError(file, "sweep.description", f"expected a string, got {desc!r}")
-    problems = resolve_problems(sw.get("problems"), base, file)
+    problem_overrides: dict[Path, dict[str, Any]] = {}
+    problems = resolve_problems(sw.get("problems"), base, file, problem_overrides)
     controllers = _controllers(sw.get("controllers"), file)
 
     grid_d = data.get("grid", {})
@@ -133,7 +152,8 @@ def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: s
         random = {k: _distribution(k, v, file) for k, v in rnd.items()}
 
     spec = SweepSpec(name=name, path=path, problems=problems, controllers=controllers, grid=grid,
-                     random_count=count, random_seed=seed, random=random, description=desc)
+                     random_count=count, random_seed=seed, random=random, description=desc,
+                     problem_overrides=problem_overrides)
     validate(spec, file)
     return spec
 
@@ -152,65 +172,44 @@ def _controllers(value: Any, file: str) -> list[str]:
     return list(value)
 
 
-def _suites() -> dict[str, Any] | None:
-    try:
-        from ..suites import SUITES  # type: ignore[import-not-found]  # written by the problem-library issue
-    except ImportError:
-        return None
-    return dict(SUITES)
-
-
-def _suite(name: str, base: Path, file: str) -> list[Path]:
-    """The files of a named suite, through ``vservo.suites.suite_files`` when it exists."""
-    try:
-        from ..suites import suite_files  # type: ignore[import-not-found]
-    except ImportError:
-        suites = _suites() or {}
-        return _suite_paths(suites[name], base)
+def _suite(name: str, file: str) -> list[Path]:
+    """The files of a named suite (``vservo.suites``)."""
     try:
         return list(suite_files(name))
     except ProblemError as exc:
         raise SpecError(file, "sweep.problems", f"suite {name!r}: {exc}") from None
 
 
-def _suite_paths(entry: Any, base: Path) -> list[Path]:
-    """Problem files of a suite entry: a path, a glob or a list of them (relative paths are tried against
-    the spec's folder, the current folder and the repository root)."""
-    items = entry if isinstance(entry, list | tuple | set | frozenset) else [entry]
-    if hasattr(entry, "problems"):
-        items = list(entry.problems)
-    elif callable(entry):
-        items = list(entry())
-    repo_root = Path(__file__).resolve().parents[3]
-    out: list[Path] = []
-    for item in items:
-        p = Path(item)
-        roots = [Path("/")] if p.is_absolute() else [base, Path.cwd(), repo_root, repo_root / "problems"]
-        for root in roots:
-            hits = sorted(Path(h) for h in glob.glob(str(root / p), recursive=True))
-            if hits:
-                out.extend(hits)
-                break
-    return out
+def suite_overrides(name: str) -> dict[Path, dict[str, Any]]:
+    """The problem overrides a suite carries, per (resolved) problem file: ``vservo.suites.suite_overrides``
+    where the suites define it (e.g. the standard suite's actuator limits), else none."""
+    from .. import suites
+
+    fn = getattr(suites, "suite_overrides", None)
+    if fn is None:
+        return {}
+    return {Path(p).resolve(): dict(ov) for p, ov in fn(name).items() if ov}
 
 
-def resolve_problems(value: Any, base: Path, file: str) -> list[Path]:
-    """``[sweep] problems``: globs relative to ``base``, or suite names from ``vservo.suites.SUITES``."""
+def resolve_problems(value: Any, base: Path, file: str,
+                     overrides: dict[Path, dict[str, Any]] | None = None) -> list[Path]:
+    """``[sweep] problems``: globs relative to ``base``, or suite names (``vservo problems`` lists them)."""
     if isinstance(value, str):
         value = [value]
     if not isinstance(value, list) or not value or not all(isinstance(p, str) for p in value):
         raise SpecError(file, "sweep.problems", f"expected a non-empty list of globs or suite names, got {value!r}")
-    suites = _suites()
     paths: list[Path] = []
     for item in value:
         pattern = Path(item) if Path(item).is_absolute() else base / item
         hits = [Path(h) for h in sorted(glob.glob(str(pattern), recursive=True))]
         hits = [h for h in hits if h.is_file()] + [p for h in hits if h.is_dir() for p in sorted(h.rglob("*.toml"))]
-        if not hits and suites is not None and item in suites:
-            hits = _suite(item, base, file)
+        if not hits and item in SUITES:
+            hits = _suite(item, file)
+            if overrides is not None:
+                overrides.update(suite_overrides(item))
         if not hits:
-            hint = f"; suites: {', '.join(suites)}" if suites else ""
-            raise SpecError(file, "sweep.problems", f"{item!r} matches no problem file (relative to {base}){hint}")
+            raise SpecError(file, "sweep.problems", f"{item!r} matches no problem file (relative to {base}); "
+                                                    f"suites: {', '.join(SUITES)}")
         paths.extend(hits)
     unique = list(dict.fromkeys(p.resolve() for p in paths))
     return unique
@@ -279,6 +278,10 @@ def _candidate_values(spec: SweepSpec, key: str) -> list[Any]:
 def validate(spec: SweepSpec, file: str) -> None:
     """Check every varied key and value, and that every problem loads with every override combination."""
     classes = available_controllers()
+    for c, params in spec.controller_params.items():
+        make_controller(c, **params)  # ParameterError names the controller and the key
+    for key, v in spec.overrides.items():
+        check_value(key, v, file)
     for key in spec.varied_keys:
         section = "grid" if key in spec.grid else "random"
         if key.startswith(CONTROLLER_PREFIX):
@@ -290,7 +293,7 @@ def validate(spec: SweepSpec, file: str) -> None:
             for c in having:
                 for v in _candidate_values(spec, key):
                     try:
-                        classes[c].param_spec()[pname].coerce(c, pname, v)
+                        make_controller(c, **{**spec.controller_params.get(c, {}), pname: v})
                     except ParameterError as exc:
                         raise SpecError(file, f"{section}.{key}", str(exc)) from None
         else:
@@ -299,7 +302,7 @@ def validate(spec: SweepSpec, file: str) -> None:
                                                           "limits.retreat_max_m) nor controller.<parameter>")
             for v in _candidate_values(spec, key):
                 try:
-                    apply_overrides({}, {key: v}, file)
+                    check_value(key, v, file)
                 except ProblemError as exc:
                     raise SpecError(file, f"{section}.{key}", exc.detail) from None
     # Combinations can still be invalid (e.g. sim.dt > sim.t_max): build each problem with them.
@@ -307,23 +310,29 @@ def validate(spec: SweepSpec, file: str) -> None:
     combos = _problem_override_sets(spec, problem_keys)
     for path in spec.problems:
         try:
-            base = load_problem(path)
+            base = load_problem(path, spec.fixed_overrides(path) or None)
         except ProblemError as exc:
+            if spec.path is None:  # no spec file (a comparison): the problem's own error
+                raise
             raise SpecError(file, "sweep.problems", f"problem file does not load: {exc}") from None
         spec.loaded[path] = base
         for ov in combos:
             try:
-                base.with_overrides(ov)
+                spec.built[(path, _canon(ov))] = base.with_overrides(ov)
             except ProblemError as exc:
                 raise SpecError(file, ", ".join(ov) or None,
                                 f"invalid for problem {path} with {json.dumps(ov)}: {exc.detail}") from None
+
+
+def _canon(overrides: dict[str, Any]) -> str:
+    return json.dumps(overrides, sort_keys=True, default=str)
 
 
 def _problem_override_sets(spec: SweepSpec, keys: list[str]) -> list[dict[str, Any]]:
     if not keys:
         return []
     full = [{k: v for k, v in run.items() if k in keys} for run in _value_sets(spec)]
-    unique = list({json.dumps(o, sort_keys=True): o for o in full}.values())
+    unique = list({_canon(o): o for o in full}.values())
     if len(unique) <= MAX_FULL_VALIDATION:
         return unique
     return [{k: v} for k in keys for v in _candidate_values(spec, k)]
@@ -361,20 +370,16 @@ def _value_sets(spec: SweepSpec) -> list[dict[str, Any]]:
     return [{**g, **r} for g in grid_points(spec) for r in random_samples(spec)]
 
 
-def data_hash(data: dict[str, Any]) -> str:
-    """Hash of a problem's validated contents (the same text as ``Problem.content_hash``)."""
-    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def run_key(problem_hash: str, controller: str, params: dict[str, Any]) -> str:
-    """The stable key of a run: problem content (with overrides), controller, every parameter."""
-    text = json.dumps({"problem": problem_hash, "controller": controller, "params": params}, sort_keys=True,
-                      default=str)
+def run_key(problem_hash: str, controller: str, params: dict[str, Any], code: str | None = None) -> str:
+    """The stable key of a run: problem content (with overrides), controller, every parameter, and the
+    code that runs it (``code_fingerprint()`` by default): results of older code are never reused."""
+    text = json.dumps({"problem": problem_hash, "controller": controller, "params": params,
+                       "code": code if code is not None else code_fingerprint()}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
 def expand(spec: SweepSpec) -> list[RunSpec]:
-    """Every run of the sweep, in a stable order, without duplicates.
+    """Every run of the sweep, in a stable order (problems, value sets, controllers), without duplicates.
 
     A ``controller.<p>`` key applies only to the controllers that have ``p``; for the others the runs
     that differ only in that key are the same run (same key) and appear once.
@@ -383,20 +388,25 @@ def expand(spec: SweepSpec) -> list[RunSpec]:
     values = _value_sets(spec)
     runs: dict[str, RunSpec] = {}
     for path in spec.problems:
-        base: Problem = spec.loaded.get(path) or load_problem(path)
+        fixed = spec.fixed_overrides(path)
+        base: Problem = spec.loaded.get(path) or load_problem(path, fixed or None)
         for vals in values:
-            overrides = {k: v for k, v in vals.items() if not k.startswith(CONTROLLER_PREFIX)}
-            data = apply_overrides(base.data, overrides, str(path)) if overrides else base.data
-            phash = data_hash(data)
+            varied_problem = {k: v for k, v in vals.items() if not k.startswith(CONTROLLER_PREFIX)}
+            problem = base
+            if varied_problem:
+                problem = spec.built.get((path, _canon(varied_problem))) or base.with_overrides(varied_problem)
+            phash = problem.content_hash()
             for c in spec.controllers:
                 pspec = classes[c].param_spec()
-                given = {k[len(CONTROLLER_PREFIX):]: v for k, v in vals.items()
-                         if k.startswith(CONTROLLER_PREFIX) and k[len(CONTROLLER_PREFIX):] in pspec}
-                params = {k: p.coerce(c, k, given.get(k, p.default)) for k, p in pspec.items()}
+                given = {**spec.controller_params.get(c, {}),
+                         **{k[len(CONTROLLER_PREFIX):]: v for k, v in vals.items()
+                            if k.startswith(CONTROLLER_PREFIX) and k[len(CONTROLLER_PREFIX):] in pspec}}
+                params = make_controller(c, **given).params
                 varied = {k: v for k, v in vals.items()
                           if not k.startswith(CONTROLLER_PREFIX) or k[len(CONTROLLER_PREFIX):] in pspec}
                 key = run_key(phash, c, params)
                 if key not in runs:
                     runs[key] = RunSpec(key=key, problem_path=str(path), problem=base.name, problem_hash=phash,
-                                        controller=c, params=params, overrides=overrides, varied=varied)
+                                        controller=c, params=params, overrides={**fixed, **varied_problem},
+                                        varied=varied)
     return list(runs.values())

@@ -15,6 +15,20 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
+from ..trajectory import STATUSES
+from .paths import slug
+from .store import ERROR_STATUS, FAILED_STATUS
+
+PENALTY_FACTOR = 2.0  # a run that did not succeed counts as PENALTY_FACTOR * t_max in time to converge
+TIME_SHIFT_S = 1.0  # shift of the geometric mean of times to converge
+STEP_SHIFT_US = 10.0  # shift of the geometric mean of step times
+NO_METRICS = (ERROR_STATUS, FAILED_STATUS)  # statuses of runs that produced no metrics
+ALL_STATUSES = (*STATUSES, *NO_METRICS)
+# Plant and perception metrics (DESIGN §4) summarised per controller: (column, aggregation).
+PLANT_SUMMARY = (("peak_velocity_ratio", "max"), ("peak_acceleration_ratio", "max"), ("peak_speed_m_s", "max"),
+                 ("peak_angular_speed_rad_s", "max"), ("saturated_fraction", "mean"),
+                 ("detection_error_px_p99", "max"), ("frames_missing", "sum"))
 MAX_LEVELS = 12  # a key with more distinct values than this is binned
 N_BINS = 8
 MAX_HEATMAPS = 6
@@ -25,28 +39,87 @@ PLOTS = (("success", "success rate", "mean"), ("max_retreat_m", "max retreat (m)
 
 
 def _success(df: pd.DataFrame) -> pd.Series:
-    return df["converged"].fillna(False).astype(bool)
+    return df["converged"].astype("boolean").fillna(False).astype(bool)
 
 
-def controller_table(df: pd.DataFrame) -> pd.DataFrame:
-    """One row per controller: runs, success rate, status counts, medians of the main metrics."""
+def shifted_geometric_mean(values: list[float] | np.ndarray, shift: float) -> float:
+    """exp(mean(log(x + shift))) - shift: a mean of ratios that small values cannot dominate."""
+    x = np.asarray(values, dtype=float)
+    if x.size == 0:
+        return math.nan
+    return float(np.exp(np.mean(np.log(x + shift))) - shift)
+
+
+def penalised_times(df: pd.DataFrame) -> pd.Series:
+    """Time to converge of each successful run, else ``PENALTY_FACTOR`` x its problem's t_max."""
+    t = _col(df, "time_to_converge_s")
+    return t.where(_success(df) & t.notna(), PENALTY_FACTOR * _col(df, "t_max")).astype(float)
+
+
+def violation_flags(df: pd.DataFrame) -> pd.DataFrame:
+    """Per run: which [limits] bounds it violated beyond the metrics contract's numerical tolerances."""
+    def over(col: str, tol: float) -> pd.Series:
+        return _col(df, col).fillna(0.0) > tol
+
+    return pd.DataFrame({"visibility": over("visibility_violation_px", MARGIN_TOL_PX),
+                         "retreat": over("retreat_violation_m", RETREAT_TOL_M),
+                         "joints": over("joint_limit_violation_rad", JOINT_TOL_RAD)}, index=df.index)
+
+
+def _col(g: pd.DataFrame, name: str) -> pd.Series:
+    return pd.to_numeric(g[name], errors="coerce") if name in g else pd.Series(math.nan, index=g.index)
+
+
+def controller_table(df: pd.DataFrame, controllers: list[str] | None = None,
+                     step_column: str = "step_time_us_median") -> pd.DataFrame:
+    """One row per controller (in ``controllers`` order, else sorted by name), from the results table.
+
+    Runs, successes (converged with every [limits] bound respected) and the success rate, status
+    counts (``n_<status>``), runs violating each bound, medians and extremes of the main metrics, and
+    qpbenchmark's statistics: the shifted geometric mean of the time to converge over all runs (a run
+    that did not succeed counts as ``PENALTY_FACTOR`` x its t_max) and of the per-run median step time
+    (``step_column``), each also divided by the best controller's (``*_norm``, 1.00 = best).
+    """
+    names = list(controllers) if controllers is not None else sorted(set(df["controller"]))
     rows = []
-    for name, g in df.groupby("controller", sort=True):
+    for name in names:
+        g = df[df["controller"] == name]
         ok = _success(g)
+        v = violation_flags(g)
         counts = g["status"].value_counts()
-        rows.append({
-            "controller": name, "runs": len(g), "success_rate": float(ok.mean()) if len(g) else math.nan,
-            "converged": int(ok.sum()),
+        times = penalised_times(g).dropna()
+        ran = g[~g["status"].isin(NO_METRICS) & (_col(g, "steps").fillna(0) > 0)]
+        steps = _col(ran, step_column).dropna()
+        row = {
+            "controller": name, "runs": len(g), "success": int(ok.sum()),
+            "success_rate": float(ok.mean()) if len(g) else math.nan,
             "statuses": ", ".join(f"{s} {n}" for s, n in counts.items()),
-            "final_error_px_median": g["final_error_px"].median(),
-            "max_retreat_m_median": g["max_retreat_m"].median(), "max_retreat_m_max": g["max_retreat_m"].max(),
-            "min_image_margin_px_min": g["min_image_margin_px"].min(),
-            "time_to_converge_s_median": g["time_to_converge_s"].median(),
-            "step_time_us_median": g["step_time_us_median"].median(),
-            "step_time_us_p99_max": g["step_time_us_p99"].max(),
-            "wall_time_s_median": g["wall_time_s"].median(),
-        })
-    return pd.DataFrame(rows).set_index("controller") if rows else pd.DataFrame()
+            **{f"n_{s}": int(counts.get(s, 0)) for s in dict.fromkeys([*ALL_STATUSES, *counts.index])},
+            "visibility_violations": int(v["visibility"].sum()), "retreat_violations": int(v["retreat"].sum()),
+            "joint_violations": int(v["joints"].sum()),
+            "final_error_px_median": _col(g, "final_error_px").median(),
+            "max_retreat_m_median": _col(g, "max_retreat_m").median(),
+            "max_retreat_m_max": _col(g, "max_retreat_m").max(),
+            "min_image_margin_px_min": _col(g, "min_image_margin_px").min(),
+            "time_to_converge_s_median": _col(g, "time_to_converge_s").median(),
+            "step_time_us_median": steps.median() if len(steps) else math.nan,
+            "step_time_us_p99_max": _col(g, "step_time_us_p99").max(),
+            "wall_time_s_median": _col(g, "wall_time_s").median(),
+            "sgm_time_s": shifted_geometric_mean(times.to_numpy(), TIME_SHIFT_S) if len(times) else math.nan,
+            "sgm_step_us": shifted_geometric_mean(steps.to_numpy(), STEP_SHIFT_US) if len(steps) else math.nan,
+        }
+        for col, how in PLANT_SUMMARY:
+            series = _col(g, col).dropna()
+            row[f"{col}_{how}"] = getattr(series, how)() if len(series) else math.nan
+        rows.append(row)
+    table = pd.DataFrame(rows)
+    if table.empty:
+        return table
+    for key in ("sgm_time_s", "sgm_step_us"):
+        finite = table[key][np.isfinite(table[key].astype(float))]
+        best = finite.min() if len(finite) else math.nan
+        table[key + "_norm"] = table[key] / best if best > 0 else math.nan
+    return table.set_index("controller")
 
 
 def _levels(values: pd.Series) -> tuple[pd.Series, list, bool]:
@@ -101,7 +174,7 @@ def _plot_param(df: pd.DataFrame, key: str, out: Path) -> Path:
         ax.set_ylabel(label)
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize="small")
-    path = out / f"param-{_slug(key)}.png"
+    path = out / f"param-{slug(key)}.png"
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
@@ -138,7 +211,7 @@ def _plot_heatmap(df: pd.DataFrame, kx: str, ky: str, out: Path) -> Path | None:
         ax.set_ylabel(ky)
         ax.set_title(f"{name}: success rate")
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
-    path = out / f"heatmap-{_slug(kx)}--{_slug(ky)}.png"
+    path = out / f"heatmap-{slug(kx)}--{slug(ky)}.png"
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
@@ -146,10 +219,6 @@ def _plot_heatmap(df: pd.DataFrame, kx: str, ky: str, out: Path) -> Path | None:
 
 def _fmt(v: object) -> str:
     return f"{v:.3g}" if isinstance(v, float) else str(v)
-
-
-def _slug(key: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in key)
 
 
 def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Path:
@@ -163,7 +232,7 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
     for k in keys:
         param_plots.append((k, _plot_param(df, k, out)))
         pt = param_table(df, k)
-        pt.to_csv(out / f"param-{_slug(k)}.csv")
+        pt.to_csv(out / f"param-{slug(k)}.csv")
         param_tables.append((k, pt))
     heatmaps = []
     for kx, ky in itertools.islice(itertools.combinations(keys, 2), MAX_HEATMAPS):
