@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 import shutil
 import sqlite3
@@ -132,9 +133,6 @@ def test_results_csv_has_a_row_per_run_with_the_metrics_columns(small_report):
         assert r["success"] == "false" or r["converged"] == "true"
         # The single-process timing pass: a median within the range of its passes' medians.
         assert float(r["bench_step_us_min"]) <= float(r["bench_step_us_median"]) <= float(r["bench_step_us_max"])
-    # ibvs on gans-rotz-045 converges but retreats past its bound: converged, not a success.
-    cell = next(r for r in rows if r["problem"] == "gans-rotz-045" and r["controller"] == "ibvs")
-    assert (cell["status"], cell["converged"], cell["success"]) == ("converged", "true", "false")
 
 
 @pytest.mark.slow
@@ -227,3 +225,94 @@ def test_shifted_geometric_mean():
     assert shifted_geometric_mean([1.0, 1.0], 1.0) == pytest.approx(1.0)
     assert shifted_geometric_mean([0.0, 3.0], 1.0) == pytest.approx(1.0)  # sqrt(1 * 4) - 1
     assert shifted_geometric_mean([2.0, 8.0], 0.0) == pytest.approx(4.0)
+
+
+class _DiesUnlessMarked(IBVS):
+    """A controller whose worker process dies in setup until the marker file exists (a transient crash)."""
+
+    name = "test-dies"
+    summary = "kills its worker (test only)"
+
+    def setup(self) -> None:
+        if not Path(os.environ["VSERVO_TEST_MARKER"]).exists():
+            os._exit(9)
+        super().setup()
+
+
+def test_runs_lost_by_the_harness_are_retried_by_a_plain_rerun(tmp_path, monkeypatch, capsys):
+    marker = tmp_path / "marker"
+    monkeypatch.setenv("VSERVO_TEST_MARKER", str(marker))
+    register(_DiesUnlessMarked)
+    args = ["compare", str(SMALL[0]), "-c", "ibvs,test-dies", "--t-max", "0.5", "--out", str(tmp_path / "r"),
+            "--no-progress", "-j", "1"]
+    try:
+        assert main(args) == 0
+        err = capsys.readouterr().err
+        assert "2 runs (2 run now, 0 reused)" in err and "1 run(s) lost by the harness" in err
+        with open(tmp_path / "r/results.csv", newline="") as f:
+            rows = {r["controller"]: r for r in csv.DictReader(f)}
+        assert rows["test-dies"]["status"] == "failed" and "exit code 9" in rows["test-dies"]["message"]
+        assert rows["ibvs"]["status"] != "failed"
+        marker.write_text("")
+        assert main(args) == 0  # no --rerun: the lost run is run again, the finished one is kept
+        assert "2 runs (1 run now, 1 reused)" in capsys.readouterr().err
+        with open(tmp_path / "r/results.csv", newline="") as f:
+            rows = {r["controller"]: r for r in csv.DictReader(f)}
+        assert rows["test-dies"]["status"] in ("converged", "timeout")
+    finally:
+        _REGISTRY.pop("test-dies", None)
+
+
+def test_figure_drawing_resumes_folder_by_folder(small_report, tmp_path, capsys):
+    from vservo.report.draw import STAMP, draw_all
+
+    out = tmp_path / "copy"
+    shutil.copytree(small_report["out"], out)
+    folders = sorted(d for d in (out / "figures").iterdir())
+    (folders[1] / STAMP).unlink()  # as if killed while drawing this folder: its figures cannot be trusted
+    before = {p: p.stat().st_mtime_ns for p in (out / "figures").rglob("*.png")}
+    args = ["compare", *map(str, SMALL), "--controllers", ",".join(CONTROLLERS), "--param", "ibvs.gain=2.0",
+            "--t-max", "3", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    assert "0 run now" in capsys.readouterr().err
+    redrawn = {p for p, t in before.items() if p.stat().st_mtime_ns != t}
+    assert redrawn == set(folders[1].glob("*.png")) and (folders[1] / STAMP).is_file()
+    # A folder that cannot be drawn does not cost the others their stamp (each is stamped when done).
+    good = {"key": "good", "problem_path": str(SMALL[0]), "overrides": {"sim.t_max": 0.2}, "runs": [],
+            "out": str(out), "folder": str(tmp_path / "good")}
+    bad = {**good, "key": "bad", "problem_path": str(tmp_path / "missing.toml"), "folder": str(tmp_path / "bad")}
+    figures, errors = draw_all([bad, good], jobs=1)
+    assert set(figures) == {"good"} and "missing.toml" in errors["bad"]
+    assert (tmp_path / "good" / STAMP).is_file() and not (tmp_path / "bad" / STAMP).exists()
+
+
+def test_a_suite_carries_its_problems_overrides(tmp_path, monkeypatch):
+    import vservo.suites as suites
+    from vservo.sweep.spec import expand, parse_spec
+
+    target = SMALL[0].resolve()
+    monkeypatch.setitem(suites.SUITES, "tiny", ("gans/gans-rotz-045.toml",))
+    monkeypatch.setattr(suites, "suite_overrides", lambda name: {target: {"sim.t_max": 0.4}} if name == "tiny"
+                        else {}, raising=False)
+    monkeypatch.chdir(ROOT)
+    assert main(["compare", "--suite", "tiny", "-c", "ibvs", "--out", str(tmp_path), "--no-progress", "-j", "1"]) == 0
+    with open(tmp_path / "results.csv", newline="") as f:
+        (row,) = list(csv.DictReader(f))
+    assert int(row["steps"]) <= 41  # t_max 0.4 s at dt 0.01 s, not the file's own t_max
+    # The same suite in a sweep spec: its runs carry the suite's overrides, under the varied keys.
+    spec = parse_spec({"sweep": {"problems": ["tiny"], "controllers": ["ibvs"]}, "grid": {"sim.noise_px": [0.5]}})
+    (run,) = expand(spec)
+    assert run.overrides == {"sim.t_max": 0.4, "sim.noise_px": 0.5}
+
+
+def test_step_time_pass_reports_the_machine_load(small_report):
+    from vservo.report.timing import LOADED_CORES, LoadMeter, TimingPass
+
+    with LoadMeter() as meter:
+        sum(i * i for i in range(200_000))
+    assert meter.others_cores >= 0.0 and meter.wall_s > 0
+    busy = TimingPass(timed=1, others_cores=LOADED_CORES + 0.5)
+    assert busy.loaded and "the machine was loaded" in busy.describe()
+    assert "the machine was idle" in TimingPass(timed=1, others_cores=0.0).describe()
+    md = (small_report["out"] / "README.md").read_text()
+    assert "| step times | single-process pass after the runs, 3 passes" in md

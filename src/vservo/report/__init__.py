@@ -128,6 +128,7 @@ def csv_text(records: list[dict]) -> str:
     for r in records:
         row = []
         for c in cols:
+            v: Any
             if c == "params":
                 p = r.get("params", {})
                 v = p if isinstance(p, str) else json.dumps(p, sort_keys=True)
@@ -183,7 +184,7 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
                       "runs": [(r["controller"], colors[r["controller"]], r["status"], r["key"]) for r in recs],
                       "out": str(out), "folder": str(fig_root / ids[h])})
     figures, draw_errors = draw_all(tasks, default_jobs() if jobs is None else jobs, start_method())
-    sections = []
+    sections: list[dict[str, Any]] = []
     for p in problems:
         h = p.content_hash()
         recs = by_problem[h]

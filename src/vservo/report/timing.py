@@ -15,7 +15,7 @@ import socket
 import statistics
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from ..problem import Problem
@@ -72,7 +72,7 @@ class TimingPass:
 
     timed: int = 0  # problems timed by this call
     reused: int = 0  # problems whose timings were found in the results file
-    failed: list[str] | None = None  # problems that could not be timed (with the reason)
+    failed: list[str] = field(default_factory=list)  # problems that could not be timed (with the reason)
     others_cores: float = float("nan")  # mean over the report's timings
     cores: int = os.cpu_count() or 1
     wall_s: float = 0.0
@@ -126,7 +126,7 @@ def time_runs(problems: Iterable[tuple[Problem, list[RunSpec]]], store: ResultsS
     host = socket.gethostname()
     items = list(problems)
     have = {} if rerun else store.timings(r.key for _, runs in items for r in runs)
-    summary = TimingPass(failed=[])
+    summary = TimingPass()
     bar = None
     todo = [(p, runs) for p, runs in items if runs and not all(
         r.key in have and have[r.key]["host"] == host for r in runs)]

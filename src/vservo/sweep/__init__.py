@@ -111,8 +111,8 @@ def run(spec: str | Path | SweepSpec | dict[str, Any], out: str | Path | None = 
         finished = store.finished_keys(retry) - set(redo)
         todo = [r for r in runs if r.key not in finished]
         by_key = {r.key: r for r in todo}
-        stats = {"runs": len(runs), "skipped": len(runs) - len(todo), "ran": 0, "converged": 0, "errors": 0,
-                 "failed": 0, "claimed_elsewhere": 0, "executor": "", "wall_s": 0.0}
+        stats: dict[str, Any] = {"runs": len(runs), "skipped": len(runs) - len(todo), "ran": 0, "converged": 0,
+                                 "errors": 0, "failed": 0, "claimed_elsewhere": 0, "executor": "", "wall_s": 0.0}
         bar = _progress(len(todo), sweep.name, progress)
         version = _version()
 

@@ -134,8 +134,8 @@ def execute_batch(run_function: RunFunction, tasks: list[Task]) -> list[Result]:
 
 def failed_result(task: Task, message: str, attempts: int) -> Result:
     """The result of a task the harness could not run (its worker died): status ``failed``."""
-    return {"key": task["key"], "status": FAILED_STATUS, "metrics": None, "error": message, "worker": None,
-            "wall_time_s": None, "attempts": attempts}
+    return {"key": task["key"], "status": FAILED_STATUS, "metrics": None, "error": message, "message": message,
+            "worker": None, "wall_time_s": None, "attempts": attempts}
 
 
 # --- local process pool -------------------------------------------------------------------------
@@ -186,7 +186,7 @@ class LocalExecutor:
         return f"local ({self.n_workers} worker process{'es' if self.n_workers > 1 else ''})"
 
     def _spawn(self) -> _Slot:
-        ctx = mp.get_context(self.start_method)
+        ctx: Any = mp.get_context(self.start_method)
         parent, child = ctx.Pipe(duplex=True)
         proc = ctx.Process(target=_worker_main, args=(child, self.run_function), daemon=True,
                            name="vservo-sweep-worker")
@@ -363,8 +363,8 @@ class DaskExecutor:
                         deliver(result)
                 elif fut.status == "error":
                     # as_completed(raise_errors=False) hands over (type, exception, traceback)
-                    exc = value[1] if isinstance(value, tuple) and len(value) == 3 else value
-                    if isinstance(exc, KilledWorker):
+                    err = value[1] if isinstance(value, tuple) and len(value) == 3 else value
+                    if isinstance(err, KilledWorker):
                         # Which run killed the worker is unknown: each run of the batch is retried alone.
                         retry = []
                         for task in batch:
@@ -372,11 +372,11 @@ class DaskExecutor:
                             if n < MAX_ATTEMPTS:
                                 retry.append([task])
                             else:
-                                deliver(failed_result(task, f"dask worker died on each of {n} attempts ({exc})", n))
+                                deliver(failed_result(task, f"dask worker died on each of {n} attempts ({err})", n))
                         pending.extendleft(reversed(retry))
                     else:
                         for task in batch:  # the harness failed (not the run): a plain rerun retries it
-                            deliver(failed_result(task, f"{type(exc).__name__}: {exc}", 1))
+                            deliver(failed_result(task, f"{type(err).__name__}: {err}", 1))
                 else:  # cancelled (e.g. the scheduler restarted): record nothing, a rerun does it
                     fut.release()
                     continue
