@@ -53,9 +53,12 @@ def _cmd_compare(args: argparse.Namespace) -> int:
           + (f"; {raised} run(s) raised (status 'error')" if raised else "")
           + (f"; {lost} run(s) lost by the harness (status 'failed': run the same command again to retry them)"
              if lost else ""), file=sys.stderr)
+    if result.held_elsewhere:
+        print(f"note: {result.held_elsewhere} run(s) were being run by another process on {out}: the report lacks "
+              "them; run the same command again once it has finished", file=sys.stderr)
     if result.timing.get("loaded"):
         print(f"note: the machine was loaded while the step times were measured (other processes kept "
-              f"{result.timing['others_cores']:.2f} cores busy): they are inflated", file=sys.stderr)
+              f"{result.timing['others_cores']:.2f} cores busy): they may run high", file=sys.stderr)
     return 0
 
 

@@ -47,6 +47,7 @@ class CompareResult:
     reused: list[str]  # keys found in the results file
     wall_time_s: float
     frame: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)  # the typed results table
+    held_elsewhere: int = 0  # runs another process was running on the same results file (not in records)
     timing: dict[str, Any] = field(default_factory=dict)  # the step-time pass (see report.timing)
 
 
@@ -147,9 +148,10 @@ def run_grid(spec: SweepSpec, out: str | Path, *, rerun: bool = False, jobs: int
                    task_extra={"trajectory_dir": str(runs_dir)}, start_method=start_method(),
                    on_result=lambda row: ran.append(row["run_key"]))
     records = frame_records(df)
-    done = set(ran)
-    return CompareResult(runs, records, [k for k in keys if k in done], [k for k in keys if k not in done],
-                         time.perf_counter() - t0, frame=df)
+    done, present = set(ran), set(df["run_key"])
+    kept = [r for r in runs if r.key in present]
+    return CompareResult(kept, records, [k for k in keys if k in done], [k for k in keys if k in present - done],
+                         time.perf_counter() - t0, frame=df, held_elsewhere=len(runs) - len(kept))
 
 
 def _without_trajectory(out: Path, keys: list[str]) -> set[str]:

@@ -109,7 +109,7 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
                      fmt(s["sgm_time_s_norm"], 2), fmt(s["sgm_step_us"], 1), fmt(s["sgm_step_us_norm"], 2),
                      *(_plant_cell(s[col], col, d) for col, _, _, _, d in PLANT_COLUMNS)])
         counts.append([c, *(str(int(s.get(f"n_{st}", 0))) for st in statuses)])
-    timed = ("the single-process timing pass's median step time of each run" if steps.startswith("bench")
+    timed = ("each run's median step CPU time in the single-process timing pass" if steps.startswith("bench")
              else "each run's median controller compute time inside the closed loop")
     note = (f"success = converged with every [limits] bound respected; time to converge: shifted geometric mean "
             f"(shift {TIME_SHIFT_S:g} s) over all runs, a run that did not succeed counting as "
@@ -162,8 +162,8 @@ def runs_table(records: list[dict], title: str = "Runs: one row per problem and 
                  ["ok" if succeeded(r) else "fail" for r in records],
                  note="joint-limit margin: smallest distance of any joint to the model's limits over the run "
                       "(— for the free camera); violations: how far a [limits] bound was exceeded (0 if never); "
-                      "step median: the controller's step time in the single-process timing pass (median of the "
-                      "passes' medians), spread: the range of the passes' medians over their median.")
+                      "step median: the controller's step (CPU time) in the single-process timing pass, median of "
+                      "the passes' medians; spread: the range of the passes' medians over their median.")
 
 
 def failures_table(records: list[dict]) -> Table:

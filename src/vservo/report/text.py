@@ -18,11 +18,16 @@ KNOWN_LIMITATIONS = (
     "The simulation is kinematic: the commanded velocities are realised exactly, with no dynamics, "
     "actuator saturation beyond the limits the controllers respect themselves, delay or collision checking "
     "(the arm may pass through the target or the table).",
-    "Step times are the controller's own compute time measured inside the closed loop, with up to two runs "
-    "in parallel on a shared machine: they are indicative; `vservo bench` times every controller on the "
-    "same recorded states in one process.",
-    "Results are cached by problem content, controller, full parameter set and a fingerprint of the vservo "
-    "code; a report built from an older cache would be regenerated, not reused.",
+    "Step times come from a separate single-process pass after the runs, as `vservo bench` measures them: "
+    "every controller of a problem steps through the same states (recorded along an ibvs run), in turns, "
+    "three times, timed in CPU time (a step is not charged the wait for a core of a busy machine); the "
+    "tables give the median and the spread of the three passes. They are times on those "
+    "states, not on each controller's own trajectory, and the metadata says whether other processes loaded "
+    "the machine meanwhile (absolute times then run high; the ratios hold better). The closed-loop step "
+    "times, measured beside parallel runs, stay in results.csv (step_time_us_*).",
+    "Results are kept in results.sqlite, one row per run, keyed by problem content, controller, full "
+    "parameter set and a fingerprint of the vservo code; a report built from an older cache would be "
+    "regenerated, not reused.",
     "The mpc controller's `gain` sets the decay rate of the slowest error mode of its frozen model (its input "
     "weight follows from it); the other modes decay faster, so mpc converges several times sooner than the "
     "classic laws and qp at the same gain: its time to converge is not like for like with theirs, and its "

@@ -2,14 +2,19 @@
 
 Step times measured inside the closed-loop runs share the machine with the other worker processes and
 move with the load (the same mpc run gave 1950, 6652 and 18545 us). So the report times each problem's
-controllers again, in this process alone, on the same recorded states (an ``ibvs`` run's), taking turns
-block by block (:func:`vservo.bench.time_controllers`), ``PASSES`` times; it reports the median of the
-pass medians and their spread, and how busy the rest of the machine was meanwhile. Measurements are
-kept in the results file (table ``step_timings``) and reused for the same runs on the same host.
+controllers again, in this process alone, on the same recorded states (an ``ibvs`` run's, as ``vservo
+bench`` records them), taking turns block by block, ``PASSES`` times; it reports the median of the pass
+medians and their spread, and how busy the rest of the machine was meanwhile. The clock is the
+process's CPU time: on a loaded machine a step longer than the scheduler's time slice is preempted,
+and wall time would charge it the wait for a core (mpc's steps tripled under a load of 7 on 2 cores,
+while qp's 60 us steps, done within one slice, did not move). Measurements are kept in the results
+file (table ``step_timings``, with the wall-time median beside) and reused for the same runs on the
+same host.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import socket
 import statistics
@@ -18,12 +23,14 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..controllers import make_controller
 from ..problem import Problem
 from ..sweep.spec import RunSpec
 from ..sweep.store import ResultsStore
 
 STATES = 150  # recorded states per problem
 PASSES = 3  # timing passes per problem (the spread is over their medians)
+BLOCK = 20  # consecutive states a controller steps through before the next one takes its turn
 LOADED_CORES = 0.25  # other processes busier than this (cores, on average) during the pass: "loaded"
 
 
@@ -87,32 +94,78 @@ class TimingPass:
             return "not measured (no run to time)"
         load = (f"other processes kept {self.others_cores:.2f} of {self.cores} cores busy on average during it"
                 if self.others_cores == self.others_cores else "the machine's load was not measurable")
-        verdict = (": the machine was loaded, so absolute times are inflated (the ratios between controllers, "
-                   "measured in turns, hold better); rerun on an idle machine for reference figures"
+        verdict = (": the machine was loaded, so the times may run high (CPU time leaves out the waits for a "
+                   "core, not the caches and memory bandwidth shared with the other processes; the ratios "
+                   "between controllers, measured in turns, hold better); rerun on an idle machine for "
+                   "reference figures"
                    if self.loaded else ": the machine was idle")
         fails = f"; not timed: {'; '.join(self.failed)}" if self.failed else ""
         return (f"single-process pass after the runs, {PASSES} passes over up to {STATES} recorded states per "
-                f"problem ({self.timed} problem(s) timed now, {self.reused} reused, {self.wall_s:.1f} s); {load}"
-                f"{verdict}{fails}")
+                f"problem, controllers in turns, CPU time per step ({self.timed} problem(s) timed now, "
+                f"{self.reused} reused, {self.wall_s:.1f} s); {load}{verdict}{fails}")
+
+
+def time_in_turns(problem: Problem, rows: dict[str, tuple[str, dict[str, Any]]], states: list,
+                  block: int = BLOCK) -> dict[str, dict[str, Any]]:
+    """Per row: the median CPU time and wall time (us) of a step over ``states``, or the row's error.
+
+    The protocol of :func:`vservo.bench.time_controllers`: one process, every controller on the same
+    states, taking turns block by block (a shared machine's drift hits every row alike), the garbage
+    collector off. The clock is this process's CPU time: a step that waits for a core of a loaded
+    machine is not charged the wait (on an idle machine CPU and wall time agree).
+    """
+    live: dict[str, Any] = {}
+    out: dict[str, dict[str, Any]] = {}
+    cpu: dict[str, list[int]] = {r: [] for r in rows}
+    wall: dict[str, list[int]] = {r: [] for r in rows}
+    for row, (name, params) in rows.items():
+        try:
+            c = make_controller(name, **params)
+            c.reset(problem)
+            live[row] = c
+        except Exception as exc:  # noqa: BLE001 (a controller that cannot start must not hide the others)
+            out[row] = {"error": f"{type(exc).__name__}: {exc}"}
+    gc.disable()
+    try:
+        for start in range(0, len(states), block):
+            for row, c in list(live.items()):
+                for pixels, q, depth in states[start:start + block]:
+                    c0, w0 = time.process_time_ns(), time.perf_counter_ns()
+                    try:
+                        c.step(pixels, q, depth)
+                    except Exception as exc:  # noqa: BLE001
+                        out[row] = {"error": f"{type(exc).__name__}: {exc}"}
+                        del live[row]
+                        break
+                    w1, c1 = time.perf_counter_ns(), time.process_time_ns()
+                    cpu[row].append(c1 - c0)
+                    wall[row].append(w1 - w0)
+    finally:
+        gc.enable()
+    for row in rows:
+        if row not in out and cpu[row]:
+            out[row] = {"cpu_us": statistics.median(cpu[row]) / 1e3, "wall_us": statistics.median(wall[row]) / 1e3}
+    return out
 
 
 def _time_problem(problem: Problem, runs: list[RunSpec]) -> tuple[dict[str, dict[str, Any]], float, float]:
-    """Time ``runs`` (one problem) in turns: key -> medians of each pass; with the load and the wall time."""
-    from ..bench import record_states, time_controllers
+    """Time ``runs`` (one problem) ``PASSES`` times: key -> each pass's medians; with the load and wall time."""
+    from ..bench import record_states
 
     states = record_states(problem, STATES)
     rows = {r.key: (r.controller, r.params) for r in runs}
-    medians: dict[str, list[float]] = {k: [] for k in rows}
-    errors: dict[str, str] = {}
+    cpu: dict[str, list[float]] = {k: [] for k in rows}
+    wall: dict[str, list[float]] = {k: [] for k in rows}
+    errors: set[str] = set()
     with LoadMeter() as meter:
         for _ in range(PASSES):
-            result = time_controllers(problem, rows, states)
-            for k, r in result.items():
-                if "median_us" in r:
-                    medians[k].append(float(r["median_us"]))
+            for k, r in time_in_turns(problem, rows, states).items():
+                if "cpu_us" in r:
+                    cpu[k].append(float(r["cpu_us"]))
+                    wall[k].append(float(r["wall_us"]))
                 else:
-                    errors[k] = str(r.get("error", "no time"))
-    out = {k: {"medians": m, "states": len(states)} for k, m in medians.items() if m and k not in errors}
+                    errors.add(k)
+    out = {k: {"medians": cpu[k], "wall": wall[k], "states": len(states)} for k in rows if cpu[k] and k not in errors}
     return out, meter.others_cores, meter.wall_s
 
 
@@ -144,7 +197,8 @@ def time_runs(problems: Iterable[tuple[Problem, list[RunSpec]]], store: ResultsS
                 measured, others = {}, float("nan")
             for key, m in measured.items():
                 row = {"run_key": key, "median_us": statistics.median(m["medians"]), "min_us": min(m["medians"]),
-                       "max_us": max(m["medians"]), "passes": len(m["medians"]), "states": m["states"],
+                       "max_us": max(m["medians"]), "wall_median_us": statistics.median(m["wall"]),
+                       "passes": len(m["medians"]), "states": m["states"],
                        "others_cores": others, "cores": os.cpu_count() or 1, "host": host,
                        "measured_at": time.time()}
                 store.add_timing(row)

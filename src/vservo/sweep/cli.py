@@ -39,6 +39,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+PRINTED = ("runs", "success", "success_rate", "statuses", "final_error_px_median", "max_retreat_m_median",
+           "time_to_converge_s_median", "step_time_us_median")
+
+
 def _cmd_summary(args: argparse.Namespace) -> int:
     from .store import read_results
     from .summary import controller_table, write_summary
@@ -48,7 +52,8 @@ def _cmd_summary(args: argparse.Namespace) -> int:
         Path(args.results).stem + "-summary")
     output_dir(out, "--out")
     index = write_summary(df, out, title=Path(args.results).stem)
-    print(controller_table(df).to_string())
+    table = controller_table(df)
+    print(table[[c for c in PRINTED if c in table.columns]].to_string())
     print(f"summary of {len(df)} runs written to {index}")
     return 0
 

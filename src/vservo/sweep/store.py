@@ -58,7 +58,8 @@ FAILED_STATUS = "failed"  # the harness failed it (its worker died on every atte
 LEASE_S = 600.0  # a claim expires this long after its last renewal (a sweep process renews its claims)
 # The single-process step-time pass of a comparison report (one row per run).
 TIMING_TABLE: dict[str, str] = {
-    "run_key": "TEXT PRIMARY KEY", "median_us": "REAL", "min_us": "REAL", "max_us": "REAL", "passes": "INTEGER",
+    "run_key": "TEXT PRIMARY KEY", "median_us": "REAL", "min_us": "REAL", "max_us": "REAL", "wall_median_us": "REAL",
+    "passes": "INTEGER",
     "states": "INTEGER", "others_cores": "REAL", "cores": "INTEGER", "host": "TEXT", "measured_at": "REAL",
 }
 
@@ -167,8 +168,7 @@ class ResultsStore:
             for col, typ in RUN_COLUMNS.items():  # columns added by a later schema stay readable
                 if col not in have:
                     self.conn.execute(f"ALTER TABLE runs ADD COLUMN {col} {typ}")
-            if not {"claims", "step_timings"} <= tables:
-                self._create_side_tables()
+            self._create_side_tables()
             return
         if not create:
             raise StoreError(f"{self.path}: not a sweep results database (no 'runs' table)")
@@ -184,6 +184,10 @@ class ResultsStore:
         timing = ", ".join(f"{c} {t}" for c, t in TIMING_TABLE.items())
         self.conn.execute("CREATE TABLE IF NOT EXISTS claims (run_key TEXT PRIMARY KEY, owner TEXT, expires REAL)")
         self.conn.execute(f"CREATE TABLE IF NOT EXISTS step_timings ({timing})")
+        have = {r[1] for r in self.conn.execute("PRAGMA table_info(step_timings)")}
+        for col, typ in TIMING_TABLE.items():
+            if col not in have:
+                self.conn.execute(f"ALTER TABLE step_timings ADD COLUMN {col} {typ}")
 
     # --- meta ---
     def get_meta(self, key: str) -> str | None:
