@@ -278,8 +278,10 @@ def test_figure_drawing_resumes_folder_by_folder(small_report, tmp_path, capsys)
     redrawn = {p for p, t in before.items() if p.stat().st_mtime_ns != t}
     assert redrawn == set(folders[1].glob("*.png")) and (folders[1] / STAMP).is_file()
     # A folder that cannot be drawn does not cost the others their stamp (each is stamped when done).
-    good = {"key": "good", "problem_path": str(SMALL[0]), "overrides": {"sim.t_max": 0.2}, "runs": [],
-            "out": str(out), "folder": str(tmp_path / "good")}
+    rec = next(r for r in small_report["result"].records if r["problem"] == "gans-rotz-045")
+    good = {"key": "good", "problem_path": str(SMALL[0]), "overrides": {"sim.t_max": 3.0},
+            "runs": [(rec["controller"], "C0", rec["status"], rec["key"])], "out": str(out),
+            "folder": str(tmp_path / "good")}
     bad = {**good, "key": "bad", "problem_path": str(tmp_path / "missing.toml"), "folder": str(tmp_path / "bad")}
     figures, errors = draw_all([bad, good], jobs=1)
     assert set(figures) == {"good"} and "missing.toml" in errors["bad"]

@@ -168,3 +168,36 @@ def test_plant_metrics_reach_the_store_the_tables_and_the_csv(tmp_path) -> None:
     assert cols == csv_columns() and cols.index("success") == cols.index("converged") - 1
     first = rows[0]
     assert (first["converged"], first["success"], first["detection_error_px_p99"]) == ("true", "false", "0.8")
+
+
+def test_a_lease_keeper_renews_its_owners_claims(tmp_path) -> None:
+    from vservo.sweep.store import LeaseKeeper
+
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db) as a, ResultsStore(db) as b:
+        assert a.claim("k", lease_s=0.3)
+        with LeaseKeeper(db, a.owner, lease_s=60.0, interval_s=0.05):
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                (expires,) = a.conn.execute("SELECT expires FROM claims WHERE run_key = 'k'").fetchone()
+                if expires > time.time() + 30:
+                    break
+                time.sleep(0.05)
+        time.sleep(0.5)  # past the first lease: only the renewal keeps the run
+        assert not b.claim("k")
+
+
+@pytest.mark.slow
+def test_two_sweep_processes_on_one_file_share_the_runs(tmp_path) -> None:
+    db = tmp_path / "r.sqlite"
+    with ResultsStore(db):  # created first, so both processes open the same schema
+        pass
+    cmd = [sys.executable, "-m", "vservo.cli", "sweep", "run", str(DATA / "small.toml"), "--out", str(db),
+           "--workers", "1", "--no-progress"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    ran = [int(o.split(" ran ")[1].split()[0]) for o, _ in outs]
+    df = read_results(db)
+    assert len(df) == df["run_key"].nunique() == 24
+    assert sum(ran) == 24  # every run done once, by one of them (without claims: 24 each)
