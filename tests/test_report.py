@@ -296,8 +296,9 @@ def test_a_suite_carries_its_problems_overrides(tmp_path, monkeypatch):
 
     target = SMALL[0].resolve()
     monkeypatch.setitem(suites.SUITES, "tiny", ("gans/gans-rotz-045.toml",))
-    monkeypatch.setattr(suites, "suite_overrides", lambda name: {target: {"sim.t_max": 0.4}} if name == "tiny"
-                        else {}, raising=False)
+    monkeypatch.setattr(suites, "suite_overrides",
+                        lambda name, problem: {"sim.t_max": 0.4} if name == "tiny" and problem.path is not None
+                        and problem.path.resolve() == target else {})
     monkeypatch.chdir(ROOT)
     assert main(["compare", "--suite", "tiny", "-c", "ibvs", "--out", str(tmp_path), "--no-progress", "-j", "1"]) == 0
     with open(tmp_path / "results.csv", newline="") as f:

@@ -181,14 +181,17 @@ def _suite(name: str, file: str) -> list[Path]:
 
 
 def suite_overrides(name: str) -> dict[Path, dict[str, Any]]:
-    """The problem overrides a suite carries, per (resolved) problem file: ``vservo.suites.suite_overrides``
-    where the suites define it (e.g. the standard suite's actuator limits), else none."""
+    """The problem overrides a suite carries, per (resolved) problem file (``vservo.suites.suite_overrides``:
+    e.g. the standard suite's clip actuator and free-camera limits); files without overrides are left out."""
     from .. import suites
+    from ..problem import load_problem
 
-    fn = getattr(suites, "suite_overrides", None)
-    if fn is None:
-        return {}
-    return {Path(p).resolve(): dict(ov) for p, ov in fn(name).items() if ov}
+    out: dict[Path, dict[str, Any]] = {}
+    for path in suites.suite_files(name):
+        ov = suites.suite_overrides(name, load_problem(path))
+        if ov:
+            out[Path(path).resolve()] = dict(ov)
+    return out
 
 
 def resolve_problems(value: Any, base: Path, file: str,
