@@ -65,6 +65,8 @@ class JointPositionLimit(BoxConstraint):
         self._recovery_rate = self.recovery * vlim  # inf where the joint has no velocity limit
         self._neg_recovery_rate = -self._recovery_rate
         self.acceleration = None if acceleration is None else np.asarray(acceleration, dtype=float)[self.index]
+        self._brake_dt: float | None = None
+        self._brake: tuple = ()
         self._prev = np.zeros(self.index.size)
         labels = robot.velocity_labels()
         self.labels = [labels[int(v)] for v in self.index]
@@ -86,26 +88,40 @@ class JointPositionLimit(BoxConstraint):
     def set_previous(self, u_prev: np.ndarray) -> None:
         self._prev = np.asarray(u_prev, dtype=float)[self.index]
 
-    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        q = state.q[self.iq]
-        s = self.gain / dt
-        up, dn = s * (self.upper - q), s * (self.lower - q)
-        a = self.acceleration
-        if a is not None:
+    def _braking(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Per-dt constants of the braking bound: (a dt, (a dt)^2, 2 a, a dt or inf), a mask of finite a."""
+        if self._brake_dt != dt:
+            a = self.acceleration
+            assert a is not None
             fin = np.isfinite(a)
             af = np.where(fin, a, 0.0)
             ad = af * dt
-            brake_up = -ad + np.sqrt(ad * ad + 2.0 * af * np.maximum(self.upper - q, 0.0))
-            brake_dn = -ad + np.sqrt(ad * ad + 2.0 * af * np.maximum(q - self.lower, 0.0))
-            up = np.where(fin, np.minimum(up, brake_up), up)
-            dn = np.where(fin, np.maximum(dn, -brake_dn), dn)
+            self._brake = (ad, ad * ad, 2.0 * af, np.where(fin, ad, np.inf), None if fin.all() else fin)
+            self._brake_dt = dt
+        return self._brake[0], self._brake[1], self._brake[2], self._brake[3], self._brake[4]
+
+    def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        q = state.q[self.iq]
+        s = self.gain / dt
+        room_up, room_dn = self.upper - q, q - self.lower
+        up, dn = s * room_up, -s * room_dn
+        if self.acceleration is not None:
+            ad, ad2, a2, reach, fin = self._braking(dt)
+            # dt·v + v²/(2a) <= room: v <= −a dt + sqrt((a dt)² + 2 a room)
+            brake_up = np.sqrt(ad2 + a2 * np.maximum(room_up, 0.0)) - ad
+            brake_dn = np.sqrt(ad2 + a2 * np.maximum(room_dn, 0.0)) - ad
+            if fin is None:
+                np.minimum(up, brake_up, out=up)
+                np.maximum(dn, -brake_dn, out=dn)
+            else:
+                up = np.where(fin, np.minimum(up, brake_up), up)
+                dn = np.where(fin, np.maximum(dn, -brake_dn), dn)
         # Beyond the margin the bound asks to come back, but no faster than recovery x the velocity limit.
-        hi = np.maximum(up, self._neg_recovery_rate)
-        lo = np.minimum(dn, self._recovery_rate)
-        if a is not None:  # ... nor faster than the acceleration limit allows from the last command
-            reach = np.where(np.isfinite(a), a * dt, np.inf)
-            hi = np.maximum(hi, self._prev - reach)
-            lo = np.minimum(lo, self._prev + reach)
+        hi = np.maximum(up, self._neg_recovery_rate, out=up)
+        lo = np.minimum(dn, self._recovery_rate, out=dn)
+        if self.acceleration is not None:  # ... nor faster than the acceleration limit allows from the last command
+            np.maximum(hi, self._prev - reach, out=hi)
+            np.minimum(lo, self._prev + reach, out=lo)
         return lo, hi
 
     def _row_scale(self, dt: float) -> float:
@@ -198,6 +214,9 @@ class JointAccelerationLimit(BoxConstraint):
         v = np.asarray(robot.velocity_limit if velocity is None else velocity, dtype=float)[self.index]
         self._v = np.where(np.isfinite(v), v, np.inf)
         self._a = a[self.index]
+        self._neg_v = -self._v
+        self._step_dt: float | None = None
+        self._step = self._a
         self._prev = np.zeros(self.index.size)
 
     @classmethod
@@ -213,9 +232,12 @@ class JointAccelerationLimit(BoxConstraint):
         self._prev = np.asarray(u_prev, dtype=float)[self.index]
 
     def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        step = self._a * dt
-        lo = np.minimum(self._prev - step, self._v)
-        hi = np.maximum(self._prev + step, -self._v)
+        if self._step_dt != dt:
+            self._step, self._step_dt = self._a * dt, dt
+        lo = np.subtract(self._prev, self._step)
+        np.minimum(lo, self._v, out=lo)
+        hi = np.add(self._prev, self._step)
+        np.maximum(hi, self._neg_v, out=hi)
         return lo, hi
 
     def expr(self, q_k: Any, u_k: Any, pred: Mapping[str, Any]) -> tuple[Any, np.ndarray, np.ndarray]:
