@@ -10,17 +10,22 @@ import pytest
 from conftest import PROBLEMS
 from vservo import make_controller, simulate
 from vservo.problem import load_problem, problem_from_dict
-from vservo.suites import FREE_CAMERA_LIMITS, load_suite, suite_files, suite_overrides
+from vservo.suites import FREE_CAMERA_LIMITS, load_suite, overrides_for, suite_files, suite_overrides
 
 
 def test_physical_suites_set_the_clip_actuator_and_the_free_cameras_limits():
     free = load_problem(PROBLEMS / "seed" / "rotz-90.toml")
     arm = load_problem(PROBLEMS / "arms" / "panda-rotz.toml")
-    assert suite_overrides("standard", free) == {"plant.actuator": "clip", **FREE_CAMERA_LIMITS}
-    assert suite_overrides("standard", arm) == {"plant.actuator": "clip"}  # the arm keeps its data sheet
-    assert suite_overrides("seed", free) == {}
+    assert overrides_for("standard", free.data) == {"plant.actuator": "clip", **FREE_CAMERA_LIMITS}
+    assert overrides_for("standard", arm.data) == {"plant.actuator": "clip"}  # the arm keeps its data sheet
+    assert overrides_for("seed", free.data) == {}
     own = free.with_overrides({"plant.actuator": "ideal", "robot.velocity_max": [1.0] * 6})
-    assert suite_overrides("latency", own) == {"robot.acceleration_max": FREE_CAMERA_LIMITS["robot.acceleration_max"]}
+    accel = FREE_CAMERA_LIMITS["robot.acceleration_max"]
+    assert overrides_for("latency", own.data) == {"robot.acceleration_max": accel}
+    per_file = suite_overrides("standard", PROBLEMS)
+    assert set(per_file) == set(suite_files("standard", PROBLEMS))
+    assert per_file[PROBLEMS / "seed" / "rotz-90.toml"] == overrides_for("standard", free.data)
+    assert suite_overrides("seed", PROBLEMS) == {}
     problems = load_suite("standard", PROBLEMS)
     assert len(problems) == len(suite_files("standard", PROBLEMS))
     for p in problems:

@@ -4,7 +4,7 @@ A suite is a list of glob patterns relative to the problems folder (the reposito
 Patterns with a wildcard may match nothing (a folder another part of the library has not filled yet);
 a plain file name must exist, so a suite never silently loses a problem it names.
 
-Some suites also set problem keys (:func:`suite_overrides`): the ``standard`` and ``latency``
+Some suites also set problem keys (:func:`suite_overrides`, per file): the ``standard`` and ``latency``
 suites compare every controller under equal physical limits (issue 10.6): the ``clip`` actuator,
 the arms' own limits (the URDF's velocities and the makers' data sheets, ``datasheets.py``), and
 the free camera limited as a typical small arm carries a camera, :data:`FREE_CAMERA_LIMITS`. The
@@ -72,22 +72,37 @@ SUITES: dict[str, tuple[str, ...]] = {
 PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency")
 
 
-def suite_overrides(name: str, problem: Problem) -> dict[str, Any]:
-    """The problem keys suite ``name`` sets on ``problem`` (empty for the suites that take files as they are).
+def overrides_for(name: str, data: dict[str, Any]) -> dict[str, Any]:
+    """The problem keys suite ``name`` sets on a problem whose file contents (parsed TOML) are ``data``.
 
-    Keys the problem file gives itself win: a file that states its own ``[robot] velocity_max`` or
-    ``[plant] actuator`` keeps it.
+    Empty for the suites that take their files as they are. Keys the problem file gives itself win:
+    a file that states its own ``[robot] velocity_max`` or ``[plant] actuator`` keeps it.
     """
     if name not in PHYSICAL_SUITES:
         return {}
     wanted = dict(PHYSICAL)
-    if problem.robot.is_free:
+    if data.get("robot", {}).get("type", "free") == "free":
         wanted.update(FREE_CAMERA_LIMITS)
     out = {}
     for dotted, value in wanted.items():
         section, _, key = dotted.partition(".")
-        if key not in problem.data.get(section, {}):
+        if key not in data.get(section, {}):
             out[dotted] = value
+    return out
+
+
+def suite_overrides(name: str, root: str | Path | None = None) -> dict[Path, dict[str, Any]]:
+    """Per problem file of suite ``name``, the keys the suite sets on it (files it leaves alone are absent)."""
+    if name not in PHYSICAL_SUITES:
+        suite_files(name, root)  # an unknown suite still raises
+        return {}
+    from .problem import read_toml
+
+    out = {}
+    for path in suite_files(name, root):
+        extra = overrides_for(name, read_toml(path))
+        if extra:
+            out[path] = extra
     return out
 
 
@@ -95,12 +110,8 @@ def load_suite(name: str, root: str | Path | None = None) -> list[Problem]:
     """The problems of suite ``name``, loaded with the suite's overrides (:func:`suite_overrides`)."""
     from .problem import load_problem
 
-    problems = []
-    for path in suite_files(name, root):
-        p = load_problem(path)
-        extra = suite_overrides(name, p)
-        problems.append(p.with_overrides(extra) if extra else p)
-    return problems
+    extra = suite_overrides(name, root)
+    return [load_problem(path, extra.get(path)) for path in suite_files(name, root)]
 
 
 def problems_root() -> Path:
