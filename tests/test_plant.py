@@ -242,7 +242,7 @@ def test_unusable_frames_end_the_run_as_feature_lost(monkeypatch) -> None:
         def flaky(*args, **kwargs):
             calls["n"] += 1
             if calls["n"] > 3:
-                raise InsufficientFeatures("2 usable features, 3 needed")
+                raise InsufficientFeatures(2, 3)
             return observe(*args, **kwargs)
 
         self.ctx.observe = flaky
@@ -250,6 +250,7 @@ def test_unusable_frames_end_the_run_as_feature_lost(monkeypatch) -> None:
     monkeypatch.setattr(Controller, "reset", reset)
     traj = simulate(p, c)
     assert traj.status == "feature_lost" and "4 consecutive frames" in traj.message
+    assert "2 usable feature(s)" in traj.message
     assert traj.steps == 3 + 4
     assert [i["unusable"] for i in traj.step_info] == [False] * 3 + [True] * 4
     np.testing.assert_array_equal(traj.qdot[3:], 0.0)

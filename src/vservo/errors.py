@@ -44,4 +44,12 @@ class SolverError(VservoError, RuntimeError):
 
 
 class InsufficientFeatures(VservoError):
-    """Too few usable features in a frame for the task; ``Controller.step`` turns it into a stop."""
+    """Fewer usable features than a controller needs in this frame (the robot is stopped for the step).
+
+    ``found`` is how many usable features the frame has, ``needed`` the minimum.
+    """
+
+    def __init__(self, found: int, needed: int, message: str = "") -> None:
+        self.found = found
+        self.needed = needed
+        super().__init__(message or f"{found} usable feature(s) in this frame; at least {needed} needed")
