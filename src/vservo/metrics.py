@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -43,13 +43,14 @@ class Metrics:
     steps: int
     step_time_us: dict[str, float]
     min_perceptibility: float
-    peak_velocity_ratio: float
-    peak_acceleration_ratio: float
-    peak_speed_m_s: float
-    peak_angular_speed_rad_s: float
-    saturated_fraction: float
-    detection_error_px: dict[str, float]
-    frames_missing: int
+    # The plant and perception keys (defaults only so that fields with defaults may follow in any order).
+    peak_velocity_ratio: float = 0.0
+    peak_acceleration_ratio: float = 0.0
+    peak_speed_m_s: float = 0.0
+    peak_angular_speed_rad_s: float = 0.0
+    saturated_fraction: float = 0.0
+    detection_error_px: dict[str, float] = field(default_factory=lambda: {"median": 0.0, "p99": 0.0, "max": 0.0})
+    frames_missing: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
