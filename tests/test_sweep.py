@@ -21,7 +21,7 @@ from vservo.cli import main as vservo_main
 from vservo.metrics import Metrics
 from vservo.sweep.executors import LocalExecutor, execute_run
 from vservo.sweep.spec import SpecError, expand, grid_points, parse_spec, random_samples
-from vservo.sweep.store import METRIC_COLUMNS, TIMING_COLUMNS, ResultsStore, read_results
+from vservo.sweep.store import METRIC_COLUMNS, STAT_METRICS, TIMING_COLUMNS, ResultsStore, read_results
 
 DATA = Path(__file__).parent / "data" / "sweep"
 SMALL = DATA / "small.toml"
@@ -164,7 +164,8 @@ def test_store_never_duplicates_and_keeps_contract_columns(tmp_path: Path) -> No
         assert store.count() == 1
     df = read_results(tmp_path / "s.sqlite")
     assert len(df) == 1 and df["final_error_px"][0] == res["metrics"]["final_error_px"]
-    for col in (set(Metrics.keys()) - {"step_time_us", "problem", "controller", "params"}) | set(METRIC_COLUMNS):
+    # statistics ({"median", "p99", "max"}) are stored as one column each: step_time_us_median, ...
+    for col in (set(Metrics.keys()) - set(STAT_METRICS) - {"problem", "controller", "params"}) | set(METRIC_COLUMNS):
         assert col in df.columns, col
     assert json.loads(df["params"][0]) == r.params
     with sqlite3.connect(tmp_path / "s.sqlite") as conn:
