@@ -120,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", "-p", action="append", metavar="KEY=VALUE", help="controller parameter (TOML value)")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--save", metavar="TRAJ.npz", help="save the trajectory")
-    p.add_argument("--plot", metavar="OUT.png", help="plot the run")
+    p.add_argument("--plot", metavar="OUT.png", help="draw the report's figures of this run into one image")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("problems", help="list problem files and suites")

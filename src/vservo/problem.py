@@ -218,6 +218,11 @@ class Problem:
     perception: PerceptionSettings = field(default_factory=PerceptionSettings)
     _controller_robot: Robot | None = field(default=None, repr=False)
 
+    def _repr_html_(self) -> str:
+        from .notebook import problem_html
+
+        return problem_html(self)
+
     @property
     def n_points(self) -> int:
         return len(self.target_points)

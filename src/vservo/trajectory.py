@@ -78,6 +78,28 @@ class Trajectory:
             self._metrics = compute_metrics(self)
         return self._metrics
 
+    def __repr__(self) -> str:
+        from .notebook import trajectory_repr
+
+        return trajectory_repr(self)
+
+    def _repr_html_(self) -> str:
+        from .notebook import trajectory_html
+
+        return trajectory_html(self)
+
+    def to_dataframe(self):  # -> pandas.DataFrame
+        """One row per recorded state (k = 0..N), the command issued at step k beside it."""
+        from .notebook import trajectory_dataframe
+
+        return trajectory_dataframe(self)
+
+    def plot(self):  # -> matplotlib.figure.Figure
+        """Every panel the report draws for this run, in one Figure (the backend is never touched)."""
+        from .plots import overview_figure, run_curves
+
+        return overview_figure(self.problem, [run_curves(self)], title=f"{self.problem.name} / {self.controller}")
+
     def save(self, path: str | Path) -> None:
         """Write the arrays (and metrics as JSON) to an .npz file."""
         np.savez_compressed(
@@ -86,7 +108,14 @@ class Trajectory:
             step_time_us=self.step_time_us, goal_pixels=self.problem.goal_pixels,
             error_px=self.error_px, margins_px=self.margins_px, retreat_m=self.retreat_m,
             status=np.array(self.status), metrics=np.array(json.dumps(self.metrics.to_dict())),
-            step_info=np.array(json.dumps(self.step_info, default=_json_default)))
+            step_info=np.array(json.dumps(self.step_info, default=_json_default)), **self._replay_fields())
+
+    def _replay_fields(self) -> dict[str, np.ndarray]:
+        """What ``vservo replay`` needs to rebuild the problem (and so the robot) from the .npz alone."""
+        return {"controller": np.array(self.controller), "params": np.array(json.dumps(self.params, default=str)),
+                "problem_name": np.array(self.problem.name),
+                "problem_path": np.array(str(self.problem.path.resolve()) if self.problem.path else ""),
+                "problem_data": np.array(json.dumps(self.problem.data, default=str))}
 
 
 def _json_default(o: Any) -> Any:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from html import escape
 
+from ..plots import SCALE
 from .tables import Table
 from .text import HOW_TO_READ, KNOWN_LIMITATIONS
 
@@ -47,7 +48,7 @@ def html_table(t: Table, table_id: str = "") -> str:
 def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], runs: list[Table],
                 problems: list[dict]) -> str:
     """index.html text. ``problems``: dicts with name, anchor, description, file, tags, table, figures
-    [(caption, relative path, width, height)]."""
+    [(caption, relative path, width, height)] (pixel sizes; shown at 1/SCALE, sharp on HiDPI screens)."""
     parts = [f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
              f'<meta name="viewport" content="width=device-width, initial-scale=1">\n'
              f"<title>{escape(title)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n<h1>{escape(title)}</h1>\n"]
@@ -72,7 +73,7 @@ def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], r
         parts.append('<div class="figs">\n')
         for caption, rel, w, h in p["figures"]:
             parts.append(f'<figure><img src="{escape(rel)}" alt="{escape(p["name"])}: {escape(caption)}" '
-                         f'width="{w}" height="{h}"><figcaption>{escape(caption)}</figcaption></figure>\n')
+                         f'width="{w // SCALE}" height="{h // SCALE}"><figcaption>{escape(caption)}</figcaption></figure>\n')
         parts.append("</div></article>\n")
     parts.append('</section>\n<section id="limitations"><h2>Known limitations</h2>\n<ul>\n')
     parts += [f"<li>{escape(x)}</li>\n" for x in KNOWN_LIMITATIONS]
