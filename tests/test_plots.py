@@ -44,7 +44,7 @@ def test_styles_are_fixed_distinct_and_deterministic():
 
 def test_importing_and_plotting_never_switch_the_backend(tmp_path):
     code = ("import matplotlib; b = matplotlib.get_backend(); import vservo.plots, vservo.report.figures, "
-            "vservo.sweep.summary; import vservo; "
+            "vservo.sweep.summary, vservo.replay; import vservo; "
             "p = vservo.load_problem('problems/seed/rotz-90.toml', {'sim.t_max': 0.2}); "
             "f = vservo.simulate(p, vservo.make_controller('ibvs')).plot(); "
             "print(b, matplotlib.get_backend(), type(f).__name__)")

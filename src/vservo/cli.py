@@ -13,7 +13,7 @@ from typing import Any
 from .errors import ParameterError, ProblemError, VservoError
 
 # Modules that add subcommands: each has add_parser(subparsers).
-_EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli")
+_EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli", "vservo.replay")
 
 
 def parse_param(text: str) -> tuple[str, Any]:
