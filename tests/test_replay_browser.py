@@ -44,8 +44,8 @@ def open_replay(html: Path, screenshot: Path, frame: int | None = None) -> dict:
                 break
             time.sleep(0.2)
         if frame is not None and state is not None:
-            dt.call("Runtime.evaluate", expression=f"vservoReplay.state.playing = false; vservoReplay.setFrame({frame});"
-                                                   " vservoReplay.draw()")
+            js = f"vservoReplay.state.playing = false; vservoReplay.setFrame({frame}); vservoReplay.draw()"
+            dt.call("Runtime.evaluate", expression=js)
             state["frame"] = dt.call("Runtime.evaluate", returnByValue=True, expression=(
                 "[vservoReplay.state.frame, document.getElementById('slider').value, "
                 "document.getElementById('time').textContent]"))["result"]["value"]

@@ -19,6 +19,7 @@ import base64
 import gzip
 import json
 from dataclasses import dataclass
+from functools import lru_cache
 from html import escape
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -132,14 +133,18 @@ def _primitive(geom: Any) -> tuple[np.ndarray, np.ndarray] | None:
     return None
 
 
-def _visual_model(problem: Problem) -> tuple[Any, Any] | None:
-    """(model, visual GeometryModel) matching ``problem.robot.model``, or None when it cannot be built."""
+def _visual_model(problem: Problem) -> tuple[Any, Any, list[dict[str, Any]]] | None:
+    """(model, visual GeometryModel, decimated meshes) matching ``problem.robot.model``, or None."""
+    source = getattr(problem.robot, "source", "")
+    locked = tuple(problem.data.get("robot", {}).get("locked_joints", []))
+    found = _load_visual(source, locked)
+    return found if found is not None and found[0].nq == problem.robot.model.nq else None
+
+
+@lru_cache(maxsize=8)
+def _load_visual(source: str, locked: tuple[str, ...]) -> tuple[Any, Any, list[dict[str, Any]]] | None:
     import pinocchio as pin
 
-    robot = problem.robot
-    source = getattr(robot, "source", "")
-    rdata = problem.data.get("robot", {})
-    locked = list(rdata.get("locked_joints", []))
     try:
         if source.startswith("example-robot-data:"):
             import example_robot_data as erd
@@ -158,7 +163,7 @@ def _visual_model(problem: Problem) -> tuple[Any, Any] | None:
     if locked:
         ids = [model.getJointId(n) for n in locked]
         model, visual = pin.buildReducedModel(model, visual, ids, q_ref)
-    return (model, visual) if model.nq == robot.model.nq else None
+    return model, visual, _link_meshes(visual)
 
 
 def _link_meshes(visual: Any) -> list[dict[str, Any]]:
@@ -212,7 +217,7 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
         model = problem.robot.model
         data = model.createData()
         vm = _visual_model(problem)
-        meshes = _link_meshes(vm[1]) if vm is not None else []
+        meshes = vm[2] if vm is not None else []
         gdata = vm[1].createData() if vm is not None else None
         vdata = vm[0].createData() if vm is not None else None
         poses = np.zeros((len(idx), len(meshes), 7), dtype=np.float32)

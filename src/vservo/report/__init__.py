@@ -158,7 +158,7 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
     from PIL import Image
 
     from .figures import FIGURE_TITLES
-    from .html import render_html
+    from .html import problem_extras, render_html
     from .markdown import render_markdown
 
     out = Path(out)
@@ -193,7 +193,7 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
             figures.append((FIGURE_TITLES[kind], path.relative_to(out).as_posix(), w, hgt))
         sections.append({"name": p.name, "anchor": ids[h], "description": p.description, "tags": p.tags,
                          "file": str(p.path) if p.path else "", "figures": figures,
-                         "table": runs_table(recs, title=f"Runs of {p.name}")})
+                         "table": runs_table(recs, title=f"Runs of {p.name}"), **problem_extras(out, p, recs)})
     summary = summary_tables(records, controllers, t_max)
     runs = [runs_table(records), failures_table(records)]
     meta = metadata(settings)

@@ -195,11 +195,23 @@ def execute(spec: RunSpec, runs_dir: str | Path) -> dict[str, Any]:
         rec.update(message=traj.message, error=None, traceback="",
                    min_joint_margin_rad=min_joint_margin(problem, traj.q), t_max=problem.sim.t_max)
         save_compact(traj_path(runs_dir, spec.key), traj)
+        rec["replay_error"] = _write_replay(traj, runs_dir / f"{spec.key}.html")
     except Exception as exc:  # noqa: BLE001 (a run that raises is a result, recorded with its error)
         rec = error_record(spec, f"{type(exc).__name__}: {exc}", traceback.format_exc(limit=6))
     rec["wall_time_s"] = time.perf_counter() - t0
     write_record(runs_dir, rec)
     return rec
+
+
+def _write_replay(traj, path: Path) -> str | None:
+    """The run's 3D replay page (report/html.py links it); a failure is noted, never fatal."""
+    try:
+        from .html import write_replay
+
+        write_replay(traj, path)
+        return None
+    except Exception as exc:  # noqa: BLE001 (the run's result stands without its replay)
+        return f"{type(exc).__name__}: {exc}"
 
 
 def write_record(runs_dir: Path, rec: dict[str, Any]) -> None:

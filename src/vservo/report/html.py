@@ -1,15 +1,31 @@
 """The HTML report (index.html): one self-contained page, styles inline, figures as PNG files beside it.
 
-No script and no external resource: the page works offline and from file://.
+No external resource: the page works offline and from file://. Its only script is the image-plane
+player (inline, see report/animation.py); each arm run links its 3D replay page under ``runs/``.
 """
 
 from __future__ import annotations
 
 from html import escape
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..plots import SCALE
+from .animation import ANIM_CSS, PLAYER_JS, animation_html, problem_extras
 from .tables import Table
 from .text import HOW_TO_READ, KNOWN_LIMITATIONS
+
+if TYPE_CHECKING:
+    from ..trajectory import Trajectory
+
+__all__ = ["CSS", "html_table", "problem_extras", "render_html", "write_replay"]
+
+
+def write_replay(traj_or_npz: Trajectory | str | Path, out_path: str | Path) -> Path:
+    """The 3D replay page of one run (see :func:`vservo.replay.write_replay`); the report links it."""
+    from ..replay import write_replay as _write
+
+    return _write(traj_or_npz, out_path)
 
 CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 1.5em auto; max-width: 1400px;
@@ -27,7 +43,8 @@ nav ul { columns: 3; font-size: 0.9em; }
 figure { margin: 0; border: 1px solid #ddd; padding: 4px; background: #fff; }
 figure img { display: block; max-width: 100%; height: auto; }
 figcaption { font-size: 0.8em; color: #444; text-align: center; }
-"""
+p.replays { font-size: 0.9em; }
+""" + ANIM_CSS
 
 
 def html_table(t: Table, table_id: str = "") -> str:
@@ -48,7 +65,8 @@ def html_table(t: Table, table_id: str = "") -> str:
 def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], runs: list[Table],
                 problems: list[dict]) -> str:
     """index.html text. ``problems``: dicts with name, anchor, description, file, tags, table, figures
-    [(caption, relative path, width, height)] (pixel sizes; shown at 1/SCALE, sharp on HiDPI screens)."""
+    [(caption, relative path, width, height)] (pixel sizes; shown at 1/SCALE, sharp on HiDPI screens), and
+    optionally replays [(controller, status, relative path)] and animation (see :func:`problem_extras`)."""
     parts = [f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
              f'<meta name="viewport" content="width=device-width, initial-scale=1">\n'
              f"<title>{escape(title)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n<h1>{escape(title)}</h1>\n"]
@@ -70,12 +88,23 @@ def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], r
                      f'<p>{escape(p["description"])}<br><small>file: <code>{escape(p["file"])}</code>'
                      f"{'; tags: ' + escape(tags) if tags else ''}</small></p>\n")
         parts.append(html_table(p["table"]))
+        if p.get("replays"):
+            links = " · ".join(f'<a href="{escape(rel)}">{escape(c)}</a> ({escape(st)})' for c, st, rel in p["replays"])
+            parts.append(f'<p class="replays">3D replay of each run: {links}</p>\n')
+        if p.get("animation"):
+            parts.append("<p class=\"note\">The image plane, animated (the controllers side by side, one clock; "
+                         "o start, x goal, grey: the margin band):</p>\n" + animation_html(p["animation"], p["anchor"]))
         parts.append('<div class="figs">\n')
         for caption, rel, w, h in p["figures"]:
             parts.append(f'<figure><img src="{escape(rel)}" alt="{escape(p["name"])}: {escape(caption)}" '
-                         f'width="{w // SCALE}" height="{h // SCALE}"><figcaption>{escape(caption)}</figcaption></figure>\n')
+                         # pixel sizes halved: figures are drawn at SCALE x (sharp on HiDPI screens)
+                         f'width="{w // SCALE}" height="{h // SCALE}">'
+                         f'<figcaption>{escape(caption)}</figcaption></figure>\n')
         parts.append("</div></article>\n")
     parts.append('</section>\n<section id="limitations"><h2>Known limitations</h2>\n<ul>\n')
     parts += [f"<li>{escape(x)}</li>\n" for x in KNOWN_LIMITATIONS]
-    parts.append("</ul></section>\n</body>\n</html>\n")
+    parts.append("</ul></section>\n")
+    if any(p.get("animation") for p in problems):
+        parts.append(f"<script>{PLAYER_JS}</script>\n")
+    parts.append("</body>\n</html>\n")
     return "".join(parts)
