@@ -79,7 +79,8 @@ def test_every_run_links_its_replay_and_each_problem_is_animated(report):
         page = out / "runs" / f"{rec['key']}.html"
         assert page.is_file() and rec.get("replay_error") is None, rec.get("replay_error")
         assert f'href="runs/{rec["key"]}.html"' in html
-    sizes = [(out / "runs" / f"{r['key']}.html").stat().st_size for r in result.records if r["problem"] != "gans-rotz-045"]
+    sizes = [(out / "runs" / f"{r['key']}.html").stat().st_size for r in result.records
+             if r["problem"] != "gans-rotz-045"]
     assert max(sizes) < 250_000  # arm pages: small enough to commit one per run
     assert len(re.findall(r'<div class="anim" id="anim-', html)) == 3
     assert html.count("<script>") == 1  # the one inline player, no external script
