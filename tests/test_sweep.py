@@ -274,7 +274,7 @@ def test_summary_and_export(tmp_path: Path, reference_db: Path, reference: pd.Da
     page = (out / "index.html").read_text()
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert pngs == ["heatmap-controller_gain--sim_noise_px.png", "param-controller_gain.png",
-                    "param-sim_noise_px.png"]
+                    "param-sim_noise_px.png", "problems-controller_gain.png", "problems-sim_noise_px.png"]
     for name in pngs:
         assert f"src='{name}'" in page and (out / name).stat().st_size > 1000
     table = pd.read_csv(out / "controllers.csv", index_col=0)

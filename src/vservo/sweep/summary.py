@@ -1,8 +1,10 @@
 """``vservo sweep summary``: a table per controller and the plots a tuning study needs.
 
 For every varied key: success rate, max retreat, final error and step time against the key, one line
-per controller (a key with many distinct values, e.g. a random draw, is binned into quantiles). For
-each pair of varied keys: a success-rate heatmap per controller. PNG files and a small HTML page.
+per controller (a key with many distinct values, e.g. a random draw, is binned into quantiles), and the
+same per problem (never pooled away). For each pair of varied keys: a success-rate heatmap per
+controller. PNG files (drawn by :mod:`vservo.plots.sweep`, the report's controller styles) and a small
+HTML page titled with the sweep's name.
 """
 
 from __future__ import annotations
@@ -12,16 +14,11 @@ import itertools
 import math
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 MAX_LEVELS = 12  # a key with more distinct values than this is binned
 N_BINS = 8
 MAX_HEATMAPS = 6
-# (column, y label, aggregation) of the per-parameter plots.
-PLOTS = (("success", "success rate", "mean"), ("max_retreat_m", "max retreat (m), median", "median"),
-         ("final_error_px", "final error (px), median", "median"),
-         ("step_time_us_median", "step time (us), median", "median"))
 
 
 def _success(df: pd.DataFrame) -> pd.Series:
@@ -77,83 +74,29 @@ def param_table(df: pd.DataFrame, key: str) -> pd.DataFrame:
     return agg.rename_axis(["controller", key])
 
 
-def _plot_param(df: pd.DataFrame, key: str, out: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    lev, levels, numeric = _levels(df[key])
-    d = df.assign(_level=lev, success=_success(df)).dropna(subset=["_level"])
-    fig, axes = plt.subplots(1, len(PLOTS), figsize=(4.2 * len(PLOTS), 3.4), constrained_layout=True)
-    for ax, (col, label, how) in zip(axes, PLOTS, strict=True):
-        for name, g in d.groupby("controller", sort=False):
-            series = g.groupby("_level")[col].agg(how)
-            x = series.index.to_numpy(dtype=float) if numeric else [levels.index(v) for v in series.index]
-            ax.plot(x, series.to_numpy(dtype=float), marker="o", label=str(name))
-        if not numeric:
-            ax.set_xticks(range(len(levels)), levels, rotation=30)
-        elif levels and min(levels) > 0 and max(levels) / min(levels) > 50:
-            ax.set_xscale("log")
-        if col == "success":
-            ax.set_ylim(-0.05, 1.05)
-        ax.set_xlabel(key)
-        ax.set_ylabel(label)
-        ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize="small")
-    path = out / f"param-{_slug(key)}.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
-
-
-def _plot_heatmap(df: pd.DataFrame, kx: str, ky: str, out: Path) -> Path | None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    lx, levels_x, _ = _levels(df[kx])
-    ly, levels_y, _ = _levels(df[ky])
-    d = df.assign(_x=lx, _y=ly, success=_success(df)).dropna(subset=["_x", "_y"])
-    controllers = list(dict.fromkeys(d["controller"]))
-    if not controllers or len(levels_x) < 2 or len(levels_y) < 2:
-        return None
-    fig, axes = plt.subplots(1, len(controllers), figsize=(4.0 * len(controllers) + 1.0, 3.6),
-                             constrained_layout=True, squeeze=False)
-    im = None
-    for ax, name in zip(axes[0], controllers, strict=True):
-        g = d[d["controller"] == name]
-        grid = np.full((len(levels_y), len(levels_x)), np.nan)
-        for (vx, vy), s in g.groupby(["_x", "_y"])["success"]:
-            grid[levels_y.index(vy), levels_x.index(vx)] = s.mean()
-        im = ax.imshow(grid, origin="lower", vmin=0.0, vmax=1.0, cmap="viridis", aspect="auto")
-        ax.set_xticks(range(len(levels_x)), [_fmt(v) for v in levels_x], rotation=30)
-        ax.set_yticks(range(len(levels_y)), [_fmt(v) for v in levels_y])
-        for (iy, ix), v in np.ndenumerate(grid):
-            if np.isfinite(v):
-                ax.text(ix, iy, f"{v:.2f}", ha="center", va="center", fontsize=7,
-                        color="black" if v > 0.6 else "white")
-        ax.set_xlabel(kx)
-        ax.set_ylabel(ky)
-        ax.set_title(f"{name}: success rate")
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
-    path = out / f"heatmap-{_slug(kx)}--{_slug(ky)}.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
-
-
-def _fmt(v: object) -> str:
-    return f"{v:.3g}" if isinstance(v, float) else str(v)
-
-
 def _slug(key: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in key)
 
 
+def _html_frame(frame: pd.DataFrame, **kw) -> str:
+    """A table as HTML with its index levels printed as given in the spec (fmt_value)."""
+    from ..plots.sweep import fmt_value
+
+    if isinstance(frame.index, pd.MultiIndex):
+        frame = frame.set_axis(pd.MultiIndex.from_tuples([tuple(fmt_value(v) for v in t) for t in frame.index],
+                                                         names=frame.index.names))
+    else:
+        frame = frame.set_axis(pd.Index([fmt_value(v) for v in frame.index], name=frame.index.name))
+    return frame.to_html(float_format=lambda v: f"{v:.4g}", **kw)
+
+
 def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Path:
-    """Write the tables (CSV), plots (PNG) and ``index.html`` to ``out``; return the page's path."""
+    """Write the tables (CSV), plots (PNG) and ``index.html`` to ``out``; return the page's path.
+
+    The page is titled with the sweep's name (from the results); ``title`` (e.g. the results file's
+    name) is used only when the results carry none."""
+    from ..plots.sweep import per_problem_table, plot_heatmap, plot_param, plot_per_problem
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     keys = [k for k in df.attrs.get("varied_keys", []) if k in df.columns and df[k].nunique(dropna=True) > 1]
@@ -161,22 +104,31 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
     table.to_csv(out / "controllers.csv")
     param_plots, param_tables = [], []
     for k in keys:
-        param_plots.append((k, _plot_param(df, k, out)))
+        param_plots.append((k, plot_param(df, k, out)))
         pt = param_table(df, k)
         pt.to_csv(out / f"param-{_slug(k)}.csv")
         param_tables.append((k, pt))
     heatmaps = []
     for kx, ky in itertools.islice(itertools.combinations(keys, 2), MAX_HEATMAPS):
-        p = _plot_heatmap(df, kx, ky, out)
+        p = plot_heatmap(df, kx, ky, out)
         if p is not None:
             heatmaps.append(((kx, ky), p))
 
+    per_problem = []
+    for k in keys:
+        p = plot_per_problem(df, k, out)
+        if p is not None:
+            pp = per_problem_table(df, k)
+            pp.to_csv(out / f"problems-{_slug(k)}.csv")
+            per_problem.append((k, p, pp))
+    names = sorted(set(df["sweep"].dropna().astype(str))) if "sweep" in df else []
+    page_title = ", ".join(names) if names else title
     versions = ", ".join(sorted(set(df["vservo_version"].dropna()))) if "vservo_version" in df else ""
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(page_title)}</title>",
              "<style>body{font-family:sans-serif;margin:1.5em;max-width:110em}table{border-collapse:collapse;"
              "font-size:0.85em}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
              "img{max-width:100%;margin:0.5em 0}</style></head><body>",
-             f"<h1>Sweep summary: {html.escape(title)}</h1>",
+             f"<h1>Sweep summary: {html.escape(page_title)}</h1>",
              f"<p>{len(df)} runs; problems: {html.escape(', '.join(sorted(set(df['problem']))))}; "
              f"varied: {html.escape(', '.join(keys) or 'nothing')}; vservo {html.escape(versions)}</p>",
              "<h2>Per controller</h2>", table.to_html(float_format=lambda v: f"{v:.4g}")]
@@ -187,10 +139,15 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
                      .to_html(index=False))
     for (k, p), (_, pt) in zip(param_plots, param_tables, strict=True):
         parts.append(f"<h2>Against {html.escape(k)}</h2><img src='{p.name}' alt='metrics against {html.escape(k)}'>")
-        parts.append(pt.to_html(float_format=lambda v: f"{v:.4g}"))
+        parts.append(_html_frame(pt))
     for (kx, ky), p in heatmaps:
         parts.append(f"<h2>Success rate: {html.escape(kx)} x {html.escape(ky)}</h2>"
                      f"<img src='{p.name}' alt='success heatmap {html.escape(kx)} x {html.escape(ky)}'>")
+    for k, p, pp in per_problem:
+        parts.append(f"<h2>Per problem, against {html.escape(k)}</h2><p>Each problem on its own (pooling "
+                     "problems hides, e.g., the rotation angle a sweep varies).</p>"
+                     f"<img src='{p.name}' alt='per-problem success against {html.escape(k)}'>")
+        parts.append("<details><summary>table</summary>" + _html_frame(pp) + "</details>")
     parts.append("</body></html>")
     index = out / "index.html"
     index.write_text("\n".join(parts))
