@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import base64
 import json
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,8 +24,8 @@ def open_replay(html: Path, screenshot: Path, frame: int | None = None) -> dict:
     """Load a replay page; wait until the player is ready; return its state, errors and requests."""
     exe = _chromium()
     assert exe is not None
-    profile = screenshot.parent / "chromium-profile-replay"
-    profile.mkdir(parents=True, exist_ok=True)
+    screenshot.parent.mkdir(parents=True, exist_ok=True)
+    profile = Path(tempfile.mkdtemp(prefix="vservo-chromium-"))  # never inside the report's folder
     proc, port = _start_chromium(exe, profile)
     try:
         dt = DevTools(_page_ws(port))
@@ -71,6 +73,7 @@ def open_replay(html: Path, screenshot: Path, frame: int | None = None) -> dict:
             proc.wait(timeout=10)
         except Exception:  # noqa: BLE001
             proc.kill()
+        shutil.rmtree(profile, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")

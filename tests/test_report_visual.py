@@ -6,6 +6,8 @@ from __future__ import annotations
 import base64
 import json
 import re
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -36,7 +38,8 @@ def report(tmp_path_factory) -> dict:
 def screenshot_report(index: Path, folder: Path, anchors: list[str]) -> dict:
     """Screenshots of the top of the page and of each anchored section; the animation state, console errors."""
     folder.mkdir(parents=True, exist_ok=True)
-    proc, port = _start_chromium(_chromium(), folder.parent / ".chromium-profile")
+    profile = Path(tempfile.mkdtemp(prefix="vservo-chromium-"))  # never inside the report's folder
+    proc, port = _start_chromium(_chromium(), profile)
     try:
         dt = DevTools(_page_ws(port))
         for domain in ("Page", "Runtime", "Log"):
@@ -69,6 +72,7 @@ def screenshot_report(index: Path, folder: Path, anchors: list[str]) -> dict:
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+        shutil.rmtree(profile, ignore_errors=True)
 
 
 @pytest.mark.slow
@@ -103,11 +107,15 @@ def test_report_screenshots_and_animation_in_chromium(chromium_available, report
 def test_standard_report_screenshots(chromium_available):
     """Screenshots of the committed standard report and of one arm run's replay, kept beside it."""
     html = (STANDARD / "index.html").read_text()
-    replays = re.findall(r'<a href="(runs/[0-9a-f]+\.html)">', html)
+    section = re.search(r'<article id="panda-rotz">(.*?)</article>', html, re.S)
+    replays = re.findall(r'<a href="(runs/[0-9a-f]+\.html)">([a-z]+)</a>', section.group(1) if section else "")
     if not replays:
         pytest.skip("reports/standard has no replay pages (rebuild it with this version: make demo)")
     res = screenshot_report(STANDARD / "index.html", STANDARD / "screenshots", ["rotz-180", "panda-rotz"])
     assert not res["errors"], res["errors"]
     assert len(res["anim"]) >= 10
-    rep = open_replay(STANDARD / replays[0], STANDARD / "screenshots" / "replay-first-arm-run.png", frame=30)
-    assert not rep["errors"] and rep["state"] is not None
+    for rel, controller in replays:
+        if controller in ("ibvs", "qp"):
+            shot = STANDARD / "screenshots" / f"replay-panda-rotz-{controller}.png"
+            rep = open_replay(STANDARD / rel, shot, frame=45)
+            assert not rep["errors"] and len(rep["state"]["links"]) >= 8

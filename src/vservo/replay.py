@@ -124,12 +124,12 @@ def _primitive(geom: Any) -> tuple[np.ndarray, np.ndarray] | None:
         zs = [-h, h] if name != "Sphere" else list(r * np.cos(np.linspace(0.2, np.pi - 0.2, 6)))
         rs = [r, r] if name != "Sphere" else list(r * np.sin(np.linspace(0.2, np.pi - 0.2, 6)))
         v = np.array([[rr * np.cos(t), rr * np.sin(t), z] for z, rr in zip(zs, rs, strict=True) for t in a])
-        f = []
+        tris: list[list[int]] = []
         for ring in range(len(zs) - 1):
             for i in range(n):
                 a0, a1 = ring * n + i, ring * n + (i + 1) % n
-                f += [[a0, a1, a1 + n], [a0, a1 + n, a0 + n]]
-        return v, np.array(f)
+                tris += [[a0, a1, a1 + n], [a0, a1 + n, a0 + n]]
+        return v, np.array(tris)
     return None
 
 
@@ -138,7 +138,8 @@ def _visual_model(problem: Problem) -> tuple[Any, Any, list[dict[str, Any]]] | N
     source = getattr(problem.robot, "source", "")
     locked = tuple(problem.data.get("robot", {}).get("locked_joints", []))
     found = _load_visual(source, locked)
-    return found if found is not None and found[0].nq == problem.robot.model.nq else None
+    model = getattr(problem.robot, "model", None)
+    return found if found is not None and model is not None and found[0].nq == model.nq else None
 
 
 @lru_cache(maxsize=8)
@@ -167,10 +168,10 @@ def _load_visual(source: str, locked: tuple[str, ...]) -> tuple[Any, Any, list[d
 
 
 def _link_meshes(visual: Any) -> list[dict[str, Any]]:
-    links = []
+    links: list[dict[str, Any]] = []
     for go in visual.geometryObjects:
         geom = go.geometry
-        if hasattr(geom, "vertices") and getattr(geom, "num_tris", 0):
+        if hasattr(geom, "vertices") and int(getattr(geom, "num_tris", 0)) > 0:
             v = np.asarray(geom.vertices(), dtype=float)
             f = np.array([[geom.tri_indices(i)[k] for k in range(3)] for i in range(geom.num_tris)])
         else:
@@ -214,7 +215,7 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
     skeleton_names: list[str] = []
     is_free = bool(getattr(problem.robot, "is_free", False))
     if not is_free:
-        model = problem.robot.model
+        model: Any = getattr(problem.robot, "model")  # noqa: B009 (an ArmCamera: Robot does not declare it)
         data = model.createData()
         vm = _visual_model(problem)
         meshes = vm[2] if vm is not None else []
@@ -226,7 +227,7 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
             q = np.asarray(run.q[i], dtype=float)
             pin.forwardKinematics(model, data, q)
             joints[k] = np.array([data.oMi[j].translation for j in range(model.njoints)])
-            if vm is not None:
+            if vm is not None and gdata is not None:
                 pin.forwardKinematics(vm[0], vdata, q)
                 pin.updateGeometryPlacements(vm[0], vdata, vm[1], gdata)
                 for n, link in enumerate(meshes):

@@ -59,14 +59,24 @@ def robust_range(series: dict[str, np.ndarray], statuses: dict[str, str], log: b
         return (1e-3, 1.0, set()) if log else (-1.0, 1.0, set())
     lo, hi = float(min(v.min() for v in vals)), float(max(v.max() for v in vals))
     if log:
-        lo, hi = max(lo, hi * 1e-8), hi
-        return lo / 1.6, hi * 1.6, set(series) - set(calm)
+        lo, hi = max(lo, hi * 1e-8) / 1.6, hi * 1.6
+        return lo, hi, _outside(series, set(series) - set(calm), lo, hi)
     pad = 0.08 * (hi - lo) if hi > lo else max(abs(hi) * 0.1, 1e-3)
     lo, hi = lo - pad, hi + pad
     if hi - lo < 2 * floor:
         mid = (hi + lo) / 2
         lo, hi = mid - floor, mid + floor
-    return lo, hi, set(series) - set(calm)
+    return lo, hi, _outside(series, set(series) - set(calm), lo, hi)
+
+
+def _outside(series: dict[str, np.ndarray], names: set[str], lo: float, hi: float) -> set[str]:
+    """The runs among ``names`` that actually leave [lo, hi] (only those are drawn as off scale)."""
+    out = set()
+    for n in names:
+        v = np.asarray(series[n], dtype=float)
+        if (~np.isfinite(v)).any() or (v[np.isfinite(v)] < lo).any() or (v[np.isfinite(v)] > hi).any():
+            out.add(n)
+    return out
 
 
 def _mark_exit(ax: Any, t: np.ndarray, y: np.ndarray, lo: float, hi: float, color: str) -> None:
@@ -160,8 +170,11 @@ def draw_error(fig: Any, problem: Problem, runs: list[RunCurves]) -> None:
 # --- camera path and retreat ---------------------------------------------------------------------
 def shows_retreat(runs: list[RunCurves]) -> bool:
     """Whether any run retreated (the retreat panel is left out otherwise)."""
-    return any(np.nanmax(np.asarray(r.data["retreat_m"], dtype=float), initial=0.0) > RETREAT_SHOWN_M
-               for r in _runs(runs) if len(r.data["retreat_m"]))  # type: ignore[index]
+    for r in _runs(runs):
+        v = np.asarray(r.data["retreat_m"], dtype=float) if r.data is not None else np.zeros(0)
+        if v.size and np.nanmax(v, initial=0.0) > RETREAT_SHOWN_M:
+            return True
+    return False
 
 
 def frustum_lines(problem: Problem, oMc: np.ndarray, depth: float) -> np.ndarray:
@@ -181,7 +194,7 @@ def draw_path3d(ax: Any, problem: Problem, runs: list[RunCurves]) -> None:
     pts = problem.target_points
     s, g = problem.start_pose.homogeneous, problem.goal_pose.homogeneous
     centre = pts.mean(axis=0)
-    scale = max(np.linalg.norm(s[:3, 3] - centre), np.linalg.norm(g[:3, 3] - centre), 1e-3)
+    scale = max(float(np.linalg.norm(s[:3, 3] - centre)), float(np.linalg.norm(g[:3, 3] - centre)), 1e-3)
     radius = 2.5 * scale  # a camera that runs away (the classic law at 180 deg) would squash the view
     ax.plot(*np.vstack([pts, pts[:1]]).T, color="k", lw=1.5, label="target")
     for m, color, label in ((s, "0.55", "start camera"), (g, "k", "goal camera")):
@@ -327,12 +340,12 @@ def draw_joints(fig: Any, problem: Problem, runs: list[RunCurves]) -> None:
         lims = [lower[j], upper[j]] + ([lower[j] + m, upper[j] - m] if m > 0 else [])
         lo, hi = joint_view(float(qs_fin.min()), float(qs_fin.max()), lims)
         for run, q in zip(good, qs, strict=True):
-            ax.plot(run.data["t"], q, **style(run.controller).line(1.1))  # type: ignore[index]
+            ax.plot(run.data["t"], q, **style(run.controller).line(1.3), zorder=3)  # type: ignore[index]
         ax.axhspan(upper[j], max(hi, upper[j]), color="#f4c7c3", lw=0)
         ax.axhspan(min(lo, lower[j]), lower[j], color="#f4c7c3", lw=0)
         for v, ls in ((lower[j], "-"), (upper[j], "-")) + (((lower[j] + m, "--"), (upper[j] - m, "--")) if m > 0
                                                             else ()):
-            ax.axhline(v, color="k", lw=1 if ls == "-" else 0.8, ls=ls)
+            ax.axhline(v, color="k", lw=1 if ls == "-" else 0.8, ls=ls, zorder=1)
         if problem.goal_q is not None:
             ax.axhline(problem.goal_q[j], color="0.45", ls=":", lw=0.9)
         if upper[j] > hi:
@@ -349,17 +362,18 @@ def draw_joints(fig: Any, problem: Problem, runs: list[RunCurves]) -> None:
     _no_data(axes[0, 0], runs)
     handles = [axes[0, 0].plot([], [], **style(r.controller).line())[0] for r in good]
     if handles:
-        fig.legend(handles, [_label(r) for r in good], fontsize=7, loc="upper right", ncol=min(5, len(handles)))
+        fig.legend(handles, [_label(r) for r in good], fontsize=7, loc="lower center", ncol=min(5, len(handles)),
+                   frameon=False)
     fig.suptitle(f"{problem.name}: joints (rad), zoomed to the range used: limits (solid, red beyond), "
                  f"limits less {m:g} rad (dashed), goal (dotted)", fontsize=8, x=0.01, ha="left", y=0.995)
-    top = 1 - 0.95 / (2.2 * rows + 1.0)
-    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.55 / (2.2 * rows + 1.0), top=top, wspace=0.3,
+    top = 1 - 0.75 / (2.2 * rows + 1.3)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.9 / (2.2 * rows + 1.3), top=top, wspace=0.3,
                         hspace=0.45)
 
 
 def _size_joints(problem: Problem, runs: Any) -> tuple[float, float]:
     _, cols, rows = _joint_grid(problem)
-    return (2.6 * cols + 0.4, 2.2 * rows + 1.0)
+    return (2.6 * cols + 0.4, 2.2 * rows + 1.3)
 
 
 DRAW: dict[str, Callable[[Any, Problem, list[RunCurves]], None]] = {

@@ -29,9 +29,10 @@ def fmt_value(v: Any) -> str:
     if isinstance(v, bool) or v is None:
         return str(v)
     if isinstance(v, float | np.floating):
-        if not math.isfinite(v):
-            return str(v)
-        return f"{float(f'{float(v):.12g}'):g}" if abs(v) < 1e6 else f"{float(v):.6g}"
+        x = float(v)
+        if not math.isfinite(x):
+            return str(x)
+        return f"{float(f'{x:.12g}'):g}" if abs(x) < 1e6 else f"{x:.6g}"
     return str(v)
 
 
@@ -115,7 +116,8 @@ def plot_heatmap(df: pd.DataFrame, kx: str, ky: str, out: Path) -> Path | None:
         ax.set_xlabel(kx)
         ax.set_ylabel(ky)
         ax.set_title(f"{name}: success rate", color=style(str(name)).color)
-    fig.colorbar(im, ax=list(axes), shrink=0.8)
+    if im is not None:
+        fig.colorbar(im, ax=list(axes), shrink=0.8)
     return save(fig, out / f"heatmap-{_slug(kx)}--{_slug(ky)}.png", dpi=SWEEP_DPI)
 
 
@@ -154,7 +156,8 @@ def plot_per_problem(df: pd.DataFrame, key: str, out: Path) -> Path | None:
                 ax.text(ix, iy, f"{1000 * v:.0f}", ha="center", va="center", fontsize=7)
         ax.set_xlabel(key)
         ax.set_title(f"{name}", color=style(str(name)).color)
-    fig.colorbar(im, ax=list(axes), shrink=0.8, label="success rate")
+    if im is not None:
+        fig.colorbar(im, ax=list(axes), shrink=0.8, label="success rate")
     fig.suptitle(f"per problem: success rate (colour) and median max retreat (mm, printed) against {key}",
                  fontsize=9)
     return save(fig, out / f"problems-{_slug(key)}.png", dpi=SWEEP_DPI)

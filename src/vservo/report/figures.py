@@ -20,7 +20,7 @@ from ..problem import Problem
 
 __all__ = ["DPI", "FIGURE_KINDS", "FIGURE_TITLES", "FIGURES_VERSION", "SCALE", "RunCurves", "draw_problem",
            "figure_kinds"]
-FIGURES_VERSION = 4  # part of a figure folder's stamp: bump when a figure's drawing changes
+FIGURES_VERSION = 5  # part of a figure folder's stamp: bump when a figure's drawing changes
 
 
 def draw_problem(problem: Problem, runs: list[RunCurves], folder: str | Path) -> dict[str, Path]:
