@@ -39,7 +39,7 @@
   const c0 = meta.centre, size = meta.size; // from the target, the goal, the arm and the nearby path
   const up = meta.up;
   const e1 = norm(Math.abs(up[0]) < 0.9 ? cross(up, [1, 0, 0]) : cross(up, [0, 1, 0])), e2 = cross(up, e1);
-  const view = { az: meta.free ? 0.9 : -2.3, el: 0.45, dist: 2.6 * size, centre: c0 };
+  const view = { az: meta.free ? 0.9 : -2.3, el: 0.45, dist: 3.4 * size, centre: c0 };
   const canvas = document.getElementById("view"), ctx = canvas.getContext("2d");
   let W = 0, H = 0, F = 1, eye, R, U, Fw;
   function setup() {

@@ -190,31 +190,45 @@ def frustum_lines(problem: Problem, oMc: np.ndarray, depth: float) -> np.ndarray
 
 
 def draw_path3d(ax: Any, problem: Problem, runs: list[RunCurves]) -> None:
-    """The camera's 3D path with the target, the start and goal cameras (frusta), equal axis scales."""
+    """The camera's 3D path, zoomed to the paths (equal axis scales), with the start and goal cameras
+    (viewing pyramids) and the target, or an arrow towards the target when it lies far outside."""
     pts = problem.target_points
     s, g = problem.start_pose.homogeneous, problem.goal_pose.homogeneous
     centre = pts.mean(axis=0)
     scale = max(float(np.linalg.norm(s[:3, 3] - centre)), float(np.linalg.norm(g[:3, 3] - centre)), 1e-3)
     radius = 2.5 * scale  # a camera that runs away (the classic law at 180 deg) would squash the view
-    ax.plot(*np.vstack([pts, pts[:1]]).T, color="k", lw=1.5, label="target")
-    for m, color, label in ((s, "0.55", "start camera"), (g, "k", "goal camera")):
-        for k, seg in enumerate(frustum_lines(problem, m, 0.25 * scale)):
-            ax.plot(*seg.T, color=color, lw=0.8, label=label if k == 0 else None)
-    shown = [pts, s[None, :3, 3], g[None, :3, 3]]
+    paths = []
     for run in _runs(runs):
-        st = style(run.controller)
         c = np.asarray(run.data["camera_position"], dtype=float).copy()  # type: ignore[index]
         away = np.linalg.norm(c - centre, axis=1) > radius
         c[away] = np.nan
-        ax.plot(c[:, 0], c[:, 1], c[:, 2], **st.line(1.5), label=run.controller + (" (leaves view)" if away.any()
-                                                                                     else ""))
+        paths.append((run, c, bool(away.any())))
+    focus = np.vstack([s[None, :3, 3], g[None, :3, 3]] + [c[np.isfinite(c).all(axis=1)] for _, c, _ in paths])
+    mid = (focus.max(axis=0) + focus.min(axis=0)) / 2
+    half = max(float((focus.max(axis=0) - focus.min(axis=0)).max()) / 2 * 1.15, 0.08 * scale)
+    lo_t, hi_t = pts.min(axis=0), pts.max(axis=0)
+    with_target = bool(np.all(lo_t >= mid - 2.0 * half) and np.all(hi_t <= mid + 2.0 * half))
+    if with_target:  # near enough: widen the view to hold it
+        allp = np.vstack([focus, pts])
+        mid = (allp.max(axis=0) + allp.min(axis=0)) / 2
+        half = max(half, float((allp.max(axis=0) - allp.min(axis=0)).max()) / 2 * 1.1)
+        ax.plot(*np.vstack([pts, pts[:1]]).T, color="k", lw=1.5, label="target")
+    else:
+        d = centre - mid
+        dist = float(np.linalg.norm(d))
+        arrow = d / dist * 0.8 * half
+        ax.quiver(*mid, *arrow, color="k", lw=1.2, arrow_length_ratio=0.2)
+        ax.text(*(mid + arrow * 1.1), f"target ({dist:.2g} m)", fontsize=7)
+        ax.plot([], [], color="k", lw=1.2, label="towards the target")
+    for m, color, label in ((s, "0.55", "start camera"), (g, "k", "goal camera")):
+        for k, seg in enumerate(frustum_lines(problem, m, 0.35 * half)):
+            ax.plot(*seg.T, color=color, lw=0.8, label=label if k == 0 else None)
+    for run, c, away in paths:
+        st = style(run.controller)
+        ax.plot(c[:, 0], c[:, 1], c[:, 2], **st.line(1.5), label=run.controller + (" (leaves view)" if away else ""))
         fin = c[np.isfinite(c).all(axis=1)]
         if len(fin):
             ax.plot(*fin[-1], st.marker, color=st.color, ms=5)
-            shown.append(fin)
-    allp = np.vstack(shown)
-    mid = (allp.max(axis=0) + allp.min(axis=0)) / 2
-    half = max(float((allp.max(axis=0) - allp.min(axis=0)).max()) / 2 * 1.1, 1e-3)
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)
