@@ -35,6 +35,9 @@ if TYPE_CHECKING:
 FPS = 30  # frames stored per second of recorded time (the player interpolates nothing: it picks frames)
 MAX_TRIANGLES = 700  # per link after decimation
 PLAYER = Path(__file__).with_name("replay_player.js")
+# Arrays stored as int16: the factor per component of the last axis (repeated to its length).
+QUANTISED = {"poses": (2000.0, 2000.0, 2000.0, 32767.0, 32767.0, 32767.0, 32767.0),
+             "camera": (2000.0, 2000.0, 2000.0, 32767.0, 32767.0, 32767.0, 32767.0), "joints": (2000.0,)}
 
 
 @dataclass
@@ -252,9 +255,17 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
         while len(buf) % 4:
             buf.append(0)
         a = np.ascontiguousarray(a)
-        layout[name] = {"offset": len(buf), "length": int(a.size), "type": "u16" if a.dtype == np.uint16 else "f32",
-                        "shape": list(a.shape)}
-        buf += a.astype("<u2" if a.dtype == np.uint16 else "<f4").tobytes()
+        entry: dict[str, Any] = {"offset": len(buf), "length": int(a.size), "shape": list(a.shape)}
+        if a.dtype == np.uint16:
+            entry["type"], data = "u16", a.astype("<u2")
+        elif name in QUANTISED:  # poses per frame: positions to 0.5 mm, quaternions to 3e-5
+            scale = np.array(QUANTISED[name] * (a.shape[-1] // len(QUANTISED[name])), dtype=float)
+            entry["type"], entry["scale"] = "i16", [float(1.0 / x) for x in scale[: a.shape[-1]]]
+            data = np.clip(np.round(a * scale[: a.shape[-1]]), -32767, 32767).astype("<i2")
+        else:
+            entry["type"], data = "f32", a.astype("<f4")
+        layout[name] = entry
+        buf += data.tobytes()
     cam = problem.camera
     centre = problem.target_points.mean(axis=0)
     reach = max(float(np.linalg.norm(problem.start_pose.translation - centre)),

@@ -9,7 +9,11 @@
   const arr = (name) => {
     const L = meta.layout[name];
     if (!L) return null;
-    return L.type === "u16" ? new Uint16Array(buf, L.offset, L.length) : new Float32Array(buf, L.offset, L.length);
+    if (L.type === "u16") return new Uint16Array(buf, L.offset, L.length);
+    if (L.type === "f32") return new Float32Array(buf, L.offset, L.length);
+    const q = new Int16Array(buf, L.offset, L.length), out = new Float32Array(L.length), n = L.scale.length;
+    for (let i = 0; i < q.length; i++) out[i] = q[i] * L.scale[i % n];
+    return out;
   };
   const links = meta.links.map((l, i) => {
     const qv = arr("v" + i), f = arr("f" + i), v = new Float32Array(qv.length);
