@@ -30,8 +30,10 @@
         g.strokeStyle = r.color; g.lineWidth = 1.4; g.setLineDash(r.dash);
         for (var j = 0; j < n; j++) {
           g.beginPath();
+          var pen = false; // a feature behind the camera (stored far off the image) breaks its path
           for (var f = 0; f <= k; f++) { var u = r.px[f][2 * j], v = r.px[f][2 * j + 1];
-            if (f === 0) g.moveTo(X(u), Y(v)); else g.lineTo(X(u), Y(v)); }
+            if (u <= -9999 || v <= -9999) { pen = false; continue; }
+            if (!pen) g.moveTo(X(u), Y(v)); else g.lineTo(X(u), Y(v)); pen = true; }
           g.stroke();
         }
         g.setLineDash([]); g.fillStyle = r.color;
