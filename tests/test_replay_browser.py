@@ -10,6 +10,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import vservo
@@ -132,3 +133,51 @@ def test_replay_of_a_file_without_the_problem_is_a_clear_error(tmp_path, capsys)
     err = capsys.readouterr().err
     assert "compact.npz" in err and "Trajectory.save" in err
     assert main(["replay", str(tmp_path / "missing.npz")]) == 2
+
+
+def test_decimation_keeps_the_shape_within_the_budget():
+    from vservo.replay import decimate
+
+    # a finely tessellated sphere: 2 triangles per cell of a 60 x 120 latitude-longitude grid
+    th, ph = np.meshgrid(np.linspace(0.01, np.pi - 0.01, 60), np.linspace(0, 2 * np.pi, 120, endpoint=False))
+    v = np.column_stack([(np.sin(th) * np.cos(ph)).ravel(), (np.sin(th) * np.sin(ph)).ravel(), np.cos(th).ravel()])
+    idx = np.arange(v.shape[0]).reshape(120, 60)
+    a, b, c, d = idx[:, :-1], np.roll(idx, -1, 0)[:, :-1], idx[:, 1:], np.roll(idx, -1, 0)[:, 1:]
+    f = np.vstack([np.column_stack([a.ravel(), b.ravel(), c.ravel()]), np.column_stack([b.ravel(), d.ravel(),
+                                                                                      c.ravel()])])
+    v2, f2 = decimate(v, f, 500)
+    assert len(f) > 10_000 and 100 < len(f2) <= 500
+    assert f2.max() < len(v2) and (np.abs(np.linalg.norm(v2, axis=1) - 1) < 0.1).all()  # still on the sphere
+
+
+def _urdf_problem(tmp_path: Path):
+    """The test arm of tests/data (no visual geometry): the replay shows its kinematic skeleton."""
+    import pinocchio as pin
+
+    from vservo.robots import ArmCamera
+
+    urdf = ROOT / "tests" / "data" / "prismatic_arm.urdf"
+    q0 = [0.0, 0.2, 0.0]
+    oMc = ArmCamera.from_urdf(urdf, "camera_link").camera_pose(np.array(q0))
+    square = np.array([[-0.05, -0.05, 0.6], [0.05, -0.05, 0.6], [0.05, 0.05, 0.6], [-0.05, 0.05, 0.6]])
+    pts = (oMc.rotation @ square.T).T + oMc.translation
+    text = ("[camera]\nwidth = 640\nheight = 480\nfx = 800.0\nfy = 800.0\n"
+            f'[robot]\ntype = "urdf"\nurdf = "{urdf}"\ncamera_frame = "camera_link"\nq0 = {q0}\n'
+            f"[target]\npoints = {np.round(pts, 6).tolist()}\n[goal]\nq = [0.2, 0.25, 0.1]\n"
+            "[sim]\nt_max = 0.5\n")
+    path = tmp_path / "urdf-arm.toml"
+    path.write_text(text)
+    assert pin is not None
+    return vservo.load_problem(path)
+
+
+@pytest.mark.slow
+def test_arm_without_meshes_replays_its_skeleton(chromium_available, tmp_path):
+    problem = _urdf_problem(tmp_path)
+    traj = vservo.simulate(problem, vservo.make_controller("ibvs"))
+    page = write_replay(traj, tmp_path / "urdf.html")
+    res = open_replay(page, tmp_path / "replay-urdf.png", frame=5)
+    assert not res["errors"], res["errors"]
+    state = res["state"]
+    assert state["links"] == [] and state["triangles"] == 0
+    assert {"joint1", "slider", "joint3"} <= set(state["skeleton"])

@@ -158,7 +158,7 @@ def _load_visual(source: str, locked: tuple[str, ...]) -> tuple[Any, Any, list[d
         elif source.startswith("urdf:"):
             urdf = source.split(":", 1)[1]
             model = pin.buildModelFromUrdf(urdf)
-            visual = pin.buildGeomFromUrdf(model, urdf, pin.GeometryType.VISUAL, [str(Path(urdf).parent)])
+            visual = pin.buildGeomFromUrdf(model, urdf, pin.GeometryType.VISUAL, package_dirs=[str(Path(urdf).parent)])
             q_ref = pin.neutral(model)
         else:
             return None
@@ -216,6 +216,7 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
     arrays: list[tuple[str, np.ndarray]] = []
     links: list[dict[str, Any]] = []
     skeleton_names: list[str] = []
+    camera_joint = 0
     is_free = bool(getattr(problem.robot, "is_free", False))
     if not is_free:
         model: Any = getattr(problem.robot, "model")  # noqa: B009 (an ArmCamera: Robot does not declare it)
@@ -246,6 +247,7 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
         arrays.append(("joints", joints))
         arrays.append(("parents", np.array(model.parents, dtype=np.uint16)))
         skeleton_names = [str(model.names[j]) for j in range(model.njoints)]
+        camera_joint = int(model.frames[problem.robot.frame_id].parentJoint)  # type: ignore[attr-defined]
     cams = np.array([_pose7(run.oMc[i]) for i in idx], dtype=np.float32)
     arrays += [("camera", cams), ("path", np.asarray(run.oMc[:, :3, 3], dtype=np.float32)),
                ("target", np.asarray(problem.target_points, dtype=np.float32)),
@@ -283,6 +285,7 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
         "color": style(run.controller).color, "t": [round(float(run.t[i]), 6) for i in idx],
         "index": [int(i) for i in idx], "t_end": float(run.t[-1]),
         "frames": int(len(idx)), "recorded_steps": int(len(run.t)), "links": links, "skeleton": skeleton_names,
+        "camera_joint": camera_joint,
         "free": is_free, "up": [0, -1, 0] if is_free else [0, 0, 1], "layout": layout,
         "intrinsics": {"w": cam.width, "h": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
         "frustum_depth": 0.3 * reach if not is_free else 0.25 * reach,

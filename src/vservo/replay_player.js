@@ -129,6 +129,8 @@
         const o = (k * nj + j) * 3, po = (k * nj + parents[j]) * 3;
         line([joints[po], joints[po + 1], joints[po + 2]], [joints[o], joints[o + 1], joints[o + 2]], "#555", 4);
       }
+      const o = (k * nj + meta.camera_joint) * 3; // the last link carries the camera
+      line([joints[o], joints[o + 1], joints[o + 2]], [cams[7 * k], cams[7 * k + 1], cams[7 * k + 2]], "#555", 4);
     }
     // the camera's path: grey ahead, coloured behind; points far outside the scene are cut
     const now = meta.index[k], np = path.length / 3;
