@@ -119,3 +119,12 @@ def test_cli_plot_draws_the_report_panels_of_one_arm_run(tmp_path, capsys):
     w, h = Image.open(out).size
     assert w > 1500 and h > 1.3 * w  # image/error, camera, twist, and the joints' rows
     assert set(FIGURE_KINDS) == {"image", "error", "camera", "velocity", "joints"}
+
+
+def test_runs_without_data_still_give_every_panel():
+    from vservo.plots import RunCurves
+
+    problem = vservo.load_problem(ROOT / "problems/arms/panda-rotz.toml")
+    figs = problem_figures(problem, [RunCurves("ibvs", "", "error", None), RunCurves("x-law", "", "error", None)])
+    assert list(figs) == list(FIGURE_KINDS)
+    assert any("no trajectory" in t.get_text() for t in figs["error"].axes[0].texts)
