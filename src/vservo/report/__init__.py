@@ -160,7 +160,7 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
 
     from .draw import draw_all
     from .figures import FIGURE_TITLES
-    from .html import render_html
+    from .html import problem_extras, render_html
     from .markdown import render_markdown
 
     out = Path(out)
@@ -196,7 +196,8 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
         description = p.description + (f" [{draw_errors[h]}]" if h in draw_errors else "")
         sections.append({"name": p.name, "anchor": ids[h], "description": description, "tags": p.tags,
                          "file": str(p.path) if p.path else "", "figures": figs,
-                         "table": runs_table(recs, title=f"Runs of {p.name}")})
+                         "table": runs_table(recs, title=f"Runs of {p.name}"),
+                         **problem_extras(out, p, recs)})
     summary = summary_tables(pd.DataFrame(records) if records else _empty_frame(), controllers)
     runs = [runs_table(records), failures_table(records)]
     meta = metadata(settings)

@@ -145,7 +145,7 @@ def run_grid(spec: SweepSpec, out: str | Path, *, rerun: bool = False, jobs: int
     redo = set(keys) if rerun else _without_trajectory(out, keys)
     ran: list[str] = []
     df = run_sweep(spec, results_path(out), workers=jobs or default_jobs(), progress=progress, redo=redo,
-                   task_extra={"trajectory_dir": str(runs_dir)}, start_method=start_method(),
+                   task_extra={"trajectory_dir": str(runs_dir), "replay": True}, start_method=start_method(),
                    on_result=lambda row: ran.append(row["run_key"]))
     records = frame_records(df)
     done, present = set(ran), set(df["run_key"])

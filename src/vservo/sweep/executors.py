@@ -16,6 +16,7 @@ import multiprocessing as mp
 import os
 import signal
 import socket
+import sys
 import time
 import tomllib
 import traceback
@@ -93,6 +94,16 @@ def save_compact(path: Path, traj: Any) -> None:
     tmp.replace(path)
 
 
+def _write_replay(traj: Any, path: Path) -> None:
+    """The run's replay page (the report links it when it exists); a failure leaves the run's result alone."""
+    from ..replay import write_replay
+
+    try:
+        write_replay(traj, path)
+    except Exception as exc:  # noqa: BLE001 (the run's result stands without its replay)
+        print(f"vservo: no replay for run {path.stem}: {type(exc).__name__}: {exc}", file=sys.stderr)
+
+
 def execute_run(task: Task) -> Result:
     """Run one task (in a worker): load the problem with its overrides, build the controller, simulate.
 
@@ -119,6 +130,8 @@ def execute_run(task: Task) -> Result:
                    min_joint_margin_rad=min_joint_margin(problem, traj.q))
         if task.get("trajectory_dir"):
             save_compact(trajectory_path(task["trajectory_dir"], task["key"]), traj)
+            if task.get("replay"):  # the report's 3D replay page beside it
+                _write_replay(traj, Path(task["trajectory_dir"]) / f"{task['key']}.html")
     except Exception as exc:  # noqa: BLE001 (recorded with the run, the sweep goes on)
         tb = traceback.format_exc(limit=6)
         out.update(status=ERROR_STATUS, metrics=None, error=f"{type(exc).__name__}: {exc}\n{tb}",
