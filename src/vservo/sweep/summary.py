@@ -14,6 +14,7 @@ import itertools
 import math
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
@@ -188,7 +189,7 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
         p = plot_per_problem(df, k, out)
         if p is not None:
             pp = per_problem_table(df, k)
-            pp.to_csv(out / f"problems-{_slug(k)}.csv")
+            pp.to_csv(out / f"problems-{slug(k)}.csv")
             per_problem.append((k, p, pp))
     names = sorted(set(df["sweep"].dropna().astype(str))) if "sweep" in df else []
     page_title = ", ".join(names) if names else title
