@@ -3,10 +3,11 @@
     .venv/bin/python benchmarks/twin_bench.py [--problem PATH ...] [--repeat 3] [--json OUT.json]
 
 Each problem (default: the ``twin`` suite, 320x240 images at 30 Hz) runs ``ibvs`` (gain 2) through
-``vservo.twin.loop.run_twin``: per period one MuJoCo render (OSMesa unless ``MUJOCO_GL`` says
-otherwise), one detection, one controller step and 1 ms physics substeps. Reported per problem: the
-median over the repeats of the real-time factor (simulated s / wall s; the goal is >= 0.5) and
-of the time per period spent rendering + detecting, in the arm's physics and in the controller.
+``vservo.twin.loop.run_twin`` (``vservo.simulate`` on the twin): per period one MuJoCo render (OSMesa
+unless ``MUJOCO_GL`` says otherwise), one detection, one controller step and 1 ms physics substeps.
+Reported per problem: the median over the repeats of the real-time factor (simulated s / wall s; the
+goal is >= 0.5) and of the time per period spent rendering + detecting, in the controller, and in
+the rest of the loop (the arm's physics, the actuator, the kinematics the loop records).
 ``--compare ibvs,qp,mpc`` adds, per problem and controller, the kinematic plant beside the twin:
 times to converge, peak joint speeds, the twin's velocity tracking error (rad/s).
 The detector is the perception stream's (``Detector.from_problem``).
@@ -44,8 +45,8 @@ def bench(paths: list[Path], repeat: int) -> dict[str, Any]:
             "simulated_s": statistics.median(r.simulated_s for r in runs),
             "real_time_factor": statistics.median(r.real_time_factor for r in runs),
             "sensor_ms_per_period": statistics.median(1e3 * r.sensor_s / n for r, n in zip(runs, periods, strict=True)),
-            "physics_ms_per_period": statistics.median(1e3 * r.physics_s / max(1, n - 1)
-                                                       for r, n in zip(runs, periods, strict=True)),
+            "rest_ms_per_period": statistics.median(1e3 * (r.wall_s - r.sensor_s - r.controller_s) / max(1, n - 1)
+                                                    for r, n in zip(runs, periods, strict=True)),
             "controller_ms_per_period": statistics.median(1e3 * r.controller_s / max(1, n - 1)
                                                           for r, n in zip(runs, periods, strict=True)),
             "detector": problem.perception.detector,
@@ -77,11 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     out = bench(paths, args.repeat)
     if args.compare:
         out["compare"] = compare(paths, [c for c in args.compare.split(",") if c])
-    print(f"{'problem':<18} {'status':<10} {'sim s':>6} {'x real time':>11} {'sensor ms':>9} {'physics ms':>10} "
+    print(f"{'problem':<18} {'status':<10} {'sim s':>6} {'x real time':>11} {'sensor ms':>9} {'rest ms':>10} "
           f"{'ctrl ms':>7}")
     for name, r in out["rows"].items():
         print(f"{name:<18} {r['status'][0]:<10} {r['simulated_s']:6.2f} {r['real_time_factor']:11.2f} "
-              f"{r['sensor_ms_per_period']:9.2f} {r['physics_ms_per_period']:10.2f} "
+              f"{r['sensor_ms_per_period']:9.2f} {r['rest_ms_per_period']:10.2f} "
               f"{r['controller_ms_per_period']:7.2f}")
     detector = next(iter(out["rows"].values()))["detector"]
     print(f"detector: vservo.perception {detector}; MUJOCO_GL={out['MUJOCO_GL']}; "
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             tk, tt = r["time_to_converge_s_kinematic"], r["time_to_converge_s_twin"]
             print(f"{r['problem']:<18} {r['controller']:<5} {_s(tk):>10} {_s(tt):>11} "
                   f"{r['peak_joint_speed_kinematic']:11.3f} {r['peak_joint_speed_twin']:12.3f} "
-                  f"{r['tracking_error_max']:9.3f} {r['tracking_error_rms']:9.3f}")
+                  f"{r['tracking_error_max_twin']:9.3f} {r['tracking_error_rms_twin']:9.3f}")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

@@ -57,3 +57,35 @@ def test_mujoco_missing_entirely_exits_2(tmp_path) -> None:
                          env={"PYTHONPATH": str(ROOT / "src"), "PATH": "/usr/bin:/bin"})
     assert out.returncode == 2, out.stderr[-2000:]
     assert "pip install mujoco" in out.stderr
+
+
+def test_run_plant_override_switches_to_the_kinematic_plant(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", str(PROBLEM), "--plant", "kinematic", "--perception", "ideal", "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["status"] == "converged" and m["detection_error_px"]["max"] == 0.0  # ideal: no pixel noise here
+
+
+def test_run_plant_override_to_mujoco_needs_the_package(tmp_path, monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    import vservo.twin.model as model
+
+    kinematic = tmp_path / "kin.toml"  # the same problem on the kinematic plant; --plant mujoco brings the twin back
+    kinematic.write_text(PROBLEM.read_text().replace('model = "mujoco"', 'model = "kinematic"'))
+    monkeypatch.setattr(model, "mujoco", None)
+    assert main(["run", str(kinematic), "--plant", "mujoco"]) == 2
+    err = capsys.readouterr().err
+    assert "plant.model" in err and "pip install mujoco" in err
+
+
+def test_run_plant_override_rejects_an_unknown_model(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["run", str(PROBLEM), "--plant", "gazebo"])
+    assert exc.value.code == 2 and "--plant" in capsys.readouterr().err
+
+
+def test_twin_report_bad_input_exits_2(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["twin-report", "--suite", "no-such-suite", "--out", str(tmp_path)]) == 2
+    assert "--suite" in capsys.readouterr().err
+    assert main(["twin-report", str(PROBLEM), "--controllers", "nope", "--out", str(tmp_path)]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "index.html").exists()

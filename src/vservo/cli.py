@@ -16,7 +16,7 @@ from .errors import InputError, ProblemError, UsageError, VservoError
 from .safety import check_output_path, dumps
 
 # Modules that add subcommands: each has add_parser(subparsers).
-_EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli")
+_EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli", "vservo.twin.cli")
 
 
 def parse_param(text: str) -> tuple[str, Any]:
@@ -48,7 +48,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for path, flag in ((args.save, "--save"), (args.plot, "--plot")):
         if path:
             check_output_path(path, flag)
-    problem = load_problem(args.problem)
+    overrides = {k: v for k, v in (("plant.model", args.plant), ("perception.mode", args.perception)) if v}
+    problem = load_problem(args.problem, overrides)
     controller = make_controller(args.controller, **parse_params(args.param))
     traj = simulate(problem, controller)
     m = traj.metrics.to_dict()
@@ -171,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     p.add_argument("--save", metavar="TRAJ.npz", help="save the trajectory")
     p.add_argument("--plot", metavar="OUT.png", help="plot the run")
+    p.add_argument("--plant", choices=("kinematic", "mujoco"), help="override [plant] model")
+    p.add_argument("--perception", choices=("ideal", "rendered"), help="override [perception] mode")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("problems", help="list problem files and suites")

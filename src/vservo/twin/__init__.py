@@ -4,11 +4,12 @@
 URDF, a joint velocity servo with gravity compensation, joint and torque limits), in a scene with
 the target drawn as a textured plane; ``MujocoBody.sensor()`` (a ``TwinSensor``) renders the
 camera at the control rate and runs the perception stream's detector on the image.
-``vservo.simulate`` uses both for ``[plant] model = "mujoco"``; ``run_twin`` is the real-robot loop
-on the twin alone, ``report.compare_plants`` the twin beside the kinematic plant.
+``vservo.simulate`` uses both for ``[plant] model = "mujoco"`` with ``[perception] mode = "rendered"``
+(the one closed loop); ``run_twin`` is that call with the camera frames kept, ``report.compare_plants``
+the twin beside the kinematic plant, ``page.write_twin_report`` (``vservo twin-report``) the report.
 
 Rooms: ``model`` (URDF -> MjSpec, the velocity servo and its gains), ``scene`` (floor, lights,
-target, camera window, rendering), ``body``, ``sensor``, ``loop``, ``report``.
+target, camera window, rendering), ``body``, ``sensor``, ``loop``, ``report``, ``page``, ``cli``.
 
 Rendering is offscreen; ``MUJOCO_GL`` defaults to ``osmesa`` (CPU, Debian's ``libosmesa6``). MuJoCo
 picks its GL backend when it is first imported, so import ``vservo.twin`` before ``mujoco``.

@@ -29,6 +29,10 @@ class TwinSensor:
     statistics), so the twin and the rendered perception measure alike. ``detector`` replaces the
     problem's detector (anything with ``detect(image, predicted) -> (n, 2)``, NaN = not found).
     ``last_image`` keeps the last frame; ``frames_missing`` and ``detection_error_px()`` the §4 metrics.
+
+    ``keep_frames = True`` is the hook reports record camera frames through: every image this sensor
+    measures is then kept in ``frames`` (one per ``measure`` since ``reset``, so ``frames[k]`` is
+    step k of a ``vservo.simulate`` run); ``first_middle_last()`` picks three of them.
     """
 
     def __init__(self, body: Any, detector: Any = None) -> None:
@@ -44,6 +48,8 @@ class TwinSensor:
         if detector is not None:
             self.perception.detector = detector
         self.renderer = TwinRenderer(body.model, problem)
+        self.keep_frames = False
+        self.frames: list[np.ndarray] = []
 
     @property
     def detector(self) -> Any:
@@ -65,6 +71,7 @@ class TwinSensor:
     def reset(self) -> None:
         """A new run: the detector forgets its history, the noise stream restarts (``sim.seed``)."""
         self.perception.reset()
+        self.frames = []
 
     def image(self) -> np.ndarray:
         """The camera's current frame: grey uint8 (height, width), through the true lens, blur and noise."""
@@ -73,9 +80,17 @@ class TwinSensor:
     def measure(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> Measurement:
         """Render, detect, undistort; ``oMc`` (the true pose) gives the true pixels and depths."""
         t0 = time.perf_counter_ns()
-        m = self.perception.measure_image(self.image(), oMc)
+        image = self.image()
+        m = self.perception.measure_image(image, oMc)
         m.time_us = (time.perf_counter_ns() - t0) / 1e3  # render + detect
+        if self.keep_frames:
+            self.frames.append(image.copy())  # the renderer may reuse its buffer
         return m
+
+    def first_middle_last(self) -> dict[int, np.ndarray]:
+        """The kept frames of the first, middle and last measured step, by step index (empty if none kept)."""
+        n = len(self.frames)
+        return {k: self.frames[k] for k in sorted({0, n // 2, n - 1})} if n else {}
 
     def close(self) -> None:
         """Free the renderer's OpenGL context."""
