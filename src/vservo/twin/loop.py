@@ -69,10 +69,12 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
 
     ``body`` (a ``MujocoBody`` of ``problem``, built when None) and its ``sensor(detector)`` are passed
     to ``simulate``, so the run is the problem's own twin run whatever its ``[plant]`` and
-    ``[perception]`` say. ``keep_frames=False`` keeps no images (the benchmark).
+    ``[perception]`` say. ``keep_frames=False`` keeps no images (the benchmark). A body built here has
+    its renderer closed at the end; a given one is left open (its sensor can render again).
     """
     from ..simulate import simulate
 
+    own = body is None
     body = MujocoBody(problem) if body is None else body
     sensor = body.sensor(detector)
     sensor.keep_frames = keep_frames
@@ -82,6 +84,8 @@ def run_twin(problem: Problem, controller: Any, *, t_max: float | None = None, b
     finally:
         wall = time.perf_counter() - t0
         sensor.keep_frames = False
-    frames = sensor.first_middle_last()
-    sensor.frames = []
+        frames = sensor.first_middle_last()
+        sensor.frames = []
+        if own:
+            sensor.close()  # a body built here: free its renderer's GL context now
     return TwinRun(trajectory=traj, frames=frames, wall_s=wall)

@@ -36,6 +36,12 @@ def _pair(c: PlantComparison, key: str, spec: str) -> tuple[str, str]:
     return _fmt(kin, spec), _fmt(twin, spec)
 
 
+def _delta_t(c: PlantComparison) -> str:
+    """Twin minus kinematic time to converge, s ("–" unless both converged)."""
+    kin, twin = c.time_to_converge_s
+    return "–" if kin is None or twin is None else f"{twin - kin:+.2f}"
+
+
 def _annotated(c: PlantComparison, step: int, image: np.ndarray) -> np.ndarray:
     """The frame in colour (BGR) with the goal pixels (green circles) and the detected features (red crosses)."""
     import cv2
@@ -78,13 +84,14 @@ def _html(comparisons: list[PlantComparison], frames: list[list[tuple[int, float
             cells.append(f"<td{cls}>{e(kin)}</td><td{cls}>{e(twin)}</td>")
         m = c.twin.trajectory.metrics
         body.append(f"<tr><td>{e(c.problem)}</td><td>{e(c.controller)}</td>{''.join(cells)}"
-                    f"<td>{m.frames_missing}</td><td>{c.twin.real_time_factor:.2f}</td></tr>")
+                    f"<td>{_delta_t(c)}</td><td>{m.frames_missing}</td><td>{c.twin.real_time_factor:.2f}</td></tr>")
     runs = []
     for c, rows in zip(comparisons, frames, strict=True):
         figs = "".join(f'<figure><img src="{e(rel)}" alt="{e(c.problem)} {e(c.controller)} step {step}">'
                        f"<figcaption>step {step}, t = {t:.2f} s</figcaption></figure>" for step, t, rel in rows)
+        why = f" ({c.twin.trajectory.message})" if c.twin.trajectory.message else ""
         runs.append(f'<section class="run"><h3>{e(c.problem)} / {e(c.controller)}: kinematic {e(c.status[0])}, '
-                    f'twin {e(c.status[1])}</h3><div class="frames">{figs}</div></section>')
+                    f'twin {e(c.status[1] + why)}</h3><div class="frames">{figs}</div></section>')
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>vservo twin report</title>
 <style>
@@ -101,6 +108,7 @@ h3 {{ font-size: 15px; margin: 1.2em 0 0.4em; }}
 <h1>Kinematic plant vs MuJoCo twin</h1>
 <p>{e(note)}</p>
 <table><thead><tr><th rowspan="2">problem</th><th rowspan="2">controller</th>{head}
+<th rowspan="2">Δ t converge s (twin − kin)</th>
 <th rowspan="2">frames missing (twin)</th><th rowspan="2">× real time (twin)</th></tr><tr>{sub}</tr></thead>
 <tbody>{''.join(body)}</tbody></table>
 <h2>Twin camera frames (first, middle, last)</h2>
@@ -112,16 +120,18 @@ h3 {{ font-size: 15px; margin: 1.2em 0 0.4em; }}
 
 def _markdown(comparisons: list[PlantComparison], frames: list[list[tuple[int, float, str]]], note: str) -> str:
     head = "| problem | controller | " + " | ".join(f"{n} kin | {n} twin" for n, _, _ in COLUMNS) + \
-        " | frames missing (twin) |"
+        " | Δ t converge s | frames missing (twin) |"
     lines = ["# Kinematic plant vs MuJoCo twin", "", note, "", head,
-             "|" + "---|" * (3 + 2 * len(COLUMNS))]
+             "|" + "---|" * (4 + 2 * len(COLUMNS))]
     for c in comparisons:
         cells = [v for _, key, spec in COLUMNS for v in _pair(c, key, spec)]
         lines.append(f"| {c.problem} | {c.controller} | " + " | ".join(cells) +
-                     f" | {c.twin.trajectory.metrics.frames_missing} |")
+                     f" | {_delta_t(c)} | {c.twin.trajectory.metrics.frames_missing} |")
     lines += ["", "## Twin camera frames (first, middle, last)", ""]
     for c, rows in zip(comparisons, frames, strict=True):
-        lines.append(f"**{c.problem} / {c.controller}** ({', '.join(f'step {s}, {t:.2f} s' for s, t, _ in rows)})")
+        why = f": {c.twin.trajectory.message}" if c.twin.trajectory.message else ""
+        lines.append(f"**{c.problem} / {c.controller}** (twin {c.status[1]}{why}; "
+                     f"{', '.join(f'step {s}, {t:.2f} s' for s, t, _ in rows)})")
         lines.append("")
         lines.append(" ".join(f"![step {s}]({rel})" for s, _, rel in rows))
         lines.append("")
@@ -144,7 +154,10 @@ def write_twin_report(out_dir: str | Path, problems: Sequence[Problem], controll
     note = (f"{len(problems)} problem(s) x {len(controllers)} controller(s), parameters: {shown}. Both plants run "
             f"through vservo.simulate: kinematic = [plant] model 'kinematic' with ideal perception; twin = "
             f"MuJoCo arm with rendered, detected features. Tracking error = executed minus commanded joint "
-            f"velocity. All runs took {wall:.1f} s wall-clock.")
+            f"velocity (on the kinematic plant non-zero only where the actuator clipped the command to its "
+            f"velocity, acceleration or jerk limits; on the twin also the velocity loop's lag). "
+            f"All runs took {wall:.1f} s wall-clock on this machine (2 shared cores; "
+            f"× real time is the twin run's simulated s / wall s).")
     (out / "index.html").write_text(_html(comparisons, frames, note), encoding="utf-8")
     (out / "README.md").write_text(_markdown(comparisons, frames, note), encoding="utf-8")
     (out / "metrics.json").write_text(dumps([c.as_dict() for c in comparisons]) + "\n", encoding="utf-8")
