@@ -25,7 +25,7 @@ def test_report_has_the_difference_table_and_three_frames_per_run(tmp_path) -> N
     rows = re.findall(r"<tr><td>ur5-approach</td><td>(\w+)</td>(.*?)</tr>", page)
     assert [r[0] for r in rows] == ["ibvs", "qp"]
     for header in ("status", "t converge s", "peak |q̇| rad/s", "tracking max rad/s", "tracking rms rad/s"):
-        assert header in page and header in readme
+        assert header in page and header.replace("|", "\\|") in readme  # escaped in the Markdown table
     metrics = json.loads((out / "metrics.json").read_text())
     for c, m in zip(comparisons, metrics, strict=True):
         cells = re.findall(r"<td[^>]*>([^<]*)</td>", dict(rows)[c.controller])

@@ -119,7 +119,8 @@ h3 {{ font-size: 15px; margin: 1.2em 0 0.4em; }}
 
 
 def _markdown(comparisons: list[PlantComparison], frames: list[list[tuple[int, float, str]]], note: str) -> str:
-    head = "| problem | controller | " + " | ".join(f"{n} kin | {n} twin" for n, _, _ in COLUMNS) + \
+    names = [n.replace("|", "\\|") for n, _, _ in COLUMNS]  # a bare | would split the Markdown cell
+    head = "| problem | controller | " + " | ".join(f"{n} kin | {n} twin" for n in names) + \
         " | Δ t converge s | frames missing (twin) |"
     lines = ["# Kinematic plant vs MuJoCo twin", "", note, "", head,
              "|" + "---|" * (4 + 2 * len(COLUMNS))]
