@@ -37,7 +37,7 @@ def bench(paths: list[Path], repeat: int) -> dict[str, Any]:
     for path in paths:
         problem = load_problem(path)
         runs = [run_twin(problem, make_controller("ibvs", gain=2.0), keep_frames=False) for _ in range(repeat)]
-        periods = [len(r.t) for r in runs]
+        periods = [len(r.trajectory.t) for r in runs]
         rows[problem.name] = {
             "status": [r.status for r in runs],
             "image": f"{problem.camera.width}x{problem.camera.height}",
