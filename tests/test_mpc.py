@@ -50,7 +50,7 @@ def test_prediction_matches_the_simulated_motion(problems_dir, model):
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), q, proj.depth)
     rng = np.random.default_rng(1)
     U = 0.2 * rng.standard_normal((3, p.robot.nv))
-    xy, Jx, g, Jg = c._evaluate(U, c.S.params(state))
+    xy, Jx, g, Jg = c.predict(state, U)
     qk = q.copy()
     for k in range(3):
         qk = p.robot.integrate(qk, U[k], c.Tp)
@@ -62,8 +62,8 @@ def test_prediction_matches_the_simulated_motion(problems_dir, model):
     for j in rng.choice(U.size, 5, replace=False):
         dU = np.zeros(U.size)
         dU[j] = eps
-        xp, _, gp, _ = c._evaluate(U + dU.reshape(U.shape), c.S.params(state))
-        xm, _, gm, _ = c._evaluate(U - dU.reshape(U.shape), c.S.params(state))
+        xp, _, gp, _ = c.predict(state, U + dU.reshape(U.shape))
+        xm, _, gm, _ = c.predict(state, U - dU.reshape(U.shape))
         np.testing.assert_allclose((xp - xm).ravel() / (2 * eps), Jx[:, j], atol=1e-6)
         np.testing.assert_allclose((gp - gm) / (2 * eps), Jg[:, j], atol=1e-4 * (1 + np.abs(Jg[:, j]).max()))
 
@@ -76,7 +76,7 @@ def test_free_camera_prediction_and_jacobian():
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
     U = np.array([[0.1, -0.2, 0.3, 0.5, -0.4, 1.2], [0.0] * 6, [0.2, 0.1, 0.0, 0.0, 0.3, -0.7],
                   [0.0, 0.0, 0.0, 1e-9, 0.0, 0.0]])
-    xy, Jx, g, Jg = c._evaluate(U, c.S.params(state))
+    xy, Jx, g, Jg = c.predict(state, U)
     q = p.q0
     for k in range(4):
         q = p.robot.integrate(q, U[k], c.Tp)
@@ -86,8 +86,8 @@ def test_free_camera_prediction_and_jacobian():
     for j in range(U.size):
         dU = np.zeros(U.size)
         dU[j] = eps
-        xp = c._evaluate(U + dU.reshape(U.shape), c.S.params(state))[0]
-        xm = c._evaluate(U - dU.reshape(U.shape), c.S.params(state))[0]
+        xp = c.predict(state, U + dU.reshape(U.shape))[0]
+        xm = c.predict(state, U - dU.reshape(U.shape))[0]
         np.testing.assert_allclose((xp - xm).ravel() / (2 * eps), Jx[:, j], atol=1e-6)
 
 
@@ -139,7 +139,7 @@ def test_bad_parameters_are_rejected():
 
 
 def test_solver_failure_stops_the_robot(problems_dir, monkeypatch):
-    from vservo.controllers import mpc as mpc_module
+    from vservo.controllers.mpc import sqp as mpc_module
 
     p = load_problem(problems_dir / "bench" / "panda-bench.toml")
     monkeypatch.setattr(mpc_module, "_qp_solve", lambda *a, **k: None)

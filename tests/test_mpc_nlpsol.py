@@ -82,20 +82,17 @@ def test_infeasible_step_is_relaxed_and_recorded():
 
 def test_an_inexact_iterate_is_used_only_when_it_is_feasible_and_better():
     c, _ = first_step(rotz_problem(), solver="sqpmethod", compile=False)
-    nlp = c._nlps["hard"]
+    nlp = c.optimizer.problems["hard"]
     state = c.ctx.observe(*_start_measurement(c.problem))
-    w, PT, r = c._weights(state)
-    d, V = np.linalg.eigh(PT)
-    pvec = np.concatenate([c.S.params(state), c.xy_star, [np.sqrt(w)], ((V * np.sqrt(d)) @ V.T).ravel(order="F"),
-                           [np.sqrt(r)], [c._nlp_scale(state, w, PT, r)]])
+    pvec, _ = c.optimizer.parameters(state, c.model.params(state), c.xy_star, c.weights(state))
     x0 = np.zeros(nlp.lbx.size)
     x_good = c.U.reshape(-1)  # the converged solution of this state (feasible, lower cost than zero input)
     limit = {"success": False, "return_status": "Maximum_Iterations_Exceeded"}
-    assert c._usable(nlp, {"x": x_good}, limit, x0, pvec)
-    assert not c._usable(nlp, {"x": x0}, limit, x0, pvec)  # no improvement
-    assert not c._usable(nlp, {"x": np.full_like(x0, np.nan)}, limit, x0, pvec)
-    assert not c._usable(nlp, {"x": x_good}, {"success": False, "return_status": "Infeasible_Problem_Detected"},
-                         x0, pvec)
+    assert c.optimizer.usable(nlp, {"x": x_good}, limit, x0, pvec)
+    assert not c.optimizer.usable(nlp, {"x": x0}, limit, x0, pvec)  # no improvement
+    assert not c.optimizer.usable(nlp, {"x": np.full_like(x0, np.nan)}, limit, x0, pvec)
+    infeasible = {"success": False, "return_status": "Infeasible_Problem_Detected"}
+    assert not c.optimizer.usable(nlp, {"x": x_good}, infeasible, x0, pvec)
     # With max_iter = 1 the iteration limit is hit at every step: an improving iterate keeps the loop going.
     c1, u1 = first_step(rotz_problem(), solver="sqpmethod", compile=False, max_iter=1)
     assert not c1.last_info.failed

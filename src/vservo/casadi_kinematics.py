@@ -22,6 +22,8 @@ __all__ = [
     "camera_pose_expr",
     "camera_pose_function",
     "camera_twist_jacobian_function",
+    "project_points",
+    "se3_exp",
 ]
 
 _E = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
@@ -264,3 +266,32 @@ def camera_twist_jacobian_function(
     ang = cs.horzcat(*cols) if cols else cs.SX.zeros(3, 0)
     J = cs.vertcat(lin, ang)
     return cs.Function(name, [q], [J], ["q"], ["J"])
+
+
+def se3_exp(v: cs.SX, w: cs.SX) -> tuple[cs.SX, cs.SX]:
+    """``(R, t)`` of the SE(3) exponential of the twist ``(v, w)`` (Rodrigues' formula).
+
+    Near ``w = 0`` the coefficients use their Taylor series; derivatives flow through both branches
+    of ``if_else``, so the closed forms are evaluated at a safe angle there (their gradients at
+    ``w = 0`` would be NaN otherwise).
+    """
+    th2 = cs.dot(w, w)
+    small = th2 < 1e-6
+    th2s = cs.if_else(small, 1.0, th2)
+    th = cs.sqrt(th2s)
+    a = cs.if_else(small, 1 - th2 / 6 + th2 * th2 / 120, cs.sin(th) / th)
+    b = cs.if_else(small, 0.5 - th2 / 24 + th2 * th2 / 720, (1 - cs.cos(th)) / th2s)
+    c = cs.if_else(small, 1.0 / 6 - th2 / 120 + th2 * th2 / 5040, (th - cs.sin(th)) / (th2s * th))
+    W = cs.skew(w)
+    W2 = W @ W
+    R = cs.SX.eye(3) + a * W + b * W2
+    V = cs.SX.eye(3) + b * W + c * W2
+    return R, V @ v
+
+
+def project_points(P: cs.SX) -> tuple[cs.SX, cs.SX]:
+    """Points ``P`` (3, n) in the camera frame -> stacked normalised features (2n, 1) (x_i, y_i
+    point by point) and depths (n, 1)."""
+    Z = P[2, :]
+    xy = cs.vertcat(P[0, :] / Z, P[1, :] / Z)  # (2, n): column i = (x_i, y_i)
+    return cs.vec(xy), Z.T

@@ -1,0 +1,63 @@
+"""Model predictive visual servoing: predicted image trajectories under the QP's constraint objects.
+
+The package: ``models`` (the prediction models), ``sqp`` (the Gauss–Newton SQP), ``nlp`` (the
+``casadi.nlpsol`` path) and ``controller`` (the ``mpc`` controller).
+
+Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over prediction periods of
+``Tp = period_steps·dt`` (q̇ for an arm, the camera twist for the free camera)::
+
+    minimise  Σ_{k=1}^{N-1} Tp‖s_k − s*‖² + w_T‖s_N − s*‖² + Σ_{k=0}^{N-1} Tp·r‖u_k‖²
+    s.t.      every constraint of vservo.constraints at every stage k = 1 … N
+              (``expr(q_k, u_{k-1}, {"xy": s_k, "depth": Z_k})``), the velocity boxes on every u_k
+
+with ``s`` the normalised features. Prediction models (``model``):
+
+- ``global``: the target points in the camera frame are rebuilt each step from the measured
+  features and the controller's depths, ``P_c0 = Z (x, y, 1)``; an arm moves them through its CasADi
+  kinematics (``c0Mck = oMc(q_0)⁻¹ oMc(q_k)``, ``q_{k+1} = q_k + Tp u_k``), the free camera
+  through the exact SE(3) exponential of the twist; then the full perspective projection.
+- ``local``: the interaction matrix (and the camera Jacobian) of the current step frozen over the
+  horizon: ``s_{k+1} = s_k + Tp L J u_k``, ``Z_{k+1} = Z_k + Tp Ż(u_k)``.
+
+Weights (LQR-consistent, so that ``gain`` keeps its meaning of a rate in 1/s): the error costs
+``Tp`` per stage, the terminal weight ``w_T = terminal_weight / gain`` is the cost-to-go of an
+error decaying at ``gain``, and the input weight ``r = input_weight·σ²/gain²``, with σ the smallest
+leading singular value of the current ``L J`` (floored at 1e-3 of the largest); without constraints
+that error mode then decays at about ``gain`` and stiffer modes faster, so ``mpc`` converges sooner
+than the classic laws at the same ``gain`` (raise ``input_weight`` to slow it down).
+
+Solvers (``solver``):
+
+- ``sqp`` (default): a Gauss–Newton SQP written here. CasADi builds the prediction and every
+  constraint row with their Jacobians, generated as C and compiled (``vservo.mpc_codegen``, cached
+  on disk by the problem's structure); each iteration is one small dense QP (``qp_solver``: DAQP by
+  default). ``rti = true`` makes one iteration per control step from the shifted previous solution
+  (real-time iteration, as acados does); otherwise it iterates to convergence (``max_iter``, ``tol``).
+- ``ipopt`` and ``sqpmethod`` (CasADi's own SQP with a conic backend ``qp_solver``: qpOASES by
+  default, OSQP, DAQP or qrqp): CasADi's ``nlpsol`` on the same NLP, from the shifted solution
+  (sqpmethod also from the shifted multipliers; ipopt starts cold, its warm starts did not pay).
+  The cost is multiplied by a per-step factor that gives its Hessian a unit mean diagonal on the
+  frozen model (in normalised image units it is O(1e-3): absolute tolerances and an identity
+  initial Hessian would be meaningless), and both solvers get the Gauss–Newton Hessian of the
+  residuals as ``hess_lag`` (the exact Hessian is indefinite away from the optimum and needs the
+  kinematics' second derivatives). Their functions (cost and rows with derivatives, the Hessian)
+  are MX graphs over one stage's SX function, compiled and cached like the ``sqp`` path's. When the
+  iteration limit is hit (or the step vanishes), the last iterate is used only if it is finite,
+  within every bound and lowers the cost of the warm start (``StepInfo.extra["inexact"]``).
+
+Feasibility as for ``qp``: the hard problem first; when it is infeasible, the soft constraints
+(visibility, retreat) get one slack each over the whole horizon (``unit·s``, penalty
+``slack_weight·(s² + s)``) and ``StepInfo.relaxed`` records by how much each row is exceeded. (The
+nlpsol paths keep two NLPs, without and with the slacks; after a step that needed slack the soft
+one goes first, since its ℓ1 penalty is exact and an NLP solver is slow to prove infeasibility.) A
+failure of the solver commands zero velocity with ``StepInfo(failed=True)``; nothing raises.
+"""
+
+from __future__ import annotations
+
+from .controller import MPC, SQP_QP_SOLVERS, SQPMETHOD_QP_SOLVERS
+from .models import ArmGlobal, FreeGlobal, Local, Prediction, PredictionModel, StageRows
+from .sqp import Weights
+
+__all__ = ["MPC", "SQPMETHOD_QP_SOLVERS", "SQP_QP_SOLVERS", "ArmGlobal", "FreeGlobal", "Local", "Prediction",
+           "PredictionModel", "StageRows", "Weights"]

@@ -1,0 +1,153 @@
+"""The ``mpc`` controller: parameters, weights, the warm start, and one step."""
+
+from __future__ import annotations
+
+import time
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ...constraints import constraints_for, image_jacobian
+from ...errors import ParameterError
+from ...state import ServoState
+from .. import register
+from ..base import Controller, Param, StepInfo
+from .models import Prediction, PredictionModel, StageRows, make_model
+from .nlp import NlpSolver
+from .sqp import SqpSolver, Weights
+
+SQP_QP_SOLVERS = ("daqp", "osqp", "proxqp", "clarabel")
+# sqpmethod's conic backends for the condensed (dense) QP; hpipm is absent: CasADi's interface takes only
+# QPs with an optimal-control (multiple-shooting) structure.
+SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "daqp", "qrqp")
+
+
+@register
+class MPC(Controller):
+    """Predictive IBVS over a horizon, under the joint, velocity, visibility and retreat constraints.
+
+    Public seams: ``model`` (the :class:`~vservo.controllers.mpc.models.PredictionModel`),
+    :meth:`predict`, :meth:`weights`, ``optimizer`` (the SQP or the nlpsol solver), ``codegen``.
+    """
+
+    name = "mpc"
+    summary = "model predictive IBVS (CasADi, compiled Gauss-Newton SQP / RTI, or ipopt) under the qp constraints"
+    PARAMS: ClassVar[dict[str, Param]] = {
+        "gain": Param(1.0, "lambda, 1/s: sets the terminal and input weights (package docstring)", minimum=1e-6),
+        "horizon": Param(10, "prediction horizon N (stages)", minimum=1),
+        "period_steps": Param(1, "prediction period Tp as a multiple of the control period", minimum=1),
+        "model": Param("global", "prediction model", ("global", "local")),
+        "solver": Param("sqp", "sqp (compiled Gauss-Newton SQP), ipopt, or CasADi's sqpmethod",
+                        ("sqp", "ipopt", "sqpmethod")),
+        "qp_solver": Param("", "QP backend: sqp: daqp (default), osqp, proxqp, clarabel; sqpmethod: qpoases "
+                               "(default), osqp, daqp, qrqp"),
+        "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
+        "max_iter": Param(10, "SQP iterations per step when rti is false", minimum=1),
+        "tol": Param(1e-6, "SQP stops when max |dU| < tol", minimum=0.0),
+        "input_weight": Param(1.0, "scale of the input weight r (package docstring)", minimum=0.0),
+        "terminal_weight": Param(1.0, "scale of the terminal weight w_T = terminal_weight / gain", minimum=0.0),
+        "slack_weight": Param(1e6, "penalty on a soft constraint's slack (px, or mm for the retreat)", minimum=0.0),
+        "compile": Param(True, "generate C code and compile it (cached); false: interpreted CasADi"),
+        "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |bound|)",
+                            minimum=0.0),
+    }
+
+    model: PredictionModel
+    optimizer: SqpSolver | NlpSolver
+
+    @classmethod
+    def bench_variants(cls) -> dict[str, dict[str, Any]]:
+        return {"mpc": {}, "mpc-rti": {"rti": True}}
+
+    # -- set-up -----------------------------------------------------------------------------------
+    def setup(self) -> None:
+        p = self.params
+        if p["rti"] and p["solver"] != "sqp":
+            raise ParameterError(self.name, "rti", f"real-time iteration needs solver='sqp', got {p['solver']!r}")
+        choices = SQP_QP_SOLVERS if p["solver"] == "sqp" else SQPMETHOD_QP_SOLVERS
+        self.qp_backend = p["qp_solver"] or choices[0]
+        if p["solver"] != "ipopt" and self.qp_backend not in choices:
+            raise ParameterError(self.name, "qp_solver", f"with solver={p['solver']!r} expected one of "
+                                                         f"{', '.join(choices)}, got {self.qp_backend!r}")
+        if p["solver"] == "sqp" and self.qp_backend != "daqp":
+            import qpsolvers
+
+            if self.qp_backend not in qpsolvers.available_solvers:
+                raise ParameterError(self.name, "qp_solver", f"backend {self.qp_backend!r} is not installed "
+                                                             f"(available: {', '.join(qpsolvers.available_solvers)})")
+        self.dt = self.ctx.dt
+        self.Tp = self.dt * p["period_steps"]
+        self.constraints = constraints_for(self.problem)
+        rows = StageRows(self.name, self.robot, self.constraints, self.ctx.n)
+        self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp)
+        self.U = np.zeros((p["horizon"], self.robot.nv))
+        self.xy_star = self.ctx.s_star
+        t0 = time.perf_counter()
+        if p["solver"] == "sqp":
+            cf = self.model.build(p["compile"])
+            self.codegen: dict[str, Any] = {"status": cf.status, "compile_time_s": cf.compile_time_s,
+                                            "build_time_s": cf.build_time_s, "key": cf.key,
+                                            "path": str(cf.path or ""), "message": cf.message}
+            self.optimizer = SqpSolver(self.model, self.qp_backend, p)
+        else:
+            self.optimizer = NlpSolver(self.model, self.qp_backend, p)
+            self.codegen = self.optimizer.codegen
+        self.codegen["setup_time_s"] = time.perf_counter() - t0
+
+    # -- public seams -------------------------------------------------------------------------------
+    def predict(self, state: ServoState, U: np.ndarray) -> Prediction:
+        """The horizon the model predicts from ``state`` under inputs U (N, nv), with its Jacobians
+        (needs ``solver = "sqp"``, whose compiled per-stage functions it calls)."""
+        if not isinstance(self.optimizer, SqpSolver):
+            raise ParameterError(self.name, "solver", "predict() needs solver='sqp'")
+        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(state))
+
+    def weights(self, state: ServoState) -> Weights:
+        """The cost weights of this step.
+
+        LQR of the frozen model e' = B u (B = L J) with costs |e|² and r|u|²: r = input_weight·σ²/gain²
+        with σ the smallest of B's leading singular values (that mode then decays at ``gain``, stiffer
+        ones faster), and the cost-to-go P = √r (B Bᵀ)^(-1/2) on the range of B (1/gain elsewhere).
+        """
+        p = self.params
+        lam = p["gain"]
+        B = image_jacobian(state)
+        U_, sv, _ = np.linalg.svd(B, full_matrices=False)
+        rank = min(B.shape[0], B.shape[1], 6)
+        sv, U_ = sv[:rank], U_[:, :rank]
+        sigma = max(float(sv[-1]), 1e-3 * float(sv[0]))
+        r = p["input_weight"] * sigma * sigma / (lam * lam)
+        inv = np.sqrt(r) / np.maximum(sv, sigma)
+        P = (U_ * inv) @ U_.T + (np.eye(B.shape[0]) - U_ @ U_.T) / lam
+        return Weights(self.Tp, p["terminal_weight"] * P, r * self.Tp)
+
+    # -- one step ---------------------------------------------------------------------------------
+    def _shift(self) -> None:
+        m = self.params["period_steps"]
+        U = self.U
+        if m == 1:
+            U[:-1] = U[1:].copy()
+        else:  # shift by one control period = 1/m of a stage
+            a = 1.0 / m
+            U[:-1] = (1 - a) * U[:-1] + a * U[1:]
+
+    def compute(self, state: ServoState) -> np.ndarray:
+        nv = self.robot.nv
+        try:
+            self._shift()
+            P = self.model.params(state)
+            if isinstance(self.optimizer, SqpSolver):
+                info = self.optimizer.solve(self.U, P, self.xy_star, self.weights(state))
+                info.extra["codegen"] = self.codegen["status"]
+            else:
+                info = self.optimizer.solve(state, self.U, P, self.xy_star, self.weights(state))
+        except Exception as exc:  # noqa: BLE001 (a solver error becomes a failed step, never a crash)
+            info = StepInfo(failed=True, message=f"mpc/{self.params['solver']}: {type(exc).__name__}: {exc}")
+        u = self.U[0].copy()
+        if info.failed or not np.all(np.isfinite(u)):
+            if not info.failed:
+                info = StepInfo(failed=True, message="mpc: non-finite solution")
+            self.U[:] = 0.0
+            u = np.zeros(nv)
+        self.last_info = info
+        return u

@@ -1,0 +1,412 @@
+"""Prediction models of the MPC: each owns its parameters, stage function, condensing and graph.
+
+Over inputs ``U = (u_0 … u_{N-1})`` held for ``Tp`` each, a model predicts the normalised features
+``s_1 … s_N`` and every stage constraint row ``g_k = g(q_k, u_{k-1}, s_k, Z_k)``:
+
+- :class:`ArmGlobal`: the target points in the world frame (rebuilt each step from the measured
+  features and depths), seen from ``oMc(q_k)`` through the arm's CasADi kinematics,
+  ``q_{k+1} = q_k + Tp u_k``; full perspective projection.
+- :class:`FreeGlobal`: the points in the camera frame moved by the exact SE(3) exponential of each
+  twist ``Tp u_k``; full perspective projection.
+- :class:`Local`: the interaction matrix (and camera Jacobian) of the step frozen over the horizon,
+  ``s_{k+1} = s_k + Tp L J u_k``, ``Z_{k+1} = Z_k + Tp Ż(u_k)``.
+
+Each gives three things: :meth:`~PredictionModel.params` (the numeric parameter vector of a
+step), :meth:`~PredictionModel.build` then :meth:`~PredictionModel.evaluate` (compiled per-stage
+functions and their condensing into the horizon's Jacobians, for the SQP) and
+:meth:`~PredictionModel.horizon_mx` (the horizon as an MX graph over one stage's SX function, for
+``casadi.nlpsol``).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, NamedTuple
+
+import casadi as cs
+import numpy as np
+
+from ...casadi_kinematics import camera_pose_expr, project_points, se3_exp
+from ...constraints import Constraint, image_jacobian
+from ...errors import ParameterError
+from ...mpc_codegen import CompiledFunction, load_or_compile, structure_key
+from ...robots import ArmCamera, Robot
+from ...state import ServoState
+
+BIG = 1e20  # stands for an infinite bound in the QP (some backends reject inf)
+
+
+class Prediction(NamedTuple):
+    """The horizon at inputs U: features (N, 2n), their Jacobian (2nN, nvN), stage rows (mN,) and theirs."""
+
+    xy: np.ndarray
+    Jx: np.ndarray
+    g: np.ndarray
+    Jg: np.ndarray
+
+
+class StageRows:
+    """The constraints of one MPC, split: boxes on u alone (simple bounds on every u_k) and stage rows."""
+
+    def __init__(self, controller: str, robot: Robot, constraints: list[Constraint], n: int) -> None:
+        self.nv, self.nq, self.n = robot.nv, robot.nq, n
+        self.stage_cons: list[Constraint] = []
+        self.box_cons: list[Constraint] = []
+        self.lb_u = np.full(self.nv, -BIG)
+        self.ub_u = np.full(self.nv, BIG)
+        q, u = cs.SX.sym("q", self.nq), cs.SX.sym("u", self.nv)
+        xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
+        names: list[str] = []
+        lo_all, hi_all, soft_of, unit = [], [], [], []
+        for c in constraints:
+            g, lo, hi = c.expr(q, u, {"xy": xy, "depth": Z})
+            if c.is_box and not cs.depends_on(g, cs.vertcat(q, xy, Z)):
+                idx = np.asarray(c.index, dtype=int)
+                self.lb_u[idx] = np.maximum(self.lb_u[idx], lo)
+                self.ub_u[idx] = np.minimum(self.ub_u[idx], hi)
+                self.box_cons.append(c)
+                continue
+            if robot.is_free and cs.depends_on(g, q):
+                raise ParameterError(controller, "constraints", f"constraint '{c.name}' reads q_k, which the free "
+                                                                f"camera's MPC does not predict")
+            j = len(self.stage_cons)
+            self.stage_cons.append(c)
+            names += c.expr_names
+            lo_all.append(np.asarray(lo, dtype=float))
+            hi_all.append(np.asarray(hi, dtype=float))
+            soft_of += [j if c.soft else -1] * int(g.numel())
+            unit += [c.slack_unit] * int(g.numel())
+        self.m = len(names)
+        self.row_names = names
+        self.g_lo = np.clip(np.concatenate(lo_all) if lo_all else np.zeros(0), -BIG, BIG)
+        self.g_hi = np.clip(np.concatenate(hi_all) if hi_all else np.zeros(0), -BIG, BIG)
+        self.slack_unit = np.asarray(unit, dtype=float)
+        self.soft_cons = [c for c in self.stage_cons if c.soft]
+        soft_index = {j: i for i, j in enumerate(j for j, c in enumerate(self.stage_cons) if c.soft)}
+        #: per stage row, the slack column of its soft constraint (-1: a hard row)
+        self.slack_col = np.array([soft_index.get(j, -1) for j in soft_of], dtype=int)
+
+    def stage(self, q: cs.SX, u: cs.SX, xy: cs.SX, Z: cs.SX) -> cs.SX:
+        """Stacked stage rows g_k (m, 1) of every stage constraint."""
+        gs = [c.expr(q, u, {"xy": xy, "depth": Z})[0] for c in self.stage_cons]
+        return cs.vertcat(*gs) if gs else cs.SX(0, 1)
+
+    def active(self, N: int, g_lin: np.ndarray, Uf: np.ndarray, tol: float) -> list[str]:
+        """Names of the rows and boxes met within ``tol (1 + |bound|)`` by stage rows g_lin (mN,) and inputs Uf."""
+        active: set[str] = set()
+        if g_lin.size:
+            glo, ghi = np.tile(self.g_lo, N), np.tile(self.g_hi, N)
+            up = g_lin >= ghi - tol * (1 + np.abs(ghi))
+            dn = g_lin <= glo + tol * (1 + np.abs(glo))
+            names = np.tile(np.array(self.row_names, dtype=object), N)
+            active.update(f"{nm}.upper" for nm in names[up])
+            active.update(f"{nm}.lower" for nm in names[dn])
+        Uk_all = Uf.reshape(N, self.nv)
+        for c in self.box_cons:
+            idx = np.asarray(c.index, dtype=int)
+            Uk = Uk_all[:, idx]
+            for j, lab in enumerate(c.labels):
+                if np.any(Uk[:, j] >= self.ub_u[idx[j]] - tol * (1 + abs(self.ub_u[idx[j]]))):
+                    active.add(f"{c.name}[{lab}.upper]")
+                if np.any(Uk[:, j] <= self.lb_u[idx[j]] + tol * (1 + abs(self.lb_u[idx[j]]))):
+                    active.add(f"{c.name}[{lab}.lower]")
+        return sorted(active)
+
+
+class PredictionModel(ABC):
+    """One prediction model over a horizon of N stages of ``Tp`` seconds (module docstring)."""
+
+    #: "global" | "local": the controller's ``model`` parameter
+    kind: ClassVar[str]
+
+    def __init__(self, robot: Robot, rows: StageRows, horizon: int, Tp: float) -> None:
+        self.robot, self.rows = robot, rows
+        self.n, self.N, self.nq, self.nv, self.m = rows.n, horizon, robot.nq, robot.nv, rows.m
+        self.Tp = Tp
+        self.mask = np.tril(np.ones((horizon, horizon)))  # stage k depends on u_0 … u_k (state k+1)
+        self.compiled: CompiledFunction | None = None
+
+    @property
+    @abstractmethod
+    def n_params(self) -> int:
+        """Length of :meth:`params`."""
+
+    @abstractmethod
+    def params(self, state: ServoState) -> np.ndarray:
+        """The numeric parameter vector of this step."""
+
+    @abstractmethod
+    def build(self, compile: bool) -> CompiledFunction:
+        """Compile (or load from the cache) the per-stage functions :meth:`evaluate` calls.
+
+        Only per-stage functions are compiled, mapped or accumulated over the horizon, never the
+        whole horizon's Jacobian: that keeps the generated code, and the compile time, small."""
+
+    @abstractmethod
+    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        """The horizon and its Jacobians at inputs U (N, nv), parameters P (after :meth:`build`)."""
+
+    @abstractmethod
+    def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
+        """Predicted features (2n, N) and stage rows (m, N) as an MX graph over one stage's function."""
+
+    def structure_parts(self) -> dict[str, Any]:
+        """What the generated code depends on, for the compile cache's key."""
+        return {"n": self.n, "N": self.N, "nq": self.nq, "nv": self.nv, "model": self.kind,
+                "free": self.robot.is_free, "Tp": self.Tp, "cons": [c.name for c in self.rows.stage_cons],
+                "m": self.m}
+
+    def _function(self) -> cs.Function:
+        assert self.compiled is not None, "call build() first"
+        return self.compiled.function
+
+    def _cumsum_matrix(self) -> cs.DM:
+        """(U @ acc)[:, k] = Σ_{j<=k} u_j, structurally sparse."""
+        return cs.sparsify(cs.DM(np.triu(np.ones((self.N, self.N)))))
+
+
+class ArmGlobal(PredictionModel):
+    """Arm, global model: world points seen from the predicted configurations (module docstring)."""
+
+    kind = "global"
+
+    @property
+    def n_params(self) -> int:
+        return self.nq + 3 * self.n
+
+    def params(self, state: ServoState) -> np.ndarray:
+        Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])  # (n, 3) in the camera frame
+        Pw = Pc @ state.oMc.rotation.T + state.oMc.translation  # the same points in the world frame
+        return np.concatenate([state.q, Pw.ravel()])
+
+    def observe(self, q: cs.SX, Pw: cs.SX) -> tuple[cs.SX, cs.SX]:
+        """Features and depths at configuration q of world points Pw (3n, 1)."""
+        robot = self.robot
+        assert isinstance(robot, ArmCamera)
+        R, p = camera_pose_expr(robot.model, robot.frame_id, None, q)
+        P = R.T @ (cs.reshape(Pw, 3, self.n) - cs.repmat(p, 1, self.n))
+        return project_points(P)
+
+    def build(self, compile: bool) -> CompiledFunction:
+        # Per stage: q_k enters linearly in U (q_k = q_0 + Tp Σ u_j), so the Jacobians wrt q_k and
+        # u_{k-1} of one stage suffice; the map evaluates all stages in one call, numpy condenses.
+        n, N, nq, nv = self.n, self.N, self.nq, self.nv
+        q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+        xy, Z = self.observe(q, Pw)
+        g = self.rows.stage(q, u, xy, Z)
+        base = cs.Function("mpc_stage", [q, u, Pw], [xy, g])
+        key = structure_key({**self.structure_parts(), "form": "stage", "f": base.serialize()})
+
+        def builder() -> cs.Function:
+            outs = [xy, g, cs.jacobian(xy, q), cs.jacobian(g, q), cs.jacobian(g, u)]
+            f = cs.Function("mpc_stage_jac", [q, u, Pw], [cs.densify(o) for o in outs])
+            fm = f.map(N, "serial")
+            Q, Us, Pm = cs.MX.sym("Q", nq, N), cs.MX.sym("U", nv, N), cs.MX.sym("Pw", 3 * n)
+            return cs.Function("mpc_stage_map", [Q, Us, Pm], fm(Q, Us, cs.repmat(Pm, 1, N)))
+
+        self.compiled = load_or_compile("mpc_stage_map", key, builder, compile=compile)
+        return self.compiled
+
+    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        n, N, nq, nv, m = self.n, self.N, self.nq, self.nv, self.m
+        Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
+        out = self._function()(Q.T, U.T, P[nq:])
+        xy = np.asarray(out[0]).T  # (N, 2n)
+        g = np.asarray(out[1]).T.reshape(-1)  # (N m,)
+        Jxq = np.asarray(out[2]).reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
+        Jgq = np.asarray(out[3]).reshape(m, N, nq).transpose(1, 0, 2)
+        Jgu = np.asarray(out[4]).reshape(m, N, nv).transpose(1, 0, 2)
+        mask = self.mask[:, None, :, None]
+        Jx = (self.Tp * Jxq[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+        Jg4 = self.Tp * Jgq[:, :, None, :] * mask
+        idx = np.arange(N)
+        Jg4[idx, :, idx, :] += Jgu
+        return Prediction(xy, Jx, g, Jg4.reshape(N * m, N * nv))
+
+    def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
+        n, N, nq, nv = self.n, self.N, self.nq, self.nv
+        q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+        xy, Z = self.observe(q, Pw)
+        F = cs.Function("mpc_nlp_stage", [q, u, Pw], [xy, self.rows.stage(q, u, xy, Z)])
+        Q = cs.repmat(P[:nq], 1, N) + self.Tp * (U @ self._cumsum_matrix())  # q_1 … q_N
+        xs, gs = F.map(N)(Q, U, cs.repmat(P[nq:], 1, N))
+        return xs, gs
+
+
+class FreeGlobal(PredictionModel):
+    """Free camera, global model: the points moved by the SE(3) exponential of each twist."""
+
+    kind = "global"
+
+    @property
+    def n_params(self) -> int:
+        return 3 * self.n
+
+    def params(self, state: ServoState) -> np.ndarray:
+        return np.column_stack([state.xy * state.depth[:, None], state.depth]).ravel()
+
+    def _step(self) -> tuple[cs.SX, cs.SX, cs.SX]:
+        """Symbols (P_k, u_k) and the next points P_{k+1} (3n, 1)."""
+        n = self.n
+        Pk, u = cs.SX.sym("P", 3 * n), cs.SX.sym("u", self.nv)
+        R, t = se3_exp(self.Tp * u[:3], self.Tp * u[3:])
+        return Pk, u, cs.vec(R.T @ (cs.reshape(Pk, 3, n) - cs.repmat(t, 1, n)))
+
+    def build(self, compile: bool) -> CompiledFunction:
+        # The points' recursion P_(k+1) = f(P_k, u_k) per stage with its Jacobians, accumulated over
+        # the horizon in one call (mapaccum); numpy chains the sensitivities.
+        n, N = self.n, self.N
+        Pk, u, Pn = self._step()
+        Pn_s = cs.SX.sym("Pn", 3 * n)
+        xy, Z = project_points(cs.reshape(Pn_s, 3, n))
+        g = self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z)
+        obs = cs.Function("obs", [Pn_s, u], [xy, g, cs.jacobian(xy, Pn_s), cs.jacobian(g, Pn_s),
+                                             cs.jacobian(g, u)])
+        o = obs(Pn, u)
+        base = cs.Function("mpc_free_stage", [Pk, u], [Pn, o[0], o[1]])
+        key = structure_key({**self.structure_parts(), "form": "accum", "f": base.serialize()})
+
+        def builder() -> cs.Function:
+            outs = [Pn, o[0], o[1], cs.jacobian(Pn, Pk), cs.jacobian(Pn, u), o[2], o[3], o[4]]
+            f = cs.Function("mpc_free_jac", [Pk, u], [cs.densify(e) for e in outs])
+            fa = f.mapaccum("mpc_free_acc", N)
+            P0, Us = cs.MX.sym("P0", 3 * n), cs.MX.sym("U", self.nv, N)
+            return cs.Function("mpc_free_acc_h", [Us, P0], fa(P0, Us))
+
+        self.compiled = load_or_compile("mpc_free_acc_h", key, builder, compile=compile)
+        return self.compiled
+
+    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        n, N, nv, m = self.n, self.N, self.nv, self.m
+        out = self._function()(U.T, P)
+        n3 = 3 * n
+        xy = np.asarray(out[1]).T
+        g = np.asarray(out[2]).T.reshape(-1)
+        A = np.asarray(out[3]).reshape(n3, N, n3)
+        Bm = np.asarray(out[4]).reshape(n3, N, nv)
+        Cx = np.asarray(out[5]).reshape(2 * n, N, n3)
+        Cg = np.asarray(out[6]).reshape(m, N, n3)
+        Dg = np.asarray(out[7]).reshape(m, N, nv)
+        Sens = np.zeros((n3, N * nv))  # d P_(k+1) / d U
+        Jx = np.zeros((N * 2 * n, N * nv))
+        Jg = np.zeros((N * m, N * nv))
+        for k in range(N):
+            Sens = A[:, k] @ Sens
+            Sens[:, k * nv:(k + 1) * nv] += Bm[:, k]
+            Jx[k * 2 * n:(k + 1) * 2 * n] = Cx[:, k] @ Sens
+            Jg[k * m:(k + 1) * m] = Cg[:, k] @ Sens
+            Jg[k * m:(k + 1) * m, k * nv:(k + 1) * nv] += Dg[:, k]
+        return Prediction(xy, Jx, g, Jg)
+
+    def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
+        Pk, u, Pn = self._step()
+        xy, Z = project_points(cs.reshape(Pn, 3, self.n))
+        F = cs.Function("mpc_nlp_step", [Pk, u], [Pn, xy, self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z)])
+        _, xs, gs = F.mapaccum(self.N)(P, U)
+        return xs, gs
+
+
+class Local(PredictionModel):
+    """Arm or free camera, local model: the step's L J (and depth rates) frozen over the horizon."""
+
+    kind = "local"
+
+    @property
+    def _o(self) -> int:
+        return 0 if self.robot.is_free else self.nq
+
+    @property
+    def n_params(self) -> int:
+        n, nv = self.n, self.nv
+        return self._o + 2 * n + n + 2 * n * nv + n * nv
+
+    def params(self, state: ServoState) -> np.ndarray:
+        xy, Z = state.xy, state.depth
+        B = image_jacobian(state)  # (2n, nv)
+        x, y = xy[:, 0], xy[:, 1]
+        D6 = np.zeros((self.n, 6))  # Z' = -v_z - Z (w_x y - w_y x)
+        D6[:, 2] = -1.0
+        D6[:, 3] = -Z * y
+        D6[:, 4] = Z * x
+        D = D6 @ state.J
+        head = [] if self.robot.is_free else [state.q]
+        return np.concatenate([*head, xy.ravel(), Z, B.ravel(order="F"), D.ravel(order="F")])
+
+    def _split(self, P: Any) -> tuple[Any, Any, Any, Any]:
+        """(xy0, Z0, B (2n, nv), D (n, nv)) of a parameter vector, numeric (numpy) or symbolic."""
+        n, nv, o = self.n, self.nv, self._o
+        xy0, Z0 = P[o:o + 2 * n], P[o + 2 * n:o + 3 * n]
+        Bf, Df = P[o + 3 * n:o + 3 * n + 2 * n * nv], P[o + 3 * n + 2 * n * nv:]
+        if isinstance(P, np.ndarray):
+            return xy0, Z0, Bf.reshape(nv, 2 * n).T, Df.reshape(nv, n).T
+        return xy0, Z0, cs.reshape(Bf, 2 * n, nv), cs.reshape(Df, n, nv)
+
+    def build(self, compile: bool) -> CompiledFunction:
+        # Linear prediction: only the stage rows need CasADi (their Jacobians wrt q, u, xy, Z), mapped
+        # over the horizon; numpy chains them with the frozen L J.
+        n, N, nq, nv = self.n, self.N, self.nq, self.nv
+        q, u = cs.SX.sym("q", nq), cs.SX.sym("u", nv)
+        xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
+        g = self.rows.stage(q, u, xy, Z)
+        base = cs.Function("mpc_local_stage", [q, u, xy, Z], [g])
+        key = structure_key({**self.structure_parts(), "form": "local", "f": base.serialize()})
+
+        def builder() -> cs.Function:
+            outs = [g, cs.jacobian(g, q), cs.jacobian(g, u), cs.jacobian(g, xy), cs.jacobian(g, Z)]
+            f = cs.Function("mpc_local_jac", [q, u, xy, Z], [cs.densify(e) for e in outs])
+            fm = f.map(N, "serial")
+            ins = [cs.MX.sym(nm, d, N) for nm, d in (("Q", nq), ("U", nv), ("XY", 2 * n), ("Z", n))]
+            return cs.Function("mpc_local_map", ins, fm(*ins))
+
+        self.compiled = load_or_compile("mpc_local_map", key, builder, compile=compile)
+        return self.compiled
+
+    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        n, N, nq, nv, m = self.n, self.N, self.nq, self.nv, self.m
+        free = self.robot.is_free
+        cum = self.Tp * np.cumsum(U, axis=0)  # (N, nv)
+        xy0, Z0, B, D = self._split(P)
+        xy = xy0[None, :] + cum @ B.T
+        Zs = Z0[None, :] + cum @ D.T
+        Q = np.zeros((N, nq)) if free else P[:nq][None, :] + cum
+        out = self._function()(Q.T, U.T, xy.T, Zs.T)
+        g = np.asarray(out[0]).T.reshape(-1)
+        Gq = np.asarray(out[1]).reshape(m, N, nq).transpose(1, 0, 2)
+        Gu = np.asarray(out[2]).reshape(m, N, nv).transpose(1, 0, 2)
+        Gx = np.asarray(out[3]).reshape(m, N, 2 * n).transpose(1, 0, 2)
+        GZ = np.asarray(out[4]).reshape(m, N, n).transpose(1, 0, 2)
+        Geff = self.Tp * (Gx @ B + GZ @ D + (0.0 if free else Gq))  # (N, m, nv)
+        mask = self.mask[:, None, :, None]
+        Jx = (self.Tp * np.broadcast_to(B, (N, 2 * n, nv))[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+        Jg4 = Geff[:, :, None, :] * mask
+        idx = np.arange(N)
+        Jg4[idx, :, idx, :] += Gu
+        return Prediction(xy, Jx, g, Jg4.reshape(N * m, N * nv))
+
+    def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
+        N, nq = self.N, self.nq
+        xy0, Z0, B, D = self._split(P)
+        cum = self.Tp * (U @ self._cumsum_matrix())
+        xs = cs.repmat(xy0, 1, N) + B @ cum
+        Zs = cs.repmat(Z0, 1, N) + D @ cum
+        q, u = cs.SX.sym("q", nq), cs.SX.sym("u", self.nv)
+        xy, Z = cs.SX.sym("xy", 2 * self.n), cs.SX.sym("Z", self.n)
+        if self.robot.is_free:
+            F = cs.Function("mpc_nlp_local", [u, xy, Z], [self.rows.stage(cs.SX.zeros(nq), u, xy, Z)])
+            return xs, F.map(N)(U, xs, Zs)
+        F = cs.Function("mpc_nlp_local", [q, u, xy, Z], [self.rows.stage(q, u, xy, Z)])
+        return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs)
+
+
+def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float
+               ) -> PredictionModel:
+    """The prediction model ``kind`` ("global" | "local") for this robot."""
+    if not robot.is_free and robot.nq != robot.nv:
+        raise ParameterError(controller, "model", f"the MPC predicts q_(k+1) = q_k + Tp u_k, which needs nq == nv; "
+                                                  f"this arm has nq={robot.nq}, nv={robot.nv} (continuous or "
+                                                  f"floating joints)")
+    if kind == "local":
+        return Local(robot, rows, horizon, Tp)
+    if kind == "global":
+        return FreeGlobal(robot, rows, horizon, Tp) if robot.is_free else ArmGlobal(robot, rows, horizon, Tp)
+    raise ParameterError(controller, "model", f"expected 'global' or 'local', got {kind!r}")
