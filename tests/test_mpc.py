@@ -138,15 +138,26 @@ def test_bad_parameters_are_rejected():
         c.reset(p)
 
 
-def test_solver_failure_stops_the_robot(problems_dir, monkeypatch):
-    from vservo.controllers.mpc import sqp as mpc_module
+def test_solver_failure_stops_the_robot(problems_dir):
+    """A QP backend that always fails (registered in vservo.qpsolve): the robot stops, the run ends."""
+    from vservo import qpsolve
 
-    p = load_problem(problems_dir / "bench" / "panda-bench.toml")
-    monkeypatch.setattr(mpc_module, "_qp_solve", lambda *a, **k: None)
-    c = make_controller("mpc", max_failures=3)
-    tr = simulate(p, c, t_max=0.5)
+    class Failing(qpsolve.Backend):
+        name = "failing"
+
+        def _solve(self, qp):
+            raise qpsolve.QPFailed(self.name, "always fails")
+
+    qpsolve.register_backend("failing", lambda warm: Failing())
+    try:
+        p = load_problem(problems_dir / "bench" / "panda-bench.toml")
+        c = make_controller("mpc", max_failures=3, qp_solver="failing")
+        tr = simulate(p, c, t_max=0.5)
+    finally:
+        qpsolve.unregister_backend("failing")
     assert tr.status == "solver_failed"
     assert all(info["failed"] for info in tr.step_info)
+    assert "always fails" in tr.step_info[0]["message"]
     assert np.all(tr.qdot == 0.0)
 
 

@@ -98,37 +98,38 @@ def test_infeasible_step_gets_its_slack_and_record(solver, rotz):
 
 
 def test_failed_solver_stops_the_robot_and_ends_the_run(rotz):
+    """A backend that raises: its exception becomes a typed failure, the step a safe stop (qpsolve registry)."""
+    from vservo import qpsolve
+
+    class Broken(qpsolve.Backend):
+        name = "broken"
+
+        def _solve(self, qp):
+            raise RuntimeError("backend exploded")
+
+    qpsolve.register_backend("broken", lambda warm: Broken())
+    try:
+        _run_broken(rotz)
+    finally:
+        qpsolve.unregister_backend("broken")
+
+
+def _run_broken(rotz):
     problem = rotz["1p0"]
-    c = make_controller("qp", max_failures=3)
+    c = make_controller("qp", max_failures=3, solver="broken")
     c.reset(problem)
-
-    def broken(*args, **kwargs):
-        raise RuntimeError("backend exploded")
-
-    c.backend.solve = broken
     u = c.compute(state_of(problem, c, problem.q0))
     assert np.array_equal(u, np.zeros(6)) and c.last_info.failed
     assert "backend exploded" in c.last_info.message
-    # In the closed loop: the setup() of simulate's reset builds a new backend, so patch after it.
-    original = type(c).setup
-
-    def setup_broken(self):
-        original(self)
-        self.backend.solve = broken
-
-    type(c).setup = setup_broken
-    try:
-        traj = simulate(problem, c)
-    finally:
-        type(c).setup = original
+    traj = simulate(problem, c)
     assert traj.status == "solver_failed" and traj.steps == 3
     assert np.all(traj.qdot == 0.0)
     assert all(i["failed"] for i in traj.step_info)
 
 
 def test_bad_parameters_are_named():
-    with pytest.raises(ParameterError, match="solver"):
-        make_controller("qp", solver="nope")
+    with pytest.raises(ParameterError, match="solver.*nope.*not installed"):
+        make_controller("qp", solver="nope").reset(load_problem_default())
     c = make_controller("qp", constraints="visibility,teleport")
     with pytest.raises(ParameterError, match="constraints.*teleport"):
         c.reset(load_problem_default())

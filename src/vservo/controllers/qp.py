@@ -14,12 +14,11 @@ is exceeded (``StepInfo.relaxed``, in the row's units: px, m). Joint limits stay
 commands zero velocity and sets ``StepInfo.failed``; the simulator ends the run after
 ``max_failures`` consecutive failures.
 
-Backends: every ``qpsolvers.available_solvers`` entry through ``qpsolvers.solve_qp`` (warm-started
-from the previous step's solution where the backend takes a start), plus ``osqp-native`` (OSQP's
-own persistent interface: set up once with a fixed sparsity pattern, updated and warm-started each
-step) and ``daqp-native`` (DAQP's dense call without the qpsolvers conversion layer, warm-started
-from the previous active set). The solution is finally projected onto the box bounds, so the hard
-joint and twist bounds hold exactly whatever the backend's tolerance.
+Backends: any of ``vservo.qpsolve`` (``daqp-native``, ``osqp-native`` and the installed
+``qpsolvers`` backends), warm-started from the previous step's solution or active set where the
+backend takes one. The solution is finally projected onto the box bounds, so the hard joint and
+twist bounds hold exactly whatever the backend's tolerance. The active rows are those at their
+bound with a nonzero multiplier, where the backend gives duals.
 
 Per step: the matrices are filled in place (each constraint writes its rows into views of one
 stacked G, h), so the work is a handful of small numpy operations plus the backend's solve.
@@ -28,193 +27,25 @@ stacked G, h), so the work is a handful of small numpy operations plus the backe
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Any, ClassVar
 
 import numpy as np
 
 from ..constraints import Constraint, VisibilityLimit, constraints_for, image_jacobian
+from ..errors import SolverError
+from ..qpsolve import BIG, QPSolution, UnknownBackend, available_backends, make_backend, with_slack
+from ..qpsolve import QP as QPProblem
 from ..state import ServoState
 from . import register
 from .base import Controller, Param, StepInfo
 
-try:  # qpsolvers is a dependency, but keep the module importable without it for a clear error
-    import qpsolvers
-
-    QPSOLVERS_BACKENDS: tuple[str, ...] = tuple(qpsolvers.available_solvers)
-except ImportError:  # pragma: no cover
-    qpsolvers = None
-    QPSOLVERS_BACKENDS = ()
-
-
-def _has(module: str) -> bool:
-    try:
-        __import__(module)
-    except ImportError:
-        return False
-    return True
-
-
-NATIVE_BACKENDS: tuple[str, ...] = tuple(n for n, m in (("osqp-native", "osqp"), ("daqp-native", "daqp")) if _has(m))
-SOLVERS: tuple[str, ...] = (*QPSOLVERS_BACKENDS, *NATIVE_BACKENDS)
-# Backends whose qpsolvers interface uses a primal start (the others ignore or warn about it).
-_WARM_START = {"osqp", "proxqp", "daqp", "qpoases", "highs", "piqp", "qpalm", "scs"}
+SOLVERS: tuple[str, ...] = available_backends()
+NATIVE_BACKENDS: tuple[str, ...] = tuple(s for s in SOLVERS if s.endswith("-native"))
 # Fastest first, as measured with `vservo bench` on the development machine (2 cores): the default is
 # the first one installed.
 _PREFERENCE = ("daqp-native", "daqp", "proxqp", "osqp-native", "osqp", "clarabel")
-DEFAULT_SOLVER = next((s for s in _PREFERENCE if s in SOLVERS), SOLVERS[0] if SOLVERS else "daqp")
-
-# qpsolvers backends that expect scipy.sparse matrices.
-_SPARSE = {"osqp", "clarabel", "scs", "qpalm", "piqp", "highs", "mosek", "gurobi", "ecos", "cvxopt"}
-# OSQP accuracy, without polishing (its C code prints a line each step it finds nothing to polish,
-# whatever `verbose` says).
-_OSQP_SETTINGS = {"eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": False, "max_iter": 20000}
-# Infinite bounds are passed as this (some backends reject inf); far beyond any physical bound.
-BIG = 1e20
+DEFAULT_SOLVER = next((s for s in _PREFERENCE if s in SOLVERS), SOLVERS[0] if SOLVERS else "daqp-native")
 CONSTRAINT_CHOICES = ("joint_position", "joint_velocity", "visibility", "retreat", "camera_twist")
-
-
-class _Backend:
-    """Solve min ½zᵀPz + qᵀz s.t. Gz <= h, lb <= z <= ub; returns z or None when no solution was found."""
-
-    def solve(self, P, q, G, h, lb, ub) -> np.ndarray | None:  # pragma: no cover (interface)
-        raise NotImplementedError
-
-
-class _QpsolversBackend(_Backend):
-    def __init__(self, solver: str, warm: bool = True) -> None:
-        self.solver = solver
-        self.warm = warm and solver in _WARM_START
-        self.x0: np.ndarray | None = None
-        self.kwargs: dict[str, Any] = {}
-        # Backends that take sparse matrices get CSC ones (a dense matrix makes qpsolvers convert and warn).
-        self.sparse = solver in _SPARSE
-        if solver == "osqp":
-            self.kwargs = dict(_OSQP_SETTINGS)
-        elif solver == "proxqp":
-            self.kwargs = {"eps_abs": 1e-9}
-
-    def solve(self, P, q, G, h, lb, ub):
-        x0 = self.x0 if self.warm and self.x0 is not None and self.x0.size == q.size else None
-        if self.sparse:
-            from scipy import sparse
-
-            P, G = sparse.csc_matrix(P), sparse.csc_matrix(G)
-        with warnings.catch_warnings():
-            # An infeasible hard problem is expected (the soft one follows): no warning per step.
-            warnings.simplefilter("ignore")
-            x = qpsolvers.solve_qp(P, q, G, h, lb=lb, ub=ub, solver=self.solver, initvals=x0, **self.kwargs)
-        if x is not None:
-            self.x0 = x
-        return x
-
-
-class _DaqpNative(_Backend):
-    """DAQP's dense interface: bounds first (simple bounds on z), then the general rows.
-
-    Warm start: DAQP is a dual active-set method, so it starts from the previous step's active set
-    (sense flags ACTIVE, plus LOWER for a lower bound, read from the signs of the multipliers); a warm
-    solve that fails is retried cold.
-    """
-
-    _ACTIVE, _LOWER = 1, 2
-
-    def __init__(self, warm: bool = True) -> None:
-        from ctypes import c_int
-
-        import daqp
-
-        self.warm = warm
-        self._solve = daqp.solve
-        self._c_int = c_int
-        # Per problem shape (hard, soft): bound buffers [ub; h], [lb; -BIG], the working set, and
-        # whether that working set is valid.
-        self._buffers: dict[tuple[int, int], list] = {}
-
-    def _buffer(self, nz: int, m: int) -> list:
-        buf = self._buffers.get((nz, m))
-        if buf is None:
-            buf = self._buffers[(nz, m)] = [np.empty(nz + m), np.full(nz + m, -BIG),
-                                            np.zeros(nz + m, dtype=self._c_int), False]
-        return buf
-
-    def solve(self, P, q, G, h, lb, ub):
-        nz = q.size
-        buf = self._buffer(nz, h.size)
-        bu, bl, ws, warm = buf
-        bu[:nz] = ub
-        bu[nz:] = h
-        bl[:nz] = lb
-        if warm and self.warm:
-            x, _, exitflag, info = self._solve(P, q, G, bu, bl, ws)  # the binding leaves sense unchanged
-            if exitflag < 1:  # a stale working set can mislead DAQP: start cold once
-                warm = False
-        else:
-            warm = False
-        if not warm:
-            ws.fill(0)
-            x, _, exitflag, info = self._solve(P, q, G, bu, bl, ws)
-        if exitflag < 1:
-            buf[3] = False
-            return None
-        if self.warm:
-            lam = info["lam"]
-            ws[:] = lam != 0.0  # ACTIVE
-            ws[lam < 0.0] = self._ACTIVE | self._LOWER
-            buf[3] = True
-        return x
-
-
-class _OsqpNative(_Backend):
-    """OSQP set up once per problem shape (dense sparsity pattern), then updated and warm-started each step."""
-
-    def __init__(self, warm: bool = True) -> None:
-        import osqp
-        from scipy import sparse
-
-        self.warm = warm
-        self._osqp, self._sparse = osqp, sparse
-        self._solvers: dict[tuple[int, int], Any] = {}
-
-    def solve(self, P, q, G, h, lb, ub):
-        nz, m = q.size, h.size
-        A = np.vstack([np.eye(nz), G])
-        l = np.concatenate([lb, np.full(m, -np.inf)])
-        u = np.concatenate([ub, h])
-        l = np.where(l <= -BIG, -np.inf, l)
-        u = np.where(u >= BIG, np.inf, u)
-        Pu = np.triu(P)
-        key = (nz, m)
-        entry = self._solvers.get(key)
-        if entry is None:
-            sp = self._sparse
-            # Every entry is structural (ones pattern), so values can change freely without a new setup.
-            P_pat = sp.csc_matrix(np.triu(np.ones((nz, nz))))
-            A_pat = sp.csc_matrix(np.ones_like(A))
-            P_pat.data = Pu.T[np.triu(np.ones((nz, nz), dtype=bool)).T]
-            A_pat.data = A.T.ravel()
-            solver = self._osqp.OSQP()
-            solver.setup(P_pat, q, A_pat, l, u, verbose=False, warm_starting=self.warm, **_OSQP_SETTINGS)
-            triu_idx = np.triu(np.ones((nz, nz), dtype=bool)).T  # column-major order of the upper triangle
-            entry = self._solvers[key] = (solver, triu_idx)
-        else:
-            solver, triu_idx = entry
-            solver.update(q=q, l=l, u=u, Px=Pu.T[triu_idx], Ax=A.T.ravel())
-        res = solver.solve(raise_error=False)  # a failure is a status here, not an exception
-        status = res.info.status
-        if status not in ("solved", "solved inaccurate") or res.x is None or not np.all(np.isfinite(res.x)):
-            return None
-        return np.asarray(res.x)
-
-
-def _make_backend(solver: str, warm: bool = True) -> _Backend:
-    if solver == "osqp-native":
-        return _OsqpNative(warm)
-    if solver == "daqp-native":
-        return _DaqpNative(warm)
-    if qpsolvers is None:  # pragma: no cover
-        raise ImportError("qpsolvers is not installed (pip install qpsolvers)")
-    return _QpsolversBackend(solver, warm)
 
 
 @register
@@ -225,8 +56,7 @@ class QP(Controller):
     summary = "QP: min |L J u + gain e|^2 + damping |u|^2 s.t. joint, velocity, visibility and retreat bounds"
     PARAMS: ClassVar[dict[str, Param]] = {
         "gain": Param(1.0, "lambda, 1/s: the task asks for e' = -gain e", minimum=0.0),
-        "solver": Param(DEFAULT_SOLVER, "QP backend (qpsolvers name, or osqp-native / daqp-native)",
-                        choices=SOLVERS or None),
+        "solver": Param(DEFAULT_SOLVER, f"QP backend (vservo.qpsolve; installed: {', '.join(SOLVERS)})"),
         "damping": Param(1e-5, "weight of |u|^2 (regularises redundant arms and singular L)", minimum=0.0),
         "slack_weight": Param(1e3, "penalty on a soft constraint's slack (px, or mm for the retreat)",
                               minimum=0.0),
@@ -317,7 +147,11 @@ class QP(Controller):
         self.lb = np.empty(nv)
         self.ub = np.empty(nv)
         self.eye = np.eye(nv)
-        self.backend = _make_backend(p["solver"], p["warm_start"])
+        try:
+            self.backend = make_backend(p["solver"], p["warm_start"])
+        except UnknownBackend as exc:
+            raise ParameterError(self.name, "solver", str(exc)) from exc
+        self._no_rows = np.full(m, -BIG)
 
     # -- one step ---------------------------------------------------------------------------------
     def _build(self, state: ServoState) -> tuple[np.ndarray, np.ndarray]:
@@ -349,51 +183,64 @@ class QP(Controller):
         P += p["damping"] * self.eye
         q = p["gain"] * (A.T @ state.e)
         relaxed_solve = False
+        lb, ub = self._build(state)
+        hard = QPProblem(P, q, self.G, self._no_rows, self.h, lb, ub)
         try:
-            lb, ub = self._build(state)
-            x = self.backend.solve(P, q, self.G, self.h, lb, ub)
-            if x is None and self.ns:
+            try:
+                sol = self.backend.solve(hard)
+            except SolverError:
+                if not self.ns:
+                    raise
                 relaxed_solve = True
-                x = self._solve_soft(P, q, lb, ub)
-        except Exception as exc:  # noqa: BLE001 (a backend error becomes a failed step, never a crash)
-            return self._fail(f"{p['solver']}: {type(exc).__name__}: {exc}")
-        if x is None:
+                sol = self.backend.solve(self._soft_problem(hard))
+        except SolverError as exc:
             what = "the relaxed problem" if relaxed_solve else "the problem"
             return self._fail(f"{p['solver']}: no solution of {what} (infeasible hard constraints or a solver "
-                              f"failure)")
+                              f"failure: {exc})")
+        x = sol.x
         u = np.asarray(x[: self.nv], dtype=float)
-        if not np.all(np.isfinite(u)):
-            return self._fail(f"{p['solver']}: non-finite solution")
         # First-order backends (OSQP) meet the box only to their tolerance: project onto it, so the hard
         # joint and twist bounds hold exactly whatever the backend (a change of the order of that tolerance).
         np.clip(u, lb, ub, out=u)
-        self.last_info = self._info(u, relaxed_solve, x[self.nv:] if relaxed_solve else None)
+        self.last_info = self._info(u, relaxed_solve, x[self.nv:] if relaxed_solve else None,
+                                    None if relaxed_solve else sol)
         return u
 
-    def _solve_soft(self, P, q, lb, ub) -> np.ndarray | None:
+    def _soft_problem(self, hard: QPProblem) -> QPProblem:
         """The problem with one slack per soft constraint: G u − unit·s <= h, s >= 0, + w (s² + s)."""
-        w = self.params["slack_weight"]
-        nv, ns = self.nv, self.ns
-        Ps = np.zeros((nv + ns, nv + ns))
-        Ps[:nv, :nv] = P
-        Ps[nv:, nv:] = 2.0 * w * np.eye(ns)  # ½ sᵀ(2w I)s = w s²
-        qs = np.concatenate([q, np.full(ns, w)])
-        Gs = np.hstack([self.G, -self.E])
-        lbs = np.concatenate([lb, np.zeros(ns)])
-        ubs = np.concatenate([ub, np.full(ns, BIG)])
-        return self.backend.solve(Ps, qs, Gs, self.h, lbs, ubs)
+        col = np.full(self.m, -1)
+        unit = np.zeros(self.m)
+        rows, cols = np.nonzero(self.E)
+        col[rows], unit[rows] = cols, self.E[rows, cols]
+        return with_slack(hard, col, unit, self.ns, self.params["slack_weight"])
 
     def _fail(self, message: str) -> np.ndarray:
         self.last_info = StepInfo(failed=True, message=message)
         return np.zeros(self.nv)
 
-    def _info(self, u: np.ndarray, relaxed_solve: bool, slack: np.ndarray | None) -> StepInfo:
-        """Active rows (bound met within active_tol) and, after a relaxed solve, the exceeded soft rows."""
+    def _info(self, u: np.ndarray, relaxed_solve: bool, slack: np.ndarray | None, sol: QPSolution | None
+              ) -> StepInfo:
+        """Active rows and, after a relaxed solve, the exceeded soft rows.
+
+        A row is active when its bound is met within active_tol and, where the backend gives duals, its
+        multiplier is nonzero (boxes: the multiplier of that side of the combined bound)."""
         tol = self.params["active_tol"]
         h = self.h_all
         r = h - self.G_all @ u  # >= 0 where the row holds
         band = tol * (1.0 + np.abs(h))
         mask = r <= band
+        signs = sol.active() if sol is not None else None
+        if signs is not None:
+            box, rows = signs
+            dual = np.zeros(mask.size, dtype=bool)
+            dual[:self.m] = rows > 0
+            k = self.m
+            for _c, idx, *_ in self.box_views:
+                n = idx.size
+                dual[k:k + n] = box[idx] > 0
+                dual[k + n:k + 2 * n] = box[idx] < 0
+                k += 2 * n
+            mask &= dual
         if self._inactive_possible:
             mask &= h < 0.5 * VisibilityLimit.INACTIVE
         active = self.row_names[mask].tolist() if mask.any() else []

@@ -30,7 +30,8 @@ Solvers (``solver``):
 
 - ``sqp`` (default): a Gauss–Newton SQP written here. CasADi builds the prediction and every
   constraint row with their Jacobians, generated as C and compiled (``vservo.mpc_codegen``, cached
-  on disk by the problem's structure); each iteration is one small dense QP (``qp_solver``: DAQP by
+  on disk by the problem's structure); each iteration is one small dense QP (``qp_solver``, any backend
+  of ``vservo.qpsolve``: DAQP by
   default). ``rti = true`` makes one iteration per control step from the shifted previous solution
   (real-time iteration, as acados does); otherwise it iterates to convergence (``max_iter``, ``tol``).
 - ``ipopt`` and ``sqpmethod`` (CasADi's own SQP with a conic backend ``qp_solver``: qpOASES by
@@ -55,9 +56,9 @@ failure of the solver commands zero velocity with ``StepInfo(failed=True)``; not
 
 from __future__ import annotations
 
-from .controller import MPC, SQP_QP_SOLVERS, SQPMETHOD_QP_SOLVERS
+from .controller import MPC, SQP_DEFAULT_QP, SQPMETHOD_QP_SOLVERS
 from .models import ArmGlobal, FreeGlobal, Local, Prediction, PredictionModel, StageRows
 from .sqp import Weights
 
-__all__ = ["MPC", "SQPMETHOD_QP_SOLVERS", "SQP_QP_SOLVERS", "ArmGlobal", "FreeGlobal", "Local", "Prediction",
+__all__ = ["MPC", "SQPMETHOD_QP_SOLVERS", "SQP_DEFAULT_QP", "ArmGlobal", "FreeGlobal", "Local", "Prediction",
            "PredictionModel", "StageRows", "Weights"]

@@ -9,6 +9,7 @@ import numpy as np
 
 from ...constraints import constraints_for, image_jacobian
 from ...errors import ParameterError
+from ...qpsolve import UnknownBackend, make_backend
 from ...state import ServoState
 from .. import register
 from ..base import Controller, Param, StepInfo
@@ -16,7 +17,7 @@ from .models import Prediction, PredictionModel, StageRows, make_model
 from .nlp import NlpSolver
 from .sqp import SqpSolver, Weights
 
-SQP_QP_SOLVERS = ("daqp", "osqp", "proxqp", "clarabel")
+SQP_DEFAULT_QP = "daqp-native"
 # sqpmethod's conic backends for the condensed (dense) QP; hpipm is absent: CasADi's interface takes only
 # QPs with an optimal-control (multiple-shooting) structure.
 SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "daqp", "qrqp")
@@ -39,8 +40,8 @@ class MPC(Controller):
         "model": Param("global", "prediction model", ("global", "local")),
         "solver": Param("sqp", "sqp (compiled Gauss-Newton SQP), ipopt, or CasADi's sqpmethod",
                         ("sqp", "ipopt", "sqpmethod")),
-        "qp_solver": Param("", "QP backend: sqp: daqp (default), osqp, proxqp, clarabel; sqpmethod: qpoases "
-                               "(default), osqp, daqp, qrqp"),
+        "qp_solver": Param("", f"QP backend: sqp: any of vservo.qpsolve ({SQP_DEFAULT_QP} by default); "
+                               f"sqpmethod: {', '.join(SQPMETHOD_QP_SOLVERS)} (the first by default)"),
         "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
         "max_iter": Param(10, "SQP iterations per step when rti is false", minimum=1),
         "tol": Param(1e-6, "SQP stops when max |dU| < tol", minimum=0.0),
@@ -64,17 +65,18 @@ class MPC(Controller):
         p = self.params
         if p["rti"] and p["solver"] != "sqp":
             raise ParameterError(self.name, "rti", f"real-time iteration needs solver='sqp', got {p['solver']!r}")
-        choices = SQP_QP_SOLVERS if p["solver"] == "sqp" else SQPMETHOD_QP_SOLVERS
-        self.qp_backend = p["qp_solver"] or choices[0]
-        if p["solver"] != "ipopt" and self.qp_backend not in choices:
-            raise ParameterError(self.name, "qp_solver", f"with solver={p['solver']!r} expected one of "
-                                                         f"{', '.join(choices)}, got {self.qp_backend!r}")
-        if p["solver"] == "sqp" and self.qp_backend != "daqp":
-            import qpsolvers
-
-            if self.qp_backend not in qpsolvers.available_solvers:
-                raise ParameterError(self.name, "qp_solver", f"backend {self.qp_backend!r} is not installed "
-                                                             f"(available: {', '.join(qpsolvers.available_solvers)})")
+        if p["solver"] == "sqp":
+            self.qp_backend = p["qp_solver"] or SQP_DEFAULT_QP
+            try:
+                backend = make_backend(self.qp_backend, warm=False)
+            except UnknownBackend as exc:
+                raise ParameterError(self.name, "qp_solver", str(exc)) from exc
+        else:
+            self.qp_backend = p["qp_solver"] or SQPMETHOD_QP_SOLVERS[0]
+            if p["solver"] != "ipopt" and self.qp_backend not in SQPMETHOD_QP_SOLVERS:
+                raise ParameterError(self.name, "qp_solver", f"with solver={p['solver']!r} expected one of "
+                                                             f"{', '.join(SQPMETHOD_QP_SOLVERS)}, got "
+                                                             f"{self.qp_backend!r}")
         self.dt = self.ctx.dt
         self.Tp = self.dt * p["period_steps"]
         self.constraints = constraints_for(self.problem)
@@ -88,7 +90,7 @@ class MPC(Controller):
             self.codegen: dict[str, Any] = {"status": cf.status, "compile_time_s": cf.compile_time_s,
                                             "build_time_s": cf.build_time_s, "key": cf.key,
                                             "path": str(cf.path or ""), "message": cf.message}
-            self.optimizer = SqpSolver(self.model, self.qp_backend, p)
+            self.optimizer = SqpSolver(self.model, backend, p)
         else:
             self.optimizer = NlpSolver(self.model, self.qp_backend, p)
             self.codegen = self.optimizer.codegen

@@ -91,13 +91,20 @@ class StageRows:
         gs = [c.expr(q, u, {"xy": xy, "depth": Z})[0] for c in self.stage_cons]
         return cs.vertcat(*gs) if gs else cs.SX(0, 1)
 
-    def active(self, N: int, g_lin: np.ndarray, Uf: np.ndarray, tol: float) -> list[str]:
-        """Names of the rows and boxes met within ``tol (1 + |bound|)`` by stage rows g_lin (mN,) and inputs Uf."""
+    def active(self, N: int, g_lin: np.ndarray, Uf: np.ndarray, tol: float,
+               duals: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:
+        """Names of the rows and boxes met within ``tol (1 + |bound|)`` by stage rows g_lin (mN,) and inputs Uf
+        (N nv,) and, given the signs of the solver's multipliers ``duals`` = (boxes (N nv,), rows (mN,)), with
+        a multiplier of that side."""
         active: set[str] = set()
+        box_sign = duals[0].reshape(N, self.nv) if duals is not None else None
         if g_lin.size:
             glo, ghi = np.tile(self.g_lo, N), np.tile(self.g_hi, N)
             up = g_lin >= ghi - tol * (1 + np.abs(ghi))
             dn = g_lin <= glo + tol * (1 + np.abs(glo))
+            if duals is not None:
+                up &= duals[1] > 0
+                dn &= duals[1] < 0
             names = np.tile(np.array(self.row_names, dtype=object), N)
             active.update(f"{nm}.upper" for nm in names[up])
             active.update(f"{nm}.lower" for nm in names[dn])
@@ -106,9 +113,14 @@ class StageRows:
             idx = np.asarray(c.index, dtype=int)
             Uk = Uk_all[:, idx]
             for j, lab in enumerate(c.labels):
-                if np.any(Uk[:, j] >= self.ub_u[idx[j]] - tol * (1 + abs(self.ub_u[idx[j]]))):
+                at_up = Uk[:, j] >= self.ub_u[idx[j]] - tol * (1 + abs(self.ub_u[idx[j]]))
+                at_lo = Uk[:, j] <= self.lb_u[idx[j]] + tol * (1 + abs(self.lb_u[idx[j]]))
+                if box_sign is not None:
+                    at_up &= box_sign[:, idx[j]] > 0
+                    at_lo &= box_sign[:, idx[j]] < 0
+                if np.any(at_up):
                     active.add(f"{c.name}[{lab}.upper]")
-                if np.any(Uk[:, j] <= self.lb_u[idx[j]] + tol * (1 + abs(self.lb_u[idx[j]]))):
+                if np.any(at_lo):
                     active.add(f"{c.name}[{lab}.lower]")
         return sorted(active)
 

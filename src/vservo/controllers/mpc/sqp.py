@@ -14,8 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from ...errors import SolverError
+from ...qpsolve import QP, Backend, with_slack
 from ..base import StepInfo
-from .models import BIG, PredictionModel
+from .models import PredictionModel
 
 
 @dataclass(frozen=True)
@@ -27,30 +29,10 @@ class Weights:
     input: float
 
 
-def _qp_solve(backend: str, H: np.ndarray, f: np.ndarray, A: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-              lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
-    """min ½xᵀHx + fᵀx s.t. lo <= A x <= hi, lb <= x <= ub; None when infeasible or failed."""
-    if backend == "daqp":
-        import daqp
-
-        bu = np.concatenate([ub, hi])
-        bl = np.concatenate([lb, lo])
-        x, _, flag, _ = daqp.solve(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.int32))
-        return np.asarray(x) if flag >= 1 else None
-    import qpsolvers
-
-    big = 1e19
-    up, dn = hi < big, lo > -big
-    G = np.vstack([A[up], -A[dn]])
-    h = np.concatenate([hi[up], -lo[dn]])
-    x = qpsolvers.solve_qp(H, f, G, h, lb=np.maximum(lb, -big), ub=np.minimum(ub, big), solver=backend)
-    return None if x is None else np.asarray(x)
-
-
 class SqpSolver:
     """Gauss–Newton SQP over a prediction model (module docstring)."""
 
-    def __init__(self, model: PredictionModel, backend: str, params: dict[str, Any]) -> None:
+    def __init__(self, model: PredictionModel, backend: Backend, params: dict[str, Any]) -> None:
         self.model, self.rows = model, model.rows
         self.backend = backend
         self.params = params
@@ -82,44 +64,37 @@ class SqpSolver:
             Uf = U.reshape(-1)
             lb, ub = self.lb - Uf, self.ub - Uf
             lo, hi = self.glo - g, self.ghi - g
-            dU = _qp_solve(self.backend, H, f, Jg, lo, hi, lb, ub)
-            soft_solve = False
-            if dU is None and self.rows.soft_cons:
-                dU, relaxed = self._solve_soft(H, f, Jg, lo, hi, lb, ub)
+            qp = QP(H, f, Jg, lo, hi, lb, ub)
+            duals = None
+            try:
+                sol = self.backend.solve(qp)
+                dU, duals, soft_solve = sol.x, sol.active(), False
+            except SolverError as exc:
+                if not self.rows.soft_cons:
+                    return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}")
+                try:
+                    dU, relaxed = self._solve_soft(qp)
+                except SolverError as exc2:
+                    return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}; "
+                                                         f"relaxed: {exc2}")
                 soft_solve = True
-            if dU is None:
-                return StepInfo(failed=True, message=f"mpc/sqp: the {self.backend} QP failed (iteration {it})")
             dU = dU[:nU]
             U += dU.reshape(U.shape)
             if np.max(np.abs(dU)) < p["tol"]:
                 break
-        # Active rows at the linearised solution of the last QP.
-        active = self.rows.active(model.N, g + Jg @ dU if Jg.size else g, U.reshape(-1), p["active_tol"])
+        # Active rows at the linearised solution of the last QP (and a nonzero multiplier, from the hard QP).
+        active = self.rows.active(model.N, g + Jg @ dU if Jg.size else g, U.reshape(-1), p["active_tol"], duals)
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
 
-    def _solve_soft(self, H: np.ndarray, f: np.ndarray, Jg: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                    lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray | None, dict[str, float]]:
+    def _solve_soft(self, qp: QP) -> tuple[np.ndarray, dict[str, float]]:
+        """The QP with one slack per soft constraint over the horizon; raises SolverError when it fails too."""
         soft_cons = self.rows.soft_cons
-        ns = len(soft_cons)
-        w = self.params["slack_weight"]
-        nU = H.shape[0]
-        Hs = np.zeros((nU + ns, nU + ns))
-        Hs[:nU, :nU] = H
-        Hs[nU:, nU:] = 2.0 * w * np.eye(ns)
-        fs = np.concatenate([f, np.full(ns, w)])
-        soft = self.soft_rows >= 0
-        # A soft two-sided row becomes two one-sided rows, each loosened by unit·s.
-        E = np.zeros((Jg.shape[0], ns))
-        rows = np.flatnonzero(soft)
-        E[rows, self.soft_rows[rows]] = self.units[rows]
-        A = np.vstack([np.hstack([Jg, -E]), np.hstack([Jg[soft], E[soft]])])
-        hi2 = np.concatenate([hi, np.full(rows.size, BIG)])
-        lo2 = np.concatenate([np.where(soft, -BIG, lo), lo[soft]])
-        x = _qp_solve(self.backend, Hs, fs, A, lo2, hi2, np.concatenate([lb, np.zeros(ns)]),
-                      np.concatenate([ub, np.full(ns, BIG)]))
-        if x is None:
-            return None, {}
+        nU = qp.f.size
+        x = self.backend.solve(with_slack(qp, self.soft_rows, self.units, len(soft_cons),
+                                          self.params["slack_weight"])).x
+        Jg, lo, hi = qp.A, qp.lo, qp.hi
+        rows = np.flatnonzero(self.soft_rows >= 0)
         dU, s = x[:nU], x[nU:]
         relaxed: dict[str, float] = {}
         lin = Jg @ dU
