@@ -38,7 +38,7 @@ import numpy as np
 from .errors import SolverError
 
 __all__ = ["BIG", "QP", "Backend", "QPFailed", "QPInfeasible", "QPSolution", "UnknownBackend", "available_backends",
-           "make_backend", "register_backend", "unregister_backend", "with_slack"]
+           "make_backend", "register_backend", "slack_rows", "unregister_backend", "with_slack"]
 
 BIG = 1e20  # stands for an infinite bound (some backends reject inf)
 _FINITE = 1e19  # a bound at or beyond this is absent
@@ -340,24 +340,32 @@ def make_backend(name: str, warm: bool = True) -> Backend:
     return entry.factory(warm)
 
 
-def with_slack(qp: QP, slack_col: np.ndarray, unit: np.ndarray, n_slack: int, weight: float) -> QP:
-    """The relaxed QP: each soft row i (``slack_col[i] >= 0``) may be exceeded by ``unit[i]·s[slack_col[i]]``.
+def slack_rows(lo: np.ndarray, hi: np.ndarray, slack_col: np.ndarray, unit: np.ndarray, n_slack: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rows of a relaxed problem, for rows ``lo <= g <= hi`` of which the soft ones (``slack_col[i] >= 0``)
+    may each be exceeded by ``unit[i]·s[slack_col[i]]``, ``s >= 0``.
 
-    Variables ``(x, s)``, ``s >= 0``, cost ``+ weight·(|s|² + Σ s)``; a soft row becomes one-sided
-    pieces ``A_i x − unit_i s <= hi_i`` (then ``A_i x + unit_i s >= lo_i`` appended for the soft rows
-    with a lower bound), the hard rows stay as they are.
+    Returns ``(E, low, lo2, hi2)``: the relaxed rows are ``[g − E s; g[low] + E[low] s]`` within
+    ``lo2 <= · <= hi2``: a soft row keeps its upper side loosened in the first block and, when it has a
+    lower bound, gets a second one-sided row (``low``) for it; the hard rows stay as they are.
     """
-    nx, ns = qp.f.size, n_slack
     soft = slack_col >= 0
     rows = np.flatnonzero(soft)
-    E = np.zeros((qp.lo.size, ns))
+    E = np.zeros((lo.size, n_slack))
     E[rows, slack_col[rows]] = unit[rows]
-    low = rows[qp.lo[rows] > -_FINITE]
+    low = rows[lo[rows] > -_FINITE]
+    lo2 = np.concatenate([np.where(soft, -BIG, lo), lo[low]])
+    hi2 = np.concatenate([hi, np.full(low.size, BIG)])
+    return E, low, lo2, hi2
+
+
+def with_slack(qp: QP, slack_col: np.ndarray, unit: np.ndarray, n_slack: int, weight: float) -> QP:
+    """The relaxed QP of :func:`slack_rows` over variables ``(x, s)``, cost ``+ weight·(|s|² + Σ s)``."""
+    nx, ns = qp.f.size, n_slack
+    E, low, lo, hi = slack_rows(qp.lo, qp.hi, slack_col, unit, ns)
     H = np.zeros((nx + ns, nx + ns))
     H[:nx, :nx] = qp.H
     H[nx:, nx:] = 2.0 * weight * np.eye(ns)  # ½ sᵀ(2w I)s = w s²
     A = np.vstack([np.hstack([qp.A, -E]), np.hstack([qp.A[low], E[low]])])
-    lo = np.concatenate([np.where(soft, -BIG, qp.lo), qp.lo[low]])
-    hi = np.concatenate([qp.hi, np.full(low.size, BIG)])
     return QP(H, np.concatenate([qp.f, np.full(ns, weight)]), A, lo, hi, np.concatenate([qp.lb, np.zeros(ns)]),
               np.concatenate([qp.ub, np.full(ns, BIG)]))

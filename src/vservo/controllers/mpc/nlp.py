@@ -29,6 +29,7 @@ import numpy as np
 
 from ...constraints import image_jacobian
 from ...mpc_codegen import load_or_compile, structure_key
+from ...qpsolve import slack_rows
 from ...state import ServoState
 from ..base import StepInfo
 from .models import BIG, PredictionModel
@@ -94,7 +95,7 @@ class NlpProblem:
     lbg: np.ndarray
     ubg: np.ndarray
     ns: int  # slack variables
-    n_soft_rows: int  # lower rows appended for the soft rows
+    n_soft_rows: int  # lower rows appended for the soft rows with a lower bound
     lam: tuple[np.ndarray, np.ndarray] | None = None  # warm start (lam_x, lam_g)
 
 
@@ -139,7 +140,7 @@ class NlpSolver:
         S, R = self.model, self.rows
         p = self.params
         solver = p["solver"]
-        N, nv, n, m = S.N, S.nv, S.n, S.m
+        N, nv, n = S.N, S.nv, S.n
         ns = len(R.soft_cons) if soft else 0
         nU = N * nv
         npar = S.n_params + 2 * n + 1 + 4 * n * n + 1 + 1
@@ -160,15 +161,12 @@ class NlpSolver:
         gv = cs.vec(gs)
         glo, ghi = np.tile(R.g_lo, N), np.tile(R.g_hi, N)
         cols = np.tile(R.slack_col, N)
-        soft_rows = np.flatnonzero(cols >= 0) if soft else np.zeros(0, dtype=int)
-        if soft_rows.size:
-            # lo - unit·s <= g <= hi + unit·s, as two one-sided rows (the lower ones appended).
-            Es = np.zeros((N * m, ns))
-            Es[soft_rows, cols[soft_rows]] = np.tile(R.slack_unit, N)[soft_rows]
+        n_low = 0
+        if soft and ns:
+            Es, low, lbg, ubg = slack_rows(glo, ghi, cols, np.tile(R.slack_unit, N), ns)
             loosen = cs.DM(Es) @ s
-            g = cs.vertcat(gv - loosen, (gv + loosen)[soft_rows.tolist()])
-            lbg = np.concatenate([np.where(cols >= 0, -np.inf, glo), glo[soft_rows]])
-            ubg = np.concatenate([ghi, np.full(soft_rows.size, np.inf)])
+            g = cs.vertcat(gv - loosen, (gv + loosen)[low.tolist()])
+            n_low = int(low.size)
         else:
             g, lbg, ubg = gv, glo.copy(), ghi.copy()
         lbg[lbg <= -BIG] = -np.inf
@@ -225,7 +223,7 @@ class NlpSolver:
         ubx = np.concatenate([np.tile(R.ub_u, N), np.full(ns, np.inf)])
         lbx[lbx <= -BIG] = -np.inf
         ubx[ubx >= BIG] = np.inf
-        return NlpProblem(solver_fn, ready["eval"], lbx, ubx, lbg, ubg, ns, int(soft_rows.size))
+        return NlpProblem(solver_fn, ready["eval"], lbx, ubx, lbg, ubg, ns, n_low)
 
     def scale(self, state: ServoState, weights: Weights) -> float:
         """Factor giving the cost's Gauss–Newton Hessian a mean diagonal of one on the frozen model.
