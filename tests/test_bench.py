@@ -28,3 +28,31 @@ def test_a_failing_row_reports_its_error_and_the_others_still_run() -> None:
                             states, block=4)
     assert rows["ibvs"]["steps"] == 10
     assert "error" in rows["broken"] and "no-such-solver" in rows["broken"]["error"]
+
+
+def test_bench_params_apply_to_every_row_of_a_controller(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--steps", "4", "--controllers", "ibvs,mpc,mpc-rti", "--param", "mpc.horizon=3",
+                 "--param", "mpc.compile=false", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["params"] == {"mpc": {"horizon": 3, "compile": False}}
+    assert set(out["controllers"]) == {"ibvs", "mpc", "mpc-rti"}
+    assert all(r["steps"] == 4 for r in out["controllers"].values())
+
+
+def test_bench_horizons_prints_the_scaling_table(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--steps", "3", "--horizons", "2,4", "--controllers", "mpc-rti",
+                 "--param", "mpc.compile=false", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["horizons"] == [2, 4]
+    assert set(out["controllers"]) == {"ibvs", "mpc-rti@2", "mpc-rti@4"}
+    assert out["controllers"]["mpc-rti@2"]["ratio_to_first_horizon"] == pytest.approx(1.0)
+    assert out["controllers"]["mpc-rti@4"]["ratio_to_first_horizon"] > 0
+    assert main(["bench", "--steps", "3", "--horizons", "2,4", "--controllers", "mpc-rti",
+                 "--param", "mpc.compile=false"]) == 0
+    assert "x h2" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args", [["--param", "nosuch.gain=1"], ["--param", "mpc"], ["--horizons", "10,x"],
+                                  ["--horizons", "0"]])
+def test_bad_bench_arguments_exit_2(args: list[str]) -> None:
+    assert main(["bench", "--steps", "2", "--controllers", "ibvs", *args]) == 2

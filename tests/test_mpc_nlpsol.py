@@ -47,14 +47,19 @@ def no_bound_violated(m) -> bool:
 @pytest.mark.parametrize("where", ["free", "panda"])
 def test_first_input_matches_the_sqp_path(problems_dir, solver, qp, where):
     """Same NLP, same optimum: the first input of each nlpsol solver equals the sqp path's full solve."""
-    p = rotz_problem() if where == "free" else load_problem(problems_dir / "bench" / "panda-bench.toml")
+    # The panda's data-sheet acceleration bounds make this first step from rest infeasible (the relaxed
+    # problems then differ by design: the SQP's rate rows may give way, the NLPs' stay hard), so they are
+    # lifted here to compare the solvers on the hard problem.
+    p = rotz_problem() if where == "free" else load_problem(problems_dir / "bench" / "panda-bench.toml").with_overrides(
+        {"robot.acceleration_max": [1e3] * 7, "robot.jerk_max": [1e6] * 7})
     _, u_ref = first_step(p, compile=False, tol=1e-9, max_iter=50)
     c, u = first_step(p, solver=solver, qp_solver=qp, compile=False)
     info = c.last_info
     assert not info.failed, info.message
     assert not info.extra["inexact"], info.extra["return_status"]
     assert np.linalg.norm(u_ref) > 0.1  # a real move, not two zeros
-    np.testing.assert_allclose(u, u_ref, atol=1e-4 * np.abs(u_ref).max())
+    rel = 5e-4 if qp == "osqp" else 1e-4  # OSQP (ADMM, eps 1e-5) is the least accurate backend
+    np.testing.assert_allclose(u, u_ref, atol=rel * np.abs(u_ref).max())
 
 
 @pytest.mark.parametrize("qp", ["qpoases", "osqp"])
@@ -84,7 +89,8 @@ def test_an_inexact_iterate_is_used_only_when_it_is_feasible_and_better():
     c, _ = first_step(rotz_problem(), solver="sqpmethod", compile=False)
     nlp = c.optimizer.problems["hard"]
     state = c.ctx.observe(*_start_measurement(c.problem))
-    pvec, _ = c.optimizer.parameters(state, c.model.params(state), c.xy_star, c.weights(state))
+    P = c.model.params(state)
+    pvec, _ = c.optimizer.parameters(state, P, c.reference(c.model.features(P)), c.weights(state))
     x0 = np.zeros(nlp.lbx.size)
     x_good = c.U.reshape(-1)  # the converged solution of this state (feasible, lower cost than zero input)
     limit = {"success": False, "return_status": "Maximum_Iterations_Exceeded"}
@@ -124,9 +130,10 @@ def test_compiled_functions_match_and_are_cached():
 @pytest.mark.slow
 @pytest.mark.parametrize(("solver", "qp"), NLPSOL, ids=IDS)
 def test_rotation_converges_like_the_sqp_path(solver, qp):
-    p = rotz_problem(1.0, t_max=0.6)
-    ref = simulate(p, make_controller("mpc", compile=False)).metrics
-    tr = simulate(p, make_controller("mpc", solver=solver, qp_solver=qp, compile=False))
+    p = rotz_problem(1.0, t_max=1.0)
+    ref = simulate(p, make_controller("mpc", gain=10.0, compile=False)).metrics
+    # At gain 10 sqpmethod takes more than its default 10 iterations on some of these steps.
+    tr = simulate(p, make_controller("mpc", gain=10.0, solver=solver, qp_solver=qp, compile=False, max_iter=30))
     m = tr.metrics
     assert m.converged, (m.status, tr.message)
     assert no_bound_violated(m)

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from .controllers import available_controllers, make_controller
+from .errors import ParameterError
 from .problem import Problem, load_problem
 from .simulate import simulate
 
@@ -79,32 +80,94 @@ def time_controllers(problem: Problem, rows: dict[str, tuple[str, dict[str, Any]
     return {row: out[row] for row in rows}
 
 
-def run_bench(problem_path: str | Path, steps: int = 300, only: list[str] | None = None, repeat: int = 1
-              ) -> dict[str, Any]:
+def bench_rows(params: dict[str, dict[str, Any]] | None = None, only: list[str] | None = None
+               ) -> dict[str, tuple[str, dict[str, Any]]]:
+    """Every registered controller's bench rows (row -> (controller, parameters)); ``params`` (controller ->
+    parameters) applies to every row of that controller, e.g. ``{"mpc": {"horizon": 20}}`` to mpc and mpc-rti."""
+    params = params or {}
+    known = available_controllers()
+    for name in params:
+        if name not in known:
+            raise ParameterError(name, None, f"--param names an unknown controller (available: {', '.join(known)})")
+    wanted: dict[str, tuple[str, dict[str, Any]]] = {}
+    for cls in known.values():
+        for row, row_params in cls.bench_variants().items():
+            if not only or row in only:
+                wanted[row] = (cls.name, {**row_params, **params.get(cls.name, {})})
+    return wanted
+
+
+def parse_bench_params(items: list[tuple[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``[("mpc.horizon", 20), ...]`` -> ``{"mpc": {"horizon": 20}}`` (``--param NAME.KEY=VALUE``)."""
+    out: dict[str, dict[str, Any]] = {}
+    for dotted, value in items:
+        name, sep, key = dotted.partition(".")
+        if not sep or not key:
+            raise ParameterError("?", dotted, "expected --param controller.key=value (e.g. mpc.horizon=20)")
+        out.setdefault(name, {})[key] = value
+    return out
+
+
+def run_bench(problem_path: str | Path, steps: int = 300, only: list[str] | None = None, repeat: int = 1,
+              params: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """Time every registered controller's bench rows on one problem's recorded states, interleaved."""
     problem = load_problem(problem_path)
     states = record_states(problem, steps)
-    wanted: dict[str, tuple[str, dict[str, Any]]] = {}
-    for cls in available_controllers().values():
-        for row, params in cls.bench_variants().items():
-            if not only or row in only:
-                wanted[row] = (cls.name, params)
-    rows = time_controllers(problem, wanted, states, repeat)
+    rows = time_controllers(problem, bench_rows(params, only), states, repeat)
+    _ratios(rows)
+    return {"problem": problem.name, "states": len(states), "machine": platform.processor() or platform.machine(),
+            "interleaved": True, "params": params or {}, "controllers": rows}
+
+
+def _ratios(rows: dict[str, dict[str, Any]]) -> None:
     base = rows.get("ibvs", {}).get("median_us")
     if base:
         for r in rows.values():
             if "median_us" in r:
                 r["ratio_to_ibvs"] = r["median_us"] / base
+
+
+def run_horizons(problem_path: str | Path, horizons: list[int], steps: int = 300, only: list[str] | None = None,
+                 repeat: int = 1, params: dict[str, dict[str, Any]] | None = None, controller: str = "mpc"
+                 ) -> dict[str, Any]:
+    """The scaling table: every bench row of ``controller`` at every horizon (and ibvs), timed interleaved
+    in one run, with each row's ratio to its time at the first horizon and to ibvs."""
+    if not horizons or any(h < 1 for h in horizons):
+        raise ParameterError(controller, "horizon", f"--horizons: expected positive integers, got {horizons}")
+    problem = load_problem(problem_path)
+    states = record_states(problem, steps)
+    base_rows = bench_rows(params, None)
+    variants = {r: v for r, v in base_rows.items() if v[0] == controller and (not only or r in only)}
+    rows: dict[str, tuple[str, dict[str, Any]]] = {"ibvs": base_rows["ibvs"]} if "ibvs" in base_rows else {}
+    for h in horizons:
+        for row, (name, p) in variants.items():
+            rows[f"{row}@{h}"] = (name, {**p, "horizon": h})
+    timed = time_controllers(problem, rows, states, repeat)
+    _ratios(timed)
+    first = horizons[0]
+    for row in variants:
+        ref = timed.get(f"{row}@{first}", {}).get("median_us")
+        for h in horizons:
+            r = timed[f"{row}@{h}"]
+            if ref and "median_us" in r:
+                r["ratio_to_first_horizon"] = r["median_us"] / ref
     return {"problem": problem.name, "states": len(states), "machine": platform.processor() or platform.machine(),
-            "interleaved": True, "controllers": rows}
+            "interleaved": True, "params": params or {}, "horizons": horizons, "controllers": timed}
 
 
 def format_table(result: dict[str, Any]) -> str:
-    lines = [f"bench on {result['problem']} ({result['states']} recorded states)",
-             f"{'controller':<18}{'median us':>12}{'p99 us':>12}{'x ibvs':>10}"]
+    """The bench result as a text table (with the ratio to the first horizon for a ``--horizons`` run)."""
+    scaling = "horizons" in result
+    head = f"{'controller':<22}{'median us':>12}{'p99 us':>12}{'x ibvs':>10}"
+    if scaling:
+        head += f"{'x h' + str(result['horizons'][0]):>10}"
+    lines = [f"bench on {result['problem']} ({result['states']} recorded states)", head]
     for name, r in result["controllers"].items():
         if "error" in r:
-            lines.append(f"{name:<18}  {r['error']}")
-        else:
-            lines.append(f"{name:<18}{r['median_us']:>12.1f}{r['p99_us']:>12.1f}{r.get('ratio_to_ibvs', 0):>10.2f}")
+            lines.append(f"{name:<22}  {r['error']}")
+            continue
+        line = f"{name:<22}{r['median_us']:>12.1f}{r['p99_us']:>12.1f}{r.get('ratio_to_ibvs', 0):>10.2f}"
+        if scaling and "ratio_to_first_horizon" in r:
+            line += f"{r['ratio_to_first_horizon']:>10.2f}"
+        lines.append(line)
     return "\n".join(lines)

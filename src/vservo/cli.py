@@ -102,10 +102,20 @@ def _cmd_controllers(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .bench import DEFAULT_BENCH_PROBLEM, format_table, run_bench
+    from .bench import DEFAULT_BENCH_PROBLEM, format_table, parse_bench_params, run_bench, run_horizons
 
     only = args.controllers.split(",") if args.controllers else None
-    result = run_bench(args.problem or DEFAULT_BENCH_PROBLEM, steps=args.steps, only=only, repeat=args.repeat)
+    params = parse_bench_params([parse_param(p) for p in args.param or []])
+    problem = args.problem or DEFAULT_BENCH_PROBLEM
+    if args.horizons:
+        try:
+            horizons = [int(h) for h in args.horizons.split(",")]
+        except ValueError:
+            raise ParameterError("mpc", "horizon", f"--horizons: expected integers like 10,20,40, "
+                                                   f"got {args.horizons!r}") from None
+        result = run_horizons(problem, horizons, steps=args.steps, only=only, repeat=args.repeat, params=params)
+    else:
+        result = run_bench(problem, steps=args.steps, only=only, repeat=args.repeat, params=params)
     print(json.dumps(result, indent=1) if args.json else format_table(result))
     return 0
 
@@ -135,6 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=300, help="recorded states to replay")
     p.add_argument("--repeat", type=int, default=1, help="replays per controller (times are pooled)")
     p.add_argument("--controllers", help="comma-separated row names (default: all)")
+    p.add_argument("--param", "-p", action="append", metavar="CONTROLLER.KEY=VALUE",
+                   help="a parameter for every row of that controller, e.g. mpc.horizon=20 (repeatable)")
+    p.add_argument("--horizons", metavar="N,N,...", help="the mpc rows at each horizon: the scaling table")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
 

@@ -23,10 +23,8 @@ KNOWN_LIMITATIONS = (
     "same recorded states in one process.",
     "Results are cached by problem content, controller, full parameter set and a fingerprint of the vservo "
     "code; a report built from an older cache would be regenerated, not reused.",
-    "The mpc controller's `gain` sets the decay rate of the slowest error mode of its frozen model (its input "
-    "weight follows from it); the other modes decay faster, so mpc converges several times sooner than the "
-    "classic laws and qp at the same gain: its time to converge is not like for like with theirs, and its "
-    "commanded speeds are higher (bounded only by the velocity limits).",
+    "Every controller's `gain` is the rate at which the image error decays while no constraint is active "
+    "(the mpc tracks e(0)·exp(-gain t) over its horizon), so times to converge compare like for like.",
     "Time to converge of a run that did not succeed counts as a penalty (a multiple of the problem's t_max), "
     "so the normalised time mixes speed and reliability, as in qpbenchmark.",
     "Features are points with known correspondences; most targets are planar squares. Depth is the true "

@@ -1,14 +1,15 @@
 """Model predictive visual servoing: predicted image trajectories under the QP's constraint objects.
 
 The package: ``models`` (the prediction models), ``sqp`` (the Gauss–Newton SQP), ``nlp`` (the
-``casadi.nlpsol`` path) and ``controller`` (the ``mpc`` controller).
+``casadi.nlpsol`` path), ``rates`` (the input-rate rows) and ``controller`` (the ``mpc`` controller).
 
 Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over prediction periods of
 ``Tp = period_steps·dt`` (q̇ for an arm, the camera twist for the free camera)::
 
-    minimise  Σ_{k=1}^{N-1} Tp‖s_k − s*‖² + w_T‖s_N − s*‖² + Σ_{k=0}^{N-1} Tp·r‖u_k‖²
+    minimise  Σ_{k=1}^{N-1} Tp‖s_k − r_k‖² + w_T‖s_N − r_N‖² + Σ_{k=0}^{N-1} Tp·r‖u_k‖²
     s.t.      every constraint of vservo.constraints at every stage k = 1 … N
-              (``expr(q_k, u_{k-1}, {"xy": s_k, "depth": Z_k})``), the velocity boxes on every u_k
+              (``expr(q_k, u_{k-1}, {"xy": s_k, "depth": Z_k})``), the velocity boxes on every u_k,
+              the acceleration and jerk rows on the changes of u (``rates``)
 
 with ``s`` the normalised features. Prediction models (``model``):
 
@@ -19,12 +20,20 @@ with ``s`` the normalised features. Prediction models (``model``):
 - ``local``: the interaction matrix (and the camera Jacobian) of the current step frozen over the
   horizon: ``s_{k+1} = s_k + Tp L J u_k``, ``Z_{k+1} = Z_k + Tp Ż(u_k)``.
 
-Weights (LQR-consistent, so that ``gain`` keeps its meaning of a rate in 1/s): the error costs
-``Tp`` per stage, the terminal weight ``w_T = terminal_weight / gain`` is the cost-to-go of an
-error decaying at ``gain``, and the input weight ``r = input_weight·σ²/gain²``, with σ the smallest
-leading singular value of the current ``L J`` (floored at 1e-3 of the largest); without constraints
-that error mode then decays at about ``gain`` and stiffer modes faster, so ``mpc`` converges sooner
-than the classic laws at the same ``gain`` (raise ``input_weight`` to slow it down).
+One meaning of ``gain`` (DESIGN §4b): the horizon tracks the reference ``r_k = s* + e·exp(−gain·k Tp)``,
+``e`` the image error now, so that while no constraint is active the error decays as
+``e(0)·exp(−gain·t)``, as with the classic laws, and the first command is the classic law's
+(``−(1 − exp(−gain·Tp))/Tp · (L J)⁺ e``). The error costs ``Tp`` per stage, the last stage
+``w_T = terminal_weight / (2 gain)`` (the cost-to-go of an error decaying at ``gain``), and the
+input ``r = input_weight · 1e-3 · σ²`` with σ the smallest leading singular value of ``L J``: a
+regularisation that only picks the least motion among equal image paths (redundant arms).
+
+The robot's limits (``problem.actuator_limits``): velocity boxes on every stage (the constraint
+objects), and the change of u bounded by the acceleration and, where given, the jerk limits over
+the whole horizon, from the two commands last sent (``rates``). Latency
+(``problem.plant.latency_steps`` = d, with ``latency_compensation``): the controller keeps the
+commands it sent, and the prediction starts from the image moved forward by the last d of them (the
+joint configuration it gets is current; the image is d periods old).
 
 Solvers (``solver``):
 
@@ -47,7 +56,8 @@ Solvers (``solver``):
   within every bound and lowers the cost of the warm start (``StepInfo.extra["inexact"]``).
 
 Feasibility as for ``qp``: the hard problem first; when it is infeasible, the soft constraints
-(visibility, retreat) get one slack each over the whole horizon (``unit·s``, penalty
+(visibility, retreat) get one slack each over the whole horizon (the rate rows one more, in mrad/s, so
+that they give way last; the nlpsol paths keep them hard) (``unit·s``, penalty
 ``slack_weight·(s² + s)``) and ``StepInfo.relaxed`` records by how much each row is exceeded. (The
 nlpsol paths keep two NLPs, without and with the slacks; after a step that needed slack the soft
 one goes first, since its ℓ1 penalty is exact and an NLP solver is slow to prove infeasibility.) A

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import deque
 from typing import Any, ClassVar
 
 import numpy as np
@@ -10,14 +11,18 @@ import numpy as np
 from ...constraints import constraints_for, image_jacobian
 from ...errors import ParameterError
 from ...qpsolve import UnknownBackend, make_backend
+from ...robots import Robot
 from ...state import ServoState
 from .. import register
 from ..base import Controller, Param, StepInfo
 from .models import Prediction, PredictionModel, StageRows, make_model
 from .nlp import NlpSolver
+from .rates import InputRates
 from .sqp import SqpSolver, Weights
 
 SQP_DEFAULT_QP = "daqp-native"
+#: the input regularisation relative to the weakest image direction (see MPC.weights)
+INPUT_REGULARISATION = 1e-3
 # sqpmethod's conic backends for the condensed (dense) QP; hpipm is absent: CasADi's interface takes only
 # QPs with an optimal-control (multiple-shooting) structure.
 SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "daqp", "qrqp")
@@ -34,7 +39,8 @@ class MPC(Controller):
     name = "mpc"
     summary = "model predictive IBVS (CasADi, compiled Gauss-Newton SQP / RTI, or ipopt) under the qp constraints"
     PARAMS: ClassVar[dict[str, Param]] = {
-        "gain": Param(1.0, "lambda, 1/s: sets the terminal and input weights (package docstring)", minimum=1e-6),
+        "gain": Param(1.0, "lambda, 1/s: the image error is to decay as exp(-gain t) (package docstring)",
+                      minimum=1e-6),
         "horizon": Param(10, "prediction horizon N (stages)", minimum=1),
         "period_steps": Param(1, "prediction period Tp as a multiple of the control period", minimum=1),
         "model": Param("global", "prediction model", ("global", "local")),
@@ -45,8 +51,9 @@ class MPC(Controller):
         "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
         "max_iter": Param(10, "SQP iterations per step when rti is false", minimum=1),
         "tol": Param(1e-6, "SQP stops when max |dU| < tol", minimum=0.0),
-        "input_weight": Param(1.0, "scale of the input weight r (package docstring)", minimum=0.0),
-        "terminal_weight": Param(1.0, "scale of the terminal weight w_T = terminal_weight / gain", minimum=0.0),
+        "input_weight": Param(1.0, "scale of the input regularisation r (package docstring)", minimum=0.0),
+        "terminal_weight": Param(1.0, "scale of the terminal weight w_T = terminal_weight / (2 gain)", minimum=0.0),
+        "latency_compensation": Param(True, "predict from the commands sent over problem.plant.latency_steps"),
         "slack_weight": Param(1e6, "penalty on a soft constraint's slack (px, or mm for the retreat)", minimum=0.0),
         "compile": Param(True, "generate C code and compile it (cached); false: interpreted CasADi"),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |bound|)",
@@ -81,8 +88,15 @@ class MPC(Controller):
         self.Tp = self.dt * p["period_steps"]
         self.constraints = constraints_for(self.problem)
         rows = StageRows(self.name, self.robot, self.constraints, self.ctx.n)
-        self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp)
-        self.U = np.zeros((p["horizon"], self.robot.nv))
+        self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp, self.dt)
+        nv = self.robot.nv
+        self.U = np.zeros((p["horizon"], nv))
+        limits = self.problem.actuator_limits
+        self.rates = InputRates(p["horizon"], nv, self.dt, self.Tp, limits.acceleration, limits.jerk,
+                                _velocity_labels(self.robot))
+        self.latency = int(self.problem.plant.latency_steps) if p["latency_compensation"] else 0
+        #: the commands sent, newest last: the delay's (latency compensation) and the two the rate rows need
+        self.sent: deque[np.ndarray] = deque([np.zeros(nv)] * max(self.latency, 2), maxlen=max(self.latency, 2))
         self.xy_star = self.ctx.s_star
         t0 = time.perf_counter()
         if p["solver"] == "sqp":
@@ -90,9 +104,9 @@ class MPC(Controller):
             self.codegen: dict[str, Any] = {"status": cf.status, "compile_time_s": cf.compile_time_s,
                                             "build_time_s": cf.build_time_s, "key": cf.key,
                                             "path": str(cf.path or ""), "message": cf.message}
-            self.optimizer = SqpSolver(self.model, backend, p)
+            self.optimizer = SqpSolver(self.model, backend, p, self.rates)
         else:
-            self.optimizer = NlpSolver(self.model, self.qp_backend, p)
+            self.optimizer = NlpSolver(self.model, self.qp_backend, p, self.rates)
             self.codegen = self.optimizer.codegen
         self.codegen["setup_time_s"] = time.perf_counter() - t0
 
@@ -102,26 +116,33 @@ class MPC(Controller):
         (needs ``solver = "sqp"``, whose compiled per-stage functions it calls)."""
         if not isinstance(self.optimizer, SqpSolver):
             raise ParameterError(self.name, "solver", "predict() needs solver='sqp'")
-        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(state))
+        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(state, self.history()))
+
+    def history(self) -> np.ndarray:
+        """The commands sent over the latency (latency_steps, nv), oldest first: they move the robot
+        after the image the controller gets was taken."""
+        d = self.latency
+        return np.array(list(self.sent)[-d:]) if d else np.zeros((0, self.robot.nv))
+
+    def reference(self, xy_now: np.ndarray) -> np.ndarray:
+        """The features (N, 2n) the horizon tracks: s* + e·exp(−gain·t_k) at t_k = k Tp, e the error now."""
+        t = self.Tp * np.arange(1, self.params["horizon"] + 1)
+        e = xy_now - self.xy_star
+        return self.xy_star[None, :] + np.exp(-self.params["gain"] * t)[:, None] * e[None, :]
 
     def weights(self, state: ServoState) -> Weights:
-        """The cost weights of this step.
-
-        LQR of the frozen model e' = B u (B = L J) with costs |e|² and r|u|²: r = input_weight·σ²/gain²
-        with σ the smallest of B's leading singular values (that mode then decays at ``gain``, stiffer
-        ones faster), and the cost-to-go P = √r (B Bᵀ)^(-1/2) on the range of B (1/gain elsewhere).
-        """
+        """The cost weights of this step: ``Tp`` per stage, ``terminal_weight / (2 gain)`` on the last
+        stage (the cost-to-go of an error decaying at ``gain`` beyond the horizon), and the input
+        regularisation ``r = input_weight · 1e-3 · σ² · Tp`` with σ the smallest of ``L J``'s leading
+        singular values (small: it only picks the least motion among equal image paths)."""
         p = self.params
-        lam = p["gain"]
         B = image_jacobian(state)
-        U_, sv, _ = np.linalg.svd(B, full_matrices=False)
+        sv = np.linalg.svd(B, compute_uv=False)
         rank = min(B.shape[0], B.shape[1], 6)
-        sv, U_ = sv[:rank], U_[:, :rank]
-        sigma = max(float(sv[-1]), 1e-3 * float(sv[0]))
-        r = p["input_weight"] * sigma * sigma / (lam * lam)
-        inv = np.sqrt(r) / np.maximum(sv, sigma)
-        P = (U_ * inv) @ U_.T + (np.eye(B.shape[0]) - U_ @ U_.T) / lam
-        return Weights(self.Tp, p["terminal_weight"] * P, r * self.Tp)
+        sigma = max(float(sv[rank - 1]), 1e-3 * float(sv[0]))
+        r = p["input_weight"] * INPUT_REGULARISATION * sigma * sigma
+        PT = p["terminal_weight"] / (2.0 * p["gain"]) * np.eye(B.shape[0])
+        return Weights(self.Tp, PT, r * self.Tp)
 
     # -- one step ---------------------------------------------------------------------------------
     def _shift(self) -> None:
@@ -137,12 +158,15 @@ class MPC(Controller):
         nv = self.robot.nv
         try:
             self._shift()
-            P = self.model.params(state)
+            P = self.model.params(state, self.history())
+            ref = self.reference(self.model.features(P))
+            weights = self.weights(state)
+            rate_bounds = self.rates.bounds(self.sent[-1], self.sent[-2]) if self.rates.rows else None
             if isinstance(self.optimizer, SqpSolver):
-                info = self.optimizer.solve(self.U, P, self.xy_star, self.weights(state))
+                info = self.optimizer.solve(self.U, P, ref, weights, rate_bounds)
                 info.extra["codegen"] = self.codegen["status"]
             else:
-                info = self.optimizer.solve(state, self.U, P, self.xy_star, self.weights(state))
+                info = self.optimizer.solve(state, self.U, P, ref, weights, rate_bounds)
         except Exception as exc:  # noqa: BLE001 (a solver error becomes a failed step, never a crash)
             info = StepInfo(failed=True, message=f"mpc/{self.params['solver']}: {type(exc).__name__}: {exc}")
         u = self.U[0].copy()
@@ -151,5 +175,14 @@ class MPC(Controller):
                 info = StepInfo(failed=True, message="mpc: non-finite solution")
             self.U[:] = 0.0
             u = np.zeros(nv)
+        self.sent.append(u.copy())
         self.last_info = info
         return u
+
+
+def _velocity_labels(robot: Robot) -> list[str]:
+    """One label per velocity component: the joint names of an arm, vx … wz for the free camera."""
+    if robot.is_free:
+        return ["vx", "vy", "vz", "wx", "wy", "wz"]
+    names = list(robot.joint_names())
+    return names if len(names) == robot.nv else [f"v{j}" for j in range(robot.nv)]

@@ -25,6 +25,7 @@ from typing import Any, ClassVar, NamedTuple
 
 import casadi as cs
 import numpy as np
+import pinocchio as pin
 
 from ...casadi_kinematics import camera_pose_expr, project_points, se3_exp
 from ...constraints import Constraint, image_jacobian
@@ -131,10 +132,10 @@ class PredictionModel(ABC):
     #: "global" | "local": the controller's ``model`` parameter
     kind: ClassVar[str]
 
-    def __init__(self, robot: Robot, rows: StageRows, horizon: int, Tp: float) -> None:
+    def __init__(self, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float) -> None:
         self.robot, self.rows = robot, rows
         self.n, self.N, self.nq, self.nv, self.m = rows.n, horizon, robot.nq, robot.nv, rows.m
-        self.Tp = Tp
+        self.Tp, self.dt = Tp, dt
         self.mask = np.tril(np.ones((horizon, horizon)))  # stage k depends on u_0 … u_k (state k+1)
         self.compiled: CompiledFunction | None = None
 
@@ -144,8 +145,17 @@ class PredictionModel(ABC):
         """Length of :meth:`params`."""
 
     @abstractmethod
-    def params(self, state: ServoState) -> np.ndarray:
-        """The numeric parameter vector of this step."""
+    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+        """The numeric parameter vector of this step.
+
+        ``history`` (d, nv): the commands sent since the image of ``state`` was taken, oldest first, each
+        held for one control period ``dt`` (latency compensation: the prediction starts from the robot's
+        state now, the measurement being d periods old; ``state.q`` is current, as joint encoders are).
+        """
+
+    @abstractmethod
+    def features(self, P: np.ndarray) -> np.ndarray:
+        """The features (2n,) the model sees now, at parameters P (the start of the prediction)."""
 
     @abstractmethod
     def build(self, compile: bool) -> CompiledFunction:
@@ -186,10 +196,18 @@ class ArmGlobal(PredictionModel):
     def n_params(self) -> int:
         return self.nq + 3 * self.n
 
-    def params(self, state: ServoState) -> np.ndarray:
+    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])  # (n, 3) in the camera frame
-        Pw = Pc @ state.oMc.rotation.T + state.oMc.translation  # the same points in the world frame
+        oMc = state.oMc
+        if history is not None and history.size:  # the camera where the image was taken
+            oMc = self.robot.camera_pose(state.q - self.dt * history.sum(axis=0))
+        Pw = Pc @ oMc.rotation.T + oMc.translation  # the same points in the world frame
         return np.concatenate([state.q, Pw.ravel()])
+
+    def features(self, P: np.ndarray) -> np.ndarray:
+        oMc = self.robot.camera_pose(P[:self.nq])
+        Pc = (P[self.nq:].reshape(self.n, 3) - oMc.translation) @ oMc.rotation
+        return (Pc[:, :2] / Pc[:, 2:3]).ravel()
 
     def observe(self, q: cs.SX, Pw: cs.SX) -> tuple[cs.SX, cs.SX]:
         """Features and depths at configuration q of world points Pw (3n, 1)."""
@@ -254,8 +272,16 @@ class FreeGlobal(PredictionModel):
     def n_params(self) -> int:
         return 3 * self.n
 
-    def params(self, state: ServoState) -> np.ndarray:
-        return np.column_stack([state.xy * state.depth[:, None], state.depth]).ravel()
+    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+        Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])
+        for u in history if history is not None else ():  # the camera's motion since the image
+            M = pin.exp6(pin.Motion(self.dt * np.asarray(u, dtype=float)))
+            Pc = (Pc - M.translation) @ M.rotation
+        return Pc.ravel()
+
+    def features(self, P: np.ndarray) -> np.ndarray:
+        Pc = P.reshape(self.n, 3)
+        return (Pc[:, :2] / Pc[:, 2:3]).ravel()
 
     def _step(self) -> tuple[cs.SX, cs.SX, cs.SX]:
         """Symbols (P_k, u_k) and the next points P_{k+1} (3n, 1)."""
@@ -332,7 +358,7 @@ class Local(PredictionModel):
         n, nv = self.n, self.nv
         return self._o + 2 * n + n + 2 * n * nv + n * nv
 
-    def params(self, state: ServoState) -> np.ndarray:
+    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         xy, Z = state.xy, state.depth
         B = image_jacobian(state)  # (2n, nv)
         x, y = xy[:, 0], xy[:, 1]
@@ -341,8 +367,15 @@ class Local(PredictionModel):
         D6[:, 3] = -Z * y
         D6[:, 4] = Z * x
         D = D6 @ state.J
+        xy = xy.ravel()
+        if history is not None and history.size:  # the frozen model's motion since the image
+            moved = self.dt * history.sum(axis=0)
+            xy, Z = xy + B @ moved, Z + D @ moved
         head = [] if self.robot.is_free else [state.q]
-        return np.concatenate([*head, xy.ravel(), Z, B.ravel(order="F"), D.ravel(order="F")])
+        return np.concatenate([*head, xy, Z, B.ravel(order="F"), D.ravel(order="F")])
+
+    def features(self, P: np.ndarray) -> np.ndarray:
+        return np.array(P[self._o:self._o + 2 * self.n])
 
     def _split(self, P: Any) -> tuple[Any, Any, Any, Any]:
         """(xy0, Z0, B (2n, nv), D (n, nv)) of a parameter vector, numeric (numpy) or symbolic."""
@@ -410,7 +443,7 @@ class Local(PredictionModel):
         return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs)
 
 
-def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float
+def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float
                ) -> PredictionModel:
     """The prediction model ``kind`` ("global" | "local") for this robot."""
     if not robot.is_free and robot.nq != robot.nv:
@@ -418,7 +451,8 @@ def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizo
                                                   f"this arm has nq={robot.nq}, nv={robot.nv} (continuous or "
                                                   f"floating joints)")
     if kind == "local":
-        return Local(robot, rows, horizon, Tp)
+        return Local(robot, rows, horizon, Tp, dt)
     if kind == "global":
-        return FreeGlobal(robot, rows, horizon, Tp) if robot.is_free else ArmGlobal(robot, rows, horizon, Tp)
+        cls = FreeGlobal if robot.is_free else ArmGlobal
+        return cls(robot, rows, horizon, Tp, dt)
     raise ParameterError(controller, "model", f"expected 'global' or 'local', got {kind!r}")

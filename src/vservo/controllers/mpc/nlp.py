@@ -33,6 +33,7 @@ from ...qpsolve import slack_rows
 from ...state import ServoState
 from ..base import StepInfo
 from .models import BIG, PredictionModel
+from .rates import InputRates
 from .sqp import Weights
 
 NLP_TOL_PR = 1e-6  # primal feasibility of nlpsol solutions, in the rows' units (px, m, rad)
@@ -102,8 +103,10 @@ class NlpProblem:
 class NlpSolver:
     """The hard and the soft NLP of the horizon for ``casadi.nlpsol`` (module docstring)."""
 
-    def __init__(self, model: PredictionModel, backend: str, params: dict[str, Any]) -> None:
+    def __init__(self, model: PredictionModel, backend: str, params: dict[str, Any],
+                 rates: InputRates | None = None) -> None:
         self.model = model
+        self.rates = rates if rates is not None and rates.rows else None
         self.rows = model.rows
         self.params = params
         self.qp_backend = backend
@@ -143,17 +146,18 @@ class NlpSolver:
         N, nv, n = S.N, S.nv, S.n
         ns = len(R.soft_cons) if soft else 0
         nU = N * nv
-        npar = S.n_params + 2 * n + 1 + 4 * n * n + 1 + 1
+        npar = S.n_params + 2 * n * N + 1 + 4 * n * n + 1 + 1
         x = cs.MX.sym("x", nU + ns)
         par = cs.MX.sym("p", npar)
         U, s = cs.reshape(x[:nU], nv, N), x[nU:]
         o = S.n_params
-        P, ref = par[:o], par[o:o + 2 * n]
-        sw = par[o + 2 * n]  # √(stage weight)
-        Ph = cs.reshape(par[o + 2 * n + 1:o + 2 * n + 1 + 4 * n * n], 2 * n, 2 * n)  # √(terminal weight matrix)
+        P, ref = par[:o], cs.reshape(par[o:o + 2 * n * N], 2 * n, N)  # the reference features, stage by stage
+        o += 2 * n * N
+        sw = par[o]  # √(stage weight)
+        Ph = cs.reshape(par[o + 1:o + 1 + 4 * n * n], 2 * n, 2 * n)  # √(terminal weight matrix)
         sr, c = par[npar - 2], par[npar - 1]  # √(input weight), cost scale
         xs, gs = S.horizon_mx(U, P)
-        E = xs - cs.repmat(ref, 1, N)
+        E = xs - ref
         # ½|res|² is the sqp path's cost: (w Σ_{k<N} |e_k|² + e_Nᵀ P_T e_N + r |U|²) / 2.
         res = cs.vertcat(sw * cs.vec(E[:, :-1]), Ph @ E[:, -1], sr * cs.vec(U))
         sweight = p["slack_weight"]
@@ -169,6 +173,10 @@ class NlpSolver:
             n_low = int(low.size)
         else:
             g, lbg, ubg = gv, glo.copy(), ghi.copy()
+        n_rate = self.rates.rows if self.rates is not None else 0
+        if n_rate:  # the rate rows (hard), their bounds set each step
+            g = cs.vertcat(g, cs.DM(self.rates.D) @ x[:nU])
+            lbg, ubg = np.concatenate([lbg, np.zeros(n_rate)]), np.concatenate([ubg, np.zeros(n_rate)])
         lbg[lbg <= -BIG] = -np.inf
         ubg[ubg >= BIG] = np.inf
         # Gauss–Newton Hessian (a tiny Levenberg term keeps the QP strictly convex when input_weight = 0).
@@ -240,22 +248,27 @@ class NlpSolver:
                  + r * N * S.nv)
         return N * S.nv / trace if trace > 0 and np.isfinite(trace) else 1.0
 
-    def parameters(self, state: ServoState, P: np.ndarray, xy_star: np.ndarray, weights: Weights
+    def parameters(self, state: ServoState, P: np.ndarray, ref: np.ndarray, weights: Weights
                    ) -> tuple[np.ndarray, float]:
-        """The NLP's parameter vector of this step (model parameters P, goal, weights, scale) and the scale."""
+        """The NLP's parameter vector of this step (model parameters P, reference (N, 2n), weights, scale)
+        and the scale."""
         w, PT, r = weights.stage, weights.terminal, weights.input
         d, V = np.linalg.eigh(0.5 * (PT + PT.T))
         Ph = (V * np.sqrt(np.maximum(d, 0.0))) @ V.T
         c = self.scale(state, weights)
-        return np.concatenate([P, xy_star, [np.sqrt(w)], Ph.ravel(order="F"), [np.sqrt(r)], [c]]), c
+        return np.concatenate([P, np.asarray(ref, dtype=float).reshape(-1), [np.sqrt(w)], Ph.ravel(order="F"),
+                               [np.sqrt(r)], [c]]), c
 
-    def solve(self, state: ServoState, U: np.ndarray, P: np.ndarray, xy_star: np.ndarray, weights: Weights
-              ) -> StepInfo:
-        """Solve from U (N, nv), updated in place on success."""
+    def solve(self, state: ServoState, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
+              rate_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> StepInfo:
+        """Solve from U (N, nv), updated in place on success, towards the features ref (N, 2n)."""
         S, R = self.model, self.rows
         N, nv = S.N, S.nv
         nU = N * nv
-        pvec, c = self.parameters(state, P, xy_star, weights)
+        pvec, c = self.parameters(state, P, ref, weights)
+        if self.rates is not None and rate_bounds is not None:
+            for nlp in self.problems.values():
+                nlp.lbg[-self.rates.rows:], nlp.ubg[-self.rates.rows:] = rate_bounds
         solver = self.params["solver"]
         tried = []
         # After a step that needed slack, the soft NLP goes first: its ℓ1 penalty is exact, so it returns
@@ -296,7 +309,8 @@ class NlpSolver:
     def usable(self, nlp: NlpProblem, sol: Mapping[str, Any], stats: Mapping[str, Any], x0: np.ndarray,
                 pvec: np.ndarray) -> bool:
         """A converged solution or, after an iteration limit or a vanishing step, a finite iterate within the
-        bounds that lowers the cost of the warm start (or is feasible where the warm start is not)."""
+        bounds that lowers the cost of the warm start (or is feasible where the warm start is not, or, after a
+        vanishing step, does not raise it)."""
         if stats["success"]:
             return True
         if stats.get("return_status", "") not in INEXACT_OK:
@@ -308,6 +322,8 @@ class NlpSolver:
         if self._violation(nlp, x, g_x) > NLP_TOL_PR:
             return False
         f0, g0 = (np.asarray(v).reshape(-1) for v in nlp.eval(x0, pvec))
+        if stats.get("return_status", "") == "Search_Direction_Becomes_Too_Small" and f_x[0] <= f0[0]:
+            return True  # no step left from a feasible point: the warm start was already the solution
         return bool(f_x[0] < f0[0]) or self._violation(nlp, x0, g0) > NLP_TOL_PR
 
     def _violation(self, nlp: NlpProblem, x: np.ndarray, g_stage: np.ndarray) -> float:
@@ -322,6 +338,10 @@ class NlpSolver:
                 rows = cols >= 0
                 loosen[rows] = x[nU:][cols[rows]] * np.tile(R.slack_unit, S.N)[rows]
             v = max(v, float(np.max(g_stage - self._ghi - loosen)), float(np.max(self._glo - g_stage - loosen)))
+        if self.rates is not None:
+            DU = self.rates.D @ x[:nU]
+            lo, hi = nlp.lbg[-self.rates.rows:], nlp.ubg[-self.rates.rows:]
+            v = max(v, float(np.max(DU - hi)), float(np.max(lo - DU)))
         return v
 
     def _shift_multipliers(self, nlp: NlpProblem, lam_x: np.ndarray, lam_g: np.ndarray

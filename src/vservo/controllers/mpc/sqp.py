@@ -18,6 +18,9 @@ from ...errors import SolverError
 from ...qpsolve import QP, Backend, with_slack
 from ..base import StepInfo
 from .models import PredictionModel
+from .rates import InputRates
+
+RATE_SLACK_UNIT = 1e-3  # the rate rows' slack unit (rad/s or m/s per unit of slack)
 
 
 @dataclass(frozen=True)
@@ -32,45 +35,65 @@ class Weights:
 class SqpSolver:
     """Gauss–Newton SQP over a prediction model (module docstring)."""
 
-    def __init__(self, model: PredictionModel, backend: Backend, params: dict[str, Any]) -> None:
+    def __init__(self, model: PredictionModel, backend: Backend, params: dict[str, Any],
+                 rates: InputRates | None = None) -> None:
         self.model, self.rows = model, model.rows
         self.backend = backend
         self.params = params
+        self.rates = rates if rates is not None and rates.rows else None
         N = model.N
         self.lb, self.ub = np.tile(self.rows.lb_u, N), np.tile(self.rows.ub_u, N)
         self.glo, self.ghi = np.tile(self.rows.g_lo, N), np.tile(self.rows.g_hi, N)
-        self.soft_rows = np.tile(self.rows.slack_col, N)
-        self.units = np.tile(self.rows.slack_unit, N)
         self.row_names = [f"{nm}@{k + 1}" for k in range(N) for nm in self.rows.row_names]
+        soft_rows, units = np.tile(self.rows.slack_col, N), np.tile(self.rows.slack_unit, N)
+        self.soft_cons = [c.name for c in self.rows.soft_cons]
+        if self.rates is not None:
+            # In the relaxed QP the rate rows share one slack, after the soft constraints', counted in mrad/s
+            # (mm/s): a thousand times dearer than a pixel of visibility, so they give way last.
+            nr = self.rates.rows
+            soft_rows = np.concatenate([soft_rows, np.full(nr, len(self.soft_cons))])
+            units = np.concatenate([units, np.full(nr, RATE_SLACK_UNIT)])
+            self.row_names += self.rates.names
+            self.soft_cons.append("input_rate")
+        self.soft_rows, self.units = soft_rows, units
 
-    def solve(self, U: np.ndarray, P: np.ndarray, xy_star: np.ndarray, weights: Weights) -> StepInfo:
-        """Iterate from U (N, nv), updated in place, at parameters P towards the features xy_star."""
+    def solve(self, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
+              rate_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> StepInfo:
+        """Iterate from U (N, nv), updated in place, at parameters P towards the features ref (N, 2n);
+        ``rate_bounds``: the bounds of the rate rows this step (``InputRates.bounds``)."""
         p, model = self.params, self.model
         w, PT, r = weights.stage, weights.terminal, weights.input
         n2 = 2 * model.n
         iters = 1 if p["rti"] else p["max_iter"]
         nU = U.size
+        mN = self.glo.size
         soft_solve = False
         relaxed: dict[str, float] = {}
+        ref_f = np.asarray(ref, dtype=float).reshape(-1)
         it = 0
         for it in range(1, iters + 1):  # noqa: B007 (it is reported)
             xy, Jx, g, Jg = model.evaluate(U, P)
-            res = xy.reshape(-1) - np.tile(xy_star, model.N)
+            res = xy.reshape(-1) - ref_f
             Js, JN = Jx[:-n2], Jx[-n2:]
             PJ = PT @ JN
             H = w * (Js.T @ Js) + JN.T @ PJ
             H[np.diag_indices(nU)] += r
-            f = w * (Js.T @ res[:-n2]) + PJ.T @ res[-n2:] + r * U.reshape(-1)
             Uf = U.reshape(-1)
+            f = w * (Js.T @ res[:-n2]) + PJ.T @ res[-n2:] + r * Uf
             lb, ub = self.lb - Uf, self.ub - Uf
-            lo, hi = self.glo - g, self.ghi - g
-            qp = QP(H, f, Jg, lo, hi, lb, ub)
+            A, lo, hi = Jg, self.glo - g, self.ghi - g
+            if self.rates is not None and rate_bounds is not None:
+                DU = self.rates.D @ Uf
+                A = np.vstack([Jg, self.rates.D])
+                lo = np.concatenate([lo, rate_bounds[0] - DU])
+                hi = np.concatenate([hi, rate_bounds[1] - DU])
+            qp = QP(H, f, A, lo, hi, lb, ub)
             duals = None
             try:
                 sol = self.backend.solve(qp)
                 dU, duals, soft_solve = sol.x, sol.active(), False
             except SolverError as exc:
-                if not self.rows.soft_cons:
+                if not self.soft_cons:
                     return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}")
                 try:
                     dU, relaxed = self._solve_soft(qp)
@@ -83,26 +106,34 @@ class SqpSolver:
             if np.max(np.abs(dU)) < p["tol"]:
                 break
         # Active rows at the linearised solution of the last QP (and a nonzero multiplier, from the hard QP).
-        active = self.rows.active(model.N, g + Jg @ dU if Jg.size else g, U.reshape(-1), p["active_tol"], duals)
+        g_lin = g + Jg @ dU if Jg.size else g
+        stage_duals = None if duals is None else (duals[0], duals[1][:mN])
+        active = self.rows.active(model.N, g_lin, U.reshape(-1), p["active_tol"], stage_duals)
+        if self.rates is not None and rate_bounds is not None:
+            DU = self.rates.D @ U.reshape(-1)
+            tol = p["active_tol"] * (1 + self.rates.limit)
+            at = (DU >= rate_bounds[1] - tol) | (DU <= rate_bounds[0] + tol)
+            if duals is not None:
+                at &= duals[1][mN:] != 0
+            active = sorted({*active, *(self.rates.names[i].split("@")[0] for i in np.flatnonzero(at))})
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
 
     def _solve_soft(self, qp: QP) -> tuple[np.ndarray, dict[str, float]]:
-        """The QP with one slack per soft constraint over the horizon; raises SolverError when it fails too."""
-        soft_cons = self.rows.soft_cons
+        """The QP with one slack per soft constraint (and one for the rate rows); raises SolverError when it fails."""
         nU = qp.f.size
-        x = self.backend.solve(with_slack(qp, self.soft_rows, self.units, len(soft_cons),
-                                          self.params["slack_weight"])).x
-        Jg, lo, hi = qp.A, qp.lo, qp.hi
+        ns = len(self.soft_cons)
+        x = self.backend.solve(with_slack(qp, self.soft_rows, self.units, ns, self.params["slack_weight"])).x
         rows = np.flatnonzero(self.soft_rows >= 0)
         dU, s = x[:nU], x[nU:]
         relaxed: dict[str, float] = {}
-        lin = Jg @ dU
-        exceed = np.maximum(lin - hi, lo - lin)
+        lin = qp.A @ dU
+        exceed = np.maximum(lin - qp.hi, qp.lo - lin)
         names = self.row_names
         for i in rows[exceed[rows] > 1e-9]:
             relaxed[names[i]] = max(relaxed.get(names[i], 0.0), float(exceed[i]))
-        for j, c in enumerate(soft_cons):
-            if s[j] > 1e-9 and not any(k.startswith(c.name) for k in relaxed):
-                relaxed[c.name] = float(s[j] * c.slack_unit)
+        units = {c.name: c.slack_unit for c in self.rows.soft_cons} | {"input_rate": RATE_SLACK_UNIT}
+        for j, name in enumerate(self.soft_cons):
+            if s[j] > 1e-9 and not any(k.startswith(name) for k in relaxed):
+                relaxed[name] = float(s[j] * units.get(name, 1.0))
         return dU, relaxed
