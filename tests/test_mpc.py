@@ -215,3 +215,30 @@ def test_rti_and_full_solve_agree_on_a_rotation():
     rti = simulate(p, make_controller("mpc", gain=10.0, rti=True)).metrics
     assert full.converged and rti.converged
     assert abs(full.final_error_px - rti.final_error_px) < 0.05
+
+
+@pytest.mark.parametrize("where", ["free", "panda"])
+@pytest.mark.parametrize("qp_solver", ["clarabel", "piqp"])
+def test_the_sparse_stage_form_gives_the_condensed_step(problems_dir, where, qp_solver):
+    """Same QP in another form (stage-wise, sparse): the same first step, to the interior point's accuracy."""
+    if where == "free":
+        p = rotz_problem(1.0)
+    else:  # the hard problem (the data-sheet acceleration bounds make this start need slack)
+        p = load_problem(problems_dir / "bench" / "panda-bench.toml").with_overrides(
+            {"robot.acceleration_max": [1e3] * 7, "robot.jerk_max": [1e6] * 7})
+    proj = p.camera.project(p.start_pose, p.target_points)
+    px = p.camera.to_pixels(proj.xy)
+    u = {}
+    for form, solver in (("condensed", "daqp-native"), ("sparse", qp_solver)):
+        c = make_controller("mpc", horizon=6, qp_form=form, qp_solver=solver, rti=True)
+        c.reset(p)
+        u[form] = c.step(px, p.q0, proj.depth)
+        assert not c.last_info.failed, c.last_info.message
+    np.testing.assert_allclose(u["sparse"], u["condensed"], atol=1e-3 * np.abs(u["condensed"]).max())
+
+
+def test_the_sparse_form_needs_a_sparse_backend_and_the_global_model():
+    p = rotz_problem(1.0)
+    for params in ({"qp_form": "sparse", "qp_solver": "daqp-native"}, {"qp_form": "sparse", "model": "local"}):
+        with pytest.raises(ParameterError, match="qp_"):
+            make_controller("mpc", **params).reset(p)

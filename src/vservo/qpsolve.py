@@ -81,6 +81,8 @@ class QP:
     hi: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
+    Aeq: Any = None  # optional equality rows Aeq x = beq (qpsolvers backends)
+    beq: np.ndarray | None = None
 
 
 @dataclass
@@ -150,6 +152,8 @@ class DaqpNative(Backend):
         self._sense: dict[tuple[int, int], np.ndarray] = {}  # per shape, a valid working set
 
     def _solve(self, qp: QP) -> QPSolution:
+        if qp.Aeq is not None:
+            raise QPFailed(self.name, "equality rows need a qpsolvers backend")
         nz, m = qp.f.size, qp.lo.size
         bu = np.concatenate([qp.ub, qp.hi])
         bl = np.concatenate([qp.lb, qp.lo])
@@ -192,6 +196,8 @@ class OsqpNative(Backend):
         self._solvers: dict[tuple[int, int], Any] = {}
 
     def _solve(self, qp: QP) -> QPSolution:
+        if qp.Aeq is not None:
+            raise QPFailed(self.name, "equality rows need a qpsolvers backend")
         nz, m = qp.f.size, qp.lo.size
         A = np.vstack([np.eye(nz), qp.A])
         lo = np.concatenate([qp.lb, qp.lo])
@@ -246,17 +252,28 @@ class Qpsolvers(Backend):
         self.x0: np.ndarray | None = None
 
     def _solve(self, qp: QP) -> QPSolution:
-        up, dn = qp.hi < _FINITE, qp.lo > -_FINITE
-        G = np.vstack([qp.A[up], -qp.A[dn]])
-        h = np.concatenate([qp.hi[up], -qp.lo[dn]])
-        lb, ub = np.maximum(qp.lb, -BIG), np.minimum(qp.ub, BIG)  # clarabel takes 1e20 as none, not 1e19
-        P = qp.H
-        if self.sparse:
-            from scipy import sparse
+        from scipy import sparse
 
+        up, dn = qp.hi < _FINITE, qp.lo > -_FINITE
+        if sparse.issparse(qp.A):
+            A = sparse.csr_matrix(qp.A)
+            G = sparse.vstack([A[np.flatnonzero(up)], -A[np.flatnonzero(dn)]], format="csc")
+        else:
+            G = np.vstack([qp.A[up], -qp.A[dn]])
+        h = np.concatenate([qp.hi[up], -qp.lo[dn]])
+        # An absent bound as inf: every backend takes it (piqp fails on 1e20, clarabel on 1e9).
+        lb = np.where(qp.lb <= -_FINITE, -np.inf, qp.lb)
+        ub = np.where(qp.ub >= _FINITE, np.inf, qp.ub)
+        P, Aeq = qp.H, qp.Aeq
+        if self.sparse:
             P, G = sparse.csc_matrix(P), sparse.csc_matrix(G)
+            Aeq = None if Aeq is None else sparse.csc_matrix(Aeq)
+        elif sparse.issparse(P):  # a dense backend given a sparse problem
+            P, G = P.toarray(), G.toarray() if sparse.issparse(G) else G
+            Aeq = None if Aeq is None else Aeq.toarray() if sparse.issparse(Aeq) else Aeq
         x0 = self.x0 if self.warm and self.x0 is not None and self.x0.size == qp.f.size else None
-        problem = self._qpsolvers.Problem(P, qp.f, G if h.size else None, h if h.size else None, lb=lb, ub=ub)
+        problem = self._qpsolvers.Problem(P, qp.f, G if h.size else None, h if h.size else None, Aeq, qp.beq,
+                                          lb=lb, ub=ub)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an infeasible hard problem is expected (the soft one follows)
             sol = self._qpsolvers.solve_problem(problem, solver=self.name, initvals=x0, **self.kwargs)

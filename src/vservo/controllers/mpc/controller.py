@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections import deque
+from collections.abc import Iterator
 from typing import Any, ClassVar
 
 import numpy as np
@@ -21,6 +23,7 @@ from .rates import InputRates
 from .sqp import SqpSolver, Weights
 
 SQP_DEFAULT_QP = "daqp-native"
+SPARSE_DEFAULT_QP = "piqp"
 #: the input regularisation relative to the weakest image direction (see MPC.weights)
 INPUT_REGULARISATION = 1e-3
 # sqpmethod's conic backends for the condensed (dense) QP; hpipm is absent: CasADi's interface takes only
@@ -48,6 +51,10 @@ class MPC(Controller):
                         ("sqp", "ipopt", "sqpmethod")),
         "qp_solver": Param("", f"QP backend: sqp: any of vservo.qpsolve ({SQP_DEFAULT_QP} by default); "
                                f"sqpmethod: {', '.join(SQPMETHOD_QP_SOLVERS)} (the first by default)"),
+        "qp_form": Param("condensed", "sqp: the QP over the inputs only (dense) or in stage form (sparse, linear "
+                                      "in the horizon; global model, a sparse qp_solver such as piqp)",
+                         ("condensed", "sparse")),
+        "qp_warm_start": Param(False, "sqp: start each QP from the previous one's active set (DAQP) or solution"),
         "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
         "max_iter": Param(10, "SQP iterations per step when rti is false", minimum=1),
         "tol": Param(1e-6, "SQP stops when max |dU| < tol", minimum=0.0),
@@ -72,10 +79,16 @@ class MPC(Controller):
         p = self.params
         if p["rti"] and p["solver"] != "sqp":
             raise ParameterError(self.name, "rti", f"real-time iteration needs solver='sqp', got {p['solver']!r}")
+        if p["qp_form"] == "sparse" and (p["solver"] != "sqp" or p["model"] != "global"):
+            raise ParameterError(self.name, "qp_form", "the sparse stage form needs solver='sqp' and model='global'")
         if p["solver"] == "sqp":
-            self.qp_backend = p["qp_solver"] or SQP_DEFAULT_QP
+            default = SPARSE_DEFAULT_QP if p["qp_form"] == "sparse" else SQP_DEFAULT_QP
+            self.qp_backend = p["qp_solver"] or default
+            if p["qp_form"] == "sparse" and self.qp_backend.endswith("-native"):
+                raise ParameterError(self.name, "qp_solver", f"the sparse stage form needs a qpsolvers backend "
+                                                             f"(e.g. piqp, clarabel, osqp), got {self.qp_backend!r}")
             try:
-                backend = make_backend(self.qp_backend, warm=False)
+                backend = make_backend(self.qp_backend, warm=p["qp_warm_start"])
             except UnknownBackend as exc:
                 raise ParameterError(self.name, "qp_solver", str(exc)) from exc
         else:
@@ -155,6 +168,10 @@ class MPC(Controller):
             U[:-1] = (1 - a) * U[:-1] + a * U[1:]
 
     def compute(self, state: ServoState) -> np.ndarray:
+        with single_thread_blas():
+            return self._compute(state)
+
+    def _compute(self, state: ServoState) -> np.ndarray:
         nv = self.robot.nv
         try:
             self._shift()
@@ -178,6 +195,32 @@ class MPC(Controller):
         self.sent.append(u.copy())
         self.last_info = info
         return u
+
+
+_BLAS: list[Any] | None = None
+
+
+@contextlib.contextmanager
+def single_thread_blas() -> Iterator[None]:
+    """BLAS on one thread meanwhile. The condensed QP's products (N·2n × N·nv) cross OpenBLAS's threshold for
+    threads between horizons 10 and 20; on a loaded machine its threads then cost 10–70× the product itself
+    (issue 14's jump). A few µs per step (threadpoolctl's handles, found once)."""
+    global _BLAS
+    if _BLAS is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            _BLAS = [lc for lc in ThreadpoolController().lib_controllers if lc.user_api == "blas"]
+        except Exception:  # noqa: BLE001 (no threadpoolctl, or a library it cannot drive: leave BLAS as it is)
+            _BLAS = []
+    saved = [lc.get_num_threads() for lc in _BLAS]
+    for lc in _BLAS:
+        lc.set_num_threads(1)
+    try:
+        yield
+    finally:
+        for lc, n in zip(_BLAS, saved, strict=True):
+            lc.set_num_threads(n)
 
 
 def _velocity_labels(robot: Robot) -> list[str]:

@@ -46,6 +46,19 @@ class Prediction(NamedTuple):
     Jg: np.ndarray
 
 
+class Linearisation(NamedTuple):
+    """The horizon in stage form at inputs U: states x_(k+1) = x_k + δ with δx_(k+1) = A_k δx_k + B_k δu_k
+    (A_k None: the identity), features xy_k + Cx_k δx_(k+1), stage rows g_k + Cg_k δx_(k+1) + Dg_k δu_k."""
+
+    xy: np.ndarray  # (N, 2n)
+    g: np.ndarray  # (N m,)
+    A: np.ndarray | None  # (N, nx, nx)
+    B: np.ndarray  # (N, nx, nv)
+    Cx: np.ndarray  # (N, 2n, nx)
+    Cg: np.ndarray  # (N, m, nx)
+    Dg: np.ndarray  # (N, m, nv)
+
+
 class StageRows:
     """The constraints of one MPC, split: boxes on u alone (simple bounds on every u_k) and stage rows."""
 
@@ -168,6 +181,16 @@ class PredictionModel(ABC):
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
         """The horizon and its Jacobians at inputs U (N, nv), parameters P (after :meth:`build`)."""
 
+    def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
+        """The horizon in stage form (for a structure-exploiting QP); the global models give it."""
+        raise NotImplementedError(f"the {self.kind} model has no stage form")
+
+    def linearise_size(self) -> int:
+        """The state dimension nx of :meth:`linearise` (q for an arm, the 3n points for the free camera)."""
+        if isinstance(self, Local):
+            raise NotImplementedError("the local model has no stage form")
+        return self.nq if isinstance(self, ArmGlobal) else 3 * self.n
+
     @abstractmethod
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
         """Predicted features (2n, N) and stage rows (m, N) as an MX graph over one stage's function."""
@@ -237,7 +260,7 @@ class ArmGlobal(PredictionModel):
         self.compiled = load_or_compile("mpc_stage_map", key, builder, compile=compile)
         return self.compiled
 
-    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+    def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nq, nv, m = self.n, self.N, self.nq, self.nv, self.m
         Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
         out = self._function()(Q.T, U.T, P[nq:])
@@ -246,6 +269,12 @@ class ArmGlobal(PredictionModel):
         Jxq = np.asarray(out[2]).reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
         Jgq = np.asarray(out[3]).reshape(m, N, nq).transpose(1, 0, 2)
         Jgu = np.asarray(out[4]).reshape(m, N, nv).transpose(1, 0, 2)
+        B = np.broadcast_to(self.Tp * np.eye(nq, nv), (N, nq, nv))
+        return Linearisation(xy, g, None, B, Jxq, Jgq, Jgu)
+
+    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        n, N, nv, m = self.n, self.N, self.nv, self.m
+        xy, g, _, _, Jxq, Jgq, Jgu = self.linearise(U, P)
         mask = self.mask[:, None, :, None]
         Jx = (self.Tp * Jxq[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
         Jg4 = self.Tp * Jgq[:, :, None, :] * mask
@@ -314,26 +343,33 @@ class FreeGlobal(PredictionModel):
         self.compiled = load_or_compile("mpc_free_acc_h", key, builder, compile=compile)
         return self.compiled
 
-    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+    def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nv, m = self.n, self.N, self.nv, self.m
         out = self._function()(U.T, P)
         n3 = 3 * n
         xy = np.asarray(out[1]).T
         g = np.asarray(out[2]).T.reshape(-1)
-        A = np.asarray(out[3]).reshape(n3, N, n3)
-        Bm = np.asarray(out[4]).reshape(n3, N, nv)
-        Cx = np.asarray(out[5]).reshape(2 * n, N, n3)
-        Cg = np.asarray(out[6]).reshape(m, N, n3)
-        Dg = np.asarray(out[7]).reshape(m, N, nv)
+        A = np.asarray(out[3]).reshape(n3, N, n3).transpose(1, 0, 2)
+        Bm = np.asarray(out[4]).reshape(n3, N, nv).transpose(1, 0, 2)
+        Cx = np.asarray(out[5]).reshape(2 * n, N, n3).transpose(1, 0, 2)
+        Cg = np.asarray(out[6]).reshape(m, N, n3).transpose(1, 0, 2)
+        Dg = np.asarray(out[7]).reshape(m, N, nv).transpose(1, 0, 2)
+        return Linearisation(xy, g, A, Bm, Cx, Cg, Dg)
+
+    def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        n, N, nv, m = self.n, self.N, self.nv, self.m
+        n3 = 3 * n
+        xy, g, A, Bm, Cx, Cg, Dg = self.linearise(U, P)
+        assert A is not None
         Sens = np.zeros((n3, N * nv))  # d P_(k+1) / d U
         Jx = np.zeros((N * 2 * n, N * nv))
         Jg = np.zeros((N * m, N * nv))
         for k in range(N):
-            Sens = A[:, k] @ Sens
-            Sens[:, k * nv:(k + 1) * nv] += Bm[:, k]
-            Jx[k * 2 * n:(k + 1) * 2 * n] = Cx[:, k] @ Sens
-            Jg[k * m:(k + 1) * m] = Cg[:, k] @ Sens
-            Jg[k * m:(k + 1) * m, k * nv:(k + 1) * nv] += Dg[:, k]
+            Sens = A[k] @ Sens
+            Sens[:, k * nv:(k + 1) * nv] += Bm[k]
+            Jx[k * 2 * n:(k + 1) * 2 * n] = Cx[k] @ Sens
+            Jg[k * m:(k + 1) * m] = Cg[k] @ Sens
+            Jg[k * m:(k + 1) * m, k * nv:(k + 1) * nv] += Dg[k]
         return Prediction(xy, Jx, g, Jg)
 
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:

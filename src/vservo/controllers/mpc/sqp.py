@@ -19,6 +19,7 @@ from ...qpsolve import QP, Backend, with_slack
 from ..base import StepInfo
 from .models import PredictionModel
 from .rates import InputRates
+from .sparse import SparseForm
 
 RATE_SLACK_UNIT = 1e-3  # the rate rows' slack unit (rad/s or m/s per unit of slack)
 
@@ -56,6 +57,10 @@ class SqpSolver:
             self.row_names += self.rates.names
             self.soft_cons.append("input_rate")
         self.soft_rows, self.units = soft_rows, units
+        self.sparse: SparseForm | None = None
+        if params.get("qp_form") == "sparse":
+            nx = model.linearise_size()
+            self.sparse = SparseForm(N, model.nv, nx, model.m, None if self.rates is None else self.rates.D)
 
     def solve(self, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
               rate_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> StepInfo:
@@ -72,6 +77,15 @@ class SqpSolver:
         ref_f = np.asarray(ref, dtype=float).reshape(-1)
         it = 0
         for it in range(1, iters + 1):  # noqa: B007 (it is reported)
+            if self.sparse is not None:
+                step = self._sparse_step(U, P, ref, weights, rate_bounds)
+                if step is not None:  # else: the condensed QP, with its relaxed form
+                    dU, g_lin, xy, duals = step
+                    soft_solve, relaxed = False, {}
+                    U += dU.reshape(U.shape)
+                    if np.max(np.abs(dU)) < p["tol"]:
+                        break
+                    continue
             xy, Jx, g, Jg = model.evaluate(U, P)
             res = xy.reshape(-1) - ref_f
             Js, JN = Jx[:-n2], Jx[-n2:]
@@ -103,10 +117,10 @@ class SqpSolver:
                 soft_solve = True
             dU = dU[:nU]
             U += dU.reshape(U.shape)
+            g_lin = g + Jg @ dU if Jg.size else g
             if np.max(np.abs(dU)) < p["tol"]:
                 break
         # Active rows at the linearised solution of the last QP (and a nonzero multiplier, from the hard QP).
-        g_lin = g + Jg @ dU if Jg.size else g
         stage_duals = None if duals is None else (duals[0], duals[1][:mN])
         active = self.rows.active(model.N, g_lin, U.reshape(-1), p["active_tol"], stage_duals)
         if self.rates is not None and rate_bounds is not None:
@@ -118,6 +132,25 @@ class SqpSolver:
             active = sorted({*active, *(self.rates.names[i].split("@")[0] for i in np.flatnonzero(at))})
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+
+    def _sparse_step(self, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
+                     rate_bounds: tuple[np.ndarray, np.ndarray] | None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None] | None:
+        """One iteration on the stage-form QP: (δU, linearised stage rows, features, dual signs), or None
+        when it fails (the caller then takes the condensed QP and its relaxed form)."""
+        assert self.sparse is not None
+        lin = self.model.linearise(U, P)
+        Uf = U.reshape(-1)
+        qp = self.sparse.qp(lin, Uf, ref, weights.stage, weights.terminal, weights.input, self.lb, self.ub,
+                            self.glo, self.ghi, rate_bounds)
+        try:
+            sol = self.backend.solve(qp)
+        except SolverError:
+            return None
+        nU = Uf.size
+        signs = sol.active()
+        duals = None if signs is None else (signs[0][:nU], signs[1])
+        return sol.x[:nU], self.sparse.stage_rows(lin, sol.x), lin.xy, duals
 
     def _solve_soft(self, qp: QP) -> tuple[np.ndarray, dict[str, float]]:
         """The QP with one slack per soft constraint (and one for the rate rows); raises SolverError when it fails."""

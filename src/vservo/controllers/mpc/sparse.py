@@ -1,0 +1,101 @@
+"""The SQP's QP in stage (multiple-shooting) form: sparse, its size linear in the horizon.
+
+Variables ``z = (δU, δX)``: the input steps of every stage and the state steps they cause, tied by
+equality rows ``δx_(k+1) − A_k δx_k − B_k δu_k = 0`` (``δx_0 = 0``). The cost is block diagonal
+(the Gauss–Newton blocks ``Cx_kᵀ W Cx_k`` on each state, ``r I`` on the inputs), each stage row
+reads one stage's state and input, the rate rows the inputs of neighbouring stages. A sparse
+solver (an interior point: piqp, clarabel; or OSQP) then costs O(N) per iteration where the
+condensed QP costs O(N³): the condensed Hessian is dense in U, since every feature depends on
+every earlier input.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import sparse
+
+from ...qpsolve import BIG, QP
+from .models import Linearisation
+
+
+def _block_indices(row0: np.ndarray, col0: np.ndarray, nr: int, nc: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of dense (nr, nc) blocks at the given corners, block-major, row-major inside."""
+    r = (row0[:, None, None] + np.arange(nr)[None, :, None]) + np.zeros((1, 1, nc), dtype=int)
+    c = (col0[:, None, None] + np.arange(nc)[None, None, :]) + np.zeros((1, nr, 1), dtype=int)
+    return r.ravel(), c.ravel()
+
+
+class SparseForm:
+    """Builds the stage-form QP of one SQP iteration (module docstring); the patterns are fixed at set-up."""
+
+    def __init__(self, N: int, nv: int, nx: int, m: int, rate_D: np.ndarray | None) -> None:
+        self.N, self.nv, self.nx, self.m = N, nv, nx, m
+        nU, nX = N * nv, N * nx
+        self.nU, self.nz = nU, nU + nX
+        k = np.arange(N)
+        # Hessian: r on the inputs' diagonal, a dense block per state.
+        hr, hc = _block_indices(nU + k * nx, nU + k * nx, nx, nx)
+        self._h_rows = np.concatenate([np.arange(nU), hr])
+        self._h_cols = np.concatenate([np.arange(nU), hc])
+        # Equality rows: +I on δx_k, −A_k on δx_(k−1), −B_k on δu_k.
+        er_b, ec_b = _block_indices(k * nx, k * nv, nx, nv)
+        er_a, ec_a = _block_indices(k[1:] * nx, nU + (k[1:] - 1) * nx, nx, nx)
+        self._e_rows = np.concatenate([np.arange(nX), er_b, er_a])
+        self._e_cols = np.concatenate([nU + np.arange(nX), ec_b, ec_a])
+        # Stage rows: Cg_k on δx_k, Dg_k on δu_k; then the rate rows on δU.
+        gr_x, gc_x = _block_indices(k * m, nU + k * nx, m, nx)
+        gr_u, gc_u = _block_indices(k * m, k * nv, m, nv)
+        rows, cols = [gr_x, gr_u], [gc_x, gc_u]
+        self._rate = None
+        if rate_D is not None and rate_D.shape[0]:
+            Dc = sparse.coo_matrix(rate_D)
+            rows.append(N * m + Dc.row)
+            cols.append(Dc.col)
+            self._rate = (rate_D, Dc.data)
+        self._g_rows, self._g_cols = np.concatenate(rows), np.concatenate(cols)
+        self.n_rows = N * m + (rate_D.shape[0] if self._rate is not None else 0)
+        self._eye = np.broadcast_to(np.eye(nx).ravel(), (N, nx * nx)).ravel()
+
+    def qp(self, lin: Linearisation, Uf: np.ndarray, ref: np.ndarray, w: float, PT: np.ndarray, r: float,
+           lb: np.ndarray, ub: np.ndarray, glo: np.ndarray, ghi: np.ndarray,
+           rate_bounds: tuple[np.ndarray, np.ndarray] | None) -> QP:
+        """The QP in δz = (δU, δX) at inputs Uf (N nv,) towards the reference features ref (N, 2n)."""
+        N, nx, nU = self.N, self.nx, self.nU
+        Cx = lin.Cx
+        res = lin.xy - ref  # (N, 2n)
+        W = np.broadcast_to(w * np.eye(Cx.shape[1]), (N, Cx.shape[1], Cx.shape[1])).copy()
+        W[-1] = PT
+        WC = W @ Cx  # (N, 2n, nx)
+        Hx = np.einsum("kai,kaj->kij", Cx, WC)
+        H = sparse.csc_matrix((np.concatenate([np.full(nU, r), Hx.ravel()]), (self._h_rows, self._h_cols)),
+                              shape=(self.nz, self.nz))
+        f = np.concatenate([r * Uf, np.einsum("kai,ka->ki", WC, res).ravel()])
+        minus_a = [] if lin.A is None else [-lin.A[1:].ravel()]
+        if lin.A is None:  # identity dynamics: −I on δx_(k−1)
+            minus_a = [-self._eye[:(N - 1) * nx * nx]]
+        E = sparse.csc_matrix((np.concatenate([np.ones(N * nx), -np.asarray(lin.B).ravel(), *minus_a]),
+                               (self._e_rows, self._e_cols)), shape=(N * nx, self.nz))
+        data = [lin.Cg.ravel(), lin.Dg.ravel()]
+        lo, hi = glo - lin.g, ghi - lin.g
+        if self._rate is not None:
+            D, d = self._rate
+            data.append(d)
+            DU = D @ Uf
+            assert rate_bounds is not None
+            lo = np.concatenate([lo, rate_bounds[0] - DU])
+            hi = np.concatenate([hi, rate_bounds[1] - DU])
+        A = sparse.csc_matrix((np.concatenate(data), (self._g_rows, self._g_cols)), shape=(self.n_rows, self.nz))
+        nX = self.nz - nU
+        # Scaled to a unit mean diagonal: in normalised image units the cost is O(1e-6), far below an
+        # interior-point solver's absolute tolerances (the minimiser does not change).
+        c = self.nz / max(float(H.diagonal().sum()), 1e-300)
+        H, f = H * c, f * c
+        return QP(H, f, A, lo, hi, np.concatenate([lb - Uf, np.full(nX, -BIG)]),
+                  np.concatenate([ub - Uf, np.full(nX, BIG)]), E, np.zeros(N * nx))
+
+    def stage_rows(self, lin: Linearisation, z: np.ndarray) -> np.ndarray:
+        """The stage rows (N m,) linearised at the step z."""
+        N, nv, nx = self.N, self.nv, self.nx
+        dU = z[:self.nU].reshape(N, nv)
+        dX = z[self.nU:].reshape(N, nx)
+        return lin.g + (np.einsum("kij,kj->ki", lin.Cg, dX) + np.einsum("kij,kj->ki", lin.Dg, dU)).ravel()
