@@ -157,18 +157,18 @@ class DaqpNative(Backend):
         nz, m = qp.f.size, qp.lo.size
         bu = np.concatenate([qp.ub, qp.hi])
         bl = np.concatenate([qp.lb, qp.lo])
-        ws = self._sense.pop((nz, m), None) if self.warm else None
-        x = exitflag = info = None
-        if ws is not None:
-            x, _, exitflag, info = self._daqp(qp.H, qp.f, qp.A, bu, bl, ws)  # the binding leaves sense unchanged
-        if exitflag is None or exitflag < 1:  # cold, or a stale working set misled DAQP: start cold once
-            ws = np.zeros(nz + m, dtype=self._c_int)
+        warm_ws = self._sense.pop((nz, m), None) if self.warm else None
+        exitflag = -99
+        if warm_ws is not None:  # the binding leaves sense unchanged
+            x, _, exitflag, info = self._daqp(qp.H, qp.f, qp.A, bu, bl, warm_ws)
+        ws: np.ndarray = warm_ws if warm_ws is not None and exitflag >= 1 else np.zeros(nz + m, dtype=self._c_int)
+        if exitflag < 1:  # cold, or a stale working set misled DAQP: start cold once
             x, _, exitflag, info = self._daqp(qp.H, qp.f, qp.A, bu, bl, ws)
         if exitflag < 1:
             if exitflag == self._INFEASIBLE:
                 raise QPInfeasible(self.name, f"exitflag {exitflag}")
             raise QPFailed(self.name, f"exitflag {exitflag}")
-        lam = np.asarray(info["lam"], dtype=float)
+        lam = np.asarray(info["lam"], dtype=np.float64)
         if self.warm:
             ws[:] = lam != 0.0  # ACTIVE
             ws[lam < 0.0] = self._ACTIVE | self._LOWER
@@ -235,7 +235,8 @@ class OsqpNative(Backend):
 _WARM_START = {"osqp", "proxqp", "daqp", "qpoases", "highs", "piqp", "qpalm", "scs"}
 # qpsolvers backends that expect scipy.sparse matrices.
 _SPARSE = {"osqp", "clarabel", "scs", "qpalm", "piqp", "highs", "mosek", "gurobi", "ecos", "cvxopt"}
-_SETTINGS: dict[str, dict[str, Any]] = {"osqp": OSQP_SETTINGS, "proxqp": {"eps_abs": 1e-9}}
+_SETTINGS: dict[str, dict[str, Any]] = {"osqp": OSQP_SETTINGS, "proxqp": {"eps_abs": 1e-9},
+                                      "qpalm": {"eps_abs": 1e-8, "eps_rel": 1e-8}}
 
 
 class Qpsolvers(Backend):

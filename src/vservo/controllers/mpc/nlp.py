@@ -174,7 +174,7 @@ class NlpSolver:
         else:
             g, lbg, ubg = gv, glo.copy(), ghi.copy()
         n_rate = self.rates.rows if self.rates is not None else 0
-        if n_rate:  # the rate rows (hard), their bounds set each step
+        if self.rates is not None and n_rate:  # the rate rows (hard), their bounds set each step
             g = cs.vertcat(g, cs.DM(self.rates.D) @ x[:nU])
             lbg, ubg = np.concatenate([lbg, np.zeros(n_rate)]), np.concatenate([ubg, np.zeros(n_rate)])
         lbg[lbg <= -BIG] = -np.inf

@@ -46,14 +46,16 @@ class SparseForm:
         gr_x, gc_x = _block_indices(k * m, nU + k * nx, m, nx)
         gr_u, gc_u = _block_indices(k * m, k * nv, m, nv)
         rows, cols = [gr_x, gr_u], [gc_x, gc_u]
-        self._rate = None
+        self._rate: tuple[np.ndarray, np.ndarray] | None = None
+        n_rate = 0
         if rate_D is not None and rate_D.shape[0]:
+            n_rate = rate_D.shape[0]
             Dc = sparse.coo_matrix(rate_D)
             rows.append(N * m + Dc.row)
             cols.append(Dc.col)
             self._rate = (rate_D, Dc.data)
         self._g_rows, self._g_cols = np.concatenate(rows), np.concatenate(cols)
-        self.n_rows = N * m + (rate_D.shape[0] if self._rate is not None else 0)
+        self.n_rows = N * m + n_rate
         self._eye = np.broadcast_to(np.eye(nx).ravel(), (N, nx * nx)).ravel()
 
     def qp(self, lin: Linearisation, Uf: np.ndarray, ref: np.ndarray, w: float, PT: np.ndarray, r: float,
