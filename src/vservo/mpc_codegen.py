@@ -28,8 +28,10 @@ from pathlib import Path
 from typing import Any
 
 import casadi as cs
+import numpy as np
 
-__all__ = ["CompiledFunction", "cache_dir", "clear_memory_cache", "find_compiler", "load_or_compile", "structure_key"]
+__all__ = ["BufferedCall", "CompiledFunction", "cache_dir", "clear_memory_cache", "find_compiler", "load_or_compile",
+           "structure_key"]
 
 # Flags of the generated code: -O1 compiles several times faster than -O2/-O3 on large expression
 # graphs for nearly the same speed (the code is straight-line arithmetic).
@@ -152,3 +154,36 @@ def clear_memory_cache() -> None:
     """Forget the libraries loaded in this process (the disk cache is kept); for tests."""
     with _lock:
         _memory.clear()
+
+
+class BufferedCall:
+    """Call a CasADi function on numpy arrays through its buffer API: no DM conversions either way.
+
+    ``call(*args)`` takes each input as the transpose of its CasADi shape (a (rows, cols) input as a
+    C-ordered (cols, rows) array: the same memory as CasADi's column-major layout) and returns each
+    output the same way, as (cols, rows) arrays (fresh copies). Functions with a sparse input or
+    output are called the ordinary way (``Function.call`` then ``full``), with the same result.
+    """
+
+    def __init__(self, f: cs.Function) -> None:
+        self.f = f
+        dense = all(f.sparsity_in(i).is_dense() for i in range(f.n_in())) and all(
+            f.sparsity_out(i).is_dense() for i in range(f.n_out()))
+        self._buffered = dense
+        if dense:
+            self._buf, self._eval = f.buffer()
+            self._ins = [np.zeros(f.size_in(i)[::-1]) for i in range(f.n_in())]
+            self._outs = [np.zeros(f.size_out(i)[::-1]) for i in range(f.n_out())]
+            for i, a in enumerate(self._ins):
+                self._buf.set_arg(i, memoryview(a))
+            for i, o in enumerate(self._outs):
+                self._buf.set_res(i, memoryview(o))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        if not self._buffered:
+            res = self.f.call([cs.DM(np.asarray(a, dtype=float).T) for a in args])
+            return [r.full().T for r in res]
+        for dst, a in zip(self._ins, args, strict=True):
+            np.copyto(dst, np.reshape(a, dst.shape))
+        self._eval()
+        return [o.copy() for o in self._outs]

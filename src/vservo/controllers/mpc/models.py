@@ -11,11 +11,9 @@ Over inputs ``U = (u_0 … u_{N-1})`` held for ``Tp`` each, a model predicts the
 - :class:`Local`: the interaction matrix (and camera Jacobian) of the step frozen over the horizon,
   ``s_{k+1} = s_k + Tp L J u_k``, ``Z_{k+1} = Z_k + Tp Ż(u_k)``.
 
-Each gives three things: :meth:`~PredictionModel.params` (the numeric parameter vector of a
-step), :meth:`~PredictionModel.build` then :meth:`~PredictionModel.evaluate` (compiled per-stage
-functions and their condensing into the horizon's Jacobians, for the SQP) and
-:meth:`~PredictionModel.horizon_mx` (the horizon as an MX graph over one stage's SX function, for
-``casadi.nlpsol``).
+Each gives :meth:`~PredictionModel.params` (a step's parameter vector), :meth:`~PredictionModel.build`
+then :meth:`~PredictionModel.evaluate` (compiled per-stage functions condensed into the horizon's
+Jacobians, for the SQP; ``linearise``: the same in stage form) and ``horizon_mx`` (an MX graph, for nlpsol).
 """
 
 from __future__ import annotations
@@ -30,7 +28,7 @@ import pinocchio as pin
 from ...casadi_kinematics import camera_pose_expr, project_points, se3_exp
 from ...constraints import Constraint, image_jacobian
 from ...errors import ParameterError
-from ...mpc_codegen import CompiledFunction, load_or_compile, structure_key
+from ...mpc_codegen import BufferedCall, CompiledFunction, load_or_compile, structure_key
 from ...robots import ArmCamera, Robot
 from ...state import ServoState
 
@@ -99,6 +97,7 @@ class StageRows:
         soft_index = {j: i for i, j in enumerate(j for j, c in enumerate(self.stage_cons) if c.soft)}
         #: per stage row, the slack column of its soft constraint (-1: a hard row)
         self.slack_col = np.array([soft_index.get(j, -1) for j in soft_of], dtype=int)
+        self._tiled: tuple[Any, ...] | None = None  # active(): the bounds' bands and names over N stages
 
     def stage(self, q: cs.SX, u: cs.SX, xy: cs.SX, Z: cs.SX) -> cs.SX:
         """Stacked stage rows g_k (m, 1) of every stage constraint."""
@@ -113,29 +112,30 @@ class StageRows:
         active: set[str] = set()
         box_sign = duals[0].reshape(N, self.nv) if duals is not None else None
         if g_lin.size:
-            glo, ghi = np.tile(self.g_lo, N), np.tile(self.g_hi, N)
-            up = g_lin >= ghi - tol * (1 + np.abs(ghi))
-            dn = g_lin <= glo + tol * (1 + np.abs(glo))
+            if self._tiled is None or self._tiled[0] != (N, tol):
+                glo, ghi = np.tile(self.g_lo, N), np.tile(self.g_hi, N)
+                self._tiled = ((N, tol), ghi - tol * (1 + np.abs(ghi)), glo + tol * (1 + np.abs(glo)),
+                               np.tile(np.array(self.row_names, dtype=object), N))
+            _, hi_band, lo_band, names = self._tiled
+            up, dn = g_lin >= hi_band, g_lin <= lo_band
             if duals is not None:
                 up &= duals[1] > 0
                 dn &= duals[1] < 0
-            names = np.tile(np.array(self.row_names, dtype=object), N)
             active.update(f"{nm}.upper" for nm in names[up])
             active.update(f"{nm}.lower" for nm in names[dn])
         Uk_all = Uf.reshape(N, self.nv)
         for c in self.box_cons:
             idx = np.asarray(c.index, dtype=int)
-            Uk = Uk_all[:, idx]
-            for j, lab in enumerate(c.labels):
-                at_up = Uk[:, j] >= self.ub_u[idx[j]] - tol * (1 + abs(self.ub_u[idx[j]]))
-                at_lo = Uk[:, j] <= self.lb_u[idx[j]] + tol * (1 + abs(self.lb_u[idx[j]]))
-                if box_sign is not None:
-                    at_up &= box_sign[:, idx[j]] > 0
-                    at_lo &= box_sign[:, idx[j]] < 0
-                if np.any(at_up):
-                    active.add(f"{c.name}[{lab}.upper]")
-                if np.any(at_lo):
-                    active.add(f"{c.name}[{lab}.lower]")
+            ub, lb = self.ub_u[idx], self.lb_u[idx]
+            at_up = Uk_all[:, idx] >= ub - tol * (1 + np.abs(ub))
+            at_lo = Uk_all[:, idx] <= lb + tol * (1 + np.abs(lb))
+            if box_sign is not None:
+                at_up &= box_sign[:, idx] > 0
+                at_lo &= box_sign[:, idx] < 0
+            for j in np.flatnonzero(at_up.any(axis=0)):
+                active.add(f"{c.name}[{c.labels[j]}.upper]")
+            for j in np.flatnonzero(at_lo.any(axis=0)):
+                active.add(f"{c.name}[{c.labels[j]}.lower]")
         return sorted(active)
 
 
@@ -151,6 +151,7 @@ class PredictionModel(ABC):
         self.Tp, self.dt = Tp, dt
         self.mask = np.tril(np.ones((horizon, horizon)))  # stage k depends on u_0 … u_k (state k+1)
         self.compiled: CompiledFunction | None = None
+        self._caller: BufferedCall | None = None
 
     @property
     @abstractmethod
@@ -201,9 +202,12 @@ class PredictionModel(ABC):
                 "free": self.robot.is_free, "Tp": self.Tp, "cons": [c.name for c in self.rows.stage_cons],
                 "m": self.m}
 
-    def _function(self) -> cs.Function:
+    def _call(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The compiled function on numpy arguments (each the transpose of its CasADi shape; outputs alike)."""
         assert self.compiled is not None, "call build() first"
-        return self.compiled.function
+        if self._caller is None or self._caller.f is not self.compiled.function:
+            self._caller = BufferedCall(self.compiled.function)
+        return self._caller(*args)
 
     def _cumsum_matrix(self) -> cs.DM:
         """(U @ acc)[:, k] = Σ_{j<=k} u_j, structurally sparse."""
@@ -263,12 +267,12 @@ class ArmGlobal(PredictionModel):
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nq, nv, m = self.n, self.N, self.nq, self.nv, self.m
         Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
-        out = self._function()(Q.T, U.T, P[nq:])
-        xy = np.asarray(out[0]).T  # (N, 2n)
-        g = np.asarray(out[1]).T.reshape(-1)  # (N m,)
-        Jxq = np.asarray(out[2]).reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
-        Jgq = np.asarray(out[3]).reshape(m, N, nq).transpose(1, 0, 2)
-        Jgu = np.asarray(out[4]).reshape(m, N, nv).transpose(1, 0, 2)
+        out = self._call(Q, U, P[nq:])
+        xy = out[0]  # (N, 2n)
+        g = out[1].reshape(-1)  # (N m,)
+        Jxq = out[2].T.reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
+        Jgq = out[3].T.reshape(m, N, nq).transpose(1, 0, 2)
+        Jgu = out[4].T.reshape(m, N, nv).transpose(1, 0, 2)
         B = np.broadcast_to(self.Tp * np.eye(nq, nv), (N, nq, nv))
         return Linearisation(xy, g, None, B, Jxq, Jgq, Jgu)
 
@@ -345,15 +349,15 @@ class FreeGlobal(PredictionModel):
 
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nv, m = self.n, self.N, self.nv, self.m
-        out = self._function()(U.T, P)
+        out = self._call(U, P)
         n3 = 3 * n
-        xy = np.asarray(out[1]).T
-        g = np.asarray(out[2]).T.reshape(-1)
-        A = np.asarray(out[3]).reshape(n3, N, n3).transpose(1, 0, 2)
-        Bm = np.asarray(out[4]).reshape(n3, N, nv).transpose(1, 0, 2)
-        Cx = np.asarray(out[5]).reshape(2 * n, N, n3).transpose(1, 0, 2)
-        Cg = np.asarray(out[6]).reshape(m, N, n3).transpose(1, 0, 2)
-        Dg = np.asarray(out[7]).reshape(m, N, nv).transpose(1, 0, 2)
+        xy = out[1]
+        g = out[2].reshape(-1)
+        A = out[3].T.reshape(n3, N, n3).transpose(1, 0, 2)
+        Bm = out[4].T.reshape(n3, N, nv).transpose(1, 0, 2)
+        Cx = out[5].T.reshape(2 * n, N, n3).transpose(1, 0, 2)
+        Cg = out[6].T.reshape(m, N, n3).transpose(1, 0, 2)
+        Dg = out[7].T.reshape(m, N, nv).transpose(1, 0, 2)
         return Linearisation(xy, g, A, Bm, Cx, Cg, Dg)
 
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
@@ -450,12 +454,12 @@ class Local(PredictionModel):
         xy = xy0[None, :] + cum @ B.T
         Zs = Z0[None, :] + cum @ D.T
         Q = np.zeros((N, nq)) if free else P[:nq][None, :] + cum
-        out = self._function()(Q.T, U.T, xy.T, Zs.T)
-        g = np.asarray(out[0]).T.reshape(-1)
-        Gq = np.asarray(out[1]).reshape(m, N, nq).transpose(1, 0, 2)
-        Gu = np.asarray(out[2]).reshape(m, N, nv).transpose(1, 0, 2)
-        Gx = np.asarray(out[3]).reshape(m, N, 2 * n).transpose(1, 0, 2)
-        GZ = np.asarray(out[4]).reshape(m, N, n).transpose(1, 0, 2)
+        out = self._call(Q, U, xy, Zs)
+        g = out[0].reshape(-1)
+        Gq = out[1].T.reshape(m, N, nq).transpose(1, 0, 2)
+        Gu = out[2].T.reshape(m, N, nv).transpose(1, 0, 2)
+        Gx = out[3].T.reshape(m, N, 2 * n).transpose(1, 0, 2)
+        GZ = out[4].T.reshape(m, N, n).transpose(1, 0, 2)
         Geff = self.Tp * (Gx @ B + GZ @ D + (0.0 if free else Gq))  # (N, m, nv)
         mask = self.mask[:, None, :, None]
         Jx = (self.Tp * np.broadcast_to(B, (N, 2 * n, nv))[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
