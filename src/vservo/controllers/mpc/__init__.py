@@ -43,6 +43,13 @@ Solvers (``solver``):
   of ``vservo.qpsolve``: DAQP by
   default). ``rti = true`` makes one iteration per control step from the shifted previous solution
   (real-time iteration, as acados does); otherwise it iterates to convergence (``max_iter``, ``tol``).
+  ``qp_form = "sparse"`` gives that QP in stage form instead (``sparse``: states and inputs, the
+  dynamics as equality rows; its size linear in N) to a sparse backend (piqp by default, clarabel,
+  osqp, qpalm). Measured with ``benchmarks/mpc_routes.py``: their cost does grow about linearly in
+  N, but each call through qpsolvers rebuilds and refactorises the problem, so at N <= 40 they are
+  10-50x slower than the condensed DAQP; the condensed form stays the default. The step runs BLAS on
+  one thread (``single_thread_blas``): OpenBLAS's threads on the condensed products made the step
+  time jump about 10x between N = 10 and 20 on a loaded machine.
 - ``ipopt`` and ``sqpmethod`` (CasADi's own SQP with a conic backend ``qp_solver``: qpOASES by
   default, OSQP, DAQP or qrqp): CasADi's ``nlpsol`` on the same NLP, from the shifted solution
   (sqpmethod also from the shifted multipliers; ipopt starts cold, its warm starts did not pay).
