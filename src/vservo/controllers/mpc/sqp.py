@@ -57,6 +57,7 @@ class SqpSolver:
             self.row_names += self.rates.names
             self.soft_cons.append("input_rate")
         self.soft_rows, self.units = soft_rows, units
+        self.soft_first = False  # the last step needed slack: start from the relaxed QP
         self.sparse: SparseForm | None = None
         if params.get("qp_form") == "sparse":
             nx = model.linearise_size()
@@ -104,8 +105,14 @@ class SqpSolver:
             qp = QP(H, f, A, lo, hi, lb, ub)
             duals = None
             try:
-                sol = self.backend.solve(qp)
-                dU, duals, soft_solve = sol.x, sol.active(), False
+                if self.soft_first and self.soft_cons:
+                    # After a step that needed slack, the relaxed QP first: its ℓ1 penalty is exact (zero slack
+                    # whenever the hard QP is feasible), and proving the hard one infeasible is DAQP's dearest case.
+                    dU, relaxed = self._solve_soft(qp)
+                    soft_solve = True
+                else:
+                    sol = self.backend.solve(qp)
+                    dU, duals, soft_solve = sol.x, sol.active(), False
             except SolverError as exc:
                 if not self.soft_cons:
                     return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}")
@@ -130,6 +137,7 @@ class SqpSolver:
             if duals is not None:
                 at &= duals[1][mN:] != 0
             active = sorted({*active, *(self.rates.names[i].split("@")[0] for i in np.flatnonzero(at))})
+        self.soft_first = bool(relaxed)
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
 
