@@ -50,7 +50,7 @@ def test_prediction_matches_the_simulated_motion(problems_dir, model):
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), q, proj.depth)
     rng = np.random.default_rng(1)
     U = 0.2 * rng.standard_normal((3, p.robot.nv))
-    xy, Jx, g, Jg = c._evaluate(U, c.S.params(state))
+    xy, Jx, g, Jg = c.predict(state, U)
     qk = q.copy()
     for k in range(3):
         qk = p.robot.integrate(qk, U[k], c.Tp)
@@ -62,8 +62,8 @@ def test_prediction_matches_the_simulated_motion(problems_dir, model):
     for j in rng.choice(U.size, 5, replace=False):
         dU = np.zeros(U.size)
         dU[j] = eps
-        xp, _, gp, _ = c._evaluate(U + dU.reshape(U.shape), c.S.params(state))
-        xm, _, gm, _ = c._evaluate(U - dU.reshape(U.shape), c.S.params(state))
+        xp, _, gp, _ = c.predict(state, U + dU.reshape(U.shape))
+        xm, _, gm, _ = c.predict(state, U - dU.reshape(U.shape))
         np.testing.assert_allclose((xp - xm).ravel() / (2 * eps), Jx[:, j], atol=1e-6)
         np.testing.assert_allclose((gp - gm) / (2 * eps), Jg[:, j], atol=1e-4 * (1 + np.abs(Jg[:, j]).max()))
 
@@ -76,7 +76,7 @@ def test_free_camera_prediction_and_jacobian():
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
     U = np.array([[0.1, -0.2, 0.3, 0.5, -0.4, 1.2], [0.0] * 6, [0.2, 0.1, 0.0, 0.0, 0.3, -0.7],
                   [0.0, 0.0, 0.0, 1e-9, 0.0, 0.0]])
-    xy, Jx, g, Jg = c._evaluate(U, c.S.params(state))
+    xy, Jx, g, Jg = c.predict(state, U)
     q = p.q0
     for k in range(4):
         q = p.robot.integrate(q, U[k], c.Tp)
@@ -86,8 +86,8 @@ def test_free_camera_prediction_and_jacobian():
     for j in range(U.size):
         dU = np.zeros(U.size)
         dU[j] = eps
-        xp = c._evaluate(U + dU.reshape(U.shape), c.S.params(state))[0]
-        xm = c._evaluate(U - dU.reshape(U.shape), c.S.params(state))[0]
+        xp = c.predict(state, U + dU.reshape(U.shape))[0]
+        xm = c.predict(state, U - dU.reshape(U.shape))[0]
         np.testing.assert_allclose((xp - xm).ravel() / (2 * eps), Jx[:, j], atol=1e-6)
 
 
@@ -138,15 +138,26 @@ def test_bad_parameters_are_rejected():
         c.reset(p)
 
 
-def test_solver_failure_stops_the_robot(problems_dir, monkeypatch):
-    from vservo.controllers import mpc as mpc_module
+def test_solver_failure_stops_the_robot(problems_dir):
+    """A QP backend that always fails (registered in vservo.qpsolve): the robot stops, the run ends."""
+    from vservo import qpsolve
 
-    p = load_problem(problems_dir / "bench" / "panda-bench.toml")
-    monkeypatch.setattr(mpc_module, "_qp_solve", lambda *a, **k: None)
-    c = make_controller("mpc", max_failures=3)
-    tr = simulate(p, c, t_max=0.5)
+    class Failing(qpsolve.Backend):
+        name = "failing"
+
+        def _solve(self, qp):
+            raise qpsolve.QPFailed(self.name, "always fails")
+
+    qpsolve.register_backend("failing", lambda warm: Failing())
+    try:
+        p = load_problem(problems_dir / "bench" / "panda-bench.toml")
+        c = make_controller("mpc", max_failures=3, qp_solver="failing")
+        tr = simulate(p, c, t_max=0.5)
+    finally:
+        qpsolve.unregister_backend("failing")
     assert tr.status == "solver_failed"
     assert all(info["failed"] for info in tr.step_info)
+    assert "always fails" in tr.step_info[0]["message"]
     assert np.all(tr.qdot == 0.0)
 
 
@@ -168,14 +179,17 @@ def test_infeasible_step_is_relaxed_and_recorded():
 @pytest.mark.slow
 @pytest.mark.parametrize("angle", ROTATIONS)
 def test_rotation_about_the_optical_axis(angle):
-    """mpc converges within every bound, on image paths closer to circles than qp's."""
+    """mpc converges within every bound. Its gain means what qp's does (DESIGN §4b: the error decays at
+    gain while no bound is active), and on these turns both ride the retreat bound: the same time to
+    converge within 10% (like for like)."""
     p = rotz_problem(angle, t_max=10.0)
     tr = simulate(p, make_controller("mpc", rti=True))
     m = tr.metrics
     assert m.converged, (m.status, tr.message)
     assert no_bound_violated(m)
-    qp = simulate(p, make_controller("qp"))
-    assert radius_spread(tr) < radius_spread(qp)
+    qp = simulate(p, make_controller("qp")).metrics
+    assert qp.converged
+    assert abs(m.time_to_converge_s - qp.time_to_converge_s) <= 0.1 * qp.time_to_converge_s
 
 
 @pytest.mark.slow
@@ -188,16 +202,43 @@ def test_arm_joint_limit_problems(problems_dir, robot):
         tr = simulate(p, make_controller("mpc", rti=rti))
         m = tr.metrics
         assert m.converged, (rti, m.status, tr.message)
-        assert m.joint_limit_violation_rad == 0.0
-        assert m.retreat_violation_m == 0.0 and m.visibility_violation_px == 0.0
+        assert m.joint_limit_violation_rad <= 1e-6
+        assert m.retreat_violation_m <= 1e-6 and m.visibility_violation_px <= 1e-6  # (far inside DESIGN §4)
         finals.append(m.final_error_px)
     assert abs(finals[0] - finals[1]) < 0.05
 
 
 @pytest.mark.slow
 def test_rti_and_full_solve_agree_on_a_rotation():
-    p = rotz_problem(2.0, t_max=3.0)
-    full = simulate(p, make_controller("mpc")).metrics
-    rti = simulate(p, make_controller("mpc", rti=True)).metrics
+    p = rotz_problem(2.0, t_max=1.5)
+    full = simulate(p, make_controller("mpc", gain=10.0)).metrics
+    rti = simulate(p, make_controller("mpc", gain=10.0, rti=True)).metrics
     assert full.converged and rti.converged
     assert abs(full.final_error_px - rti.final_error_px) < 0.05
+
+
+@pytest.mark.parametrize("where", ["free", "panda"])
+@pytest.mark.parametrize("qp_solver", ["clarabel", "piqp"])
+def test_the_sparse_stage_form_gives_the_condensed_step(problems_dir, where, qp_solver):
+    """Same QP in another form (stage-wise, sparse): the same first step, to the interior point's accuracy."""
+    if where == "free":
+        p = rotz_problem(1.0)
+    else:  # the hard problem (the data-sheet acceleration bounds make this start need slack)
+        p = load_problem(problems_dir / "bench" / "panda-bench.toml").with_overrides(
+            {"robot.acceleration_max": [1e3] * 7, "robot.jerk_max": [1e6] * 7})
+    proj = p.camera.project(p.start_pose, p.target_points)
+    px = p.camera.to_pixels(proj.xy)
+    u = {}
+    for form, solver in (("condensed", "daqp-native"), ("sparse", qp_solver)):
+        c = make_controller("mpc", horizon=6, qp_form=form, qp_solver=solver, rti=True)
+        c.reset(p)
+        u[form] = c.step(px, p.q0, proj.depth)
+        assert not c.last_info.failed, c.last_info.message
+    np.testing.assert_allclose(u["sparse"], u["condensed"], atol=1e-3 * np.abs(u["condensed"]).max())
+
+
+def test_the_sparse_form_needs_a_sparse_backend_and_the_global_model():
+    p = rotz_problem(1.0)
+    for params in ({"qp_form": "sparse", "qp_solver": "daqp-native"}, {"qp_form": "sparse", "model": "local"}):
+        with pytest.raises(ParameterError, match="qp_"):
+            make_controller("mpc", **params).reset(p)

@@ -142,9 +142,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .problem import load_problem
 
         load_problem(args.problem)  # a bad file: exit 2 naming it, before the bench starts
-    from .bench import DEFAULT_BENCH_PROBLEM, format_table, run_bench
+    from .bench import DEFAULT_BENCH_PROBLEM, format_table, parse_bench_params, run_bench, run_horizons
 
-    result = run_bench(args.problem or DEFAULT_BENCH_PROBLEM, steps=args.steps, only=only, repeat=args.repeat)
+    params = parse_bench_params([parse_param(p) for p in args.param or []])
+    problem = args.problem or DEFAULT_BENCH_PROBLEM
+    if args.horizons:
+        try:
+            horizons = [int(h) for h in args.horizons.split(",")]
+        except ValueError:
+            raise UsageError("--horizons", f"expected integers like 10,20,40, got {args.horizons!r}") from None
+        if not horizons or min(horizons) < 1:
+            raise UsageError("--horizons", f"expected positive integers like 10,20,40, got {args.horizons!r}")
+        result = run_horizons(problem, horizons, steps=args.steps, only=only, repeat=args.repeat, params=params)
+    else:
+        result = run_bench(problem, steps=args.steps, only=only, repeat=args.repeat, params=params)
     print(dumps(result, indent=1) if args.json else format_table(result))
     return 0
 
@@ -188,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=300, help="recorded states to replay")
     p.add_argument("--repeat", type=int, default=1, help="replays per controller (times are pooled)")
     p.add_argument("--controllers", help="comma-separated row names (default: all)")
+    p.add_argument("--param", "-p", action="append", metavar="CONTROLLER.KEY=VALUE",
+                   help="a parameter for every row of that controller, e.g. mpc.horizon=20 (repeatable)")
+    p.add_argument("--horizons", metavar="N,N,...", help="the mpc rows at each horizon: the scaling table")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
 

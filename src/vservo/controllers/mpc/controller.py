@@ -1,0 +1,231 @@
+"""The ``mpc`` controller: parameters, weights, the warm start, and one step."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections import deque
+from collections.abc import Iterator
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ...constraints import constraints_for, image_jacobian
+from ...errors import ParameterError
+from ...qpsolve import UnknownBackend, make_backend
+from ...robots import Robot
+from ...state import ServoState
+from .. import register
+from ..base import Controller, Param, StepInfo
+from .models import Prediction, PredictionModel, StageRows, make_model
+from .nlp import NlpSolver
+from .rates import InputRates
+from .sqp import SqpSolver, Weights
+
+SQP_DEFAULT_QP = "daqp-native"
+SPARSE_DEFAULT_QP = "piqp"
+#: the input regularisation relative to the weakest image direction (see MPC.weights)
+INPUT_REGULARISATION = 1e-3
+# sqpmethod's conic backends for the condensed (dense) QP; hpipm is absent: CasADi's interface takes only
+# QPs with an optimal-control (multiple-shooting) structure.
+SQPMETHOD_QP_SOLVERS = ("qpoases", "osqp", "daqp", "qrqp")
+
+
+@register
+class MPC(Controller):
+    """Predictive IBVS over a horizon, under the joint, velocity, visibility and retreat constraints.
+
+    Public seams: ``model`` (the :class:`~vservo.controllers.mpc.models.PredictionModel`),
+    :meth:`predict`, :meth:`weights`, ``optimizer`` (the SQP or the nlpsol solver), ``codegen``.
+    """
+
+    name = "mpc"
+    summary = "model predictive IBVS (CasADi, compiled Gauss-Newton SQP / RTI, or ipopt) under the qp constraints"
+    PARAMS: ClassVar[dict[str, Param]] = {
+        "gain": Param(1.0, "lambda, 1/s: the image error is to decay as exp(-gain t) (package docstring)",
+                      minimum=1e-6),
+        "horizon": Param(10, "prediction horizon N (stages)", minimum=1),
+        "period_steps": Param(1, "prediction period Tp as a multiple of the control period", minimum=1),
+        "model": Param("global", "prediction model", ("global", "local")),
+        "solver": Param("sqp", "sqp (compiled Gauss-Newton SQP), ipopt, or CasADi's sqpmethod",
+                        ("sqp", "ipopt", "sqpmethod")),
+        "qp_solver": Param("", f"QP backend: sqp: any of vservo.qpsolve ({SQP_DEFAULT_QP} by default); "
+                               f"sqpmethod: {', '.join(SQPMETHOD_QP_SOLVERS)} (the first by default)"),
+        "qp_form": Param("condensed", "sqp: the QP over the inputs only (dense) or in stage form (sparse, linear "
+                                      "in the horizon; global model, a sparse qp_solver such as piqp)",
+                         ("condensed", "sparse")),
+        "qp_warm_start": Param(False, "sqp: start each QP from the previous one's active set (DAQP) or solution"),
+        "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
+        "max_iter": Param(10, "SQP iterations per step when rti is false", minimum=1),
+        "tol": Param(1e-6, "SQP stops when max |dU| < tol", minimum=0.0),
+        "input_weight": Param(1.0, "scale of the input regularisation r (package docstring)", minimum=0.0),
+        "terminal_weight": Param(1.0, "scale of the terminal weight w_T = terminal_weight / (2 gain)", minimum=0.0),
+        "latency_compensation": Param(True, "predict from the commands sent over problem.plant.latency_steps"),
+        "slack_weight": Param(1e6, "penalty on a soft constraint's slack (px, or mm for the retreat)", minimum=0.0),
+        "compile": Param(True, "generate C code and compile it (cached); false: interpreted CasADi"),
+        "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |bound|)",
+                            minimum=0.0),
+    }
+
+    model: PredictionModel
+    optimizer: SqpSolver | NlpSolver
+
+    @classmethod
+    def bench_variants(cls) -> dict[str, dict[str, Any]]:
+        return {"mpc": {}, "mpc-rti": {"rti": True}}
+
+    # -- set-up -----------------------------------------------------------------------------------
+    def setup(self) -> None:
+        p = self.params
+        if p["rti"] and p["solver"] != "sqp":
+            raise ParameterError(self.name, "rti", f"real-time iteration needs solver='sqp', got {p['solver']!r}")
+        if p["qp_form"] == "sparse" and (p["solver"] != "sqp" or p["model"] != "global"):
+            raise ParameterError(self.name, "qp_form", "the sparse stage form needs solver='sqp' and model='global'")
+        if p["solver"] == "sqp":
+            default = SPARSE_DEFAULT_QP if p["qp_form"] == "sparse" else SQP_DEFAULT_QP
+            self.qp_backend = p["qp_solver"] or default
+            if p["qp_form"] == "sparse" and self.qp_backend.endswith("-native"):
+                raise ParameterError(self.name, "qp_solver", f"the sparse stage form needs a qpsolvers backend "
+                                                             f"(e.g. piqp, clarabel, osqp), got {self.qp_backend!r}")
+            try:
+                backend = make_backend(self.qp_backend, warm=p["qp_warm_start"])
+            except UnknownBackend as exc:
+                raise ParameterError(self.name, "qp_solver", str(exc)) from exc
+        else:
+            self.qp_backend = p["qp_solver"] or SQPMETHOD_QP_SOLVERS[0]
+            if p["solver"] != "ipopt" and self.qp_backend not in SQPMETHOD_QP_SOLVERS:
+                raise ParameterError(self.name, "qp_solver", f"with solver={p['solver']!r} expected one of "
+                                                             f"{', '.join(SQPMETHOD_QP_SOLVERS)}, got "
+                                                             f"{self.qp_backend!r}")
+        self.dt = self.ctx.dt
+        self.Tp = self.dt * p["period_steps"]
+        self.constraints = constraints_for(self.problem)
+        rows = StageRows(self.name, self.robot, self.constraints, self.ctx.n)
+        self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp, self.dt)
+        nv = self.robot.nv
+        self.U = np.zeros((p["horizon"], nv))
+        limits = self.problem.actuator_limits
+        self.rates = InputRates(p["horizon"], nv, self.dt, self.Tp, limits.acceleration, limits.jerk,
+                                _velocity_labels(self.robot))
+        self.latency = int(self.problem.plant.latency_steps) if p["latency_compensation"] else 0
+        #: the commands sent, newest last: the delay's (latency compensation) and the two the rate rows need
+        self.sent: deque[np.ndarray] = deque([np.zeros(nv)] * max(self.latency, 2), maxlen=max(self.latency, 2))
+        self.xy_star = self.ctx.s_star
+        t0 = time.perf_counter()
+        if p["solver"] == "sqp":
+            cf = self.model.build(p["compile"])
+            self.codegen: dict[str, Any] = {"status": cf.status, "compile_time_s": cf.compile_time_s,
+                                            "build_time_s": cf.build_time_s, "key": cf.key,
+                                            "path": str(cf.path or ""), "message": cf.message}
+            self.optimizer = SqpSolver(self.model, backend, p, self.rates)
+        else:
+            self.optimizer = NlpSolver(self.model, self.qp_backend, p, self.rates)
+            self.codegen = self.optimizer.codegen
+        self.codegen["setup_time_s"] = time.perf_counter() - t0
+
+    # -- public seams -------------------------------------------------------------------------------
+    def predict(self, state: ServoState, U: np.ndarray) -> Prediction:
+        """The horizon the model predicts from ``state`` under inputs U (N, nv), with its Jacobians
+        (needs ``solver = "sqp"``, whose compiled per-stage functions it calls)."""
+        if not isinstance(self.optimizer, SqpSolver):
+            raise ParameterError(self.name, "solver", "predict() needs solver='sqp'")
+        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(state, self.history()))
+
+    def history(self) -> np.ndarray:
+        """The commands sent over the latency (latency_steps, nv), oldest first: they move the robot
+        after the image the controller gets was taken."""
+        d = self.latency
+        return np.array(list(self.sent)[-d:]) if d else np.zeros((0, self.robot.nv))
+
+    def reference(self, xy_now: np.ndarray) -> np.ndarray:
+        """The features (N, 2n) the horizon tracks: s* + e·exp(−gain·t_k) at t_k = k Tp, e the error now."""
+        t = self.Tp * np.arange(1, self.params["horizon"] + 1)
+        e = xy_now - self.xy_star
+        return self.xy_star[None, :] + np.exp(-self.params["gain"] * t)[:, None] * e[None, :]
+
+    def weights(self, state: ServoState) -> Weights:
+        """The cost weights of this step: ``Tp`` per stage, ``terminal_weight / (2 gain)`` on the last
+        stage (the cost-to-go of an error decaying at ``gain`` beyond the horizon), and the input
+        regularisation ``r = input_weight · 1e-3 · σ² · Tp`` with σ the smallest of ``L J``'s leading
+        singular values (small: it only picks the least motion among equal image paths)."""
+        p = self.params
+        B = image_jacobian(state)
+        sv = np.linalg.svd(B, compute_uv=False)
+        rank = min(B.shape[0], B.shape[1], 6)
+        sigma = max(float(sv[rank - 1]), 1e-3 * float(sv[0]))
+        r = p["input_weight"] * INPUT_REGULARISATION * sigma * sigma
+        PT = p["terminal_weight"] / (2.0 * p["gain"]) * np.eye(B.shape[0])
+        return Weights(self.Tp, PT, r * self.Tp)
+
+    # -- one step ---------------------------------------------------------------------------------
+    def _shift(self) -> None:
+        m = self.params["period_steps"]
+        U = self.U
+        if m == 1:
+            U[:-1] = U[1:].copy()
+        else:  # shift by one control period = 1/m of a stage
+            a = 1.0 / m
+            U[:-1] = (1 - a) * U[:-1] + a * U[1:]
+
+    def compute(self, state: ServoState) -> np.ndarray:
+        with single_thread_blas():
+            return self._compute(state)
+
+    def _compute(self, state: ServoState) -> np.ndarray:
+        nv = self.robot.nv
+        try:
+            self._shift()
+            P = self.model.params(state, self.history())
+            ref = self.reference(self.model.features(P))
+            weights = self.weights(state)
+            rate_bounds = self.rates.bounds(self.sent[-1], self.sent[-2]) if self.rates.rows else None
+            if isinstance(self.optimizer, SqpSolver):
+                info = self.optimizer.solve(self.U, P, ref, weights, rate_bounds)
+                info.extra["codegen"] = self.codegen["status"]
+            else:
+                info = self.optimizer.solve(state, self.U, P, ref, weights, rate_bounds)
+        except Exception as exc:  # noqa: BLE001 (a solver error becomes a failed step, never a crash)
+            info = StepInfo(failed=True, message=f"mpc/{self.params['solver']}: {type(exc).__name__}: {exc}")
+        u = self.U[0].copy()
+        if info.failed or not np.all(np.isfinite(u)):
+            if not info.failed:
+                info = StepInfo(failed=True, message="mpc: non-finite solution")
+            self.U[:] = 0.0
+            u = np.zeros(nv)
+        self.sent.append(u.copy())
+        self.last_info = info
+        return u
+
+
+_BLAS: list[Any] | None = None
+
+
+@contextlib.contextmanager
+def single_thread_blas() -> Iterator[None]:
+    """BLAS on one thread meanwhile. The condensed QP's products (N·2n × N·nv) cross OpenBLAS's threshold for
+    threads between horizons 10 and 20; on a loaded machine its threads then cost 10–70× the product itself
+    (issue 14's jump). A few µs per step (threadpoolctl's handles, found once)."""
+    global _BLAS
+    if _BLAS is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            _BLAS = [lc for lc in ThreadpoolController().lib_controllers if lc.user_api == "blas"]
+        except Exception:  # noqa: BLE001 (no threadpoolctl, or a library it cannot drive: leave BLAS as it is)
+            _BLAS = []
+    saved = [lc.get_num_threads() for lc in _BLAS]
+    for lc in _BLAS:
+        lc.set_num_threads(1)
+    try:
+        yield
+    finally:
+        for lc, n in zip(_BLAS, saved, strict=True):
+            lc.set_num_threads(n)
+
+
+def _velocity_labels(robot: Robot) -> list[str]:
+    """One label per velocity component: the joint names of an arm, vx … wz for the free camera."""
+    if robot.is_free:
+        return ["vx", "vy", "vz", "wx", "wy", "wz"]
+    names = list(robot.joint_names())
+    return names if len(names) == robot.nv else [f"v{j}" for j in range(robot.nv)]

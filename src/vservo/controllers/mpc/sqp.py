@@ -1,0 +1,180 @@
+"""The MPC's Gauss–Newton SQP: each iteration one dense QP over the condensed horizon.
+
+The prediction model gives the features and stage rows with their Jacobians at the current
+inputs; the QP minimises the Gauss–Newton model of the cost in the step ``dU`` under the
+linearised rows and the input boxes. ``rti`` makes one iteration per control step (real-time
+iteration, from the shifted previous solution); otherwise it iterates until ``max |dU| < tol``.
+When the hard QP is infeasible the soft constraints get one slack each over the horizon.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ...errors import SolverError
+from ...qpsolve import QP, Backend, with_slack
+from ..base import StepInfo
+from .models import PredictionModel
+from .rates import InputRates
+from .sparse import SparseForm
+
+RATE_SLACK_UNIT = 1e-3  # the rate rows' slack unit (rad/s or m/s per unit of slack)
+
+
+@dataclass(frozen=True)
+class Weights:
+    """The cost of one step: ``Σ_{k<N} w|e_k|² + e_Nᵀ P_T e_N + r|U|²`` (halved in the QP)."""
+
+    stage: float
+    terminal: np.ndarray  # (2n, 2n)
+    input: float
+
+
+class SqpSolver:
+    """Gauss–Newton SQP over a prediction model (module docstring)."""
+
+    def __init__(self, model: PredictionModel, backend: Backend, params: dict[str, Any],
+                 rates: InputRates | None = None) -> None:
+        self.model, self.rows = model, model.rows
+        self.backend = backend
+        self.params = params
+        self.rates = rates if rates is not None and rates.rows else None
+        N = model.N
+        self.lb, self.ub = np.tile(self.rows.lb_u, N), np.tile(self.rows.ub_u, N)
+        self.glo, self.ghi = np.tile(self.rows.g_lo, N), np.tile(self.rows.g_hi, N)
+        self.row_names = [f"{nm}@{k + 1}" for k in range(N) for nm in self.rows.row_names]
+        soft_rows, units = np.tile(self.rows.slack_col, N), np.tile(self.rows.slack_unit, N)
+        self.soft_cons = [c.name for c in self.rows.soft_cons]
+        if self.rates is not None:
+            # In the relaxed QP the rate rows share one slack, after the soft constraints', counted in mrad/s
+            # (mm/s): a thousand times dearer than a pixel of visibility, so they give way last.
+            nr = self.rates.rows
+            soft_rows = np.concatenate([soft_rows, np.full(nr, len(self.soft_cons))])
+            units = np.concatenate([units, np.full(nr, RATE_SLACK_UNIT)])
+            self.row_names += self.rates.names
+            self.soft_cons.append("input_rate")
+        self.soft_rows, self.units = soft_rows, units
+        self.soft_first = False  # the last step needed slack: start from the relaxed QP
+        self.sparse: SparseForm | None = None
+        if params.get("qp_form") == "sparse":
+            nx = model.linearise_size()
+            self.sparse = SparseForm(N, model.nv, nx, model.m, None if self.rates is None else self.rates.D)
+
+    def solve(self, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
+              rate_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> StepInfo:
+        """Iterate from U (N, nv), updated in place, at parameters P towards the features ref (N, 2n);
+        ``rate_bounds``: the bounds of the rate rows this step (``InputRates.bounds``)."""
+        p, model = self.params, self.model
+        w, PT, r = weights.stage, weights.terminal, weights.input
+        n2 = 2 * model.n
+        iters = 1 if p["rti"] else p["max_iter"]
+        nU = U.size
+        mN = self.glo.size
+        soft_solve = False
+        relaxed: dict[str, float] = {}
+        ref_f = np.asarray(ref, dtype=float).reshape(-1)
+        it = 0
+        for it in range(1, iters + 1):  # noqa: B007 (it is reported)
+            if self.sparse is not None:
+                step = self._sparse_step(U, P, ref, weights, rate_bounds)
+                if step is not None:  # else: the condensed QP, with its relaxed form
+                    dU, g_lin, xy, duals = step
+                    soft_solve, relaxed = False, {}
+                    U += dU.reshape(U.shape)
+                    if np.max(np.abs(dU)) < p["tol"]:
+                        break
+                    continue
+            xy, Jx, g, Jg = model.evaluate(U, P)
+            res = xy.reshape(-1) - ref_f
+            Js, JN = Jx[:-n2], Jx[-n2:]
+            PJ = PT @ JN
+            H = w * (Js.T @ Js) + JN.T @ PJ
+            H[np.diag_indices(nU)] += r
+            Uf = U.reshape(-1)
+            f = w * (Js.T @ res[:-n2]) + PJ.T @ res[-n2:] + r * Uf
+            lb, ub = self.lb - Uf, self.ub - Uf
+            A, lo, hi = Jg, self.glo - g, self.ghi - g
+            if self.rates is not None and rate_bounds is not None:
+                DU = self.rates.D @ Uf
+                A = np.vstack([Jg, self.rates.D])
+                lo = np.concatenate([lo, rate_bounds[0] - DU])
+                hi = np.concatenate([hi, rate_bounds[1] - DU])
+            qp = QP(H, f, A, lo, hi, lb, ub)
+            duals = None
+            try:
+                if self.soft_first and self.soft_cons:
+                    # After a step that needed slack, the relaxed QP first: its ℓ1 penalty is exact (zero slack
+                    # whenever the hard QP is feasible), and proving the hard one infeasible is DAQP's dearest case.
+                    dU, relaxed = self._solve_soft(qp)
+                    soft_solve = True
+                else:
+                    sol = self.backend.solve(qp)
+                    dU, duals, soft_solve = sol.x, sol.active(), False
+            except SolverError as exc:
+                if not self.soft_cons:
+                    return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}")
+                try:
+                    dU, relaxed = self._solve_soft(qp)
+                except SolverError as exc2:
+                    return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}; "
+                                                         f"relaxed: {exc2}")
+                soft_solve = True
+            dU = dU[:nU]
+            U += dU.reshape(U.shape)
+            g_lin = g + Jg @ dU if Jg.size else g
+            if np.max(np.abs(dU)) < p["tol"]:
+                break
+        # Active rows at the linearised solution of the last QP (and a nonzero multiplier, from the hard QP).
+        stage_duals = None if duals is None else (duals[0], duals[1][:mN])
+        active = self.rows.active(model.N, g_lin, U.reshape(-1), p["active_tol"], stage_duals)
+        if self.rates is not None and rate_bounds is not None:
+            DU = self.rates.D @ U.reshape(-1)
+            tol = p["active_tol"] * (1 + self.rates.limit)
+            at = (DU >= rate_bounds[1] - tol) | (DU <= rate_bounds[0] + tol)
+            if duals is not None:
+                at &= duals[1][mN:] != 0
+            active = sorted({*active, *(self.rates.names[i].split("@")[0] for i in np.flatnonzero(at))})
+        self.soft_first = bool(relaxed)
+        return StepInfo(active=active, relaxed=relaxed,
+                        extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+
+    def _sparse_step(self, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
+                     rate_bounds: tuple[np.ndarray, np.ndarray] | None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None] | None:
+        """One iteration on the stage-form QP: (δU, linearised stage rows, features, dual signs), or None
+        when it fails (the caller then takes the condensed QP and its relaxed form)."""
+        assert self.sparse is not None
+        lin = self.model.linearise(U, P)
+        Uf = U.reshape(-1)
+        qp = self.sparse.qp(lin, Uf, ref, weights.stage, weights.terminal, weights.input, self.lb, self.ub,
+                            self.glo, self.ghi, rate_bounds)
+        try:
+            sol = self.backend.solve(qp)
+        except SolverError:
+            return None
+        nU = Uf.size
+        signs = sol.active()
+        duals = None if signs is None else (signs[0][:nU], signs[1])
+        return sol.x[:nU], self.sparse.stage_rows(lin, sol.x), lin.xy, duals
+
+    def _solve_soft(self, qp: QP) -> tuple[np.ndarray, dict[str, float]]:
+        """The QP with one slack per soft constraint (and one for the rate rows); raises SolverError when it fails."""
+        nU = qp.f.size
+        ns = len(self.soft_cons)
+        x = self.backend.solve(with_slack(qp, self.soft_rows, self.units, ns, self.params["slack_weight"])).x
+        rows = np.flatnonzero(self.soft_rows >= 0)
+        dU, s = x[:nU], x[nU:]
+        relaxed: dict[str, float] = {}
+        lin = qp.A @ dU
+        exceed = np.maximum(lin - qp.hi, qp.lo - lin)
+        names = self.row_names
+        for i in rows[exceed[rows] > 1e-9]:
+            relaxed[names[i]] = max(relaxed.get(names[i], 0.0), float(exceed[i]))
+        units = {c.name: c.slack_unit for c in self.rows.soft_cons} | {"input_rate": RATE_SLACK_UNIT}
+        for j, name in enumerate(self.soft_cons):
+            if s[j] > 1e-9 and not any(k.startswith(name) for k in relaxed):
+                relaxed[name] = float(s[j] * units.get(name, 1.0))
+        return dU, relaxed
