@@ -149,6 +149,6 @@ def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cel
     ok = np.all(np.isfinite(found), axis=1)
     if ok.any():
         found[ok] = distort_pixels(found[ok], camera)
-        ok &= np.linalg.norm(found - corners, axis=1) <= max(1.5, 0.5 * cell)
+        ok &= np.linalg.norm(found - corners, axis=1) <= max(3.0, 0.5 * cell)
         out[ok] = found[ok]
     return out, ok
