@@ -66,9 +66,9 @@ class Renderer:
         self._offsets = np.stack(np.meshgrid(off, off), axis=-1).reshape(-1, 2)  # subpixel offsets (s², 2)
         self._weights = np.full(len(self._offsets), 1.0 / len(self._offsets), np.float32)
         self._kernel = np.ones((3, 3), np.uint8)
-        self._undistorted: np.ndarray | None = None
+        self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
         self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-        self._jacobian: tuple[np.ndarray, ...] = ()  # (H, W, 2) ideal pixel of each image pixel
+        self._lens = np.zeros((6, 0, 0), np.float32)  # planes: ideal x, y, dx/du, dx/dv, dy/du, dy/dv per pixel
         self._coarse: np.ndarray | None = None
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
@@ -118,7 +118,7 @@ class Renderer:
             self._fixed = cv2.convertMaps(grid[..., 0], grid[..., 1], cv2.CV_16SC2)
             dx_dv, dx_du = np.gradient(grid[..., 0])
             dy_dv, dy_du = np.gradient(grid[..., 1])
-            self._jacobian = tuple(np.asarray(a, dtype=np.float32) for a in (dx_du, dx_dv, dy_du, dy_dv))
+            self._lens = np.stack([grid[..., 0], grid[..., 1], dx_du, dx_dv, dy_du, dy_dv]).astype(np.float32)
             self._coarse = self._undistorted[::_COARSE, ::_COARSE]
             valid = ideal[~bad]
             self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
@@ -202,24 +202,28 @@ class Renderer:
                                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
                 self.undistorted_grid()
                 fixed, frac = self._fixed
-                coarse = cv2.remap(ideal_img, fixed[y0:y1, x0:x1] - np.array([X0, Y0], np.int16), frac[y0:y1, x0:x1],
-                                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+                moved = cv2.subtract(fixed[y0:y1, x0:x1], (X0, Y0, 0, 0))  # into the box's coordinates
+                coarse = cv2.remap(ideal_img, moved, frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
             # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
-            edges = cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel) > 0.25
-            ys, xs = np.nonzero(edges)
-            if xs.size:
+            mask = cv2.compare(cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel), 0.25, cv2.CMP_GT)
+            found = cv2.findNonZero(mask)
+            if found is not None:
+                found = found.reshape(-1, 2)
+                xs, ys = found[:, 0], found[:, 1]
+                # subpixel samples as (s², N, 2): long inner loops over the N pixels
+                ou, ov = self._offsets[:, 0][:, None], self._offsets[:, 1][:, None]
+                sub = np.empty((len(ou), len(xs), 2), np.float32)
                 if self.distorted:  # the lens map, linearised over each pixel
-                    gy, gx = ys + y0, xs + x0
-                    base = self.undistorted_grid()[gy, gx]
-                    xu, xv, yu, yv = (j[gy, gx][:, None] for j in self._jacobian)
-                    ou, ov = self._offsets[:, 0][None], self._offsets[:, 1][None]
-                    sub = np.stack([base[:, :1] + xu * ou + xv * ov, base[:, 1:] + yu * ou + yv * ov], axis=-1)
+                    lens = self._lens[:, ys + y0, xs + x0]  # (6, N): ideal x, y and their derivatives
+                    sub[..., 0] = lens[0] + lens[2] * ou + lens[3] * ov
+                    sub[..., 1] = lens[1] + lens[4] * ou + lens[5] * ov
                 else:
-                    sub = (np.column_stack([xs + x0, ys + y0]).astype(np.float32)[:, None, :] + self._offsets[None])
-                tc = cv2.perspectiveTransform(np.ascontiguousarray(sub), Hinv)
-                vals = cv2.remap(tex, tc[..., 0], tc[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                 borderValue=bg)
-                coarse[ys, xs] = vals @ self._weights
+                    sub[..., 0] = (xs + x0).astype(np.float32) + ou
+                    sub[..., 1] = (ys + y0).astype(np.float32) + ov
+                tc = cv2.perspectiveTransform(sub, Hinv)
+                vals = cv2.remap(tex, tc, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+                coarse[ys, xs] = self._weights @ vals
             return coarse
         # The target's plane passes behind the camera: per-subpixel rays, those meeting it behind see background.
         big = (size[0] * s, size[1] * s)
