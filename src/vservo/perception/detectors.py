@@ -161,16 +161,18 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
                   corner_subpix: bool = True) -> np.ndarray:
     """Subpixel corners of a marker found at pixel precision: cornerSubPix with a dead zone, then side lines.
 
-    The side lines win where they fit; else cornerSubPix's corner; each only if it stayed near the
-    pixel-level corner (PLAUSIBLE_SHIFT_PX, or half a cell); else NaN (a corner too near the image
-    border, or a view too oblique: its pixel-level estimate is not a measurement).
+    The side lines win where both sides fit straight lines (the corner within PLAUSIBLE_SHIFT_PX + 1
+    px, or a cell, of the pixel-level one); else cornerSubPix's corner if it moved, by at most
+    PLAUSIBLE_SHIFT_PX or half a cell; else NaN (a corner too near the image border, or a view too
+    oblique: its pixel-level estimate is not a measurement).
     """
     cell = float(np.min(border_widths(quad, cells)))
     start = np.asarray(quad, dtype=float)
     if corner_subpix:
         window, zero = windows_for(cell, detector.blur_px)
         sub, ok_sub = subpix(grey, start, window, zero)
-        ok_sub &= np.linalg.norm(sub - start, axis=1) <= max(PLAUSIBLE_SHIFT_PX, 0.5 * cell)
+        moved = np.linalg.norm(sub - start, axis=1)
+        ok_sub &= (moved > 1e-4) & (moved <= max(PLAUSIBLE_SHIFT_PX, 0.5 * cell))  # 0: cornerSubPix gave up
     else:
         sub, ok_sub = start, np.ones(len(start), dtype=bool)
     x0, y0, x1, y1 = detector._box(start, 0.3 * cell + 8)
@@ -181,7 +183,7 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
     crop_cam = type(cam)(x1 - x0, y1 - y0, cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, cam.distortion)
     lines, ok_lines = refine_quad(crop, np.where(ok_sub[:, None], sub, start) - shift, crop_cam, cells)
     lines += shift
-    ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(PLAUSIBLE_SHIFT_PX, 0.5 * cell)
+    ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(PLAUSIBLE_SHIFT_PX + 1.0, cell)
     out = np.where(ok_lines[:, None], lines, np.where(ok_sub[:, None], sub, np.nan))
     return out
 

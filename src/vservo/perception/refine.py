@@ -21,6 +21,7 @@ from ..camera import PinholeCamera
 from .lens import distort_pixels, undistort_pixels
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
+MAX_LINE_RMS_PX = 0.35  # edge points farther than this (RMS) from their fitted line: not a straight side
 MIN_EDGE_CONTRAST = 20.0  # grey levels between the two sides of an edge for a profile to count
 
 
@@ -107,7 +108,10 @@ def _edge_points(img: np.ndarray, corners: np.ndarray, cells: int) -> list[np.nd
 
 
 def _fit_line(points: np.ndarray) -> np.ndarray | None:
-    """Total-least-squares line through (k, 2) points as homogeneous (a, b, c), a x + b y + c = 0."""
+    """Total-least-squares line through (k, 2) points as homogeneous (a, b, c), a x + b y + c = 0.
+
+    None for fewer than 4 points or points that are not on a line (RMS distance > MAX_LINE_RMS_PX).
+    """
     if len(points) < 4:
         return None
     c = points.mean(axis=0)
@@ -115,6 +119,8 @@ def _fit_line(points: np.ndarray) -> np.ndarray | None:
     sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of largest spread
     normal = np.array([-np.sin(theta), np.cos(theta)])
+    if float(np.sqrt(np.mean((d @ normal) ** 2))) > MAX_LINE_RMS_PX:
+        return None  # the profiles did not all cross the same straight edge
     return np.array([normal[0], normal[1], -float(normal @ c)])
 
 
@@ -149,6 +155,6 @@ def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cel
     ok = np.all(np.isfinite(found), axis=1)
     if ok.any():
         found[ok] = distort_pixels(found[ok], camera)
-        ok &= np.linalg.norm(found - corners, axis=1) <= max(3.0, 0.5 * cell)
+        ok &= np.linalg.norm(found - corners, axis=1) <= max(4.0, cell)
         out[ok] = found[ok]
     return out, ok
