@@ -15,6 +15,7 @@ anti-aliased and sit where the geometry puts them.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import OrderedDict
 
@@ -36,6 +37,19 @@ UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge thi
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
 _NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
 _COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
+
+
+def _axis_aligned(pts: np.ndarray) -> bool:
+    """Whether 4 corners (TL, TR, BR, BL) form a rectangle aligned with the plane's axes (to 1e-6 of a side)."""
+    tl, tr, br, bl = pts
+    side = float(np.linalg.norm(tr - tl))
+    return bool(abs(tl[1] - tr[1]) + abs(bl[1] - br[1]) + abs(tl[0] - bl[0]) + abs(tr[0] - br[0]) < 1e-6 * side)
+
+
+def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """A 3×3 projective map applied to (n, 2) points."""
+    p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
+    return p[:, :2] / p[:, 2:3]
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -76,6 +90,19 @@ class Renderer:
         edge = np.concatenate([np.column_stack([s, np.full(9, -0.5)]), np.column_stack([np.full(9, 0.5), s]),
                                np.column_stack([-s, np.full(9, 0.5)]), np.column_stack([np.full(9, -0.5), -s])])
         self._outline_p = edge * np.array([w, h])  # samples of the pattern's outline on the plane, m
+        # A marker whose corners are not an axis-aligned square on the plane (a slightly skewed target):
+        # draw the exact square marker and map it onto the plane by the homography that puts its
+        # corners on the points, instead of resampling a warped marker into the texture.
+        self._drawn, self._to_plane = self.target, np.eye(3)
+        pts = self.target.points_p
+        if self.target.kind == "aruco" and not _axis_aligned(pts):
+            side = float(np.mean(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)))
+            square = 0.5 * side * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+            grow = side / (np.max(pts, axis=0) - np.min(pts, axis=0))
+            extent = tuple(float(e) for e in np.asarray(self.target.extent_m) * grow)
+            self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
+            self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
+            self._outline_p = _apply(self._to_plane, edge * np.array(extent))
 
     # --- geometry ---------------------------------------------------------------------------------
     def _cMp(self, oMc: pin.SE3) -> pin.SE3:
@@ -91,8 +118,8 @@ class Renderer:
         level = min(level, math.floor(2.0 * math.log2(MAX_TEXELS / max(self.target.extent_m) / self._base_ppm)))
         if level not in self._textures:
             ppm = self._base_ppm * 2.0 ** (level / 2.0)
-            tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self.target, ppm)
-            self._textures[level] = (tex.astype(np.float32), self.target.texel_to_plane(ppm))
+            tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self._drawn, ppm)
+            self._textures[level] = (tex.astype(np.float32), self._to_plane @ self._drawn.texel_to_plane(ppm))
         return self._textures[level]
 
     def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
