@@ -93,13 +93,14 @@ class Renderer:
         # A marker whose corners are not an axis-aligned square on the plane (a slightly skewed target):
         # draw the exact square marker and map it onto the plane by the homography that puts its
         # corners on the points, instead of resampling a warped marker into the texture.
-        self._drawn, self._to_plane = self.target, np.eye(3)
+        self._drawn: PlanarTarget = self.target
+        self._to_plane: np.ndarray = np.eye(3)
         pts = self.target.points_p
         if self.target.kind == "aruco" and not _axis_aligned(pts):
             side = float(np.mean(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)))
             square = 0.5 * side * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
             grow = side / (np.max(pts, axis=0) - np.min(pts, axis=0))
-            extent = tuple(float(e) for e in np.asarray(self.target.extent_m) * grow)
+            extent = (float(self.target.extent_m[0] * grow[0]), float(self.target.extent_m[1] * grow[1]))
             self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
             self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
             self._outline_p = _apply(self._to_plane, edge * np.array(extent))
@@ -229,11 +230,13 @@ class Renderer:
                                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
                 self.undistorted_grid()
                 fixed, frac = self._fixed
-                moved = cv2.subtract(fixed[y0:y1, x0:x1], (X0, Y0, 0, 0))  # into the box's coordinates
+                # into the box's coordinates (a per-channel scalar; the stubs only know arrays)
+                moved = cv2.subtract(fixed[y0:y1, x0:x1], (X0, Y0, 0.0, 0.0))  # type: ignore[call-overload]
                 coarse = cv2.remap(ideal_img, moved, frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
                                    borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
             # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
-            mask = cv2.compare(cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel), 0.25, cv2.CMP_GT)
+            grad = np.asarray(cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel))
+            mask = cv2.compare(grad, 0.25, cv2.CMP_GT)  # type: ignore[call-overload]  # (scalar operand)
             found = cv2.findNonZero(mask)
             if found is not None:
                 found = found.reshape(-1, 2)
