@@ -143,3 +143,13 @@ def test_simulate_runs_rendered_perception():
     assert m.status == "converged"
     assert m.frames_missing == 0
     assert m.detection_error_px["median"] < 0.1
+
+
+@pytest.mark.slow
+def test_qp_converges_through_the_harsh_camera():
+    """Noise 8, a 10 ms exposure while turning, a strong lens whose calibration is 5 % off."""
+    problem = load_problem(suite_files("perception-harsh")[0].parent / "rotz-90-harsh.toml")
+    assert problem.perception.exposure_s > 0 and problem.camera.distortion != problem.perception.distortion
+    result = rendered_loop(problem, "qp")
+    assert result.status == "converged", result
+    assert result.detection_error_px is not None and result.detection_error_px["median"] < 0.3
