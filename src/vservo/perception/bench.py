@@ -17,7 +17,8 @@ DEFAULT_PROBLEM = Path(__file__).resolve().parents[3] / "problems" / "perception
 
 def _summary(a: list[float]) -> dict[str, float]:
     x = np.asarray(a, dtype=float)
-    return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99))}
+    return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99)), "min_us": float(np.min(x)),
+            "p10_us": float(np.percentile(x, 10))}
 
 
 def time_perception(problem: Problem, frames: int = 300, rate_rad_s: float = 0.5) -> dict[str, Any]:

@@ -32,7 +32,10 @@ LK_BACKTRACK_PX = 0.5  # forward-backward tracking must return within this of wh
 
 
 def _reflect_pad(a: np.ndarray, r: int) -> np.ndarray:
-    return np.pad(a, r, mode="reflect")  # OpenCV's BORDER_REFLECT_101
+    """Pad by r pixels, mirrored without repeating the edge (numpy's "reflect", OpenCV's BORDER_REFLECT_101)."""
+    if min(a.shape) <= r:
+        return np.pad(a, r, mode="reflect")
+    return cv2.copyMakeBorder(a, r, r, r, r, cv2.BORDER_REFLECT_101)
 
 
 def _box_sum(a: np.ndarray, block: int) -> np.ndarray:
