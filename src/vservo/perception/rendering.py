@@ -287,16 +287,15 @@ class Renderer:
         return [_se3_exp(oMc, twist, T * ((i + 0.5) / n - 0.5)) for i in range(n)]
 
     # --- images -----------------------------------------------------------------------------------
-    def render_float(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> np.ndarray:
-        """The noiseless image (float32 grey levels, H×W): pattern, lens, motion and defocus blur."""
+    def _render_region(self, oMc: pin.SE3, twist: np.ndarray | None
+                       ) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+        """The region the pattern covers and its noiseless image there (motion and defocus blur included)."""
         poses = self.exposure_poses(oMc, twist)
         regions = [r for r in (self._region(p) for p in poses) if r is not None]
-        img = self._background.copy()
         if not regions:
-            return img
+            return None
         roi = (min(r[0] for r in regions), min(r[1] for r in regions),
                max(r[2] for r in regions), max(r[3] for r in regions))
-        x0, y0, x1, y1 = roi
         acc = self._draw(poses[0], roi)
         for p in poses[1:]:
             acc += self._draw(p, roi)
@@ -304,7 +303,15 @@ class Renderer:
             acc *= 1.0 / len(poses)
         if self.settings.blur_px > 0.0:
             acc = cv2.GaussianBlur(acc, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE)
-        img[y0:y1, x0:x1] = acc
+        return roi, acc
+
+    def render_float(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> np.ndarray:
+        """The noiseless image (float32 grey levels, H×W): pattern, lens, motion and defocus blur."""
+        img = self._background.copy()
+        drawn = self._render_region(oMc, twist)
+        if drawn is not None:
+            (x0, y0, x1, y1), acc = drawn
+            img[y0:y1, x0:x1] = acc
         return img
 
     def finish(self, image: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -321,8 +328,27 @@ class Renderer:
 
     def render(self, oMc: pin.SE3, twist: np.ndarray | None = None,
                rng: np.random.Generator | None = None) -> np.ndarray:
-        """The 8-bit grey image (H×W uint8) the true camera takes at pose ``oMc`` moving with ``twist``."""
-        return self.finish(self.render_float(oMc, twist), rng)
+        """The 8-bit grey image (H×W uint8) the true camera takes at pose ``oMc`` moving with ``twist``.
+
+        Same as ``finish(render_float(...))``, without building the noiseless full frame.
+        """
+        drawn = self._render_region(oMc, twist)
+        sigma = self.settings.image_noise
+        if sigma <= 0.0:
+            out = np.full((self.height, self.width), round(BACKGROUND_LEVEL), np.uint8)
+            if drawn is not None:
+                (x0, y0, x1, y1), acc = drawn
+                out[y0:y1, x0:x1] = cv2.add(acc, 0.0, dtype=cv2.CV_8U)
+            return out
+        gen = rng if rng is not None else np.random.default_rng(self.problem.sim.seed)
+        cv2.setRNGSeed(int(gen.integers(0, 2**31 - 1)))
+        cv2.randn(self._noise, 0.0, sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
+        if drawn is not None:
+            (x0, y0, x1, y1), acc = drawn
+            region = self._noise[y0:y1, x0:x1]
+            region += acc
+            region -= BACKGROUND_LEVEL
+        return cv2.add(self._noise, BACKGROUND_LEVEL, dtype=cv2.CV_8U)
 
     def apply_camera(self, ideal: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Turn an ideal pinhole image rendered elsewhere (the MuJoCo twin's) into this camera's frame.
