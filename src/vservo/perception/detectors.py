@@ -206,16 +206,28 @@ class ArucoMarkerDetector(Detector):
         params.minMarkerDistanceRate = 0.02
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, problem.perception.dictionary))
         self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
+        # Tracking: one adaptive-threshold window sized to the marker's cells instead of OpenCV's three;
+        # if that misses, the full search runs.
+        self._params = params
+        self._tracker = cv2.aruco.ArucoDetector(dictionary, params)
         self.marker_id = problem.perception.marker_id
 
     def _find(self, grey: np.ndarray, box: tuple[int, int, int, int], near: np.ndarray,
-              scale: int = 1) -> np.ndarray | None:
-        """The marker's pixel-level corners in ``box``, searched on the box shrunk ``scale`` times."""
+              scale: int = 1, window: int = 0) -> np.ndarray | None:
+        """The marker's pixel-level corners in ``box``, searched on the box shrunk ``scale`` times.
+
+        ``window`` > 0: a single adaptive-threshold window of that size (odd, px of the shrunk box).
+        """
         x0, y0, x1, y1 = box
         crop = grey[y0:y1, x0:x1]
         if scale > 1:
             crop = cv2.resize(crop, ((x1 - x0) // scale, (y1 - y0) // scale), interpolation=cv2.INTER_AREA)
-        corners, ids, _ = self._aruco.detectMarkers(crop)
+        detector = self._aruco
+        if window > 0:
+            self._params.adaptiveThreshWinSizeMin = self._params.adaptiveThreshWinSizeMax = window
+            self._tracker.setDetectorParameters(self._params)
+            detector = self._tracker
+        corners, ids, _ = detector.detectMarkers(crop)
         if ids is None or len(corners) == 0:
             return None
         quads = [(c.reshape(4, 2).astype(float) + 0.5) * scale - 0.5 + (x0, y0)
@@ -233,7 +245,8 @@ class ArucoMarkerDetector(Detector):
             # a large marker is found as well, and faster, in a shrunk image (cells stay >= 8 px)
             cell = float(np.min(border_widths(guesses, self.cells)))
             scale = int(np.clip(cell // 8, 1, 4))
-            quad = self._find(grey, self._box(guesses, 0.4 * size + 16), guesses, scale)
+            window = int(np.clip(1.5 * cell / scale, 5, 23)) | 1
+            quad = self._find(grey, self._box(guesses, 0.4 * size + 16), guesses, scale, window)
         if quad is None:
             quad = self._find(grey, full, guesses)
         if quad is None:
