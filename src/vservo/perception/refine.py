@@ -21,6 +21,7 @@ from ..camera import PinholeCamera
 from .lens import distort_pixels, undistort_pixels
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
+_NEXT, _NEXT2, _PREV = [1, 2, 3, 0], [2, 3, 0, 1], [3, 0, 1, 2]  # neighbours of corners 0..3
 MAX_LINE_RMS_PX = 0.35  # edge points farther than this (RMS) from their fitted line: not a straight side
 MIN_EDGE_CONTRAST = 20.0  # grey levels between the two sides of an edge for a profile to count
 
@@ -55,11 +56,10 @@ def border_widths(corners: np.ndarray, cells: int) -> np.ndarray:
     The quad's height over side i (the mean distance of the other two corners from its line) over the
     number of cells.
     """
-    a, b = corners, np.roll(corners, -1, axis=0)
+    a, b = corners, corners[_NEXT]
     t = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1), 1e-9)[:, None]
     n = np.column_stack([-t[:, 1], t[:, 0]])
-    far = 0.5 * (np.abs(np.sum((np.roll(corners, -2, axis=0) - a) * n, axis=1))
-                 + np.abs(np.sum((np.roll(corners, -3, axis=0) - a) * n, axis=1)))
+    far = 0.5 * (np.abs(np.sum((corners[_NEXT2] - a) * n, axis=1)) + np.abs(np.sum((corners[_PREV] - a) * n, axis=1)))
     return far / cells
 
 
@@ -69,7 +69,7 @@ def _edge_points(img: np.ndarray, corners: np.ndarray, cells: int) -> list[np.nd
     Each profile reaches 0.45 of a cell to either side of the edge (the black border's inner edge and
     the data cells stay out of it) and starts far enough from the corners to miss the other sides.
     """
-    a, b = corners, np.roll(corners, -1, axis=0)
+    a, b = corners, corners[_NEXT]
     d = b - a
     length = np.linalg.norm(d, axis=1)
     if np.min(length) < 6.0:
@@ -78,8 +78,8 @@ def _edge_points(img: np.ndarray, corners: np.ndarray, cells: int) -> list[np.nd
     n = np.column_stack([t[:, 1], -t[:, 0]])
     n *= np.sign(np.sum(n * (0.5 * (a + b) - corners.mean(axis=0)), axis=1))[:, None]  # outward
     half = np.clip(0.45 * border_widths(corners, cells), 1.0, 6.0)  # (4,)
-    sines = np.abs(t[:, 0] * np.roll(t, 1, axis=0)[:, 1] - t[:, 1] * np.roll(t, 1, axis=0)[:, 0])  # at corner i
-    keep = (half + 2.0) / np.maximum(np.minimum(sines, np.roll(sines, -1)), 0.3)
+    sines = np.abs(t[:, 0] * t[_PREV, 1] - t[:, 1] * t[_PREV, 0])  # at corner i
+    keep = (half + 2.0) / np.maximum(np.minimum(sines, sines[_NEXT]), 0.3)
     span = length - 2.0 * keep
     if np.min(span) < 4.0:
         return [np.zeros((0, 2))] * 4
