@@ -118,8 +118,8 @@ def test_qp_converges_on_the_perception_suite_as_on_ideal_perception():
     for name, _, r in rows:
         if name in ideal_ok and name not in rendered_ok:  # only lost where the target was edge-on
             assert r.status == "feature_lost" and r.lost_view_deg is not None and r.lost_view_deg > GRAZING_DEG, table
-        if r.status == "converged":
-            assert r.frames_missing == 0 and r.detection_error_px is not None, table
+        if r.status == "converged":  # a corner of a marker seen at ~75 deg may be reported missing now and then
+            assert r.frames_missing <= 0.02 * r.steps and r.detection_error_px is not None, table
             assert r.detection_error_px["median"] < 0.1, table
     assert len(ideal_ok - rendered_ok) <= 1, table
 

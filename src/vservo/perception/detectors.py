@@ -207,7 +207,7 @@ class ArucoMarkerDetector(Detector):
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, problem.perception.dictionary))
         self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
         # Tracking: one adaptive-threshold window sized to the marker's cells instead of OpenCV's three;
-        # if that misses, the full search runs.
+        # if that misses, the three near the last position, then the whole image.
         self._params = params
         self._tracker = cv2.aruco.ArucoDetector(dictionary, params)
         self.marker_id = problem.perception.marker_id
@@ -246,7 +246,10 @@ class ArucoMarkerDetector(Detector):
             cell = float(np.min(border_widths(guesses, self.cells)))
             scale = int(np.clip(cell // 8, 1, 4))
             window = int(np.clip(1.5 * cell / scale, 5, 23)) | 1
-            quad = self._find(grey, self._box(guesses, 0.4 * size + 16), guesses, scale, window)
+            box = self._box(guesses, 0.4 * size + 16)
+            quad = self._find(grey, box, guesses, scale, window)
+            if quad is None:  # OpenCV's three windows near the last position
+                quad = self._find(grey, box, guesses, scale)
         if quad is None:
             quad = self._find(grey, full, guesses)
         if quad is None:
