@@ -31,6 +31,9 @@ from .patterns import _marker_cells, planar_target
 from .refine import border_widths, refine_quad, subpix, windows_for
 
 BORDER_PX = 2  # features nearer the image border than this are not trusted
+# How far refinement may move a pixel-level marker corner (OpenCV's polygon vertices of oblique markers
+# are a few px off); farther, the refinement has locked onto something else.
+PLAUSIBLE_SHIFT_PX = 3.0
 
 
 def as_grey(image: np.ndarray) -> np.ndarray:
@@ -158,16 +161,18 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
                   corner_subpix: bool = True) -> np.ndarray:
     """Subpixel corners of a marker found at pixel precision: cornerSubPix with a dead zone, then side lines.
 
-    The side lines win where they fit; else cornerSubPix's corner if it stayed near the pixel-level one
-    (1.5 px, or 0.3 of a cell); else NaN (a corner too near the image border, or a view too oblique: its
-    pixel-level estimate is not a measurement).
+    The side lines win where both sides fit straight lines (the corner within PLAUSIBLE_SHIFT_PX + 1
+    px, or a cell, of the pixel-level one); else cornerSubPix's corner if it moved, by at most
+    PLAUSIBLE_SHIFT_PX or half a cell; else NaN (a corner too near the image border, or a view too
+    oblique: its pixel-level estimate is not a measurement).
     """
     cell = float(np.min(border_widths(quad, cells)))
     start = np.asarray(quad, dtype=float)
     if corner_subpix:
         window, zero = windows_for(cell, detector.blur_px)
         sub, ok_sub = subpix(grey, start, window, zero)
-        ok_sub &= np.linalg.norm(sub - start, axis=1) <= max(1.5, 0.3 * cell)
+        moved = np.linalg.norm(sub - start, axis=1)
+        ok_sub &= (moved > 1e-4) & (moved <= max(PLAUSIBLE_SHIFT_PX, 0.5 * cell))  # 0: cornerSubPix gave up
     else:
         sub, ok_sub = start, np.ones(len(start), dtype=bool)
     x0, y0, x1, y1 = detector._box(start, 0.3 * cell + 8)
@@ -178,7 +183,7 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
     crop_cam = type(cam)(x1 - x0, y1 - y0, cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, cam.distortion)
     lines, ok_lines = refine_quad(crop, np.where(ok_sub[:, None], sub, start) - shift, crop_cam, cells)
     lines += shift
-    ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(1.5, 0.5 * cell)
+    ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(PLAUSIBLE_SHIFT_PX + 1.0, cell)
     out = np.where(ok_lines[:, None], lines, np.where(ok_sub[:, None], sub, np.nan))
     return out
 
@@ -201,16 +206,28 @@ class ArucoMarkerDetector(Detector):
         params.minMarkerDistanceRate = 0.02
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, problem.perception.dictionary))
         self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
+        # Tracking: one adaptive-threshold window sized to the marker's cells instead of OpenCV's three;
+        # if that misses, the three near the last position, then the whole image.
+        self._params = params
+        self._tracker = cv2.aruco.ArucoDetector(dictionary, params)
         self.marker_id = problem.perception.marker_id
 
     def _find(self, grey: np.ndarray, box: tuple[int, int, int, int], near: np.ndarray,
-              scale: int = 1) -> np.ndarray | None:
-        """The marker's pixel-level corners in ``box``, searched on the box shrunk ``scale`` times."""
+              scale: int = 1, window: int = 0) -> np.ndarray | None:
+        """The marker's pixel-level corners in ``box``, searched on the box shrunk ``scale`` times.
+
+        ``window`` > 0: a single adaptive-threshold window of that size (odd, px of the shrunk box).
+        """
         x0, y0, x1, y1 = box
         crop = grey[y0:y1, x0:x1]
         if scale > 1:
             crop = cv2.resize(crop, ((x1 - x0) // scale, (y1 - y0) // scale), interpolation=cv2.INTER_AREA)
-        corners, ids, _ = self._aruco.detectMarkers(crop)
+        detector = self._aruco
+        if window > 0:
+            self._params.adaptiveThreshWinSizeMin = self._params.adaptiveThreshWinSizeMax = window
+            self._tracker.setDetectorParameters(self._params)
+            detector = self._tracker
+        corners, ids, _ = detector.detectMarkers(crop)
         if ids is None or len(corners) == 0:
             return None
         quads = [(c.reshape(4, 2).astype(float) + 0.5) * scale - 0.5 + (x0, y0)
@@ -228,7 +245,11 @@ class ArucoMarkerDetector(Detector):
             # a large marker is found as well, and faster, in a shrunk image (cells stay >= 8 px)
             cell = float(np.min(border_widths(guesses, self.cells)))
             scale = int(np.clip(cell // 8, 1, 4))
-            quad = self._find(grey, self._box(guesses, 0.4 * size + 16), guesses, scale)
+            window = int(np.clip(1.5 * cell / scale, 5, 23)) | 1
+            box = self._box(guesses, 0.4 * size + 16)
+            quad = self._find(grey, box, guesses, scale, window)
+            if quad is None:  # OpenCV's three windows near the last position
+                quad = self._find(grey, box, guesses, scale)
         if quad is None:
             quad = self._find(grey, full, guesses)
         if quad is None:

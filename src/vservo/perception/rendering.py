@@ -15,6 +15,7 @@ anti-aliased and sit where the geometry puts them.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import OrderedDict
 
@@ -36,6 +37,19 @@ UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge thi
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
 _NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
 _COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
+
+
+def _axis_aligned(pts: np.ndarray) -> bool:
+    """Whether 4 corners (TL, TR, BR, BL) form a rectangle aligned with the plane's axes (to 1e-6 of a side)."""
+    tl, tr, br, bl = pts
+    side = float(np.linalg.norm(tr - tl))
+    return bool(abs(tl[1] - tr[1]) + abs(bl[1] - br[1]) + abs(tl[0] - bl[0]) + abs(tr[0] - br[0]) < 1e-6 * side)
+
+
+def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """A 3×3 projective map applied to (n, 2) points."""
+    p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
+    return p[:, :2] / p[:, 2:3]
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -66,9 +80,9 @@ class Renderer:
         self._offsets = np.stack(np.meshgrid(off, off), axis=-1).reshape(-1, 2)  # subpixel offsets (s², 2)
         self._weights = np.full(len(self._offsets), 1.0 / len(self._offsets), np.float32)
         self._kernel = np.ones((3, 3), np.uint8)
-        self._undistorted: np.ndarray | None = None
+        self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
         self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-        self._jacobian: tuple[np.ndarray, ...] = ()  # (H, W, 2) ideal pixel of each image pixel
+        self._lens = np.zeros((6, 0, 0), np.float32)  # planes: ideal x, y, dx/du, dx/dv, dy/du, dy/dv per pixel
         self._coarse: np.ndarray | None = None
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
@@ -76,6 +90,20 @@ class Renderer:
         edge = np.concatenate([np.column_stack([s, np.full(9, -0.5)]), np.column_stack([np.full(9, 0.5), s]),
                                np.column_stack([-s, np.full(9, 0.5)]), np.column_stack([np.full(9, -0.5), -s])])
         self._outline_p = edge * np.array([w, h])  # samples of the pattern's outline on the plane, m
+        # A marker whose corners are not an axis-aligned square on the plane (a slightly skewed target):
+        # draw the exact square marker and map it onto the plane by the homography that puts its
+        # corners on the points, instead of resampling a warped marker into the texture.
+        self._drawn: PlanarTarget = self.target
+        self._to_plane: np.ndarray = np.eye(3)
+        pts = self.target.points_p
+        if self.target.kind == "aruco" and not _axis_aligned(pts):
+            side = float(np.mean(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)))
+            square = 0.5 * side * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+            grow = side / (np.max(pts, axis=0) - np.min(pts, axis=0))
+            extent = (float(self.target.extent_m[0] * grow[0]), float(self.target.extent_m[1] * grow[1]))
+            self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
+            self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
+            self._outline_p = _apply(self._to_plane, edge * np.array(extent))
 
     # --- geometry ---------------------------------------------------------------------------------
     def _cMp(self, oMc: pin.SE3) -> pin.SE3:
@@ -91,8 +119,8 @@ class Renderer:
         level = min(level, math.floor(2.0 * math.log2(MAX_TEXELS / max(self.target.extent_m) / self._base_ppm)))
         if level not in self._textures:
             ppm = self._base_ppm * 2.0 ** (level / 2.0)
-            tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self.target, ppm)
-            self._textures[level] = (tex.astype(np.float32), self.target.texel_to_plane(ppm))
+            tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self._drawn, ppm)
+            self._textures[level] = (tex.astype(np.float32), self._to_plane @ self._drawn.texel_to_plane(ppm))
         return self._textures[level]
 
     def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
@@ -118,7 +146,7 @@ class Renderer:
             self._fixed = cv2.convertMaps(grid[..., 0], grid[..., 1], cv2.CV_16SC2)
             dx_dv, dx_du = np.gradient(grid[..., 0])
             dy_dv, dy_du = np.gradient(grid[..., 1])
-            self._jacobian = tuple(np.asarray(a, dtype=np.float32) for a in (dx_du, dx_dv, dy_du, dy_dv))
+            self._lens = np.stack([grid[..., 0], grid[..., 1], dx_du, dx_dv, dy_du, dy_dv]).astype(np.float32)
             self._coarse = self._undistorted[::_COARSE, ::_COARSE]
             valid = ideal[~bad]
             self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
@@ -202,24 +230,30 @@ class Renderer:
                                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
                 self.undistorted_grid()
                 fixed, frac = self._fixed
-                coarse = cv2.remap(ideal_img, fixed[y0:y1, x0:x1] - np.array([X0, Y0], np.int16), frac[y0:y1, x0:x1],
-                                   cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+                # into the box's coordinates (a per-channel scalar; the stubs only know arrays)
+                moved = cv2.subtract(fixed[y0:y1, x0:x1], (X0, Y0, 0.0, 0.0))  # type: ignore[call-overload]
+                coarse = cv2.remap(ideal_img, moved, frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
             # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
-            edges = cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel) > 0.25
-            ys, xs = np.nonzero(edges)
-            if xs.size:
+            grad = np.asarray(cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel))
+            mask = cv2.compare(grad, 0.25, cv2.CMP_GT)  # type: ignore[call-overload]  # (scalar operand)
+            found = cv2.findNonZero(mask)
+            if found is not None:
+                found = found.reshape(-1, 2)
+                xs, ys = found[:, 0], found[:, 1]
+                # subpixel samples as (s², N, 2): long inner loops over the N pixels
+                ou, ov = self._offsets[:, 0][:, None], self._offsets[:, 1][:, None]
+                sub = np.empty((len(ou), len(xs), 2), np.float32)
                 if self.distorted:  # the lens map, linearised over each pixel
-                    gy, gx = ys + y0, xs + x0
-                    base = self.undistorted_grid()[gy, gx]
-                    xu, xv, yu, yv = (j[gy, gx][:, None] for j in self._jacobian)
-                    ou, ov = self._offsets[:, 0][None], self._offsets[:, 1][None]
-                    sub = np.stack([base[:, :1] + xu * ou + xv * ov, base[:, 1:] + yu * ou + yv * ov], axis=-1)
+                    lens = self._lens[:, ys + y0, xs + x0]  # (6, N): ideal x, y and their derivatives
+                    sub[..., 0] = lens[0] + lens[2] * ou + lens[3] * ov
+                    sub[..., 1] = lens[1] + lens[4] * ou + lens[5] * ov
                 else:
-                    sub = (np.column_stack([xs + x0, ys + y0]).astype(np.float32)[:, None, :] + self._offsets[None])
-                tc = cv2.perspectiveTransform(np.ascontiguousarray(sub), Hinv)
-                vals = cv2.remap(tex, tc[..., 0], tc[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                 borderValue=bg)
-                coarse[ys, xs] = vals @ self._weights
+                    sub[..., 0] = (xs + x0).astype(np.float32) + ou
+                    sub[..., 1] = (ys + y0).astype(np.float32) + ov
+                tc = cv2.perspectiveTransform(sub, Hinv)
+                vals = cv2.remap(tex, tc, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+                coarse[ys, xs] = self._weights @ vals
             return coarse
         # The target's plane passes behind the camera: per-subpixel rays, those meeting it behind see background.
         big = (size[0] * s, size[1] * s)
@@ -253,16 +287,15 @@ class Renderer:
         return [_se3_exp(oMc, twist, T * ((i + 0.5) / n - 0.5)) for i in range(n)]
 
     # --- images -----------------------------------------------------------------------------------
-    def render_float(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> np.ndarray:
-        """The noiseless image (float32 grey levels, H×W): pattern, lens, motion and defocus blur."""
+    def _render_region(self, oMc: pin.SE3, twist: np.ndarray | None
+                       ) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+        """The region the pattern covers and its noiseless image there (motion and defocus blur included)."""
         poses = self.exposure_poses(oMc, twist)
         regions = [r for r in (self._region(p) for p in poses) if r is not None]
-        img = self._background.copy()
         if not regions:
-            return img
+            return None
         roi = (min(r[0] for r in regions), min(r[1] for r in regions),
                max(r[2] for r in regions), max(r[3] for r in regions))
-        x0, y0, x1, y1 = roi
         acc = self._draw(poses[0], roi)
         for p in poses[1:]:
             acc += self._draw(p, roi)
@@ -270,7 +303,15 @@ class Renderer:
             acc *= 1.0 / len(poses)
         if self.settings.blur_px > 0.0:
             acc = cv2.GaussianBlur(acc, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE)
-        img[y0:y1, x0:x1] = acc
+        return roi, acc
+
+    def render_float(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> np.ndarray:
+        """The noiseless image (float32 grey levels, H×W): pattern, lens, motion and defocus blur."""
+        img = self._background.copy()
+        drawn = self._render_region(oMc, twist)
+        if drawn is not None:
+            (x0, y0, x1, y1), acc = drawn
+            img[y0:y1, x0:x1] = acc
         return img
 
     def finish(self, image: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -287,8 +328,27 @@ class Renderer:
 
     def render(self, oMc: pin.SE3, twist: np.ndarray | None = None,
                rng: np.random.Generator | None = None) -> np.ndarray:
-        """The 8-bit grey image (H×W uint8) the true camera takes at pose ``oMc`` moving with ``twist``."""
-        return self.finish(self.render_float(oMc, twist), rng)
+        """The 8-bit grey image (H×W uint8) the true camera takes at pose ``oMc`` moving with ``twist``.
+
+        Same as ``finish(render_float(...))``, without building the noiseless full frame.
+        """
+        drawn = self._render_region(oMc, twist)
+        sigma = self.settings.image_noise
+        if sigma <= 0.0:
+            out = np.full((self.height, self.width), round(BACKGROUND_LEVEL), np.uint8)
+            if drawn is not None:
+                (x0, y0, x1, y1), acc = drawn
+                out[y0:y1, x0:x1] = cv2.add(acc, 0.0, dtype=cv2.CV_8U)
+            return out
+        gen = rng if rng is not None else np.random.default_rng(self.problem.sim.seed)
+        cv2.setRNGSeed(int(gen.integers(0, 2**31 - 1)))
+        cv2.randn(self._noise, 0.0, sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
+        if drawn is not None:
+            (x0, y0, x1, y1), acc = drawn
+            region = self._noise[y0:y1, x0:x1]
+            region += acc
+            region -= BACKGROUND_LEVEL
+        return cv2.add(self._noise, BACKGROUND_LEVEL, dtype=cv2.CV_8U)
 
     def apply_camera(self, ideal: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Turn an ideal pinhole image rendered elsewhere (the MuJoCo twin's) into this camera's frame.
