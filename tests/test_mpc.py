@@ -151,8 +151,8 @@ def test_solver_failure_stops_the_robot(problems_dir):
     qpsolve.register_backend("failing", lambda warm: Failing())
     try:
         p = load_problem(problems_dir / "bench" / "panda-bench.toml")
-        c = make_controller("mpc", max_failures=3, qp_solver="failing")
-        tr = simulate(p, c, t_max=0.5)
+        c = make_controller("mpc", qp_solver="failing")
+        tr = simulate(p, c, t_max=0.5, max_failures=3)
     finally:
         qpsolve.unregister_backend("failing")
     assert tr.status == "solver_failed"
