@@ -87,7 +87,7 @@ def _peak_ratio(values: np.ndarray, limit: np.ndarray) -> float:
     return float(np.max(np.abs(values[:, finite]) / limit[finite]))
 
 
-def plant_metrics(traj: Trajectory) -> dict[str, float]:
+def plant_metrics(traj: Trajectory) -> dict[str, Any]:
     """The commanded-against-limits and executed-motion keys of DESIGN §4.
 
     Ratios compare the controller's commands with ``problem.actuator_limits``: velocity per

@@ -131,7 +131,7 @@ class Trajectory:
             status=np.array(self.status), metrics=np.array(json.dumps(self.metrics.to_dict())),
             step_info=np.array(json.dumps(self.step_info, default=_json_default)), **self._replay_fields())
 
-    def _replay_fields(self) -> dict[str, np.ndarray]:
+    def _replay_fields(self) -> dict[str, Any]:
         """What ``vservo replay`` needs to rebuild the problem (and so the robot) from the .npz alone."""
         return {"controller": np.array(self.controller), "params": np.array(json.dumps(self.params, default=str)),
                 "problem_name": np.array(self.problem.name),

@@ -29,11 +29,11 @@ def value_adapter(kind: type, choices: tuple | None = None, minimum: float | Non
                   maximum: float | None = None) -> TypeAdapter[Any]:
     """The validator of a value of type ``kind``: finite, in range, or one of ``choices``."""
     if choices is not None:
-        return TypeAdapter(Literal[choices])  # type: ignore[valid-type, arg-type]
+        return TypeAdapter(Literal[choices])  # type: ignore[arg-type]
     if kind is type(None):
-        return TypeAdapter(Any)  # type: ignore[arg-type]
+        return TypeAdapter(Any)
     bounds = Field(ge=minimum, le=maximum, allow_inf_nan=False if kind is float else None)
-    tp: Any = Annotated[kind, Strict(), bounds]  # type: ignore[valid-type]
+    tp: Any = Annotated[kind, Strict(), bounds]
     return TypeAdapter(tp)
 
 

@@ -74,7 +74,7 @@ class Controller(ABC):
                 raise ParameterError(self.name, key, f"unknown parameter (expected one of: {', '.join(spec)})")
         self.params: dict[str, Any] = {k: p.coerce(self.name, k, params.get(k, p.default)) for k, p in spec.items()}
         self.last_info = StepInfo()
-        self.ctx: ServoContext | None = None
+        self._ctx: ServoContext | None = None
         self.last_state: ServoState | None = None
         self.last_command: np.ndarray | None = None
 
@@ -87,11 +87,18 @@ class Controller(ABC):
         """Rows this controller adds to ``vservo bench``: row name -> parameters."""
         return {cls.name: {}}
 
+    @property
+    def ctx(self) -> ServoContext:
+        """The servo context of the problem given to :meth:`reset` (measurements -> ServoState)."""
+        if self._ctx is None:
+            raise RuntimeError(f"controller '{self.name}': call reset(problem) first")
+        return self._ctx
+
     def reset(self, problem: Problem) -> None:
         """Set up for a problem (robot, camera, goal, limits); clears any internal state."""
         self.problem = problem
-        self.ctx = ServoContext(problem)
-        self.robot = self.ctx.robot
+        self._ctx = ServoContext(problem)
+        self.robot = self._ctx.robot
         self.last_info = StepInfo()
         self.last_state = None
         self.last_command = np.zeros(self.robot.nv)
@@ -106,7 +113,7 @@ class Controller(ABC):
         A frame with too few usable features (``InsufficientFeatures``) commands zero velocity and sets
         ``last_info.unusable``; the simulator ends the run after ``sim.max_missing_frames`` such frames.
         """
-        if self.ctx is None:
+        if self._ctx is None:
             raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
         try:
             state = self.ctx.observe(pixels, q, depths)

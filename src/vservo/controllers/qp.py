@@ -142,13 +142,13 @@ class QP(Controller):
         self.G_all = np.zeros((m + 2 * k_box, nv))
         self.h_all = np.zeros(m + 2 * k_box)
         self.G, self.h = self.G_all[:m], self.h_all[:m]
-        names: list[str] = []
+        row_names: list[str] = []
         self.row_views = []
         k = 0
         for c in general:
             sl = slice(k, k + c.n_rows)
             self.row_views.append((c, (self.G_all[sl], self.h_all[sl])))
-            names.extend(c.row_names)
+            row_names.extend(c.row_names)
             k += c.n_rows
         self.box_views = []
         for c in self.boxes:
@@ -158,9 +158,9 @@ class QP(Controller):
             self.G_all[k + n + r, c.index] = -1.0
             full = bool(np.array_equal(c.index, np.arange(nv)))
             self.box_views.append((c, c.index, full, self.h_all[k:k + n], self.h_all[k + n:k + 2 * n]))
-            names.extend(c.row_names)  # [upper..., lower...], as laid out here
+            row_names.extend(c.row_names)  # [upper..., lower...], as laid out here
             k += 2 * n
-        self.row_names = np.array(names, dtype=object)
+        self.row_names = np.array(row_names, dtype=object)
         self._inactive_possible = any(isinstance(c, VisibilityLimit) and math.isfinite(c.activation)
                                       for c in general)
         # Soft rows: constraint j's rows get slack column j, in the constraint's slack unit.
@@ -278,5 +278,6 @@ class QP(Controller):
         if relaxed_solve:
             over = np.flatnonzero(-r[self.m_hard:self.m] > band[self.m_hard:self.m]) + self.m_hard
             relaxed = {self.row_names[i]: float(-r[i]) for i in over}
-            extra["slack"] = {c.name: float(c.slack_unit * s_j) for c, s_j in zip(self.soft, slack, strict=True)}
+            if slack is not None:
+                extra["slack"] = {c.name: float(c.slack_unit * s_j) for c, s_j in zip(self.soft, slack, strict=True)}
         return StepInfo(active=active, relaxed=relaxed, extra=extra)
