@@ -117,7 +117,7 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
             f"{timed}; 'norm.' = ratio to the best controller (1.00 = best). Peak ratios: the largest commanded "
             "velocity (acceleration) component over its limit, above 1 the robot was asked for more than it can "
             "do; saturated steps: the share of steps in which the plant scaled the command down; '—': not "
-            "measured (no limit, or ideal perception).")
+            "measured (no limit); under ideal perception the detection error is the problem's pixel noise.")
     return [
         Table("Summary per controller",
               ["controller", "success", "success rate (%)", "visibility violations", "retreat violations",

@@ -1,13 +1,18 @@
 """Prose shared by the HTML and Markdown reports."""
 
 HOW_TO_READ = (
-    "Every problem was run with every controller in a kinematic closed loop (DESIGN §4 metrics). "
+    "Every problem was run with every controller in a closed loop on the problem's plant (DESIGN §3b: in the "
+    "standard suite the 'clip' actuator under the robot's own velocity and acceleration limits) and its "
+    "perception (§3c), and judged by the metrics of DESIGN §4. "
     "A run succeeds when every feature ends within the problem's tolerance of its goal and no [limits] bound "
     "(image margin, camera retreat, joint limits less the margin) was violated on the way; a run that converged "
     "but violated a bound is listed with status 'converged' and success 'no'. "
     "The summary ranks controllers by success rate and by shifted geometric means of the time to converge and "
     "of the per-step compute time, each divided by the best controller's (1.00 = best, 2.00 = twice as slow). "
-    "The figures of each problem overlay the controllers, one colour each: the feature paths in the image "
+    "Each problem links a 3D replay of every run (the arm, the camera's viewing pyramid, the target and the "
+    "camera's path, with a time slider) and animates the image plane, the controllers side by side. "
+    "The figures of each problem overlay the controllers, each in its own colour and line style: the feature "
+    "paths in the image "
     "(start o, goal x, the grey band is the image margin the features must stay out of), the largest feature "
     "error against time (log scale), the camera's 3D path and its retreat along the optical axis (dashed: the "
     "bound), the camera twist, and for arms each joint against its limits (solid) and the limits less the "
@@ -15,9 +20,10 @@ HOW_TO_READ = (
 )
 
 KNOWN_LIMITATIONS = (
-    "The simulation is kinematic: the commanded velocities are realised exactly, with no dynamics, "
-    "actuator saturation beyond the limits the controllers respect themselves, delay or collision checking "
-    "(the arm may pass through the target or the table).",
+    "The standard suite's plant is kinematic: the command, once the actuator has clipped it to the robot's "
+    "limits, is integrated exactly, with no dynamics or collision checking (the arm may pass through the "
+    "target or the table); the MuJoCo twin (`vservo twin-report`) adds rigid-body dynamics, a lagging "
+    "velocity loop and rendered images.",
     "Step times come from a separate single-process pass after the runs, as `vservo bench` measures them: "
     "every controller of a problem steps through the same states (recorded along an ibvs run), in turns, "
     "three times, timed in CPU time (a step is not charged the wait for a core of a busy machine); the "
