@@ -33,6 +33,8 @@ class VisibilityLimit(RowConstraint):
     ``>= margin`` (``left``), and likewise ``bottom``/``top`` with fy and the height.
     ``activation_px``: a feature farther than this from every border gets its rows relaxed to a
     large finite bound (``INACTIVE``), which keeps the row count, and the solver's sparsity, fixed.
+    A feature missing from the frame (not in ``state.index``) gets inactive rows the same way: the
+    rows of the m usable features are built from their measurements, in their own slots.
     """
 
     name = "visibility"
@@ -75,6 +77,8 @@ class VisibilityLimit(RowConstraint):
         G, h = out if out is not None else (np.empty((2 * m, self.nv)), np.empty(2 * m))
         if self._dt != dt:
             self._dt, self._dtscale = dt, (dt * self._scale)[:, None]
+        if state.index.size != self.n:
+            return self._partial_rows(state, G, h)
         np.multiply(self._dtscale, image_jacobian(state), out=G[:m])  # pixel motion over the step per unit u
         np.negative(G[:m], out=G[m:])
         uv = state.pixels.reshape(-1)
@@ -89,6 +93,33 @@ class VisibilityLimit(RowConstraint):
             h *= self.gain
         if far2 is not None:
             h[far2] = self.INACTIVE
+        return G, h
+
+    def _partial_rows(self, state: ServoState, G: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of a frame with missing features: the usable features' rows as in ``rows``, in their own
+        slots; a missing feature's rows are inactive (zero, ``INACTIVE``), so the row count stays fixed."""
+        m = 2 * self.n
+        r = (2 * state.index[:, None] + np.arange(2)).ravel()  # this half's rows of the usable features
+        G.fill(0.0)
+        h.fill(self.INACTIVE)
+        g = self._dtscale[r] * image_jacobian(state)
+        G[r] = g
+        G[m + r] = -g
+        uv = state.pixels.reshape(-1)
+        hi = self._hi[r] - uv
+        lo = uv - self._lo[r]
+        far2 = None
+        if self.activation != np.inf:
+            far = np.minimum(hi, lo).reshape(-1, 2).min(axis=1) > self.activation - self.margin
+            far2 = np.repeat(far, 2)
+        if self.gain != 1.0:
+            hi *= self.gain
+            lo *= self.gain
+        if far2 is not None:
+            hi[far2] = self.INACTIVE
+            lo[far2] = self.INACTIVE
+        h[r] = hi
+        h[m + r] = lo
         return G, h
 
     @property
@@ -108,7 +139,8 @@ class RetreatLimit(RowConstraint):
 
     ``reference`` = max(mean start depth, mean goal depth) of the problem. Row (m):
     ``dt·mean_i(a_i)·J u <= reference + retreat_max − mean Z`` with
-    ``a_i = (0, 0, −1, −Z_i y_i, Z_i x_i, 0)`` (``Ż_i = a_i·ξ``).
+    ``a_i = (0, 0, −1, −Z_i y_i, Z_i x_i, 0)`` (``Ż_i = a_i·ξ``). The means run over the usable
+    features of the frame (``state.depth``, ``state.xy``: all of them unless some are missing).
     """
 
     name = "retreat"

@@ -29,6 +29,11 @@ bound with a nonzero multiplier, where the backend gives duals.
 
 Per step: the matrices are filled in place (each constraint writes its rows into views of one
 stacked G, h), so the work is a handful of small numpy operations plus the backend's solve.
+
+Missing features (DESIGN §3c): the step's state holds the m usable features; the image jacobian and
+error are over those, the visibility rows of a missing feature are inactive (zero, a large bound:
+the row count, and so the solver's sparsity, never changes) and the retreat row averages the usable
+features' depths. A frame with every feature takes the unchanged fast path.
 """
 
 from __future__ import annotations
@@ -231,8 +236,9 @@ class QP(Controller):
         # First-order backends (OSQP) meet the box only to their tolerance: project onto it, so the hard
         # joint and twist bounds hold exactly whatever the backend (a change of the order of that tolerance).
         np.clip(u, lb, ub, out=u)
+        partial = state.index.size != self.ctx.n  # missing features: their visibility rows are inactive
         self.last_info = self._info(u, relaxed_solve, x[self.nv:] if relaxed_solve else None,
-                                    None if relaxed_solve else sol)
+                                    None if relaxed_solve else sol, partial)
         return u
 
     def _soft_problem(self, hard: QPProblem) -> QPProblem:
@@ -247,8 +253,8 @@ class QP(Controller):
         self.last_info = StepInfo(failed=True, message=message)
         return np.zeros(self.nv)
 
-    def _info(self, u: np.ndarray, relaxed_solve: bool, slack: np.ndarray | None, sol: QPSolution | None
-              ) -> StepInfo:
+    def _info(self, u: np.ndarray, relaxed_solve: bool, slack: np.ndarray | None, sol: QPSolution | None,
+              partial: bool = False) -> StepInfo:
         """Active rows and, after a relaxed solve, the exceeded soft rows.
 
         A row is active when its bound is met within active_tol and, where the backend gives duals, its
@@ -270,7 +276,7 @@ class QP(Controller):
                 dual[k + n:k + 2 * n] = box[idx] < 0
                 k += 2 * n
             mask &= dual
-        if self._inactive_possible:
+        if self._inactive_possible or partial:
             mask &= h < 0.5 * VisibilityLimit.INACTIVE
         active = self.row_names[mask].tolist() if mask.any() else []
         relaxed: dict[str, float] = {}
