@@ -56,3 +56,25 @@ def test_bench_horizons_prints_the_scaling_table(capsys: pytest.CaptureFixture[s
                                   ["--horizons", "0"]])
 def test_bad_bench_arguments_exit_2(args: list[str]) -> None:
     assert main(["bench", "--steps", "2", "--controllers", "ibvs", *args]) == 2
+
+
+def test_bench_perception_rows_appear_next_to_the_controller_rows(capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("cv2")
+    assert main(["bench", "--steps", "4", "--controllers", "ibvs", "--perception", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out["controllers"]) == {"ibvs"} and out["controllers"]["ibvs"]["steps"] == 4  # shape unchanged
+    rows = out["perception"]
+    assert [r["detector"] for r in rows] == ["aruco", "corners", "dots"]
+    for r in rows:
+        assert r["image"] == "640x480" and r["frames"] == 4
+        for part in ("render", "detect", "total"):
+            assert 0 < r[part]["median_us"] <= r[part]["p99_us"]
+        assert r["total"]["median_us"] >= r["render"]["median_us"]
+    assert main(["bench", "--steps", "4", "--controllers", "ibvs", "--perception"]) == 0
+    text = capsys.readouterr().out
+    assert "perception on rotz-90-rendered" in text and "640x480" in text and "aruco" in text
+
+
+def test_bench_without_perception_has_no_perception_rows(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "--steps", "3", "--controllers", "ibvs", "--json"]) == 0
+    assert "perception" not in json.loads(capsys.readouterr().out)

@@ -155,8 +155,34 @@ def run_horizons(problem_path: str | Path, horizons: list[int], steps: int = 300
             "interleaved": True, "params": params or {}, "horizons": horizons, "controllers": timed}
 
 
+def add_perception_rows(result: dict[str, Any], frames: int = 300) -> dict[str, Any]:
+    """Add ``result["perception"]``: render and detect times per detector (aruco, corners, dots) at
+    640×480 (``vservo.perception.bench.perception_rows`` on its default problem), ``frames`` frames each.
+
+    The controller rows are left as they are; needs OpenCV (ImportError otherwise).
+    """
+    from .perception.bench import perception_rows
+
+    result["perception"] = perception_rows(frames=frames)
+    return result
+
+
+def format_perception(rows: list[dict[str, Any]]) -> str:
+    """The perception rows as a text table (median and p99 of render, detect and their sum, in us)."""
+    problem = rows[0]["problem"] if rows else "?"
+    lines = [f"perception on {problem} (frames per row: {rows[0]['frames'] if rows else 0})",
+             f"{'detector':<12}{'image':>10}{'render us':>12}{'detect us':>12}{'total us':>12}{'p99 us':>12}"
+             f"{'missing':>9}"]
+    for r in rows:
+        lines.append(f"{r['detector']:<12}{r['image']:>10}{r['render']['median_us']:>12.1f}"
+                     f"{r['detect']['median_us']:>12.1f}{r['total']['median_us']:>12.1f}"
+                     f"{r['total']['p99_us']:>12.1f}{r['frames_missing']:>9d}")
+    return "\n".join(lines)
+
+
 def format_table(result: dict[str, Any]) -> str:
-    """The bench result as a text table (with the ratio to the first horizon for a ``--horizons`` run)."""
+    """The bench result as a text table (with the ratio to the first horizon for a ``--horizons`` run, and
+    the perception table after it when the result has ``perception`` rows)."""
     scaling = "horizons" in result
     head = f"{'controller':<22}{'median us':>12}{'p99 us':>12}{'x ibvs':>10}"
     if scaling:
@@ -170,4 +196,6 @@ def format_table(result: dict[str, Any]) -> str:
         if scaling and "ratio_to_first_horizon" in r:
             line += f"{r['ratio_to_first_horizon']:>10.2f}"
         lines.append(line)
+    if "perception" in result:
+        lines += ["", format_perception(result["perception"])]
     return "\n".join(lines)

@@ -142,7 +142,20 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from .problem import load_problem
 
         load_problem(args.problem)  # a bad file: exit 2 naming it, before the bench starts
-    from .bench import DEFAULT_BENCH_PROBLEM, format_table, parse_bench_params, run_bench, run_horizons
+    if args.perception:
+        try:
+            import vservo.perception.bench  # noqa: F401 (checked before any state is recorded)
+        except ImportError as exc:
+            raise UsageError("--perception", f"needs vservo.perception and OpenCV (pip install opencv-python): "
+                                             f"{exc}") from None
+    from .bench import (
+        DEFAULT_BENCH_PROBLEM,
+        add_perception_rows,
+        format_table,
+        parse_bench_params,
+        run_bench,
+        run_horizons,
+    )
 
     params = parse_bench_params([parse_param(p) for p in args.param or []])
     problem = args.problem or DEFAULT_BENCH_PROBLEM
@@ -156,6 +169,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = run_horizons(problem, horizons, steps=args.steps, only=only, repeat=args.repeat, params=params)
     else:
         result = run_bench(problem, steps=args.steps, only=only, repeat=args.repeat, params=params)
+    if args.perception:
+        add_perception_rows(result, frames=args.steps)
     print(dumps(result, indent=1) if args.json else format_table(result))
     return 0
 
@@ -202,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", "-p", action="append", metavar="CONTROLLER.KEY=VALUE",
                    help="a parameter for every row of that controller, e.g. mpc.horizon=20 (repeatable)")
     p.add_argument("--horizons", metavar="N,N,...", help="the mpc rows at each horizon: the scaling table")
+    p.add_argument("--perception", action="store_true",
+                   help="also time rendered perception (render + detect at 640x480 per detector, --steps frames)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
 
