@@ -65,10 +65,6 @@ class PinholeCamera:
         """Pixels (n, 2) -> normalised (n, 2)."""
         return (np.asarray(uv, dtype=float) - self._c) * self._inv_f
 
-    def px_per_unit(self) -> np.ndarray:
-        """Scale (fx, fy) from normalised units to pixels, per image axis."""
-        return np.array([self.fx, self.fy])
-
     def transform(self, oMc: pin.SE3, points_o: np.ndarray) -> np.ndarray:
         """World points (n, 3) -> camera frame (n, 3)."""
         R, p = oMc.rotation, oMc.translation

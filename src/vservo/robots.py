@@ -231,9 +231,6 @@ class ArmCamera(Robot):
                 labels[m.idx_vs[j] + k] = m.names[j] if m.nvs[j] == 1 else f"{m.names[j]}.{k}"
         return labels
 
-    def frame_names(self) -> list[str]:
-        return [f.name for f in self.model.frames if f.name != CAMERA_FRAME_NAME]
-
 
 def _reduce(model: pin.Model, locked: list[str], q_ref: np.ndarray) -> pin.Model:
     if not locked:
