@@ -44,3 +44,15 @@ def compile_cache(directory: Path) -> Iterator[None]:
     finally:
         mp.undo()
         mpc_codegen.clear_memory_cache()
+
+
+@pytest.fixture(scope="session")
+def chromium_available() -> str:
+    """The headless Chromium of the browser tests (Debian's package), or skip."""
+    from test_browser import _chromium
+
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("Chromium is not installed (apt-get install chromium): the browser test needs /usr/bin/chromium")
+    pytest.importorskip("websocket", reason="websocket-client is not installed (pip install -e '.[test]')")
+    return exe

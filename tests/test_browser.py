@@ -23,6 +23,22 @@ FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-background-ne
          "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-dev-shm-usage")
 
 
+def page_problems(events: list[dict]) -> tuple[list[str], list[str]]:
+    """(console errors, exceptions and error logs; URLs requested) from a page's DevTools events."""
+    errors, requests = [], []
+    for ev in events:
+        m, p = ev.get("method"), ev.get("params", {})
+        if m == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
+            errors.append(f"console.{p['type']}: {p.get('args')}")
+        elif m == "Runtime.exceptionThrown":
+            errors.append(f"exception: {p.get('exceptionDetails', {}).get('text')}")
+        elif m == "Log.entryAdded" and p.get("entry", {}).get("level") == "error":
+            errors.append(f"log: {p['entry'].get('text')} {p['entry'].get('url', '')}")
+        elif m == "Network.requestWillBeSent":
+            requests.append(p["request"]["url"])
+    return errors, requests
+
+
 def _chromium() -> str | None:
     for path in CHROMIUM_CANDIDATES:
         if Path(path).is_file():
@@ -129,15 +145,7 @@ def open_in_chromium(html: Path, screenshot: Path) -> dict:
         title = dt.call("Runtime.evaluate", expression="document.title", returnByValue=True)["result"]["value"]
         shot = dt.call("Page.captureScreenshot", format="png")
         screenshot.write_bytes(base64.b64decode(shot["data"]))
-        errors = []
-        for ev in dt.events:
-            m, p = ev.get("method"), ev.get("params", {})
-            if m == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
-                errors.append(f"console.{p['type']}: {p.get('args')}")
-            elif m == "Runtime.exceptionThrown":
-                errors.append(f"exception: {p.get('exceptionDetails', {}).get('text')}")
-            elif m == "Log.entryAdded" and p.get("entry", {}).get("level") == "error":
-                errors.append(f"log: {p['entry'].get('text')} {p['entry'].get('url', '')}")
+        errors, _ = page_problems(dt.events)
         dt.close()
         return {"images": images, "errors": errors, "title": title}
     finally:
@@ -147,14 +155,6 @@ def open_in_chromium(html: Path, screenshot: Path) -> dict:
         except subprocess.TimeoutExpired:
             proc.kill()
 
-
-@pytest.fixture(scope="module")
-def chromium_available() -> str:
-    exe = _chromium()
-    if exe is None:
-        pytest.skip("Chromium is not installed (apt-get install chromium): the browser test needs /usr/bin/chromium")
-    pytest.importorskip("websocket", reason="websocket-client is not installed (pip install -e '.[test]')")
-    return exe
 
 
 @pytest.fixture(scope="session")

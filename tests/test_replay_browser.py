@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import vservo
-from test_browser import DevTools, _chromium, _page_ws, _start_chromium
+from test_browser import DevTools, _chromium, _page_ws, _start_chromium, page_problems
 from vservo.cli import main
 from vservo.replay import write_replay
 
@@ -55,17 +55,7 @@ def open_replay(html: Path, screenshot: Path, frame: int | None = None) -> dict:
         dt.drain(0.3)
         shot = dt.call("Page.captureScreenshot", format="png")
         screenshot.write_bytes(base64.b64decode(shot["data"]))
-        errors, requests = [], []
-        for ev in dt.events:
-            m, p = ev.get("method"), ev.get("params", {})
-            if m == "Runtime.consoleAPICalled" and p.get("type") in ("error", "assert"):
-                errors.append(f"console.{p['type']}: {p.get('args')}")
-            elif m == "Runtime.exceptionThrown":
-                errors.append(f"exception: {p.get('exceptionDetails', {})}")
-            elif m == "Log.entryAdded" and p.get("entry", {}).get("level") == "error":
-                errors.append(f"log: {p['entry'].get('text')}")
-            elif m == "Network.requestWillBeSent":
-                requests.append(p["request"]["url"])
+        errors, requests = page_problems(dt.events)
         dt.close()
         return {"state": state, "errors": errors, "requests": requests}
     finally:
@@ -76,14 +66,6 @@ def open_replay(html: Path, screenshot: Path, frame: int | None = None) -> dict:
             proc.kill()
         shutil.rmtree(profile, ignore_errors=True)
 
-
-@pytest.fixture(scope="module")
-def chromium_available() -> str:
-    exe = _chromium()
-    if exe is None:
-        pytest.skip("Chromium is not installed (apt-get install chromium): the browser test needs /usr/bin/chromium")
-    pytest.importorskip("websocket", reason="websocket-client is not installed (pip install -e '.[test]')")
-    return exe
 
 
 @pytest.mark.slow

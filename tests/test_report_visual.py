@@ -21,14 +21,6 @@ ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ROOT / "reports" / "standard"
 
 
-@pytest.fixture(scope="module")
-def chromium_available() -> str:
-    exe = _chromium()
-    if exe is None:
-        pytest.skip("Chromium is not installed (apt-get install chromium): the browser test needs /usr/bin/chromium")
-    pytest.importorskip("websocket", reason="websocket-client is not installed (pip install -e '.[test]')")
-    return exe
-
 
 @pytest.fixture(scope="session")
 def report(tmp_path_factory) -> dict:
