@@ -17,7 +17,9 @@ the configuration that stage reaches (``q_k = q_{k-1} + dt·u_k``), CasADi colum
 the stage's predicted quantities: ``"xy"`` (2n, 1) normalised features stacked (x0, y0, x1, …) as
 in ``ServoState.e``; ``"depth"`` (n, 1) point depths; ``"u_prev"`` (nv, 1) the velocity of the
 stage before (for the first stage: the command last sent); ``"dt"`` the stage length (s, default
-``sim.dt``). A constraint reads only the keys it needs (``reads``). ``expr_names`` names g's entries.
+``sim.dt``); ``pred[stage_param_key]`` (``n_stage_params``, 1) parameters the constraint takes per
+stage, when a controller gives them. A constraint reads only the keys it needs (``reads``).
+``expr_names`` names g's entries.
 
 Stateful constraints (the acceleration limit) learn the command sent the period before through
 ``set_previous(u)``; a controller calls it on every constraint before building a step's rows.
@@ -66,7 +68,16 @@ class Constraint(ABC):
     #: part of the default set of ``constraints_for`` (False: asked for by name, e.g. needs ``u_prev``)
     default: ClassVar[bool] = True
 
+    #: the key of ``pred`` under which an MPC may give this constraint parameters of its own per stage
+    #: (``n_stage_params`` of them; the joint-position limit's recovery bounds); None: it takes none
+    stage_param_key: ClassVar[str | None] = None
+
     nv: int
+
+    @property
+    def n_stage_params(self) -> int:
+        """Length of ``pred[stage_param_key]`` (0: none)."""
+        return 0
 
     @classmethod
     @abstractmethod

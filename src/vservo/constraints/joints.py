@@ -42,8 +42,33 @@ class JointPositionLimit(BoxConstraint):
 
     MPC form (the same meaning at gain 1, stage by stage): ``q_k <= upper`` or ``u_k <= −recovery·v``
     (and the mirror for the lower bound), written ``fmin((q_k − upper)/dt, u_k + recovery·v) <= 0``:
-    a stage may end beyond the margin only while it comes back at the recovery rate.
+    a stage may end beyond the margin only while it comes back at the recovery rate. A controller
+    that bounds the change of its commands gives each stage its own recovery bounds instead
+    (``pred["recovery"]``, (2k,): the ceilings of u on the upper side, then the floors on the lower
+    side; :meth:`recovery_bounds`), so that the return never asks for more than the acceleration
+    limits allow from the commands last sent.
     """
+
+    stage_param_key: ClassVar[str | None] = "recovery"
+
+    @property
+    def n_stage_params(self) -> int:
+        return 2 * int(self.index.size)
+
+    @property
+    def recovery_rate(self) -> np.ndarray:
+        """The rate (k,) at which a joint beyond its margin comes back: ``recovery`` × its velocity limit."""
+        return self._recovery_rate.copy()
+
+    def recovery_bounds(self, down: np.ndarray | None = None, up: np.ndarray | None = None) -> np.ndarray:
+        """Per stage (N, 2k) the MPC form's ``pred["recovery"]``: on the upper side ``max(−recovery·v, down)``,
+        on the lower side ``min(recovery·v, up)``, with ``down`` / ``up`` (N, nv) a feasible sequence of
+        commands, the most recovering the acceleration (and jerk) rows allow; None: the plain recovery rate."""
+        rate = np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG)
+        ceil = -rate if down is None else np.maximum(-rate, np.asarray(down, dtype=float)[:, self.index])
+        floor = rate if up is None else np.minimum(rate, np.asarray(up, dtype=float)[:, self.index])
+        ceil, floor = np.atleast_2d(ceil), np.atleast_2d(floor)
+        return np.hstack([ceil, floor])
 
     name = "joint_position"
 
@@ -137,14 +162,18 @@ class JointPositionLimit(BoxConstraint):
         k = self.index.size
         q = q_k[self.iq.tolist()]
         u = u_k[self.index.tolist()]
-        rate = cs.DM(np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG))
+        if "recovery" in pred:  # the stage's own recovery bounds (recovery_bounds)
+            ceil, floor = pred["recovery"][:k], pred["recovery"][k:]
+        else:
+            rate = cs.DM(np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG))
+            ceil, floor = -rate, rate
         # Both sides in rad/s: the position excess per stage length. Which side is the smaller one depends
         # only on where the stage starts (q_k - dt u_k), so a linearisation (the MPC's SQP) keeps the side
         # that is feasible: the position bound within recovery·dt of the margin, the recovery rate beyond.
         dt = float(pred.get("dt", self.dt))
         inv_dt = 1.0 / dt if dt > 0 else 1.0
-        upper = cs.fmin((q - cs.DM(self.upper)) * inv_dt, u + rate)  # <= 0: inside, or coming back down
-        lower = cs.fmax((q - cs.DM(self.lower)) * inv_dt, u - rate)  # >= 0: inside, or coming back up
+        upper = cs.fmin((q - cs.DM(self.upper)) * inv_dt, u - ceil)  # <= 0: inside, or coming back down
+        lower = cs.fmax((q - cs.DM(self.lower)) * inv_dt, u - floor)  # >= 0: inside, or coming back up
         return (cs.vertcat(upper, lower), np.concatenate([np.full(k, -np.inf), np.zeros(k)]),
                 np.concatenate([np.zeros(k), np.full(k, np.inf)]))
 

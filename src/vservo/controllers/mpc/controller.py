@@ -11,6 +11,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ...constraints import constraints_for, image_jacobian
+from ...constraints.joints import JointPositionLimit
 from ...errors import ParameterError
 from ...qpsolve import UnknownBackend, make_backend
 from ...robots import Robot
@@ -107,6 +108,11 @@ class MPC(Controller):
         limits = self.problem.actuator_limits
         self.rates = InputRates(p["horizon"], nv, self.dt, self.Tp, limits.acceleration, limits.jerk,
                                 _velocity_labels(self.robot))
+        #: per component, the rate a joint beyond its margin comes back at (inf: no such joint)
+        self.recovery_level = np.full(nv, np.inf)
+        for c in rows.stage_cons:
+            if isinstance(c, JointPositionLimit):
+                self.recovery_level[c.index] = np.minimum(self.recovery_level[c.index], c.recovery_rate)
         self.latency = int(self.problem.plant.latency_steps) if p["latency_compensation"] else 0
         #: the commands sent, newest last: the delay's (latency compensation) and the two the rate rows need
         self.sent: deque[np.ndarray] = deque([np.zeros(nv)] * max(self.latency, 2), maxlen=max(self.latency, 2))
@@ -129,7 +135,17 @@ class MPC(Controller):
         (needs ``solver = "sqp"``, whose compiled per-stage functions it calls)."""
         if not isinstance(self.optimizer, SqpSolver):
             raise ParameterError(self.name, "solver", "predict() needs solver='sqp'")
-        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(state, self.history()))
+        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(state, self.history(),
+                                                                                 self.stage_params()))
+
+    def stage_params(self) -> np.ndarray | None:
+        """The constraints' stage parameters (N, nc) of this step (``StageRows.stage_values``): a joint beyond
+        its margin is asked to come back no faster than the rate rows allow from the commands sent (the
+        most recovering sequence of :meth:`InputRates.extremes`); None: their defaults."""
+        if not (self.rates.rows and self.model.rows.nc):
+            return None
+        down, up = self.rates.extremes(self.sent[-1], self.sent[-2], self.recovery_level)
+        return self.model.rows.stage_values(self.params["horizon"], down, up)
 
     def history(self) -> np.ndarray:
         """The commands sent over the latency (latency_steps, nv), oldest first: they move the robot
@@ -175,7 +191,7 @@ class MPC(Controller):
         nv = self.robot.nv
         try:
             self._shift()
-            P = self.model.params(state, self.history())
+            P = self.model.params(state, self.history(), self.stage_params())
             ref = self.reference(self.model.features(P))
             weights = self.weights(state)
             rate_bounds = self.rates.bounds(self.sent[-1], self.sent[-2]) if self.rates.rows else None

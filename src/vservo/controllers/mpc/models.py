@@ -27,6 +27,7 @@ import pinocchio as pin
 
 from ...casadi_kinematics import camera_pose_expr, project_points, se3_exp
 from ...constraints import Constraint, image_jacobian
+from ...constraints.joints import JointPositionLimit
 from ...errors import ParameterError
 from ...mpc_codegen import BufferedCall, CompiledFunction, load_or_compile, structure_key
 from ...robots import ArmCamera, Robot
@@ -68,10 +69,18 @@ class StageRows:
         self.ub_u = np.full(self.nv, BIG)
         q, u = cs.SX.sym("q", self.nq), cs.SX.sym("u", self.nv)
         xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
+        # Parameters per stage of the constraints that take some (stage_param_key), stacked.
+        self.nc = sum(c.n_stage_params for c in constraints if c.stage_param_key is not None)
+        c_sym = cs.SX.sym("c", self.nc)
         names: list[str] = []
         lo_all, hi_all, soft_of, unit = [], [], [], []
+        self._c_slices: dict[int, slice] = {}
+        used = 0
         for c in constraints:
-            g, lo, hi = c.expr(q, u, {"xy": xy, "depth": Z})
+            if c.stage_param_key is not None and c.n_stage_params:
+                self._c_slices[id(c)] = slice(used, used + c.n_stage_params)
+                used += c.n_stage_params
+            g, lo, hi = c.expr(q, u, self._pred(c, xy, Z, c_sym))
             if c.is_box and not cs.depends_on(g, cs.vertcat(q, xy, Z)):
                 idx = np.asarray(c.index, dtype=int)
                 self.lb_u[idx] = np.maximum(self.lb_u[idx], lo)
@@ -99,10 +108,32 @@ class StageRows:
         self.slack_col = np.array([soft_index.get(j, -1) for j in soft_of], dtype=int)
         self._tiled: tuple[Any, ...] | None = None  # active(): the bounds' bands and names over N stages
 
-    def stage(self, q: cs.SX, u: cs.SX, xy: cs.SX, Z: cs.SX) -> cs.SX:
-        """Stacked stage rows g_k (m, 1) of every stage constraint."""
-        gs = [c.expr(q, u, {"xy": xy, "depth": Z})[0] for c in self.stage_cons]
+    def _pred(self, c: Constraint, xy: cs.SX, Z: cs.SX, c_sym: cs.SX) -> dict[str, Any]:
+        """What constraint c's ``expr`` gets as ``pred``: the features, the depths, and its stage parameters."""
+        pred: dict[str, Any] = {"xy": xy, "depth": Z}
+        sl = self._c_slices.get(id(c))
+        if sl is not None and c.stage_param_key is not None:
+            pred[c.stage_param_key] = c_sym[sl]
+        return pred
+
+    def stage(self, q: cs.SX, u: cs.SX, xy: cs.SX, Z: cs.SX, c: cs.SX) -> cs.SX:
+        """Stacked stage rows g_k (m, 1) of every stage constraint; c (nc, 1): the stage parameters."""
+        gs = [con.expr(q, u, self._pred(con, xy, Z, c))[0] for con in self.stage_cons]
         return cs.vertcat(*gs) if gs else cs.SX(0, 1)
+
+    def stage_values(self, N: int, down: np.ndarray | None = None, up: np.ndarray | None = None) -> np.ndarray:
+        """The stage parameters (N, nc) of one step: the joint-position limit's recovery bounds, from ``down`` and
+        ``up`` (N, nv), the most recovering command sequences the rate rows allow (None: the plain recovery
+        rate; :meth:`~vservo.constraints.joints.JointPositionLimit.recovery_bounds`)."""
+        out = np.zeros((N, self.nc))
+        for c in self.stage_cons:
+            sl = self._c_slices.get(id(c))
+            if sl is None:
+                continue
+            if not isinstance(c, JointPositionLimit):
+                raise TypeError(f"StageRows: no stage parameters known for constraint '{c.name}'")
+            out[:, sl] = np.broadcast_to(c.recovery_bounds(down, up), (N, sl.stop - sl.start))
+        return np.clip(out, -BIG, BIG)
 
     def active(self, N: int, g_lin: np.ndarray, Uf: np.ndarray, tol: float,
                duals: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:
@@ -155,12 +186,34 @@ class PredictionModel(ABC):
 
     @property
     @abstractmethod
+    def n_model_params(self) -> int:
+        """Length of :meth:`model_params` (the head of :meth:`params`)."""
+
+    @property
     def n_params(self) -> int:
-        """Length of :meth:`params`."""
+        """Length of :meth:`params`: the model's own, then the stage parameters (N, nc) stage by stage."""
+        return self.n_model_params + self.N * self.rows.nc
+
+    def params(self, state: ServoState, history: np.ndarray | None = None, stage: np.ndarray | None = None
+               ) -> np.ndarray:
+        """The numeric parameter vector of this step: :meth:`model_params`, then the constraints' stage
+        parameters ``stage`` (N, nc) (None: :meth:`StageRows.stage_values` without the rate rows)."""
+        C = self.rows.stage_values(self.N) if stage is None else np.asarray(stage, dtype=float)
+        if C.shape != (self.N, self.rows.nc):
+            raise ValueError(f"stage parameters: expected shape {(self.N, self.rows.nc)}, got {C.shape}")
+        return np.concatenate([self.model_params(state, history), C.ravel()])
+
+    def stage_params(self, P: np.ndarray) -> np.ndarray:
+        """The stage parameters (N, nc) of a parameter vector."""
+        return P[self.n_model_params:].reshape(self.N, self.rows.nc)
+
+    def _stage_params_mx(self, P: cs.MX) -> cs.MX:
+        """The stage parameters (nc, N) of a symbolic parameter vector, one column per stage."""
+        return cs.reshape(P[self.n_model_params:], self.rows.nc, self.N)
 
     @abstractmethod
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
-        """The numeric parameter vector of this step.
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+        """The model's numeric parameters of this step.
 
         ``history`` (d, nv): the commands sent since the image of ``state`` was taken, oldest first, each
         held for one control period ``dt`` (latency compensation: the prediction starts from the robot's
@@ -220,10 +273,10 @@ class ArmGlobal(PredictionModel):
     kind = "global"
 
     @property
-    def n_params(self) -> int:
+    def n_model_params(self) -> int:
         return self.nq + 3 * self.n
 
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])  # (n, 3) in the camera frame
         oMc = state.oMc
         if history is not None and history.size:  # the camera where the image was taken
@@ -233,7 +286,7 @@ class ArmGlobal(PredictionModel):
 
     def features(self, P: np.ndarray) -> np.ndarray:
         oMc = self.robot.camera_pose(P[:self.nq])
-        Pc = (P[self.nq:].reshape(self.n, 3) - oMc.translation) @ oMc.rotation
+        Pc = (P[self.nq:self.n_model_params].reshape(self.n, 3) - oMc.translation) @ oMc.rotation
         return (Pc[:, :2] / Pc[:, 2:3]).ravel()
 
     def observe(self, q: cs.SX, Pw: cs.SX) -> tuple[cs.SX, cs.SX]:
@@ -249,17 +302,19 @@ class ArmGlobal(PredictionModel):
         # u_{k-1} of one stage suffice; the map evaluates all stages in one call, numpy condenses.
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = self.observe(q, Pw)
-        g = self.rows.stage(q, u, xy, Z)
-        base = cs.Function("mpc_stage", [q, u, Pw], [xy, g])
+        g = self.rows.stage(q, u, xy, Z, c)
+        base = cs.Function("mpc_stage", [q, u, Pw, c], [xy, g])
         key = structure_key({**self.structure_parts(), "form": "stage", "f": base.serialize()})
 
         def builder() -> cs.Function:
             outs = [xy, g, cs.jacobian(xy, q), cs.jacobian(g, q), cs.jacobian(g, u)]
-            f = cs.Function("mpc_stage_jac", [q, u, Pw], [cs.densify(o) for o in outs])
+            f = cs.Function("mpc_stage_jac", [q, u, Pw, c], [cs.densify(o) for o in outs])
             fm = f.map(N, "serial")
             Q, Us, Pm = cs.MX.sym("Q", nq, N), cs.MX.sym("U", nv, N), cs.MX.sym("Pw", 3 * n)
-            return cs.Function("mpc_stage_map", [Q, Us, Pm], fm(Q, Us, cs.repmat(Pm, 1, N)))
+            Cs = cs.MX.sym("C", self.rows.nc, N)
+            return cs.Function("mpc_stage_map", [Q, Us, Pm, Cs], fm(Q, Us, cs.repmat(Pm, 1, N), Cs))
 
         self.compiled = load_or_compile("mpc_stage_map", key, builder, compile=compile)
         return self.compiled
@@ -267,7 +322,7 @@ class ArmGlobal(PredictionModel):
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nq, nv, m = self.n, self.N, self.nq, self.nv, self.m
         Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
-        out = self._call(Q, U, P[nq:])
+        out = self._call(Q, U, P[nq:self.n_model_params], self.stage_params(P))
         xy = out[0]  # (N, 2n)
         g = out[1].reshape(-1)  # (N m,)
         Jxq = out[2].T.reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
@@ -289,10 +344,11 @@ class ArmGlobal(PredictionModel):
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = self.observe(q, Pw)
-        F = cs.Function("mpc_nlp_stage", [q, u, Pw], [xy, self.rows.stage(q, u, xy, Z)])
+        F = cs.Function("mpc_nlp_stage", [q, u, Pw, c], [xy, self.rows.stage(q, u, xy, Z, c)])
         Q = cs.repmat(P[:nq], 1, N) + self.Tp * (U @ self._cumsum_matrix())  # q_1 … q_N
-        xs, gs = F.map(N)(Q, U, cs.repmat(P[nq:], 1, N))
+        xs, gs = F.map(N)(Q, U, cs.repmat(P[nq:self.n_model_params], 1, N), self._stage_params_mx(P))
         return xs, gs
 
 
@@ -302,10 +358,10 @@ class FreeGlobal(PredictionModel):
     kind = "global"
 
     @property
-    def n_params(self) -> int:
+    def n_model_params(self) -> int:
         return 3 * self.n
 
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])
         for u in history if history is not None else ():  # the camera's motion since the image
             M = pin.exp6(pin.Motion(self.dt * np.asarray(u, dtype=float)))
@@ -313,7 +369,7 @@ class FreeGlobal(PredictionModel):
         return Pc.ravel()
 
     def features(self, P: np.ndarray) -> np.ndarray:
-        Pc = P.reshape(self.n, 3)
+        Pc = P[:3 * self.n].reshape(self.n, 3)
         return (Pc[:, :2] / Pc[:, 2:3]).ravel()
 
     def _step(self) -> tuple[cs.SX, cs.SX, cs.SX]:
@@ -329,27 +385,29 @@ class FreeGlobal(PredictionModel):
         n, N = self.n, self.N
         Pk, u, Pn = self._step()
         Pn_s = cs.SX.sym("Pn", 3 * n)
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = project_points(cs.reshape(Pn_s, 3, n))
-        g = self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z)
-        obs = cs.Function("obs", [Pn_s, u], [xy, g, cs.jacobian(xy, Pn_s), cs.jacobian(g, Pn_s),
-                                             cs.jacobian(g, u)])
-        o = obs(Pn, u)
-        base = cs.Function("mpc_free_stage", [Pk, u], [Pn, o[0], o[1]])
+        g = self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z, c)
+        obs = cs.Function("obs", [Pn_s, u, c], [xy, g, cs.jacobian(xy, Pn_s), cs.jacobian(g, Pn_s),
+                                                cs.jacobian(g, u)])
+        o = obs(Pn, u, c)
+        base = cs.Function("mpc_free_stage", [Pk, u, c], [Pn, o[0], o[1]])
         key = structure_key({**self.structure_parts(), "form": "accum", "f": base.serialize()})
 
         def builder() -> cs.Function:
             outs = [Pn, o[0], o[1], cs.jacobian(Pn, Pk), cs.jacobian(Pn, u), o[2], o[3], o[4]]
-            f = cs.Function("mpc_free_jac", [Pk, u], [cs.densify(e) for e in outs])
+            f = cs.Function("mpc_free_jac", [Pk, u, c], [cs.densify(e) for e in outs])
             fa = f.mapaccum("mpc_free_acc", N)
             P0, Us = cs.MX.sym("P0", 3 * n), cs.MX.sym("U", self.nv, N)
-            return cs.Function("mpc_free_acc_h", [Us, P0], fa(P0, Us))
+            Cs = cs.MX.sym("C", self.rows.nc, N)
+            return cs.Function("mpc_free_acc_h", [Us, P0, Cs], fa(P0, Us, Cs))
 
         self.compiled = load_or_compile("mpc_free_acc_h", key, builder, compile=compile)
         return self.compiled
 
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nv, m = self.n, self.N, self.nv, self.m
-        out = self._call(U, P)
+        out = self._call(U, P[:self.n_model_params], self.stage_params(P))
         n3 = 3 * n
         xy = out[1]
         g = out[2].reshape(-1)
@@ -378,9 +436,10 @@ class FreeGlobal(PredictionModel):
 
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
         Pk, u, Pn = self._step()
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = project_points(cs.reshape(Pn, 3, self.n))
-        F = cs.Function("mpc_nlp_step", [Pk, u], [Pn, xy, self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z)])
-        _, xs, gs = F.mapaccum(self.N)(P, U)
+        F = cs.Function("mpc_nlp_step", [Pk, u, c], [Pn, xy, self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z, c)])
+        _, xs, gs = F.mapaccum(self.N)(P[:self.n_model_params], U, self._stage_params_mx(P))
         return xs, gs
 
 
@@ -394,11 +453,11 @@ class Local(PredictionModel):
         return 0 if self.robot.is_free else self.nq
 
     @property
-    def n_params(self) -> int:
+    def n_model_params(self) -> int:
         n, nv = self.n, self.nv
         return self._o + 2 * n + n + 2 * n * nv + n * nv
 
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         xy, Z = state.xy, state.depth
         B = image_jacobian(state)  # (2n, nv)
         x, y = xy[:, 0], xy[:, 1]
@@ -421,7 +480,7 @@ class Local(PredictionModel):
         """(xy0, Z0, B (2n, nv), D (n, nv)) of a parameter vector, numeric (numpy) or symbolic."""
         n, nv, o = self.n, self.nv, self._o
         xy0, Z0 = P[o:o + 2 * n], P[o + 2 * n:o + 3 * n]
-        Bf, Df = P[o + 3 * n:o + 3 * n + 2 * n * nv], P[o + 3 * n + 2 * n * nv:]
+        Bf, Df = P[o + 3 * n:o + 3 * n + 2 * n * nv], P[o + 3 * n + 2 * n * nv:self.n_model_params]
         if isinstance(P, np.ndarray):
             return xy0, Z0, Bf.reshape(nv, 2 * n).T, Df.reshape(nv, n).T
         return xy0, Z0, cs.reshape(Bf, 2 * n, nv), cs.reshape(Df, n, nv)
@@ -432,15 +491,17 @@ class Local(PredictionModel):
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         q, u = cs.SX.sym("q", nq), cs.SX.sym("u", nv)
         xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
-        g = self.rows.stage(q, u, xy, Z)
-        base = cs.Function("mpc_local_stage", [q, u, xy, Z], [g])
+        nc = self.rows.nc
+        c = cs.SX.sym("c", nc)
+        g = self.rows.stage(q, u, xy, Z, c)
+        base = cs.Function("mpc_local_stage", [q, u, xy, Z, c], [g])
         key = structure_key({**self.structure_parts(), "form": "local", "f": base.serialize()})
 
         def builder() -> cs.Function:
             outs = [g, cs.jacobian(g, q), cs.jacobian(g, u), cs.jacobian(g, xy), cs.jacobian(g, Z)]
-            f = cs.Function("mpc_local_jac", [q, u, xy, Z], [cs.densify(e) for e in outs])
+            f = cs.Function("mpc_local_jac", [q, u, xy, Z, c], [cs.densify(e) for e in outs])
             fm = f.map(N, "serial")
-            ins = [cs.MX.sym(nm, d, N) for nm, d in (("Q", nq), ("U", nv), ("XY", 2 * n), ("Z", n))]
+            ins = [cs.MX.sym(nm, d, N) for nm, d in (("Q", nq), ("U", nv), ("XY", 2 * n), ("Z", n), ("C", nc))]
             return cs.Function("mpc_local_map", ins, fm(*ins))
 
         self.compiled = load_or_compile("mpc_local_map", key, builder, compile=compile)
@@ -454,7 +515,7 @@ class Local(PredictionModel):
         xy = xy0[None, :] + cum @ B.T
         Zs = Z0[None, :] + cum @ D.T
         Q = np.zeros((N, nq)) if free else P[:nq][None, :] + cum
-        out = self._call(Q, U, xy, Zs)
+        out = self._call(Q, U, xy, Zs, self.stage_params(P))
         g = out[0].reshape(-1)
         Gq = out[1].T.reshape(m, N, nq).transpose(1, 0, 2)
         Gu = out[2].T.reshape(m, N, nv).transpose(1, 0, 2)
@@ -476,11 +537,12 @@ class Local(PredictionModel):
         Zs = cs.repmat(Z0, 1, N) + D @ cum
         q, u = cs.SX.sym("q", nq), cs.SX.sym("u", self.nv)
         xy, Z = cs.SX.sym("xy", 2 * self.n), cs.SX.sym("Z", self.n)
+        c, C = cs.SX.sym("c", self.rows.nc), self._stage_params_mx(P)
         if self.robot.is_free:
-            F = cs.Function("mpc_nlp_local", [u, xy, Z], [self.rows.stage(cs.SX.zeros(nq), u, xy, Z)])
-            return xs, F.map(N)(U, xs, Zs)
-        F = cs.Function("mpc_nlp_local", [q, u, xy, Z], [self.rows.stage(q, u, xy, Z)])
-        return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs)
+            F = cs.Function("mpc_nlp_local", [u, xy, Z, c], [self.rows.stage(cs.SX.zeros(nq), u, xy, Z, c)])
+            return xs, F.map(N)(U, xs, Zs, C)
+        F = cs.Function("mpc_nlp_local", [q, u, xy, Z, c], [self.rows.stage(q, u, xy, Z, c)])
+        return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs, C)
 
 
 def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float

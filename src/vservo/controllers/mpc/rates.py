@@ -9,6 +9,10 @@ With ``u_{-1}``, ``u_{-2}`` the commands sent at the two previous control steps,
 (the first stage changes over one control period, the later ones over one prediction period). They
 are linear and constant in U, so they enter the QP as fixed rows ``D U`` whose bounds move with the
 commands sent.
+
+:meth:`InputRates.extremes` gives, from the same commands, the sequences that move each component
+towards ``±level`` as fast as these rows allow: feasible for them by construction, they bound what
+a constraint may ask of the horizon (the joint-position limit's return from beyond its margin).
 """
 
 from __future__ import annotations
@@ -53,8 +57,41 @@ class InputRates:
         self.rows = len(names)
         self._c1a, self._c2a = np.array(self._c1), np.array(self._c2)
         self._idx = np.array(self._comp, dtype=int)
+        self.N, self.nv, self.dt, self.Tp = N, nv, float(dt), float(Tp)
+        self._acc = np.where(np.isfinite(acc) & (acc > 0), acc, np.inf)
+        self._jerk = np.where(np.isfinite(jerk) & (jerk > 0), jerk, np.inf)
 
     def bounds(self, u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) of ``D U`` given the previous commands u_{-1} = u1 and u_{-2} = u2."""
         known = self._c1a * u1[self._idx] + self._c2a * u2[self._idx] if self.rows else np.zeros(0)
         return -self.limit - known, self.limit - known
+
+    def extremes(self, u1: np.ndarray, u2: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(down, up), each (N, nv): from the commands sent u_{-1} = u1 and u_{-2} = u2, the inputs u_0 … u_{N-1}
+        that move each component towards ``-level`` (down) or ``+level`` (up) as fast as the acceleration
+        and jerk rows allow, and then hold it (or, where the jerk forbids stopping at once, go on
+        as little as it allows). Every row of :attr:`D` holds for each of them (when u1, u2 kept the rows)."""
+        lv = np.minimum(np.broadcast_to(np.asarray(level, dtype=float), (self.nv,)), BIG_LEVEL)
+        down = self._towards(np.asarray(u1, dtype=float), np.asarray(u2, dtype=float), -lv)
+        up = -self._towards(-np.asarray(u1, dtype=float), -np.asarray(u2, dtype=float), -lv)
+        return down, up
+
+    def _towards(self, u1: np.ndarray, u2: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Inputs (N, nv) from u1 towards ``target`` (per component), each change within the rows' bounds."""
+        u, d = u1.copy(), u1 - u2
+        out = np.empty((self.N, self.nv))
+        with np.errstate(invalid="ignore"):
+            for k in range(self.N):
+                step = self.dt if k == 0 else self.Tp
+                amax, jmax = self._acc * step, self._jerk * step * step
+                change = np.clip(target - u, -amax, amax)  # what reaches the target, or the most the acceleration allows
+                change = np.clip(change, d - jmax, d + jmax)  # ... within the jerk's reach of the last change
+                change = np.clip(change, -amax, amax)
+                u = u + change
+                d = change
+                out[k] = u
+        return out
+
+
+#: stands for an unbounded level in :meth:`InputRates.extremes` (finite, so that the arithmetic stays finite)
+BIG_LEVEL = 1e20
