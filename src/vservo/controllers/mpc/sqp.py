@@ -4,7 +4,8 @@ The prediction model gives the features and stage rows with their Jacobians at t
 inputs; the QP minimises the Gauss–Newton model of the cost in the step ``dU`` under the
 linearised rows and the input boxes. ``rti`` makes one iteration per control step (real-time
 iteration, from the shifted previous solution); otherwise it iterates until ``max |dU| < tol``.
-When the hard QP is infeasible the soft constraints get one slack each over the horizon.
+When the hard QP is infeasible the soft constraints get one slack each over the horizon, the rate
+rows kept hard; only when that is infeasible too do the rate rows get a slack of their own.
 """
 
 from __future__ import annotations
@@ -48,14 +49,20 @@ class SqpSolver:
         self.row_names = [f"{nm}@{k + 1}" for k in range(N) for nm in self.rows.row_names]
         soft_rows, units = np.tile(self.rows.slack_col, N), np.tile(self.rows.slack_unit, N)
         self.soft_cons = [c.name for c in self.rows.soft_cons]
+        #: the relaxed QPs, in the order tried: (slack column per row, units, slacks); the rate rows hard first
+        self.relaxations: list[tuple[np.ndarray, np.ndarray, int]] = []
         if self.rates is not None:
-            # In the relaxed QP the rate rows share one slack, after the soft constraints', counted in mrad/s
-            # (mm/s): a thousand times dearer than a pixel of visibility, so they give way last.
             nr = self.rates.rows
+            self.row_names += self.rates.names
+            if self.soft_cons:
+                self.relaxations.append((np.concatenate([soft_rows, np.full(nr, -1)]),
+                                         np.concatenate([units, np.ones(nr)]), len(self.soft_cons)))
+            # Then the rate rows share one slack, after the soft constraints', counted in mrad/s (mm/s):
+            # a thousand times dearer than a pixel of visibility, so they give way last.
             soft_rows = np.concatenate([soft_rows, np.full(nr, len(self.soft_cons))])
             units = np.concatenate([units, np.full(nr, RATE_SLACK_UNIT)])
-            self.row_names += self.rates.names
             self.soft_cons.append("input_rate")
+        self.relaxations.append((soft_rows, units, len(self.soft_cons)))
         self.soft_rows, self.units = soft_rows, units
         self.soft_first = False  # the last step needed slack: start from the relaxed QP
         self.sparse: SparseForm | None = None
@@ -161,11 +168,19 @@ class SqpSolver:
         return sol.x[:nU], self.sparse.stage_rows(lin, sol.x), lin.xy, duals
 
     def _solve_soft(self, qp: QP) -> tuple[np.ndarray, dict[str, float]]:
-        """The QP with one slack per soft constraint (and one for the rate rows); raises SolverError when it fails."""
+        """The QP with one slack per soft constraint, the rate rows hard; when that fails, with one slack for the
+        rate rows too. Raises SolverError when both fail."""
         nU = qp.f.size
-        ns = len(self.soft_cons)
-        x = self.backend.solve(with_slack(qp, self.soft_rows, self.units, ns, self.params["slack_weight"])).x
-        rows = np.flatnonzero(self.soft_rows >= 0)
+        x = None
+        for i, (soft_rows, units_i, ns) in enumerate(self.relaxations):
+            try:
+                x = self.backend.solve(with_slack(qp, soft_rows, units_i, ns, self.params["slack_weight"])).x
+                break
+            except SolverError:
+                if i == len(self.relaxations) - 1:
+                    raise
+        assert x is not None
+        rows = np.flatnonzero(soft_rows >= 0)
         dU, s = x[:nU], x[nU:]
         relaxed: dict[str, float] = {}
         lin = qp.A @ dU
@@ -174,7 +189,7 @@ class SqpSolver:
         for i in rows[exceed[rows] > 1e-9]:
             relaxed[names[i]] = max(relaxed.get(names[i], 0.0), float(exceed[i]))
         units = {c.name: c.slack_unit for c in self.rows.soft_cons} | {"input_rate": RATE_SLACK_UNIT}
-        for j, name in enumerate(self.soft_cons):
+        for j, name in enumerate(self.soft_cons[:ns]):
             if s[j] > 1e-9 and not any(k.startswith(name) for k in relaxed):
                 relaxed[name] = float(s[j] * units.get(name, 1.0))
         return dU, relaxed
