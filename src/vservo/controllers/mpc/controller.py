@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -13,6 +14,7 @@ import numpy as np
 from ...constraints import constraints_for, image_jacobian
 from ...constraints.joints import JointPositionLimit
 from ...errors import ParameterError
+from ...features import interaction_matrix
 from ...qpsolve import UnknownBackend, make_backend
 from ...robots import Robot
 from ...state import ServoState
@@ -117,6 +119,7 @@ class MPC(Controller):
         #: the commands sent, newest last: the delay's (latency compensation) and the two the rate rows need
         self.sent: deque[np.ndarray] = deque([np.zeros(nv)] * max(self.latency, 2), maxlen=max(self.latency, 2))
         self.xy_star = self.ctx.s_star
+        self._ones = np.ones(2 * self.ctx.n)
         t0 = time.perf_counter()
         if p["solver"] == "sqp":
             cf = self.model.build(p["compile"])
@@ -135,8 +138,32 @@ class MPC(Controller):
         (needs ``solver = "sqp"``, whose compiled per-stage functions it calls)."""
         if not isinstance(self.optimizer, SqpSolver):
             raise ParameterError(self.name, "solver", "predict() needs solver='sqp'")
-        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(state, self.history(),
+        full, _ = self.complete(state)
+        return self.model.evaluate(np.asarray(U, dtype=float), self.model.params(full, self.history(),
                                                                                  self.stage_params()))
+
+    def complete(self, state: ServoState) -> tuple[ServoState, np.ndarray]:
+        """The state over every target point, and the cost's weight (2n,) of each feature coordinate: 1 for the
+        features measured (``state.index``), 0 for the missing ones, which the models still predict (the
+        visibility and retreat rows read every point): their camera-frame points are those of the target
+        model (``problem.target_points``) moved by the rigid transform that best fits the usable points
+        (xy·Z, Z). A full frame is returned as it is."""
+        n = self.ctx.n
+        if state.index.size == n:
+            return state, self._ones
+        idx = state.index
+        Pm = np.column_stack([state.xy * state.depth[:, None], state.depth])
+        X = np.asarray(self.problem.target_points, dtype=float)
+        R, t = rigid_fit(X[idx], Pm)
+        Pc = X @ R.T + t
+        Pc[idx] = Pm
+        Z = np.maximum(Pc[:, 2], MIN_DEPTH)
+        xy = Pc[:, :2] / Z[:, None]
+        full = dataclasses.replace(state, pixels=self.ctx.camera.to_pixels(xy), xy=xy, depth=Z,
+                                   L=interaction_matrix(xy, Z), e=(xy - self.ctx.xy_star).ravel(), index=np.arange(n))
+        mask = np.zeros((n, 2))
+        mask[idx] = 1.0
+        return full, mask.ravel()
 
     def stage_params(self) -> np.ndarray | None:
         """The constraints' stage parameters (N, nc) of this step (``StageRows.stage_values``): a joint beyond
@@ -159,19 +186,21 @@ class MPC(Controller):
         e = xy_now - self.xy_star
         return self.xy_star[None, :] + np.exp(-self.params["gain"] * t)[:, None] * e[None, :]
 
-    def weights(self, state: ServoState) -> Weights:
+    def weights(self, state: ServoState, feature: np.ndarray | None = None) -> Weights:
         """The cost weights of this step: ``Tp`` per stage, ``terminal_weight / (2 gain)`` on the last
         stage (the cost-to-go of an error decaying at ``gain`` beyond the horizon), and the input
         regularisation ``r = input_weight · 1e-3 · σ² · Tp`` with σ the smallest of ``L J``'s leading
-        singular values (small: it only picks the least motion among equal image paths)."""
+        singular values over the features of ``state`` (small: it only picks the least motion among
+        equal image paths). ``feature`` (2n,): each feature coordinate's weight (:meth:`complete`; None: all 1)."""
         p = self.params
         B = image_jacobian(state)
         sv = np.linalg.svd(B, compute_uv=False)
         rank = min(B.shape[0], B.shape[1], 6)
         sigma = max(float(sv[rank - 1]), 1e-3 * float(sv[0]))
         r = p["input_weight"] * INPUT_REGULARISATION * sigma * sigma
-        PT = p["terminal_weight"] / (2.0 * p["gain"]) * np.eye(B.shape[0])
-        return Weights(self.Tp, PT, r * self.Tp)
+        wf = self._ones if feature is None else np.asarray(feature, dtype=float)
+        PT = p["terminal_weight"] / (2.0 * p["gain"]) * np.diag(wf)
+        return Weights(self.Tp, PT, r * self.Tp, None if feature is None else wf)
 
     # -- one step ---------------------------------------------------------------------------------
     def _shift(self) -> None:
@@ -191,15 +220,16 @@ class MPC(Controller):
         nv = self.robot.nv
         try:
             self._shift()
-            P = self.model.params(state, self.history(), self.stage_params())
+            full, mask = self.complete(state)  # the features missing from this frame weigh nothing
+            P = self.model.params(full, self.history(), self.stage_params())
             ref = self.reference(self.model.features(P))
-            weights = self.weights(state)
+            weights = self.weights(state, None if state.index.size == self.ctx.n else mask)
             rate_bounds = self.rates.bounds(self.sent[-1], self.sent[-2]) if self.rates.rows else None
             if isinstance(self.optimizer, SqpSolver):
                 info = self.optimizer.solve(self.U, P, ref, weights, rate_bounds)
                 info.extra["codegen"] = self.codegen["status"]
             else:
-                info = self.optimizer.solve(state, self.U, P, ref, weights, rate_bounds)
+                info = self.optimizer.solve(full, self.U, P, ref, weights, rate_bounds)
         except Exception as exc:  # noqa: BLE001 (a solver error becomes a failed step, never a crash)
             info = StepInfo(failed=True, message=f"mpc/{self.params['solver']}: {type(exc).__name__}: {exc}")
         u = self.U[0].copy()
@@ -211,6 +241,19 @@ class MPC(Controller):
         self.sent.append(u.copy())
         self.last_info = info
         return u
+
+
+#: the least depth (m) a missing feature's point is given in front of the camera (MPC.complete)
+MIN_DEPTH = 1e-3
+
+
+def rigid_fit(X: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimising Σ|R X_i + t − P_i|² over rotations (Kabsch), for points X, P (m, 3), m >= 3."""
+    xc, pc = X.mean(axis=0), P.mean(axis=0)
+    Uh, _, Vt = np.linalg.svd((X - xc).T @ (P - pc))
+    d = np.sign(np.linalg.det(Vt.T @ Uh.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ Uh.T
+    return R, pc - R @ xc
 
 
 _BLAS: list[Any] | None = None

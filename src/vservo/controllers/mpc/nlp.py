@@ -20,7 +20,7 @@ import contextlib
 import io
 import os
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -55,6 +55,11 @@ def _conic_options(backend: str) -> dict[str, Any]:
     if backend == "qrqp":
         return {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
     return {"error_on_fail": False}
+
+
+def _returning(fn: cs.Function) -> Callable[[], cs.Function]:
+    """A builder for ``load_or_compile`` that returns the function already built."""
+    return lambda: fn
 
 
 @contextlib.contextmanager
@@ -146,7 +151,7 @@ class NlpSolver:
         N, nv, n = S.N, S.nv, S.n
         ns = len(R.soft_cons) if soft else 0
         nU = N * nv
-        npar = S.n_params + 2 * n * N + 1 + 4 * n * n + 1 + 1
+        npar = S.n_params + 2 * n * N + 1 + 4 * n * n + 2 * n + 1 + 1
         x = cs.MX.sym("x", nU + ns)
         par = cs.MX.sym("p", npar)
         U, s = cs.reshape(x[:nU], nv, N), x[nU:]
@@ -155,11 +160,12 @@ class NlpSolver:
         o += 2 * n * N
         sw = par[o]  # √(stage weight)
         Ph = cs.reshape(par[o + 1:o + 1 + 4 * n * n], 2 * n, 2 * n)  # √(terminal weight matrix)
+        sf = par[o + 1 + 4 * n * n:o + 1 + 4 * n * n + 2 * n]  # √(each feature coordinate's weight)
         sr, c = par[npar - 2], par[npar - 1]  # √(input weight), cost scale
         xs, gs = S.horizon_mx(U, P)
         E = xs - ref
-        # ½|res|² is the sqp path's cost: (w Σ_{k<N} |e_k|² + e_Nᵀ P_T e_N + r |U|²) / 2.
-        res = cs.vertcat(sw * cs.vec(E[:, :-1]), Ph @ E[:, -1], sr * cs.vec(U))
+        # ½|res|² is the sqp path's cost: (w Σ_{k<N} |e_k|²_F + e_Nᵀ P_T e_N + r |U|²) / 2.
+        res = cs.vertcat(sw * cs.vec(E[:, :-1] * cs.repmat(sf, 1, N - 1)), Ph @ E[:, -1], sr * cs.vec(U))
         sweight = p["slack_weight"]
         f = c * (0.5 * cs.sumsqr(res) + sweight * (cs.sumsqr(s) + cs.sum1(s)))
         gv = cs.vec(gs)
@@ -203,7 +209,7 @@ class NlpSolver:
         ready: dict[str, cs.Function] = {}
         for role, fn in funcs.items():
             key = structure_key({**S.structure_parts(), "form": "nlp", "solver": solver, "f": fn.serialize()})
-            cf = load_or_compile(fn.name(), key, lambda fn=fn: fn, compile=p["compile"])
+            cf = load_or_compile(fn.name(), key, _returning(fn), compile=p["compile"])
             ready[role] = cf.function
             self.codegen["compile_time_s"] += cf.compile_time_s
             self.codegen["build_time_s"] += cf.build_time_s
@@ -237,14 +243,16 @@ class NlpSolver:
         """Factor giving the cost's Gauss–Newton Hessian a mean diagonal of one on the frozen model.
 
         With s_k ≈ s_0 + Tp B Σ_{j<k} u_j (B = L J), trace(JᵣᵀJᵣ) has a closed form:
-        stages w Tp² |B|²_F N(N−1)/2, terminal N Tp² tr(Bᵀ P_T B), inputs r N nv.
+        stages w Tp² |B|²_F N(N−1)/2 (B's rows weighted by the features' weights), terminal N Tp² tr(Bᵀ P_T B),
+        inputs r N nv. ``state`` has every target point (``MPC.complete``).
         """
         w, PT, r = weights.stage, weights.terminal, weights.input
         S = self.model
         N = S.N
         B = image_jacobian(state)
+        Bw = B if weights.feature is None else B * np.sqrt(weights.feature)[:, None]
         Tp2 = self.Tp * self.Tp
-        trace = (w * Tp2 * float(np.sum(B * B)) * N * (N - 1) / 2 + N * Tp2 * float(np.sum(B * (PT @ B)))
+        trace = (w * Tp2 * float(np.sum(Bw * Bw)) * N * (N - 1) / 2 + N * Tp2 * float(np.sum(B * (PT @ B)))
                  + r * N * S.nv)
         return N * S.nv / trace if trace > 0 and np.isfinite(trace) else 1.0
 
@@ -256,8 +264,9 @@ class NlpSolver:
         d, V = np.linalg.eigh(0.5 * (PT + PT.T))
         Ph = (V * np.sqrt(np.maximum(d, 0.0))) @ V.T
         c = self.scale(state, weights)
+        sf = np.ones(2 * self.model.n) if weights.feature is None else np.sqrt(weights.feature)
         return np.concatenate([P, np.asarray(ref, dtype=float).reshape(-1), [np.sqrt(w)], Ph.ravel(order="F"),
-                               [np.sqrt(r)], [c]]), c
+                               sf, [np.sqrt(r)], [c]]), c
 
     def solve(self, state: ServoState, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
               rate_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> StepInfo:

@@ -60,12 +60,14 @@ class SparseForm:
 
     def qp(self, lin: Linearisation, Uf: np.ndarray, ref: np.ndarray, w: float, PT: np.ndarray, r: float,
            lb: np.ndarray, ub: np.ndarray, glo: np.ndarray, ghi: np.ndarray,
-           rate_bounds: tuple[np.ndarray, np.ndarray] | None) -> QP:
-        """The QP in δz = (δU, δX) at inputs Uf (N nv,) towards the reference features ref (N, 2n)."""
+           rate_bounds: tuple[np.ndarray, np.ndarray] | None, feature: np.ndarray | None = None) -> QP:
+        """The QP in δz = (δU, δX) at inputs Uf (N nv,) towards the reference features ref (N, 2n);
+        ``feature`` (2n,): each feature coordinate's weight on the stages before the last (None: 1)."""
         N, nx, nU = self.N, self.nx, self.nU
         Cx = lin.Cx
         res = lin.xy - ref  # (N, 2n)
-        W = np.broadcast_to(w * np.eye(Cx.shape[1]), (N, Cx.shape[1], Cx.shape[1])).copy()
+        Wk = w * (np.eye(Cx.shape[1]) if feature is None else np.diag(feature))
+        W = np.broadcast_to(Wk, (N, Cx.shape[1], Cx.shape[1])).copy()
         W[-1] = PT
         WC = W @ Cx  # (N, 2n, nx)
         Hx = np.einsum("kai,kaj->kij", Cx, WC)

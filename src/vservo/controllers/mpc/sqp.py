@@ -27,11 +27,14 @@ RATE_SLACK_UNIT = 1e-3  # the rate rows' slack unit (rad/s or m/s per unit of sl
 
 @dataclass(frozen=True)
 class Weights:
-    """The cost of one step: ``Σ_{k<N} w|e_k|² + e_Nᵀ P_T e_N + r|U|²`` (halved in the QP)."""
+    """The cost of one step: ``Σ_{k<N} w|e_k|²_F + e_Nᵀ P_T e_N + r|U|²`` (halved in the QP), ``F`` the
+    diagonal of ``feature`` (each feature coordinate's weight; None: all 1; 0 for a feature missing
+    from the frame, whose ``P_T`` rows are zero too)."""
 
     stage: float
     terminal: np.ndarray  # (2n, 2n)
     input: float
+    feature: np.ndarray | None = None  # (2n,)
 
 
 class SqpSolver:
@@ -98,10 +101,12 @@ class SqpSolver:
             res = xy.reshape(-1) - ref_f
             Js, JN = Jx[:-n2], Jx[-n2:]
             PJ = PT @ JN
-            H = w * (Js.T @ Js) + JN.T @ PJ
+            # the stages' Jacobian with each row weighted by its feature's weight
+            Jw = Js if weights.feature is None else Js * np.tile(weights.feature, model.N - 1)[:, None]
+            H = w * (Jw.T @ Js) + JN.T @ PJ
             H[np.diag_indices(nU)] += r
             Uf = U.reshape(-1)
-            f = w * (Js.T @ res[:-n2]) + PJ.T @ res[-n2:] + r * Uf
+            f = w * (Jw.T @ res[:-n2]) + PJ.T @ res[-n2:] + r * Uf
             lb, ub = self.lb - Uf, self.ub - Uf
             A, lo, hi = Jg, self.glo - g, self.ghi - g
             if self.rates is not None and rate_bounds is not None:
@@ -157,7 +162,7 @@ class SqpSolver:
         lin = self.model.linearise(U, P)
         Uf = U.reshape(-1)
         qp = self.sparse.qp(lin, Uf, ref, weights.stage, weights.terminal, weights.input, self.lb, self.ub,
-                            self.glo, self.ghi, rate_bounds)
+                            self.glo, self.ghi, rate_bounds, weights.feature)
         try:
             sol = self.backend.solve(qp)
         except SolverError:
