@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import free_rotation_problem
 
+from conftest import free_rotation_problem
 from vservo.controllers import make_controller
 from vservo.controllers.mpc.controller import rigid_fit
 from vservo.metrics import compute_metrics
@@ -137,3 +137,18 @@ def test_the_other_solvers_weigh_a_missing_feature_by_zero_too(params, problems_
         tw, c = _first_twist(p, missing, **params)
         assert not c.last_info.failed, c.last_info.message
         assert np.linalg.norm(tw - full) <= 0.12 * np.linalg.norm(full), (missing, tw, full)
+
+
+def test_an_unusable_frame_counts_as_a_stop_among_the_commands_sent():
+    """Below three features the robot stops for the frame: the rate rows start from that zero command."""
+    p = _free()
+    c = make_controller("mpc")
+    c.reset(p)
+    meas = IdealSensor(p).measure(p.robot.camera_pose(p.q0), np.zeros(6))
+    u = c.step(meas.pixels, p.q0, meas.depth)
+    assert np.linalg.norm(u) > 0 and np.allclose(c.sent[-1], u)
+    px = meas.pixels.copy()
+    px[:2] = np.nan
+    u2 = c.step(px, p.q0, meas.depth)
+    assert c.last_info.unusable and np.all(u2 == 0.0)
+    assert np.all(c.sent[-1] == 0.0) and np.allclose(c.sent[-2], u)

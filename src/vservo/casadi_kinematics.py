@@ -11,6 +11,8 @@ raise :class:`UnsupportedJointError` when they lie on the chain of the requested
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import casadi as cs
 import numpy as np
 import pinocchio as pin
@@ -72,6 +74,7 @@ def _skew(a: np.ndarray) -> np.ndarray:
 def _axis_rotation(axis: tuple[float, ...] | np.ndarray, c: cs.SX, s: cs.SX) -> cs.SX:
     """Rotation about a unit ``axis`` by the angle whose cosine and sine are ``c``, ``s``."""
     a = np.asarray(axis, dtype=float)
+    rows: list[list[Any]]
     if tuple(a) == _E["X"]:
         rows = [[1, 0, 0], [0, c, -s], [0, s, c]]
     elif tuple(a) == _E["Y"]:
@@ -81,7 +84,7 @@ def _axis_rotation(axis: tuple[float, ...] | np.ndarray, c: cs.SX, s: cs.SX) -> 
     else:
         # Rodrigues: c I + s [a]x + (1 - c) a a^T
         return c * cs.DM.eye(3) + s * cs.DM(_skew(a)) + (1 - c) * cs.DM(np.outer(a, a))
-    return cs.vertcat(*[cs.horzcat(*r) for r in rows])
+    return cast(cs.SX, cs.vertcat(*[cs.horzcat(*r) for r in rows]))
 
 
 def _quat_rotation(x: cs.SX, y: cs.SX, z: cs.SX, w: cs.SX) -> cs.SX:
@@ -163,8 +166,8 @@ def _pose_sx(model: pin.Model, frame_id: int, eMc: pin.SE3, q: cs.SX) -> tuple[c
     p: cs.SX | cs.DM = cs.DM.zeros(3, 1)
     for jid in _chain(model, frame_id):
         placement = model.jointPlacements[jid]
-        Rl = cs.DM(placement.rotation)
-        pl = cs.DM(placement.translation)
+        Rl: cs.SX | cs.DM = cs.DM(placement.rotation)
+        pl: cs.SX | cs.DM = cs.DM(placement.translation)
         Rj, pj = _joint_motion(model, jid, q)
         # oMi = oMparent * placement * joint motion
         if pj is not None:

@@ -85,7 +85,7 @@ def structure_key(parts: dict[str, Any], sources: tuple[str | Path, ...] = ()) -
     """
     h = hashlib.sha256()
     h.update(json.dumps(parts, sort_keys=True, default=repr).encode())
-    h.update(cs.__version__.encode())
+    h.update(cs.CasadiMeta.version().encode())  # the same string as cs.__version__, which the stubs omit
     h.update(" ".join(DEFAULT_CFLAGS).encode())
     for src in sources:
         h.update(Path(src).read_bytes())
@@ -174,10 +174,12 @@ class BufferedCall:
             self._buf, self._eval = f.buffer()
             self._ins = [np.zeros(f.size_in(i)[::-1]) for i in range(f.n_in())]
             self._outs = [np.zeros(f.size_out(i)[::-1]) for i in range(f.n_out())]
+            # The SWIG wrapper takes the buffer's size from the memoryview; the stubs give the C++ signature
+            # (pointer, size) and numpy's buffer protocol is not a typing Buffer in them.
             for i, a in enumerate(self._ins):
-                self._buf.set_arg(i, memoryview(a))
+                self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
             for i, o in enumerate(self._outs):
-                self._buf.set_res(i, memoryview(o))
+                self._buf.set_res(i, memoryview(o))  # type: ignore[call-arg, arg-type]
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
         if not self._buffered:

@@ -26,12 +26,13 @@ slack of their constraint (one slack per soft constraint), used by both controll
 
 from __future__ import annotations
 
+import functools
 import importlib
 import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -270,8 +271,9 @@ class Qpsolvers(Backend):
             P, G = sparse.csc_matrix(P), sparse.csc_matrix(G)
             Aeq = None if Aeq is None else sparse.csc_matrix(Aeq)
         elif sparse.issparse(P):  # a dense backend given a sparse problem
-            P, G = P.toarray(), G.toarray() if sparse.issparse(G) else G
-            Aeq = None if Aeq is None else Aeq.toarray() if sparse.issparse(Aeq) else Aeq
+            # (QP's fields are typed as arrays; here they hold scipy matrices, which mypy cannot narrow to)
+            P, G = cast(Any, P).toarray(), cast(Any, G).toarray() if sparse.issparse(G) else G
+            Aeq = None if Aeq is None else cast(Any, Aeq).toarray() if sparse.issparse(Aeq) else Aeq
         x0 = self.x0 if self.warm and self.x0 is not None and self.x0.size == qp.f.size else None
         problem = self._qpsolvers.Problem(P, qp.f, G if h.size else None, h if h.size else None, Aeq, qp.beq,
                                           lb=lb, ub=ub)
@@ -334,13 +336,18 @@ def _importable(module: str) -> bool:
     return True
 
 
+def _qpsolvers_backend(name: str, warm: bool) -> Backend:
+    """The qpsolvers backend ``name`` (the registry's factory, with the name bound)."""
+    return Qpsolvers(name, warm)
+
+
 register_backend("daqp-native", DaqpNative, "daqp")
 register_backend("osqp-native", OsqpNative, "osqp")
 try:
     import qpsolvers as _qps
 
     for _name in _qps.available_solvers:
-        register_backend(_name, lambda warm, _n=_name: Qpsolvers(_n, warm), "qpsolvers")
+        register_backend(_name, functools.partial(_qpsolvers_backend, _name), "qpsolvers")
 except ImportError:  # pragma: no cover (qpsolvers is a dependency)
     pass
 

@@ -19,21 +19,23 @@ Jacobians, for the SQP; ``linearise``: the same in stage form) and ``horizon_mx`
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar, NamedTuple
+from collections.abc import Sequence
+from typing import Any, ClassVar, NamedTuple, cast
 
 import casadi as cs
 import numpy as np
 import pinocchio as pin
 
 from ...casadi_kinematics import camera_pose_expr, project_points, se3_exp
-from ...constraints import Constraint, image_jacobian
-from ...constraints.joints import JointPositionLimit
+from ...constraints import image_jacobian
 from ...errors import ParameterError
 from ...mpc_codegen import BufferedCall, CompiledFunction, load_or_compile, structure_key
 from ...robots import ArmCamera, Robot
 from ...state import ServoState
+from .rows import BIG, StageRows
 
-BIG = 1e20  # stands for an infinite bound in the QP (some backends reject inf)
+__all__ = ["BIG", "ArmGlobal", "FreeGlobal", "Linearisation", "Local", "Prediction", "PredictionModel", "StageRows",
+           "make_model"]
 
 
 class Prediction(NamedTuple):
@@ -56,118 +58,6 @@ class Linearisation(NamedTuple):
     Cx: np.ndarray  # (N, 2n, nx)
     Cg: np.ndarray  # (N, m, nx)
     Dg: np.ndarray  # (N, m, nv)
-
-
-class StageRows:
-    """The constraints of one MPC, split: boxes on u alone (simple bounds on every u_k) and stage rows."""
-
-    def __init__(self, controller: str, robot: Robot, constraints: list[Constraint], n: int) -> None:
-        self.nv, self.nq, self.n = robot.nv, robot.nq, n
-        self.stage_cons: list[Constraint] = []
-        self.box_cons: list[Constraint] = []
-        self.lb_u = np.full(self.nv, -BIG)
-        self.ub_u = np.full(self.nv, BIG)
-        q, u = cs.SX.sym("q", self.nq), cs.SX.sym("u", self.nv)
-        xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
-        # Parameters per stage of the constraints that take some (stage_param_key), stacked.
-        self.nc = sum(c.n_stage_params for c in constraints if c.stage_param_key is not None)
-        c_sym = cs.SX.sym("c", self.nc)
-        names: list[str] = []
-        lo_all, hi_all, soft_of, unit = [], [], [], []
-        self._c_slices: dict[int, slice] = {}
-        used = 0
-        for c in constraints:
-            if c.stage_param_key is not None and c.n_stage_params:
-                self._c_slices[id(c)] = slice(used, used + c.n_stage_params)
-                used += c.n_stage_params
-            g, lo, hi = c.expr(q, u, self._pred(c, xy, Z, c_sym))
-            if c.is_box and not cs.depends_on(g, cs.vertcat(q, xy, Z)):
-                idx = np.asarray(c.index, dtype=int)
-                self.lb_u[idx] = np.maximum(self.lb_u[idx], lo)
-                self.ub_u[idx] = np.minimum(self.ub_u[idx], hi)
-                self.box_cons.append(c)
-                continue
-            if robot.is_free and cs.depends_on(g, q):
-                raise ParameterError(controller, "constraints", f"constraint '{c.name}' reads q_k, which the free "
-                                                                f"camera's MPC does not predict")
-            j = len(self.stage_cons)
-            self.stage_cons.append(c)
-            names += c.expr_names
-            lo_all.append(np.asarray(lo, dtype=float))
-            hi_all.append(np.asarray(hi, dtype=float))
-            soft_of += [j if c.soft else -1] * int(g.numel())
-            unit += [c.slack_unit] * int(g.numel())
-        self.m = len(names)
-        self.row_names = names
-        self.g_lo = np.clip(np.concatenate(lo_all) if lo_all else np.zeros(0), -BIG, BIG)
-        self.g_hi = np.clip(np.concatenate(hi_all) if hi_all else np.zeros(0), -BIG, BIG)
-        self.slack_unit = np.asarray(unit, dtype=float)
-        self.soft_cons = [c for c in self.stage_cons if c.soft]
-        soft_index = {j: i for i, j in enumerate(j for j, c in enumerate(self.stage_cons) if c.soft)}
-        #: per stage row, the slack column of its soft constraint (-1: a hard row)
-        self.slack_col = np.array([soft_index.get(j, -1) for j in soft_of], dtype=int)
-        self._tiled: tuple[Any, ...] | None = None  # active(): the bounds' bands and names over N stages
-
-    def _pred(self, c: Constraint, xy: cs.SX, Z: cs.SX, c_sym: cs.SX) -> dict[str, Any]:
-        """What constraint c's ``expr`` gets as ``pred``: the features, the depths, and its stage parameters."""
-        pred: dict[str, Any] = {"xy": xy, "depth": Z}
-        sl = self._c_slices.get(id(c))
-        if sl is not None and c.stage_param_key is not None:
-            pred[c.stage_param_key] = c_sym[sl]
-        return pred
-
-    def stage(self, q: cs.SX, u: cs.SX, xy: cs.SX, Z: cs.SX, c: cs.SX) -> cs.SX:
-        """Stacked stage rows g_k (m, 1) of every stage constraint; c (nc, 1): the stage parameters."""
-        gs = [con.expr(q, u, self._pred(con, xy, Z, c))[0] for con in self.stage_cons]
-        return cs.vertcat(*gs) if gs else cs.SX(0, 1)
-
-    def stage_values(self, N: int, down: np.ndarray | None = None, up: np.ndarray | None = None) -> np.ndarray:
-        """The stage parameters (N, nc) of one step: the joint-position limit's recovery bounds, from ``down`` and
-        ``up`` (N, nv), the most recovering command sequences the rate rows allow (None: the plain recovery
-        rate; :meth:`~vservo.constraints.joints.JointPositionLimit.recovery_bounds`)."""
-        out = np.zeros((N, self.nc))
-        for c in self.stage_cons:
-            sl = self._c_slices.get(id(c))
-            if sl is None:
-                continue
-            if not isinstance(c, JointPositionLimit):
-                raise TypeError(f"StageRows: no stage parameters known for constraint '{c.name}'")
-            out[:, sl] = np.broadcast_to(c.recovery_bounds(down, up), (N, sl.stop - sl.start))
-        return np.clip(out, -BIG, BIG)
-
-    def active(self, N: int, g_lin: np.ndarray, Uf: np.ndarray, tol: float,
-               duals: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:
-        """Names of the rows and boxes met within ``tol (1 + |bound|)`` by stage rows g_lin (mN,) and inputs Uf
-        (N nv,) and, given the signs of the solver's multipliers ``duals`` = (boxes (N nv,), rows (mN,)), with
-        a multiplier of that side."""
-        active: set[str] = set()
-        box_sign = duals[0].reshape(N, self.nv) if duals is not None else None
-        if g_lin.size:
-            if self._tiled is None or self._tiled[0] != (N, tol):
-                glo, ghi = np.tile(self.g_lo, N), np.tile(self.g_hi, N)
-                self._tiled = ((N, tol), ghi - tol * (1 + np.abs(ghi)), glo + tol * (1 + np.abs(glo)),
-                               np.tile(np.array(self.row_names, dtype=object), N))
-            _, hi_band, lo_band, names = self._tiled
-            up, dn = g_lin >= hi_band, g_lin <= lo_band
-            if duals is not None:
-                up &= duals[1] > 0
-                dn &= duals[1] < 0
-            active.update(f"{nm}.upper" for nm in names[up])
-            active.update(f"{nm}.lower" for nm in names[dn])
-        Uk_all = Uf.reshape(N, self.nv)
-        for c in self.box_cons:
-            idx = np.asarray(c.index, dtype=int)
-            ub, lb = self.ub_u[idx], self.lb_u[idx]
-            at_up = Uk_all[:, idx] >= ub - tol * (1 + np.abs(ub))
-            at_lo = Uk_all[:, idx] <= lb + tol * (1 + np.abs(lb))
-            if box_sign is not None:
-                at_up &= box_sign[:, idx] > 0
-                at_lo &= box_sign[:, idx] < 0
-            for j in np.flatnonzero(at_up.any(axis=0)):
-                active.add(f"{c.name}[{c.labels[j]}.upper]")
-            for j in np.flatnonzero(at_lo.any(axis=0)):
-                active.add(f"{c.name}[{c.labels[j]}.lower]")
-        return sorted(active)
 
 
 class PredictionModel(ABC):
@@ -293,7 +183,8 @@ class ArmGlobal(PredictionModel):
         """Features and depths at configuration q of world points Pw (3n, 1)."""
         robot = self.robot
         assert isinstance(robot, ArmCamera)
-        R, p = camera_pose_expr(robot.model, robot.frame_id, None, q)
+        # an SX q gives SX expressions (camera_pose_expr's union covers MX and numeric q too)
+        R, p = cast(tuple[cs.SX, cs.SX], camera_pose_expr(robot.model, robot.frame_id, None, q))
         P = R.T @ (cs.reshape(Pw, 3, self.n) - cs.repmat(p, 1, self.n))
         return project_points(P)
 
@@ -314,7 +205,7 @@ class ArmGlobal(PredictionModel):
             fm = f.map(N, "serial")
             Q, Us, Pm = cs.MX.sym("Q", nq, N), cs.MX.sym("U", nv, N), cs.MX.sym("Pw", 3 * n)
             Cs = cs.MX.sym("C", self.rows.nc, N)
-            return cs.Function("mpc_stage_map", [Q, Us, Pm, Cs], fm(Q, Us, cs.repmat(Pm, 1, N), Cs))
+            return cs.Function("mpc_stage_map", [Q, Us, Pm, Cs], _outputs(fm(Q, Us, cs.repmat(Pm, 1, N), Cs)))
 
         self.compiled = load_or_compile("mpc_stage_map", key, builder, compile=compile)
         return self.compiled
@@ -400,7 +291,7 @@ class FreeGlobal(PredictionModel):
             fa = f.mapaccum("mpc_free_acc", N)
             P0, Us = cs.MX.sym("P0", 3 * n), cs.MX.sym("U", self.nv, N)
             Cs = cs.MX.sym("C", self.rows.nc, N)
-            return cs.Function("mpc_free_acc_h", [Us, P0, Cs], fa(P0, Us, Cs))
+            return cs.Function("mpc_free_acc_h", [Us, P0, Cs], _outputs(fa(P0, Us, Cs)))
 
         self.compiled = load_or_compile("mpc_free_acc_h", key, builder, compile=compile)
         return self.compiled
@@ -502,7 +393,7 @@ class Local(PredictionModel):
             f = cs.Function("mpc_local_jac", [q, u, xy, Z, c], [cs.densify(e) for e in outs])
             fm = f.map(N, "serial")
             ins = [cs.MX.sym(nm, d, N) for nm, d in (("Q", nq), ("U", nv), ("XY", 2 * n), ("Z", n), ("C", nc))]
-            return cs.Function("mpc_local_map", ins, fm(*ins))
+            return cs.Function("mpc_local_map", ins, _outputs(fm(*ins)))
 
         self.compiled = load_or_compile("mpc_local_map", key, builder, compile=compile)
         return self.compiled
@@ -543,6 +434,11 @@ class Local(PredictionModel):
             return xs, F.map(N)(U, xs, Zs, C)
         F = cs.Function("mpc_nlp_local", [q, u, xy, Z, c], [self.rows.stage(q, u, xy, Z, c)])
         return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs, C)
+
+
+def _outputs(res: Any) -> Sequence[cs.MX]:
+    """The outputs of a multi-output Function called on MX arguments (a tuple; the stubs say one MX)."""
+    return cast(Sequence[cs.MX], res)
 
 
 def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float

@@ -84,7 +84,7 @@ class InputRates:
             for k in range(self.N):
                 step = self.dt if k == 0 else self.Tp
                 amax, jmax = self._acc * step, self._jerk * step * step
-                change = np.clip(target - u, -amax, amax)  # what reaches the target, or the most the acceleration allows
+                change = np.clip(target - u, -amax, amax)  # reaches the target, or as far as the acceleration allows
                 change = np.clip(change, d - jmax, d + jmax)  # ... within the jerk's reach of the last change
                 change = np.clip(change, -amax, amax)
                 u = u + change
