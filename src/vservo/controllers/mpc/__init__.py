@@ -1,7 +1,8 @@
 """Model predictive visual servoing: predicted image trajectories under the QP's constraint objects.
 
-The package: ``models`` (the prediction models), ``sqp`` (the Gauss–Newton SQP), ``nlp`` (the
-``casadi.nlpsol`` path), ``rates`` (the input-rate rows) and ``controller`` (the ``mpc`` controller).
+The package: ``models`` (the prediction models), ``rows`` (the constraints split into boxes and stage
+rows), ``sqp`` (the Gauss–Newton SQP), ``nlp`` (the ``casadi.nlpsol`` path), ``rates`` (the input-rate
+rows) and ``controller`` (the ``mpc`` controller).
 
 Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over prediction periods of
 ``Tp = period_steps·dt`` (q̇ for an arm, the camera twist for the free camera)::
@@ -30,7 +31,10 @@ regularisation that only picks the least motion among equal image paths (redunda
 
 The robot's limits (``problem.actuator_limits``): velocity boxes on every stage (the constraint
 objects), and the change of u bounded by the acceleration and, where given, the jerk limits over
-the whole horizon, from the two commands last sent (``rates``). Latency
+the whole horizon, from the two commands last sent (``rates``). A joint beyond its margin is asked
+to come back at the recovery rate, but at each stage no faster than the rate rows allow from those
+commands (``InputRates.extremes``, given to the joint rows as stage parameters): the joint rows and
+the rate rows are feasible together, and the return ramps up. Latency
 (``problem.plant.latency_steps`` = d, with ``latency_compensation``): the controller keeps the
 commands it sent, and the prediction starts from the image moved forward by the last d of them (the
 joint configuration it gets is current; the image is d periods old).
@@ -62,9 +66,16 @@ Solvers (``solver``):
   iteration limit is hit (or the step vanishes), the last iterate is used only if it is finite,
   within every bound and lowers the cost of the warm start (``StepInfo.extra["inexact"]``).
 
+Missing features (DESIGN §3c): the cost covers only the features of the frame (``state.index``).
+The models still predict every target point, the missing ones placed where the rigid pose fitted to
+the usable points (Kabsch, on ``problem.target_points``) puts them, so the structure, the compiled
+code and the visibility and retreat rows stay those of n points; the missing features' residuals
+weigh zero (``Weights.feature``, an NLP parameter on the nlpsol paths).
+
 Feasibility as for ``qp``: the hard problem first; when it is infeasible, the soft constraints
-(visibility, retreat) get one slack each over the whole horizon (the rate rows one more, in mrad/s, so
-that they give way last; the nlpsol paths keep them hard) (``unit·s``, penalty
+(visibility, retreat) get one slack each over the whole horizon, the rate rows kept hard; only when
+that is infeasible too do the rate rows get one more slack, in mrad/s (the nlpsol paths keep them
+hard) (``unit·s``, penalty
 ``slack_weight·(s² + s)``) and ``StepInfo.relaxed`` records by how much each row is exceeded. (The
 nlpsol paths keep two NLPs, without and with the slacks; after a step that needed slack the soft
 one goes first, since its ℓ1 penalty is exact and an NLP solver is slow to prove infeasibility.) A

@@ -212,6 +212,14 @@ class MPC(Controller):
             a = 1.0 / m
             U[:-1] = (1 - a) * U[:-1] + a * U[1:]
 
+    def step(self, pixels: np.ndarray, q: np.ndarray, depths: np.ndarray | None = None) -> np.ndarray:
+        """``Controller.step``; a frame it cannot use (the robot stopped) counts among the commands sent, which
+        the rate rows and the latency compensation start from."""
+        u = super().step(pixels, q, depths)
+        if self.last_info.unusable:
+            self.sent.append(np.array(u, dtype=float))
+        return u
+
     def compute(self, state: ServoState) -> np.ndarray:
         with single_thread_blas():
             return self._compute(state)
