@@ -19,20 +19,23 @@ Jacobians, for the SQP; ``linearise``: the same in stage form) and ``horizon_mx`
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar, NamedTuple
+from collections.abc import Sequence
+from typing import Any, ClassVar, NamedTuple, cast
 
 import casadi as cs
 import numpy as np
 import pinocchio as pin
 
 from ...casadi_kinematics import camera_pose_expr, project_points, se3_exp
-from ...constraints import Constraint, image_jacobian
+from ...constraints import image_jacobian
 from ...errors import ParameterError
 from ...mpc_codegen import BufferedCall, CompiledFunction, load_or_compile, structure_key
 from ...robots import ArmCamera, Robot
 from ...state import ServoState
+from .rows import BIG, StageRows
 
-BIG = 1e20  # stands for an infinite bound in the QP (some backends reject inf)
+__all__ = ["BIG", "ArmGlobal", "FreeGlobal", "Linearisation", "Local", "Prediction", "PredictionModel", "StageRows",
+           "make_model"]
 
 
 class Prediction(NamedTuple):
@@ -57,88 +60,6 @@ class Linearisation(NamedTuple):
     Dg: np.ndarray  # (N, m, nv)
 
 
-class StageRows:
-    """The constraints of one MPC, split: boxes on u alone (simple bounds on every u_k) and stage rows."""
-
-    def __init__(self, controller: str, robot: Robot, constraints: list[Constraint], n: int) -> None:
-        self.nv, self.nq, self.n = robot.nv, robot.nq, n
-        self.stage_cons: list[Constraint] = []
-        self.box_cons: list[Constraint] = []
-        self.lb_u = np.full(self.nv, -BIG)
-        self.ub_u = np.full(self.nv, BIG)
-        q, u = cs.SX.sym("q", self.nq), cs.SX.sym("u", self.nv)
-        xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
-        names: list[str] = []
-        lo_all, hi_all, soft_of, unit = [], [], [], []
-        for c in constraints:
-            g, lo, hi = c.expr(q, u, {"xy": xy, "depth": Z})
-            if c.is_box and not cs.depends_on(g, cs.vertcat(q, xy, Z)):
-                idx = np.asarray(c.index, dtype=int)
-                self.lb_u[idx] = np.maximum(self.lb_u[idx], lo)
-                self.ub_u[idx] = np.minimum(self.ub_u[idx], hi)
-                self.box_cons.append(c)
-                continue
-            if robot.is_free and cs.depends_on(g, q):
-                raise ParameterError(controller, "constraints", f"constraint '{c.name}' reads q_k, which the free "
-                                                                f"camera's MPC does not predict")
-            j = len(self.stage_cons)
-            self.stage_cons.append(c)
-            names += c.expr_names
-            lo_all.append(np.asarray(lo, dtype=float))
-            hi_all.append(np.asarray(hi, dtype=float))
-            soft_of += [j if c.soft else -1] * int(g.numel())
-            unit += [c.slack_unit] * int(g.numel())
-        self.m = len(names)
-        self.row_names = names
-        self.g_lo = np.clip(np.concatenate(lo_all) if lo_all else np.zeros(0), -BIG, BIG)
-        self.g_hi = np.clip(np.concatenate(hi_all) if hi_all else np.zeros(0), -BIG, BIG)
-        self.slack_unit = np.asarray(unit, dtype=float)
-        self.soft_cons = [c for c in self.stage_cons if c.soft]
-        soft_index = {j: i for i, j in enumerate(j for j, c in enumerate(self.stage_cons) if c.soft)}
-        #: per stage row, the slack column of its soft constraint (-1: a hard row)
-        self.slack_col = np.array([soft_index.get(j, -1) for j in soft_of], dtype=int)
-        self._tiled: tuple[Any, ...] | None = None  # active(): the bounds' bands and names over N stages
-
-    def stage(self, q: cs.SX, u: cs.SX, xy: cs.SX, Z: cs.SX) -> cs.SX:
-        """Stacked stage rows g_k (m, 1) of every stage constraint."""
-        gs = [c.expr(q, u, {"xy": xy, "depth": Z})[0] for c in self.stage_cons]
-        return cs.vertcat(*gs) if gs else cs.SX(0, 1)
-
-    def active(self, N: int, g_lin: np.ndarray, Uf: np.ndarray, tol: float,
-               duals: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:
-        """Names of the rows and boxes met within ``tol (1 + |bound|)`` by stage rows g_lin (mN,) and inputs Uf
-        (N nv,) and, given the signs of the solver's multipliers ``duals`` = (boxes (N nv,), rows (mN,)), with
-        a multiplier of that side."""
-        active: set[str] = set()
-        box_sign = duals[0].reshape(N, self.nv) if duals is not None else None
-        if g_lin.size:
-            if self._tiled is None or self._tiled[0] != (N, tol):
-                glo, ghi = np.tile(self.g_lo, N), np.tile(self.g_hi, N)
-                self._tiled = ((N, tol), ghi - tol * (1 + np.abs(ghi)), glo + tol * (1 + np.abs(glo)),
-                               np.tile(np.array(self.row_names, dtype=object), N))
-            _, hi_band, lo_band, names = self._tiled
-            up, dn = g_lin >= hi_band, g_lin <= lo_band
-            if duals is not None:
-                up &= duals[1] > 0
-                dn &= duals[1] < 0
-            active.update(f"{nm}.upper" for nm in names[up])
-            active.update(f"{nm}.lower" for nm in names[dn])
-        Uk_all = Uf.reshape(N, self.nv)
-        for c in self.box_cons:
-            idx = np.asarray(c.index, dtype=int)
-            ub, lb = self.ub_u[idx], self.lb_u[idx]
-            at_up = Uk_all[:, idx] >= ub - tol * (1 + np.abs(ub))
-            at_lo = Uk_all[:, idx] <= lb + tol * (1 + np.abs(lb))
-            if box_sign is not None:
-                at_up &= box_sign[:, idx] > 0
-                at_lo &= box_sign[:, idx] < 0
-            for j in np.flatnonzero(at_up.any(axis=0)):
-                active.add(f"{c.name}[{c.labels[j]}.upper]")
-            for j in np.flatnonzero(at_lo.any(axis=0)):
-                active.add(f"{c.name}[{c.labels[j]}.lower]")
-        return sorted(active)
-
-
 class PredictionModel(ABC):
     """One prediction model over a horizon of N stages of ``Tp`` seconds (module docstring)."""
 
@@ -155,12 +76,34 @@ class PredictionModel(ABC):
 
     @property
     @abstractmethod
+    def n_model_params(self) -> int:
+        """Length of :meth:`model_params` (the head of :meth:`params`)."""
+
+    @property
     def n_params(self) -> int:
-        """Length of :meth:`params`."""
+        """Length of :meth:`params`: the model's own, then the stage parameters (N, nc) stage by stage."""
+        return self.n_model_params + self.N * self.rows.nc
+
+    def params(self, state: ServoState, history: np.ndarray | None = None, stage: np.ndarray | None = None
+               ) -> np.ndarray:
+        """The numeric parameter vector of this step: :meth:`model_params`, then the constraints' stage
+        parameters ``stage`` (N, nc) (None: :meth:`StageRows.stage_values` without the rate rows)."""
+        C = self.rows.stage_values(self.N) if stage is None else np.asarray(stage, dtype=float)
+        if C.shape != (self.N, self.rows.nc):
+            raise ValueError(f"stage parameters: expected shape {(self.N, self.rows.nc)}, got {C.shape}")
+        return np.concatenate([self.model_params(state, history), C.ravel()])
+
+    def stage_params(self, P: np.ndarray) -> np.ndarray:
+        """The stage parameters (N, nc) of a parameter vector."""
+        return P[self.n_model_params:].reshape(self.N, self.rows.nc)
+
+    def _stage_params_mx(self, P: cs.MX) -> cs.MX:
+        """The stage parameters (nc, N) of a symbolic parameter vector, one column per stage."""
+        return cs.reshape(P[self.n_model_params:], self.rows.nc, self.N)
 
     @abstractmethod
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
-        """The numeric parameter vector of this step.
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+        """The model's numeric parameters of this step.
 
         ``history`` (d, nv): the commands sent since the image of ``state`` was taken, oldest first, each
         held for one control period ``dt`` (latency compensation: the prediction starts from the robot's
@@ -220,10 +163,10 @@ class ArmGlobal(PredictionModel):
     kind = "global"
 
     @property
-    def n_params(self) -> int:
+    def n_model_params(self) -> int:
         return self.nq + 3 * self.n
 
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])  # (n, 3) in the camera frame
         oMc = state.oMc
         if history is not None and history.size:  # the camera where the image was taken
@@ -233,14 +176,15 @@ class ArmGlobal(PredictionModel):
 
     def features(self, P: np.ndarray) -> np.ndarray:
         oMc = self.robot.camera_pose(P[:self.nq])
-        Pc = (P[self.nq:].reshape(self.n, 3) - oMc.translation) @ oMc.rotation
+        Pc = (P[self.nq:self.n_model_params].reshape(self.n, 3) - oMc.translation) @ oMc.rotation
         return (Pc[:, :2] / Pc[:, 2:3]).ravel()
 
     def observe(self, q: cs.SX, Pw: cs.SX) -> tuple[cs.SX, cs.SX]:
         """Features and depths at configuration q of world points Pw (3n, 1)."""
         robot = self.robot
         assert isinstance(robot, ArmCamera)
-        R, p = camera_pose_expr(robot.model, robot.frame_id, None, q)
+        # an SX q gives SX expressions (camera_pose_expr's union covers MX and numeric q too)
+        R, p = cast(tuple[cs.SX, cs.SX], camera_pose_expr(robot.model, robot.frame_id, None, q))
         P = R.T @ (cs.reshape(Pw, 3, self.n) - cs.repmat(p, 1, self.n))
         return project_points(P)
 
@@ -249,17 +193,19 @@ class ArmGlobal(PredictionModel):
         # u_{k-1} of one stage suffice; the map evaluates all stages in one call, numpy condenses.
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = self.observe(q, Pw)
-        g = self.rows.stage(q, u, xy, Z)
-        base = cs.Function("mpc_stage", [q, u, Pw], [xy, g])
+        g = self.rows.stage(q, u, xy, Z, c)
+        base = cs.Function("mpc_stage", [q, u, Pw, c], [xy, g])
         key = structure_key({**self.structure_parts(), "form": "stage", "f": base.serialize()})
 
         def builder() -> cs.Function:
             outs = [xy, g, cs.jacobian(xy, q), cs.jacobian(g, q), cs.jacobian(g, u)]
-            f = cs.Function("mpc_stage_jac", [q, u, Pw], [cs.densify(o) for o in outs])
+            f = cs.Function("mpc_stage_jac", [q, u, Pw, c], [cs.densify(o) for o in outs])
             fm = f.map(N, "serial")
             Q, Us, Pm = cs.MX.sym("Q", nq, N), cs.MX.sym("U", nv, N), cs.MX.sym("Pw", 3 * n)
-            return cs.Function("mpc_stage_map", [Q, Us, Pm], fm(Q, Us, cs.repmat(Pm, 1, N)))
+            Cs = cs.MX.sym("C", self.rows.nc, N)
+            return cs.Function("mpc_stage_map", [Q, Us, Pm, Cs], _outputs(fm(Q, Us, cs.repmat(Pm, 1, N), Cs)))
 
         self.compiled = load_or_compile("mpc_stage_map", key, builder, compile=compile)
         return self.compiled
@@ -267,7 +213,7 @@ class ArmGlobal(PredictionModel):
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nq, nv, m = self.n, self.N, self.nq, self.nv, self.m
         Q = P[:nq][None, :] + self.Tp * np.cumsum(U, axis=0)  # q_1 … q_N
-        out = self._call(Q, U, P[nq:])
+        out = self._call(Q, U, P[nq:self.n_model_params], self.stage_params(P))
         xy = out[0]  # (N, 2n)
         g = out[1].reshape(-1)  # (N m,)
         Jxq = out[2].T.reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
@@ -289,10 +235,11 @@ class ArmGlobal(PredictionModel):
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = self.observe(q, Pw)
-        F = cs.Function("mpc_nlp_stage", [q, u, Pw], [xy, self.rows.stage(q, u, xy, Z)])
+        F = cs.Function("mpc_nlp_stage", [q, u, Pw, c], [xy, self.rows.stage(q, u, xy, Z, c)])
         Q = cs.repmat(P[:nq], 1, N) + self.Tp * (U @ self._cumsum_matrix())  # q_1 … q_N
-        xs, gs = F.map(N)(Q, U, cs.repmat(P[nq:], 1, N))
+        xs, gs = F.map(N)(Q, U, cs.repmat(P[nq:self.n_model_params], 1, N), self._stage_params_mx(P))
         return xs, gs
 
 
@@ -302,10 +249,10 @@ class FreeGlobal(PredictionModel):
     kind = "global"
 
     @property
-    def n_params(self) -> int:
+    def n_model_params(self) -> int:
         return 3 * self.n
 
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])
         for u in history if history is not None else ():  # the camera's motion since the image
             M = pin.exp6(pin.Motion(self.dt * np.asarray(u, dtype=float)))
@@ -313,7 +260,7 @@ class FreeGlobal(PredictionModel):
         return Pc.ravel()
 
     def features(self, P: np.ndarray) -> np.ndarray:
-        Pc = P.reshape(self.n, 3)
+        Pc = P[:3 * self.n].reshape(self.n, 3)
         return (Pc[:, :2] / Pc[:, 2:3]).ravel()
 
     def _step(self) -> tuple[cs.SX, cs.SX, cs.SX]:
@@ -329,27 +276,29 @@ class FreeGlobal(PredictionModel):
         n, N = self.n, self.N
         Pk, u, Pn = self._step()
         Pn_s = cs.SX.sym("Pn", 3 * n)
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = project_points(cs.reshape(Pn_s, 3, n))
-        g = self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z)
-        obs = cs.Function("obs", [Pn_s, u], [xy, g, cs.jacobian(xy, Pn_s), cs.jacobian(g, Pn_s),
-                                             cs.jacobian(g, u)])
-        o = obs(Pn, u)
-        base = cs.Function("mpc_free_stage", [Pk, u], [Pn, o[0], o[1]])
+        g = self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z, c)
+        obs = cs.Function("obs", [Pn_s, u, c], [xy, g, cs.jacobian(xy, Pn_s), cs.jacobian(g, Pn_s),
+                                                cs.jacobian(g, u)])
+        o = obs(Pn, u, c)
+        base = cs.Function("mpc_free_stage", [Pk, u, c], [Pn, o[0], o[1]])
         key = structure_key({**self.structure_parts(), "form": "accum", "f": base.serialize()})
 
         def builder() -> cs.Function:
             outs = [Pn, o[0], o[1], cs.jacobian(Pn, Pk), cs.jacobian(Pn, u), o[2], o[3], o[4]]
-            f = cs.Function("mpc_free_jac", [Pk, u], [cs.densify(e) for e in outs])
+            f = cs.Function("mpc_free_jac", [Pk, u, c], [cs.densify(e) for e in outs])
             fa = f.mapaccum("mpc_free_acc", N)
             P0, Us = cs.MX.sym("P0", 3 * n), cs.MX.sym("U", self.nv, N)
-            return cs.Function("mpc_free_acc_h", [Us, P0], fa(P0, Us))
+            Cs = cs.MX.sym("C", self.rows.nc, N)
+            return cs.Function("mpc_free_acc_h", [Us, P0, Cs], _outputs(fa(P0, Us, Cs)))
 
         self.compiled = load_or_compile("mpc_free_acc_h", key, builder, compile=compile)
         return self.compiled
 
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         n, N, nv, m = self.n, self.N, self.nv, self.m
-        out = self._call(U, P)
+        out = self._call(U, P[:self.n_model_params], self.stage_params(P))
         n3 = 3 * n
         xy = out[1]
         g = out[2].reshape(-1)
@@ -378,9 +327,10 @@ class FreeGlobal(PredictionModel):
 
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
         Pk, u, Pn = self._step()
+        c = cs.SX.sym("c", self.rows.nc)
         xy, Z = project_points(cs.reshape(Pn, 3, self.n))
-        F = cs.Function("mpc_nlp_step", [Pk, u], [Pn, xy, self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z)])
-        _, xs, gs = F.mapaccum(self.N)(P, U)
+        F = cs.Function("mpc_nlp_step", [Pk, u, c], [Pn, xy, self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z, c)])
+        _, xs, gs = F.mapaccum(self.N)(P[:self.n_model_params], U, self._stage_params_mx(P))
         return xs, gs
 
 
@@ -394,11 +344,11 @@ class Local(PredictionModel):
         return 0 if self.robot.is_free else self.nq
 
     @property
-    def n_params(self) -> int:
+    def n_model_params(self) -> int:
         n, nv = self.n, self.nv
         return self._o + 2 * n + n + 2 * n * nv + n * nv
 
-    def params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
+    def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
         xy, Z = state.xy, state.depth
         B = image_jacobian(state)  # (2n, nv)
         x, y = xy[:, 0], xy[:, 1]
@@ -421,7 +371,7 @@ class Local(PredictionModel):
         """(xy0, Z0, B (2n, nv), D (n, nv)) of a parameter vector, numeric (numpy) or symbolic."""
         n, nv, o = self.n, self.nv, self._o
         xy0, Z0 = P[o:o + 2 * n], P[o + 2 * n:o + 3 * n]
-        Bf, Df = P[o + 3 * n:o + 3 * n + 2 * n * nv], P[o + 3 * n + 2 * n * nv:]
+        Bf, Df = P[o + 3 * n:o + 3 * n + 2 * n * nv], P[o + 3 * n + 2 * n * nv:self.n_model_params]
         if isinstance(P, np.ndarray):
             return xy0, Z0, Bf.reshape(nv, 2 * n).T, Df.reshape(nv, n).T
         return xy0, Z0, cs.reshape(Bf, 2 * n, nv), cs.reshape(Df, n, nv)
@@ -432,16 +382,18 @@ class Local(PredictionModel):
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
         q, u = cs.SX.sym("q", nq), cs.SX.sym("u", nv)
         xy, Z = cs.SX.sym("xy", 2 * n), cs.SX.sym("Z", n)
-        g = self.rows.stage(q, u, xy, Z)
-        base = cs.Function("mpc_local_stage", [q, u, xy, Z], [g])
+        nc = self.rows.nc
+        c = cs.SX.sym("c", nc)
+        g = self.rows.stage(q, u, xy, Z, c)
+        base = cs.Function("mpc_local_stage", [q, u, xy, Z, c], [g])
         key = structure_key({**self.structure_parts(), "form": "local", "f": base.serialize()})
 
         def builder() -> cs.Function:
             outs = [g, cs.jacobian(g, q), cs.jacobian(g, u), cs.jacobian(g, xy), cs.jacobian(g, Z)]
-            f = cs.Function("mpc_local_jac", [q, u, xy, Z], [cs.densify(e) for e in outs])
+            f = cs.Function("mpc_local_jac", [q, u, xy, Z, c], [cs.densify(e) for e in outs])
             fm = f.map(N, "serial")
-            ins = [cs.MX.sym(nm, d, N) for nm, d in (("Q", nq), ("U", nv), ("XY", 2 * n), ("Z", n))]
-            return cs.Function("mpc_local_map", ins, fm(*ins))
+            ins = [cs.MX.sym(nm, d, N) for nm, d in (("Q", nq), ("U", nv), ("XY", 2 * n), ("Z", n), ("C", nc))]
+            return cs.Function("mpc_local_map", ins, _outputs(fm(*ins)))
 
         self.compiled = load_or_compile("mpc_local_map", key, builder, compile=compile)
         return self.compiled
@@ -454,7 +406,7 @@ class Local(PredictionModel):
         xy = xy0[None, :] + cum @ B.T
         Zs = Z0[None, :] + cum @ D.T
         Q = np.zeros((N, nq)) if free else P[:nq][None, :] + cum
-        out = self._call(Q, U, xy, Zs)
+        out = self._call(Q, U, xy, Zs, self.stage_params(P))
         g = out[0].reshape(-1)
         Gq = out[1].T.reshape(m, N, nq).transpose(1, 0, 2)
         Gu = out[2].T.reshape(m, N, nv).transpose(1, 0, 2)
@@ -476,11 +428,17 @@ class Local(PredictionModel):
         Zs = cs.repmat(Z0, 1, N) + D @ cum
         q, u = cs.SX.sym("q", nq), cs.SX.sym("u", self.nv)
         xy, Z = cs.SX.sym("xy", 2 * self.n), cs.SX.sym("Z", self.n)
+        c, C = cs.SX.sym("c", self.rows.nc), self._stage_params_mx(P)
         if self.robot.is_free:
-            F = cs.Function("mpc_nlp_local", [u, xy, Z], [self.rows.stage(cs.SX.zeros(nq), u, xy, Z)])
-            return xs, F.map(N)(U, xs, Zs)
-        F = cs.Function("mpc_nlp_local", [q, u, xy, Z], [self.rows.stage(q, u, xy, Z)])
-        return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs)
+            F = cs.Function("mpc_nlp_local", [u, xy, Z, c], [self.rows.stage(cs.SX.zeros(nq), u, xy, Z, c)])
+            return xs, F.map(N)(U, xs, Zs, C)
+        F = cs.Function("mpc_nlp_local", [q, u, xy, Z, c], [self.rows.stage(q, u, xy, Z, c)])
+        return xs, F.map(N)(cs.repmat(P[:nq], 1, N) + cum, U, xs, Zs, C)
+
+
+def _outputs(res: Any) -> Sequence[cs.MX]:
+    """The outputs of a multi-output Function called on MX arguments (a tuple; the stubs say one MX)."""
+    return cast(Sequence[cs.MX], res)
 
 
 def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float
