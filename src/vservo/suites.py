@@ -7,8 +7,10 @@ a plain file name must exist, so a suite never silently loses a problem it names
 Some suites also set problem keys (:func:`suite_overrides`, per file): the ``standard`` and ``latency``
 suites compare every controller under equal physical limits (issue 10.6): the ``clip`` actuator,
 the arms' own limits (the URDF's velocities and the makers' data sheets, ``datasheets.py``), and
-the free camera limited as a typical small arm carries a camera, :data:`FREE_CAMERA_LIMITS`. The
-problem files themselves keep the textbook's ideal plant.
+the free camera limited as a typical small arm carries a camera, :data:`FREE_CAMERA_LIMITS`. So does
+``perception-compare`` (the standard cases, then their rendered and harsh variants), so that its
+ideal and rendered runs differ in perception only. The problem files themselves keep the textbook's
+ideal plant.
 """
 
 from __future__ import annotations
@@ -66,13 +68,15 @@ SUITES: dict[str, tuple[str, ...]] = {
     "arms": ("arms/*.toml", "arms-extra/*.toml", "montecarlo/panda-*.toml", "montecarlo/ur5-*.toml"),
     "perception": ("perception/*.toml",),  # the standard cases rendered (DESIGN §3c)
     "perception-harsh": ("perception-harsh/*.toml",),
+    # ideal and rendered side by side (issue 12.5): the same cases under the same physical limits
+    "perception-compare": (*STANDARD, "perception/*.toml", "perception-harsh/*.toml"),
     "twin": ("twin/*.toml",),  # plant.model = "mujoco", rendered perception: needs the twin extra
     "full": ("**/*.toml",),
 }
 
 
 #: suites whose problems run under equal physical limits (PHYSICAL, FREE_CAMERA_LIMITS)
-PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency")
+PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency", "perception-compare")
 
 
 def overrides_for(name: str, data: dict[str, Any]) -> dict[str, Any]:

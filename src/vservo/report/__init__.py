@@ -37,7 +37,15 @@ from .compare import (
     spec_problems,
     start_method,
 )
-from .tables import PENALTY_FACTOR, failures_table, metadata, runs_table, summary_tables
+from .tables import (
+    PENALTY_FACTOR,
+    failures_table,
+    metadata,
+    perception_tables,
+    problem_variants,
+    runs_table,
+    summary_tables,
+)
 
 # figures (matplotlib), html and markdown are imported when a report is written: `vservo --help` stays fast.
 
@@ -200,12 +208,13 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
                          **problem_extras(out, p, recs)})
     summary = summary_tables(pd.DataFrame(records) if records else _empty_frame(), controllers)
     runs = [runs_table(records), failures_table(records)]
+    perception = perception_tables(records, controllers, problem_variants(problems))  # [] if none rendered
     meta = metadata(settings)
     title = title or f"vservo comparison: {settings.get('suite', '')}".rstrip(": ")
     files = {"index.html": out / "index.html", "README.md": out / "README.md", "results.csv": out / "results.csv"}
-    files["index.html"].write_text(render_html(title, meta, summary, runs, sections))
+    files["index.html"].write_text(render_html(title, meta, summary, runs, sections, perception))
     md_sections = [{**s, "figures": [(c, rel) for c, rel, _, _ in s["figures"]]} for s in sections]
-    files["README.md"].write_text(render_markdown(title, meta, summary, runs, md_sections))
+    files["README.md"].write_text(render_markdown(title, meta, summary, runs, md_sections, perception))
     files["results.csv"].write_text(csv_text(records))
     return files
 

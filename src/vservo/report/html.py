@@ -63,8 +63,10 @@ def html_table(t: Table, table_id: str = "") -> str:
 
 
 def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], runs: list[Table],
-                problems: list[dict]) -> str:
-    """index.html text. ``problems``: dicts with name, anchor, description, file, tags, table, figures
+                problems: list[dict], perception: list[Table] | None = None) -> str:
+    """index.html text; ``perception``: the ideal-vs-rendered tables (a section after the summary, if any).
+
+    ``problems``: dicts with name, anchor, description, file, tags, table, figures
     [(caption, relative path, width, height)] (pixel sizes; shown at 1/SCALE, sharp on HiDPI screens), and
     optionally replays [(controller, status, relative path)] and animation (see :func:`problem_extras`)."""
     parts = [f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
@@ -77,6 +79,9 @@ def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], r
                  "</section>\n")
     parts.append('<section id="summary"><h2>Summary</h2>\n')
     parts += [html_table(t, f"summary-{i}") for i, t in enumerate(summary)]
+    if perception:
+        parts.append('</section>\n<section id="perception"><h2>Ideal vs rendered perception</h2>\n')
+        parts += [html_table(t, f"perception-{i}") for i, t in enumerate(perception)]
     parts.append('</section>\n<section id="runs"><h2>Runs</h2>\n')
     parts += [html_table(t, f"runs-{i}") for i, t in enumerate(runs)]
     parts.append('</section>\n<section id="problems"><h2>Problems</h2>\n<nav><ul>\n')

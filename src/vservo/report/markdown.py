@@ -23,12 +23,16 @@ def md_table(t: Table) -> str:
 
 
 def render_markdown(title: str, meta: list[tuple[str, str]], summary: list[Table], runs: list[Table],
-                    problems: list[dict]) -> str:
-    """README.md text: metadata, how to read, tables, per-problem figures, known limitations."""
+                    problems: list[dict], perception: list[Table] | None = None) -> str:
+    """README.md text: metadata, how to read, tables, per-problem figures, known limitations;
+    ``perception``: the ideal-vs-rendered tables (a section after the summary, if any)."""
     out = [f"# {title}", "", "## Metadata", "", "| key | value |", "|---|---|"]
     out += [f"| {_cell(k)} | {_cell(v)} |" for k, v in meta]
     out += ["", "## How to read this report", "", HOW_TO_READ, "", "## Summary", ""]
     out += [md_table(t) for t in summary]
+    if perception:
+        out += ["## Ideal vs rendered perception", ""]
+        out += [md_table(t) for t in perception]
     out += ["## Runs", ""]
     out += [md_table(t) for t in runs]
     out += ["## Figures per problem", ""]

@@ -12,6 +12,7 @@ import math
 import os
 import platform
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
@@ -26,11 +27,12 @@ from ..sweep.summary import (
     STEP_SHIFT_US,
     TIME_SHIFT_S,
     controller_table,
+    penalised_times,
     shifted_geometric_mean,
 )
 
-__all__ = ["ALL_STATUSES", "PENALTY_FACTOR", "Table", "failures_table", "metadata", "runs_table",
-           "shifted_geometric_mean", "summary_tables"]
+__all__ = ["ALL_STATUSES", "PENALTY_FACTOR", "Table", "failures_table", "metadata", "perception_tables",
+           "perception_variants", "problem_variants", "runs_table", "shifted_geometric_mean", "summary_tables"]
 
 PACKAGES = ("numpy", "scipy", "pin", "example-robot-data-loaders", "casadi", "qpsolvers", "osqp", "daqp",
             "proxsuite", "clarabel", "matplotlib", "pandas", "tqdm")
@@ -212,3 +214,106 @@ def metadata(settings: dict[str, Any]) -> list[tuple[str, str]]:
             ("packages", ", ".join(f"{k} {v}" for k, v in package_versions().items()))]
     rows.extend((k, str(v)) for k, v in settings.items())
     return rows
+
+
+# --- ideal vs rendered perception (issue 12.5) ------------------------------------------------------
+IDEAL = "ideal"
+
+
+def perception_variants(problems: Sequence[tuple[str, str, str]]) -> dict[str, tuple[str, str]]:
+    """Pair rendered problems with the ideal problems they render: ``{key: (case, label)}``.
+
+    ``problems``: ``(key, name, perception mode)`` per compared problem (key: the content hash the
+    records carry). A problem with ``[perception] mode = "rendered"`` named ``<case>-<label>``, where
+    ``<case>`` is the name of a compared problem under ideal perception, is the variant ``label`` of
+    that case (problems/generate/perception.py names its variants ``<case>-rendered`` and
+    ``<case>-harsh``); the longest such case wins. The ideal problem gets the label ``"ideal"``.
+    Problems that pair with nothing are absent; no pair at all gives ``{}``.
+    """
+    ideal = {name: key for key, name, mode in problems if mode != "rendered"}
+    out: dict[str, tuple[str, str]] = {}
+    for key, name, mode in problems:
+        if mode != "rendered":
+            continue
+        cases = [c for c in ideal if name.startswith(c + "-") and len(name) > len(c) + 1]
+        if not cases:
+            continue
+        case = max(cases, key=len)
+        out[key] = (case, name[len(case) + 1:])
+        out[ideal[case]] = (case, IDEAL)
+    return out
+
+
+def problem_variants(problems: Sequence[Any]) -> dict[str, tuple[str, str]]:
+    """:func:`perception_variants` of loaded problems (``content_hash()``, ``name``, ``perception.mode``)."""
+    return perception_variants([(p.content_hash(), p.name, p.perception.mode) for p in problems])
+
+
+def _variant_cell(rec: dict | None) -> str:
+    if rec is None:
+        return "—"
+    if succeeded(rec):
+        return f"ok {fmt(rec.get('time_to_converge_s'), 2)} s"
+    if rec["status"] == "converged":
+        return "converged, bound violated"
+    return str(rec["status"])
+
+
+def perception_tables(records: list[dict], controllers: list[str],
+                      variants: dict[str, tuple[str, str]]) -> list[Table]:
+    """"Ideal vs rendered perception": per controller and perception variant, the successes, the time to
+    converge (shifted geometric mean, failures penalised) over the cases compared in every variant, the
+    median over runs of the detection error's p99 and the frames missing in total; then per case and
+    controller each variant's outcome side by side. ``variants``: :func:`perception_variants`. Empty
+    (no table) when no rendered problem pairs with an ideal one."""
+    labels = list(dict.fromkeys([IDEAL, *(lab for _, lab in variants.values() if lab != IDEAL)]))
+    if len(labels) < 2:
+        return []
+    cell: dict[tuple[str, str, str], dict] = {}  # (case, label, controller) -> record
+    for r in records:
+        if r.get("problem_hash") in variants:
+            case, label = variants[r["problem_hash"]]
+            cell[(case, label, r["controller"])] = r
+    cases = list(dict.fromkeys(case for case, _ in variants.values()))
+    by_case = {case: {lab for c, lab in variants.values() if c == case} for case in cases}
+    common = [case for case in cases if by_case[case] >= set(labels)]
+    rows = []
+    for c in controllers:
+        row = [c]
+        for label in labels:
+            recs = [cell[k] for k in ((case, label, c) for case in common) if k in cell]
+            df = pd.DataFrame(recs) if recs else pd.DataFrame(columns=["status", "converged", "t_max"])
+            times = penalised_times(df).dropna() if recs else pd.Series(dtype=float)
+            det = pd.to_numeric(df.get("detection_error_px_p99", pd.Series(dtype=float)), errors="coerce").dropna()
+            missing = pd.to_numeric(df.get("frames_missing", pd.Series(dtype=float)), errors="coerce").dropna()
+            row += [f"{sum(succeeded(x) for x in recs)}/{len(recs)}",
+                    fmt(shifted_geometric_mean(times.to_numpy(), TIME_SHIFT_S) if len(times) else math.nan, 2),
+                    fmt(float(det.median()) if len(det) else math.nan, 2),
+                    str(int(missing.sum())) if len(missing) else "—"]
+        rows.append(row)
+    columns = ["controller"]
+    for label in labels:
+        columns += [f"{label}: success", f"{label}: time to converge, sgm (s)", f"{label}: detection error p99 (px)",
+                    f"{label}: frames missing"]
+    summary = Table("Ideal vs rendered perception", columns, rows, note=(
+        f"the same {len(common)} case(s) under each perception: 'ideal' = exact projections (plus the problem's "
+        "pixel noise), the others rendered, detected and undistorted (problem names <case>-<variant>, "
+        "[perception] mode = \"rendered\"); success = converged with every [limits] bound respected; time to "
+        f"converge: shifted geometric mean (shift {TIME_SHIFT_S:g} s), a run that did not succeed counting "
+        f"{PENALTY_FACTOR:g} x t_max; detection error p99: the median over the runs of each run's 99th "
+        "percentile; frames missing: total over the runs."))
+    side_rows, classes = [], []
+    for case in cases:
+        for c in controllers:
+            recs = [cell.get((case, label, c)) for label in labels]
+            if all(r is None for r in recs):
+                continue
+            side_rows.append([case, c, *(_variant_cell(r) for r in recs)])
+            ideal_ok = recs[0] is not None and succeeded(recs[0])
+            lost = ideal_ok and any(r is not None and not succeeded(r) for r in recs[1:])
+            classes.append("fail" if lost else "")
+    side = Table("Ideal vs rendered, per case", ["case", "controller", *labels], side_rows, classes,
+                 note="each cell: 'ok' and the time to converge when the run succeeded, else how it ended; "
+                      "marked: the run succeeded under ideal perception but not under a rendered one; "
+                      "'—': not compared.")
+    return [summary, side]
