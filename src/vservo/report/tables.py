@@ -305,12 +305,12 @@ def perception_tables(records: list[dict], controllers: list[str],
     side_rows, classes = [], []
     for case in cases:
         for c in controllers:
-            recs = [cell.get((case, label, c)) for label in labels]
-            if all(r is None for r in recs):
+            got: list[dict | None] = [cell.get((case, label, c)) for label in labels]
+            if all(r is None for r in got):
                 continue
-            side_rows.append([case, c, *(_variant_cell(r) for r in recs)])
-            ideal_ok = recs[0] is not None and succeeded(recs[0])
-            lost = ideal_ok and any(r is not None and not succeeded(r) for r in recs[1:])
+            side_rows.append([case, c, *(_variant_cell(r) for r in got)])
+            ideal_ok = got[0] is not None and succeeded(got[0])
+            lost = ideal_ok and any(r is not None and not succeeded(r) for r in got[1:])
             classes.append("fail" if lost else "")
     side = Table("Ideal vs rendered, per case", ["case", "controller", *labels], side_rows, classes,
                  note="each cell: 'ok' and the time to converge when the run succeeded, else how it ended; "
