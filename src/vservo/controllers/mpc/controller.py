@@ -65,6 +65,9 @@ class MPC(Controller):
         "terminal_weight": Param(1.0, "scale of the terminal weight w_T = terminal_weight / (2 gain)", minimum=0.0),
         "latency_compensation": Param(True, "predict from the commands sent over problem.plant.latency_steps"),
         "slack_weight": Param(1e6, "penalty on a soft constraint's slack (px, or mm for the retreat)", minimum=0.0),
+        "damper_time_s": Param(0.2, "with acceleration rows: the visibility and retreat rows let a feature or the "
+                                    "mean depth approach its bound at most at room / damper_time_s (a velocity "
+                                    "damper, solver=sqp condensed; the qp's damper_time_s); 0: off", minimum=0.0),
         "compile": Param(True, "generate C code and compile it (cached); false: interpreted CasADi"),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |bound|)",
                             minimum=0.0),

@@ -34,7 +34,7 @@ from ...state import ServoState
 from ..base import StepInfo
 from .models import BIG, PredictionModel
 from .rates import InputRates
-from .sqp import Weights
+from .sqp import SoftDamper, Weights
 
 NLP_TOL_PR = 1e-6  # primal feasibility of nlpsol solutions, in the rows' units (px, m, rad)
 IPOPT_ITER_PER_SQP_ITER = 10  # ipopt's iteration budget per unit of max_iter (interior point takes more)
@@ -163,6 +163,9 @@ class NlpSolver:
         sf = par[o + 1 + 4 * n * n:o + 1 + 4 * n * n + 2 * n]  # √(each feature coordinate's weight)
         sr, c = par[npar - 2], par[npar - 1]  # √(input weight), cost scale
         xs, gs = S.horizon_mx(U, P)
+        damper = SoftDamper.make(S, self.rates, p)
+        if damper is not None:  # the sqp path's velocity dampers on the soft rows
+            gs = damper.apply_mx(gs)
         E = xs - ref
         # ½|res|² is the sqp path's cost: (w Σ_{k<N} |e_k|²_F + e_Nᵀ P_T e_N + r |U|²) / 2.
         res = cs.vertcat(sw * cs.vec(E[:, :-1] * cs.repmat(sf, 1, N - 1)), Ph @ E[:, -1], sr * cs.vec(U))

@@ -58,6 +58,8 @@ class InputRates:
         self._c1a, self._c2a = np.array(self._c1), np.array(self._c2)
         self._idx = np.array(self._comp, dtype=int)
         self.N, self.nv, self.dt, self.Tp = N, nv, float(dt), float(Tp)
+        #: an acceleration row bounds some component (the robot cannot stop at once)
+        self.brakes = bool(np.any(np.isfinite(acc) & (acc > 0)))
         self._acc = np.where(np.isfinite(acc) & (acc > 0), acc, np.inf)
         self._jerk = np.where(np.isfinite(jerk) & (jerk > 0), jerk, np.inf)
 

@@ -6,7 +6,8 @@ equality rows ``δx_(k+1) − A_k δx_k − B_k δu_k = 0`` (``δx_0 = 0``). The
 reads one stage's state and input, the rate rows the inputs of neighbouring stages. A sparse
 solver (an interior point: piqp, clarabel; or OSQP) then costs O(N) per iteration where the
 condensed QP costs O(N³): the condensed Hessian is dense in U, since every feature depends on
-every earlier input.
+every earlier input. A velocity damper on the soft rows (``sqp.SoftDamper``, given as its sparse
+matrix ``damper`` over the N m stage rows) couples each of them to the stage before.
 """
 
 from __future__ import annotations
@@ -28,8 +29,10 @@ def _block_indices(row0: np.ndarray, col0: np.ndarray, nr: int, nc: int) -> tupl
 class SparseForm:
     """Builds the stage-form QP of one SQP iteration (module docstring); the patterns are fixed at set-up."""
 
-    def __init__(self, N: int, nv: int, nx: int, m: int, rate_D: np.ndarray | None) -> None:
+    def __init__(self, N: int, nv: int, nx: int, m: int, rate_D: np.ndarray | None,
+                 damper: sparse.csr_matrix | None = None) -> None:
         self.N, self.nv, self.nx, self.m = N, nv, nx, m
+        self._T = damper
         nU, nX = N * nv, N * nx
         self.nU, self.nz = nU, nU + nX
         k = np.arange(N)
@@ -56,6 +59,9 @@ class SparseForm:
             self._rate = (rate_D, Dc.data)
         self._g_rows, self._g_cols = np.concatenate(rows), np.concatenate(cols)
         self.n_rows = N * m + n_rate
+        if damper is not None:  # the damper on the stage rows, the rate rows as they are
+            self._T_full = sparse.block_diag([damper, sparse.identity(n_rate)], format="csr") if n_rate \
+                else sparse.csr_matrix(damper)
         self._eye = np.broadcast_to(np.eye(nx).ravel(), (N, nx * nx)).ravel()
 
     def qp(self, lin: Linearisation, Uf: np.ndarray, ref: np.ndarray, w: float, PT: np.ndarray, r: float,
@@ -80,7 +86,8 @@ class SparseForm:
         E = sparse.csc_matrix((np.concatenate([np.ones(N * nx), -np.asarray(lin.B).ravel(), *minus_a]),
                                (self._e_rows, self._e_cols)), shape=(N * nx, self.nz))
         data = [lin.Cg.ravel(), lin.Dg.ravel()]
-        lo, hi = glo - lin.g, ghi - lin.g
+        g = lin.g if self._T is None else self._T @ lin.g
+        lo, hi = glo - g, ghi - g
         if self._rate is not None:
             D, d = self._rate
             data.append(d)
@@ -89,6 +96,8 @@ class SparseForm:
             lo = np.concatenate([lo, rate_bounds[0] - DU])
             hi = np.concatenate([hi, rate_bounds[1] - DU])
         A = sparse.csc_matrix((np.concatenate(data), (self._g_rows, self._g_cols)), shape=(self.n_rows, self.nz))
+        if self._T is not None:
+            A = sparse.csc_matrix(self._T_full @ A)
         nX = self.nz - nU
         # Scaled to a unit mean diagonal: in normalised image units the cost is O(1e-6), far below an
         # interior-point solver's absolute tolerances (the minimiser does not change).
@@ -102,4 +111,5 @@ class SparseForm:
         N, nv, nx = self.N, self.nv, self.nx
         dU = z[:self.nU].reshape(N, nv)
         dX = z[self.nU:].reshape(N, nx)
-        return lin.g + (np.einsum("kij,kj->ki", lin.Cg, dX) + np.einsum("kij,kj->ki", lin.Dg, dU)).ravel()
+        g = lin.g + (np.einsum("kij,kj->ki", lin.Cg, dX) + np.einsum("kij,kj->ki", lin.Dg, dU)).ravel()
+        return g if self._T is None else self._T @ g

@@ -6,6 +6,10 @@ linearised rows and the input boxes. ``rti`` makes one iteration per control ste
 iteration, from the shifted previous solution); otherwise it iterates until ``max |dU| < tol``.
 When the hard QP is infeasible the soft constraints get one slack each over the horizon, the rate
 rows kept hard; only when that is infeasible too do the rate rows get a slack of their own.
+
+Under acceleration rows the soft rows (visibility, retreat) are velocity dampers from the second stage on
+(:class:`SoftDamper`): a horizon of 0.1 s is shorter than the acceleration limit needs to stop, so a bound
+met at each stage alone can be reached at a speed the next horizons cannot brake from.
 """
 
 from __future__ import annotations
@@ -13,7 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import casadi as cs
 import numpy as np
+from scipy import sparse
 
 from ...errors import SolverError
 from ...qpsolve import QP, Backend, with_slack
@@ -68,10 +74,12 @@ class SqpSolver:
         self.relaxations.append((soft_rows, units, len(self.soft_cons)))
         self.soft_rows, self.units = soft_rows, units
         self.soft_first = False  # the last step needed slack: start from the relaxed QP
+        self.damper = SoftDamper.make(model, self.rates, params)
         self.sparse: SparseForm | None = None
         if params.get("qp_form") == "sparse":
             nx = model.linearise_size()
-            self.sparse = SparseForm(N, model.nv, nx, model.m, None if self.rates is None else self.rates.D)
+            self.sparse = SparseForm(N, model.nv, nx, model.m, None if self.rates is None else self.rates.D,
+                                     None if self.damper is None else self.damper.matrix())
 
     def solve(self, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
               rate_bounds: tuple[np.ndarray, np.ndarray] | None = None) -> StepInfo:
@@ -98,6 +106,8 @@ class SqpSolver:
                         break
                     continue
             xy, Jx, g, Jg = model.evaluate(U, P)
+            if self.damper is not None:
+                g, Jg = self.damper.apply(g, Jg)
             res = xy.reshape(-1) - ref_f
             Js, JN = Jx[:-n2], Jx[-n2:]
             PJ = PT @ JN
@@ -198,3 +208,54 @@ class SqpSolver:
             if s[j] > 1e-9 and not any(k.startswith(name) for k in relaxed):
                 relaxed[name] = float(s[j] * units.get(name, 1.0))
         return dU, relaxed
+
+
+class SoftDamper:
+    """The soft stage rows as velocity dampers: from the second stage on, row k (of a damped row) becomes
+    ``g_k + τ (g_k − g_{k-1})`` under the same bounds, τ = damper_time / Tp. Towards a bound b, the room
+    ``b − g`` then shrinks by at most the factor ``τ / (1 + τ)`` per stage (the rate of approach at most
+    room / damper_time, which the acceleration limit can always brake from); moving away it is weaker than
+    ``g_k <= b``, and implies it wherever ``g_{k-1}`` is within the bound (``g_1`` keeps the plain row)."""
+
+    def __init__(self, N: int, m: int, damped: np.ndarray, tau: float) -> None:
+        self.N, self.m, self.tau = N, m, float(tau)
+        self.damped = np.asarray(damped, dtype=bool)
+        self.cols = np.flatnonzero(self.damped)
+
+    @classmethod
+    def make(cls, model: PredictionModel, rates: InputRates | None, params: dict[str, Any]) -> SoftDamper | None:
+        """The damper of an MPC: with acceleration rows, ``damper_time_s > 0``, soft rows and N > 1; else None."""
+        damper_time = float(params.get("damper_time_s", 0.0) or 0.0)
+        rows = model.rows
+        if rates is None or not rates.rows or not rates.brakes or damper_time <= 0 or model.N < 2 \
+                or not rows.soft_cons:
+            return None
+        return cls(model.N, rows.m, rows.slack_col >= 0, damper_time / model.Tp)
+
+    def apply(self, g: np.ndarray, Jg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The damped rows (N m,) and their Jacobian (N m, ·) from the plain ones (new arrays)."""
+        N, m, t, c = self.N, self.m, self.tau, self.cols
+        G = g.reshape(N, m).copy()
+        G[1:, c] = (1.0 + t) * G[1:, c] - t * G[:-1, c]
+        J = Jg.reshape(N, m, -1).copy()
+        J[1:, c] = (1.0 + t) * J[1:, c] - t * J[:-1, c]
+        return G.reshape(-1), J.reshape(N * m, -1)
+
+    def matrix(self) -> sparse.csr_matrix:
+        """The damper as a sparse matrix (N m, N m) on the stacked stage rows."""
+        N, m, t = self.N, self.m, self.tau
+        diag = np.ones(N * m)
+        rows, cols = [], []
+        for k in range(1, N):
+            rows.append(k * m + self.cols)
+            cols.append((k - 1) * m + self.cols)
+            diag[k * m + self.cols] = 1.0 + t
+        r, c = (np.concatenate(rows), np.concatenate(cols)) if rows else (np.zeros(0, int), np.zeros(0, int))
+        idx = np.arange(N * m)
+        return sparse.csr_matrix((np.concatenate([diag, np.full(r.size, -t)]),
+                                  (np.concatenate([idx, r]), np.concatenate([idx, c]))), shape=(N * m, N * m))
+
+    def apply_mx(self, gs: cs.MX) -> cs.MX:
+        """The same on a symbolic horizon of rows (m, N), one column per stage."""
+        prev = cs.horzcat(gs[:, 0], gs[:, :-1])
+        return gs + self.tau * cs.repmat(cs.DM(self.damped.astype(float)), 1, self.N) * (gs - prev)
