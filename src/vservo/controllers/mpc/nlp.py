@@ -174,14 +174,22 @@ class NlpSolver:
         gv = cs.vec(gs)
         glo, ghi = np.tile(R.g_lo, N), np.tile(R.g_hi, N)
         cols = np.tile(R.slack_col, N)
+        units = np.tile(R.slack_unit, N)
+        gc = gv
+        if damper is not None:  # each damped row divided by 1 + τ (bounds and slack units alike): the plain scale
+            sc = 1.0 / damper.row_scale()
+            gc = gv * cs.DM(sc)
+            glo = np.where(glo <= -BIG, glo, glo * sc)
+            ghi = np.where(ghi >= BIG, ghi, ghi * sc)
+            units = units * sc
         n_low = 0
         if soft and ns:
-            Es, low, lbg, ubg = slack_rows(glo, ghi, cols, np.tile(R.slack_unit, N), ns)
+            Es, low, lbg, ubg = slack_rows(glo, ghi, cols, units, ns)
             loosen = cs.DM(Es) @ s
-            g = cs.vertcat(gv - loosen, (gv + loosen)[low.tolist()])
+            g = cs.vertcat(gc - loosen, (gc + loosen)[low.tolist()])
             n_low = int(low.size)
         else:
-            g, lbg, ubg = gv, glo.copy(), ghi.copy()
+            g, lbg, ubg = gc, glo.copy(), ghi.copy()
         n_rate = self.rates.rows if self.rates is not None else 0
         if self.rates is not None and n_rate:  # the rate rows (hard), their bounds set each step
             g = cs.vertcat(g, cs.DM(self.rates.D) @ x[:nU])

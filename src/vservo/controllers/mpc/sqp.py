@@ -255,6 +255,12 @@ class SoftDamper:
         return sparse.csr_matrix((np.concatenate([diag, np.full(r.size, -t)]),
                                   (np.concatenate([idx, r]), np.concatenate([idx, c]))), shape=(N * m, N * m))
 
+    def row_scale(self) -> np.ndarray:
+        """(N m,): 1 + τ on the damped rows from the second stage on, 1 elsewhere (their factor on g_k)."""
+        out = np.ones((self.N, self.m))
+        out[1:, self.cols] = 1.0 + self.tau
+        return out.reshape(-1)
+
     def apply_mx(self, gs: cs.MX) -> cs.MX:
         """The same on a symbolic horizon of rows (m, N), one column per stage."""
         prev = cs.horzcat(gs[:, 0], gs[:, :-1])
