@@ -80,6 +80,14 @@ hard) (``unit·s``, penalty
 nlpsol paths keep two NLPs, without and with the slacks; after a step that needed slack the soft
 one goes first, since its ℓ1 penalty is exact and an NLP solver is slow to prove infeasibility.) A
 failure of the solver commands zero velocity with ``StepInfo(failed=True)``; nothing raises.
+
+Under acceleration rows the visibility and retreat rows are velocity dampers from the second stage
+on, as the ``qp``'s (``damper_time_s``, 0.2 s; ``sqp.SoftDamper``): ``g_k + τ (g_k − g_{k−1})`` within
+the bounds, τ = damper_time_s / Tp, so a feature or the mean depth approaches its bound at most at
+room / damper_time_s. The horizon (10 × 10 ms) is shorter than braking a 1.5 rad/s rotation at
+6 rad/s² takes (0.25 s); bounding each stage alone let the bound be reached at a speed the rate rows,
+kept hard before any slack, could not stop from, and the soft rows gave way (3–5 mm of retreat on
+the standard suite's free-camera rotations).
 """
 
 from __future__ import annotations
