@@ -34,7 +34,7 @@ from ...state import ServoState
 from ..base import StepInfo
 from .models import BIG, PredictionModel
 from .rates import InputRates
-from .sqp import Weights
+from .sqp import SoftDamper, Weights
 
 NLP_TOL_PR = 1e-6  # primal feasibility of nlpsol solutions, in the rows' units (px, m, rad)
 IPOPT_ITER_PER_SQP_ITER = 10  # ipopt's iteration budget per unit of max_iter (interior point takes more)
@@ -163,6 +163,9 @@ class NlpSolver:
         sf = par[o + 1 + 4 * n * n:o + 1 + 4 * n * n + 2 * n]  # √(each feature coordinate's weight)
         sr, c = par[npar - 2], par[npar - 1]  # √(input weight), cost scale
         xs, gs = S.horizon_mx(U, P)
+        damper = SoftDamper.make(S, self.rates, p)
+        if damper is not None:  # the sqp path's velocity dampers on the soft rows
+            gs = damper.apply_mx(gs)
         E = xs - ref
         # ½|res|² is the sqp path's cost: (w Σ_{k<N} |e_k|²_F + e_Nᵀ P_T e_N + r |U|²) / 2.
         res = cs.vertcat(sw * cs.vec(E[:, :-1] * cs.repmat(sf, 1, N - 1)), Ph @ E[:, -1], sr * cs.vec(U))
@@ -171,14 +174,22 @@ class NlpSolver:
         gv = cs.vec(gs)
         glo, ghi = np.tile(R.g_lo, N), np.tile(R.g_hi, N)
         cols = np.tile(R.slack_col, N)
+        units = np.tile(R.slack_unit, N)
+        gc = gv
+        if damper is not None:  # each damped row divided by 1 + τ (bounds and slack units alike): the plain scale
+            sc = 1.0 / damper.row_scale()
+            gc = gv * cs.DM(sc)
+            glo = np.where(glo <= -BIG, glo, glo * sc)
+            ghi = np.where(ghi >= BIG, ghi, ghi * sc)
+            units = units * sc
         n_low = 0
         if soft and ns:
-            Es, low, lbg, ubg = slack_rows(glo, ghi, cols, np.tile(R.slack_unit, N), ns)
+            Es, low, lbg, ubg = slack_rows(glo, ghi, cols, units, ns)
             loosen = cs.DM(Es) @ s
-            g = cs.vertcat(gv - loosen, (gv + loosen)[low.tolist()])
+            g = cs.vertcat(gc - loosen, (gc + loosen)[low.tolist()])
             n_low = int(low.size)
         else:
-            g, lbg, ubg = gv, glo.copy(), ghi.copy()
+            g, lbg, ubg = gc, glo.copy(), ghi.copy()
         n_rate = self.rates.rows if self.rates is not None else 0
         if self.rates is not None and n_rate:  # the rate rows (hard), their bounds set each step
             g = cs.vertcat(g, cs.DM(self.rates.D) @ x[:nU])
