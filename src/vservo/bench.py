@@ -37,43 +37,58 @@ def time_controller(problem: Problem, name: str, params: dict[str, Any], states:
     return time_controllers(problem, {name: (name, params)}, states, repeat)[name]
 
 
-def time_controllers(problem: Problem, rows: dict[str, tuple[str, dict[str, Any]]], states: list, repeat: int = 1,
-                     block: int = 20) -> dict[str, dict[str, Any]]:
-    """Step times of several controllers, interleaved in blocks of ``block`` consecutive states.
+def step_samples(problem: Problem, rows: dict[str, tuple[str, dict[str, Any]]], states: list, block: int = 20
+                 ) -> tuple[dict[str, list[tuple[int, int]]], dict[str, dict[str, Any]]]:
+    """One pass of every row over ``states``, taking turns in blocks of ``block`` consecutive states.
 
     A shared machine's speed drifts over seconds; taking turns block by block makes the drift hit
     every row alike, so the ratios between rows hold even when absolute times do not, while within a
-    block a controller runs as in its own loop (warm caches). A row whose set-up or step raises
-    reports its error instead of times.
+    block a controller runs as in its own loop (warm caches); the garbage collector is off. Returns,
+    per row, the (process CPU ns, wall ns) of each step, and the error of each row whose set-up or
+    step raised (its samples are dropped).
+    """
+    live: dict[str, Any] = {}
+    errors: dict[str, dict[str, Any]] = {}
+    samples: dict[str, list[tuple[int, int]]] = {r: [] for r in rows}
+    for row, (name, params) in rows.items():
+        try:
+            c = make_controller(name, **params)
+            c.reset(problem)
+            live[row] = c
+        except Exception as exc:  # noqa: BLE001 (a missing backend must not hide the other rows)
+            errors[row] = {"error": f"{type(exc).__name__}: {exc}"}
+    gc.disable()
+    try:
+        for start in range(0, len(states), block):
+            for row, c in list(live.items()):
+                for pixels, q, depth in states[start:start + block]:
+                    c0, w0 = time.process_time_ns(), time.perf_counter_ns()
+                    try:
+                        c.step(pixels, q, depth)
+                    except Exception as exc:  # noqa: BLE001
+                        errors[row] = {"error": f"{type(exc).__name__}: {exc}"}
+                        del live[row]
+                        break
+                    w1, c1 = time.perf_counter_ns(), time.process_time_ns()
+                    samples[row].append((c1 - c0, w1 - w0))
+    finally:
+        gc.enable()
+    return {r: v for r, v in samples.items() if r not in errors}, errors
+
+
+def time_controllers(problem: Problem, rows: dict[str, tuple[str, dict[str, Any]]], states: list, repeat: int = 1,
+                     block: int = 20) -> dict[str, dict[str, Any]]:
+    """Wall-clock step times of several controllers over ``repeat`` passes of :func:`step_samples`.
+
+    A row whose set-up or step raises reports its error instead of times.
     """
     out: dict[str, dict[str, Any]] = {}
     times: dict[str, list[float]] = {r: [] for r in rows}
     for _ in range(repeat):
-        live: dict[str, Any] = {}
-        for row, (name, params) in rows.items():
-            if row in out:
-                continue
-            try:
-                c = make_controller(name, **params)
-                c.reset(problem)
-                live[row] = c
-            except Exception as exc:  # noqa: BLE001 (a missing backend must not hide the other rows)
-                out[row] = {"error": f"{type(exc).__name__}: {exc}"}
-        gc.disable()
-        try:
-            for start in range(0, len(states), block):
-                for row, c in list(live.items()):
-                    for pixels, q, depth in states[start:start + block]:
-                        t0 = time.perf_counter_ns()
-                        try:
-                            c.step(pixels, q, depth)
-                        except Exception as exc:  # noqa: BLE001
-                            out[row] = {"error": f"{type(exc).__name__}: {exc}"}
-                            del live[row]
-                            break
-                        times[row].append((time.perf_counter_ns() - t0) / 1e3)
-        finally:
-            gc.enable()
+        samples, errors = step_samples(problem, {r: v for r, v in rows.items() if r not in out}, states, block)
+        out.update(errors)
+        for row, s in samples.items():
+            times[row].extend(wall / 1e3 for _, wall in s)
     for row in rows:
         if row not in out:
             out[row] = _summary(times[row])

@@ -14,7 +14,6 @@ same host.
 
 from __future__ import annotations
 
-import gc
 import os
 import socket
 import statistics
@@ -23,7 +22,6 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..controllers import make_controller
 from ..problem import Problem
 from ..sweep.spec import RunSpec
 from ..sweep.store import ResultsStore
@@ -109,42 +107,17 @@ def time_in_turns(problem: Problem, rows: dict[str, tuple[str, dict[str, Any]]],
                   block: int = BLOCK) -> dict[str, dict[str, Any]]:
     """Per row: the median CPU time and wall time (us) of a step over ``states``, or the row's error.
 
-    The protocol of :func:`vservo.bench.time_controllers`: one process, every controller on the same
-    states, taking turns block by block (a shared machine's drift hits every row alike), the garbage
-    collector off. The clock is this process's CPU time: a step that waits for a core of a loaded
-    machine is not charged the wait (on an idle machine CPU and wall time agree).
+    One pass of :func:`vservo.bench.step_samples` (one process, every controller on the same states,
+    in turns block by block). The clock reported first is this process's CPU time: a step that waits
+    for a core of a loaded machine is not charged the wait (on an idle machine CPU and wall time agree).
     """
-    live: dict[str, Any] = {}
-    out: dict[str, dict[str, Any]] = {}
-    cpu: dict[str, list[int]] = {r: [] for r in rows}
-    wall: dict[str, list[int]] = {r: [] for r in rows}
-    for row, (name, params) in rows.items():
-        try:
-            c = make_controller(name, **params)
-            c.reset(problem)
-            live[row] = c
-        except Exception as exc:  # noqa: BLE001 (a controller that cannot start must not hide the others)
-            out[row] = {"error": f"{type(exc).__name__}: {exc}"}
-    gc.disable()
-    try:
-        for start in range(0, len(states), block):
-            for row, c in list(live.items()):
-                for pixels, q, depth in states[start:start + block]:
-                    c0, w0 = time.process_time_ns(), time.perf_counter_ns()
-                    try:
-                        c.step(pixels, q, depth)
-                    except Exception as exc:  # noqa: BLE001
-                        out[row] = {"error": f"{type(exc).__name__}: {exc}"}
-                        del live[row]
-                        break
-                    w1, c1 = time.perf_counter_ns(), time.process_time_ns()
-                    cpu[row].append(c1 - c0)
-                    wall[row].append(w1 - w0)
-    finally:
-        gc.enable()
-    for row in rows:
-        if row not in out and cpu[row]:
-            out[row] = {"cpu_us": statistics.median(cpu[row]) / 1e3, "wall_us": statistics.median(wall[row]) / 1e3}
+    from ..bench import step_samples
+
+    samples, out = step_samples(problem, rows, states, block)
+    for row, s in samples.items():
+        if s:
+            out[row] = {"cpu_us": statistics.median(c for c, _ in s) / 1e3,
+                        "wall_us": statistics.median(w for _, w in s) / 1e3}
     return out
 
 
