@@ -145,13 +145,18 @@ class ServoContext:
                                        f"{index.size} of {n} features usable in this frame (found: "
                                        f"{index.tolist()}); at least {MIN_FEATURES} needed")
         oMc, J = self.robot.pose_and_jacobian(q)
-        xy_m, depth = xy[index], np.asarray(depth_all, dtype=float)[index]
+        if index.size == n:  # the usual full frame: no gathering copies on the control step's hot path
+            xy_m, depth, px_m = xy, np.asarray(depth_all, dtype=float), pixels
+            e = xy.ravel() - self.s_star
+            self.last_depth = depth.copy()
+        else:
+            xy_m, depth, px_m = xy[index], np.asarray(depth_all, dtype=float)[index], pixels[index]
+            e = (xy_m - self.xy_star[index]).ravel()
+            last = np.full(n, np.nan)
+            last[index] = depth
+            self.last_depth = last
         L = interaction_matrix(xy_m, depth)
-        last = np.full(n, np.nan)
-        last[index] = depth
-        self.last_depth = last
-        return ServoState(pixels=pixels[index], xy=xy_m, depth=depth, q=q, oMc=oMc, J=J, L=L,
-                          e=(xy_m - self.xy_star[index]).ravel(), t=t, index=index)
+        return ServoState(pixels=px_m, xy=xy_m, depth=depth, q=q, oMc=oMc, J=J, L=L, e=e, t=t, index=index)
 
     def commanded(self, twist: np.ndarray) -> None:
         """The camera twist applied until the next measurement (feeds the depth estimator)."""
