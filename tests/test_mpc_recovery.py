@@ -51,3 +51,54 @@ def test_the_recovery_bounds_ramp_up_to_the_recovery_rate(problems_dir):
     expect = np.minimum(rate[None, :], a[None, :] * p.sim.dt * np.arange(1, 11)[:, None])
     assert np.allclose(ceil, -expect) and np.allclose(floor, expect)
     assert np.allclose(con.recovery_bounds(), np.concatenate([-rate, rate])[None, :])
+
+
+def _towards_one_by_one(rates: InputRates, u1: np.ndarray, u2: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The recursion of InputRates.extremes written per stage and component, in plain floats."""
+    out = np.empty((rates.N, rates.nv))
+    for j in range(rates.nv):
+        u, d = float(u1[j]), float(u1[j] - u2[j])
+        for k in range(rates.N):
+            step = rates.dt if k == 0 else rates.Tp
+            a, jm = rates._acc[j] * step, rates._jerk[j] * step * step
+            change = min(max(target[j] - u, -a), a)
+            change = min(max(change, d - jm), d + jm)
+            change = min(max(change, -a), a)
+            u, d = u + change, change
+            out[k, j] = u
+    return out
+
+
+@pytest.mark.parametrize("period", [1, 2])
+def test_the_batched_extremes_equal_the_recursion_one_component_at_a_time(period):
+    rng = np.random.default_rng(3)
+    acc, jerk = np.array([20.0, 5.0, np.inf, 8.0]), np.array([400.0, np.inf, 40.0, 1e4])
+    rates = InputRates(9, 4, 0.01, period * 0.01, acc, jerk, ["a", "b", "c", "d"])
+    for _ in range(20):
+        u1, u2 = rng.normal(0, 0.3, 4), rng.normal(0, 0.3, 4)
+        level = np.abs(rng.normal(0, 1.0, 4))
+        down, up = rates.extremes(u1, u2, level)
+        assert np.array_equal(down, _towards_one_by_one(rates, u1, u2, -level))
+        assert np.array_equal(up, -_towards_one_by_one(rates, -u1, -u2, -level))
+
+
+def test_implied_jerk_rows_are_left_out_of_the_hard_qp_only_where_the_acceleration_rows_imply_them():
+    dt = 0.01
+    acc, jerk = np.array([20.0, 20.0, np.inf]), np.array([4000.0, 2000.0, 10.0])  # 2·a·dt = 0.4 vs j·dt² 0.4, 0.2
+    rates = InputRates(6, 3, dt, dt, acc, jerk, ["a", "b", "c"])
+    kept = {n for n, need in zip(rates.names, rates.needed, strict=True) if need}
+    assert all(n in kept for n in rates.names if n.startswith("acceleration"))
+    assert "jerk[a]@1" in kept and "jerk[a]@2" not in kept  # the first one reads the commands sent
+    assert {f"jerk[b]@{k}" for k in range(1, 7)} <= kept and {f"jerk[c]@{k}" for k in range(1, 7)} <= kept
+    # Every sequence within the kept rows keeps the dropped ones too.
+    rng = np.random.default_rng(0)
+    u1, u2 = np.array([0.1, 0.0, 0.0]), np.array([0.05, 0.0, 0.0])
+    lo, hi = rates.bounds(u1, u2)
+    steps = np.clip(rng.normal(0, 1, (4000, 6)), -1, 1) * 20.0 * dt  # |Δu| <= a dt on component a
+    U = np.zeros((4000, 6, 3))
+    U[:, :, 0] = u1[0] + np.cumsum(steps, axis=1)
+    DU = U.reshape(4000, -1) @ rates.D.T
+    ok = np.all((DU[:, rates.needed] <= hi[rates.needed] + 1e-12) & (DU[:, rates.needed] >= lo[rates.needed] - 1e-12),
+                axis=1)
+    assert ok.sum() > 100
+    assert np.all((DU[ok] <= hi + 1e-12) & (DU[ok] >= lo - 1e-12))

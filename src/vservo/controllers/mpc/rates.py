@@ -10,6 +10,11 @@ With ``u_{-1}``, ``u_{-2}`` the commands sent at the two previous control steps,
 are linear and constant in U, so they enter the QP as fixed rows ``D U`` whose bounds move with the
 commands sent.
 
+A jerk row of stage k >= 1 is implied by the acceleration rows of stages k and k−1 when
+``a_j (step_k + step_(k−1)) <= j_j step_k²`` (``|Δ²u_k| <= |Δu_k| + |Δu_(k−1)|``): on the panda's
+data sheet (a <= 20 rad/s², j >= 3750 rad/s³ at a 10 ms stage) every one of them is. :attr:`InputRates.needed`
+marks the rows a QP without slack must carry; the dense QP's cost grows with its rows.
+
 :meth:`InputRates.extremes` gives, from the same commands, the sequences that move each component
 towards ``±level`` as fast as these rows allow: feasible for them by construction, they bound what
 a constraint may ask of the horizon (the joint-position limit's return from beyond its margin).
@@ -52,6 +57,14 @@ class InputRates:
                     self._c2.append(c2)
                     self._comp.append(j)
         self.D = np.array(D) if D else np.zeros((0, N * nv))
+        #: per row, whether the other rows do not imply it (module docstring); the hard QP needs only these
+        self.needed = np.ones(len(names), dtype=bool)
+        for i, name in enumerate(names):
+            k = int(name.rsplit("@", 1)[1]) - 1
+            j = self._comp[i]
+            if name.startswith("jerk") and k >= 1 and np.isfinite(acc[j]) and acc[j] > 0:
+                step, prev = (Tp, dt if k == 1 else Tp)
+                self.needed[i] = not acc[j] * (step + prev) <= jerk[j] * step * step
         self.limit = np.array(lim)
         self.names = names
         self.rows = len(names)
@@ -74,21 +87,29 @@ class InputRates:
         and jerk rows allow, and then hold it (or, where the jerk forbids stopping at once, go on
         as little as it allows). Every row of :attr:`D` holds for each of them (when u1, u2 kept the rows)."""
         lv = np.minimum(np.broadcast_to(np.asarray(level, dtype=float), (self.nv,)), BIG_LEVEL)
-        down = self._towards(np.asarray(u1, dtype=float), np.asarray(u2, dtype=float), -lv)
-        up = -self._towards(-np.asarray(u1, dtype=float), -np.asarray(u2, dtype=float), -lv)
-        return down, up
+        u1, u2 = np.asarray(u1, dtype=float), np.asarray(u2, dtype=float)
+        # Both directions in one pass: "up" is "down" of the mirrored commands, negated back.
+        out = self._towards(np.stack([u1, -u1]), np.stack([u2, -u2]), np.stack([-lv, -lv]))
+        return out[:, 0], -out[:, 1]
 
     def _towards(self, u1: np.ndarray, u2: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Inputs (N, nv) from u1 towards ``target`` (per component), each change within the rows' bounds."""
+        """Inputs (N, …, nv) from u1 towards ``target`` (per component; leading axes batched), each change within
+        the rows' bounds."""
         u, d = u1.copy(), u1 - u2
-        out = np.empty((self.N, self.nv))
+        out = np.empty((self.N, *u.shape))
+        steps = {self.dt: (self._acc * self.dt, self._jerk * self.dt * self.dt),
+                 self.Tp: (self._acc * self.Tp, self._jerk * self.Tp * self.Tp)}
+        mx, mn = np.maximum, np.minimum  # clip(x, lo, hi) = min(max(x, lo), hi), without np.clip's overhead
         with np.errstate(invalid="ignore"):
             for k in range(self.N):
-                step = self.dt if k == 0 else self.Tp
-                amax, jmax = self._acc * step, self._jerk * step * step
-                change = np.clip(target - u, -amax, amax)  # reaches the target, or as far as the acceleration allows
-                change = np.clip(change, d - jmax, d + jmax)  # ... within the jerk's reach of the last change
-                change = np.clip(change, -amax, amax)
+                amax, jmax = steps[self.dt if k == 0 else self.Tp]
+                # as far as the acceleration allows towards the target, within the jerk's reach of the last
+                # change, then within the acceleration again (the jerk's window may lie outside it)
+                gap = target - u
+                if not (gap.any() or d.any()):  # at the target and at rest: held from here on
+                    out[k:] = u
+                    break
+                change = mn(mx(mn(mx(gap, mx(-amax, d - jmax)), mn(amax, d + jmax)), -amax), amax)
                 u = u + change
                 d = change
                 out[k] = u

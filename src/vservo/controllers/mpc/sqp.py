@@ -73,6 +73,10 @@ class SqpSolver:
             self.soft_cons.append("input_rate")
         self.relaxations.append((soft_rows, units, len(self.soft_cons)))
         self.soft_rows, self.units = soft_rows, units
+        #: the rows of the QP without slack: all stage rows and the rate rows the others do not imply (None: all)
+        self._keep: np.ndarray | None = None
+        if self.rates is not None and not self.rates.needed.all():
+            self._keep = np.concatenate([np.ones(self.glo.size, dtype=bool), self.rates.needed])
         self.soft_first = False  # the last step needed slack: start from the relaxed QP
         self.damper = SoftDamper.make(model, self.rates, params)
         self.sparse: SparseForm | None = None
@@ -133,8 +137,9 @@ class SqpSolver:
                     dU, relaxed = self._solve_soft(qp)
                     soft_solve = True
                 else:
-                    sol = self.backend.solve(qp)
-                    dU, duals, soft_solve = sol.x, sol.active(), False
+                    sol = self.backend.solve(qp if self._keep is None else
+                                             QP(H, f, A[self._keep], lo[self._keep], hi[self._keep], lb, ub))
+                    dU, duals, soft_solve = sol.x, self._expand(sol.active()), False
             except SolverError as exc:
                 if not self.soft_cons:
                     return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}")
@@ -162,6 +167,14 @@ class SqpSolver:
         self.soft_first = bool(relaxed)
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+
+    def _expand(self, signs: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """Dual signs of the hard QP's rows placed on the full row set (zero on the implied rows it left out)."""
+        if signs is None or self._keep is None:
+            return signs
+        rows = np.zeros(self._keep.size)
+        rows[self._keep] = signs[1]
+        return signs[0], rows
 
     def _sparse_step(self, U: np.ndarray, P: np.ndarray, ref: np.ndarray, weights: Weights,
                      rate_bounds: tuple[np.ndarray, np.ndarray] | None
