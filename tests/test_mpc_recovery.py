@@ -102,3 +102,24 @@ def test_implied_jerk_rows_are_left_out_of_the_hard_qp_only_where_the_accelerati
                 axis=1)
     assert ok.sum() > 100
     assert np.all((DU[ok] <= hi + 1e-12) & (DU[ok] >= lo - 1e-12))
+
+
+@pytest.mark.parametrize("feature", [None, np.array([1.0, 1.0, 0.0, 0.0, 1.0, 1.0])])
+def test_the_block_gauss_newton_equals_the_dense_one(feature):
+    from vservo.controllers.mpc.sqp import Weights, gauss_newton
+
+    rng = np.random.default_rng(5)
+    N, n2, nv = 6, 6, 4
+    Js = rng.normal(size=(N, n2, nv))
+    res = rng.normal(size=(N, n2))
+    M = rng.normal(size=(n2, n2))
+    w = Weights(0.3, M @ M.T, 0.0, feature)
+    J = np.zeros((N * n2, N * nv))  # the condensed Jacobian: block (k, j) = Js[k] for j <= k
+    for k in range(N):
+        for j in range(k + 1):
+            J[k * n2:(k + 1) * n2, j * nv:(j + 1) * nv] = Js[k]
+    W = np.kron(np.eye(N), 0.3 * np.diag(np.ones(n2) if feature is None else feature))
+    W[-n2:, -n2:] = w.terminal
+    H, f = gauss_newton(Js, res, w)
+    np.testing.assert_allclose(H, J.T @ W @ J, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(f, J.T @ W @ res.ravel(), rtol=1e-12, atol=1e-12)

@@ -125,6 +125,12 @@ class PredictionModel(ABC):
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
         """The horizon and its Jacobians at inputs U (N, nv), parameters P (after :meth:`build`)."""
 
+    def evaluate_blocks(self, U: np.ndarray, P: np.ndarray) -> tuple[Prediction, np.ndarray | None]:
+        """:meth:`evaluate`, and ``Js`` (N, 2n, nv) when the model has that structure: block (k, j) of ``Jx`` is
+        ``Js[k]`` for every j <= k (zero above), so the Gauss–Newton Hessian costs O(N) products instead of
+        O(N³) (``sqp.gauss_newton``); None otherwise."""
+        return self.evaluate(U, P), None
+
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
         """The horizon in stage form (for a structure-exploiting QP); the global models give it."""
         raise NotImplementedError(f"the {self.kind} model has no stage form")
@@ -223,14 +229,18 @@ class ArmGlobal(PredictionModel):
         return Linearisation(xy, g, None, B, Jxq, Jgq, Jgu)
 
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        return self.evaluate_blocks(U, P)[0]
+
+    def evaluate_blocks(self, U: np.ndarray, P: np.ndarray) -> tuple[Prediction, np.ndarray | None]:
         n, N, nv, m = self.n, self.N, self.nv, self.m
         xy, g, _, _, Jxq, Jgq, Jgu = self.linearise(U, P)
         mask = self.mask[:, None, :, None]
-        Jx = (self.Tp * Jxq[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+        Js = self.Tp * Jxq  # (N, 2n, nq = nv): q_k moves by Tp with each earlier input
+        Jx = (Js[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
         Jg4 = self.Tp * Jgq[:, :, None, :] * mask
         idx = np.arange(N)
         Jg4[idx, :, idx, :] += Jgu
-        return Prediction(xy, Jx, g, Jg4.reshape(N * m, N * nv))
+        return Prediction(xy, Jx, g, Jg4.reshape(N * m, N * nv)), Js
 
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
         n, N, nq, nv = self.n, self.N, self.nq, self.nv
@@ -399,6 +409,9 @@ class Local(PredictionModel):
         return self.compiled
 
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
+        return self.evaluate_blocks(U, P)[0]
+
+    def evaluate_blocks(self, U: np.ndarray, P: np.ndarray) -> tuple[Prediction, np.ndarray | None]:
         n, N, nq, nv, m = self.n, self.N, self.nq, self.nv, self.m
         free = self.robot.is_free
         cum = self.Tp * np.cumsum(U, axis=0)  # (N, nv)
@@ -414,11 +427,12 @@ class Local(PredictionModel):
         GZ = out[4].T.reshape(m, N, n).transpose(1, 0, 2)
         Geff = self.Tp * (Gx @ B + GZ @ D + (0.0 if free else Gq))  # (N, m, nv)
         mask = self.mask[:, None, :, None]
-        Jx = (self.Tp * np.broadcast_to(B, (N, 2 * n, nv))[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+        Js = np.broadcast_to(self.Tp * B, (N, 2 * n, nv))
+        Jx = (Js[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
         Jg4 = Geff[:, :, None, :] * mask
         idx = np.arange(N)
         Jg4[idx, :, idx, :] += Gu
-        return Prediction(xy, Jx, g, Jg4.reshape(N * m, N * nv))
+        return Prediction(xy, Jx, g, Jg4.reshape(N * m, N * nv)), Js
 
     def horizon_mx(self, U: cs.MX, P: cs.MX) -> tuple[cs.MX, cs.MX]:
         N, nq = self.N, self.nq

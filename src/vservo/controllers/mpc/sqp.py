@@ -22,13 +22,15 @@ import numpy as np
 from scipy import sparse
 
 from ...errors import SolverError
-from ...qpsolve import QP, Backend, with_slack
+from ...qpsolve import QP, Backend, QPSolution, with_slack
 from ..base import StepInfo
+from .banded import BandedHessian, StructuredFallback, solve_dual_active_set
 from .models import PredictionModel
 from .rates import InputRates
 from .sparse import SparseForm
 
 RATE_SLACK_UNIT = 1e-3  # the rate rows' slack unit (rad/s or m/s per unit of slack)
+_EMPTY = np.zeros((0, 0))  # a QP's Hessian not assembled yet (the banded route needs only its stage blocks)
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,64 @@ class Weights:
     terminal: np.ndarray  # (2n, 2n)
     input: float
     feature: np.ndarray | None = None  # (2n,)
+
+
+def gauss_newton_blocks(Js: np.ndarray, res: np.ndarray, weights: Weights) -> tuple[np.ndarray, np.ndarray]:
+    """Stage blocks (N, nv, nv) of the tracking cost's Hessian and its gradient (N nv,) (no input term) when
+    block (k, j) of the features' Jacobian is ``Js[k]`` (N, 2n, nv) for j <= k: ``H_k = Js_kᵀ W_k Js_k``
+    (``W_k`` the stage weight, ``P_T`` on the last stage), entry j of the gradient the sum over k >= j of
+    ``Js_kᵀ W_k res_k`` (``res`` (N, 2n)): O(N) products. :func:`condensed_hessian` assembles the Hessian."""
+    WJ = weights.stage * (Js if weights.feature is None else Js * weights.feature[None, :, None])
+    WJ[-1] = weights.terminal @ Js[-1]
+    Hk = np.einsum("kai,kaj->kij", Js, WJ)  # Js_kᵀ W_k Js_k (W_k symmetric)
+    gk = np.einsum("kai,ka->ki", WJ, res)
+    return Hk, np.cumsum(gk[::-1], axis=0)[::-1].reshape(-1)
+
+
+def condensed_hessian(Hk: np.ndarray) -> np.ndarray:
+    """The dense Hessian (N nv, N nv) of stage blocks Hk: block (i, j) is the sum of H_k over k >= max(i, j)."""
+    N, nv, _ = Hk.shape
+    S = np.cumsum(Hk[::-1], axis=0)[::-1]  # S[m] = Σ_{k>=m} H_k
+    idx = np.arange(N)
+    return S[np.maximum.outer(idx, idx)].transpose(0, 2, 1, 3).reshape(N * nv, N * nv)
+
+
+def gauss_newton(Js: np.ndarray, res: np.ndarray, weights: Weights) -> tuple[np.ndarray, np.ndarray]:
+    """The dense Hessian and the gradient of :func:`gauss_newton_blocks`."""
+    Hk, f = gauss_newton_blocks(Js, res, weights)
+    return condensed_hessian(Hk), f
+
+
+@dataclass
+class IterationQP:
+    """One SQP iteration's QP: ``hard`` (the rate rows the others imply left out; its Hessian left empty when
+    the stage blocks ``Hk`` stand for it), and on demand its dense form and the form with every rate row."""
+
+    hard: QP
+    Hk: np.ndarray | None
+    r: float
+    #: (D, lo, hi) of the QP with every rate row, when ``hard`` leaves some out
+    all_rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+
+    def dense(self, qp: QP) -> QP:
+        """``qp`` with its dense Hessian, assembled from the stage blocks (once) when it has none."""
+        if qp.H is _EMPTY:
+            if self.hard.H is _EMPTY:
+                assert self.Hk is not None
+                H = condensed_hessian(self.Hk)
+                H[np.diag_indices(H.shape[0])] += self.r
+                self.hard.H = H
+            qp.H = self.hard.H
+        return qp
+
+    def full(self) -> QP:
+        """The QP with every rate row (the relaxed forms put a slack on each), dense."""
+        if self.all_rows is None:
+            return self.dense(self.hard)
+        D, lo, hi = self.all_rows
+        mN = lo.size - D.shape[0]
+        q = self.hard
+        return self.dense(QP(q.H, q.f, np.vstack([q.A[:mN], D]), lo, hi, q.lb, q.ub))
 
 
 class SqpSolver:
@@ -77,6 +137,10 @@ class SqpSolver:
         self._keep: np.ndarray | None = None
         if self.rates is not None and not self.rates.needed.all():
             self._keep = np.concatenate([np.ones(self.glo.size, dtype=bool), self.rates.needed])
+        self._A: np.ndarray | None = None
+        #: the condensed QP through its banded Hessian where the model has the structure (``qp_form="banded"``)
+        self.banded = params.get("qp_form") == "banded"
+        self.banded_fallbacks = 0  # steps the banded solver handed over to the dense backend
         self.soft_first = False  # the last step needed slack: start from the relaxed QP
         self.damper = SoftDamper.make(model, self.rates, params)
         self.sparse: SparseForm | None = None
@@ -109,42 +173,57 @@ class SqpSolver:
                     if np.max(np.abs(dU)) < p["tol"]:
                         break
                     continue
-            xy, Jx, g, Jg = model.evaluate(U, P)
+            (xy, Jx, g, Jg), Jx_stage = model.evaluate_blocks(U, P)
+            A = self._rows_buffer(nU)  # the hard QP's rows: the stage rows' Jacobian on top, written in place
+            top = A[:mN]
             if self.damper is not None:
-                g, Jg = self.damper.apply(g, Jg)
+                g, _ = self.damper.apply(g, Jg, out=top)
+            else:
+                top[...] = Jg
+            Jg = top
             res = xy.reshape(-1) - ref_f
-            Js, JN = Jx[:-n2], Jx[-n2:]
-            PJ = PT @ JN
-            # the stages' Jacobian with each row weighted by its feature's weight
-            Jw = Js if weights.feature is None else Js * np.tile(weights.feature, model.N - 1)[:, None]
-            H = w * (Jw.T @ Js) + JN.T @ PJ
-            H[np.diag_indices(nU)] += r
             Uf = U.reshape(-1)
-            f = w * (Jw.T @ res[:-n2]) + PJ.T @ res[-n2:] + r * Uf
+            Hk: np.ndarray | None = None
+            if Jx_stage is not None:
+                Hk, f = gauss_newton_blocks(Jx_stage, res.reshape(model.N, n2), weights)
+                H = _EMPTY  # assembled only for a dense solve (hessian())
+            else:
+                Js, JN = Jx[:-n2], Jx[-n2:]
+                PJ = PT @ JN
+                # the stages' Jacobian with each row weighted by its feature's weight
+                Jw = Js if weights.feature is None else Js * np.tile(weights.feature, model.N - 1)[:, None]
+                H = w * (Jw.T @ Js) + JN.T @ PJ
+                H[np.diag_indices(nU)] += r
+                f = w * (Jw.T @ res[:-n2]) + PJ.T @ res[-n2:]
+            f += r * Uf
             lb, ub = self.lb - Uf, self.ub - Uf
-            A, lo, hi = Jg, self.glo - g, self.ghi - g
+            lo, hi = self.glo - g, self.ghi - g
+            r_lo = r_hi = np.zeros(0)
             if self.rates is not None and rate_bounds is not None:
                 DU = self.rates.D @ Uf
-                A = np.vstack([Jg, self.rates.D])
-                lo = np.concatenate([lo, rate_bounds[0] - DU])
-                hi = np.concatenate([hi, rate_bounds[1] - DU])
-            qp = QP(H, f, A, lo, hi, lb, ub)
+                r_lo, r_hi = rate_bounds[0] - DU, rate_bounds[1] - DU
+            keep = self.rates.needed if self._keep is not None and self.rates is not None else slice(None)
+            iqp = IterationQP(QP(H, f, A, np.concatenate([lo, r_lo[keep]]), np.concatenate([hi, r_hi[keep]]), lb, ub),
+                              Hk, r, None if self._keep is None or self.rates is None else
+                              (self.rates.D, np.concatenate([lo, r_lo]), np.concatenate([hi, r_hi])))
+
             duals = None
             try:
                 if self.soft_first and self.soft_cons:
                     # After a step that needed slack, the relaxed QP first: its ℓ1 penalty is exact (zero slack
                     # whenever the hard QP is feasible), and proving the hard one infeasible is DAQP's dearest case.
-                    dU, relaxed = self._solve_soft(qp)
+                    dU, relaxed = self._solve_soft(iqp.full())
                     soft_solve = True
                 else:
-                    sol = self.backend.solve(qp if self._keep is None else
-                                             QP(H, f, A[self._keep], lo[self._keep], hi[self._keep], lb, ub))
+                    sol = self._solve_banded(iqp.hard, Hk, r) if self.banded and Hk is not None else None
+                    if sol is None:
+                        sol = self.backend.solve(iqp.dense(iqp.hard))
                     dU, duals, soft_solve = sol.x, self._expand(sol.active()), False
             except SolverError as exc:
                 if not self.soft_cons:
                     return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}")
                 try:
-                    dU, relaxed = self._solve_soft(qp)
+                    dU, relaxed = self._solve_soft(iqp.full())
                 except SolverError as exc2:
                     return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}; "
                                                          f"relaxed: {exc2}")
@@ -167,6 +246,25 @@ class SqpSolver:
         self.soft_first = bool(relaxed)
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+
+    def _solve_banded(self, qp: QP, Hk: np.ndarray, r: float) -> QPSolution | None:
+        """The hard QP through its banded Hessian (``banded``); None when that solver hands over to the dense one.
+        Raises QPInfeasible when the rows cannot all hold."""
+        try:
+            return solve_dual_active_set(qp, BandedHessian(Hk, r))
+        except StructuredFallback:
+            self.banded_fallbacks += 1
+            return None
+
+    def _rows_buffer(self, nU: int) -> np.ndarray:
+        """The hard QP's row matrix (N m + needed rate rows, nU), reused: the rate rows (constant) are written
+        once below the stage rows, which each iteration overwrites."""
+        if self._A is None:
+            mN = self.glo.size
+            D = np.zeros((0, nU)) if self.rates is None else self.rates.D[self.rates.needed]
+            self._A = np.zeros((mN + D.shape[0], nU))
+            self._A[mN:] = D
+        return self._A
 
     def _expand(self, signs: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray] | None:
         """Dual signs of the hard QP's rows placed on the full row set (zero on the implied rows it left out)."""
@@ -245,14 +343,20 @@ class SoftDamper:
             return None
         return cls(model.N, rows.m, rows.slack_col >= 0, damper_time / model.Tp)
 
-    def apply(self, g: np.ndarray, Jg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The damped rows (N m,) and their Jacobian (N m, ·) from the plain ones (new arrays)."""
+    def apply(self, g: np.ndarray, Jg: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The damped rows (N m,) and their Jacobian (N m, ·) from the plain ones (new arrays, or the Jacobian
+        written into ``out``, the shape of Jg)."""
         N, m, t, c = self.N, self.m, self.tau, self.cols
         G = g.reshape(N, m).copy()
         G[1:, c] = (1.0 + t) * G[1:, c] - t * G[:-1, c]
-        J = Jg.reshape(N, m, -1).copy()
-        J[1:, c] = (1.0 + t) * J[1:, c] - t * J[:-1, c]
-        return G.reshape(-1), J.reshape(N * m, -1)
+        J4 = Jg.reshape(N, m, -1)
+        damped = (1.0 + t) * J4[1:, c] - t * J4[:-1, c]
+        if out is None:
+            out = Jg.copy()
+        else:
+            out[...] = Jg
+        out.reshape(N, m, -1)[1:, c] = damped
+        return G.reshape(-1), out
 
     def matrix(self) -> sparse.csr_matrix:
         """The damper as a sparse matrix (N m, N m) on the stacked stage rows."""

@@ -1,0 +1,203 @@
+"""The condensed QP solved through the horizon's structure: a banded Hessian and a dual active set.
+
+For the arm and local models, block (k, j) of the features' Jacobian is one matrix ``Js_k`` for every
+j <= k: with the stage blocks ``H_k = Js_kᵀ W_k Js_k``, the condensed Hessian is ``H = Cᵀ blockdiag(H_k) C
++ r I``, C the cumulative sum over the stages (``C_kj = I`` for j <= k). Through ``y = C x`` (the inputs
+summed up to each stage) it becomes block tridiagonal: ``H x = b  <=>  (blockdiag(H_k) + r ΔᵀΔ) y = Δᵀ b``,
+``x = Δ y``, with Δ = C⁻¹ the stage difference.
+That matrix is banded (half bandwidth 2 nv − 1), so factorising it costs O(N nv³) and each solve
+O(N nv²), where the dense Cholesky of H costs O(N³ nv³).
+
+:func:`solve_dual_active_set` is Goldfarb and Idnani's dual active-set method (Math. Programming 27,
+1983) on that factorisation: it starts from the unconstrained minimiser, adds the most violated
+constraint at a time and drops those whose multiplier would turn negative, so a step with no active
+constraint costs one banded solve and one product of the rows. The active set is small in an MPC
+step (none in 96 % of the panda bench's steps), which keeps its Schur complement tiny. It raises
+:class:`~vservo.qpsolve.QPInfeasible` when the rows cannot all hold, and :class:`StructuredFallback`
+when it cannot proceed reliably (iteration cap, a singular Schur complement), where the caller takes
+the dense solver.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from scipy.linalg import lapack
+
+from ...errors import SolverError
+from ...qpsolve import QP, QPInfeasible, QPSolution
+
+SOLVER_NAME = "banded-dual-active-set"
+MAX_ITER = 40  # iterations of one solve before it hands over to the dense solver
+MAX_ACTIVE = 30  # active constraints beyond which it hands over
+_FINITE = 1e19  # a bound at or beyond this is absent (as in qpsolve)
+
+
+class StructuredFallback(SolverError):
+    """The banded solver stopped without an answer it can vouch for; the dense solver takes over."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(SOLVER_NAME, reason)
+
+
+@functools.lru_cache(maxsize=32)
+def _band_layout(N: int, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where the upper triangles of N diagonal blocks (nv, nv) go in LAPACK's upper band storage (half bandwidth
+    u = 2 nv − 1: entry (i, j) at [u + i − j, j]): (band rows, columns, block rows a, block columns b), then the
+    columns of the diagonal and those of the last block."""
+    u = 2 * nv - 1
+    a, b = np.triu_indices(nv)
+    cols = (np.arange(N)[:, None] * nv + b[None, :]).ravel()
+    n = N * nv
+    return np.tile(u + a - b, N), cols, a, b, np.arange(n), np.arange(n - nv, n)
+
+
+class BandedHessian:
+    """``H = Cᵀ blockdiag(H_k) C + r I`` (module docstring), factorised through ``y = C x``."""
+
+    def __init__(self, Hk: np.ndarray, r: float) -> None:
+        N, nv, _ = Hk.shape
+        self.N, self.nv, self.n = N, nv, N * nv
+        rows, cols, a, b, diag, last = _band_layout(N, nv)
+        ab = np.zeros((2 * nv, self.n))  # LAPACK's upper band storage, half bandwidth 2 nv − 1
+        ab[rows, cols] = Hk[:, a, b].ravel()
+        ab[-1, diag] += 2.0 * r  # r ΔᵀΔ: 2r I on the diagonal blocks, r I on the last one ...
+        ab[-1, last] -= r
+        if N > 1:  # ... and −r I between neighbouring stages
+            ab[nv - 1, nv:] = -r
+        self._chol, info = lapack.dpbtrf(ab, lower=0, overwrite_ab=1)
+        if info != 0:
+            raise StructuredFallback(f"the banded Hessian is not positive definite (dpbtrf info {info})")
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``H⁻¹ b`` for b (n,) or (n, k)."""
+        N, nv = self.N, self.nv
+        B = b.reshape(N, nv, -1)
+        rhs = B.copy()
+        rhs[:-1] -= B[1:]  # Δᵀ b: b_k − b_(k+1)
+        y, info = lapack.dpbtrs(self._chol, rhs.reshape(self.n, -1), lower=0, overwrite_b=1)
+        if info != 0:
+            raise StructuredFallback(f"the banded solve failed (dpbtrs info {info})")
+        y = y.reshape(N, nv, -1)
+        x = y.copy()
+        x[1:] -= y[:-1]  # Δ y: y_k − y_(k−1)
+        return x.reshape(b.shape)
+
+
+def _slot(c: tuple[int, int, int], m: int, n: int) -> int:
+    """A constraint's place among the violations [rows low, rows high, x low, x high]."""
+    kind, i, sgn = c
+    return (i if sgn > 0 else m + i) if kind == 0 else 2 * m + (i if sgn > 0 else n + i)
+
+
+def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, max_active: int = MAX_ACTIVE,
+                          tol: float = 1e-10) -> QPSolution:
+    """The QP (``qp.H`` unused: ``H`` is its Hessian) by Goldfarb–Idnani's dual method (module docstring).
+
+    Constraints are read as ``s_i = ±(row or variable) − bound >= 0``; ``tol (1 + |bound|)`` is the violation
+    accepted at the end. The duals follow :class:`~vservo.qpsolve.QPSolution`'s sign convention. More than
+    ``max_iter`` iterations or ``max_active`` active constraints hand over (:class:`StructuredFallback`): the
+    Schur complement is dense in the active set, and a dense solver is faster there."""
+    n = qp.f.size
+    A = qp.A
+    m = A.shape[0]
+    # Violations are scaled by tol (1 + |bound|); an absent bound (beyond ±_FINITE) never counts.
+    bounds = np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub])
+    absent = np.abs(bounds) >= _FINITE
+    inv_tol = 1.0 / (tol * (1.0 + np.abs(bounds)))
+    inv_tol[absent] = 0.0
+    clean = np.where(absent, 0.0, bounds)
+    lo_b, hi_b, lb_b, ub_b = clean[:m], clean[m:2 * m], clean[2 * m:2 * m + n], clean[2 * m + n:]
+    was_active = np.zeros(bounds.size, dtype=bool)  # the active set, in the layout of the violations
+
+    # A constraint is (kind, index, sign): kind 0 a row, 1 a variable; sign +1 its lower side, −1 its upper.
+    def normal(c: tuple[int, int, int]) -> np.ndarray:
+        kind, i, sgn = c
+        if kind == 0:
+            return sgn * A[i]
+        e = np.zeros(n)
+        e[i] = float(sgn)
+        return e
+
+    def slack(c: tuple[int, int, int], x: np.ndarray) -> float:
+        kind, i, sgn = c
+        v = float(A[i] @ x) if kind == 0 else float(x[i])
+        if sgn > 0:
+            return v - float(qp.lo[i] if kind == 0 else qp.lb[i])
+        return float(qp.hi[i] if kind == 0 else qp.ub[i]) - v
+
+    x = H.solve(-qp.f)
+    active: list[tuple[int, int, int]] = []
+    lam: list[float] = []
+    HN: list[np.ndarray] = []  # H⁻¹ n_i of the active constraints
+    it = 0
+    while True:
+        # The most violated constraint, relative to its tolerance: over [rows low, rows high, x low, x high].
+        Ax = A @ x if m else np.zeros(0)
+        v = np.concatenate([lo_b - Ax, Ax - hi_b, lb_b - x, x - ub_b]) * inv_tol
+        v[was_active] = -np.inf
+        i = int(np.argmax(v)) if v.size else 0
+        p = None
+        if v.size and v[i] > 1.0:
+            side, j = divmod(i, m) if i < 2 * m else divmod(i - 2 * m, n)
+            p = (0 if i < 2 * m else 1, j, 1 if side == 0 else -1)
+        if p is None:
+            break
+        n_p = normal(p)
+        lam_p = 0.0
+        while True:  # partial steps until p is met (then it joins the active set)
+            it += 1
+            if it > max_iter:
+                raise StructuredFallback(f"no convergence in {max_iter} iterations")
+            Hn_p = H.solve(n_p)
+            if len(active) > max_active:
+                raise StructuredFallback(f"more than {max_active} active constraints")
+            if active:
+                Nw = np.column_stack([normal(c) for c in active])
+                HNw = np.column_stack(HN)
+                S = Nw.T @ HNw  # symmetric positive definite while the active normals are independent
+                try:
+                    L = np.linalg.cholesky(0.5 * (S + S.T))
+                except np.linalg.LinAlgError as exc:
+                    raise StructuredFallback("singular active set") from exc
+                d = np.diag(L)
+                if d.min() <= 1e-6 * d.max():  # condition number of S above 1e12
+                    raise StructuredFallback("ill-conditioned active set")
+                r = np.linalg.solve(L.T, np.linalg.solve(L, Nw.T @ Hn_p))
+                z = Hn_p - HNw @ r
+            else:
+                r = np.zeros(0)
+                z = Hn_p
+            # dual step: the first active multiplier to reach zero
+            t1, drop = np.inf, -1
+            for j, (lj, rj) in enumerate(zip(lam, r, strict=True)):
+                if rj > 1e-14 and lj / rj < t1:
+                    t1, drop = lj / rj, j
+            nz = float(n_p @ z)
+            if nz <= 1e-10 * float(n_p @ Hn_p):  # p depends on the active normals: a pure dual step
+                if drop < 0:
+                    raise QPInfeasible(SOLVER_NAME, "a violated constraint depends on active ones")
+                full, t = False, t1
+            else:
+                t2 = -slack(p, x) / nz  # the primal step that meets p
+                full = t2 <= t1
+                t = t2 if full else t1
+                x = x + t * z
+            lam = [lj - t * rj for lj, rj in zip(lam, r, strict=True)]
+            lam_p += t
+            if not full:  # an active multiplier reached zero first: drop that constraint, go on towards p
+                gone = active.pop(drop)
+                was_active[_slot(gone, m, n)] = False
+                lam.pop(drop)
+                HN.pop(drop)
+                continue
+            active.append(p)
+            was_active[_slot(p, m, n)] = True
+            lam.append(lam_p)
+            HN.append(Hn_p)
+            break
+    lam_rows, lam_box = np.zeros(m), np.zeros(n)
+    for (kind, i, sgn), lj in zip(active, lam, strict=True):
+        (lam_rows if kind == 0 else lam_box)[i] = -sgn * lj  # + at an upper bound, − at a lower one
+    return QPSolution(x, lam_box, lam_rows)

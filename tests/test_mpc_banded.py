@@ -1,0 +1,138 @@
+"""The condensed QP through its banded Hessian (qp_form="banded"): the factorisation, the dual active set
+against DAQP, and the MPC's commands against the dense route (issue 14)."""
+
+from __future__ import annotations
+
+from ctypes import c_int
+
+import numpy as np
+import pytest
+
+from vservo.bench import DEFAULT_BENCH_PROBLEM, record_states
+from vservo.controllers import make_controller
+from vservo.controllers.mpc import sqp
+from vservo.controllers.mpc.banded import BandedHessian, StructuredFallback, solve_dual_active_set
+from vservo.errors import ParameterError
+from vservo.problem import load_problem
+from vservo.qpsolve import QP, QPInfeasible
+
+
+def _stage_blocks(rng: np.random.Generator, N: int, nv: int) -> np.ndarray:
+    """PSD blocks of rank 2, as a few features' Gauss–Newton blocks are."""
+    return np.array([M @ M.T for M in rng.normal(size=(N, nv, 2))])
+
+
+def _dense(Hk: np.ndarray, r: float) -> np.ndarray:
+    N, nv, _ = Hk.shape
+    C = np.kron(np.tril(np.ones((N, N))), np.eye(nv))  # the cumulative sum over the stages
+    return sum(C[k * nv:(k + 1) * nv].T @ Hk[k] @ C[k * nv:(k + 1) * nv] for k in range(N)) + r * np.eye(N * nv)
+
+
+@pytest.mark.parametrize("N", [1, 2, 7])
+def test_the_banded_solve_equals_the_dense_one(N):
+    rng = np.random.default_rng(N)
+    nv = 3
+    Hk = _stage_blocks(rng, N, nv)
+    H = BandedHessian(Hk, 0.05)
+    B = rng.normal(size=(N * nv, 4))
+    np.testing.assert_allclose(H.solve(B), np.linalg.solve(_dense(Hk, 0.05), B), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(H.solve(B[:, 0]), np.linalg.solve(_dense(Hk, 0.05), B[:, 0]), rtol=1e-9, atol=1e-10)
+
+
+def test_a_singular_hessian_hands_over():
+    with pytest.raises(StructuredFallback):
+        BandedHessian(np.zeros((3, 2, 2)), 0.0)
+
+
+def _daqp(qp: QP, H: np.ndarray) -> tuple[np.ndarray, int, np.ndarray]:
+    import daqp
+
+    ws = np.zeros(qp.f.size + qp.lo.size, dtype=c_int)
+    x, _, exitflag, info = daqp.solve(H, qp.f, qp.A, np.concatenate([qp.ub, qp.hi]), np.concatenate([qp.lb, qp.lo]),
+                                      ws)
+    return np.asarray(x), exitflag, np.asarray(info["lam"])
+
+
+def test_the_dual_active_set_agrees_with_daqp_on_random_qps():
+    rng = np.random.default_rng(0)
+    N, nv = 8, 3
+    n = N * nv
+    solved = infeasible = 0
+    for trial in range(200):
+        Hk = _stage_blocks(rng, N, nv)
+        Hd = _dense(Hk, 0.05)
+        m = int(rng.integers(0, 30))
+        A = rng.normal(size=(m, n))
+        lo, hi = -np.abs(rng.normal(size=m)), np.abs(rng.normal(size=m))
+        if trial % 5 == 0:  # narrow rows away from zero: often infeasible together
+            lo = rng.normal(size=m)
+            hi = lo + 0.01 * np.abs(rng.normal(size=m))
+        lo[rng.random(m) < 0.3] = -1e20  # one-sided rows
+        qp = QP(np.zeros((0, 0)), 3 * rng.normal(size=n), A, lo, hi, -2 * np.abs(rng.normal(size=n)),
+                2 * np.abs(rng.normal(size=n)))
+        x_ref, flag, lam_ref = _daqp(qp, Hd)
+        try:
+            sol = solve_dual_active_set(qp, BandedHessian(Hk, 0.05), max_iter=1000, max_active=1000)
+        except QPInfeasible:
+            assert flag < 1, f"trial {trial}: DAQP solved a QP called infeasible"
+            infeasible += 1
+            continue
+        assert flag >= 1, f"trial {trial}: a solution of a QP DAQP calls infeasible"
+        np.testing.assert_allclose(sol.x, x_ref, atol=1e-8)
+        box, rows = sol.active(1e-9)
+        ref_box, ref_rows = np.sign(lam_ref[:n]) * (np.abs(lam_ref[:n]) > 1e-9), \
+            np.sign(lam_ref[n:]) * (np.abs(lam_ref[n:]) > 1e-9)
+        assert np.array_equal(box, ref_box) and np.array_equal(rows, ref_rows)
+        solved += 1
+    assert solved > 100 and infeasible >= 5
+
+
+def test_the_active_set_cap_hands_over():
+    rng = np.random.default_rng(1)
+    Hk = _stage_blocks(rng, 4, 2)
+    qp = QP(np.zeros((0, 0)), np.full(8, 5.0), np.zeros((0, 8)), np.zeros(0), np.zeros(0), np.full(8, -0.1),
+            np.full(8, 0.1))  # every box is met: 8 active constraints
+    assert solve_dual_active_set(qp, BandedHessian(Hk, 0.1)).active()[0].tolist() == [-1] * 8
+    with pytest.raises(StructuredFallback):
+        solve_dual_active_set(qp, BandedHessian(Hk, 0.1), max_active=3)
+
+
+@pytest.fixture(scope="module")
+def bench_states():
+    problem = load_problem(DEFAULT_BENCH_PROBLEM)
+    return problem, record_states(problem, 40)
+
+
+def _commands(problem, states, **params) -> tuple[np.ndarray, object]:
+    c = make_controller("mpc", horizon=12, **params)
+    c.reset(problem)
+    return np.array([c.step(px, q, d) for px, q, d in states]), c
+
+
+@pytest.mark.parametrize("rti", [False, True])
+def test_the_banded_route_gives_the_dense_routes_commands(bench_states, rti):
+    problem, states = bench_states
+    dense, _ = _commands(problem, states, rti=rti)
+    band, c = _commands(problem, states, rti=rti, qp_form="banded")
+    np.testing.assert_allclose(band, dense, atol=1e-7)
+    assert c.optimizer.banded
+
+
+def test_a_hand_over_falls_back_to_the_dense_backend(bench_states, monkeypatch):
+    problem, states = bench_states
+    dense, _ = _commands(problem, states[:10])
+
+    def refuse(qp, H, *args, **kwargs):
+        raise StructuredFallback("refused by the test")
+
+    monkeypatch.setattr(sqp, "solve_dual_active_set", refuse)
+    band, c = _commands(problem, states[:10], qp_form="banded")
+    np.testing.assert_allclose(band, dense, atol=1e-9)
+    assert c.optimizer.banded_fallbacks >= 10
+
+
+def test_the_banded_form_needs_the_sqp_solver():
+    with pytest.raises(ParameterError, match="qp_form"):
+        make_controller("mpc", qp_form="banded", solver="ipopt").reset(load_problem(DEFAULT_BENCH_PROBLEM))
+
+
