@@ -136,3 +136,27 @@ def test_the_banded_form_needs_the_sqp_solver():
         make_controller("mpc", qp_form="banded", solver="ipopt").reset(load_problem(DEFAULT_BENCH_PROBLEM))
 
 
+
+
+def test_the_rows_condensed_from_the_stage_form_equal_the_damped_dense_ones(bench_states):
+    from vservo.controllers.mpc.sqp import condense_rows
+
+    problem, states = bench_states
+    c = make_controller("mpc", horizon=6)
+    c.reset(problem)
+    px, q, d = states[3]
+    c.step(px, q, d)
+    model, damper = c.model, c.optimizer.damper
+    assert damper is not None  # the bench problem has acceleration limits: its soft rows are damped
+    U = np.random.default_rng(2).normal(0, 0.1, (6, problem.robot.nv))
+    P = model.params(c.ctx.observe(px, q, d))
+    pred = model.evaluate(U, P)
+    g_ref, J_ref = damper.apply(pred.g, pred.Jg)
+    lin = model.linearise(U, P)
+    out = np.full_like(J_ref, np.nan)
+    g = condense_rows(lin.g, model.Tp * lin.Cg, lin.Dg, damper, out)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out, J_ref, rtol=1e-12, atol=1e-12)
+    plain = np.full_like(J_ref, np.nan)
+    np.testing.assert_allclose(condense_rows(lin.g, model.Tp * lin.Cg, lin.Dg, None, plain), pred.g, atol=1e-12)
+    np.testing.assert_allclose(plain, pred.Jg, rtol=1e-12, atol=1e-12)

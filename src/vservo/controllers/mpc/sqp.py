@@ -14,6 +14,7 @@ met at each stage alone can be reached at a speed the next horizons cannot brake
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,7 +26,7 @@ from ...errors import SolverError
 from ...qpsolve import QP, Backend, QPSolution, with_slack
 from ..base import StepInfo
 from .banded import BandedHessian, StructuredFallback, solve_dual_active_set
-from .models import PredictionModel
+from .models import ArmGlobal, PredictionModel
 from .rates import InputRates
 from .sparse import SparseForm
 
@@ -69,6 +70,37 @@ def gauss_newton(Js: np.ndarray, res: np.ndarray, weights: Weights) -> tuple[np.
     """The dense Hessian and the gradient of :func:`gauss_newton_blocks`."""
     Hk, f = gauss_newton_blocks(Js, res, weights)
     return condensed_hessian(Hk), f
+
+
+def condense_rows(g: np.ndarray, Cb: np.ndarray, Dg: np.ndarray, damper: SoftDamper | None, out: np.ndarray
+                  ) -> np.ndarray:
+    """The stage rows (N m,) and, written into ``out`` (N m, N nv), their condensed Jacobian, from the stage form
+    of identity dynamics: row k reads ``Cb_k`` (N, m, nv) on every input before stage k and ``Cb_k + Dg_k`` on
+    input k; with ``damper``, its damped rows (``SoftDamper.apply`` on the dense Jacobian) in the same pass."""
+    N, m, nv = Dg.shape
+    A4 = out.reshape(N, m, N, nv)
+    G = g.reshape(N, m)
+    diag = Cb + Dg
+    if damper is not None:
+        t, c = damper.tau, damper.cols
+        G = G.copy()
+        G[1:, c] = (1.0 + t) * G[1:, c] - t * G[:-1, c]
+        below = Cb.copy()
+        below[1:, c] = (1.0 + t) * Cb[1:, c] - t * Cb[:-1, c]
+        diag[1:, c] *= 1.0 + t
+        Cb = below
+    np.multiply(Cb[:, :, None, :], _strictly_lower(N)[:, None, :, None], out=A4)
+    k = np.arange(N)
+    A4[k, :, k, :] = diag
+    if damper is not None and N > 1:  # the stage before reads its own input too
+        kk = np.arange(1, N)[:, None]
+        A4[kk, damper.cols[None, :], kk - 1, :] -= damper.tau * Dg[:-1][:, damper.cols]
+    return G.reshape(-1)
+
+
+@functools.lru_cache(maxsize=16)
+def _strictly_lower(N: int) -> np.ndarray:
+    return np.tril(np.ones((N, N)), -1)
 
 
 @dataclass
@@ -173,13 +205,18 @@ class SqpSolver:
                     if np.max(np.abs(dU)) < p["tol"]:
                         break
                     continue
-            (xy, Jx, g, Jg), Jx_stage = model.evaluate_blocks(U, P)
             A = self._rows_buffer(nU)  # the hard QP's rows: the stage rows' Jacobian on top, written in place
             top = A[:mN]
-            if self.damper is not None:
-                g, _ = self.damper.apply(g, Jg, out=top)
+            if self.banded and isinstance(model, ArmGlobal):  # from the stage form: no dense pass but one
+                lin = model.linearise(U, P)
+                xy, Jx, Jx_stage = lin.xy, _EMPTY, model.Tp * lin.Cx
+                g = condense_rows(lin.g, model.Tp * lin.Cg, lin.Dg, self.damper, top)
             else:
-                top[...] = Jg
+                (xy, Jx, g, Jg), Jx_stage = model.evaluate_blocks(U, P)
+                if self.damper is not None:
+                    g, _ = self.damper.apply(g, Jg, out=top)
+                else:
+                    top[...] = Jg
             Jg = top
             res = xy.reshape(-1) - ref_f
             Uf = U.reshape(-1)
