@@ -123,3 +123,16 @@ def test_the_block_gauss_newton_equals_the_dense_one(feature):
     H, f = gauss_newton(Js, res, w)
     np.testing.assert_allclose(H, J.T @ W @ J, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(f, J.T @ W @ res.ravel(), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("compile", [True, False])
+def test_the_compiled_extremes_equal_the_numpy_recursion(compile):
+    rng = np.random.default_rng(4)
+    acc, jerk = np.array([20.0, 5.0, np.inf, 8.0]), np.array([400.0, np.inf, 40.0, 1e4])
+    plain = InputRates(9, 4, 0.01, 0.02, acc, jerk, ["a", "b", "c", "d"])
+    built = InputRates(9, 4, 0.01, 0.02, acc, jerk, ["a", "b", "c", "d"])
+    built.build(compile)
+    for _ in range(20):
+        u1, u2, level = rng.normal(0, 0.3, 4), rng.normal(0, 0.3, 4), np.abs(rng.normal(0, 1.0, 4))
+        for a, b in zip(built.extremes(u1, u2, level), plain.extremes(u1, u2, level), strict=True):
+            assert np.array_equal(a, b)

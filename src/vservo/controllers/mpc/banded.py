@@ -42,15 +42,18 @@ class StructuredFallback(SolverError):
 
 
 @functools.lru_cache(maxsize=32)
-def _band_layout(N: int, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Where the upper triangles of N diagonal blocks (nv, nv) go in LAPACK's upper band storage (half bandwidth
-    u = 2 nv − 1: entry (i, j) at [u + i − j, j]): (band rows, columns, block rows a, block columns b), then the
-    columns of the diagonal and those of the last block."""
+def _band_layout(N: int, nv: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Where the upper triangles of N diagonal blocks (nv, nv) go in LAPACK's upper band storage (2 nv, N nv),
+    half bandwidth u = 2 nv − 1, entry (i, j) at [u + i − j, j]: flat indices into the band storage and into
+    the (N, nv, nv) blocks; and the first column of the last block."""
     u = 2 * nv - 1
-    a, b = np.triu_indices(nv)
-    cols = (np.arange(N)[:, None] * nv + b[None, :]).ravel()
     n = N * nv
-    return np.tile(u + a - b, N), cols, a, b, np.arange(n), np.arange(n - nv, n)
+    a, b = np.triu_indices(nv)
+    k = np.repeat(np.arange(N), a.size)
+    a, b = np.tile(a, N), np.tile(b, N)
+    place = (u + a - b) * n + k * nv + b
+    take = (k * nv + a) * nv + b
+    return place, take, n - nv
 
 
 class BandedHessian:
@@ -59,11 +62,11 @@ class BandedHessian:
     def __init__(self, Hk: np.ndarray, r: float) -> None:
         N, nv, _ = Hk.shape
         self.N, self.nv, self.n = N, nv, N * nv
-        rows, cols, a, b, diag, last = _band_layout(N, nv)
+        place, take, last = _band_layout(N, nv)
         ab = np.zeros((2 * nv, self.n))  # LAPACK's upper band storage, half bandwidth 2 nv − 1
-        ab[rows, cols] = Hk[:, a, b].ravel()
-        ab[-1, diag] += 2.0 * r  # r ΔᵀΔ: 2r I on the diagonal blocks, r I on the last one ...
-        ab[-1, last] -= r
+        ab.reshape(-1)[place] = Hk.reshape(-1)[take]
+        ab[-1] += 2.0 * r  # r ΔᵀΔ: 2r I on the diagonal blocks, r I on the last one ...
+        ab[-1, last:] -= r
         if N > 1:  # ... and −r I between neighbouring stages
             ab[nv - 1, nv:] = -r
         self._chol, info = lapack.dpbtrf(ab, lower=0, overwrite_ab=1)

@@ -128,6 +128,8 @@ class MPC(Controller):
         self.xy_star = self.ctx.s_star
         self._ones = np.ones(2 * self.ctx.n)
         t0 = time.perf_counter()
+        if self.rates.rows and rows.nc:  # stage_params calls InputRates.extremes every step
+            self.rates.build(p["compile"])
         if p["solver"] == "sqp":
             cf = self.model.build(p["compile"])
             self.codegen: dict[str, Any] = {"status": cf.status, "compile_time_s": cf.compile_time_s,

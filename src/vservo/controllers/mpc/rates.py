@@ -22,7 +22,10 @@ a constraint may ask of the horizon (the joint-position limit's return from beyo
 
 from __future__ import annotations
 
+import casadi as cs
 import numpy as np
+
+from ...mpc_codegen import BufferedCall, load_or_compile, structure_key
 
 
 class InputRates:
@@ -75,6 +78,28 @@ class InputRates:
         self.brakes = bool(np.any(np.isfinite(acc) & (acc > 0)))
         self._acc = np.where(np.isfinite(acc) & (acc > 0), acc, np.inf)
         self._jerk = np.where(np.isfinite(jerk) & (jerk > 0), jerk, np.inf)
+        self._compiled: BufferedCall | None = None
+        self._limits2: list[np.ndarray] = []
+
+    def build(self, compile: bool = True) -> str:
+        """Compile (or load) :meth:`extremes`' recursion as one function of the commands sent (the same
+        operations in the same order: the same numbers as the numpy loop); returns the codegen status."""
+        N, n2 = self.N, 2 * self.nv
+        u1, u2, target, a0, aT, j0, jT = (cs.SX.sym(nm, n2) for nm in ("u1", "u2", "target", "a0", "aT", "j0", "jT"))
+        u, d, outs = u1, u1 - u2, []
+        for k in range(N):
+            a, j = (a0, j0) if k == 0 else (aT, jT)
+            change = cs.fmin(cs.fmax(cs.fmin(cs.fmax(target - u, cs.fmax(-a, d - j)), cs.fmin(a, d + j)), -a), a)
+            u = u + change
+            d = change
+            outs.append(u)
+        f = cs.Function("mpc_rate_extremes", [u1, u2, target, a0, aT, j0, jT], [cs.horzcat(*outs)])
+        cf = load_or_compile("mpc_rate_extremes", structure_key({"N": N, "n2": n2, "f": f.serialize()}), lambda: f,
+                             compile=compile)
+        self._compiled = BufferedCall(cf.function)
+        self._limits2 = [np.tile(v, 2) for v in (self._acc * self.dt, self._acc * self.Tp, self._jerk * self.dt ** 2,
+                                                 self._jerk * self.Tp ** 2)]
+        return cf.status
 
     def bounds(self, u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) of ``D U`` given the previous commands u_{-1} = u1 and u_{-2} = u2."""
@@ -89,6 +114,10 @@ class InputRates:
         lv = np.minimum(np.broadcast_to(np.asarray(level, dtype=float), (self.nv,)), BIG_LEVEL)
         u1, u2 = np.asarray(u1, dtype=float), np.asarray(u2, dtype=float)
         # Both directions in one pass: "up" is "down" of the mirrored commands, negated back.
+        if self._compiled is not None:
+            out = self._compiled(np.concatenate([u1, -u1]), np.concatenate([u2, -u2]), np.concatenate([-lv, -lv]),
+                                 *self._limits2)[0]
+            return out[:, :self.nv], -out[:, self.nv:]
         out = self._towards(np.stack([u1, -u1]), np.stack([u2, -u2]), np.stack([-lv, -lv]))
         return out[:, 0], -out[:, 1]
 

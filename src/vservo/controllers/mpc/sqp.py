@@ -89,18 +89,31 @@ def condense_rows(g: np.ndarray, Cb: np.ndarray, Dg: np.ndarray, damper: SoftDam
         below[1:, c] = (1.0 + t) * Cb[1:, c] - t * Cb[:-1, c]
         diag[1:, c] *= 1.0 + t
         Cb = below
-    np.multiply(Cb[:, :, None, :], _strictly_lower(N)[:, None, :, None], out=A4)
-    k = np.arange(N)
-    A4[k, :, k, :] = diag
+    lower, on_diag = _condensed_layout(N, m, nv)
+    np.multiply(Cb[:, :, None, :], lower, out=A4)
+    flat = out.reshape(-1)
+    flat[on_diag] = diag.reshape(-1)
     if damper is not None and N > 1:  # the stage before reads its own input too
-        kk = np.arange(1, N)[:, None]
-        A4[kk, damper.cols[None, :], kk - 1, :] -= damper.tau * Dg[:-1][:, damper.cols]
+        below = _below_diagonal(N, m, nv, tuple(damper.cols))
+        flat[below] -= damper.tau * Dg[:-1][:, damper.cols].reshape(-1)
     return G.reshape(-1)
 
 
 @functools.lru_cache(maxsize=16)
-def _strictly_lower(N: int) -> np.ndarray:
-    return np.tril(np.ones((N, N)), -1)
+def _condensed_layout(N: int, m: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """The mask (N, 1, N, 1) of the blocks below the diagonal, and the flat indices of the diagonal blocks
+    (k, :, k, :) of an (N, m, N, nv) array, in the order of a (N, m, nv) array."""
+    lower = np.tril(np.ones((N, N)), -1)[:, None, :, None]
+    k, i, j = np.meshgrid(np.arange(N), np.arange(m), np.arange(nv), indexing="ij")
+    return lower, np.ravel_multi_index((k, i, k, j), (N, m, N, nv)).reshape(-1)
+
+
+@functools.lru_cache(maxsize=16)
+def _below_diagonal(N: int, m: int, nv: int, cols: tuple[int, ...]) -> np.ndarray:
+    """Flat indices of the blocks (k, cols, k − 1, :) of an (N, m, N, nv) array, k >= 1, in the order of
+    a (N − 1, len(cols), nv) array."""
+    k, c, j = np.meshgrid(np.arange(1, N), np.asarray(cols, dtype=int), np.arange(nv), indexing="ij")
+    return np.ravel_multi_index((k, c, k - 1, j), (N, m, N, nv)).reshape(-1)
 
 
 @dataclass
@@ -207,6 +220,7 @@ class SqpSolver:
                     continue
             A = self._rows_buffer(nU)  # the hard QP's rows: the stage rows' Jacobian on top, written in place
             top = A[:mN]
+            Jx_stage: np.ndarray | None
             if self.banded and isinstance(model, ArmGlobal):  # from the stage form: no dense pass but one
                 lin = model.linearise(U, P)
                 xy, Jx, Jx_stage = lin.xy, _EMPTY, model.Tp * lin.Cx
