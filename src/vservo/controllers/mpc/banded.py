@@ -29,7 +29,7 @@ from ...errors import SolverError
 from ...qpsolve import QP, QPInfeasible, QPSolution
 
 SOLVER_NAME = "banded-dual-active-set"
-MAX_ITER = 40  # iterations of one solve before it hands over to the dense solver
+MAX_ITER = 60  # iterations of one solve before it hands over to the dense solver
 MAX_ACTIVE = 30  # active constraints beyond which it hands over
 _FINITE = 1e19  # a bound at or beyond this is absent (as in qpsolve)
 
@@ -112,6 +112,8 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
     inv_tol[absent] = 0.0
     clean = np.where(absent, 0.0, bounds)
     lo_b, hi_b, lb_b, ub_b = clean[:m], clean[m:2 * m], clean[2 * m:2 * m + n], clean[2 * m + n:]
+    row_norm = np.sqrt(np.einsum("ij,ij->i", A, A)) if m else np.zeros(0)
+    inv_norm = 1.0 / np.maximum(np.concatenate([row_norm, row_norm, np.ones(2 * n)]), 1e-300)
     was_active = np.zeros(bounds.size, dtype=bool)  # the active set, in the layout of the violations
 
     # A constraint is (kind, index, sign): kind 0 a row, 1 a variable; sign +1 its lower side, −1 its upper.
@@ -132,51 +134,52 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
 
     x = H.solve(-qp.f)
     active: list[tuple[int, int, int]] = []
-    lam: list[float] = []
-    HN: list[np.ndarray] = []  # H⁻¹ n_i of the active constraints
+    lam = np.zeros(0)  # their multipliers (>= 0)
+    NW, HNW = np.zeros((0, n)), np.zeros((0, n))  # their normals n_i and H⁻¹ n_i, one per row
+    L: np.ndarray | None = None  # Cholesky factor of NW H⁻¹ NWᵀ, None once the active set changes
     it = 0
     while True:
         # The most violated constraint, relative to its tolerance: over [rows low, rows high, x low, x high].
         Ax = A @ x if m else np.zeros(0)
-        v = np.concatenate([lo_b - Ax, Ax - hi_b, lb_b - x, x - ub_b]) * inv_tol
-        v[was_active] = -np.inf
-        i = int(np.argmax(v)) if v.size else 0
+        v = np.concatenate([lo_b - Ax, Ax - hi_b, lb_b - x, x - ub_b])
+        violated = v * inv_tol > 1.0
+        violated[was_active] = False
         p = None
-        if v.size and v[i] > 1.0:
+        if violated.any():  # the farthest from its bound, as a distance (violation / |normal|)
+            i = int(np.argmax(np.where(violated, v * inv_norm, -np.inf)))
             side, j = divmod(i, m) if i < 2 * m else divmod(i - 2 * m, n)
             p = (0 if i < 2 * m else 1, j, 1 if side == 0 else -1)
         if p is None:
             break
         n_p = normal(p)
+        Hn_p = H.solve(n_p)  # fixed while p is being added
         lam_p = 0.0
         while True:  # partial steps until p is met (then it joins the active set)
             it += 1
             if it > max_iter:
                 raise StructuredFallback(f"no convergence in {max_iter} iterations")
-            Hn_p = H.solve(n_p)
             if len(active) > max_active:
                 raise StructuredFallback(f"more than {max_active} active constraints")
             if active:
-                Nw = np.column_stack([normal(c) for c in active])
-                HNw = np.column_stack(HN)
-                S = Nw.T @ HNw  # symmetric positive definite while the active normals are independent
-                try:
-                    L = np.linalg.cholesky(0.5 * (S + S.T))
-                except np.linalg.LinAlgError as exc:
-                    raise StructuredFallback("singular active set") from exc
-                d = np.diag(L)
-                if d.min() <= 1e-6 * d.max():  # condition number of S above 1e12
-                    raise StructuredFallback("ill-conditioned active set")
-                r = np.linalg.solve(L.T, np.linalg.solve(L, Nw.T @ Hn_p))
-                z = Hn_p - HNw @ r
+                if L is None:  # the active set changed: its Schur complement anew (k is small)
+                    S = NW @ HNW.T  # symmetric positive definite while the active normals are independent
+                    try:
+                        L = np.linalg.cholesky(0.5 * (S + S.T))
+                    except np.linalg.LinAlgError as exc:
+                        raise StructuredFallback("singular active set") from exc
+                    d = np.diag(L)
+                    if d.min() <= 1e-6 * d.max():  # condition number of S above 1e12
+                        raise StructuredFallback("ill-conditioned active set")
+                r = np.linalg.solve(L.T, np.linalg.solve(L, NW @ Hn_p))
+                z = Hn_p - HNW.T @ r
+                # dual step: the first active multiplier to reach zero
+                ratio = np.where(r > 1e-14, lam / np.where(r > 1e-14, r, 1.0), np.inf)
+                drop = int(np.argmin(ratio))
+                t1 = float(ratio[drop])
+                if not np.isfinite(t1):
+                    drop = -1
             else:
-                r = np.zeros(0)
-                z = Hn_p
-            # dual step: the first active multiplier to reach zero
-            t1, drop = np.inf, -1
-            for j, (lj, rj) in enumerate(zip(lam, r, strict=True)):
-                if rj > 1e-14 and lj / rj < t1:
-                    t1, drop = lj / rj, j
+                r, z, t1, drop = np.zeros(0), Hn_p, np.inf, -1
             nz = float(n_p @ z)
             if nz <= 1e-10 * float(n_p @ Hn_p):  # p depends on the active normals: a pure dual step
                 if drop < 0:
@@ -187,18 +190,16 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
                 full = t2 <= t1
                 t = t2 if full else t1
                 x = x + t * z
-            lam = [lj - t * rj for lj, rj in zip(lam, r, strict=True)]
+            lam = lam - t * r
             lam_p += t
+            L = None
             if not full:  # an active multiplier reached zero first: drop that constraint, go on towards p
-                gone = active.pop(drop)
-                was_active[_slot(gone, m, n)] = False
-                lam.pop(drop)
-                HN.pop(drop)
+                was_active[_slot(active.pop(drop), m, n)] = False
+                lam, NW, HNW = np.delete(lam, drop), np.delete(NW, drop, axis=0), np.delete(HNW, drop, axis=0)
                 continue
             active.append(p)
             was_active[_slot(p, m, n)] = True
-            lam.append(lam_p)
-            HN.append(Hn_p)
+            lam, NW, HNW = np.append(lam, lam_p), np.vstack([NW, n_p]), np.vstack([HNW, Hn_p])
             break
     lam_rows, lam_box = np.zeros(m), np.zeros(n)
     for (kind, i, sgn), lj in zip(active, lam, strict=True):
