@@ -13,7 +13,12 @@ Three parts, each timed in one run so that the ratios hold on a loaded machine:
    OSQP, qpalm through qpsolvers), interleaved on the same recorded states (``vservo.bench``).
    Every route already evaluates all stage linearisations in one compiled CasADi call (``map`` /
    ``mapaccum``) and starts from the solution shifted by one stage.
-3. ``hpipm``: CasADi's HPIPM interface on a textbook OCP QP laid out as its documentation asks.
+   ``banded`` is the condensed QP through its banded Hessian (``controllers/mpc/banded.py``).
+3. ``hpipm``: CasADi's HPIPM interface. It asserted because the QP's sparsity came from a dense numpy
+   matrix: a DM made from it keeps every zero as a structural entry, so A's pattern is not the OCP
+   block pattern. Built from the true pattern it solves, linear in the horizon, but the BLASFEO in
+   CasADi's wheel is its generic C target (no AVX kernels), so one QP of the panda MPC's stage size
+   costs milliseconds: far above the condensed routes at these horizons.
 """
 
 from __future__ import annotations
@@ -84,32 +89,88 @@ def routes_part(problem_path: Path, horizons: list[int], steps: int, only: list[
     return {"problem": problem.name, "states": len(states), "rows": timed}
 
 
-def hpipm_part(N: int = 5, nx: int = 2, nu: int = 1) -> dict[str, Any]:
-    """Build CasADi's hpipm conic on a double integrator, [x0 u0 x1 u1 … xN], rows [gap0 lincon0 gap1 …]."""
+def _ocp_pattern(N: int, nx: int, nu: int, ng: int) -> tuple[np.ndarray, np.ndarray, list[int], list[int]]:
+    """Dense-block patterns of an OCP QP in HPIPM's layout: variables [u0 | x1 u1 | … | xN] (x0 eliminated:
+    nx[0] = 0), rows [gap0 con0 | gap1 con1 | …]; returns (A pattern, H pattern, nx per stage, ng per stage)."""
+    nxs, nus, ngs = [0] + [nx] * N, [nu] * N + [0], [ng] * N + [0]
+    nz, na = sum(nxs) + sum(nus), sum(nxs[1:]) + sum(ngs)
+    A, H = np.zeros((na, nz), bool), np.zeros((nz, nz), bool)
+    r = c = 0
+    for k in range(N):
+        w = nxs[k] + nus[k]
+        A[r:r + nxs[k + 1], c:c + w] = True  # A_k, B_k
+        A[r:r + nxs[k + 1], c + w:c + w + nxs[k + 1]] = np.eye(nxs[k + 1], dtype=bool)  # −I on x_(k+1)
+        A[r + nxs[k + 1]:r + nxs[k + 1] + ngs[k], c:c + w] = True  # C_k, D_k
+        H[c:c + w, c:c + w] = True
+        r, c = r + nxs[k + 1] + ngs[k], c + w
+    H[c:, c:] = True
+    return A, H, nxs, ngs
+
+
+def _sparsity(pattern: np.ndarray) -> Any:
+    """A CasADi sparsity with exactly the pattern's entries: a dense numpy matrix made a DM keeps its zeros as
+    structural entries, which is what broke HPIPM's structure check."""
+    import casadi as cs
+    from scipy import sparse
+
+    m = sparse.csc_matrix(pattern.astype(float))
+    return cs.Sparsity(m.shape[0], m.shape[1], m.indptr.tolist(), m.indices.tolist())
+
+
+def hpipm_part(horizons: list[int], nx: int = 21, nu: int = 7, ng: int = 30, repeat: int = 30) -> dict[str, Any]:
+    """CasADi's hpipm conic: why it asserted, and its solve time on OCP QPs of the panda MPC's stage size.
+
+    The MPC's stage form with its rate rows needs the last two inputs in the state: nx = 7 + 14, nu = 7,
+    and per stage 23 stage rows plus the 7 acceleration rows the jerk rows do not imply (ng = 30). The data
+    are random (feasible at zero, about a tenth of the rows active); what is measured is HPIPM's time at
+    that size, linear in the horizon or not."""
     import casadi as cs
 
-    nz = N * (nx + nu) + nx
-    Ad, Bd = np.array([[1.0, 0.1], [0.0, 1.0]]), np.array([[0.0], [0.1]])
-    rows = []
-    for k in range(N + 1):
-        xk = k * (nx + nu)
-        if k < N:
-            gap = np.zeros((nx, nz))
-            gap[:, xk:xk + nx], gap[:, xk + nx:xk + nx + nu] = Ad, Bd
-            gap[:, xk + nx + nu:xk + 2 * nx + nu] = -np.eye(nx)
-            rows.append(gap)
-        con = np.zeros((1, nz))
-        con[0, xk] = 1.0
-        if k < N:
-            con[0, xk + nx] = 1.0
-        rows.append(con)
-    A = np.vstack(rows)
-    opts = {"N": N, "nx": [nx] * (N + 1), "nu": [nu] * N + [0], "ng": [1] * (N + 1)}
-    try:
-        cs.conic("hp", "hpipm", {"h": cs.DM(np.eye(nz)).sparsity(), "a": cs.DM(A).sparsity()}, opts)
-        return {"casadi": cs.__version__, "status": "built"}
+    out: dict[str, Any] = {"casadi": cs.__version__, "rows": {}}
+    A_pat, _, nxs, ngs = _ocp_pattern(5, 2, 1, 1)
+    try:  # the old failure: the sparsity of a dense DM (structural zeros) of a valid OCP layout
+        cs.conic("hp", "hpipm", {"h": cs.DM(np.eye(A_pat.shape[1])).sparsity(), "a": cs.DM(A_pat.astype(float))
+                                 .sparsity()}, {"N": 5, "nx": nxs, "nu": [1] * 5 + [0], "ng": ngs})
+        out["dense_sparsity"] = "built"
     except RuntimeError as exc:
-        return {"casadi": cs.__version__, "status": "asserted", "message": str(exc).splitlines()[-1][:300]}
+        out["dense_sparsity"] = "asserted: " + str(exc).splitlines()[-1][:160]
+    rng = np.random.default_rng(0)
+    for N in horizons:
+        A_pat, H_pat, nxs, ngs = _ocp_pattern(N, nx, nu, ng)
+        na, nz = A_pat.shape
+        Asp, Hsp = _sparsity(A_pat), _sparsity(H_pat)
+        solver = cs.conic("hp", "hpipm", {"h": Hsp, "a": Asp},
+                          {"N": N, "nx": nxs, "nu": [nu] * N + [0], "ng": ngs, "error_on_fail": False})
+        A, H = np.zeros((na, nz)), np.zeros((nz, nz))
+        r = c = 0
+        gap_rows = np.zeros(na, bool)
+        for k in range(N):
+            n0, n1 = nxs[k], nxs[k + 1]
+            A[r:r + n1, c:c + n0] = np.eye(n1, n0)
+            A[r:r + n1, c + n0:c + n0 + nu] = 0.1 * rng.standard_normal((n1, nu))
+            A[r:r + n1, c + n0 + nu:c + n0 + nu + n1] = -np.eye(n1)
+            A[r + n1:r + n1 + ng, c:c + n0 + nu] = rng.standard_normal((ng, n0 + nu))
+            M = rng.standard_normal((n0, n0))
+            H[c:c + n0, c:c + n0] = 0.01 * M @ M.T
+            H[c + n0:c + n0 + nu, c + n0:c + n0 + nu] = np.eye(nu)
+            gap_rows[r:r + n1] = True
+            r, c = r + n1 + ng, c + n0 + nu
+        H[c:, c:] = np.eye(nz - c)
+        lba, uba = np.where(gap_rows, 0.0, -1.0), np.where(gap_rows, 0.0, 0.3)
+        args = {"h": cs.DM(Hsp, H.T[H_pat.T]), "a": cs.DM(Asp, A.T[A_pat.T]), "g": rng.standard_normal(nz),
+                "lba": lba, "uba": uba, "lbx": np.full(nz, -1e8), "ubx": np.full(nz, 1e8)}
+        times, iters = [], []
+        for _ in range(repeat):
+            t0 = time.perf_counter_ns()
+            solver(**args)
+            times.append((time.perf_counter_ns() - t0) / 1e3)
+            iters.append(int(solver.stats().get("iter_count", -1)))
+        out["rows"][str(N)] = {"median_us": float(np.median(times)), "iterations": int(np.median(iters)),
+                               "status": str(solver.stats().get("return_status"))}
+    first = out["rows"][str(horizons[0])]["median_us"]
+    for r in out["rows"].values():
+        r["ratio_to_first_horizon"] = r["median_us"] / first
+    return out
 
 
 def format_report(result: dict[str, Any]) -> str:
@@ -128,7 +189,11 @@ def format_report(result: dict[str, Any]) -> str:
             lines.append(f"{name:<36}{r['median_us']:>11.1f}{r['ratio_to_ibvs'] or 0:>9.1f}"
                          f"{first if first is not None else float('nan'):>8.2f}")
     hp = result["hpipm"]
-    lines += ["", f"hpipm (CasADi {hp['casadi']}): {hp['status']} {hp.get('message', '')}"]
+    lines += ["", f"hpipm (CasADi {hp['casadi']}), a dense DM's sparsity: {hp['dense_sparsity']}",
+              "hpipm on OCP QPs of the panda MPC's stage size (nx 21, nu 7, ng 30), median µs (iterations, "
+              "x first horizon)"]
+    for h, r in hp["rows"].items():
+        lines.append(f"{h:>8}{r['median_us']:>11.1f}{r['iterations']:>6}{r['ratio_to_first_horizon']:>8.2f}")
     return "\n".join(lines)
 
 
@@ -142,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     horizons = [int(h) for h in args.horizons.split(",")]
     result = {"omp_num_threads": os.environ.get("OMP_NUM_THREADS", "unset"), "blas": blas_part(horizons),
-              "routes": routes_part(args.problem, horizons, args.steps, args.only), "hpipm": hpipm_part()}
+              "routes": routes_part(args.problem, horizons, args.steps, args.only), "hpipm": hpipm_part(horizons)}
     print(format_report(result))
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
