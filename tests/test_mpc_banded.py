@@ -112,28 +112,31 @@ def _commands(problem, states, **params) -> tuple[np.ndarray, object]:
 @pytest.mark.parametrize("rti", [False, True])
 def test_the_banded_route_gives_the_dense_routes_commands(bench_states, rti):
     problem, states = bench_states
-    dense, _ = _commands(problem, states, rti=rti)
-    band, c = _commands(problem, states, rti=rti, qp_form="banded")
+    dense, _ = _commands(problem, states, rti=rti, qp_form="condensed")
+    band, c = _commands(problem, states, rti=rti)
     np.testing.assert_allclose(band, dense, atol=1e-7)
     assert c.optimizer.banded
 
 
 def test_a_hand_over_falls_back_to_the_dense_backend(bench_states, monkeypatch):
     problem, states = bench_states
-    dense, _ = _commands(problem, states[:10])
+    dense, _ = _commands(problem, states[:10], qp_form="condensed")
 
     def refuse(qp, H, *args, **kwargs):
         raise StructuredFallback("refused by the test")
 
     monkeypatch.setattr(sqp, "solve_dual_active_set", refuse)
-    band, c = _commands(problem, states[:10], qp_form="banded")
+    band, c = _commands(problem, states[:10])
     np.testing.assert_allclose(band, dense, atol=1e-9)
     assert c.optimizer.banded_fallbacks >= 10
 
 
-def test_the_banded_form_needs_the_sqp_solver():
+def test_banded_is_the_default_and_a_bad_form_is_refused():
+    c = make_controller("mpc")
+    c.reset(load_problem(DEFAULT_BENCH_PROBLEM))
+    assert c.params["qp_form"] == "banded" and c.optimizer.banded
     with pytest.raises(ParameterError, match="qp_form"):
-        make_controller("mpc", qp_form="banded", solver="ipopt").reset(load_problem(DEFAULT_BENCH_PROBLEM))
+        make_controller("mpc", qp_form="tridiagonal")
 
 
 

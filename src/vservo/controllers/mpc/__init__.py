@@ -47,13 +47,29 @@ Solvers (``solver``):
   of ``vservo.qpsolve``: DAQP by
   default). ``rti = true`` makes one iteration per control step from the shifted previous solution
   (real-time iteration, as acados does); otherwise it iterates to convergence (``max_iter``, ``tol``).
-  ``qp_form = "sparse"`` gives that QP in stage form instead (``sparse``: states and inputs, the
-  dynamics as equality rows; its size linear in N) to a sparse backend (piqp by default, clarabel,
-  osqp, qpalm). Measured with ``benchmarks/mpc_routes.py``: their cost does grow about linearly in
-  N, but each call through qpsolvers rebuilds and refactorises the problem, so at N <= 40 they are
-  10-50x slower than the condensed DAQP; the condensed form stays the default. The step runs BLAS on
-  one thread (``single_thread_blas``): OpenBLAS's threads on the condensed products made the step
-  time jump about 10x between N = 10 and 20 on a loaded machine.
+  ``qp_form`` chooses how that QP is solved:
+
+  - ``banded`` (default): for the arm models and the local model, the condensed Hessian is
+    ``Cᵀ blockdiag(H_k) C + r I`` (C the cumulative sum over the stages), block tridiagonal in the
+    summed inputs, so it is factorised as a band in O(N) (``banded.BandedHessian``) and the QP solved
+    by Goldfarb and Idnani's dual active set over that factor (``banded.solve_dual_active_set``); the
+    stage rows are condensed straight from the arm model's stage form, and the Gauss–Newton blocks
+    come from suffix sums, so nothing in the step grows faster than the N·m × N·nv row matrix. The
+    dense ``qp_solver`` (DAQP) takes over when the last QP had more than ``BANDED_ACTIVE_LIMIT``
+    active constraints, when the dual active set hands over (iteration or active-set cap, an
+    ill-conditioned active set), for the relaxed QPs (a slack couples every stage) and for the free
+    camera's global model (its chained sensitivities have no such structure). The QP is the same:
+    the commands agree with ``condensed`` to 1e-8.
+  - ``condensed``: the same QP with its dense Hessian, to ``qp_solver``; O(N³).
+  - ``sparse``: the QP in stage form (states and inputs, the dynamics as equality rows; its size
+    linear in N) to a sparse backend (piqp by default, clarabel, osqp, qpalm). Each call through
+    qpsolvers rebuilds and refactorises the problem: at N <= 40 it is 10-50x slower than the others.
+
+  ``benchmarks/mpc_routes.py`` measures the routes side by side (and CasADi's HPIPM, whose BLASFEO is
+  the generic C build here: milliseconds per QP at these sizes). Jerk rows that the acceleration rows
+  imply are left out of the hard QP (``InputRates.needed``). The step runs BLAS on one thread
+  (``single_thread_blas``): OpenBLAS's threads on the condensed products made the step time jump
+  about 10x between N = 10 and 20 on a loaded machine.
 - ``ipopt`` and ``sqpmethod`` (CasADi's own SQP with a conic backend ``qp_solver``: qpOASES by
   default, OSQP, DAQP or qrqp): CasADi's ``nlpsol`` on the same NLP, from the shifted solution
   (sqpmethod also from the shifted multipliers; ipopt starts cold, its warm starts did not pay).

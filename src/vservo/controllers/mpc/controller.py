@@ -54,10 +54,11 @@ class MPC(Controller):
                         ("sqp", "ipopt", "sqpmethod")),
         "qp_solver": Param("", f"QP backend: sqp: any of vservo.qpsolve ({SQP_DEFAULT_QP} by default); "
                                f"sqpmethod: {', '.join(SQPMETHOD_QP_SOLVERS)} (the first by default)"),
-        "qp_form": Param("condensed", "sqp: the QP over the inputs only (condensed, dense: qp_solver), the same QP "
-                                      "through its banded Hessian by a dual active set (banded: arm models and the "
-                                      "local model, qp_solver where it hands over and for the relaxed QPs), or in "
-                                      "stage form (sparse; global model, a sparse qp_solver such as piqp)",
+        "qp_form": Param("banded", "sqp: the QP over the inputs only through its banded Hessian by a dual active "
+                                   "set (banded: arm models and the local model; qp_solver when many constraints "
+                                   "are active, where it hands over, for the relaxed QPs and the free camera's "
+                                   "global model), the same QP dense (condensed: qp_solver), or in stage form "
+                                   "(sparse; global model, a sparse qp_solver such as piqp)",
                          ("condensed", "banded", "sparse")),
         "qp_warm_start": Param(False, "sqp: start each QP from the previous one's active set (DAQP) or solution"),
         "rti": Param(False, "real-time iteration: one SQP iteration per control step (solver=sqp)"),
@@ -87,8 +88,6 @@ class MPC(Controller):
         p = self.params
         if p["rti"] and p["solver"] != "sqp":
             raise ParameterError(self.name, "rti", f"real-time iteration needs solver='sqp', got {p['solver']!r}")
-        if p["qp_form"] == "banded" and p["solver"] != "sqp":
-            raise ParameterError(self.name, "qp_form", f"the banded form needs solver='sqp', got {p['solver']!r}")
         if p["qp_form"] == "sparse" and (p["solver"] != "sqp" or p["model"] != "global"):
             raise ParameterError(self.name, "qp_form", "the sparse stage form needs solver='sqp' and model='global'")
         if p["solver"] == "sqp":

@@ -23,7 +23,7 @@ import numpy as np
 from scipy import sparse
 
 from ...errors import SolverError
-from ...qpsolve import QP, Backend, QPSolution, with_slack
+from ...qpsolve import QP, Backend, QPInfeasible, QPSolution, with_slack
 from ..base import StepInfo
 from .banded import BandedHessian, StructuredFallback, solve_dual_active_set
 from .models import ArmGlobal, PredictionModel
@@ -116,6 +116,18 @@ def _below_diagonal(N: int, m: int, nv: int, cols: tuple[int, ...]) -> np.ndarra
     return np.ravel_multi_index((k, c, k - 1, j), (N, m, N, nv)).reshape(-1)
 
 
+#: the banded route is tried while the last hard QP had at most this many active constraints: beyond, its
+#: Python-level iterations cost more than DAQP's, and the active set of the next QP is much the same
+BANDED_ACTIVE_LIMIT = 8
+
+
+def _active_count(sol: QPSolution) -> int:
+    """The number of constraints with a nonzero multiplier (0 without duals)."""
+    if sol.lam_box is None or sol.lam_rows is None:
+        return 0
+    return int(np.count_nonzero(sol.lam_box) + np.count_nonzero(sol.lam_rows))
+
+
 @dataclass
 class IterationQP:
     """One SQP iteration's QP: ``hard`` (the rate rows the others imply left out; its Hessian left empty when
@@ -186,6 +198,7 @@ class SqpSolver:
         #: the condensed QP through its banded Hessian where the model has the structure (``qp_form="banded"``)
         self.banded = params.get("qp_form") == "banded"
         self.banded_fallbacks = 0  # steps the banded solver handed over to the dense backend
+        self._last_active = 0  # active constraints at the last hard QP's solution (when known)
         self.soft_first = False  # the last step needed slack: start from the relaxed QP
         self.damper = SoftDamper.make(model, self.rates, params)
         self.sparse: SparseForm | None = None
@@ -266,9 +279,12 @@ class SqpSolver:
                     dU, relaxed = self._solve_soft(iqp.full())
                     soft_solve = True
                 else:
-                    sol = self._solve_banded(iqp.hard, Hk, r) if self.banded and Hk is not None else None
+                    sol = None
+                    if self.banded and Hk is not None and self._last_active <= BANDED_ACTIVE_LIMIT:
+                        sol = self._solve_banded(iqp.hard, Hk, r)
                     if sol is None:
                         sol = self.backend.solve(iqp.dense(iqp.hard))
+                    self._last_active = _active_count(sol)
                     dU, duals, soft_solve = sol.x, self._expand(sol.active()), False
             except SolverError as exc:
                 if not self.soft_cons:
@@ -306,6 +322,9 @@ class SqpSolver:
         except StructuredFallback:
             self.banded_fallbacks += 1
             return None
+        except QPInfeasible:
+            self._last_active = 0
+            raise
 
     def _rows_buffer(self, nU: int) -> np.ndarray:
         """The hard QP's row matrix (N m + needed rate rows, nU), reused: the rate rows (constant) are written
