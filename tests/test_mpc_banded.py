@@ -141,8 +141,8 @@ def test_banded_is_the_default_and_a_bad_form_is_refused():
 
 
 
-def test_the_rows_condensed_from_the_stage_form_equal_the_damped_dense_ones(bench_states):
-    from vservo.controllers.mpc.sqp import condense_rows
+def test_the_rows_kept_in_stage_form_equal_the_damped_dense_ones(bench_states):
+    from vservo.controllers.mpc.banded import CondensedRows
 
     problem, states = bench_states
     c = make_controller("mpc", horizon=6)
@@ -154,12 +154,17 @@ def test_the_rows_condensed_from_the_stage_form_equal_the_damped_dense_ones(benc
     U = np.random.default_rng(2).normal(0, 0.1, (6, problem.robot.nv))
     P = model.params(c.ctx.observe(px, q, d))
     pred = model.evaluate(U, P)
-    g_ref, J_ref = damper.apply(pred.g, pred.Jg)
     lin = model.linearise(U, P)
-    out = np.full_like(J_ref, np.nan)
-    g = condense_rows(lin.g, model.Tp * lin.Cg, lin.Dg, damper, out)
-    np.testing.assert_allclose(g, g_ref, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(out, J_ref, rtol=1e-12, atol=1e-12)
-    plain = np.full_like(J_ref, np.nan)
-    np.testing.assert_allclose(condense_rows(lin.g, model.Tp * lin.Cg, lin.Dg, None, plain), pred.g, atol=1e-12)
-    np.testing.assert_allclose(plain, pred.Jg, rtol=1e-12, atol=1e-12)
+    extra = np.random.default_rng(3).normal(size=(5, U.size))
+    for dmp, (g_ref, J_ref) in (((damper.tau, damper.cols), damper.apply(pred.g, pred.Jg)),
+                                (None, (pred.g, pred.Jg))):
+        rows = CondensedRows(lin.g, model.Tp * lin.Cg, lin.Dg, dmp, extra)
+        np.testing.assert_allclose(rows.g, g_ref, rtol=1e-12, atol=1e-12)
+        out = np.full_like(J_ref, np.nan)
+        np.testing.assert_allclose(rows.dense(out), J_ref, rtol=1e-12, atol=1e-12)
+        full = np.vstack([J_ref, extra])
+        x = np.random.default_rng(4).normal(size=U.size)
+        np.testing.assert_allclose(rows.matvec(x), full @ x, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(rows.norms(), np.linalg.norm(full, axis=1), rtol=1e-10)
+        for i in (0, 7, 15, 30, 38, 135, full.shape[0] - 7, full.shape[0] - 1):  # 15, 38, 135: damped rows
+            np.testing.assert_allclose(rows.row(i), full[i], rtol=1e-12, atol=1e-12)

@@ -88,6 +88,116 @@ class BandedHessian:
         return x.reshape(b.shape)
 
 
+class CondensedRows:
+    """The hard QP's rows, kept in stage form: products, single rows and row norms in O(N m nv), the dense
+    matrix only on demand (:meth:`dense`).
+
+    The condensed stage rows of identity dynamics: row k reads ``below_k`` (N, m, nv) on every input before
+    stage k and ``diag_k`` on input k, from the stage form ``g_k + Cb_k δq_k + Dg_k δu_k`` (``Cb = Tp ∂g/∂q``).
+    With a velocity damper (``SqpSolver``'s ``SoftDamper``: ``tau``, damped row indices ``cols``) the damped rows
+    are ``(1 + τ) g_k − τ g_(k−1)`` from the second stage on, which also read ``−τ Dg_(k−1)`` on input k − 1.
+    Below them, ``extra`` rows (the rate rows, dense: they are constant)."""
+
+    def __init__(self, g: np.ndarray, Cb: np.ndarray, Dg: np.ndarray, damper: tuple[float, np.ndarray] | None,
+                 extra: np.ndarray) -> None:
+        N, m, nv = Dg.shape
+        self.N, self.m, self.nv = N, m, nv
+        G = g.reshape(N, m)
+        below, diag = Cb, Cb + Dg
+        self.corr: np.ndarray | None = None  # (N − 1, len(cols), nv) on input k − 1 of the damped rows k >= 1
+        self.cols = np.zeros(0, dtype=int)
+        if damper is not None and N > 1:
+            t, c = damper
+            self.cols = np.asarray(c, dtype=int)
+            G = G.copy()
+            G[1:, c] = (1.0 + t) * G[1:, c] - t * G[:-1, c]
+            below = Cb.copy()
+            below[1:, c] = (1.0 + t) * Cb[1:, c] - t * Cb[:-1, c]
+            diag[1:, c] *= 1.0 + t
+            self.corr = -t * Dg[:-1][:, c]
+            self._damped_row = np.full(m, -1)
+            self._damped_row[c] = np.arange(c.size)
+        self.g = G.reshape(-1)
+        self.below, self.diag, self.extra = below, diag, extra
+        self.shape = (N * m + extra.shape[0], N * nv)
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        """The rows times x (N nv,)."""
+        X = x.reshape(self.N, self.nv)
+        before = np.zeros_like(X)
+        np.cumsum(X[:-1], axis=0, out=before[1:])  # Σ_{j<k} x_j
+        out = np.einsum("kai,ki->ka", self.below, before) + np.einsum("kai,ki->ka", self.diag, X)
+        if self.corr is not None:
+            out[1:, self.cols] += np.einsum("kai,ki->ka", self.corr, X[:-1])
+        return np.concatenate([out.reshape(-1), self.extra @ x])
+
+    def row(self, i: int) -> np.ndarray:
+        """Row i as a dense vector (N nv,)."""
+        N, m, nv = self.N, self.m, self.nv
+        if i >= N * m:
+            return self.extra[i - N * m]
+        k, a = divmod(i, m)
+        r = np.zeros((N, nv))
+        r[:k] = self.below[k, a]
+        r[k] = self.diag[k, a]
+        if self.corr is not None and k >= 1 and self._damped_row[a] >= 0:
+            r[k - 1] += self.corr[k - 1, self._damped_row[a]]
+        return r.reshape(-1)
+
+    def norms(self) -> np.ndarray:
+        """The Euclidean norm of every row."""
+        b2 = np.einsum("kai,kai->ka", self.below, self.below)
+        sq = np.arange(self.N)[:, None] * b2 + np.einsum("kai,kai->ka", self.diag, self.diag)
+        if self.corr is not None:  # block k − 1 of a damped row is below_k + corr, not below_k
+            bc = self.below[1:][:, self.cols] + self.corr
+            sq[1:, self.cols] += np.einsum("kai,kai->ka", bc, bc) - b2[1:, self.cols]
+        return np.sqrt(np.concatenate([sq.reshape(-1), np.einsum("ij,ij->i", self.extra, self.extra)]))
+
+    def dense(self, out: np.ndarray) -> np.ndarray:
+        """Write the stage rows' dense matrix (N m, N nv) into ``out`` (the extra rows are not written)."""
+        N, m, nv = self.N, self.m, self.nv
+        lower, on_diag = _condensed_layout(N, m, nv)
+        np.multiply(self.below[:, :, None, :], lower, out=out.reshape(N, m, N, nv))
+        flat = out.reshape(-1)
+        flat[on_diag] = self.diag.reshape(-1)
+        if self.corr is not None:
+            flat[_below_diagonal(N, m, nv, tuple(int(c) for c in self.cols))] += self.corr.reshape(-1)
+        return out
+
+
+class DenseRows:
+    """:class:`CondensedRows`' interface over a dense row matrix."""
+
+    def __init__(self, A: np.ndarray) -> None:
+        self.A, self.shape = A, A.shape
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        return self.A @ x
+
+    def row(self, i: int) -> np.ndarray:
+        return self.A[i]
+
+    def norms(self) -> np.ndarray:
+        return np.sqrt(np.einsum("ij,ij->i", self.A, self.A))
+
+
+@functools.lru_cache(maxsize=16)
+def _condensed_layout(N: int, m: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
+    """The mask (N, 1, N, 1) of the blocks below the diagonal, and the flat indices of the diagonal blocks
+    (k, :, k, :) of an (N, m, N, nv) array, in the order of a (N, m, nv) array."""
+    lower = np.tril(np.ones((N, N)), -1)[:, None, :, None]
+    k, i, j = np.meshgrid(np.arange(N), np.arange(m), np.arange(nv), indexing="ij")
+    return lower, np.ravel_multi_index((k, i, k, j), (N, m, N, nv)).reshape(-1)
+
+
+@functools.lru_cache(maxsize=16)
+def _below_diagonal(N: int, m: int, nv: int, cols: tuple[int, ...]) -> np.ndarray:
+    """Flat indices of the blocks (k, cols, k − 1, :) of an (N, m, N, nv) array, k >= 1, in the order of
+    a (N − 1, len(cols), nv) array."""
+    k, c, j = np.meshgrid(np.arange(1, N), np.asarray(cols, dtype=int), np.arange(nv), indexing="ij")
+    return np.ravel_multi_index((k, c, k - 1, j), (N, m, N, nv)).reshape(-1)
+
+
 def _slot(c: tuple[int, int, int], m: int, n: int) -> int:
     """A constraint's place among the violations [rows low, rows high, x low, x high]."""
     kind, i, sgn = c
@@ -95,16 +205,17 @@ def _slot(c: tuple[int, int, int], m: int, n: int) -> int:
 
 
 def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, max_active: int = MAX_ACTIVE,
-                          tol: float = 1e-10) -> QPSolution:
+                          tol: float = 1e-10, rows: CondensedRows | DenseRows | None = None) -> QPSolution:
     """The QP (``qp.H`` unused: ``H`` is its Hessian) by Goldfarb–Idnani's dual method (module docstring).
 
     Constraints are read as ``s_i = ±(row or variable) − bound >= 0``; ``tol (1 + |bound|)`` is the violation
     accepted at the end. The duals follow :class:`~vservo.qpsolve.QPSolution`'s sign convention. More than
     ``max_iter`` iterations or ``max_active`` active constraints hand over (:class:`StructuredFallback`): the
-    Schur complement is dense in the active set, and a dense solver is faster there."""
+    Schur complement is dense in the active set, and a dense solver is faster there. ``rows``: the QP's rows
+    as an operator (``qp.A`` unused then)."""
     n = qp.f.size
-    A = qp.A
-    m = A.shape[0]
+    ops = DenseRows(qp.A) if rows is None else rows
+    m = ops.shape[0]
     # Violations are scaled by tol (1 + |bound|); an absent bound (beyond ±_FINITE) never counts.
     bounds = np.concatenate([qp.lo, qp.hi, qp.lb, qp.ub])
     absent = np.abs(bounds) >= _FINITE
@@ -112,7 +223,7 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
     inv_tol[absent] = 0.0
     clean = np.where(absent, 0.0, bounds)
     lo_b, hi_b, lb_b, ub_b = clean[:m], clean[m:2 * m], clean[2 * m:2 * m + n], clean[2 * m + n:]
-    row_norm = np.sqrt(np.einsum("ij,ij->i", A, A)) if m else np.zeros(0)
+    row_norm = ops.norms() if m else np.zeros(0)
     inv_norm = 1.0 / np.maximum(np.concatenate([row_norm, row_norm, np.ones(2 * n)]), 1e-300)
     was_active = np.zeros(bounds.size, dtype=bool)  # the active set, in the layout of the violations
 
@@ -120,14 +231,14 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
     def normal(c: tuple[int, int, int]) -> np.ndarray:
         kind, i, sgn = c
         if kind == 0:
-            return sgn * A[i]
+            return sgn * ops.row(i)
         e = np.zeros(n)
         e[i] = float(sgn)
         return e
 
     def slack(c: tuple[int, int, int], x: np.ndarray) -> float:
         kind, i, sgn = c
-        v = float(A[i] @ x) if kind == 0 else float(x[i])
+        v = float(ops.row(i) @ x) if kind == 0 else float(x[i])
         if sgn > 0:
             return v - float(qp.lo[i] if kind == 0 else qp.lb[i])
         return float(qp.hi[i] if kind == 0 else qp.ub[i]) - v
@@ -140,7 +251,7 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
     it = 0
     while True:
         # The most violated constraint, relative to its tolerance: over [rows low, rows high, x low, x high].
-        Ax = A @ x if m else np.zeros(0)
+        Ax = ops.matvec(x) if m else np.zeros(0)
         v = np.concatenate([lo_b - Ax, Ax - hi_b, lb_b - x, x - ub_b])
         violated = v * inv_tol > 1.0
         violated[was_active] = False

@@ -14,7 +14,6 @@ met at each stage alone can be reached at a speed the next horizons cannot brake
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,7 +24,7 @@ from scipy import sparse
 from ...errors import SolverError
 from ...qpsolve import QP, Backend, QPInfeasible, QPSolution, with_slack
 from ..base import StepInfo
-from .banded import BandedHessian, StructuredFallback, solve_dual_active_set
+from .banded import BandedHessian, CondensedRows, StructuredFallback, solve_dual_active_set
 from .models import ArmGlobal, PredictionModel
 from .rates import InputRates
 from .sparse import SparseForm
@@ -72,50 +71,6 @@ def gauss_newton(Js: np.ndarray, res: np.ndarray, weights: Weights) -> tuple[np.
     return condensed_hessian(Hk), f
 
 
-def condense_rows(g: np.ndarray, Cb: np.ndarray, Dg: np.ndarray, damper: SoftDamper | None, out: np.ndarray
-                  ) -> np.ndarray:
-    """The stage rows (N m,) and, written into ``out`` (N m, N nv), their condensed Jacobian, from the stage form
-    of identity dynamics: row k reads ``Cb_k`` (N, m, nv) on every input before stage k and ``Cb_k + Dg_k`` on
-    input k; with ``damper``, its damped rows (``SoftDamper.apply`` on the dense Jacobian) in the same pass."""
-    N, m, nv = Dg.shape
-    A4 = out.reshape(N, m, N, nv)
-    G = g.reshape(N, m)
-    diag = Cb + Dg
-    if damper is not None:
-        t, c = damper.tau, damper.cols
-        G = G.copy()
-        G[1:, c] = (1.0 + t) * G[1:, c] - t * G[:-1, c]
-        below = Cb.copy()
-        below[1:, c] = (1.0 + t) * Cb[1:, c] - t * Cb[:-1, c]
-        diag[1:, c] *= 1.0 + t
-        Cb = below
-    lower, on_diag = _condensed_layout(N, m, nv)
-    np.multiply(Cb[:, :, None, :], lower, out=A4)
-    flat = out.reshape(-1)
-    flat[on_diag] = diag.reshape(-1)
-    if damper is not None and N > 1:  # the stage before reads its own input too
-        below = _below_diagonal(N, m, nv, tuple(damper.cols))
-        flat[below] -= damper.tau * Dg[:-1][:, damper.cols].reshape(-1)
-    return G.reshape(-1)
-
-
-@functools.lru_cache(maxsize=16)
-def _condensed_layout(N: int, m: int, nv: int) -> tuple[np.ndarray, np.ndarray]:
-    """The mask (N, 1, N, 1) of the blocks below the diagonal, and the flat indices of the diagonal blocks
-    (k, :, k, :) of an (N, m, N, nv) array, in the order of a (N, m, nv) array."""
-    lower = np.tril(np.ones((N, N)), -1)[:, None, :, None]
-    k, i, j = np.meshgrid(np.arange(N), np.arange(m), np.arange(nv), indexing="ij")
-    return lower, np.ravel_multi_index((k, i, k, j), (N, m, N, nv)).reshape(-1)
-
-
-@functools.lru_cache(maxsize=16)
-def _below_diagonal(N: int, m: int, nv: int, cols: tuple[int, ...]) -> np.ndarray:
-    """Flat indices of the blocks (k, cols, k − 1, :) of an (N, m, N, nv) array, k >= 1, in the order of
-    a (N − 1, len(cols), nv) array."""
-    k, c, j = np.meshgrid(np.arange(1, N), np.asarray(cols, dtype=int), np.arange(nv), indexing="ij")
-    return np.ravel_multi_index((k, c, k - 1, j), (N, m, N, nv)).reshape(-1)
-
-
 #: the banded route is tried while the last hard QP had at most this many active constraints: beyond, its
 #: Python-level iterations cost more than DAQP's, and the active set of the next QP is much the same
 BANDED_ACTIVE_LIMIT = 8
@@ -138,9 +93,15 @@ class IterationQP:
     r: float
     #: (D, lo, hi) of the QP with every rate row, when ``hard`` leaves some out
     all_rows: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    #: the stage rows in stage form, when ``hard.A``'s stage rows are not written yet
+    rows: CondensedRows | None = None
 
     def dense(self, qp: QP) -> QP:
-        """``qp`` with its dense Hessian, assembled from the stage blocks (once) when it has none."""
+        """``qp`` with its dense Hessian, assembled from the stage blocks (once) when it has none, and the hard
+        QP's stage rows written (once) when they are kept in stage form."""
+        if self.rows is not None:
+            self.rows.dense(self.hard.A[:self.rows.N * self.rows.m])
+            self.rows = None
         if qp.H is _EMPTY:
             if self.hard.H is _EMPTY:
                 assert self.Hk is not None
@@ -156,7 +117,7 @@ class IterationQP:
             return self.dense(self.hard)
         D, lo, hi = self.all_rows
         mN = lo.size - D.shape[0]
-        q = self.hard
+        q = self.dense(self.hard)
         return self.dense(QP(q.H, q.f, np.vstack([q.A[:mN], D]), lo, hi, q.lb, q.ub))
 
 
@@ -234,17 +195,19 @@ class SqpSolver:
             A = self._rows_buffer(nU)  # the hard QP's rows: the stage rows' Jacobian on top, written in place
             top = A[:mN]
             Jx_stage: np.ndarray | None
-            if self.banded and isinstance(model, ArmGlobal):  # from the stage form: no dense pass but one
+            ops: CondensedRows | None = None
+            if self.banded and isinstance(model, ArmGlobal):  # the rows kept in stage form (dense on demand)
                 lin = model.linearise(U, P)
                 xy, Jx, Jx_stage = lin.xy, _EMPTY, model.Tp * lin.Cx
-                g = condense_rows(lin.g, model.Tp * lin.Cg, lin.Dg, self.damper, top)
+                ops = CondensedRows(lin.g, model.Tp * lin.Cg, lin.Dg, None if self.damper is None else
+                                    (self.damper.tau, self.damper.cols), A[mN:])
+                g = ops.g
             else:
                 (xy, Jx, g, Jg), Jx_stage = model.evaluate_blocks(U, P)
                 if self.damper is not None:
                     g, _ = self.damper.apply(g, Jg, out=top)
                 else:
                     top[...] = Jg
-            Jg = top
             res = xy.reshape(-1) - ref_f
             Uf = U.reshape(-1)
             Hk: np.ndarray | None = None
@@ -269,7 +232,7 @@ class SqpSolver:
             keep = self.rates.needed if self._keep is not None and self.rates is not None else slice(None)
             iqp = IterationQP(QP(H, f, A, np.concatenate([lo, r_lo[keep]]), np.concatenate([hi, r_hi[keep]]), lb, ub),
                               Hk, r, None if self._keep is None or self.rates is None else
-                              (self.rates.D, np.concatenate([lo, r_lo]), np.concatenate([hi, r_hi])))
+                              (self.rates.D, np.concatenate([lo, r_lo]), np.concatenate([hi, r_hi])), ops)
 
             duals = None
             try:
@@ -281,7 +244,7 @@ class SqpSolver:
                 else:
                     sol = None
                     if self.banded and Hk is not None and self._last_active <= BANDED_ACTIVE_LIMIT:
-                        sol = self._solve_banded(iqp.hard, Hk, r)
+                        sol = self._solve_banded(iqp.hard, Hk, r, ops)
                     if sol is None:
                         sol = self.backend.solve(iqp.dense(iqp.hard))
                     self._last_active = _active_count(sol)
@@ -297,7 +260,7 @@ class SqpSolver:
                 soft_solve = True
             dU = dU[:nU]
             U += dU.reshape(U.shape)
-            g_lin = g + Jg @ dU if Jg.size else g
+            g_lin = g + (ops.matvec(dU)[:mN] if ops is not None else top @ dU) if mN else g
             if np.max(np.abs(dU)) < p["tol"]:
                 break
         # Active rows at the linearised solution of the last QP (and a nonzero multiplier, from the hard QP).
@@ -314,11 +277,11 @@ class SqpSolver:
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
 
-    def _solve_banded(self, qp: QP, Hk: np.ndarray, r: float) -> QPSolution | None:
-        """The hard QP through its banded Hessian (``banded``); None when that solver hands over to the dense one.
-        Raises QPInfeasible when the rows cannot all hold."""
+    def _solve_banded(self, qp: QP, Hk: np.ndarray, r: float, rows: CondensedRows | None) -> QPSolution | None:
+        """The hard QP through its banded Hessian (``banded``; ``rows``: its rows in stage form, else ``qp.A``);
+        None when that solver hands over to the dense one. Raises QPInfeasible when the rows cannot all hold."""
         try:
-            return solve_dual_active_set(qp, BandedHessian(Hk, r))
+            return solve_dual_active_set(qp, BandedHessian(Hk, r), rows=rows)
         except StructuredFallback:
             self.banded_fallbacks += 1
             return None
