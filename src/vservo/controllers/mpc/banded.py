@@ -8,14 +8,18 @@ summed up to each stage) it becomes block tridiagonal: ``H x = b  <=>  (blockdia
 That matrix is banded (half bandwidth 2 nv − 1), so factorising it costs O(N nv³) and each solve
 O(N nv²), where the dense Cholesky of H costs O(N³ nv³).
 
+For the arm model the rows stay in stage form too (:class:`CondensedRows`): stage row k reads one block on
+every input before stage k and another on input k, so their products and single rows cost O(N), and the
+dense N m × N nv matrix is written only when the dense solver takes over.
+
 :func:`solve_dual_active_set` is Goldfarb and Idnani's dual active-set method (Math. Programming 27,
 1983) on that factorisation: it starts from the unconstrained minimiser, adds the most violated
 constraint at a time and drops those whose multiplier would turn negative, so a step with no active
 constraint costs one banded solve and one product of the rows. The active set is small in an MPC
 step (none in 96 % of the panda bench's steps), which keeps its Schur complement tiny. It raises
 :class:`~vservo.qpsolve.QPInfeasible` when the rows cannot all hold, and :class:`StructuredFallback`
-when it cannot proceed reliably (iteration cap, a singular Schur complement), where the caller takes
-the dense solver.
+when it cannot proceed reliably (iteration or active-set cap, an ill-conditioned Schur complement),
+where the caller takes the dense solver.
 """
 
 from __future__ import annotations
