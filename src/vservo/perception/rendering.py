@@ -25,6 +25,7 @@ import pinocchio as pin
 
 from ..problem import Problem
 from .lens import distort_normalised, distort_pixels
+from .noise import NoiseBank
 from .patterns import PlanarTarget, draw_texture, planar_target
 
 BLACK_LEVEL = 30.0  # grey level of the pattern's black parts
@@ -36,6 +37,7 @@ MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
 UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge this well show background
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
 _NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
+_REMAP_COLS = 32000  # columns of a map cv2.remap takes at once (it needs fewer than 2^15)
 _COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
 
 
@@ -73,16 +75,22 @@ class Renderer:
         self.distorted = bool(np.any(self.dist != 0.0))
         self.width, self.height = int(self.camera.width), int(self.camera.height)
         self._base_ppm = 1024.0 / max(self.target.extent_m)
-        self._textures: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._textures: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._background = np.full((self.height, self.width), BACKGROUND_LEVEL, np.float32)
         self._noise = np.empty((self.height, self.width), np.float32)
-        off = (np.arange(self.supersample, dtype=np.float32) + 0.5) / self.supersample - 0.5
-        self._offsets = np.stack(np.meshgrid(off, off), axis=-1).reshape(-1, 2)  # subpixel offsets (s², 2)
-        self._weights = np.full(len(self._offsets), 1.0 / len(self._offsets), np.float32)
+        off = (np.arange(self.supersample, dtype=np.float64) + 0.5) / self.supersample - 0.5
+        offsets = np.stack(np.meshgrid(off, off), axis=-1).reshape(-1, 2)  # subpixel offsets (s², 2)
+        # each subpixel sample k as a linear map of (x, y, 1) ...
+        self._plain_rows = np.array([[[1.0, 0.0, ou], [0.0, 1.0, ov], [0.0, 0.0, 1.0]] for ou, ov in offsets])
+        # ... or of a lens row (x, y, dx/du, dx/dv, dy/du, dy/dv, 1): the lens map linearised over the pixel
+        self._lens_rows = np.array([[[1.0, 0.0, ou, ov, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, ou, ov, 0.0],
+                                     [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]] for ou, ov in offsets])
         self._kernel = np.ones((3, 3), np.uint8)
         self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
-        self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-        self._lens = np.zeros((6, 0, 0), np.float32)  # planes: ideal x, y, dx/du, dx/dv, dy/du, dy/dv per pixel
+        self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))  # into the canvas, fixed point
+        self._lens = np.zeros((0, 7), np.float32)  # per pixel (row-major): ideal x, y, derivatives, 1
+        self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
+        self._canvas_origin = (0, 0)
         self._coarse: np.ndarray | None = None
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
@@ -109,8 +117,9 @@ class Renderer:
     def _cMp(self, oMc: pin.SE3) -> pin.SE3:
         return oMc.actInv(self.target.oMp)
 
-    def _texture(self, cMp: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
-        """The cached texture (float32 grey levels) fine enough for this view, and its texel -> plane map."""
+    def _texture(self, cMp: pin.SE3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The cached texture fine enough for this view (float32 grey levels, and rounded to 8 bits) and its
+        texel -> plane map."""
         pts = self._outline_p[::9]
         z = (pts @ cMp.rotation[:, :2].T + cMp.translation)[:, 2]
         z_near = max(float(np.min(z)), MIN_DEPTH_M)
@@ -120,7 +129,8 @@ class Renderer:
         if level not in self._textures:
             ppm = self._base_ppm * 2.0 ** (level / 2.0)
             tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self._drawn, ppm)
-            self._textures[level] = (tex.astype(np.float32), self._to_plane @ self._drawn.texel_to_plane(ppm))
+            self._textures[level] = (tex.astype(np.float32), np.clip(np.rint(tex), 0, 255).astype(np.uint8),
+                                     self._to_plane @ self._drawn.texel_to_plane(ppm))
         return self._textures[level]
 
     def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
@@ -142,14 +152,23 @@ class Renderer:
             ideal[bad] = _NOWHERE  # never inside a pattern: these pixels show background
             grid = ideal.reshape(self.height, self.width, 2).astype(np.float32)
             self._undistorted = grid
-            # fixed-point copy for cv2.remap (converted once, not per call) and the map's Jacobian
-            self._fixed = cv2.convertMaps(grid[..., 0], grid[..., 1], cv2.CV_16SC2)
-            dx_dv, dx_du = np.gradient(grid[..., 0])
-            dy_dv, dy_du = np.gradient(grid[..., 1])
-            self._lens = np.stack([grid[..., 0], grid[..., 1], dx_du, dx_dv, dy_du, dy_dv]).astype(np.float32)
-            self._coarse = self._undistorted[::_COARSE, ::_COARSE]
             valid = ideal[~bad]
             self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
+            # The canvas holds the ideal image over every ideal pixel the camera sees (each frame draws
+            # the pattern's box into it); the lens map into it in fixed point, converted once.
+            lo, hi = self._ideal_range
+            ox, oy = math.floor(lo[0]) - 4, math.floor(lo[1]) - 4
+            cw, ch = max(1, math.ceil(hi[0]) + 6 - ox), max(1, math.ceil(hi[1]) + 6 - oy)
+            self._canvas = np.full((ch, cw), round(BACKGROUND_LEVEL), np.uint8)
+            self._canvas_origin = (ox, oy)
+            self._fixed = cv2.convertMaps(grid[..., 0] - np.float32(ox), grid[..., 1] - np.float32(oy), cv2.CV_16SC2)
+            # the map's Jacobian, for the subpixel samples of edge pixels
+            dx_dv, dx_du = np.gradient(grid[..., 0])
+            dy_dv, dy_du = np.gradient(grid[..., 1])
+            ones = np.ones_like(dx_du)
+            lens = np.stack([grid[..., 0], grid[..., 1], dx_du, dx_dv, dy_du, dy_dv, ones], axis=-1)
+            self._lens = np.ascontiguousarray(lens.reshape(-1, 7), dtype=np.float32)
+            self._coarse = self._undistorted[::_COARSE, ::_COARSE]
         return self._undistorted
 
     def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
@@ -201,61 +220,72 @@ class Renderer:
     def _draw(self, oMc: pin.SE3, roi: tuple[int, int, int, int]) -> np.ndarray:
         """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels).
 
-        Samples the pattern at s² points per pixel (texels of at most 1/s px, s = ``supersample``) and
-        averages them over each pixel's area; with a lens, over the area of the ideal pixel each image
-        pixel sees (an s×s box on the supersampled ideal image, sampled where the lens map points).
+        A pixel whose 3×3 neighbourhood is flat in the bilinear image (8-bit) keeps that value: it
+        is the pattern's exact level there. A pixel an edge crosses gets the average of s² samples
+        of the pattern over its area (s = ``supersample``; texels of at most 1/s px); with a lens,
+        over the area of the ideal pixel it sees (the lens map linearised over the pixel).
         """
         x0, y0, x1, y1 = roi
-        s = self.supersample
         cMp = self._cMp(oMc)
-        tex, texel_to_plane = self._texture(cMp)
+        tex, tex_u8, texel_to_plane = self._texture(cMp)
         H = self.homography(oMc, texel_to_plane)
         pc = self._outline_p[::9] @ cMp.rotation[:, :2].T + cMp.translation
-        horizon = bool(np.any(pc[:, 2] <= MIN_DEPTH_M))
+        if np.any(pc[:, 2] <= MIN_DEPTH_M):
+            return self._draw_through(H, tex, roi)
         size = (x1 - x0, y1 - y0)
         bg = (BACKGROUND_LEVEL,) * 4
-        if not horizon:
+        if not self.distorted:
+            shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+            coarse_u8 = cv2.warpPerspective(tex_u8, shift @ H, size, flags=cv2.INTER_LINEAR,
+                                            borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+        else:
+            box = self._ideal_box(oMc)
+            if box is None:
+                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
+            ox, oy = self._canvas_origin
+            ch, cw = self._canvas.shape
+            X0, Y0 = max(box[0] - ox, 0), max(box[1] - oy, 0)  # the box in the canvas
+            X1, Y1 = min(box[2] - ox, cw), min(box[3] - oy, ch)
+            if X0 >= X1 or Y0 >= Y1:
+                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
+            view = self._canvas[Y0:Y1, X0:X1]
+            shift = np.array([[1.0, 0.0, -X0 - ox], [0.0, 1.0, -Y0 - oy], [0.0, 0.0, 1.0]])
+            cv2.warpPerspective(tex_u8, shift @ H, (X1 - X0, Y1 - Y0), dst=view, flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+            fixed, frac = self._fixed
+            coarse_u8 = cv2.remap(self._canvas, fixed[y0:y1, x0:x1], frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+            view[...] = round(BACKGROUND_LEVEL)  # the canvas is background outside the box again
+        coarse = coarse_u8.astype(np.float32)
+        # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
+        found = cv2.findNonZero(cv2.morphologyEx(coarse_u8, cv2.MORPH_GRADIENT, self._kernel))
+        if found is not None:
+            found = found.reshape(-1, 2)
+            xs, ys = found[:, 0] + x0, found[:, 1] + y0
             Hinv = np.linalg.inv(H)
-            if not self.distorted:
-                shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-                coarse = cv2.warpPerspective(tex, shift @ H, size, flags=cv2.INTER_LINEAR,
-                                             borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+            if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
+                rows = self._lens.take(ys * self.width + xs, axis=0)
+                maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
             else:
-                box = self._ideal_box(oMc)
-                if box is None:
-                    return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
-                X0, Y0, X1, Y1 = box
-                shift = np.array([[1.0, 0.0, -X0], [0.0, 1.0, -Y0], [0.0, 0.0, 1.0]])
-                ideal_img = cv2.warpPerspective(tex, shift @ H, (X1 - X0, Y1 - Y0), flags=cv2.INTER_LINEAR,
-                                                borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
-                self.undistorted_grid()
-                fixed, frac = self._fixed
-                # into the box's coordinates (a per-channel scalar; the stubs only know arrays)
-                moved = cv2.subtract(fixed[y0:y1, x0:x1], (X0, Y0, 0.0, 0.0))  # type: ignore[call-overload]
-                coarse = cv2.remap(ideal_img, moved, frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
-            # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
-            grad = np.asarray(cv2.morphologyEx(coarse, cv2.MORPH_GRADIENT, self._kernel))
-            mask = cv2.compare(grad, 0.25, cv2.CMP_GT)  # type: ignore[call-overload]  # (scalar operand)
-            found = cv2.findNonZero(mask)
-            if found is not None:
-                found = found.reshape(-1, 2)
-                xs, ys = found[:, 0], found[:, 1]
-                # subpixel samples as (s², N, 2): long inner loops over the N pixels
-                ou, ov = self._offsets[:, 0][:, None], self._offsets[:, 1][:, None]
-                sub = np.empty((len(ou), len(xs), 2), np.float32)
-                if self.distorted:  # the lens map, linearised over each pixel
-                    lens = self._lens[:, ys + y0, xs + x0]  # (6, N): ideal x, y and their derivatives
-                    sub[..., 0] = lens[0] + lens[2] * ou + lens[3] * ov
-                    sub[..., 1] = lens[1] + lens[4] * ou + lens[5] * ov
-                else:
-                    sub[..., 0] = (xs + x0).astype(np.float32) + ou
-                    sub[..., 1] = (ys + y0).astype(np.float32) + ov
-                tc = cv2.perspectiveTransform(sub, Hinv)
-                vals = cv2.remap(tex, tc, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
-                coarse[ys, xs] = self._weights @ vals
-            return coarse
-        # The target's plane passes behind the camera: per-subpixel rays, those meeting it behind see background.
+                rows = np.column_stack([xs, ys, np.ones(len(xs))]).astype(np.float32)
+                maps = Hinv @ self._plain_rows  # (s², 3, 3)
+            s2 = len(maps)
+            # (s², 3, N); a contiguous right operand keeps OpenBLAS on one thread (threads cost more here)
+            h = (maps.reshape(3 * s2, -1).astype(np.float32) @ np.ascontiguousarray(rows.T)).reshape(s2, 3, -1)
+            tx, ty = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]  # (s², N) texel coordinates of the samples
+            vals = np.concatenate([  # cv2.remap takes maps of fewer than 2^15 columns
+                cv2.remap(tex, tx[:, i:i + _REMAP_COLS], ty[:, i:i + _REMAP_COLS], cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=bg) for i in range(0, tx.shape[1], _REMAP_COLS)],
+                axis=1)
+            coarse.reshape(-1)[found[:, 1] * size[0] + found[:, 0]] = vals.sum(axis=0) * np.float32(1.0 / s2)
+        return coarse
+
+    def _draw_through(self, H: np.ndarray, tex: np.ndarray, roi: tuple[int, int, int, int]) -> np.ndarray:
+        """``_draw`` when the target's plane passes behind the camera: per-subpixel rays, those meeting
+        the plane behind the camera see background."""
+        x0, y0, x1, y1 = roi
+        s = self.supersample
+        size = (x1 - x0, y1 - y0)
         big = (size[0] * s, size[1] * s)
         if self.distorted:
             ideal = cv2.resize(self.undistorted_grid()[y0:y1, x0:x1], big, interpolation=cv2.INTER_LINEAR)
@@ -267,8 +297,8 @@ class Renderer:
         w = Hinv[2, 0] * ideal[..., 0] + Hinv[2, 1] * ideal[..., 1] + Hinv[2, 2]
         maps[w <= 0] = _NOWHERE
         fine = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=bg)
-        return cv2.resize(fine, size, interpolation=cv2.INTER_AREA)
+                         borderValue=(BACKGROUND_LEVEL,) * 4)
+        return np.asarray(cv2.resize(fine, size, interpolation=cv2.INTER_AREA))
 
     def exposure_poses(self, oMc: pin.SE3, twist: np.ndarray | None) -> list[pin.SE3]:
         """The camera poses averaged over the exposure: enough that the image moves < 1 px between them."""
@@ -327,10 +357,13 @@ class Renderer:
         return cv2.add(image, noise, dtype=cv2.CV_8U)
 
     def render(self, oMc: pin.SE3, twist: np.ndarray | None = None,
-               rng: np.random.Generator | None = None) -> np.ndarray:
+               rng: np.random.Generator | None = None, noise: NoiseBank | None = None) -> np.ndarray:
         """The 8-bit grey image (H×W uint8) the true camera takes at pose ``oMc`` moving with ``twist``.
 
-        Same as ``finish(render_float(...))``, without building the noiseless full frame.
+        Same as ``finish(render_float(...))``, without building the noiseless full frame. The sensor
+        noise is fresh from ``rng`` (default: seeded from ``sim.seed``), or, given a ``noise`` bank
+        (``noise.NoiseBank``, what ``RenderedSensor`` uses), the bank's window at an offset drawn from
+        ``rng``.
         """
         drawn = self._render_region(oMc, twist)
         sigma = self.settings.image_noise
@@ -341,14 +374,22 @@ class Renderer:
                 out[y0:y1, x0:x1] = cv2.add(acc, 0.0, dtype=cv2.CV_8U)
             return out
         gen = rng if rng is not None else np.random.default_rng(self.problem.sim.seed)
-        cv2.setRNGSeed(int(gen.integers(0, 2**31 - 1)))
-        cv2.randn(self._noise, 0.0, sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
+        if noise is not None:
+            if noise.shape != (self.height, self.width) or noise.sigma != sigma:
+                raise ValueError(f"noise: expected a bank of sigma {sigma} for {self.height}x{self.width} frames, "
+                                 f"got sigma {noise.sigma} for {noise.shape[0]}x{noise.shape[1]}")
+            at = noise.offset(gen)
+            field = noise.window(at)
+            out = noise.window_u8(at)
+        else:
+            cv2.setRNGSeed(int(gen.integers(0, 2**31 - 1)))
+            cv2.randn(self._noise, 0.0, sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
+            field = self._noise
+            out = np.asarray(cv2.add(field, BACKGROUND_LEVEL, dtype=cv2.CV_8U))  # type: ignore[call-overload]
         if drawn is not None:
             (x0, y0, x1, y1), acc = drawn
-            region = self._noise[y0:y1, x0:x1]
-            region += acc
-            region -= BACKGROUND_LEVEL
-        return cv2.add(self._noise, BACKGROUND_LEVEL, dtype=cv2.CV_8U)
+            out[y0:y1, x0:x1] = cv2.add(acc, field[y0:y1, x0:x1], dtype=cv2.CV_8U)
+        return out
 
     def apply_camera(self, ideal: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Turn an ideal pinhole image rendered elsewhere (the MuJoCo twin's) into this camera's frame.
@@ -360,10 +401,9 @@ class Renderer:
         if img.shape != (self.height, self.width):
             raise ValueError(f"expected an image of {self.height}x{self.width} pixels, got {img.shape}")
         if self.distorted:
-            self.undistorted_grid()
-            fixed, frac = self._fixed
-            img = np.asarray(cv2.remap(img, fixed, frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                       borderValue=(BACKGROUND_LEVEL,) * 4))
+            grid = self.undistorted_grid()
+            img = np.asarray(cv2.remap(img, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=(BACKGROUND_LEVEL,) * 4))
         if self.settings.blur_px > 0.0:
             img = np.asarray(cv2.GaussianBlur(img, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE))
         return self.finish(img, rng)
