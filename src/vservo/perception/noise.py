@@ -49,7 +49,7 @@ class NoiseBank:
         self.values = np.empty((scale * h, scale * w), np.float32)
         cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
         cv2.randn(self.values, 0.0, self.sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
-        self.values_u8 = np.asarray(cv2.add(self.values, self.background, dtype=cv2.CV_8U))  # type: ignore[call-overload]
+        self.values_u8 = np.asarray(cv2.add(self.values, self.background, dtype=cv2.CV_8U))
         self._span = ((scale - 1) * h + 1, (scale - 1) * w + 1)
         self._last: tuple[int, int] | None = None
 

@@ -260,7 +260,7 @@ class Renderer:
         # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
         found = cv2.findNonZero(cv2.morphologyEx(coarse_u8, cv2.MORPH_GRADIENT, self._kernel))
         if found is not None:
-            found = found.reshape(-1, 2)
+            found = np.asarray(found, dtype=np.intp).reshape(-1, 2)
             xs, ys = found[:, 0] + x0, found[:, 1] + y0
             Hinv = np.linalg.inv(H)
             if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
@@ -385,7 +385,7 @@ class Renderer:
             cv2.setRNGSeed(int(gen.integers(0, 2**31 - 1)))
             cv2.randn(self._noise, 0.0, sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
             field = self._noise
-            out = np.asarray(cv2.add(field, BACKGROUND_LEVEL, dtype=cv2.CV_8U))  # type: ignore[call-overload]
+            out = np.asarray(cv2.add(field, BACKGROUND_LEVEL, dtype=cv2.CV_8U))
         if drawn is not None:
             (x0, y0, x1, y1), acc = drawn
             out[y0:y1, x0:x1] = cv2.add(acc, field[y0:y1, x0:x1], dtype=cv2.CV_8U)
