@@ -204,3 +204,19 @@ def test_target_behind_or_through_the_camera_does_not_crash():
     tilted = pin.SE3(pin.rpy.rpyToMatrix(1.2, 0.0, 0.0), np.array([0.0, 0.05, -0.05]))  # the plane crosses the view
     img = r.render_float(tilted)
     assert np.isfinite(img).all()
+
+
+@pytest.mark.parametrize("dist", [None, [-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0]])
+def test_the_region_drawn_holds_the_whole_target(dist):
+    """Only the region the target covers is drawn: drawing the whole frame instead changes no pixel."""
+    problem = make_problem(distortion=dist, perception={"blur_px": 0.7})
+    r = Renderer(problem)
+    twists = [np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.8], np.r_[0.35, 0.25, -0.3, 0.1, -0.2, 0.4],  # turned; tilted
+              np.r_[0.25, 0.2, 0.0, 0.0, 0.0, 0.4], np.r_[-0.45, 0.0, 0.0, 0.0, 0.0, 0.0],  # partly out of the image
+              np.r_[0.0, 0.0, 0.5, 0.0, 0.0, 0.3]]  # near: the marker 320 px wide
+    for twist in twists:
+        oMc = problem.start_pose * pin.exp6(pin.Motion(twist))
+        full = cv2.GaussianBlur(r._draw(oMc, (0, 0, 640, 480)), (0, 0), 0.7, borderType=cv2.BORDER_REPLICATE)
+        img = r.render_float(oMc)
+        assert np.abs(img - BACKGROUND_LEVEL).max() > 50.0  # the target is in view
+        assert np.abs(img - full).max() < 1e-3, twist

@@ -219,6 +219,8 @@ class ArucoMarkerDetector(Detector):
         ``window`` > 0: a single adaptive-threshold window of that size (odd, px of the shrunk box).
         """
         x0, y0, x1, y1 = box
+        if scale > 1:  # whole blocks of scale × scale pixels: cv2's fast integer-factor INTER_AREA
+            x1, y1 = x0 + (x1 - x0) // scale * scale, y0 + (y1 - y0) // scale * scale
         crop = grey[y0:y1, x0:x1]
         if scale > 1:
             crop = cv2.resize(crop, ((x1 - x0) // scale, (y1 - y0) // scale), interpolation=cv2.INTER_AREA)

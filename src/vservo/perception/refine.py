@@ -56,72 +56,80 @@ def border_widths(corners: np.ndarray, cells: int) -> np.ndarray:
     The quad's height over side i (the mean distance of the other two corners from its line) over the
     number of cells.
     """
-    a, b = corners, corners[_NEXT]
-    t = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1), 1e-9)[:, None]
-    n = np.column_stack([-t[:, 1], t[:, 0]])
-    far = 0.5 * (np.abs(np.sum((corners[_NEXT2] - a) * n, axis=1)) + np.abs(np.sum((corners[_PREV] - a) * n, axis=1)))
-    return far / cells
+    a = corners
+    d = a[_NEXT] - a
+    e2, e3 = a[_NEXT2] - a, a[_PREV] - a
+    cross2 = d[:, 0] * e2[:, 1] - d[:, 1] * e2[:, 0]  # |side| times the distance of corner i + 2 from it
+    cross3 = d[:, 0] * e3[:, 1] - d[:, 1] * e3[:, 0]
+    return 0.5 * (np.abs(cross2) + np.abs(cross3)) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9) / cells
 
 
-def _edge_points(img: np.ndarray, corners: np.ndarray, cells: int) -> list[np.ndarray]:
+def _edge_points(img: np.ndarray, corners: np.ndarray, widths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
 
-    Each profile reaches 0.45 of a cell to either side of the edge (the black border's inner edge and
-    the data cells stay out of it) and starts far enough from the corners to miss the other sides.
+    ``widths`` are the cells' widths across each side (``border_widths``). Each profile reaches 0.45
+    of a cell to either side of the edge (the black border's inner edge and the data cells stay out
+    of it) and starts far enough from the corners to miss the other sides. Returns the points
+    (4, P, 2) and which of them were found (4, P); P = 0 when the sides are too short.
     """
+    none = (np.zeros((4, 0, 2)), np.zeros((4, 0), dtype=bool))
     a, b = corners, corners[_NEXT]
     d = b - a
-    length = np.linalg.norm(d, axis=1)
+    length = np.hypot(d[:, 0], d[:, 1])
     if np.min(length) < 6.0:
-        return [np.zeros((0, 2))] * 4
+        return none
     t = d / length[:, None]
     n = np.column_stack([t[:, 1], -t[:, 0]])
     n *= np.sign(np.sum(n * (0.5 * (a + b) - corners.mean(axis=0)), axis=1))[:, None]  # outward
-    half = np.clip(0.45 * border_widths(corners, cells), 1.0, 6.0)  # (4,)
+    half = np.clip(0.45 * widths, 1.0, 6.0)  # (4,)
     sines = np.abs(t[:, 0] * t[_PREV, 1] - t[:, 1] * t[_PREV, 0])  # at corner i
     keep = (half + 2.0) / np.maximum(np.minimum(sines, sines[_NEXT]), 0.3)
     span = length - 2.0 * keep
     if np.min(span) < 4.0:
-        return [np.zeros((0, 2))] * 4
+        return none
     n_prof = int(np.clip(np.min(span), 6, 40))
-    s = np.linspace(0.0, 1.0, n_prof)[None, :] * span[:, None] + keep[:, None]
-    n_tau = 25
-    unit = np.linspace(-1.0, 1.0, n_tau)
-    tau = unit[None, :] * half[:, None]  # (4, T)
+    s = _UNIT_S[n_prof][None, :] * span[:, None] + keep[:, None]
+    tau = _UNIT_TAU[None, :] * half[:, None]  # (4, T)
     q = a[:, None, :] + s[..., None] * t[:, None, :]  # (4, P, 2)
-    pts = (q[:, :, None, :] + tau[:, None, :, None] * n[:, None, None, :]).reshape(4 * n_prof, n_tau, 2)
-    maps = pts.astype(np.float32)
-    prof = cv2.remap(img, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=(float("nan"),) * 4)
-    k = max(2, n_tau // 6)
+    maps = (q[:, :, None, :] + tau[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
+    prof = cv2.remap(img, maps[..., 0].reshape(4 * n_prof, _N_TAU), maps[..., 1].reshape(4 * n_prof, _N_TAU),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(float("nan"),) * 4)
+    k = max(2, _N_TAU // 6)
     dark, light = prof[:, :k].mean(axis=1), prof[:, -k:].mean(axis=1)
     contrast = light - dark
     good = contrast > MIN_EDGE_CONTRAST  # False for NaN: profiles leaving the image
     g = (prof - dark[:, None]) / np.where(good, contrast, 1.0)[:, None]
     h = np.repeat(half, n_prof)
-    integral = (2.0 * h / (n_tau - 1)) * (g.sum(axis=1) - 0.5 * (g[:, 0] + g[:, -1]))
+    integral = (2.0 * h / (_N_TAU - 1)) * (g.sum(axis=1) - 0.5 * (g[:, 0] + g[:, -1]))
     good &= np.isfinite(integral)
     e = h - integral  # a step at e integrates to half - e over [-half, half]
-    edge = q.reshape(-1, 2) + np.where(good, e, 0.0)[:, None] * np.repeat(n, n_prof, axis=0)
-    good4, edge4 = good.reshape(4, n_prof), edge.reshape(4, n_prof, 2)
-    return [edge4[i][good4[i]] for i in range(4)]
+    edge = q + np.where(good, e, 0.0).reshape(4, n_prof, 1) * n[:, None, :]
+    return edge, good.reshape(4, n_prof)
 
 
-def _fit_line(points: np.ndarray) -> np.ndarray | None:
-    """Total-least-squares line through (k, 2) points as homogeneous (a, b, c), a x + b y + c = 0.
+_N_TAU = 25  # samples along each profile
+_UNIT_TAU = np.linspace(-1.0, 1.0, _N_TAU)
+_UNIT_S = {p: np.linspace(0.0, 1.0, p) for p in range(6, 41)}  # where the profiles cross a side
 
-    None for fewer than 4 points or points that are not on a line (RMS distance > MAX_LINE_RMS_PX).
+
+def _fit_lines(points: np.ndarray, good: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares lines a x + b y + c = 0 through the good points of each side: (4, 3) and which exist.
+
+    A side has no line with fewer than 4 good points or when they are not on a line (RMS distance >
+    MAX_LINE_RMS_PX).
     """
-    if len(points) < 4:
-        return None
-    c = points.mean(axis=0)
-    d = points - c
-    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    w = good.astype(float)
+    count = w.sum(axis=1)
+    ok = count >= 4
+    c = (points * w[..., None]).sum(axis=1) / np.maximum(count, 1.0)[:, None]
+    dd = (points - c[:, None, :]) * w[..., None]
+    sxx, syy = np.sum(dd[..., 0] ** 2, axis=1), np.sum(dd[..., 1] ** 2, axis=1)
+    sxy = np.sum(dd[..., 0] * dd[..., 1], axis=1)
     theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of largest spread
-    normal = np.array([-np.sin(theta), np.cos(theta)])
-    if float(np.sqrt(np.mean((d @ normal) ** 2))) > MAX_LINE_RMS_PX:
-        return None  # the profiles did not all cross the same straight edge
-    return np.array([normal[0], normal[1], -float(normal @ c)])
+    normal = np.column_stack([-np.sin(theta), np.cos(theta)])
+    rms = np.sqrt(np.sum(np.sum(dd * normal[:, None, :], axis=2) ** 2, axis=1) / np.maximum(count, 1.0))
+    ok &= rms <= MAX_LINE_RMS_PX  # else the profiles did not all cross the same straight edge
+    return np.column_stack([normal, -np.sum(normal * c, axis=1)]), ok
 
 
 def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cells: int
@@ -138,21 +146,18 @@ def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cel
     if corners.shape != (4, 2) or not np.all(np.isfinite(corners)):
         return out, np.zeros(len(corners), dtype=bool)
     img = np.asarray(img, dtype=np.float32)
-    cell = float(np.min(border_widths(corners, cells)))
-    sides = _edge_points(img, corners, cells)
-    counts = [len(p) for p in sides]
-    flat = undistort_pixels(np.concatenate(sides), camera) if sum(counts) else np.zeros((0, 2))
-    lines = [_fit_line(part) for part in np.split(flat, np.cumsum(counts)[:-1])]
-    found = np.full((4, 2), np.nan)
-    for i in range(4):
-        before, after = lines[(i - 1) % 4], lines[i]
-        if before is None or after is None:
-            continue
-        (a1, b1, c1), (a2, b2, c2) = before, after
-        w = a1 * b2 - a2 * b1
-        if abs(w) > 1e-9:
-            found[i] = ((b1 * c2 - b2 * c1) / w, (a2 * c1 - a1 * c2) / w)
-    ok = np.all(np.isfinite(found), axis=1)
+    widths = border_widths(corners, cells)
+    cell = float(np.min(widths))
+    points, good = _edge_points(img, corners, widths)
+    if good.any():  # straighten the sides: the lines are fitted in the calibration's ideal pixels
+        points[good] = undistort_pixels(points[good], camera)
+    lines, has_line = _fit_lines(points, good)
+    before, ok = lines[_PREV], has_line[_PREV] & has_line  # corner i: side i - 1 meets side i
+    w = before[:, 0] * lines[:, 1] - lines[:, 0] * before[:, 1]
+    ok &= np.abs(w) > 1e-9
+    w = np.where(ok, w, 1.0)
+    found = np.column_stack([(before[:, 1] * lines[:, 2] - lines[:, 1] * before[:, 2]) / w,
+                             (lines[:, 0] * before[:, 2] - before[:, 0] * lines[:, 2]) / w])
     if ok.any():
         found[ok] = distort_pixels(found[ok], camera)
         ok &= np.linalg.norm(found - corners, axis=1) <= max(4.0, cell)

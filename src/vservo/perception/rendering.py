@@ -92,6 +92,7 @@ class Renderer:
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
         self._canvas_origin = (0, 0)
         self._coarse: np.ndarray | None = None
+        self._r2_seen = -1.0  # largest normalised r² of an ideal point some pixel sees
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
         s = np.linspace(-0.5, 0.5, 9)
@@ -154,6 +155,8 @@ class Renderer:
             self._undistorted = grid
             valid = ideal[~bad]
             self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
+            seen = self.camera.to_normalised(valid)
+            self._r2_seen = float(np.max(np.sum(seen * seen, axis=1))) if valid.size else -1.0
             # The canvas holds the ideal image over every ideal pixel the camera sees (each frame draws
             # the pattern's box into it); the lens map into it in fixed point, converted once.
             lo, hi = self._ideal_range
@@ -183,20 +186,27 @@ class Renderer:
             if np.all(pc[:, 2] <= MIN_DEPTH_M):
                 return None
             return (0, 0, self.width, self.height)
-        uv = self.camera.to_pixels(pc[:, :2] / pc[:, 2:3])
+        xy = pc[:, :2] / pc[:, 2:3]
+        uv = self.camera.to_pixels(xy)
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         if self.distorted:
             self.undistorted_grid()
             assert self._coarse is not None
-            c = self._coarse
-            g = _COARSE
-            inside = ((c[..., 0] >= lo[0] - g) & (c[..., 0] <= hi[0] + g)
-                      & (c[..., 1] >= lo[1] - g) & (c[..., 1] <= hi[1] + g))
-            rows, cols = np.nonzero(inside)
-            if rows.size == 0:
-                return None
-            lo = np.array([cols.min() - 1, rows.min() - 1]) * _COARSE
-            hi = np.array([cols.max() + 1, rows.max() + 1]) * _COARSE
+            if float(np.max(np.sum(xy * xy, axis=1))) <= self._r2_seen:
+                # the outline lies where the lens is undone for some pixel: the lens puts it here (its
+                # sides bend by well under a pixel between the 9 samples a side; the pad covers that)
+                uv = self.camera.to_pixels(distort_normalised(xy, self.dist))
+                lo, hi = uv.min(axis=0), uv.max(axis=0)
+            else:  # farther out the lens model may fold: the pixels whose ideal point is near the outline
+                c = self._coarse
+                g = _COARSE
+                inside = ((c[..., 0] >= lo[0] - g) & (c[..., 0] <= hi[0] + g)
+                          & (c[..., 1] >= lo[1] - g) & (c[..., 1] <= hi[1] + g))
+                rows, cols = np.nonzero(inside)
+                if rows.size == 0:
+                    return None
+                lo = np.array([cols.min() - 1, rows.min() - 1]) * _COARSE
+                hi = np.array([cols.max() + 1, rows.max() + 1]) * _COARSE
         pad = 2 + math.ceil(3.0 * self.settings.blur_px)
         x0, y0 = max(0, math.floor(lo[0]) - pad), max(0, math.floor(lo[1]) - pad)
         x1, y1 = min(self.width, math.ceil(hi[0]) + pad + 1), min(self.height, math.ceil(hi[1]) + pad + 1)
