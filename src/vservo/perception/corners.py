@@ -29,23 +29,42 @@ LK_WINDOW = (15, 15)  # pyramidal Lucas-Kanade: window, pyramid levels, stopping
 LK_LEVELS = 2
 LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
 LK_BACKTRACK_PX = 0.5  # forward-backward tracking must return within this of where it started
+# Lucas-Kanade sees the frames this far around the last corners: the coarsest level's half window
+# (7 px of 4 px), as much again of motion it can follow, and the pyramid's border
+LK_MARGIN_PX = 72
 
 
-def _reflect_pad(a: np.ndarray, r: int) -> np.ndarray:
-    """Pad by r pixels, mirrored without repeating the edge (numpy's "reflect", OpenCV's BORDER_REFLECT_101)."""
-    if min(a.shape) <= r:
-        return np.pad(a, r, mode="reflect")
-    return cv2.copyMakeBorder(a, r, r, r, r, cv2.BORDER_REFLECT_101)
-
-
-def _box_sum(a: np.ndarray, block: int) -> np.ndarray:
-    """Sum over a block×block window centred on each pixel (reflected borders), by an integral image."""
+def _box_sums(a: np.ndarray, block: int) -> np.ndarray:
+    """Sums over a block×block window centred on each pixel of the images stacked in ``a`` (..., H, W),
+    by an integral image; ``a`` is already padded by block // 2 (reflected) on its last two axes."""
     r = block // 2
-    p = _reflect_pad(a, r)
-    s = np.zeros((p.shape[0] + 1, p.shape[1] + 1))
-    s[1:, 1:] = p.cumsum(axis=0).cumsum(axis=1)
-    h, w = a.shape
-    return s[block:block + h, block:block + w] - s[:h, block:block + w] - s[block:block + h, :w] + s[:h, :w]
+    h, w = a.shape[-2] - 2 * r, a.shape[-1] - 2 * r
+    s = np.zeros(a.shape[:-2] + (a.shape[-2] + 1, a.shape[-1] + 1))
+    s[..., 1:, 1:] = a.cumsum(axis=-2).cumsum(axis=-1)
+    return (s[..., block:block + h, block:block + w] - s[..., :h, block:block + w] - s[..., block:block + h, :w]
+            + s[..., :h, :w])
+
+
+def _tensors(images: np.ndarray, block: int, scale: float) -> np.ndarray:
+    """(3, k, H, W): Σ I_u², Σ I_u I_v, Σ I_v² of k images (k, H, W) (borders reflected, OpenCV's REFLECT_101)."""
+    edges = ((0, 0), (1, 1), (1, 1))
+    p = np.pad(images, edges, mode="reflect")
+    du = p[:, :, 2:] - p[:, :, :-2]  # horizontal difference, then vertical [1, 2, 1] smoothing
+    iu = (du[:, :-2] + 2.0 * du[:, 1:-1] + du[:, 2:]) * scale
+    dv = p[:, 2:, :] - p[:, :-2, :]
+    iv = (dv[:, :, :-2] + 2.0 * dv[:, :, 1:-1] + dv[:, :, 2:]) * scale
+    r = block // 2
+    g = np.pad(np.stack([iu, iv]), ((0, 0),) + tuple((e[0] * r, e[1] * r) for e in edges), mode="reflect")
+    return _box_sums(np.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]), block)
+
+
+def _check_block(block_size: int) -> None:
+    if block_size < 1 or block_size % 2 == 0:
+        raise ValueError(f"block_size: expected an odd window size >= 1, got {block_size}")
+
+
+def _scale(image: np.ndarray, block_size: int) -> float:
+    return 1.0 / (4.0 * block_size * (255.0 if np.asarray(image).dtype == np.uint8 else 1.0))
 
 
 def structure_tensor(image: np.ndarray, block_size: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -54,25 +73,27 @@ def structure_tensor(image: np.ndarray, block_size: int = 3) -> tuple[np.ndarray
     Gradients by the 3×3 Sobel operator on the image scaled to [0, 1] (uint8) and divided by
     4·block_size, as OpenCV's corner functions do.
     """
-    if block_size < 1 or block_size % 2 == 0:
-        raise ValueError(f"block_size: expected an odd window size >= 1, got {block_size}")
+    _check_block(block_size)
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2:
         raise ValueError(f"image: expected a 2-D grey image, got shape {img.shape}")
-    scale = 1.0 / (4.0 * block_size * (255.0 if np.asarray(image).dtype == np.uint8 else 1.0))
-    p = _reflect_pad(img, 1)
-    du = p[:, 2:] - p[:, :-2]  # horizontal difference, then vertical [1, 2, 1] smoothing
-    iu = (du[:-2] + 2.0 * du[1:-1] + du[2:]) * scale
-    dv = p[2:, :] - p[:-2, :]
-    iv = (dv[:, :-2] + 2.0 * dv[:, 1:-1] + dv[:, 2:]) * scale
-    return _box_sum(iu * iu, block_size), _box_sum(iu * iv, block_size), _box_sum(iv * iv, block_size)
+    a, b, c = _tensors(img[None], block_size, _scale(image, block_size))[:, 0]
+    return a, b, c
+
+
+def _min_eigenvalues(images: np.ndarray, block_size: int, scale: float) -> np.ndarray:
+    a, b, c = _tensors(images, block_size, scale)
+    half = 0.5 * (a - c)
+    return 0.5 * (a + c) - np.sqrt(half * half + b * b)
 
 
 def min_eigenvalue(image: np.ndarray, block_size: int = 3) -> np.ndarray:
     """The smaller eigenvalue of the structure tensor at every pixel (the seed's corner response)."""
-    a, b, c = structure_tensor(image, block_size)
-    half = 0.5 * (a - c)
-    return 0.5 * (a + c) - np.sqrt(half * half + b * b)
+    _check_block(block_size)
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2:
+        raise ValueError(f"image: expected a 2-D grey image, got shape {img.shape}")
+    return _min_eigenvalues(img[None], block_size, _scale(image, block_size))[0]
 
 
 def local_maxima(response: np.ndarray, threshold: float, radius: int = 1) -> np.ndarray:
@@ -110,14 +131,23 @@ class CornerDetector(Detector):
         ok = np.flatnonzero(np.all(np.isfinite(self.last), axis=1))
         if ok.size == 0:
             return self.reference.copy()
-        p0 = self.last[ok].astype(np.float32).reshape(-1, 1, 2)
-        p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev, grey, p0, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS,
+        # Both frames cropped around the last corners (the crop's corner on the coarsest level's grid, so
+        # the pyramids are the full frames' near the corners).
+        step = 2 ** LK_LEVELS
+        pts = self.last[ok]
+        x0, y0 = (max(0, int(v - LK_MARGIN_PX) // step * step) for v in pts.min(axis=0))
+        x1, y1 = min(self.width, int(pts[:, 0].max() + LK_MARGIN_PX) + 1), min(self.height,
+                                                                              int(pts[:, 1].max() + LK_MARGIN_PX) + 1)
+        shift = np.array([x0, y0], dtype=np.float32)
+        p0 = (pts.astype(np.float32) - shift).reshape(-1, 1, 2)
+        before, now = self.prev[y0:y1, x0:x1], grey[y0:y1, x0:x1]
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(before, now, p0, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS,
                                              criteria=LK_CRITERIA)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self.prev, p1, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS,
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(now, before, p1, None, winSize=LK_WINDOW, maxLevel=LK_LEVELS,
                                                 criteria=LK_CRITERIA)
         good = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
                                                          <= LK_BACKTRACK_PX)
-        guesses[ok[good]] = p1.reshape(-1, 2)[good]
+        guesses[ok[good]] = p1.reshape(-1, 2)[good] + shift
         return guesses
 
     def _cell_px(self, guesses: np.ndarray) -> float:
@@ -132,11 +162,21 @@ class CornerDetector(Detector):
         block = 3 if cell < 10 else 5
         pad = radius + block // 2 + 2
         usable = self._inside(guesses, window + 2)
-        for i in np.flatnonzero(usable):
-            gu, gv = guesses[i]
-            x0, y0 = max(0, int(gu) - pad), max(0, int(gv) - pad)
-            x1, y1 = min(self.width, int(gu) + pad + 2), min(self.height, int(gv) + pad + 2)
-            resp = min_eigenvalue(grey[y0:y1, x0:x1], block)
+        boxes: dict[int, tuple[int, int, int, int]] = {}
+        for k in np.flatnonzero(usable).tolist():
+            gu, gv = guesses[k]
+            boxes[k] = (max(0, int(gu) - pad), max(0, int(gv) - pad),
+                        min(self.width, int(gu) + pad + 2), min(self.height, int(gv) + pad + 2))
+        # the patches' responses, those of one size at once
+        responses: dict[int, np.ndarray] = {}
+        by_shape: dict[tuple[int, int], list[int]] = {}
+        for i, (x0, y0, x1, y1) in boxes.items():
+            by_shape.setdefault((y1 - y0, x1 - x0), []).append(i)
+        for idx in by_shape.values():
+            stack = np.stack([grey[boxes[i][1]:boxes[i][3], boxes[i][0]:boxes[i][2]] for i in idx]).astype(np.float64)
+            responses.update(zip(idx, _min_eigenvalues(stack, block, _scale(grey, block)), strict=True))
+        for i, (x0, y0, _, _) in boxes.items():
+            resp = responses[i]
             inner = np.zeros_like(resp, dtype=bool)
             inner[block // 2 + 1:-(block // 2 + 1), block // 2 + 1:-(block // 2 + 1)] = True  # no patch-edge peaks
             peaks = local_maxima(np.where(inner, resp, 0.0), max(MIN_RESPONSE, QUALITY * float(resp.max())))
