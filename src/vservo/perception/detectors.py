@@ -273,6 +273,7 @@ class DotsDetector(Detector):
         self.radius_m = problem.perception.dot_radius_m
         pts = planar_target(problem).points_p
         self._plane_dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        self._dilate = np.ones((5, 5), np.uint8)
 
     def _scale(self, guesses: np.ndarray) -> float:
         """Pixels per metre on the target near the guesses (median over the pairs of points)."""
@@ -293,13 +294,14 @@ class DotsDetector(Detector):
             return out
         r_px = max(self.radius_m * self._scale(guesses), 1.0)
         x0, y0, x1, y1 = self._box(guesses[usable], 3.0 * r_px + 8)
-        patch = grey[y0:y1, x0:x1].astype(np.float32)
-        sample = patch[::2, ::2]
-        lo, hi = float(np.percentile(sample, 1)), float(np.percentile(sample, 99))
+        patch = grey[y0:y1, x0:x1]
+        lo, hi = _percentiles_u8(patch[::2, ::2], (1.0, 99.0))
         if hi - lo < 20.0:
             return out
         thr = 0.5 * (lo + hi)
-        count, labels, stats, _ = cv2.connectedComponentsWithStats((patch < thr).astype(np.uint8), connectivity=8)
+        # dark pixels: grey < thr (for 8-bit values, <= ceil(thr) - 1)
+        _, dark = cv2.threshold(patch, math.ceil(thr) - 1, 1, cv2.THRESH_BINARY_INV)
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
         area_ok = np.pi * r_px * r_px * np.array([0.3, 3.0])
         ph, pw = patch.shape
         cands = []
@@ -311,16 +313,30 @@ class DotsDetector(Detector):
                     or y0 + y + h > self.height - BORDER_PX:
                 continue  # cut by the image border: its centroid would be biased
             sl = (slice(max(0, y - 2), min(ph, y + h + 2)), slice(max(0, x - 2), min(pw, x + w + 2)))
-            mask = cv2.dilate((labels[sl] == k).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            mask = cv2.dilate((labels[sl] == k).astype(np.uint8), self._dilate) > 0
             wgt = np.where(mask, np.clip(hi - patch[sl], 0.0, hi - lo), 0.0)
-            total = float(wgt.sum())
+            cols, rows = wgt.sum(axis=0), wgt.sum(axis=1)
+            total = float(cols.sum())
             if total <= 0.0:
                 continue
-            jj, ii = np.mgrid[sl[0], sl[1]]
-            cands.append((float((wgt * ii).sum() / total) + x0, float((wgt * jj).sum() / total) + y0))
+            cands.append((float(cols @ np.arange(sl[1].start, sl[1].stop)) / total + x0,
+                          float(rows @ np.arange(sl[0].start, sl[0].stop)) / total + y0))
         if not cands:
             return out
         return _match_nearest(guesses, np.array(cands), usable, _gate(guesses, usable))
+
+
+def _percentiles_u8(values: np.ndarray, qs: tuple[float, ...]) -> tuple[float, ...]:
+    """``np.percentile(values, qs)`` (linear interpolation) of 8-bit values, from their histogram."""
+    cum = np.cumsum(np.bincount(np.asarray(values, dtype=np.uint8).ravel(), minlength=256))
+    n = int(cum[-1])
+    out = []
+    for q in qs:
+        pos = q / 100.0 * (n - 1)
+        i = math.floor(pos)
+        lo, hi = np.searchsorted(cum, [i, min(i + 1, n - 1)], side="right")  # the i-th and next order statistics
+        out.append(float(lo) + (pos - i) * float(hi - lo))
+    return tuple(out)
 
 
 def _gate(guesses: np.ndarray, usable: np.ndarray) -> float:
