@@ -57,7 +57,7 @@ class NoiseBank:
         """The next frame's window (row, column) in the bank: uniform over the windows at least
         ``MIN_SHIFT_PX`` from the last one along one axis (uniform over all when none is that far)."""
         for _ in range(64):
-            dy, dx = (int(v) for v in rng.integers(0, self._span))
+            dy, dx = int(rng.integers(self._span[0])), int(rng.integers(self._span[1]))
             last = self._last
             if last is None or max(abs(dy - last[0]), abs(dx - last[1])) >= MIN_SHIFT_PX:
                 break

@@ -91,6 +91,7 @@ class Renderer:
         self._lens = np.zeros((0, 7), np.float32)  # per pixel (row-major): ideal x, y, derivatives, 1
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
         self._canvas_origin = (0, 0)
+        self._last_view: tuple[np.ndarray, pin.SE3, np.ndarray] | None = None
         self._coarse: np.ndarray | None = None
         self._r2_seen = -1.0  # largest normalised r² of an ideal point some pixel sees
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
@@ -116,13 +117,22 @@ class Renderer:
 
     # --- geometry ---------------------------------------------------------------------------------
     def _cMp(self, oMc: pin.SE3) -> pin.SE3:
-        return oMc.actInv(self.target.oMp)
+        return self._view(oMc)[0]
+
+    def _view(self, oMc: pin.SE3) -> tuple[pin.SE3, np.ndarray]:
+        """The plane's pose in the camera at ``oMc`` and the pattern's outline samples there (36, 3).
+
+        Remembered for the last pose (one frame asks for them several times)."""
+        key = oMc.homogeneous
+        if self._last_view is None or not np.array_equal(self._last_view[0], key):
+            cMp = oMc.actInv(self.target.oMp)
+            self._last_view = (key.copy(), cMp, self._outline_p @ cMp.rotation[:, :2].T + cMp.translation)
+        return self._last_view[1], self._last_view[2]
 
     def _texture(self, cMp: pin.SE3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The cached texture fine enough for this view (float32 grey levels, and rounded to 8 bits) and its
         texel -> plane map."""
-        pts = self._outline_p[::9]
-        z = (pts @ cMp.rotation[:, :2].T + cMp.translation)[:, 2]
+        z = (self._outline_p[::9] @ cMp.rotation[:, :2].T + cMp.translation)[:, 2]
         z_near = max(float(np.min(z)), MIN_DEPTH_M)
         needed = self.supersample * max(self.camera.fx, self.camera.fy) / z_near  # one texel per subpixel
         level = math.ceil(2.0 * math.log2(needed / self._base_ppm) - 1e-9)
@@ -180,8 +190,7 @@ class Renderer:
 
     def _region(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
-        cMp = self._cMp(oMc)
-        pc = self._outline_p @ cMp.rotation[:, :2].T + cMp.translation
+        pc = self._view(oMc)[1]
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
             if np.all(pc[:, 2] <= MIN_DEPTH_M):
                 return None
@@ -218,8 +227,7 @@ class Renderer:
         """The box of the ideal (undistorted) image that the pattern covers and the camera's pixels see."""
         self.undistorted_grid()
         assert self._ideal_range is not None
-        cMp = self._cMp(oMc)
-        pc = self._outline_p @ cMp.rotation[:, :2].T + cMp.translation
+        pc = self._view(oMc)[1]
         uv = self.camera.to_pixels(pc[:, :2] / pc[:, 2:3])
         lo = np.maximum(self._ideal_range[0], uv.min(axis=0)) - 2.0
         hi = np.minimum(self._ideal_range[1], uv.max(axis=0)) + 2.0
@@ -236,11 +244,10 @@ class Renderer:
         over the area of the ideal pixel it sees (the lens map linearised over the pixel).
         """
         x0, y0, x1, y1 = roi
-        cMp = self._cMp(oMc)
+        cMp, pc = self._view(oMc)
         tex, tex_u8, texel_to_plane = self._texture(cMp)
         H = self.homography(oMc, texel_to_plane)
-        pc = self._outline_p[::9] @ cMp.rotation[:, :2].T + cMp.translation
-        if np.any(pc[:, 2] <= MIN_DEPTH_M):
+        if np.any(pc[::9, 2] <= MIN_DEPTH_M):
             return self._draw_through(H, tex, roi)
         size = (x1 - x0, y1 - y0)
         bg = (BACKGROUND_LEVEL,) * 4
@@ -398,7 +405,7 @@ class Renderer:
             out = np.asarray(cv2.add(field, BACKGROUND_LEVEL, dtype=cv2.CV_8U))
         if drawn is not None:
             (x0, y0, x1, y1), acc = drawn
-            out[y0:y1, x0:x1] = cv2.add(acc, field[y0:y1, x0:x1], dtype=cv2.CV_8U)
+            cv2.add(acc, field[y0:y1, x0:x1], dst=out[y0:y1, x0:x1], dtype=cv2.CV_8U)
         return out
 
     def apply_camera(self, ideal: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
