@@ -52,14 +52,16 @@ class NoiseBank:
         self.values_u8 = np.asarray(cv2.add(self.values, self.background, dtype=cv2.CV_8U))
         self._span = ((scale - 1) * h + 1, (scale - 1) * w + 1)
         self._last: tuple[int, int] | None = None
+        self.min_shift = min(MIN_SHIFT_PX, max(self._span) // 4)
 
     def offset(self, rng: np.random.Generator) -> tuple[int, int]:
         """The next frame's window (row, column) in the bank: uniform over the windows at least
-        ``MIN_SHIFT_PX`` from the last one along one axis (uniform over all when none is that far)."""
+        ``min_shift`` px from the last one along one axis (``MIN_SHIFT_PX``, or a quarter of the
+        longer span of offsets for small frames)."""
         for _ in range(64):
             dy, dx = int(rng.integers(self._span[0])), int(rng.integers(self._span[1]))
             last = self._last
-            if last is None or max(abs(dy - last[0]), abs(dx - last[1])) >= MIN_SHIFT_PX:
+            if last is None or max(abs(dy - last[0]), abs(dx - last[1])) >= self.min_shift:
                 break
         self._last = (dy, dx)
         return dy, dx

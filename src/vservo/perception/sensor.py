@@ -26,13 +26,14 @@ class RenderedSensor:
     """Renders, detects and undistorts; implements ``vservo.sensing.Sensor`` (``reset``, ``measure``).
 
     ``seed`` seeds the sensor noise (default ``sim.seed``). With ``noise_bank`` (the default) each
-    run draws one bank of Gaussian noise at ``reset`` and each frame takes a window of it at a random
-    offset (``noise.NoiseBank``: exactly Gaussian per pixel, frames not independent); without, every
-    frame's noise is drawn fresh (independent frames, about 0.7 ms more per 640×480 frame). Either
-    way a run's images depend only on the seed. ``measure_image`` takes an image rendered
-    elsewhere (the MuJoCo twin's; ``renderer.apply_camera`` adds this problem's lens, blur and noise
-    to an ideal pinhole image first). After a run, ``detection_error_px()`` and ``frames_missing``
-    give the DESIGN §4 metrics and ``errors`` the per-frame distances.
+    run draws one bank of Gaussian noise, at its first ``measure`` after ``reset``, and each frame
+    takes a window of it at a random offset (``noise.NoiseBank``: exactly Gaussian per pixel, frames
+    not independent); without, every frame's noise is drawn fresh (independent frames, about 0.7 ms
+    more per 640×480 frame). Either way a run's images depend only on the seed. ``measure_image``
+    takes an image rendered elsewhere (the MuJoCo twin's; ``renderer.apply_camera`` adds this
+    problem's lens, blur and noise to an ideal pinhole image first). After a run,
+    ``detection_error_px()`` and ``frames_missing`` give the DESIGN §4 metrics and ``errors`` the
+    per-frame distances.
     """
 
     def __init__(self, problem: Problem, seed: int | None = None, noise_bank: bool = True) -> None:
@@ -49,9 +50,7 @@ class RenderedSensor:
     def reset(self) -> None:
         """Start a new run: fresh noise stream, detector history and statistics."""
         self.rng = np.random.default_rng(self.seed)
-        sigma = self.problem.perception.image_noise
-        self.noise = (NoiseBank((self.renderer.height, self.renderer.width), sigma, self.rng, BACKGROUND_LEVEL)
-                      if self.noise_bank and sigma > 0.0 else None)
+        self.noise = None  # the run's bank, drawn from the run's generator at its first rendered frame
         self.detector.reset()
         self.frames = 0
         self.frames_missing = 0
@@ -66,6 +65,9 @@ class RenderedSensor:
     def measure(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> Measurement:
         """Render the frame the true camera takes at ``oMc`` (moving with ``twist``) and measure it."""
         t0 = time.perf_counter_ns()
+        sigma = self.problem.perception.image_noise
+        if self.noise is None and self.noise_bank and sigma > 0.0:
+            self.noise = NoiseBank((self.renderer.height, self.renderer.width), sigma, self.rng, BACKGROUND_LEVEL)
         image = self.renderer.render(oMc, twist, self.rng, self.noise)
         self.render_us.append((time.perf_counter_ns() - t0) / 1e3)
         return self._measure(image, oMc, t0)
