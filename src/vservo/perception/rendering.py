@@ -270,8 +270,10 @@ class Renderer:
             cv2.warpPerspective(tex_u8, shift @ H, (X1 - X0, Y1 - Y0), dst=view, flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
             fixed, frac = self._fixed
+            # the canvas's edge is background (its margin is never drawn): replicating it is the background,
+            # and cv2.remap is faster so than with a constant border
             coarse_u8 = cv2.remap(self._canvas, fixed[y0:y1, x0:x1], frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
+                                  borderMode=cv2.BORDER_REPLICATE)
             view[...] = round(BACKGROUND_LEVEL)  # the canvas is background outside the box again
         coarse = coarse_u8.astype(np.float32)
         # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
