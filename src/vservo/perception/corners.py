@@ -35,26 +35,36 @@ LK_MARGIN_PX = 72
 
 
 def _box_sums(a: np.ndarray, block: int) -> np.ndarray:
-    """Sums over a block×block window centred on each pixel of the images stacked in ``a`` (..., H, W),
-    by an integral image; ``a`` is already padded by block // 2 (reflected) on its last two axes."""
+    """Sums over a block×block window centred on each pixel of the images stacked in ``a`` (..., H, W);
+    ``a`` is already padded by block // 2 (reflected) on its last two axes, the result is not."""
     r = block // 2
-    h, w = a.shape[-2] - 2 * r, a.shape[-1] - 2 * r
-    s = np.zeros(a.shape[:-2] + (a.shape[-2] + 1, a.shape[-1] + 1))
-    s[..., 1:, 1:] = a.cumsum(axis=-2).cumsum(axis=-1)
-    return (s[..., block:block + h, block:block + w] - s[..., :h, block:block + w] - s[..., block:block + h, :w]
-            + s[..., :h, :w])
+    h, w = a.shape[-2:]
+    # one box filter over the images stacked as rows: a window never reaches past an image's padding
+    sums = cv2.boxFilter(np.ascontiguousarray(a).reshape(-1, w), -1, (block, block), normalize=False,
+                         borderType=cv2.BORDER_REFLECT_101).reshape(a.shape)
+    return sums[..., r:h - r, r:w - r]
+
+
+def _reflect_pad(images: np.ndarray, r: int) -> np.ndarray:
+    """Pad the last two axes of a stack of images by r pixels, mirrored without repeating the edge
+    (numpy's "reflect", OpenCV's BORDER_REFLECT_101)."""
+    if r == 0:
+        return images
+    if min(images.shape[-2:]) <= r:  # too small for OpenCV's single reflection
+        return np.pad(images, ((0, 0),) * (images.ndim - 2) + ((r, r), (r, r)), mode="reflect")
+    flat = images.reshape((-1,) + images.shape[-2:])
+    out = np.stack([cv2.copyMakeBorder(a, r, r, r, r, cv2.BORDER_REFLECT_101) for a in flat])
+    return out.reshape(images.shape[:-2] + out.shape[-2:])
 
 
 def _tensors(images: np.ndarray, block: int, scale: float) -> np.ndarray:
     """(3, k, H, W): Σ I_u², Σ I_u I_v, Σ I_v² of k images (k, H, W) (borders reflected, OpenCV's REFLECT_101)."""
-    edges = ((0, 0), (1, 1), (1, 1))
-    p = np.pad(images, edges, mode="reflect")
+    p = _reflect_pad(images, 1)
     du = p[:, :, 2:] - p[:, :, :-2]  # horizontal difference, then vertical [1, 2, 1] smoothing
     iu = (du[:, :-2] + 2.0 * du[:, 1:-1] + du[:, 2:]) * scale
     dv = p[:, 2:, :] - p[:, :-2, :]
     iv = (dv[:, :, :-2] + 2.0 * dv[:, :, 1:-1] + dv[:, :, 2:]) * scale
-    r = block // 2
-    g = np.pad(np.stack([iu, iv]), ((0, 0),) + tuple((e[0] * r, e[1] * r) for e in edges), mode="reflect")
+    g = _reflect_pad(np.stack([iu, iv]), block // 2)
     return _box_sums(np.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]), block)
 
 
