@@ -148,7 +148,9 @@ class Detector:
         """Hook after each frame (trackers keep the frame)."""
 
     def _box(self, pts: np.ndarray, pad: float) -> tuple[int, int, int, int]:
-        lo, hi = np.nanmin(pts, axis=0) - pad, np.nanmax(pts, axis=0) + pad
+        if not np.isfinite(pts).all():  # (np.nanmin is slow; most calls have every point)
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+        lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
         return (max(0, math.floor(lo[0])), max(0, math.floor(lo[1])),
                 min(self.width, math.ceil(hi[0]) + 1), min(self.height, math.ceil(hi[1]) + 1))
 
@@ -236,7 +238,8 @@ class ArucoMarkerDetector(Detector):
                  for c, i in zip(corners, ids.ravel(), strict=True) if int(i) == self.marker_id]
         if not quads:
             return None
-        centre = np.nanmean(near, axis=0) if np.isfinite(near).any() else np.array([x1 + x0, y1 + y0]) / 2
+        known = near[np.all(np.isfinite(near), axis=1)]
+        centre = known.mean(axis=0) if len(known) else np.array([x1 + x0, y1 + y0]) / 2
         return min(quads, key=lambda q: float(np.linalg.norm(q.mean(axis=0) - centre)))
 
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
