@@ -6,11 +6,15 @@ that pixel by a map computed once per camera. Only the region the target covers 
 of the frame is a uniform background. Then, in this order: motion blur (the average of the images
 seen from the poses the camera passes through during the exposure, centred on the frame's instant),
 defocus blur (Gaussian, sigma ``blur_px``), sensor noise (Gaussian, sigma ``image_noise`` grey
-levels) and rounding to 8 bits.
+levels; fresh per frame, or a window of a per-run ``noise.NoiseBank``) and rounding to 8 bits.
 
-The pattern is sampled from a box-filtered texture whose texels project to between 0.7 and 1 pixel
-where the target is nearest to the camera (textures are cached by resolution), so edges are
-anti-aliased and sit where the geometry puts them.
+The pattern is sampled from a box-filtered texture whose texels project to between 0.7 and 1
+subpixel (1/``supersample`` px) where the target is nearest to the camera (textures are cached by
+resolution), so edges are anti-aliased and sit where the geometry puts them. Per frame: an 8-bit
+bilinear pass (the texture warped into a persistent canvas of the ideal image, then through the
+lens map) gives every pixel whose 3×3 neighbourhood is flat its exact level (the pattern's levels
+are whole grey levels); the pixels an edge crosses are then averaged over their area from s²
+samples of the float texture.
 """
 
 from __future__ import annotations
