@@ -76,26 +76,27 @@ def _edge_points(img: np.ndarray, corners: np.ndarray, widths: np.ndarray) -> tu
     a, b = corners, corners[_NEXT]
     d = b - a
     length = np.hypot(d[:, 0], d[:, 1])
-    if np.min(length) < 6.0:
+    if float(length.min()) < 6.0:
         return none
     t = d / length[:, None]
     n = np.column_stack([t[:, 1], -t[:, 0]])
-    n *= np.sign(np.sum(n * (0.5 * (a + b) - corners.mean(axis=0)), axis=1))[:, None]  # outward
+    n *= np.sign(np.sum(n * (0.5 * (a + b) - 0.25 * corners.sum(axis=0)), axis=1))[:, None]  # outward
     half = np.clip(0.45 * widths, 1.0, 6.0)  # (4,)
     sines = np.abs(t[:, 0] * t[_PREV, 1] - t[:, 1] * t[_PREV, 0])  # at corner i
     keep = (half + 2.0) / np.maximum(np.minimum(sines, sines[_NEXT]), 0.3)
     span = length - 2.0 * keep
-    if np.min(span) < 4.0:
+    shortest = float(span.min())
+    if shortest < 4.0:
         return none
-    n_prof = int(np.clip(np.min(span), 6, 40))
+    n_prof = int(min(max(shortest, 6.0), 40.0))
     s = _UNIT_S[n_prof][None, :] * span[:, None] + keep[:, None]
     tau = _UNIT_TAU[None, :] * half[:, None]  # (4, T)
     q = a[:, None, :] + s[..., None] * t[:, None, :]  # (4, P, 2)
-    maps = (q[:, :, None, :] + tau[:, None, :, None] * n[:, None, None, :]).astype(np.float32)
-    prof = cv2.remap(img, maps[..., 0].reshape(4 * n_prof, _N_TAU), maps[..., 1].reshape(4 * n_prof, _N_TAU),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(float("nan"),) * 4)
+    mx = (q[:, :, 0, None] + tau[:, None, :] * n[:, None, 0, None]).astype(np.float32).reshape(4 * n_prof, _N_TAU)
+    my = (q[:, :, 1, None] + tau[:, None, :] * n[:, None, 1, None]).astype(np.float32).reshape(4 * n_prof, _N_TAU)
+    prof = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(float("nan"),) * 4)
     k = max(2, _N_TAU // 6)
-    dark, light = prof[:, :k].mean(axis=1), prof[:, -k:].mean(axis=1)
+    dark, light = prof[:, :k].sum(axis=1) * np.float32(1.0 / k), prof[:, -k:].sum(axis=1) * np.float32(1.0 / k)
     contrast = light - dark
     good = contrast > MIN_EDGE_CONTRAST  # False for NaN: profiles leaving the image
     g = (prof - dark[:, None]) / np.where(good, contrast, 1.0)[:, None]
