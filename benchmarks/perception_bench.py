@@ -1,7 +1,7 @@
 """Rendered perception per frame at 640x480 (render, detect + undistort, per detector) and per closed-loop step.
 
     PYTHONPATH=src python benchmarks/perception_bench.py [--frames 300] [--problem PATH] [--before REV]
-                                                         [--loop-repeat 2] [--no-loop]
+                                                         [--fresh] [--loop-repeat 2] [--no-loop]
 
 The camera of problems/perception/rotz-90-rendered.toml (AprilTag 36h11, 0.2 m at 1 m, noise 2,
 blur 0.7 px, mild lens) turns about its optical axis at 0.5 rad/s and drifts sideways, one frame
@@ -9,7 +9,8 @@ per 10 ms; the dots row paints dots at the same 4 points. Prints medians and p99
 
 ``--before REV`` also loads ``src/vservo/perception`` as it is at git revision REV (e.g. ``main``)
 and times it on the same frames, interleaved frame by frame with the working tree's, then prints
-the ratios now/before. The closed-loop table (skipped with ``--no-loop``) times whole ``qp`` runs
+the ratios now/before; ``--fresh`` adds the working tree's sensor without its noise bank (fresh noise
+every frame), on the same frames too. The closed-loop table (skipped with ``--no-loop``) times whole ``qp`` runs
 of the problem with ideal and with rendered perception, alternating, and prints the ratio of their
 wall time per step (with ``--before``, the rendered run with REV's sensor too).
 """
@@ -66,6 +67,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--problem", default=str(DEFAULT_PROBLEM))
     parser.add_argument("--before", metavar="REV", help="also time src/vservo/perception at git revision REV")
+    parser.add_argument("--fresh", action="store_true",
+                        help="also time the working tree's sensor drawing fresh noise per frame (no noise bank)")
     parser.add_argument("--loop-repeat", type=int, default=2, help="closed-loop runs of each kind (default 2)")
     parser.add_argument("--no-loop", action="store_true", help="skip the closed-loop table")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
@@ -74,6 +77,8 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     for problem in detector_problems(args.problem):
         sensors: dict[str, Any] = {"now": RenderedSensor(problem)}
+        if args.fresh:
+            sensors["fresh"] = RenderedSensor(problem, noise_bank=False)
         if before is not None:
             sensors["before"] = before.RenderedSensor(problem)
         timed = time_sensors(problem, sensors, args.frames)
@@ -95,14 +100,14 @@ def main() -> None:
     print(f"{'detector':10s} {'':6s} {'render med':>11s} {'p10':>6s} {'detect med':>11s} {'p10':>6s} "
           f"{'total med':>10s} {'p10':>6s} {'p99':>7s} {'missing':>8s} {'error med px':>13s}")
     for row in rows:
-        for which in ("before", "now"):
+        for which in ("before", "fresh", "now"):
             if which not in row:
                 continue
             r = row[which]
             ren, det, tot = r["render"], r["detect"], r["total"]
             print(f"{row['detector']:10s} {which:6s} {ren['median_us']:11.0f} {ren['p10_us']:6.0f} "
                   f"{det['median_us']:11.0f} {det['p10_us']:6.0f} {tot['median_us']:10.0f} {tot['p10_us']:6.0f} "
-                  f"{tot['p99_us']:7.0f} {r['frames_missing']:8d} {_err(r):13.3f}")
+                  f"{tot['p99_us']:7.0f} {r['frames_missing']:8d} {_err(r):13.4f}")
         if "before" in row:
             b, n = row["before"], row["now"]
             print(f"{row['detector']:10s} {'ratio':6s} " + " ".join(
