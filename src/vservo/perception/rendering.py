@@ -286,6 +286,7 @@ class Renderer:
             found = np.asarray(found, dtype=np.intp).reshape(-1, 2)
             xs, ys = found[:, 0] + x0, found[:, 1] + y0
             Hinv = np.linalg.inv(H)
+            Hinv /= np.abs(Hinv).max()  # (a projective map: any scale; this one suits float32)
             if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
                 rows = self._lens.take(ys * self.width + xs, axis=0)
                 maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
