@@ -126,6 +126,7 @@ class CornerDetector(Detector):
                                "'corners' tracks a marker's 4 outer corners: it needs perception.pattern = 'aruco'")
         self.cells = int(_marker_cells(problem).shape[0])
         self.prev: np.ndarray | None = None
+        self._peak_kernel = np.ones((3, 3), np.uint8)
 
     def reset(self) -> None:
         super().reset()
@@ -177,19 +178,27 @@ class CornerDetector(Detector):
             gu, gv = guesses[k]
             boxes[k] = (max(0, int(gu) - pad), max(0, int(gv) - pad),
                         min(self.width, int(gu) + pad + 2), min(self.height, int(gv) + pad + 2))
-        # the patches' responses, those of one size at once
-        responses: dict[int, np.ndarray] = {}
+        # the patches' responses and their peaks, those of one size at once
         by_shape: dict[tuple[int, int], list[int]] = {}
         for i, (x0, y0, x1, y1) in boxes.items():
             by_shape.setdefault((y1 - y0, x1 - x0), []).append(i)
-        for idx in by_shape.values():
+        peaks_of: dict[int, np.ndarray] = {}
+        e = block // 2 + 1  # no peaks this near a patch's edge
+        for (h, w), idx in by_shape.items():
             stack = np.stack([grey[boxes[i][1]:boxes[i][3], boxes[i][0]:boxes[i][2]] for i in idx]).astype(np.float64)
-            responses.update(zip(idx, _min_eigenvalues(stack, block, _scale(grey, block)), strict=True))
+            resp = _min_eigenvalues(stack, block, _scale(grey, block))
+            inner = np.zeros(resp.shape, np.float32)
+            inner[:, e:h - e, e:w - e] = resp[:, e:h - e, e:w - e]
+            floor = np.maximum(MIN_RESPONSE, QUALITY * resp.max(axis=(1, 2))).astype(np.float32)
+            # local_maxima of each patch: the patches stacked as rows, a 3×3 window around an inner
+            # pixel stays inside its own patch
+            dil = cv2.dilate(inner.reshape(-1, w), self._peak_kernel).reshape(inner.shape)
+            hit = (inner >= dil) & (inner >= floor[:, None, None])
+            for n, i in enumerate(idx):
+                v, u = np.nonzero(hit[n])
+                peaks_of[i] = np.column_stack([u, v])
         for i, (x0, y0, _, _) in boxes.items():
-            resp = responses[i]
-            inner = np.zeros_like(resp, dtype=bool)
-            inner[block // 2 + 1:-(block // 2 + 1), block // 2 + 1:-(block // 2 + 1)] = True  # no patch-edge peaks
-            peaks = local_maxima(np.where(inner, resp, 0.0), max(MIN_RESPONSE, QUALITY * float(resp.max())))
+            peaks = peaks_of[i]
             if len(peaks) == 0:
                 continue
             uv = peaks + np.array([x0, y0])
