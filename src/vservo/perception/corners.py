@@ -45,16 +45,21 @@ def _box_sums(a: np.ndarray, block: int) -> np.ndarray:
     return sums[..., r:h - r, r:w - r]
 
 
+def _reflect_index(n: int, r: int) -> np.ndarray:
+    """Indices of a length-n axis padded by r, mirrored without repeating the edge (needs r < n)."""
+    i = np.abs(np.arange(-r, n + r))
+    return np.where(i > n - 1, 2 * (n - 1) - i, i)
+
+
 def _reflect_pad(images: np.ndarray, r: int) -> np.ndarray:
     """Pad the last two axes of a stack of images by r pixels, mirrored without repeating the edge
     (numpy's "reflect", OpenCV's BORDER_REFLECT_101)."""
     if r == 0:
         return images
-    if min(images.shape[-2:]) <= r:  # too small for OpenCV's single reflection
+    h, w = images.shape[-2:]
+    if min(h, w) <= r:  # more than one reflection
         return np.pad(images, ((0, 0),) * (images.ndim - 2) + ((r, r), (r, r)), mode="reflect")
-    flat = images.reshape((-1,) + images.shape[-2:])
-    out = np.stack([cv2.copyMakeBorder(a, r, r, r, r, cv2.BORDER_REFLECT_101) for a in flat])
-    return out.reshape(images.shape[:-2] + out.shape[-2:])
+    return images.take(_reflect_index(h, r), axis=-2).take(_reflect_index(w, r), axis=-1)
 
 
 def _tensors(images: np.ndarray, block: int, scale: float) -> np.ndarray:
