@@ -17,11 +17,13 @@ def distort_normalised(xy: np.ndarray, dist: Sequence[float] | np.ndarray) -> np
     k1, k2, p1, p2, k3 = (float(d) for d in dist)
     xy = np.asarray(xy, dtype=float)
     x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
+    xx, yy, xy2 = x * x, y * y, 2.0 * x * y
+    r2 = xx + yy
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return np.column_stack([xd, yd])
+    out = np.empty_like(xy)
+    out[:, 0] = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * xx)
+    out[:, 1] = y * radial + p1 * (r2 + 2.0 * yy) + p2 * xy2
+    return out
 
 
 def distort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] | None = None) -> np.ndarray:
