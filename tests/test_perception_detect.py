@@ -185,3 +185,33 @@ def test_an_image_rendered_elsewhere_goes_through_the_same_camera_and_sensor():
     assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.15
     with pytest.raises(ValueError, match="480x640"):
         sensor.renderer.apply_camera(ideal[:10])
+
+
+def test_a_tracked_marker_is_checked_and_detected_again_when_the_check_fails():
+    """Tracking refines last frame's corners without OpenCV's detection only when that is the marker
+    again: a jump of more than a fraction of a cell, or another marker in its place, is detected anew."""
+    problem = make_problem(perception={"image_noise": 2.0})
+    renderer = Renderer(problem)
+    rng = np.random.default_rng(0)
+    det = Detector.from_problem(problem)
+    a = view(problem, np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
+    det.detect(renderer.render(a, rng=rng))
+    last = det.last.copy()
+    # a small motion: tracked, and as accurate as a detection
+    b = view(problem, np.r_[0.002, 0.0, 0.0, 0.0, 0.0, 0.31])
+    img_b = renderer.render(b, rng=rng)
+    tracked = det._track(img_b, last)
+    truth_b = true_pixels(problem, b)
+    assert tracked is not None and np.max(np.linalg.norm(tracked - truth_b, axis=1)) < 0.1
+    # a jump of 16 px (the cells are 20 px): not tracked, found again by detection
+    c = view(problem, np.r_[0.02, 0.0, 0.0, 0.0, 0.0, 0.3])
+    img_c = renderer.render(c, rng=rng)
+    assert det._track(img_c, last) is None
+    det.last = last.copy()
+    assert np.max(np.linalg.norm(det.detect(img_c) - true_pixels(problem, c), axis=1)) < 0.1
+    # marker 1 where marker 0 was: not tracked, and marker 0 is not in the image
+    other = Renderer(problem.with_overrides({"perception.marker_id": 1}))
+    img_other = other.render(b, rng=rng)
+    assert det._track(img_other, last) is None
+    det.last = last.copy()
+    assert np.isnan(det.detect(img_other)).all()

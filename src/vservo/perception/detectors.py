@@ -6,7 +6,10 @@ are in *this* image (through the lens); the sensor undistorts them with the cont
 
 - ``aruco``: OpenCV's aruco module finds the marker by its id; its 4 corners come in OpenCV's order
   (top-left, top-right, bottom-right, bottom-left), which is the [target] order. Subpixel refinement:
-  ``cv2.cornerSubPix`` with a dead zone, then a line fit to each side (``refine.py``).
+  ``cv2.cornerSubPix`` with a dead zone, then a line fit to each side (``refine.py``). While it is
+  tracked, the last frame's corners are refined in the new frame directly, and kept only if every
+  side fits a line, no corner moved more than a fraction of a cell, and the cells read through the
+  new corners are the marker's bits; otherwise OpenCV detects it again (near, then anywhere).
 - ``dots``: dark blobs on the light border, their grey-level weighted centroids, each matched to the
   nearest prediction.
 - ``corners``: the seed's structure-tensor corners (``corners.py``), tracked frame to frame.
@@ -34,6 +37,9 @@ BORDER_PX = 2  # features nearer the image border than this are not trusted
 # How far refinement may move a pixel-level marker corner (OpenCV's polygon vertices of oblique markers
 # are a few px off); farther, the refinement has locked onto something else.
 PLAUSIBLE_SHIFT_PX = 3.0
+# A tracked marker (refined from last frame's corners, without OpenCV's detection) is accepted when no
+# corner moved more than this fraction of a cell; farther, the marker is detected again.
+TRACK_SHIFT_CELLS = 0.3
 
 
 def as_grey(image: np.ndarray) -> np.ndarray:
@@ -168,6 +174,12 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
     PLAUSIBLE_SHIFT_PX or half a cell; else NaN (a corner too near the image border, or a view too
     oblique: its pixel-level estimate is not a measurement).
     """
+    return _refine_marker(grey, quad, detector, cells, corner_subpix)[0]
+
+
+def _refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells: int,
+                   corner_subpix: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``refine_marker``'s corners and which of them the side lines gave."""
     cell = float(np.min(border_widths(quad, cells)))
     start = np.asarray(quad, dtype=float)
     if corner_subpix:
@@ -187,7 +199,7 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
     lines += shift
     ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(PLAUSIBLE_SHIFT_PX + 1.0, cell)
     out = np.where(ok_lines[:, None], lines, np.where(ok_sub[:, None], sub, np.nan))
-    return out
+    return out, ok_lines
 
 
 class ArucoMarkerDetector(Detector):
@@ -200,7 +212,12 @@ class ArucoMarkerDetector(Detector):
         if problem.perception.pattern != "aruco" or self.n != 4:
             raise ProblemError(problem.source, "perception.detector",
                                "'aruco' needs perception.pattern = 'aruco' and 4 target points (its corners)")
-        self.cells = int(_marker_cells(problem).shape[0])
+        bits = _marker_cells(problem)
+        self.cells = int(bits.shape[0])
+        # the cells' centres (row by row, in cell units) and which of them are white, to check a tracked marker
+        jj, ii = np.mgrid[0:self.cells, 0:self.cells]
+        self._cell_centres = np.column_stack([ii.ravel() + 0.5, jj.ravel() + 0.5]).astype(np.float32).reshape(1, -1, 2)
+        self._white = bits.ravel() > 0.5
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # refined here, without the inward bias
         # The light border's outline around the marker is a candidate too; OpenCV's default (0.125) merges
@@ -242,10 +259,35 @@ class ArucoMarkerDetector(Detector):
         centre = known.mean(axis=0) if len(known) else np.array([x1 + x0, y1 + y0]) / 2
         return min(quads, key=lambda q: float(np.linalg.norm(q.mean(axis=0) - centre)))
 
+    def _track(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray | None:
+        """Last frame's corners refined in this frame, if that is the marker again; else None.
+
+        Accepted only when the side lines give all 4 corners, within TRACK_SHIFT_CELLS of a cell of
+        where they were (the edge profiles then straddle the edges with room to spare), and the
+        cells read through the new corners are the marker's: every cell that should be white
+        lighter than every cell that should be black.
+        """
+        quad, ok_lines = _refine_marker(grey, guesses, self, self.cells)
+        cell = float(np.min(border_widths(guesses, self.cells)))
+        if not ok_lines.all() or np.max(np.linalg.norm(quad - guesses, axis=1)) > TRACK_SHIFT_CELLS * cell:
+            return None
+        k = self.cells
+        square = np.array([[0, 0], [k, 0], [k, k], [0, k]], dtype=np.float32)
+        H = cv2.getPerspectiveTransform(square, quad.astype(np.float32))
+        centres = cv2.perspectiveTransform(self._cell_centres, H)
+        grey_f = cv2.remap(grey, centres, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        if not float(np.min(grey_f[self._white])) > float(np.max(grey_f[~self._white])):
+            return None
+        return quad
+
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
         full = (0, 0, self.width, self.height)
         quad = None
         if np.isfinite(guesses).all() and self.last is not None:
+            tracked = self._track(grey, guesses)
+            if tracked is not None:
+                tracked[~self._inside(tracked, BORDER_PX)] = np.nan
+                return tracked
             size = max(_marker_side(guesses), 8.0)
             # a large marker is found as well, and faster, in a shrunk image (cells stay >= 8 px)
             cell = float(np.min(border_widths(guesses, self.cells)))
