@@ -96,6 +96,7 @@ class Renderer:
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
         self._canvas_origin = (0, 0)
         self._last_view: tuple[np.ndarray, pin.SE3, np.ndarray] | None = None
+        self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
         self._coarse: np.ndarray | None = None
         self._r2_seen = -1.0  # largest normalised r² of an ideal point some pixel sees
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
@@ -425,9 +426,12 @@ class Renderer:
         if img.shape != (self.height, self.width):
             raise ValueError(f"expected an image of {self.height}x{self.width} pixels, got {img.shape}")
         if self.distorted:
-            grid = self.undistorted_grid()
-            img = np.asarray(cv2.remap(img, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR,
-                                       borderMode=cv2.BORDER_CONSTANT, borderValue=(BACKGROUND_LEVEL,) * 4))
+            if self._fixed_image is None:  # the lens map into an H×W ideal image, fixed point, converted once
+                grid = self.undistorted_grid()
+                self._fixed_image = cv2.convertMaps(grid[..., 0], grid[..., 1], cv2.CV_16SC2)
+            fixed, frac = self._fixed_image
+            img = np.asarray(cv2.remap(img, fixed, frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                                       borderValue=(BACKGROUND_LEVEL,) * 4))
         if self.settings.blur_px > 0.0:
             img = np.asarray(cv2.GaussianBlur(img, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE))
         return self.finish(img, rng)
