@@ -6,7 +6,10 @@ are in *this* image (through the lens); the sensor undistorts them with the cont
 
 - ``aruco``: OpenCV's aruco module finds the marker by its id; its 4 corners come in OpenCV's order
   (top-left, top-right, bottom-right, bottom-left), which is the [target] order. Subpixel refinement:
-  ``cv2.cornerSubPix`` with a dead zone, then a line fit to each side (``refine.py``).
+  ``cv2.cornerSubPix`` with a dead zone, then a line fit to each side (``refine.py``). While it is
+  tracked, the last frame's corners are refined in the new frame directly, and kept only if every
+  side fits a line, no corner moved more than a fraction of a cell, and the cells read through the
+  new corners are the marker's bits; otherwise OpenCV detects it again (near, then anywhere).
 - ``dots``: dark blobs on the light border, their grey-level weighted centroids, each matched to the
   nearest prediction.
 - ``corners``: the seed's structure-tensor corners (``corners.py``), tracked frame to frame.
@@ -34,6 +37,9 @@ BORDER_PX = 2  # features nearer the image border than this are not trusted
 # How far refinement may move a pixel-level marker corner (OpenCV's polygon vertices of oblique markers
 # are a few px off); farther, the refinement has locked onto something else.
 PLAUSIBLE_SHIFT_PX = 3.0
+# A tracked marker (refined from last frame's corners, without OpenCV's detection) is accepted when no
+# corner moved more than this fraction of a cell; farther, the marker is detected again.
+TRACK_SHIFT_CELLS = 0.3
 
 
 def as_grey(image: np.ndarray) -> np.ndarray:
@@ -148,7 +154,9 @@ class Detector:
         """Hook after each frame (trackers keep the frame)."""
 
     def _box(self, pts: np.ndarray, pad: float) -> tuple[int, int, int, int]:
-        lo, hi = np.nanmin(pts, axis=0) - pad, np.nanmax(pts, axis=0) + pad
+        if not np.isfinite(pts).all():  # (np.nanmin is slow; most calls have every point)
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+        lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
         return (max(0, math.floor(lo[0])), max(0, math.floor(lo[1])),
                 min(self.width, math.ceil(hi[0]) + 1), min(self.height, math.ceil(hi[1]) + 1))
 
@@ -166,6 +174,12 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
     PLAUSIBLE_SHIFT_PX or half a cell; else NaN (a corner too near the image border, or a view too
     oblique: its pixel-level estimate is not a measurement).
     """
+    return _refine_marker(grey, quad, detector, cells, corner_subpix)[0]
+
+
+def _refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells: int,
+                   corner_subpix: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``refine_marker``'s corners and which of them the side lines gave."""
     cell = float(np.min(border_widths(quad, cells)))
     start = np.asarray(quad, dtype=float)
     if corner_subpix:
@@ -185,7 +199,7 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
     lines += shift
     ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(PLAUSIBLE_SHIFT_PX + 1.0, cell)
     out = np.where(ok_lines[:, None], lines, np.where(ok_sub[:, None], sub, np.nan))
-    return out
+    return out, ok_lines
 
 
 class ArucoMarkerDetector(Detector):
@@ -198,7 +212,12 @@ class ArucoMarkerDetector(Detector):
         if problem.perception.pattern != "aruco" or self.n != 4:
             raise ProblemError(problem.source, "perception.detector",
                                "'aruco' needs perception.pattern = 'aruco' and 4 target points (its corners)")
-        self.cells = int(_marker_cells(problem).shape[0])
+        bits = _marker_cells(problem)
+        self.cells = int(bits.shape[0])
+        # the cells' centres (row by row, in cell units) and which of them are white, to check a tracked marker
+        jj, ii = np.mgrid[0:self.cells, 0:self.cells]
+        self._cell_centres = np.column_stack([ii.ravel() + 0.5, jj.ravel() + 0.5]).astype(np.float32).reshape(1, -1, 2)
+        self._white = bits.ravel() > 0.5
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # refined here, without the inward bias
         # The light border's outline around the marker is a candidate too; OpenCV's default (0.125) merges
@@ -219,6 +238,8 @@ class ArucoMarkerDetector(Detector):
         ``window`` > 0: a single adaptive-threshold window of that size (odd, px of the shrunk box).
         """
         x0, y0, x1, y1 = box
+        if scale > 1:  # whole blocks of scale × scale pixels: cv2's fast integer-factor INTER_AREA
+            x1, y1 = x0 + (x1 - x0) // scale * scale, y0 + (y1 - y0) // scale * scale
         crop = grey[y0:y1, x0:x1]
         if scale > 1:
             crop = cv2.resize(crop, ((x1 - x0) // scale, (y1 - y0) // scale), interpolation=cv2.INTER_AREA)
@@ -234,13 +255,39 @@ class ArucoMarkerDetector(Detector):
                  for c, i in zip(corners, ids.ravel(), strict=True) if int(i) == self.marker_id]
         if not quads:
             return None
-        centre = np.nanmean(near, axis=0) if np.isfinite(near).any() else np.array([x1 + x0, y1 + y0]) / 2
+        known = near[np.all(np.isfinite(near), axis=1)]
+        centre = known.mean(axis=0) if len(known) else np.array([x1 + x0, y1 + y0]) / 2
         return min(quads, key=lambda q: float(np.linalg.norm(q.mean(axis=0) - centre)))
+
+    def _track(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray | None:
+        """Last frame's corners refined in this frame, if that is the marker again; else None.
+
+        Accepted only when the side lines give all 4 corners, within TRACK_SHIFT_CELLS of a cell of
+        where they were (the edge profiles then straddle the edges with room to spare), and the
+        cells read through the new corners are the marker's: every cell that should be white
+        lighter than every cell that should be black.
+        """
+        quad, ok_lines = _refine_marker(grey, guesses, self, self.cells)
+        cell = float(np.min(border_widths(guesses, self.cells)))
+        if not ok_lines.all() or np.max(np.linalg.norm(quad - guesses, axis=1)) > TRACK_SHIFT_CELLS * cell:
+            return None
+        k = self.cells
+        square = np.array([[0, 0], [k, 0], [k, k], [0, k]], dtype=np.float32)
+        H = cv2.getPerspectiveTransform(square, quad.astype(np.float32))
+        centres = cv2.perspectiveTransform(self._cell_centres, H)
+        grey_f = cv2.remap(grey, centres, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
+        if not float(np.min(grey_f[self._white])) > float(np.max(grey_f[~self._white])):
+            return None
+        return quad
 
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
         full = (0, 0, self.width, self.height)
         quad = None
         if np.isfinite(guesses).all() and self.last is not None:
+            tracked = self._track(grey, guesses)
+            if tracked is not None:
+                tracked[~self._inside(tracked, BORDER_PX)] = np.nan
+                return tracked
             size = max(_marker_side(guesses), 8.0)
             # a large marker is found as well, and faster, in a shrunk image (cells stay >= 8 px)
             cell = float(np.min(border_widths(guesses, self.cells)))
@@ -271,6 +318,7 @@ class DotsDetector(Detector):
         self.radius_m = problem.perception.dot_radius_m
         pts = planar_target(problem).points_p
         self._plane_dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        self._dilate = np.ones((5, 5), np.uint8)
 
     def _scale(self, guesses: np.ndarray) -> float:
         """Pixels per metre on the target near the guesses (median over the pairs of points)."""
@@ -291,13 +339,14 @@ class DotsDetector(Detector):
             return out
         r_px = max(self.radius_m * self._scale(guesses), 1.0)
         x0, y0, x1, y1 = self._box(guesses[usable], 3.0 * r_px + 8)
-        patch = grey[y0:y1, x0:x1].astype(np.float32)
-        sample = patch[::2, ::2]
-        lo, hi = float(np.percentile(sample, 1)), float(np.percentile(sample, 99))
+        patch = grey[y0:y1, x0:x1]
+        lo, hi = _percentiles_u8(patch[::2, ::2], (1.0, 99.0))
         if hi - lo < 20.0:
             return out
         thr = 0.5 * (lo + hi)
-        count, labels, stats, _ = cv2.connectedComponentsWithStats((patch < thr).astype(np.uint8), connectivity=8)
+        # dark pixels: grey < thr (for 8-bit values, <= ceil(thr) - 1)
+        _, dark = cv2.threshold(patch, math.ceil(thr) - 1, 1, cv2.THRESH_BINARY_INV)
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
         area_ok = np.pi * r_px * r_px * np.array([0.3, 3.0])
         ph, pw = patch.shape
         cands = []
@@ -309,16 +358,30 @@ class DotsDetector(Detector):
                     or y0 + y + h > self.height - BORDER_PX:
                 continue  # cut by the image border: its centroid would be biased
             sl = (slice(max(0, y - 2), min(ph, y + h + 2)), slice(max(0, x - 2), min(pw, x + w + 2)))
-            mask = cv2.dilate((labels[sl] == k).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+            mask = cv2.dilate((labels[sl] == k).astype(np.uint8), self._dilate) > 0
             wgt = np.where(mask, np.clip(hi - patch[sl], 0.0, hi - lo), 0.0)
-            total = float(wgt.sum())
+            cols, rows = wgt.sum(axis=0), wgt.sum(axis=1)
+            total = float(cols.sum())
             if total <= 0.0:
                 continue
-            jj, ii = np.mgrid[sl[0], sl[1]]
-            cands.append((float((wgt * ii).sum() / total) + x0, float((wgt * jj).sum() / total) + y0))
+            cands.append((float(cols @ np.arange(sl[1].start, sl[1].stop)) / total + x0,
+                          float(rows @ np.arange(sl[0].start, sl[0].stop)) / total + y0))
         if not cands:
             return out
         return _match_nearest(guesses, np.array(cands), usable, _gate(guesses, usable))
+
+
+def _percentiles_u8(values: np.ndarray, qs: tuple[float, ...]) -> tuple[float, ...]:
+    """``np.percentile(values, qs)`` (linear interpolation) of 8-bit values, from their histogram."""
+    cum = np.cumsum(np.bincount(np.asarray(values, dtype=np.uint8).ravel(), minlength=256))
+    n = int(cum[-1])
+    out = []
+    for q in qs:
+        pos = q / 100.0 * (n - 1)
+        i = math.floor(pos)
+        lo, hi = np.searchsorted(cum, [i, min(i + 1, n - 1)], side="right")  # the i-th and next order statistics
+        out.append(float(lo) + (pos - i) * float(hi - lo))
+    return tuple(out)
 
 
 def _gate(guesses: np.ndarray, usable: np.ndarray) -> float:
