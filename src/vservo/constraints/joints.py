@@ -64,7 +64,7 @@ class JointPositionLimit(BoxConstraint):
         """Per stage (N, 2k) the MPC form's ``pred["recovery"]``: on the upper side ``max(−recovery·v, down)``,
         on the lower side ``min(recovery·v, up)``, with ``down`` / ``up`` (N, nv) a feasible sequence of
         commands, the most recovering the acceleration (and jerk) rows allow; None: the plain recovery rate."""
-        rate = np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG)
+        rate = self._finite_recovery_rate
         ceil = -rate if down is None else np.maximum(-rate, np.asarray(down, dtype=float)[:, self.index])
         floor = rate if up is None else np.minimum(rate, np.asarray(up, dtype=float)[:, self.index])
         ceil, floor = np.atleast_2d(ceil), np.atleast_2d(floor)
@@ -89,6 +89,7 @@ class JointPositionLimit(BoxConstraint):
         vlim = np.asarray(robot.velocity_limit if velocity is None else velocity, dtype=float)[self.index]
         self._recovery_rate = self.recovery * vlim  # inf where the joint has no velocity limit
         self._neg_recovery_rate = -self._recovery_rate
+        self._finite_recovery_rate = np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG)
         self.acceleration = None if acceleration is None else np.asarray(acceleration, dtype=float)[self.index]
         self._brake_dt: float | None = None
         self._brake: tuple = ()

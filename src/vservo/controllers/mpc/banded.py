@@ -227,8 +227,7 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
     inv_tol[absent] = 0.0
     clean = np.where(absent, 0.0, bounds)
     lo_b, hi_b, lb_b, ub_b = clean[:m], clean[m:2 * m], clean[2 * m:2 * m + n], clean[2 * m + n:]
-    row_norm = ops.norms() if m else np.zeros(0)
-    inv_norm = 1.0 / np.maximum(np.concatenate([row_norm, row_norm, np.ones(2 * n)]), 1e-300)
+    inv_norm: np.ndarray | None = None  # 1 / |normal| per violation slot, once a constraint is violated
     was_active = np.zeros(bounds.size, dtype=bool)  # the active set, in the layout of the violations
 
     # A constraint is (kind, index, sign): kind 0 a row, 1 a variable; sign +1 its lower side, −1 its upper.
@@ -261,6 +260,9 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
         violated[was_active] = False
         p = None
         if violated.any():  # the farthest from its bound, as a distance (violation / |normal|)
+            if inv_norm is None:
+                row_norm = ops.norms() if m else np.zeros(0)
+                inv_norm = 1.0 / np.maximum(np.concatenate([row_norm, row_norm, np.ones(2 * n)]), 1e-300)
             i = int(np.argmax(np.where(violated, v * inv_norm, -np.inf)))
             side, j = divmod(i, m) if i < 2 * m else divmod(i - 2 * m, n)
             p = (0 if i < 2 * m else 1, j, 1 if side == 0 else -1)

@@ -126,6 +126,7 @@ class MPC(Controller):
         self.sent: deque[np.ndarray] = deque([np.zeros(nv)] * max(self.latency, 2), maxlen=max(self.latency, 2))
         self.xy_star = self.ctx.s_star
         self._ones = np.ones(2 * self.ctx.n)
+        self._decay: np.ndarray | None = None
         t0 = time.perf_counter()
         if self.rates.rows and rows.nc:  # stage_params calls InputRates.extremes every step
             self.rates.build(p["compile"])
@@ -190,9 +191,11 @@ class MPC(Controller):
 
     def reference(self, xy_now: np.ndarray) -> np.ndarray:
         """The features (N, 2n) the horizon tracks: s* + e·exp(−gain·t_k) at t_k = k Tp, e the error now."""
-        t = self.Tp * np.arange(1, self.params["horizon"] + 1)
+        if self._decay is None:  # exp(−gain t_k), constant over a run
+            t = self.Tp * np.arange(1, self.params["horizon"] + 1)
+            self._decay = np.exp(-self.params["gain"] * t)[:, None]
         e = xy_now - self.xy_star
-        return self.xy_star[None, :] + np.exp(-self.params["gain"] * t)[:, None] * e[None, :]
+        return self.xy_star[None, :] + self._decay * e[None, :]
 
     def weights(self, state: ServoState, feature: np.ndarray | None = None) -> Weights:
         """The cost weights of this step: ``Tp`` per stage, ``terminal_weight / (2 gain)`` on the last

@@ -89,8 +89,8 @@ class StageRows:
                 continue
             if not isinstance(c, JointPositionLimit):
                 raise TypeError(f"StageRows: no stage parameters known for constraint '{c.name}'")
-            out[:, sl] = np.broadcast_to(c.recovery_bounds(down, up), (N, sl.stop - sl.start))
-        return np.clip(out, -BIG, BIG)
+            out[:, sl] = c.recovery_bounds(down, up)  # (N, k) or (1, k), broadcast over the stages
+        return np.minimum(np.maximum(out, -BIG), BIG)
 
     def active(self, N: int, g_lin: np.ndarray, Uf: np.ndarray, tol: float,
                duals: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:

@@ -265,6 +265,20 @@ class SqpSolver:
                 break
         # Active rows at the linearised solution of the last QP (and a nonzero multiplier, from the hard QP).
         stage_duals = None if duals is None else (duals[0], duals[1][:mN])
+        if duals is not None and not (duals[0].any() or duals[1].any()):  # no multiplier: nothing active
+            active: list[str] = []
+        else:
+            active = self._active_names(g_lin, U, duals, stage_duals, rate_bounds)
+        self.soft_first = bool(relaxed)
+        return StepInfo(active=active, relaxed=relaxed,
+                        extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+
+    def _active_names(self, g_lin: np.ndarray, U: np.ndarray, duals: tuple[np.ndarray, np.ndarray] | None,
+                      stage_duals: tuple[np.ndarray, np.ndarray] | None,
+                      rate_bounds: tuple[np.ndarray, np.ndarray] | None) -> list[str]:
+        """Names of the rows and boxes met at the last QP's solution (with a multiplier of that side, when the
+        duals are known); the rate rows by their constraint name."""
+        p, model, mN = self.params, self.model, self.glo.size
         active = self.rows.active(model.N, g_lin, U.reshape(-1), p["active_tol"], stage_duals)
         if self.rates is not None and rate_bounds is not None:
             DU = self.rates.D @ U.reshape(-1)
@@ -273,9 +287,7 @@ class SqpSolver:
             if duals is not None:
                 at &= duals[1][mN:] != 0
             active = sorted({*active, *(self.rates.names[i].split("@")[0] for i in np.flatnonzero(at))})
-        self.soft_first = bool(relaxed)
-        return StepInfo(active=active, relaxed=relaxed,
-                        extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+        return active
 
     def _solve_banded(self, qp: QP, Hk: np.ndarray, r: float, rows: CondensedRows | None) -> QPSolution | None:
         """The hard QP through its banded Hessian (``banded``; ``rows``: its rows in stage form, else ``qp.A``);
