@@ -140,6 +140,10 @@ class MPC(Controller):
             self.optimizer = NlpSolver(self.model, self.qp_backend, p, self.rates)
             self.codegen = self.optimizer.codegen
         self.codegen["setup_time_s"] = time.perf_counter() - t0
+        # The banded route has no product large enough for BLAS's threads; switching them off and on again
+        # around each step then costs more (~0.2 ms here) than it saves.
+        self._dense_products = not (isinstance(self.optimizer, SqpSolver) and self.optimizer.banded
+                                    and self.model.kind in ("global", "local") and not self.robot.is_free)
 
     # -- public seams -------------------------------------------------------------------------------
     def predict(self, state: ServoState, U: np.ndarray) -> Prediction:
@@ -232,6 +236,8 @@ class MPC(Controller):
         return u
 
     def compute(self, state: ServoState) -> np.ndarray:
+        if not self._dense_products:
+            return self._compute(state)
         with single_thread_blas():
             return self._compute(state)
 
