@@ -92,6 +92,18 @@ class BandedHessian:
         return x.reshape(b.shape)
 
 
+def damp_stages(x: np.ndarray, tau: float, cols: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Stage-major rows x (N, m, …) with the rows ``cols`` of every stage k >= 1 replaced by
+    ``(1 + τ) x_k − τ x_(k−1)`` (the soft rows' velocity damper); a copy, or written into ``out``."""
+    damped = (1.0 + tau) * x[1:, cols] - tau * x[:-1, cols]
+    if out is None:
+        out = x.copy()
+    else:
+        out[...] = x
+    out[1:, cols] = damped
+    return out
+
+
 class CondensedRows:
     """The hard QP's rows, kept in stage form: products, single rows and row norms in O(N m nv), the dense
     matrix only on demand (:meth:`dense`).
@@ -113,10 +125,7 @@ class CondensedRows:
         if damper is not None and N > 1:
             t, c = damper
             self.cols = np.asarray(c, dtype=int)
-            G = G.copy()
-            G[1:, c] = (1.0 + t) * G[1:, c] - t * G[:-1, c]
-            below = Cb.copy()
-            below[1:, c] = (1.0 + t) * Cb[1:, c] - t * Cb[:-1, c]
+            G, below = damp_stages(G, t, c), damp_stages(Cb, t, c)
             diag[1:, c] *= 1.0 + t
             self.corr = -t * Dg[:-1][:, c]
             self._damped_row = np.full(m, -1)
@@ -239,12 +248,12 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
         e[i] = float(sgn)
         return e
 
-    def slack(c: tuple[int, int, int], x: np.ndarray) -> float:
+    def bound(c: tuple[int, int, int]) -> float:
+        """The right side b of the constraint read as ``normal(c)·x >= b``."""
         kind, i, sgn = c
-        v = float(ops.row(i) @ x) if kind == 0 else float(x[i])
         if sgn > 0:
-            return v - float(qp.lo[i] if kind == 0 else qp.lb[i])
-        return float(qp.hi[i] if kind == 0 else qp.ub[i]) - v
+            return float(qp.lo[i] if kind == 0 else qp.lb[i])
+        return -float(qp.hi[i] if kind == 0 else qp.ub[i])
 
     x = H.solve(-qp.f)
     active: list[tuple[int, int, int]] = []
@@ -268,7 +277,7 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
             p = (0 if i < 2 * m else 1, j, 1 if side == 0 else -1)
         if p is None:
             break
-        n_p = normal(p)
+        n_p, b_p = normal(p), bound(p)
         Hn_p = H.solve(n_p)  # fixed while p is being added
         lam_p = 0.0
         while True:  # partial steps until p is met (then it joins the active set)
@@ -303,7 +312,7 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
                     raise QPInfeasible(SOLVER_NAME, "a violated constraint depends on active ones")
                 full, t = False, t1
             else:
-                t2 = -slack(p, x) / nz  # the primal step that meets p
+                t2 = (b_p - float(n_p @ x)) / nz  # the primal step that meets p
                 full = t2 <= t1
                 t = t2 if full else t1
                 x = x + t * z

@@ -143,7 +143,7 @@ class MPC(Controller):
         # The banded route has no product large enough for BLAS's threads; switching them off and on again
         # around each step then costs more (~0.2 ms here) than it saves.
         self._dense_products = not (isinstance(self.optimizer, SqpSolver) and self.optimizer.banded
-                                    and self.model.kind in ("global", "local") and not self.robot.is_free)
+                                    and not self.robot.is_free)
 
     # -- public seams -------------------------------------------------------------------------------
     def predict(self, state: ServoState, U: np.ndarray) -> Prediction:

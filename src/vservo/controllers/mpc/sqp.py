@@ -24,7 +24,7 @@ from scipy import sparse
 from ...errors import SolverError
 from ...qpsolve import QP, Backend, QPInfeasible, QPSolution, with_slack
 from ..base import StepInfo
-from .banded import BandedHessian, CondensedRows, StructuredFallback, solve_dual_active_set
+from .banded import BandedHessian, CondensedRows, StructuredFallback, damp_stages, solve_dual_active_set
 from .models import ArmGlobal, PredictionModel
 from .rates import InputRates
 from .sparse import SparseForm
@@ -392,16 +392,9 @@ class SoftDamper:
         """The damped rows (N m,) and their Jacobian (N m, ·) from the plain ones (new arrays, or the Jacobian
         written into ``out``, the shape of Jg)."""
         N, m, t, c = self.N, self.m, self.tau, self.cols
-        G = g.reshape(N, m).copy()
-        G[1:, c] = (1.0 + t) * G[1:, c] - t * G[:-1, c]
-        J4 = Jg.reshape(N, m, -1)
-        damped = (1.0 + t) * J4[1:, c] - t * J4[:-1, c]
-        if out is None:
-            out = Jg.copy()
-        else:
-            out[...] = Jg
-        out.reshape(N, m, -1)[1:, c] = damped
-        return G.reshape(-1), out
+        G = damp_stages(g.reshape(N, m), t, c)
+        J = damp_stages(Jg.reshape(N, m, -1), t, c, None if out is None else out.reshape(N, m, -1))
+        return G.reshape(-1), J.reshape(N * m, -1)
 
     def matrix(self) -> sparse.csr_matrix:
         """The damper as a sparse matrix (N m, N m) on the stacked stage rows."""
