@@ -29,9 +29,9 @@ import numpy as np
 
 from ..errors import ProblemError
 from ..problem import Problem
-from .lens import distort_pixels
+from .lens import distort_pixels, lens_for
 from .patterns import _marker_cells, planar_target
-from .refine import border_widths, refine_quad, subpix, windows_for
+from .refine import border_widths, cell_widths, fit_quad, subpix, windows_for
 
 BORDER_PX = 2  # features nearer the image border than this are not trusted
 # How far refinement may move a pixel-level marker corner (OpenCV's polygon vertices of oblique markers
@@ -68,6 +68,7 @@ class Detector:
         self.n = problem.n_points
         self.width, self.height = int(problem.camera.width), int(problem.camera.height)
         self.calibration = problem.controller_camera
+        self.lens = lens_for(self.calibration)
         self.blur_px = problem.perception.blur_px  # what the detector's windows are tuned for
         cam = self.calibration
         start = problem.controller_robot.camera_pose(problem.q0)
@@ -144,8 +145,9 @@ class Detector:
         return guesses
 
     def _inside(self, uv: np.ndarray, margin: float) -> np.ndarray:
-        return (np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= margin) & (uv[:, 1] >= margin)
-                & (uv[:, 0] <= self.width - 1 - margin) & (uv[:, 1] <= self.height - 1 - margin))
+        hi_u, hi_v = self.width - 1 - margin, self.height - 1 - margin  # (NaN compares False)
+        return np.array([margin <= u <= hi_u and margin <= v <= hi_v for u, v in np.asarray(uv, dtype=float).tolist()],
+                        dtype=bool)
 
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -154,11 +156,10 @@ class Detector:
         """Hook after each frame (trackers keep the frame)."""
 
     def _box(self, pts: np.ndarray, pad: float) -> tuple[int, int, int, int]:
-        if not np.isfinite(pts).all():  # (np.nanmin is slow; most calls have every point)
-            pts = pts[np.all(np.isfinite(pts), axis=1)]
-        lo, hi = pts.min(axis=0) - pad, pts.max(axis=0) + pad
-        return (max(0, math.floor(lo[0])), max(0, math.floor(lo[1])),
-                min(self.width, math.ceil(hi[0]) + 1), min(self.height, math.ceil(hi[1]) + 1))
+        rows = [(u, v) for u, v in np.asarray(pts, dtype=float).tolist() if math.isfinite(u) and math.isfinite(v)]
+        us, vs = [u for u, _ in rows], [v for _, v in rows]
+        return (max(0, math.floor(min(us) - pad)), max(0, math.floor(min(vs) - pad)),
+                min(self.width, math.ceil(max(us) + pad) + 1), min(self.height, math.ceil(max(vs) + pad) + 1))
 
 
 def _marker_side(quad: np.ndarray) -> float:
@@ -178,28 +179,32 @@ def refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells:
 
 
 def _refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells: int,
-                   corner_subpix: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """``refine_marker``'s corners and which of them the side lines gave."""
-    cell = float(np.min(border_widths(quad, cells)))
+                   corner_subpix: bool = True) -> tuple[np.ndarray, list[bool], float]:
+    """``refine_marker``'s corners, which of them the side lines gave, and the quad's narrowest cell (px)."""
     start = np.asarray(quad, dtype=float)
+    st = start.tolist()
+    if not all(math.isfinite(v) for p in st for v in p):
+        return np.full((len(st), 2), np.nan), [False] * len(st), math.nan
+    cell = min(cell_widths(st, cells))
     if corner_subpix:
         window, zero = windows_for(cell, detector.blur_px)
-        sub, ok_sub = subpix(grey, start, window, zero)
-        moved = np.linalg.norm(sub - start, axis=1)
-        ok_sub &= (moved > 1e-4) & (moved <= max(PLAUSIBLE_SHIFT_PX, 0.5 * cell))  # 0: cornerSubPix gave up
+        sub_a, ok_a = subpix(grey, start, window, zero)
+        sub, ok_sub = sub_a.tolist(), ok_a.tolist()
+        bound = max(PLAUSIBLE_SHIFT_PX, 0.5 * cell)
+        for i, ((u, v), (u0, v0)) in enumerate(zip(sub, st, strict=True)):  # 0: cornerSubPix gave up
+            ok_sub[i] = ok_sub[i] and 1e-4 < math.hypot(u - u0, v - v0) <= bound
     else:
-        sub, ok_sub = start, np.ones(len(start), dtype=bool)
+        sub, ok_sub = st, [True] * len(st)
+    begin = [s if ok else p for s, ok, p in zip(sub, ok_sub, st, strict=True)]
     x0, y0, x1, y1 = detector._box(start, 0.3 * cell + 8)
     crop = grey[y0:y1, x0:x1].astype(np.float32)
-    shift = np.array([x0, y0], dtype=float)
-    # the calibration's principal point moves with the crop
-    cam = detector.calibration
-    crop_cam = type(cam)(x1 - x0, y1 - y0, cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, cam.distortion)
-    lines, ok_lines = refine_quad(crop, np.where(ok_sub[:, None], sub, start) - shift, crop_cam, cells)
-    lines += shift
-    ok_lines &= np.linalg.norm(lines - start, axis=1) <= max(PLAUSIBLE_SHIFT_PX + 1.0, cell)
-    out = np.where(ok_lines[:, None], lines, np.where(ok_sub[:, None], sub, np.nan))
-    return out, ok_lines
+    lines, ok_lines = fit_quad(crop, begin, detector.lens, cells, (x0, y0))
+    bound = max(PLAUSIBLE_SHIFT_PX + 1.0, cell)
+    out = []
+    for i, ((u, v), (u0, v0)) in enumerate(zip(lines, st, strict=True)):
+        ok_lines[i] = ok_lines[i] and math.hypot(u - u0, v - v0) <= bound
+        out.append(lines[i] if ok_lines[i] else sub[i] if ok_sub[i] else (math.nan, math.nan))
+    return np.array(out), ok_lines, cell
 
 
 class ArucoMarkerDetector(Detector):
@@ -217,7 +222,10 @@ class ArucoMarkerDetector(Detector):
         # the cells' centres (row by row, in cell units) and which of them are white, to check a tracked marker
         jj, ii = np.mgrid[0:self.cells, 0:self.cells]
         self._cell_centres = np.column_stack([ii.ravel() + 0.5, jj.ravel() + 0.5]).astype(np.float32).reshape(1, -1, 2)
-        self._white = bits.ravel() > 0.5
+        self._white = np.flatnonzero(bits.ravel() > 0.5)
+        self._black = np.flatnonzero(bits.ravel() <= 0.5)
+        k = self.cells
+        self._square = np.array([[0, 0], [k, 0], [k, k], [0, k]], dtype=np.float32)
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # refined here, without the inward bias
         # The light border's outline around the marker is a candidate too; OpenCV's default (0.125) merges
@@ -267,16 +275,17 @@ class ArucoMarkerDetector(Detector):
         cells read through the new corners are the marker's: every cell that should be white
         lighter than every cell that should be black.
         """
-        quad, ok_lines = _refine_marker(grey, guesses, self, self.cells)
-        cell = float(np.min(border_widths(guesses, self.cells)))
-        if not ok_lines.all() or np.max(np.linalg.norm(quad - guesses, axis=1)) > TRACK_SHIFT_CELLS * cell:
+        quad, ok_lines, cell = _refine_marker(grey, guesses, self, self.cells)
+        if not all(ok_lines):
             return None
-        k = self.cells
-        square = np.array([[0, 0], [k, 0], [k, k], [0, k]], dtype=np.float32)
-        H = cv2.getPerspectiveTransform(square, quad.astype(np.float32))
+        bound = TRACK_SHIFT_CELLS * cell
+        for (u, v), (u0, v0) in zip(quad.tolist(), np.asarray(guesses, dtype=float).tolist(), strict=True):
+            if not math.hypot(u - u0, v - v0) <= bound:
+                return None
+        H = cv2.getPerspectiveTransform(self._square, quad.astype(np.float32))
         centres = cv2.perspectiveTransform(self._cell_centres, H)
         grey_f = cv2.remap(grey, centres, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
-        if not float(np.min(grey_f[self._white])) > float(np.max(grey_f[~self._white])):
+        if not float(grey_f[self._white].min()) > float(grey_f[self._black].max()):
             return None
         return quad
 

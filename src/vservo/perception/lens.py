@@ -1,8 +1,14 @@
-"""OpenCV's lens model (k1 k2 p1 p2 k3) between ideal pinhole pixels and the pixels of a real image."""
+"""OpenCV's lens model (k1 k2 p1 p2 k3) between ideal pinhole pixels and the pixels of a real image.
+
+``distort_pixels`` / ``undistort_pixels`` take any calibration; ``lens_for(camera)`` gives the
+calibration's ``Lens``, its arrays prepared once (cached per calibration), for the per-frame calls of
+the detectors and the sensor.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -26,6 +32,54 @@ def distort_normalised(xy: np.ndarray, dist: Sequence[float] | np.ndarray) -> np
     return out
 
 
+class Lens:
+    """A calibration's intrinsics and lens, prepared for many small conversions (``lens_for``)."""
+
+    def __init__(self, camera: PinholeCamera) -> None:
+        self.camera = camera
+        self.K = camera.K
+        self.dist = np.asarray(camera.distortion, dtype=float)
+        if self.dist.shape != (5,):
+            raise ValueError(f"camera.distortion: expected 5 coefficients (k1 k2 p1 p2 k3), got {camera.distortion}")
+        self.active = bool(np.any(self.dist != 0.0))  # False: the ideal pinhole, nothing to undo
+        self._coeffs = tuple(float(d) for d in self.dist)
+        self._intrinsics = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+                            1.0 / float(camera.fx), 1.0 / float(camera.fy))
+
+    def undistort(self, uv: np.ndarray) -> np.ndarray:
+        """Image pixels (n, 2), all finite -> ideal pinhole pixels (n, 2) (as ``undistort_pixels``)."""
+        if not self.active:
+            return np.array(uv, dtype=float).reshape(-1, 2)
+        return cv2.undistortPoints(np.asarray(uv, dtype=float).reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
+                                   criteria=_CRITERIA).reshape(-1, 2)
+
+    def distort_point(self, u: float, v: float) -> tuple[float, float]:
+        """One ideal pixel -> where the lens images it (``distort_pixels``'s arithmetic, on floats)."""
+        if not self.active:
+            return u, v
+        k1, k2, p1, p2, k3 = self._coeffs
+        fx, fy, cx, cy, ifx, ify = self._intrinsics
+        x, y = (u - cx) * ifx, (v - cy) * ify
+        xx, yy, xy2 = x * x, y * y, 2.0 * x * y
+        r2 = xx + yy
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        return ((x * radial + p1 * xy2 + p2 * (r2 + 2.0 * xx)) * fx + cx,
+                (y * radial + p1 * (r2 + 2.0 * yy) + p2 * xy2) * fy + cy)
+
+
+@lru_cache(maxsize=64)
+def _cached_lens(camera: PinholeCamera) -> Lens:
+    return Lens(camera)
+
+
+def lens_for(camera: PinholeCamera) -> Lens:
+    """The ``Lens`` of a calibration, built once per distinct calibration."""
+    try:
+        return _cached_lens(camera)
+    except TypeError:  # an unhashable distortion (a list): not cached
+        return Lens(camera)
+
+
 def distort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] | None = None) -> np.ndarray:
     """Ideal pinhole pixels (n, 2) -> where the lens ``dist`` (default ``camera.distortion``) images them."""
     d = camera.distortion if dist is None else dist
@@ -37,12 +91,22 @@ def distort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] 
 
 def undistort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] | None = None) -> np.ndarray:
     """Image pixels (n, 2; NaN rows kept) -> ideal pinhole pixels, undoing the lens ``dist`` (default the camera's)."""
-    d = np.asarray(camera.distortion if dist is None else dist, dtype=float)
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    if dist is None:
+        lens = lens_for(camera)
+        if not lens.active:
+            return uv.copy()
+        if uv.size and np.isfinite(uv).all():  # (the common case: one call)
+            return lens.undistort(uv)
+        K, d = lens.K, lens.dist
+    else:
+        d = np.asarray(dist, dtype=float)
+        if not np.any(d != 0.0):
+            return uv.copy()
+        K = camera.K
     out = uv.copy()
     ok = np.all(np.isfinite(uv), axis=1)
-    if not np.any(d != 0.0) or not ok.any():
-        return out
-    K = camera.K
-    out[ok] = cv2.undistortPoints(uv[ok].reshape(-1, 1, 2), K, d, R=None, P=K, criteria=_CRITERIA).reshape(-1, 2)
+    if ok.any():
+        out[ok] = cv2.undistortPoints(uv[ok].reshape(-1, 1, 2), K, d, R=None, P=K,
+                                      criteria=_CRITERIA).reshape(-1, 2)
     return out

@@ -10,20 +10,29 @@ straight, fits a line to each side and intersects neighbouring sides. On rotated
 foreshortened markers ``cornerSubPix`` alone stays 0.1-0.3 px off (its gradient directions alias on
 slanted edges); the line fit brings the median to a few hundredths of a pixel on rendered images
 (tests/test_perception_detect.py).
+
+This runs on every frame of a tracked marker, so the work on the 4 corners and sides is done on
+Python floats, and the arrays (the profiles' samples, their sums, the sides' moments) each come from
+one OpenCV or matrix call.
 """
 
 from __future__ import annotations
+
+import math
+from functools import lru_cache
 
 import cv2
 import numpy as np
 
 from ..camera import PinholeCamera
-from .lens import distort_pixels, undistort_pixels
+from .lens import Lens, lens_for
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
 _NEXT, _NEXT2, _PREV = [1, 2, 3, 0], [2, 3, 0, 1], [3, 0, 1, 2]  # neighbours of corners 0..3
 MAX_LINE_RMS_PX = 0.35  # edge points farther than this (RMS) from their fitted line: not a straight side
 MIN_EDGE_CONTRAST = 20.0  # grey levels between the two sides of an edge for a profile to count
+
+Corners = list[list[float]]  # 4 × [u, v]
 
 
 def subpix(grey: np.ndarray, points: np.ndarray, window: int, zero_zone: int) -> tuple[np.ndarray, np.ndarray]:
@@ -31,12 +40,12 @@ def subpix(grey: np.ndarray, points: np.ndarray, window: int, zero_zone: int) ->
 
     Returns the points (rows not refined unchanged) and which rows were refined.
     """
-    out = np.asarray(points, dtype=float).copy()
-    h, w = grey.shape
-    ok = np.all(np.isfinite(out), axis=1)
-    ok &= (out[:, 0] >= window + 1) & (out[:, 0] <= w - window - 2)
-    ok &= (out[:, 1] >= window + 1) & (out[:, 1] <= h - window - 2)
-    if ok.any():
+    out = np.array(points, dtype=float).reshape(-1, 2)
+    h, w = grey.shape[:2]
+    # (NaN compares False: a NaN row is not refined)
+    inside = [window + 1 <= u <= w - window - 2 and window + 1 <= v <= h - window - 2 for u, v in out.tolist()]
+    ok = np.array(inside, dtype=bool)
+    if any(inside):
         pts = out[ok].astype(np.float32).reshape(-1, 1, 2)
         zz = zero_zone if 0 < zero_zone < window else -1
         out[ok] = cv2.cornerSubPix(grey, pts, (window, window), (zz, zz), _SUBPIX_CRITERIA).reshape(-1, 2)
@@ -45,9 +54,23 @@ def subpix(grey: np.ndarray, points: np.ndarray, window: int, zero_zone: int) ->
 
 def windows_for(cell_px: float, blur_px: float) -> tuple[int, int]:
     """(window, zero zone) half-sizes for ``subpix`` on a marker corner with cells of ``cell_px`` pixels."""
-    window = int(np.clip(np.floor(0.7 * cell_px), 2, 8))
-    zero = int(np.clip(round(1.0 + 2.0 * blur_px), 1, window - 1)) if window > 2 else -1
+    window = int(min(max(math.floor(0.7 * cell_px), 2), 8))
+    zero = int(min(max(round(1.0 + 2.0 * blur_px), 1), window - 1)) if window > 2 else -1
     return window, zero
+
+
+def cell_widths(c: Corners, cells: int) -> list[float]:
+    """``border_widths`` of 4 finite corners given as [u, v] lists, as floats."""
+    out = []
+    for i in range(4):
+        (ax, ay), (bx, by) = c[i], c[_NEXT[i]]
+        dx, dy = bx - ax, by - ay
+        e2x, e2y = c[_NEXT2[i]][0] - ax, c[_NEXT2[i]][1] - ay
+        e3x, e3y = c[_PREV[i]][0] - ax, c[_PREV[i]][1] - ay
+        cross2 = dx * e2y - dy * e2x  # |side| times the distance of corner i + 2 from it
+        cross3 = dx * e3y - dy * e3x
+        out.append(0.5 * (abs(cross2) + abs(cross3)) / max(math.hypot(dx, dy), 1e-9) / cells)
+    return out
 
 
 def border_widths(corners: np.ndarray, cells: int) -> np.ndarray:
@@ -56,81 +79,163 @@ def border_widths(corners: np.ndarray, cells: int) -> np.ndarray:
     The quad's height over side i (the mean distance of the other two corners from its line) over the
     number of cells.
     """
-    a = corners
-    d = a[_NEXT] - a
-    e2, e3 = a[_NEXT2] - a, a[_PREV] - a
-    cross2 = d[:, 0] * e2[:, 1] - d[:, 1] * e2[:, 0]  # |side| times the distance of corner i + 2 from it
-    cross3 = d[:, 0] * e3[:, 1] - d[:, 1] * e3[:, 0]
-    return 0.5 * (np.abs(cross2) + np.abs(cross3)) / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9) / cells
-
-
-def _edge_points(img: np.ndarray, corners: np.ndarray, widths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
-
-    ``widths`` are the cells' widths across each side (``border_widths``). Each profile reaches 0.45
-    of a cell to either side of the edge (the black border's inner edge and the data cells stay out
-    of it) and starts far enough from the corners to miss the other sides. Returns the points
-    (4, P, 2) and which of them were found (4, P); P = 0 when the sides are too short.
-    """
-    none = (np.zeros((4, 0, 2)), np.zeros((4, 0), dtype=bool))
-    a, b = corners, corners[_NEXT]
-    d = b - a
-    length = np.hypot(d[:, 0], d[:, 1])
-    if float(length.min()) < 6.0:
-        return none
-    t = d / length[:, None]
-    n = np.column_stack([t[:, 1], -t[:, 0]])
-    n *= np.sign(np.sum(n * (0.5 * (a + b) - 0.25 * corners.sum(axis=0)), axis=1))[:, None]  # outward
-    half = np.clip(0.45 * widths, 1.0, 6.0)  # (4,)
-    sines = np.abs(t[:, 0] * t[_PREV, 1] - t[:, 1] * t[_PREV, 0])  # at corner i
-    keep = (half + 2.0) / np.maximum(np.minimum(sines, sines[_NEXT]), 0.3)
-    span = length - 2.0 * keep
-    shortest = float(span.min())
-    if shortest < 4.0:
-        return none
-    n_prof = int(min(max(shortest, 6.0), 40.0))
-    s = _UNIT_S[n_prof][None, :] * span[:, None] + keep[:, None]
-    tau = _UNIT_TAU[None, :] * half[:, None]  # (4, T)
-    q = a[:, None, :] + s[..., None] * t[:, None, :]  # (4, P, 2)
-    mx = (q[:, :, 0, None] + tau[:, None, :] * n[:, None, 0, None]).astype(np.float32).reshape(4 * n_prof, _N_TAU)
-    my = (q[:, :, 1, None] + tau[:, None, :] * n[:, None, 1, None]).astype(np.float32).reshape(4 * n_prof, _N_TAU)
-    prof = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(float("nan"),) * 4)
-    k = max(2, _N_TAU // 6)
-    dark, light = prof[:, :k].sum(axis=1) * np.float32(1.0 / k), prof[:, -k:].sum(axis=1) * np.float32(1.0 / k)
-    contrast = light - dark
-    good = contrast > MIN_EDGE_CONTRAST  # False for NaN: profiles leaving the image
-    g = (prof - dark[:, None]) / np.where(good, contrast, 1.0)[:, None]
-    h = np.repeat(half, n_prof)
-    integral = (2.0 * h / (_N_TAU - 1)) * (g.sum(axis=1) - 0.5 * (g[:, 0] + g[:, -1]))
-    good &= np.isfinite(integral)
-    e = h - integral  # a step at e integrates to half - e over [-half, half]
-    edge = q + np.where(good, e, 0.0).reshape(4, n_prof, 1) * n[:, None, :]
-    return edge, good.reshape(4, n_prof)
+    a = np.asarray(corners, dtype=float)
+    if a.shape != (4, 2):
+        raise ValueError(f"corners: expected (4, 2) pixels, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        return np.full(4, np.nan)
+    return np.array(cell_widths(a.tolist(), cells))
 
 
 _N_TAU = 25  # samples along each profile
-_UNIT_TAU = np.linspace(-1.0, 1.0, _N_TAU)
-_UNIT_S = {p: np.linspace(0.0, 1.0, p) for p in range(6, 41)}  # where the profiles cross a side
+_K_END = max(2, _N_TAU // 6)  # samples at each end that give the dark and the light level
+# The profiles' sums from one product: trapezoid sum, mean of the dark end, mean of the light end.
+_PROFILE_WEIGHTS = np.zeros((_N_TAU, 3), np.float32)
+_PROFILE_WEIGHTS[:, 0] = 1.0
+_PROFILE_WEIGHTS[[0, -1], 0] = 0.5
+_PROFILE_WEIGHTS[:_K_END, 1] = 1.0 / _K_END
+_PROFILE_WEIGHTS[-_K_END:, 2] = 1.0 / _K_END
+_PROFILE_WEIGHTS_T = np.ascontiguousarray(_PROFILE_WEIGHTS.T)
 
 
-def _fit_lines(points: np.ndarray, good: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Total-least-squares lines a x + b y + c = 0 through the good points of each side: (4, 3) and which exist.
+@lru_cache(maxsize=64)
+def _bases(n_prof: int) -> tuple[np.ndarray, np.ndarray]:
+    """For n_prof profiles of _N_TAU samples: rows (1, s, tau) of every sample, tau-major, and (1, s) of every
+    profile's centre.
+
+    A side's samples are then base + s · step + tau · reach (its 3 coefficient rows), s in [0, 1]
+    along the side and tau in [-1, 1] across it.
+    """
+    s = np.linspace(0.0, 1.0, n_prof)
+    tau = np.linspace(-1.0, 1.0, _N_TAU)
+    samples = np.column_stack([np.ones(n_prof * _N_TAU), np.tile(s, _N_TAU), np.repeat(tau, n_prof)])
+    return samples, np.column_stack([np.ones(n_prof), s])
+
+
+def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple[int, int] = (0, 0)
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
+
+    ``c`` are the corners in the image's pixels, ``img`` (float32) starts at pixel ``origin`` of the
+    image, ``widths`` are the cells' widths across each side (``border_widths``). Each profile
+    reaches 0.45 of a cell to either side of the edge (the black border's inner edge and the data
+    cells stay out of it) and starts far enough from the corners to miss the other sides. Returns
+    the points (P, 4, 2; image pixels; P profiles on each of the 4 sides) and which of them were
+    found (P, 4); P = 0 when the sides are too short.
+    """
+    none = (np.zeros((0, 4, 2)), np.zeros((0, 4), dtype=bool))
+    gx = 0.25 * (c[0][0] + c[1][0] + c[2][0] + c[3][0])
+    gy = 0.25 * (c[0][1] + c[1][1] + c[2][1] + c[3][1])
+    tangents, normals, lengths, halves = [], [], [], []
+    for i in range(4):
+        (ax, ay), (bx, by) = c[i], c[_NEXT[i]]
+        length = math.hypot(bx - ax, by - ay)
+        if length < 6.0:
+            return none
+        tx, ty = (bx - ax) / length, (by - ay) / length
+        out = ty * (0.5 * (ax + bx) - gx) - tx * (0.5 * (ay + by) - gy)
+        sign = (out > 0.0) - (out < 0.0)  # the normal (ty, -tx) turned outward
+        tangents.append((tx, ty))
+        normals.append((ty * sign, -tx * sign))
+        lengths.append(length)
+        halves.append(min(max(0.45 * widths[i], 1.0), 6.0))
+    sines = [abs(tangents[i][0] * tangents[_PREV[i]][1] - tangents[i][1] * tangents[_PREV[i]][0])
+             for i in range(4)]  # at corner i
+    base: list[float] = []  # per side, its coefficient rows, side after side
+    step: list[float] = []
+    reach: list[float] = []
+    shortest = math.inf
+    x0, y0 = origin
+    for i in range(4):
+        keep = (halves[i] + 2.0) / max(min(sines[i], sines[_NEXT[i]]), 0.3)
+        span = lengths[i] - 2.0 * keep
+        shortest = min(shortest, span)
+        (tx, ty), (nx, ny), h = tangents[i], normals[i], halves[i]
+        base += (c[i][0] + keep * tx - x0, c[i][1] + keep * ty - y0)
+        step += (span * tx, span * ty)
+        reach += (h * nx, h * ny)
+    if shortest < 4.0:
+        return none
+    n_prof = int(min(max(shortest, 6.0), 40.0))
+    samples, centres = _bases(n_prof)
+    C = np.array([base, step, reach])  # (3, 8): rows base, step, reach; columns side 0 u, v, side 1 u, ...
+    # sample (tau, profile, side) of row tau, column (profile, side)
+    maps = (samples @ C).astype(np.float32).reshape(_N_TAU, 4 * n_prof, 2)
+    prof = cv2.remap(img, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=(float("nan"),) * 4)
+    trap, dark, light = (_PROFILE_WEIGHTS_T @ prof).reshape(3, n_prof, 4)
+    contrast = light - dark
+    good = (contrast > MIN_EDGE_CONTRAST) & np.isfinite(trap)  # NaN: profiles leaving the image
+    # the profile normalised to [0, 1] integrates (trapezoids) to half - e over [-half, half] for a step at e
+    e_over_half = 1.0 - (2.0 / (_N_TAU - 1)) * (trap - (_N_TAU - 1) * dark) / np.where(good, contrast, 1.0)
+    edge = (centres @ C[:2]).reshape(n_prof, 4, 2) + np.where(good, e_over_half, 0.0)[..., None] * C[2].reshape(4, 2)
+    edge += (x0, y0)
+    return edge, good
+
+
+def _fit_lines(points: np.ndarray, good: np.ndarray) -> tuple[list[tuple[float, float, float]], list[bool]]:
+    """Total-least-squares lines a x + b y + c = 0 through the good points (P, 4, 2) of each of the 4 sides,
+    and which exist.
 
     A side has no line with fewer than 4 good points or when they are not on a line (RMS distance >
-    MAX_LINE_RMS_PX).
+    MAX_LINE_RMS_PX). The lines come from each side's moments (about its first point).
     """
     w = good.astype(float)
-    count = w.sum(axis=1)
-    ok = count >= 4
-    c = (points * w[..., None]).sum(axis=1) / np.maximum(count, 1.0)[:, None]
-    dd = (points - c[:, None, :]) * w[..., None]
-    sxx, syy = np.sum(dd[..., 0] ** 2, axis=1), np.sum(dd[..., 1] ** 2, axis=1)
-    sxy = np.sum(dd[..., 0] * dd[..., 1], axis=1)
-    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of largest spread
-    normal = np.column_stack([-np.sin(theta), np.cos(theta)])
-    rms = np.sqrt(np.sum(np.sum(dd * normal[:, None, :], axis=2) ** 2, axis=1) / np.maximum(count, 1.0))
-    ok &= rms <= MAX_LINE_RMS_PX  # else the profiles did not all cross the same straight edge
-    return np.column_stack([normal, -np.sum(normal * c, axis=1)]), ok
+    ref = points[0]
+    d = points - ref
+    dw = d * w[..., None]
+    counts = w.sum(axis=0).tolist()
+    first = dw.sum(axis=0).tolist()
+    second = (dw.transpose(1, 2, 0) @ d.transpose(1, 0, 2)).tolist()  # (4, 2, 2)
+    refs = ref.tolist()
+    lines: list[tuple[float, float, float]] = []
+    ok: list[bool] = []
+    for i in range(4):
+        n = counts[i]
+        if n < 4:
+            lines.append((0.0, 1.0, 0.0))
+            ok.append(False)
+            continue
+        (sx, sy), ((sxx, sxy), (_, syy)) = first[i], second[i]
+        mx, my = sx / n, sy / n
+        sxx, sxy, syy = sxx - sx * mx, sxy - sx * my, syy - sy * my  # about the centroid
+        theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of largest spread
+        nx, ny = -math.sin(theta), math.cos(theta)
+        across = sxx * nx * nx + 2.0 * sxy * nx * ny + syy * ny * ny  # sum of squared distances from the line
+        ok.append(math.sqrt(max(across, 0.0) / n) <= MAX_LINE_RMS_PX)  # else not one straight edge
+        lines.append((nx, ny, -(nx * (mx + refs[i][0]) + ny * (my + refs[i][1]))))
+    return lines, ok
+
+
+def fit_quad(img: np.ndarray, c: Corners, lens: Lens, cells: int, origin: tuple[int, int] = (0, 0)
+             ) -> tuple[Corners, list[bool]]:
+    """``refine_quad`` on corners given as [u, v] lists, ``img`` (float32) starting at pixel ``origin``.
+
+    Returns the corners (those not refined as given) and which were refined.
+    """
+    out = [list(p) for p in c]
+    if len(c) != 4 or not all(math.isfinite(v) for p in c for v in p):
+        return out, [False] * len(c)
+    widths = cell_widths(c, cells)
+    cell = min(widths)
+    points, good = _edge_points(img, c, widths, origin)
+    if lens.active and good.any():  # straighten the sides: the lines are fitted in the calibration's ideal pixels
+        points = lens.undistort(points.reshape(-1, 2)).reshape(points.shape)
+    if points.shape[0] == 0:
+        return out, [False] * 4
+    lines, has_line = _fit_lines(points, good)
+    ok = [False] * 4
+    bound = max(4.0, cell)
+    for i in range(4):  # corner i: side i - 1 meets side i
+        (a0, b0, c0), (a1, b1, c1) = lines[_PREV[i]], lines[i]
+        w = a0 * b1 - a1 * b0
+        if not (has_line[_PREV[i]] and has_line[i] and abs(w) > 1e-9):
+            continue
+        u, v = lens.distort_point((b0 * c1 - b1 * c0) / w, (a1 * c0 - a0 * c1) / w)
+        if math.hypot(u - c[i][0], v - c[i][1]) <= bound:
+            out[i] = [u, v]
+            ok[i] = True
+    return out, ok
 
 
 def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cells: int
@@ -143,24 +248,7 @@ def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cel
     corner, a side too short or leaving the image) keep their input value.
     """
     corners = np.asarray(corners, dtype=float)
-    out = corners.copy()
     if corners.shape != (4, 2) or not np.all(np.isfinite(corners)):
-        return out, np.zeros(len(corners), dtype=bool)
-    img = np.asarray(img, dtype=np.float32)
-    widths = border_widths(corners, cells)
-    cell = float(np.min(widths))
-    points, good = _edge_points(img, corners, widths)
-    if good.any():  # straighten the sides: the lines are fitted in the calibration's ideal pixels
-        points[good] = undistort_pixels(points[good], camera)
-    lines, has_line = _fit_lines(points, good)
-    before, ok = lines[_PREV], has_line[_PREV] & has_line  # corner i: side i - 1 meets side i
-    w = before[:, 0] * lines[:, 1] - lines[:, 0] * before[:, 1]
-    ok &= np.abs(w) > 1e-9
-    w = np.where(ok, w, 1.0)
-    found = np.column_stack([(before[:, 1] * lines[:, 2] - lines[:, 1] * before[:, 2]) / w,
-                             (lines[:, 0] * before[:, 2] - before[:, 0] * lines[:, 2]) / w])
-    if ok.any():
-        found[ok] = distort_pixels(found[ok], camera)
-        ok &= np.linalg.norm(found - corners, axis=1) <= max(4.0, cell)
-        out[ok] = found[ok]
-    return out, ok
+        return corners.copy(), np.zeros(len(corners), dtype=bool)
+    out, ok = fit_quad(np.asarray(img, dtype=np.float32), corners.tolist(), lens_for(camera), cells)
+    return np.array(out), np.array(ok, dtype=bool)
