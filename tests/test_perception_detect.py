@@ -9,7 +9,9 @@ import pytest
 
 from test_perception_render import SQUARE, make_problem, true_pixels
 from vservo.errors import ProblemError
-from vservo.perception import Detector, RenderedSensor, Renderer, undistort_pixels
+from vservo.perception import Detector, RenderedSensor, Renderer, detectors, distort_pixels, undistort_pixels
+from vservo.perception.lens import lens_for
+from vservo.perception.refine import cell_widths, fit_quad, start_tolerance_px
 
 # Static views of the marker: turned about the optical axis, tilted, nearer and farther.
 VIEWS = [np.r_[0.01, 0.02, 0.1 * np.sin(3 * a), 0.2 * np.sin(a), 0.15 * np.cos(2 * a), a]
@@ -215,3 +217,57 @@ def test_a_tracked_marker_is_checked_and_detected_again_when_the_check_fails():
     assert det._track(img_other, last) is None
     det.last = last.copy()
     assert np.isnan(det.detect(img_other)).all()
+
+
+def test_a_tracked_marker_is_fitted_again_when_it_moved_farther_than_the_start_tolerance(monkeypatch):
+    """The side fit from last frame's corners stands when they moved less than ``start_tolerance_px`` (the
+    profiles were centred on the edges); farther (still under the shift bound), it is fitted again from
+    the first fit's corners, and as accurate."""
+    problem = make_problem(perception={"image_noise": 2.0, "blur_px": 0.7})
+    renderer = Renderer(problem)
+    rng = np.random.default_rng(2)
+    det = Detector.from_problem(problem)
+    a = view(problem, np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.3])
+    det.detect(renderer.render(a, rng=rng))
+    last = det.last.copy()
+    tolerance = start_tolerance_px(cell_widths(last.tolist(), det.cells), det.blur_px)
+    assert 1.0 < tolerance < 3.0  # 20 px cells, 0.7 px blur
+    fits = []
+
+    def counted(*args, **kwargs):
+        fits.append(1)
+        return fit_quad(*args, **kwargs)
+
+    monkeypatch.setattr(detectors, "fit_quad", counted)
+    for dx, expected_fits in ((0.001, 1), (0.005, 2)):  # 0.8 px and 4 px (the bound: 0.3 cell, 6 px)
+        b = view(problem, np.r_[dx, 0.0, 0.0, 0.0, 0.0, 0.3])
+        truth = true_pixels(problem, b)
+        moved = np.max(np.linalg.norm(truth - last, axis=1))
+        assert (moved < tolerance) == (expected_fits == 1) and moved < detectors.TRACK_SHIFT_CELLS * 20.0
+        fits.clear()
+        tracked = det._track(renderer.render(b, rng=rng), last)
+        assert len(fits) == expected_fits
+        assert tracked is not None and np.max(np.linalg.norm(tracked - truth, axis=1)) < 0.1
+    # small cells under strong blur: no start is close enough, the fit is always repeated
+    assert start_tolerance_px([9.0] * 4, 1.2) < 0.0
+
+
+@pytest.mark.parametrize("dist", [[-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0],
+                                  [-0.4, 0.2, 0.0, 0.0, -0.05], [0.0] * 5])
+def test_the_prepared_lens_agrees_with_the_lens_functions(dist):
+    """``Lens.undistort_inside`` (a fixed iteration count) matches the converged undistortion over the image,
+    and ``Lens.distort_point`` is ``distort_pixels``."""
+    cam = make_problem(distortion=dist).controller_camera
+    lens = lens_for(cam)
+    assert lens is lens_for(cam) and lens.active == any(dist)
+    uv = np.random.default_rng(0).uniform([0.0, 0.0], [640.0, 480.0], (500, 2))
+    ideal = undistort_pixels(uv, cam)
+    assert np.max(np.abs(lens.undistort_inside(uv) - ideal)) < 1e-8
+    assert np.max(np.abs(lens.undistort(uv) - ideal)) == 0.0
+    back = np.array([lens.distort_point(u, v) for u, v in ideal])
+    assert np.max(np.abs(back - distort_pixels(ideal, cam))) < 1e-12
+    assert np.max(np.abs(back - uv)) < 1e-6
+    with_nan = uv[:3].copy()
+    with_nan[1] = np.nan
+    out = undistort_pixels(with_nan, cam)
+    assert np.isnan(out[1]).all() and np.allclose(out[[0, 2]], ideal[[0, 2]], atol=1e-12)

@@ -31,7 +31,7 @@ from ..errors import ProblemError
 from ..problem import Problem
 from .lens import distort_pixels, lens_for
 from .patterns import _marker_cells, planar_target
-from .refine import border_widths, cell_widths, fit_quad, subpix, windows_for
+from .refine import border_widths, cell_widths, fit_quad, start_tolerance_px, subpix, windows_for
 
 BORDER_PX = 2  # features nearer the image border than this are not trusted
 # How far refinement may move a pixel-level marker corner (OpenCV's polygon vertices of oblique markers
@@ -270,16 +270,34 @@ class ArucoMarkerDetector(Detector):
     def _track(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray | None:
         """Last frame's corners refined in this frame, if that is the marker again; else None.
 
-        Accepted only when the side lines give all 4 corners, within TRACK_SHIFT_CELLS of a cell of
-        where they were (the edge profiles then straddle the edges with room to spare), and the
-        cells read through the new corners are the marker's: every cell that should be white
-        lighter than every cell that should be black.
+        The side lines are fitted from last frame's corners; if a corner moved more than
+        ``start_tolerance_px`` (the profiles were not centred enough on the edges), once more from
+        the new corners, and if a side did not fit, from cornerSubPix's corners as on a detection
+        (``refine_marker``). Accepted only when the side lines give all 4 corners, within
+        TRACK_SHIFT_CELLS of a cell of where they were (the edge profiles then straddle the edges
+        with room to spare), and the cells read through the new corners are the marker's: every
+        cell that should be white lighter than every cell that should be black.
         """
-        quad, ok_lines, cell = _refine_marker(grey, guesses, self, self.cells)
-        if not all(ok_lines):
+        start = np.asarray(guesses, dtype=float)
+        st = start.tolist()
+        if not all(math.isfinite(v) for p in st for v in p):
+            return None
+        widths = cell_widths(st, self.cells)
+        cell = min(widths)
+        x0, y0, x1, y1 = self._box(start, 0.3 * cell + 8)
+        crop = grey[y0:y1, x0:x1].astype(np.float32)
+        corners, ok = fit_quad(crop, st, self.lens, self.cells, (x0, y0))
+        if all(ok):
+            moved = max(math.hypot(u - u0, v - v0) for (u, v), (u0, v0) in zip(corners, st, strict=True))
+            if moved > start_tolerance_px(widths, self.blur_px):
+                corners, ok = fit_quad(crop, corners, self.lens, self.cells, (x0, y0))
+            quad = np.array(corners)
+        else:
+            quad, ok, _ = _refine_marker(grey, start, self, self.cells)
+        if not all(ok):
             return None
         bound = TRACK_SHIFT_CELLS * cell
-        for (u, v), (u0, v0) in zip(quad.tolist(), np.asarray(guesses, dtype=float).tolist(), strict=True):
+        for (u, v), (u0, v0) in zip(quad.tolist(), st, strict=True):
             if not math.hypot(u - u0, v - v0) <= bound:
                 return None
         H = cv2.getPerspectiveTransform(self._square, quad.astype(np.float32))

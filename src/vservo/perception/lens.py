@@ -16,6 +16,10 @@ import numpy as np
 from ..camera import PinholeCamera
 
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+# ``Lens.undistort_inside``: the fewest fixed iterations that agree with _CRITERIA's result to this
+# (px) over the image, tried up to _MAX_FIXED_ITERATIONS (else _CRITERIA itself)
+_FIXED_TOLERANCE_PX = 1e-9
+_MAX_FIXED_ITERATIONS = 40
 
 
 def distort_normalised(xy: np.ndarray, dist: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -45,6 +49,21 @@ class Lens:
         self._coeffs = tuple(float(d) for d in self.dist)
         self._intrinsics = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
                             1.0 / float(camera.fx), 1.0 / float(camera.fy))
+        self._inside_criteria = self._fixed_criteria() if self.active else _CRITERIA
+
+    def _fixed_criteria(self) -> tuple[int, int, float]:
+        """A fixed iteration count for ``undistort_inside``: OpenCV's stopping test on the reprojection
+        error costs as much as the iterations; a fixed count that converges over the image does not."""
+        w, h = self.camera.width, self.camera.height
+        u, v = np.meshgrid(np.linspace(-0.05 * w, 1.05 * w, 23), np.linspace(-0.05 * h, 1.05 * h, 17))
+        grid = np.column_stack([u.ravel(), v.ravel()]).reshape(-1, 1, 2)
+        exact = cv2.undistortPoints(grid, self.K, self.dist, R=None, P=self.K, criteria=_CRITERIA)
+        for n in range(1, _MAX_FIXED_ITERATIONS + 1):
+            criteria = (cv2.TERM_CRITERIA_COUNT, n, 0.0)
+            fixed = cv2.undistortPoints(grid, self.K, self.dist, R=None, P=self.K, criteria=criteria)
+            if float(np.max(np.abs(fixed - exact))) <= _FIXED_TOLERANCE_PX:
+                return criteria
+        return _CRITERIA
 
     def undistort(self, uv: np.ndarray) -> np.ndarray:
         """Image pixels (n, 2), all finite -> ideal pinhole pixels (n, 2) (as ``undistort_pixels``)."""
@@ -52,6 +71,13 @@ class Lens:
             return np.array(uv, dtype=float).reshape(-1, 2)
         return cv2.undistortPoints(np.asarray(uv, dtype=float).reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
                                    criteria=_CRITERIA).reshape(-1, 2)
+
+    def undistort_inside(self, uv: np.ndarray) -> np.ndarray:
+        """``undistort`` for points (n, 2) in the image (or just around it): within 1e-9 px of it, faster."""
+        if not self.active:
+            return np.array(uv, dtype=float).reshape(-1, 2)
+        return cv2.undistortPoints(np.asarray(uv, dtype=float).reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
+                                   criteria=self._inside_criteria).reshape(-1, 2)
 
     def distort_point(self, u: float, v: float) -> tuple[float, float]:
         """One ideal pixel -> where the lens images it (``distort_pixels``'s arithmetic, on floats)."""

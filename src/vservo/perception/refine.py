@@ -89,27 +89,44 @@ def border_widths(corners: np.ndarray, cells: int) -> np.ndarray:
 
 _N_TAU = 25  # samples along each profile
 _K_END = max(2, _N_TAU // 6)  # samples at each end that give the dark and the light level
-# The profiles' sums from one product: trapezoid sum, mean of the dark end, mean of the light end.
-_PROFILE_WEIGHTS = np.zeros((_N_TAU, 3), np.float32)
-_PROFILE_WEIGHTS[:, 0] = 1.0
-_PROFILE_WEIGHTS[[0, -1], 0] = 0.5
-_PROFILE_WEIGHTS[:_K_END, 1] = 1.0 / _K_END
-_PROFILE_WEIGHTS[-_K_END:, 2] = 1.0 / _K_END
-_PROFILE_WEIGHTS_T = np.ascontiguousarray(_PROFILE_WEIGHTS.T)
+# The profiles' sums from one product: the trapezoid sum less (_N_TAU - 1) × the dark level (the
+# normalised profile's integral times the contrast), and the contrast (light level - dark level).
+_PROFILE_WEIGHTS = np.zeros((2, _N_TAU), np.float32)
+_PROFILE_WEIGHTS[0] = 1.0
+_PROFILE_WEIGHTS[0, [0, -1]] = 0.5
+_PROFILE_WEIGHTS[0, :_K_END] -= (_N_TAU - 1) / _K_END  # (no weight is 0: a NaN sample makes the sum NaN)
+_PROFILE_WEIGHTS[1, :_K_END] = -1.0 / _K_END
+_PROFILE_WEIGHTS[1, -_K_END:] = 1.0 / _K_END
+_PLATEAU = 1.0 - 2.0 * (_K_END - 1) / (_N_TAU - 1)  # the end samples start this fraction of half out
+_CLEAR_SIGMAS = 3.5  # ... and stay clear of a blurred edge this many sigmas away
+
+
+def start_tolerance_px(widths: list[float], blur_px: float) -> float:
+    """How far start corners may be from the marker's for ``fit_quad`` to be as accurate as from the true ones.
+
+    A side's edge is then at most this far from its profiles' centres, and the samples at the
+    profiles' ends (the dark and the light level) stay _CLEAR_SIGMAS of the edge's blur (``blur_px``
+    and the pixel's own 1/sqrt(12)) away from it. Nearer, the blurred edge reaches one end more than
+    the other and biases the edge (0.04 px at 0.5 px off with 9 px cells and 1.2 px blur); centred,
+    both ends see it alike and it cancels. Can be negative (no start is close enough).
+    """
+    half = min(max(0.45 * min(widths), 1.0), 6.0)
+    return _PLATEAU * half - _CLEAR_SIGMAS * math.sqrt(blur_px * blur_px + 1.0 / 12.0)
 
 
 @lru_cache(maxsize=64)
 def _bases(n_prof: int) -> tuple[np.ndarray, np.ndarray]:
-    """For n_prof profiles of _N_TAU samples: rows (1, s, tau) of every sample, tau-major, and (1, s) of every
-    profile's centre.
+    """For n_prof profiles of _N_TAU samples: rows (1, s, tau, 1) of every sample, tau-major, and (1, s, 0, 0)
+    of every profile's centre.
 
-    A side's samples are then base + s · step + tau · reach (its 3 coefficient rows), s in [0, 1]
-    along the side and tau in [-1, 1] across it.
+    A side's samples are then base + s · step + tau · reach - origin (its 4 coefficient rows), s in
+    [0, 1] along the side and tau in [-1, 1] across it; its centres base + s · step.
     """
     s = np.linspace(0.0, 1.0, n_prof)
     tau = np.linspace(-1.0, 1.0, _N_TAU)
-    samples = np.column_stack([np.ones(n_prof * _N_TAU), np.tile(s, _N_TAU), np.repeat(tau, n_prof)])
-    return samples, np.column_stack([np.ones(n_prof), s])
+    ones = np.ones(n_prof * _N_TAU)
+    samples = np.column_stack([ones, np.tile(s, _N_TAU), np.repeat(tau, n_prof), ones])
+    return samples, np.column_stack([np.ones(n_prof), s, np.zeros((n_prof, 2))])
 
 
 def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple[int, int] = (0, 0)
@@ -145,31 +162,28 @@ def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple
     step: list[float] = []
     reach: list[float] = []
     shortest = math.inf
-    x0, y0 = origin
     for i in range(4):
         keep = (halves[i] + 2.0) / max(min(sines[i], sines[_NEXT[i]]), 0.3)
         span = lengths[i] - 2.0 * keep
         shortest = min(shortest, span)
         (tx, ty), (nx, ny), h = tangents[i], normals[i], halves[i]
-        base += (c[i][0] + keep * tx - x0, c[i][1] + keep * ty - y0)
+        base += (c[i][0] + keep * tx, c[i][1] + keep * ty)
         step += (span * tx, span * ty)
         reach += (h * nx, h * ny)
     if shortest < 4.0:
         return none
     n_prof = int(min(max(shortest, 6.0), 40.0))
     samples, centres = _bases(n_prof)
-    C = np.array([base, step, reach])  # (3, 8): rows base, step, reach; columns side 0 u, v, side 1 u, ...
-    # sample (tau, profile, side) of row tau, column (profile, side)
+    C = np.array([base, step, reach, [-origin[0], -origin[1]] * 4])  # (4, 8): columns side 0 u, v, side 1 u, ...
+    # sample (tau, profile, side) of row tau, column (profile, side), in the crop's pixels
     maps = (samples @ C).astype(np.float32).reshape(_N_TAU, 4 * n_prof, 2)
     prof = cv2.remap(img, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=(float("nan"),) * 4)
-    trap, dark, light = (_PROFILE_WEIGHTS_T @ prof).reshape(3, n_prof, 4)
-    contrast = light - dark
-    good = (contrast > MIN_EDGE_CONTRAST) & np.isfinite(trap)  # NaN: profiles leaving the image
+    num, contrast = (_PROFILE_WEIGHTS @ prof).reshape(2, n_prof, 4)
+    good = (contrast > MIN_EDGE_CONTRAST) & np.isfinite(num)  # NaN: profiles leaving the image
     # the profile normalised to [0, 1] integrates (trapezoids) to half - e over [-half, half] for a step at e
-    e_over_half = 1.0 - (2.0 / (_N_TAU - 1)) * (trap - (_N_TAU - 1) * dark) / np.where(good, contrast, 1.0)
-    edge = (centres @ C[:2]).reshape(n_prof, 4, 2) + np.where(good, e_over_half, 0.0)[..., None] * C[2].reshape(4, 2)
-    edge += (x0, y0)
+    e_over_half = np.where(good, 1.0 - (2.0 / (_N_TAU - 1)) * num / np.where(good, contrast, 1.0), 0.0)
+    edge = (centres @ C).reshape(n_prof, 4, 2) + e_over_half[..., None] * C[2].reshape(4, 2)
     return edge, good
 
 
@@ -178,32 +192,28 @@ def _fit_lines(points: np.ndarray, good: np.ndarray) -> tuple[list[tuple[float, 
     and which exist.
 
     A side has no line with fewer than 4 good points or when they are not on a line (RMS distance >
-    MAX_LINE_RMS_PX). The lines come from each side's moments (about its first point).
+    MAX_LINE_RMS_PX). The lines come from each side's moments: one (3, 3) matrix Σ (1, x, y)ᵀ (1, x, y)
+    over its good points (pixel coordinates in the hundreds: the centred sums keep 1e-9 of the
+    smallest, ~0.1 px²).
     """
-    w = good.astype(float)
-    ref = points[0]
-    d = points - ref
-    dw = d * w[..., None]
-    counts = w.sum(axis=0).tolist()
-    first = dw.sum(axis=0).tolist()
-    second = (dw.transpose(1, 2, 0) @ d.transpose(1, 0, 2)).tolist()  # (4, 2, 2)
-    refs = ref.tolist()
+    a = np.ones(points.shape[:2] + (3,))
+    a[..., 1:] = points
+    moments = ((a * good[..., None]).transpose(1, 2, 0) @ a.transpose(1, 0, 2)).tolist()  # (4, 3, 3)
     lines: list[tuple[float, float, float]] = []
     ok: list[bool] = []
     for i in range(4):
-        n = counts[i]
+        (n, sx, sy), (_, sxx, sxy), (_, _, syy) = moments[i]
         if n < 4:
             lines.append((0.0, 1.0, 0.0))
             ok.append(False)
             continue
-        (sx, sy), ((sxx, sxy), (_, syy)) = first[i], second[i]
         mx, my = sx / n, sy / n
         sxx, sxy, syy = sxx - sx * mx, sxy - sx * my, syy - sy * my  # about the centroid
         theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of largest spread
         nx, ny = -math.sin(theta), math.cos(theta)
         across = sxx * nx * nx + 2.0 * sxy * nx * ny + syy * ny * ny  # sum of squared distances from the line
         ok.append(math.sqrt(max(across, 0.0) / n) <= MAX_LINE_RMS_PX)  # else not one straight edge
-        lines.append((nx, ny, -(nx * (mx + refs[i][0]) + ny * (my + refs[i][1]))))
+        lines.append((nx, ny, -(nx * mx + ny * my)))
     return lines, ok
 
 
@@ -220,7 +230,7 @@ def fit_quad(img: np.ndarray, c: Corners, lens: Lens, cells: int, origin: tuple[
     cell = min(widths)
     points, good = _edge_points(img, c, widths, origin)
     if lens.active and good.any():  # straighten the sides: the lines are fitted in the calibration's ideal pixels
-        points = lens.undistort(points.reshape(-1, 2)).reshape(points.shape)
+        points = lens.undistort_inside(points.reshape(-1, 2)).reshape(points.shape)
     if points.shape[0] == 0:
         return out, [False] * 4
     lines, has_line = _fit_lines(points, good)
