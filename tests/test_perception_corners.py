@@ -82,3 +82,31 @@ def test_corner_tracker_recovers_a_corner_that_comes_back():
             back = True
     assert lost and back
     assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.1
+
+
+def test_small_motions_are_tracked_on_one_level_and_a_jump_on_the_pyramids():
+    """After a frame that moved at most LK_FLAT_MOTION of the half window, the corners are tracked on one
+    level in their own tiles; a jump farther than a tile allows goes to the pyramids, as does the frame after it."""
+    problem = make_problem(perception={"detector": "corners", "image_noise": 2.0, "blur_px": 0.7})
+    sensor = RenderedSensor(problem)
+    det = sensor.detector
+    flat: list[bool] = []
+    track_flat = det._track_flat
+
+    def spy(grey, pts):
+        out = track_flat(grey, pts)
+        flat.append(out is not None)
+        return out
+
+    det._track_flat = spy
+    # 1 px a frame sideways (at 800 px/m and 1 m), a jump of 14 px, then 1 px a frame again
+    xs = np.cumsum([0.0] + [1.0] * 4 + [14.0] + [1.0] * 4) / 800.0
+    used = []
+    for x in xs:
+        flat.clear()
+        m = sensor.measure(problem.start_pose * pin.SE3(np.eye(3), np.array([x, 0.0, 0.0])))
+        assert np.isfinite(m.pixels).all() and np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.1
+        used.append(tuple(flat))
+    # frame 0 detects, frame 1 follows a detection (no motion yet): pyramids; then one level,
+    # except the jump (tried on one level, not tracked there) and the frame after it
+    assert used == [(), (), (True,), (True,), (True,), (False,), (), (True,), (True,), (True,)]

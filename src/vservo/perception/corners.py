@@ -32,6 +32,13 @@ LK_BACKTRACK_PX = 0.5  # forward-backward tracking must return within this of wh
 # Lucas-Kanade sees the frames this far around the last corners: the coarsest level's half window
 # (7 px of 4 px), as much again of motion it can follow, and the pyramid's border
 LK_MARGIN_PX = 72
+# When last frame's corners moved at most this fraction of the half window, the corners are tracked on
+# one level, each in its own tile (a half window and as much motion, plus the derivatives' border,
+# around it): single-level tracking follows 10 px motions on rendered 20 px cells (the window spans
+# the corner). A corner not tracked there (status, backtracking, leaving its tile) sends the frame to
+# the pyramids.
+LK_FLAT_MOTION = 0.5
+LK_TILE_HALF_PX = 2 * (LK_WINDOW[0] // 2) + 4
 
 
 def _box_sums(a: np.ndarray, block: int) -> np.ndarray:
@@ -131,14 +138,44 @@ class CornerDetector(Detector):
                                "'corners' tracks a marker's 4 outer corners: it needs perception.pattern = 'aruco'")
         self.cells = int(_marker_cells(problem).shape[0])
         self.prev: np.ndarray | None = None
+        self.motion: float | None = None  # how far the corners moved between the last two frames (px)
         self._peak_kernel = np.ones((3, 3), np.uint8)
 
     def reset(self) -> None:
         super().reset()
         self.prev = None
+        self.motion = None
 
     def _after(self, grey: np.ndarray, found: np.ndarray) -> None:
         self.prev = grey
+        both = self.last is not None and np.isfinite(self.last).all() and np.isfinite(found).all()
+        self.motion = float(np.max(np.linalg.norm(found - self.last, axis=1))) if both else None
+
+    def _track_flat(self, grey: np.ndarray, pts: np.ndarray) -> np.ndarray | None:
+        """Single-level Lucas-Kanade of ``pts`` from the last frame, each in its own tile; None if one is not
+        tracked (or a tile leaves the image)."""
+        if self.prev is None:
+            return None
+        half, reach = LK_TILE_HALF_PX, LK_TILE_HALF_PX - LK_WINDOW[0] // 2 - 1
+        size = 2 * half + 1
+        before, now, start, offset = [], [], [], []
+        for k, (u, v) in enumerate(pts.tolist()):
+            x0, y0 = round(u) - half, round(v) - half
+            if x0 < 0 or y0 < 0 or x0 + size > self.width or y0 + size > self.height:
+                return None
+            before.append(self.prev[y0:y0 + size, x0:x0 + size])
+            now.append(grey[y0:y0 + size, x0:x0 + size])
+            start.append((u - x0 + k * size, v - y0))
+            offset.append((x0 - k * size, y0))
+        b, n = np.hstack(before), np.hstack(now)  # the tiles side by side
+        p0 = np.array(start, dtype=np.float32).reshape(-1, 1, 2)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(b, n, p0, None, winSize=LK_WINDOW, maxLevel=0, criteria=LK_CRITERIA)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(n, b, p1, None, winSize=LK_WINDOW, maxLevel=0, criteria=LK_CRITERIA)
+        p0, p1, back = p0.reshape(-1, 2), p1.reshape(-1, 2), back.reshape(-1, 2)
+        moved = np.abs(p1 - p0).max(axis=1)
+        good = ((st.ravel() == 1) & (st2.ravel() == 1) & (moved <= reach)
+                & (np.linalg.norm(back - p0, axis=1) <= LK_BACKTRACK_PX))
+        return p1 + np.array(offset) if good.all() else None
 
     def _guesses(self, grey: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
         if predicted is not None or self.prev is None or self.last is None:
@@ -147,10 +184,15 @@ class CornerDetector(Detector):
         ok = np.flatnonzero(np.all(np.isfinite(self.last), axis=1))
         if ok.size == 0:
             return self.reference.copy()
+        pts = self.last[ok]
+        if self.motion is not None and self.motion <= LK_FLAT_MOTION * (LK_WINDOW[0] // 2):
+            tracked = self._track_flat(grey, pts)
+            if tracked is not None:
+                guesses[ok] = tracked
+                return guesses
         # Both frames cropped around the last corners (the crop's corner on the coarsest level's grid, so
         # the pyramids are the full frames' near the corners).
         step = 2 ** LK_LEVELS
-        pts = self.last[ok]
         x0, y0 = (max(0, int(v - LK_MARGIN_PX) // step * step) for v in pts.min(axis=0))
         x1, y1 = min(self.width, int(pts[:, 0].max() + LK_MARGIN_PX) + 1), min(self.height,
                                                                               int(pts[:, 1].max() + LK_MARGIN_PX) + 1)

@@ -126,8 +126,10 @@ class Detector:
 
         Affine from 3 or more points, a similarity (turn, scale, shift) from 2; nothing from fewer.
         """
+        if np.isfinite(guesses).all():
+            return guesses
         ok = np.all(np.isfinite(guesses), axis=1)
-        if ok.all() or ok.sum() < 2:
+        if ok.sum() < 2:
             return guesses
         if ok.sum() == 2:
             i, j = np.flatnonzero(ok)
@@ -219,11 +221,13 @@ class ArucoMarkerDetector(Detector):
                                "'aruco' needs perception.pattern = 'aruco' and 4 target points (its corners)")
         bits = _marker_cells(problem)
         self.cells = int(bits.shape[0])
-        # the cells' centres (row by row, in cell units) and which of them are white, to check a tracked marker
+        # the cells' centres (in cell units), the white ones first, to check a tracked marker
         jj, ii = np.mgrid[0:self.cells, 0:self.cells]
-        self._cell_centres = np.column_stack([ii.ravel() + 0.5, jj.ravel() + 0.5]).astype(np.float32).reshape(1, -1, 2)
-        self._white = np.flatnonzero(bits.ravel() > 0.5)
-        self._black = np.flatnonzero(bits.ravel() <= 0.5)
+        white = bits.ravel() > 0.5
+        order = np.r_[np.flatnonzero(white), np.flatnonzero(~white)]
+        centres = np.column_stack([ii.ravel() + 0.5, jj.ravel() + 0.5])[order]
+        self._cell_centres = centres.astype(np.float32).reshape(1, -1, 2)
+        self._n_white = int(white.sum())
         k = self.cells
         self._square = np.array([[0, 0], [k, 0], [k, k], [0, k]], dtype=np.float32)
         params = cv2.aruco.DetectorParameters()
@@ -303,7 +307,7 @@ class ArucoMarkerDetector(Detector):
         H = cv2.getPerspectiveTransform(self._square, quad.astype(np.float32))
         centres = cv2.perspectiveTransform(self._cell_centres, H)
         grey_f = cv2.remap(grey, centres, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
-        if not float(grey_f[self._white].min()) > float(grey_f[self._black].max()):
+        if not float(grey_f[:self._n_white].min()) > float(grey_f[self._n_white:].max()):
             return None
         return quad
 

@@ -176,9 +176,9 @@ def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple
     samples, centres = _bases(n_prof)
     C = np.array([base, step, reach, [-origin[0], -origin[1]] * 4])  # (4, 8): columns side 0 u, v, side 1 u, ...
     # sample (tau, profile, side) of row tau, column (profile, side), in the crop's pixels
-    maps = (samples @ C).astype(np.float32).reshape(_N_TAU, 4 * n_prof, 2)
+    maps = (samples @ C).astype(np.float32).reshape(1, -1, 2)  # (one row: remap's fastest shape)
     prof = cv2.remap(img, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=(float("nan"),) * 4)
+                     borderValue=(float("nan"),) * 4).reshape(_N_TAU, 4 * n_prof)
     num, contrast = (_PROFILE_WEIGHTS @ prof).reshape(2, n_prof, 4)
     good = (contrast > MIN_EDGE_CONTRAST) & np.isfinite(num)  # NaN: profiles leaving the image
     # the profile normalised to [0, 1] integrates (trapezoids) to half - e over [-half, half] for a step at e
