@@ -171,11 +171,10 @@ class CornerDetector(Detector):
         p0 = np.array(start, dtype=np.float32).reshape(-1, 1, 2)
         p1, st, _ = cv2.calcOpticalFlowPyrLK(b, n, p0, None, winSize=LK_WINDOW, maxLevel=0, criteria=LK_CRITERIA)
         back, st2, _ = cv2.calcOpticalFlowPyrLK(n, b, p1, None, winSize=LK_WINDOW, maxLevel=0, criteria=LK_CRITERIA)
-        p0, p1, back = p0.reshape(-1, 2), p1.reshape(-1, 2), back.reshape(-1, 2)
-        moved = np.abs(p1 - p0).max(axis=1)
-        good = ((st.ravel() == 1) & (st2.ravel() == 1) & (moved <= reach)
-                & (np.linalg.norm(back - p0, axis=1) <= LK_BACKTRACK_PX))
-        return p1 + np.array(offset) if good.all() else None
+        a, z = p0.reshape(-1, 2), p1.reshape(-1, 2)
+        good = ((st.ravel() == 1) & (st2.ravel() == 1) & (np.abs(z - a).max(axis=1) <= reach)
+                & (np.linalg.norm(back.reshape(-1, 2) - a, axis=1) <= LK_BACKTRACK_PX))
+        return z + np.array(offset) if good.all() else None
 
     def _guesses(self, grey: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
         if predicted is not None or self.prev is None or self.last is None:
