@@ -271,3 +271,12 @@ def test_the_prepared_lens_agrees_with_the_lens_functions(dist):
     with_nan[1] = np.nan
     out = undistort_pixels(with_nan, cam)
     assert np.isnan(out[1]).all() and np.allclose(out[[0, 2]], ideal[[0, 2]], atol=1e-12)
+
+
+def test_dots_percentiles_from_the_histogram_are_numpys():
+    rng = np.random.default_rng(3)
+    for shape in [(7, 9), (120, 161), (1, 1)]:
+        values = rng.integers(0, 256, shape, dtype=np.uint8)
+        for view_ in (values, values[::2, ::2]):
+            expected = np.percentile(view_, [1.0, 50.0, 99.0])
+            assert np.allclose(detectors._percentiles_u8(view_, (1.0, 50.0, 99.0)), expected, rtol=0, atol=1e-9)

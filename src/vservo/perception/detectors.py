@@ -23,6 +23,7 @@ image, or which is not found near it, is NaN: never guessed.
 from __future__ import annotations
 
 import math
+import statistics
 
 import cv2
 import numpy as np
@@ -348,20 +349,19 @@ class DotsDetector(Detector):
             raise ProblemError(problem.source, "perception.detector", "'dots' needs perception.pattern = 'dots'")
         self.radius_m = problem.perception.dot_radius_m
         pts = planar_target(problem).points_p
-        self._plane_dist = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        self._plane_dist = np.linalg.norm(pts[:, None] - pts[None], axis=2).tolist()
         self._dilate = np.ones((5, 5), np.uint8)
+        self._ramp = np.arange(max(self.width, self.height), dtype=float)  # pixel indices, for the centroids
+        self._reference_scale = self._scale(self.reference)
 
     def _scale(self, guesses: np.ndarray) -> float:
         """Pixels per metre on the target near the guesses (median over the pairs of points)."""
-        ok = np.all(np.isfinite(guesses), axis=1)
-        idx = np.flatnonzero(ok)
-        if idx.size >= 2:
-            d = np.linalg.norm(guesses[idx][:, None] - guesses[idx][None], axis=2)
-            iu = np.triu_indices(idx.size, 1)
-            return float(np.median(d[iu] / self._plane_dist[np.ix_(idx, idx)][iu]))
-        d = np.linalg.norm(self.reference[:, None] - self.reference[None], axis=2)
-        iu = np.triu_indices(self.n, 1)
-        return float(np.median(d[iu] / self._plane_dist[iu]))
+        pts = [(i, u, v) for i, (u, v) in enumerate(np.asarray(guesses, dtype=float).tolist())
+               if math.isfinite(u) and math.isfinite(v)]
+        if len(pts) < 2:
+            return self._reference_scale
+        return statistics.median(math.hypot(u - u2, v - v2) / self._plane_dist[i][j]
+                                 for k, (i, u, v) in enumerate(pts) for j, u2, v2 in pts[k + 1:])
 
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
         out = np.full((self.n, 2), np.nan)
@@ -377,34 +377,41 @@ class DotsDetector(Detector):
         thr = 0.5 * (lo + hi)
         # dark pixels: grey < thr (for 8-bit values, <= ceil(thr) - 1)
         _, dark = cv2.threshold(patch, math.ceil(thr) - 1, 1, cv2.THRESH_BINARY_INV)
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
-        area_ok = np.pi * r_px * r_px * np.array([0.3, 3.0])
         ph, pw = patch.shape
+        # 16-bit labels (3x faster with the statistics) when the patch cannot hold more components
+        # (8-connected ones: at most one in every 2x2 block)
+        ltype = cv2.CV_16U if ((ph + 1) // 2) * ((pw + 1) // 2) < 65535 else cv2.CV_32S
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8, ltype=ltype)
+        area_lo, area_hi = np.pi * r_px * r_px * 0.3, np.pi * r_px * r_px * 3.0
+        weight = np.clip(hi - np.arange(256.0), 0.0, hi - lo)  # of each grey level: how dark, up to the contrast
         cands = []
-        for k in range(1, count):
-            x, y, w, h, area = (int(v) for v in stats[k])
-            if not area_ok[0] <= area <= area_ok[1] or x == 0 or y == 0 or x + w >= pw or y + h >= ph:
-                continue  # not a whole dot: too small or large, or cut by the search region
+        for k, (x, y, w, h, area) in enumerate(stats.tolist()):
+            if k == 0 or not area_lo <= area <= area_hi or x == 0 or y == 0 or x + w >= pw or y + h >= ph:
+                continue  # the background, or not a whole dot: too small or large, or cut by the search region
             if x0 + x < BORDER_PX or y0 + y < BORDER_PX or x0 + x + w > self.width - BORDER_PX \
                     or y0 + y + h > self.height - BORDER_PX:
                 continue  # cut by the image border: its centroid would be biased
             sl = (slice(max(0, y - 2), min(ph, y + h + 2)), slice(max(0, x - 2), min(pw, x + w + 2)))
-            mask = cv2.dilate((labels[sl] == k).astype(np.uint8), self._dilate) > 0
-            wgt = np.where(mask, np.clip(hi - patch[sl], 0.0, hi - lo), 0.0)
+            mask = cv2.dilate((labels[sl] == k).view(np.uint8), self._dilate)  # 0 / 1
+            wgt = weight[patch[sl]] * mask
             cols, rows = wgt.sum(axis=0), wgt.sum(axis=1)
             total = float(cols.sum())
             if total <= 0.0:
                 continue
-            cands.append((float(cols @ np.arange(sl[1].start, sl[1].stop)) / total + x0,
-                          float(rows @ np.arange(sl[0].start, sl[0].stop)) / total + y0))
+            cands.append((float(cols @ self._ramp[sl[1]]) / total + x0, float(rows @ self._ramp[sl[0]]) / total + y0))
         if not cands:
             return out
-        return _match_nearest(guesses, np.array(cands), usable, _gate(guesses, usable))
+        return _match_nearest(guesses, cands, usable, _gate(guesses, usable))
 
 
 def _percentiles_u8(values: np.ndarray, qs: tuple[float, ...]) -> tuple[float, ...]:
     """``np.percentile(values, qs)`` (linear interpolation) of 8-bit values, from their histogram."""
-    cum = np.cumsum(np.bincount(np.asarray(values, dtype=np.uint8).ravel(), minlength=256))
+    values = np.asarray(values, dtype=np.uint8)
+    if values.size < 2 ** 24:  # (counts exact in calcHist's float32)
+        hist = cv2.calcHist([np.ascontiguousarray(values)], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    else:
+        hist = np.bincount(values.ravel(), minlength=256)
+    cum = np.cumsum(hist)
     n = int(cum[-1])
     out = []
     for q in qs:
@@ -417,24 +424,28 @@ def _percentiles_u8(values: np.ndarray, qs: tuple[float, ...]) -> tuple[float, .
 
 def _gate(guesses: np.ndarray, usable: np.ndarray) -> float:
     """How far a feature may be from its prediction: under half the smallest gap between predictions."""
-    g = guesses[np.all(np.isfinite(guesses), axis=1)]
+    g = [(u, v) for u, v in np.asarray(guesses, dtype=float).tolist() if math.isfinite(u) and math.isfinite(v)]
     if len(g) < 2:
         return 20.0
-    d = np.linalg.norm(g[:, None] - g[None], axis=2)
-    return 0.45 * float(np.min(d[np.triu_indices(len(g), 1)]))
+    return 0.45 * min(math.hypot(u - u2, v - v2) for k, (u, v) in enumerate(g) for u2, v2 in g[k + 1:])
 
 
-def _match_nearest(guesses: np.ndarray, cands: np.ndarray, usable: np.ndarray, gate: float) -> np.ndarray:
+def _match_nearest(guesses: np.ndarray, cands: list[tuple[float, float]], usable: np.ndarray,
+                   gate: float) -> np.ndarray:
     """Greedy one-to-one matching of candidates to predictions, nearest pairs first, within ``gate`` px."""
     out = np.full((len(guesses), 2), np.nan)
-    d = np.linalg.norm(guesses[:, None, :] - cands[None, :, :], axis=2)
-    d[~usable] = np.inf
-    d[~np.isfinite(d)] = np.inf
-    while True:
-        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
-        if not d[i, j] <= gate:
+    pairs = sorted((math.hypot(u - cu, v - cv), i, j)
+                   for i, ((u, v), use) in enumerate(zip(np.asarray(guesses, dtype=float).tolist(), usable.tolist(),
+                                                         strict=True))
+                   if use and math.isfinite(u) and math.isfinite(v) for j, (cu, cv) in enumerate(cands))
+    taken_i: set[int] = set()
+    taken_j: set[int] = set()
+    for dist, i, j in pairs:  # (ties: the lower prediction, then the lower candidate, first)
+        if not dist <= gate:
             break
+        if i in taken_i or j in taken_j:
+            continue
         out[i] = cands[j]
-        d[i, :] = np.inf
-        d[:, j] = np.inf
+        taken_i.add(i)
+        taken_j.add(j)
     return out
