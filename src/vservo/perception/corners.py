@@ -14,6 +14,9 @@ backwards), takes the non-maximum-suppressed λ_min peak nearest each prediction
 
 from __future__ import annotations
 
+import math
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
@@ -21,7 +24,7 @@ from ..errors import ProblemError
 from ..problem import Problem
 from .detectors import BORDER_PX, Detector, refine_marker
 from .patterns import _marker_cells
-from .refine import border_widths, subpix, windows_for
+from .refine import cell_widths, subpix, windows_for
 
 QUALITY = 0.1  # a peak must reach this fraction of the strongest response near the prediction
 MIN_RESPONSE = 1e-4  # ... and this absolute λ_min (image in [0, 1], OpenCV's scaling)
@@ -58,6 +61,13 @@ def _reflect_index(n: int, r: int) -> np.ndarray:
     return np.where(i > n - 1, 2 * (n - 1) - i, i)
 
 
+@lru_cache(maxsize=64)
+def _reflect_flat(count: int, h: int, w: int, r: int) -> np.ndarray:
+    """Flat indices into ``count`` stacked h×w images of the same images padded by r (reflected)."""
+    rows, cols = _reflect_index(h, r), _reflect_index(w, r)
+    return (np.arange(count)[:, None, None] * (h * w) + rows[None, :, None] * w + cols[None, None, :]).ravel()
+
+
 def _reflect_pad(images: np.ndarray, r: int) -> np.ndarray:
     """Pad the last two axes of a stack of images by r pixels, mirrored without repeating the edge
     (numpy's "reflect", OpenCV's BORDER_REFLECT_101)."""
@@ -66,18 +76,20 @@ def _reflect_pad(images: np.ndarray, r: int) -> np.ndarray:
     h, w = images.shape[-2:]
     if min(h, w) <= r:  # more than one reflection
         return np.pad(images, ((0, 0),) * (images.ndim - 2) + ((r, r), (r, r)), mode="reflect")
-    return images.take(_reflect_index(h, r), axis=-2).take(_reflect_index(w, r), axis=-1)
+    lead = images.shape[:-2]
+    flat = _reflect_flat(int(np.prod(lead, dtype=np.int64)), h, w, r)
+    return np.ascontiguousarray(images).reshape(-1).take(flat).reshape(lead + (h + 2 * r, w + 2 * r))
 
 
 def _tensors(images: np.ndarray, block: int, scale: float) -> np.ndarray:
     """(3, k, H, W): Σ I_u², Σ I_u I_v, Σ I_v² of k images (k, H, W) (borders reflected, OpenCV's REFLECT_101)."""
-    p = _reflect_pad(images, 1)
-    du = p[:, :, 2:] - p[:, :, :-2]  # horizontal difference, then vertical [1, 2, 1] smoothing
-    iu = (du[:, :-2] + 2.0 * du[:, 1:-1] + du[:, 2:]) * scale
-    dv = p[:, 2:, :] - p[:, :-2, :]
-    iv = (dv[:, :, :-2] + 2.0 * dv[:, :, 1:-1] + dv[:, :, 2:]) * scale
-    g = _reflect_pad(np.stack([iu, iv]), block // 2)
-    return _box_sums(np.stack([g[0] * g[0], g[0] * g[1], g[1] * g[1]]), block)
+    k, h, w = images.shape
+    # the images padded by 1 and stacked as rows: each interior pixel's 3x3 Sobel stays in its own image
+    tall = _reflect_pad(images, 1).reshape(k * (h + 2), w + 2)
+    iu = cv2.Sobel(tall, cv2.CV_64F, 1, 0, ksize=3, scale=scale).reshape(k, h + 2, w + 2)[:, 1:-1, 1:-1]
+    iv = cv2.Sobel(tall, cv2.CV_64F, 0, 1, ksize=3, scale=scale).reshape(k, h + 2, w + 2)[:, 1:-1, 1:-1]
+    # (reflecting the products is reflecting the gradients, then multiplying)
+    return _box_sums(_reflect_pad(np.stack([iu * iu, iu * iv, iv * iv]), block // 2), block)
 
 
 def _check_block(block_size: int) -> None:
@@ -208,53 +220,57 @@ class CornerDetector(Detector):
         return guesses
 
     def _cell_px(self, guesses: np.ndarray) -> float:
-        ref = guesses if np.isfinite(guesses).all() else self.reference
-        return max(float(np.min(border_widths(ref, self.cells))), 2.0)
+        g = guesses.tolist()
+        if not all(math.isfinite(v) for p in g for v in p):
+            g = self.reference.tolist()
+        return max(min(cell_widths(g, self.cells)), 2.0)
 
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
-        out = np.full((self.n, 2), np.nan)
         cell = self._cell_px(guesses)
         window, zero = windows_for(cell, self.blur_px)
-        radius = int(np.clip(round(0.5 * cell), 2, 10))
+        radius = min(max(round(0.5 * cell), 2), 10)
         block = 3 if cell < 10 else 5
         pad = radius + block // 2 + 2
-        usable = self._inside(guesses, window + 2)
+        g = guesses.tolist()
+        usable = self._inside(guesses, window + 2).tolist()
         boxes: dict[int, tuple[int, int, int, int]] = {}
-        for k in np.flatnonzero(usable).tolist():
-            gu, gv = guesses[k]
-            boxes[k] = (max(0, int(gu) - pad), max(0, int(gv) - pad),
-                        min(self.width, int(gu) + pad + 2), min(self.height, int(gv) + pad + 2))
+        for k, (gu, gv) in enumerate(g):
+            if usable[k]:
+                boxes[k] = (max(0, int(gu) - pad), max(0, int(gv) - pad),
+                            min(self.width, int(gu) + pad + 2), min(self.height, int(gv) + pad + 2))
         # the patches' responses and their peaks, those of one size at once
         by_shape: dict[tuple[int, int], list[int]] = {}
         for i, (x0, y0, x1, y1) in boxes.items():
             by_shape.setdefault((y1 - y0, x1 - x0), []).append(i)
-        peaks_of: dict[int, np.ndarray] = {}
+        found: list[list[float]] = [[math.nan, math.nan] for _ in g]
+        best = [math.inf] * len(g)
         e = block // 2 + 1  # no peaks this near a patch's edge
         for (h, w), idx in by_shape.items():
-            stack = np.stack([grey[boxes[i][1]:boxes[i][3], boxes[i][0]:boxes[i][2]] for i in idx]).astype(np.float64)
+            stack = np.stack([grey[boxes[i][1]:boxes[i][3], boxes[i][0]:boxes[i][2]] for i in idx])
             resp = _min_eigenvalues(stack, block, _scale(grey, block))
             inner = np.zeros(resp.shape, np.float32)
             inner[:, e:h - e, e:w - e] = resp[:, e:h - e, e:w - e]
-            floor = np.maximum(MIN_RESPONSE, QUALITY * resp.max(axis=(1, 2))).astype(np.float32)
+            floor = np.array([max(MIN_RESPONSE, QUALITY * m) for m in resp.max(axis=(1, 2)).tolist()], np.float32)
             # local_maxima of each patch: the patches stacked as rows, a 3×3 window around an inner
             # pixel stays inside its own patch
             dil = cv2.dilate(inner.reshape(-1, w), self._peak_kernel).reshape(inner.shape)
             hit = (inner >= dil) & (inner >= floor[:, None, None])
-            for n, i in enumerate(idx):
-                v, u = np.nonzero(hit[n])
-                peaks_of[i] = np.column_stack([u, v])
-        for i, (x0, y0, _, _) in boxes.items():
-            peaks = peaks_of[i]
-            if len(peaks) == 0:
-                continue
-            uv = peaks + np.array([x0, y0])
-            d = np.linalg.norm(uv - guesses[i], axis=1)
-            j = int(np.argmin(d))
-            if d[j] <= radius:
-                out[i] = uv[j]
-        out, _ = subpix(grey, out, window, zero)
-        moved = np.linalg.norm(out - guesses, axis=1)
-        out[~(moved <= radius + 1.0)] = np.nan
+            # the peak nearest each prediction (the first of equals, row by row), within radius
+            for n, v, u in zip(*(a.tolist() for a in np.nonzero(hit)), strict=True):
+                i = idx[n]
+                pu, pv = u + boxes[i][0], v + boxes[i][1]
+                du, dv = pu - g[i][0], pv - g[i][1]
+                d = math.sqrt(du * du + dv * dv)
+                if d < best[i]:
+                    best[i], found[i] = d, [float(pu), float(pv)]
+        for i, d in enumerate(best):
+            if not d <= radius:
+                found[i] = [math.nan, math.nan]
+        out, _ = subpix(grey, np.array(found), window, zero)
+        for i, (u, v) in enumerate(out.tolist()):
+            du, dv = u - g[i][0], v - g[i][1]
+            if not math.sqrt(du * du + dv * dv) <= radius + 1.0:
+                out[i] = math.nan
         if np.isfinite(out).all():
             out = refine_marker(grey, out, self, self.cells, corner_subpix=False)
         out[~self._inside(out, BORDER_PX)] = np.nan
