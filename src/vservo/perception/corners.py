@@ -8,8 +8,9 @@ two responses can be compared (tests/test_perception_corners.py).
 
 ``CornerDetector`` finds the 4 outer corners of the target's marker: it tracks last frame's corners
 into the new frame with pyramidal Lucas–Kanade (``cv2.calcOpticalFlowPyrLK``, checked forwards and
-backwards), takes the non-maximum-suppressed λ_min peak nearest each prediction, refines it with
-``cv2.cornerSubPix`` and, when all four are found, fits the marker's sides (``refine.refine_quad``).
+backwards; on one level, in a small tile per corner, after a frame that moved little), takes the
+non-maximum-suppressed λ_min peak nearest each prediction, refines it with ``cv2.cornerSubPix`` and,
+when all four are found, fits the marker's sides (``refine.refine_quad``).
 """
 
 from __future__ import annotations

@@ -7,9 +7,11 @@ are in *this* image (through the lens); the sensor undistorts them with the cont
 - ``aruco``: OpenCV's aruco module finds the marker by its id; its 4 corners come in OpenCV's order
   (top-left, top-right, bottom-right, bottom-left), which is the [target] order. Subpixel refinement:
   ``cv2.cornerSubPix`` with a dead zone, then a line fit to each side (``refine.py``). While it is
-  tracked, the last frame's corners are refined in the new frame directly, and kept only if every
-  side fits a line, no corner moved more than a fraction of a cell, and the cells read through the
-  new corners are the marker's bits; otherwise OpenCV detects it again (near, then anywhere).
+  tracked, the last frame's corners are refined in the new frame directly (the side lines fitted
+  from them, once more from the new corners if they moved farther than the edge profiles allow,
+  from cornerSubPix's corners if a side did not fit), and kept only if every side fits a line, no
+  corner moved more than a fraction of a cell, and the cells read through the new corners are the
+  marker's bits; otherwise OpenCV detects it again (near, then anywhere).
 - ``dots``: dark blobs on the light border, their grey-level weighted centroids, each matched to the
   nearest prediction.
 - ``corners``: the seed's structure-tensor corners (``corners.py``), tracked frame to frame.
