@@ -280,3 +280,26 @@ def test_dots_percentiles_from_the_histogram_are_numpys():
         for view_ in (values, values[::2, ::2]):
             expected = np.percentile(view_, [1.0, 50.0, 99.0])
             assert np.allclose(detectors._percentiles_u8(view_, (1.0, 50.0, 99.0)), expected, rtol=0, atol=1e-9)
+
+
+def test_dots_components_from_contours_are_the_labelled_components():
+    """``_components`` (outer boundaries) gives connectedComponents' boxes and first pixels (in the first
+    pixels' order), nested components (a blob in a ring's hole) and components touching the image's edge
+    included."""
+    rng = np.random.default_rng(4)
+    images = [(rng.random((60, 80)) < p).astype(np.uint8) for p in (0.1, 0.3, 0.5)]
+    ring = np.zeros((40, 40), np.uint8)
+    cv2.circle(ring, (20, 20), 14, 1, thickness=3)
+    ring[18:23, 18:23] = 1  # a blob inside the ring's hole
+    ring[0, :5] = 1
+    images.append(ring)
+    for img in images:
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(img, connectivity=8)
+        expected = []
+        for k in range(1, count):
+            v, u = np.argwhere(labels == k)[0]  # the first pixel row by row
+            x, y, w, h, _ = stats[k].tolist()
+            if w * h >= 3:
+                expected.append((x, y, w, h, (int(u), int(v))))
+        expected.sort(key=lambda c: (c[4][1], c[4][0]))
+        assert len(expected) >= 3 and detectors._components(img, 3) == expected

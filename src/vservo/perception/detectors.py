@@ -380,21 +380,22 @@ class DotsDetector(Detector):
         # dark pixels: grey < thr (for 8-bit values, <= ceil(thr) - 1)
         _, dark = cv2.threshold(patch, math.ceil(thr) - 1, 1, cv2.THRESH_BINARY_INV)
         ph, pw = patch.shape
-        # 16-bit labels (3x faster with the statistics) when the patch cannot hold more components
-        # (8-connected ones: at most one in every 2x2 block)
-        ltype = cv2.CV_16U if ((ph + 1) // 2) * ((pw + 1) // 2) < 65535 else cv2.CV_32S
-        _, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8, ltype=ltype)
         area_lo, area_hi = np.pi * r_px * r_px * 0.3, np.pi * r_px * r_px * 3.0
         weight = np.clip(hi - np.arange(256.0), 0.0, hi - lo)  # of each grey level: how dark, up to the contrast
         cands = []
-        for k, (x, y, w, h, area) in enumerate(stats.tolist()):
-            if k == 0 or not area_lo <= area <= area_hi or x == 0 or y == 0 or x + w >= pw or y + h >= ph:
-                continue  # the background, or not a whole dot: too small or large, or cut by the search region
+        for x, y, w, h, first in _components(dark, area_lo):
+            if x == 0 or y == 0 or x + w >= pw or y + h >= ph:
+                continue  # not a whole dot: cut by the search region
             if x0 + x < BORDER_PX or y0 + y < BORDER_PX or x0 + x + w > self.width - BORDER_PX \
                     or y0 + y + h > self.height - BORDER_PX:
                 continue  # cut by the image border: its centroid would be biased
             sl = (slice(max(0, y - 2), min(ph, y + h + 2)), slice(max(0, x - 2), min(pw, x + w + 2)))
-            mask = cv2.dilate((labels[sl] == k).view(np.uint8), self._dilate)  # 0 / 1
+            # the component labelled in its own window (it lies inside its box): its area and pixels
+            _, labels, stats, _ = cv2.connectedComponentsWithStats(dark[sl], connectivity=8, ltype=cv2.CV_16U)
+            k = int(labels[first[1] - sl[0].start, first[0] - sl[1].start])
+            if not area_lo <= int(stats[k, cv2.CC_STAT_AREA]) <= area_hi:
+                continue  # too small or large for a dot
+            mask = cv2.dilate((labels == k).view(np.uint8), self._dilate)  # 0 / 1
             wgt = weight[patch[sl]] * mask
             cols, rows = wgt.sum(axis=0), wgt.sum(axis=1)
             total = float(cols.sum())
@@ -404,6 +405,29 @@ class DotsDetector(Detector):
         if not cands:
             return out
         return _match_nearest(guesses, cands, usable, _gate(guesses, usable))
+
+
+def _components(binary: np.ndarray, min_area: float) -> list[tuple[int, int, int, int, tuple[int, int]]]:
+    """(x, y, w, h, first pixel (u, v)) of the 8-connected components of a 0/1 image whose box holds
+    ``min_area`` pixels, in the order of their first pixel row by row.
+
+    From the components' outer boundaries (``findContours``, 5x cheaper than labelling the image): each
+    component has one, traced from its first pixel, nested ones included (RETR_CCOMP: holes are the
+    second level), and its bounding rectangle is the component's.
+    """
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if hierarchy is None:
+        return []
+    out = []
+    for contour, parent in zip(contours, hierarchy[0, :, 3].tolist(), strict=True):
+        if parent != -1:
+            continue  # a hole's boundary
+        x, y, w, h = cv2.boundingRect(contour)
+        if w * h >= min_area:
+            u, v = contour[0, 0].tolist()
+            out.append((v, u, x, y, w, h))
+    out.sort()
+    return [(x, y, w, h, (u, v)) for v, u, x, y, w, h in out]
 
 
 def _percentiles_u8(values: np.ndarray, qs: tuple[float, ...]) -> tuple[float, ...]:
