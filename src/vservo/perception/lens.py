@@ -49,7 +49,7 @@ class Lens:
         self._coeffs = tuple(float(d) for d in self.dist)
         self._intrinsics = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
                             1.0 / float(camera.fx), 1.0 / float(camera.fy))
-        self._inside_criteria = self._fixed_criteria() if self.active else _CRITERIA
+        self._inside_criteria: tuple[int, int, float] | None = None  # found at the first undistort_inside
 
     def _fixed_criteria(self) -> tuple[int, int, float]:
         """A fixed iteration count for ``undistort_inside``: OpenCV's stopping test on the reprojection
@@ -76,6 +76,8 @@ class Lens:
         """``undistort`` for points (n, 2) in the image (or just around it): within 1e-9 px of it, faster."""
         if not self.active:
             return np.array(uv, dtype=float).reshape(-1, 2)
+        if self._inside_criteria is None:
+            self._inside_criteria = self._fixed_criteria()
         return cv2.undistortPoints(np.asarray(uv, dtype=float).reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
                                    criteria=self._inside_criteria).reshape(-1, 2)
 
