@@ -220,3 +220,42 @@ def test_the_region_drawn_holds_the_whole_target(dist):
         img = r.render_float(oMc)
         assert np.abs(img - BACKGROUND_LEVEL).max() > 50.0  # the target is in view
         assert np.abs(img - full).max() < 1e-3, twist
+
+
+SKEWED = [[-0.1, -0.1, 0.0], [0.12, -0.09, 0.0], [0.1, 0.11, 0.0], [-0.09, 0.1, 0.0]]
+
+
+@pytest.mark.parametrize("pattern,points", [("aruco", SQUARE), ("aruco", SKEWED), ("dots", SQUARE)])
+@pytest.mark.parametrize("dist", [None, [-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0],
+                                  [0.1, 0.0, 0.0, 0.0, 0.0]])
+def test_outline_and_image_classification_draw_the_same_image(pattern, points, dist):
+    """Which pixels are averaged over their area, from the drawn outline (the fast path) or from the
+    flatness of the bilinear image: the same sharp image, over turned, tilted, near, far and partly
+    visible views (the image test cannot see an edge on the region's own border, so that is left out)."""
+    problem = make_problem(points=points, distortion=dist, perception={"pattern": pattern})
+    r = Renderer(problem)
+    rng = np.random.default_rng(7)
+    outline_used, averaged = 0, np.zeros(2)
+    for _ in range(25):
+        twist = np.r_[rng.normal(0.0, 0.25, 3), rng.normal(0.0, 0.35, 3)]
+        twist[2] = rng.uniform(-0.3, 0.6)
+        oMc = problem.start_pose * pin.exp6(pin.Motion(twist))
+        roi = r._region(oMc)
+        cMp, pc = r._view(oMc)
+        if roi is None or np.any(pc[:, 2] <= 1e-3):
+            continue
+        texture = r._texture(cMp)
+        H = r.homography(oMc, texture.texel_to_plane)
+        by_outline = r._classify_by_outline(cMp, texture, roi)
+        if by_outline is None:
+            continue
+        outline_used += 1
+        by_image = r._classify_by_image(oMc, H, texture, roi)
+        images = []
+        for levels, band in (by_outline, by_image):
+            r._sample_area(levels, band, roi, H, texture.grey)
+            images.append(levels)
+        assert np.abs(images[0] - images[1])[1:-1, 1:-1].max(initial=0.0) < 1e-3
+        averaged += np.array([(by_outline[1] > 0).sum(), (by_image[1] > 0).sum()])
+    assert outline_used >= 10
+    assert averaged[0] <= 1.25 * averaged[1]  # and about as few pixels to average

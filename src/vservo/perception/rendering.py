@@ -30,6 +30,7 @@ import pinocchio as pin
 from ..problem import Problem
 from .lens import distort_normalised, distort_pixels
 from .noise import NoiseBank
+from .outline import SIDE_PIECES, pattern_outline
 from .patterns import PlanarTarget, draw_texture, planar_target
 
 BLACK_LEVEL = 30.0  # grey level of the pattern's black parts
@@ -41,6 +42,12 @@ MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
 UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge this well show background
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
 _NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
+# Pixels within BAND_PX // 2 of the pixels the pattern's drawn outline passes through (a disc) are averaged
+# over their area: a pixel's samples and their bilinear texels reach about 1.1 px from its centre.
+BAND_PX = 3
+_SHIFT = 4  # fractional bits of the outline's vertices when drawn
+_MAX_DRAWN_PX = 1.0e6  # outline vertices farther than this from the region are left to the image path
+OUTLINE_FOLD_FRACTION = 0.8  # the fast path maps outline vertices through the lens up to this fraction of its fold's r²
 _REMAP_COLS = 32000  # columns of a map cv2.remap takes at once (it needs fewer than 2^15)
 _COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
 
@@ -56,6 +63,35 @@ def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """A 3×3 projective map applied to (n, 2) points."""
     p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
     return p[:, :2] / p[:, 2:3]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Texture:
+    """One resolution of the pattern: grey levels (float32 and rounded to 8 bits), its texel -> plane map,
+    its texels per metre, the outline's vertices and whether it is fine enough for the view."""
+
+    grey: np.ndarray
+    grey_u8: np.ndarray
+    texel_to_plane: np.ndarray
+    ppm: float
+    outline: np.ndarray  # (P, 2) the texture's rectangle, then the black loops, on the drawn target's plane
+    fine: bool = True
+
+
+def _inverse3(H: np.ndarray) -> np.ndarray:
+    """The inverse of a 3×3 projective map up to scale (its adjugate), scaled to a largest entry of 1."""
+    (a, b, c), (d, e, f), (g, h, i) = H.tolist()
+    adj = np.array([[e * i - f * h, c * h - b * i, b * f - c * e], [f * g - d * i, a * i - c * g, c * d - a * f],
+                    [d * h - e * g, b * g - a * h, a * e - b * d]])
+    return adj / np.abs(adj).max()
+
+
+def _radial_fold_r2(dist: np.ndarray) -> float:
+    """The smallest r² > 0 at which the lens's radial map r (1 + k1 r² + k2 r⁴ + k3 r⁶) stops increasing (inf if never)."""
+    k1, k2, k3 = float(dist[0]), float(dist[1]), float(dist[4])
+    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if (k1, k2, k3) != (0.0, 0.0, 0.0) else np.zeros(0)
+    real = [float(u.real) for u in np.atleast_1d(roots) if abs(u.imag) < 1e-12 and u.real > 0.0]
+    return min(real) if real else math.inf
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -79,7 +115,7 @@ class Renderer:
         self.distorted = bool(np.any(self.dist != 0.0))
         self.width, self.height = int(self.camera.width), int(self.camera.height)
         self._base_ppm = 1024.0 / max(self.target.extent_m)
-        self._textures: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._textures: dict[int, _Texture] = {}
         self._background = np.full((self.height, self.width), BACKGROUND_LEVEL, np.float32)
         self._noise = np.empty((self.height, self.width), np.float32)
         off = (np.arange(self.supersample, dtype=np.float64) + 0.5) / self.supersample - 0.5
@@ -90,6 +126,7 @@ class Renderer:
         self._lens_rows = np.array([[[1.0, 0.0, ou, ov, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, ou, ov, 0.0],
                                      [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]] for ou, ov in offsets])
         self._kernel = np.ones((3, 3), np.uint8)
+        self._band_kernel = np.ones((BAND_PX, BAND_PX), np.uint8)
         self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
         self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))  # into the canvas, fixed point
         self._lens = np.zeros((0, 7), np.float32)  # per pixel (row-major): ideal x, y, derivatives, 1
@@ -98,7 +135,9 @@ class Renderer:
         self._last_view: tuple[np.ndarray, pin.SE3, np.ndarray] | None = None
         self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
         self._coarse: np.ndarray | None = None
+        self._bad: np.ndarray | None = None  # (H, W) pixels whose undistortion does not converge, if any
         self._r2_seen = -1.0  # largest normalised r² of an ideal point some pixel sees
+        self._r2_outline = -1.0  # ... of an outline vertex the fast path maps through the lens
         self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
         s = np.linspace(-0.5, 0.5, 9)
@@ -109,7 +148,7 @@ class Renderer:
         # draw the exact square marker and map it onto the plane by the homography that puts its
         # corners on the points, instead of resampling a warped marker into the texture.
         self._drawn: PlanarTarget = self.target
-        self._to_plane: np.ndarray = np.eye(3)
+        self._to_plane: np.ndarray = np.eye(3)  # drawn target's plane -> the target's plane (homogeneous)
         pts = self.target.points_p
         if self.target.kind == "aruco" and not _axis_aligned(pts):
             side = float(np.mean(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)))
@@ -119,6 +158,9 @@ class Renderer:
             self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
             self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
             self._outline_p = _apply(self._to_plane, edge * np.array(extent))
+        self._outline = pattern_outline(self._drawn)
+        sizes = [4 * 4 * SIDE_PIECES] + [len(loop) for loop in self._outline.black]  # the rectangle first
+        self._loop_splits = np.cumsum(sizes)[:-1]
 
     # --- geometry ---------------------------------------------------------------------------------
     def _cMp(self, oMc: pin.SE3) -> pin.SE3:
@@ -134,9 +176,9 @@ class Renderer:
             self._last_view = (key.copy(), cMp, self._outline_p @ cMp.rotation[:, :2].T + cMp.translation)
         return self._last_view[1], self._last_view[2]
 
-    def _texture(self, cMp: pin.SE3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The cached texture fine enough for this view (float32 grey levels, and rounded to 8 bits) and its
-        texel -> plane map."""
+    def _texture(self, cMp: pin.SE3) -> _Texture:
+        """The cached texture fine enough for this view (one texel per subpixel where the target is
+        nearest, unless ``MAX_TEXELS`` caps it)."""
         z = (self._outline_p[::9] @ cMp.rotation[:, :2].T + cMp.translation)[:, 2]
         z_near = max(float(np.min(z)), MIN_DEPTH_M)
         needed = self.supersample * max(self.camera.fx, self.camera.fy) / z_near  # one texel per subpixel
@@ -145,9 +187,12 @@ class Renderer:
         if level not in self._textures:
             ppm = self._base_ppm * 2.0 ** (level / 2.0)
             tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self._drawn, ppm)
-            self._textures[level] = (tex.astype(np.float32), np.clip(np.rint(tex), 0, 255).astype(np.uint8),
-                                     self._to_plane @ self._drawn.texel_to_plane(ppm))
-        return self._textures[level]
+            self._textures[level] = _Texture(tex.astype(np.float32), np.clip(np.rint(tex), 0, 255).astype(np.uint8),
+                                             self._to_plane @ self._drawn.texel_to_plane(ppm), ppm,
+                                             np.vstack([self._outline.rectangle(self._drawn.size_m(ppm)),
+                                                        *self._outline.black]))
+        texture = self._textures[level]
+        return texture if texture.ppm >= needed * (1.0 - 1e-9) else dataclasses.replace(texture, fine=False)
 
     def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
         """3×3 map from plane (x, y) in m (or texels, given their map to the plane) to ideal pixels at ``oMc``."""
@@ -168,10 +213,12 @@ class Renderer:
             ideal[bad] = _NOWHERE  # never inside a pattern: these pixels show background
             grid = ideal.reshape(self.height, self.width, 2).astype(np.float32)
             self._undistorted = grid
+            self._bad = bad.reshape(self.height, self.width) if bad.any() else None
             valid = ideal[~bad]
             self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
             seen = self.camera.to_normalised(valid)
             self._r2_seen = float(np.max(np.sum(seen * seen, axis=1))) if valid.size else -1.0
+            self._r2_outline = max(self._r2_seen, OUTLINE_FOLD_FRACTION * _radial_fold_r2(self.dist))
             # The canvas holds the ideal image over every ideal pixel the camera sees (each frame draws
             # the pattern's box into it); the lens map into it in fixed point, converted once.
             lo, hi = self._ideal_range
@@ -243,36 +290,86 @@ class Renderer:
     def _draw(self, oMc: pin.SE3, roi: tuple[int, int, int, int]) -> np.ndarray:
         """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels).
 
-        A pixel whose 3×3 neighbourhood is flat in the bilinear image (8-bit) keeps that value: it
-        is the pattern's exact level there. A pixel an edge crosses gets the average of s² samples
-        of the pattern over its area (s = ``supersample``; texels of at most 1/s px); with a lens,
-        over the area of the ideal pixel it sees (the lens map linearised over the pixel).
+        A pixel no edge of the pattern can touch has the pattern's exact level there (the pattern's
+        levels are whole grey levels). A pixel an edge may cross gets the average of s² samples of
+        the pattern over its area (s = ``supersample``; texels of at most 1/s px); with a lens, over
+        the area of the ideal pixel it sees (the lens map linearised over the pixel). Which pixels
+        are which comes from the pattern's outline drawn through the pose and the lens (fast), or,
+        where that is not safe (the lens model may fold there, or the texture is capped coarser than
+        a subpixel), from the flatness of each pixel's 3×3 neighbourhood in a bilinear image.
         """
-        x0, y0, x1, y1 = roi
         cMp, pc = self._view(oMc)
-        tex, tex_u8, texel_to_plane = self._texture(cMp)
-        H = self.homography(oMc, texel_to_plane)
+        texture = self._texture(cMp)
+        H = self.homography(oMc, texture.texel_to_plane)
         if np.any(pc[::9, 2] <= MIN_DEPTH_M):
-            return self._draw_through(H, tex, roi)
+            return self._draw_through(H, texture.grey, roi)
+        classified = self._classify_by_outline(cMp, texture, roi)
+        if classified is None:
+            classified = self._classify_by_image(oMc, H, texture, roi)
+        sharp, band = classified
+        self._sample_area(sharp, band, roi, H, texture.grey)
+        return sharp
+
+    def _classify_by_outline(self, cMp: pin.SE3, texture: _Texture, roi: tuple[int, int, int, int]
+                             ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(levels, band) over ``roi`` from the pattern's loops drawn into the image, or None where that
+        is not safe. Levels (float32): the exact level of every pixel away from the edges; band (uint8,
+        nonzero at the pixels an edge may touch): within ``BAND_PX // 2`` (Chebyshev) of a loop's pixels."""
+        if not texture.fine:
+            return None
+        x0, y0, x1, y1 = roi
+        M = np.column_stack([cMp.rotation[:, 0], cMp.rotation[:, 1], cMp.translation]) @ self._to_plane
+        hom = texture.outline @ M[:, :2].T + M[:, 2]
+        if not np.all(hom[:, 2] > MIN_DEPTH_M):
+            return None
+        xy = hom[:, :2] / hom[:, 2:3]
+        if self.distorted:
+            self.undistorted_grid()
+            if float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._r2_outline:
+                return None  # the lens model may fold there
+            xy = distort_normalised(xy, self.dist)
+        cam = self.camera
+        uv = xy * np.array([cam.fx, cam.fy]) + np.array([cam.cx - x0, cam.cy - y0])
+        if not np.all(np.abs(uv) < _MAX_DRAWN_PX):
+            return None
+        loops = np.split(np.rint(uv * (1 << _SHIFT)).astype(np.int32), self._loop_splits)
+        size = (y1 - y0, x1 - x0)
+        levels = np.full(size, round(BACKGROUND_LEVEL), np.uint8)
+        cv2.fillPoly(levels, loops[:1], round(WHITE_LEVEL), cv2.LINE_8, _SHIFT)
+        cv2.fillPoly(levels, loops[1:], round(BLACK_LEVEL), cv2.LINE_8, _SHIFT)  # even-odd: the black cells
+        line = np.zeros(size, np.uint8)
+        cv2.polylines(line, loops, True, 255, 1, cv2.LINE_8, _SHIFT)
+        band = cv2.dilate(line, self._band_kernel)
+        if self._bad is not None:  # pixels the lens model cannot undo show background, as in the image path
+            bad = self._bad[y0:y1, x0:x1]
+            levels[bad] = round(BACKGROUND_LEVEL)
+            band[bad] = 0
+        return levels.astype(np.float32), band
+
+    def _classify_by_image(self, oMc: pin.SE3, H: np.ndarray, texture: _Texture, roi: tuple[int, int, int, int]
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """(levels, band) over ``roi`` from the bilinear 8-bit image: a pixel whose 3×3 neighbourhood
+        is flat there has that level; the band marks the others."""
+        x0, y0, x1, y1 = roi
         size = (x1 - x0, y1 - y0)
         bg = (BACKGROUND_LEVEL,) * 4
         if not self.distorted:
             shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-            coarse_u8 = cv2.warpPerspective(tex_u8, shift @ H, size, flags=cv2.INTER_LINEAR,
+            coarse_u8 = cv2.warpPerspective(texture.grey_u8, shift @ H, size, flags=cv2.INTER_LINEAR,
                                             borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
         else:
             box = self._ideal_box(oMc)
             if box is None:
-                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
+                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32), np.zeros((size[1], size[0]), np.uint8)
             ox, oy = self._canvas_origin
             ch, cw = self._canvas.shape
             X0, Y0 = max(box[0] - ox, 0), max(box[1] - oy, 0)  # the box in the canvas
             X1, Y1 = min(box[2] - ox, cw), min(box[3] - oy, ch)
             if X0 >= X1 or Y0 >= Y1:
-                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
+                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32), np.zeros((size[1], size[0]), np.uint8)
             view = self._canvas[Y0:Y1, X0:X1]
             shift = np.array([[1.0, 0.0, -X0 - ox], [0.0, 1.0, -Y0 - oy], [0.0, 0.0, 1.0]])
-            cv2.warpPerspective(tex_u8, shift @ H, (X1 - X0, Y1 - Y0), dst=view, flags=cv2.INTER_LINEAR,
+            cv2.warpPerspective(texture.grey_u8, shift @ H, (X1 - X0, Y1 - Y0), dst=view, flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
             fixed, frac = self._fixed
             # the canvas's edge is background (its margin is never drawn): replicating it is the background,
@@ -280,30 +377,33 @@ class Renderer:
             coarse_u8 = cv2.remap(self._canvas, fixed[y0:y1, x0:x1], frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REPLICATE)
             view[...] = round(BACKGROUND_LEVEL)  # the canvas is background outside the box again
-        coarse = coarse_u8.astype(np.float32)
-        # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
-        found = cv2.findNonZero(cv2.morphologyEx(coarse_u8, cv2.MORPH_GRADIENT, self._kernel))
-        if found is not None:
-            found = np.asarray(found, dtype=np.intp).reshape(-1, 2)
-            xs, ys = found[:, 0] + x0, found[:, 1] + y0
-            Hinv = np.linalg.inv(H)
-            Hinv /= np.abs(Hinv).max()  # (a projective map: any scale; this one suits float32)
-            if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
-                rows = self._lens.take(ys * self.width + xs, axis=0)
-                maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
-            else:
-                rows = np.column_stack([xs, ys, np.ones(len(xs))]).astype(np.float32)
-                maps = Hinv @ self._plain_rows  # (s², 3, 3)
-            s2 = len(maps)
-            # (s², 3, N); a contiguous right operand keeps OpenBLAS on one thread (threads cost more here)
-            h = (maps.reshape(3 * s2, -1).astype(np.float32) @ np.ascontiguousarray(rows.T)).reshape(s2, 3, -1)
-            tx, ty = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]  # (s², N) texel coordinates of the samples
-            vals = np.concatenate([  # cv2.remap takes maps of fewer than 2^15 columns
-                cv2.remap(tex, tx[:, i:i + _REMAP_COLS], ty[:, i:i + _REMAP_COLS], cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=bg) for i in range(0, tx.shape[1], _REMAP_COLS)],
-                axis=1)
-            coarse.reshape(-1)[found[:, 1] * size[0] + found[:, 0]] = vals.sum(axis=0) * np.float32(1.0 / s2)
-        return coarse
+        return coarse_u8.astype(np.float32), cv2.morphologyEx(coarse_u8, cv2.MORPH_GRADIENT, self._kernel)
+
+    def _sample_area(self, sharp: np.ndarray, band: np.ndarray, roi: tuple[int, int, int, int], H: np.ndarray,
+                     tex: np.ndarray) -> None:
+        """Overwrite ``sharp`` (over ``roi``) with the area average of the pixels ``band`` marks (nonzero)."""
+        found = cv2.findNonZero(band)
+        if found is None:
+            return
+        found = np.asarray(found, dtype=np.intp).reshape(-1, 2)
+        xs, ys = found[:, 0] + roi[0], found[:, 1] + roi[1]
+        Hinv = _inverse3(H)  # (a projective map: any scale; one with entries up to 1 suits float32)
+        if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
+            rows = self._lens.take(ys * self.width + xs, axis=0)
+            maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
+        else:
+            rows = np.column_stack([xs, ys, np.ones(len(xs))]).astype(np.float32)
+            maps = Hinv @ self._plain_rows  # (s², 3, 3)
+        s2 = len(maps)
+        # (s², 3, N); a contiguous right operand keeps OpenBLAS on one thread (threads cost more here)
+        h = (maps.reshape(3 * s2, -1).astype(np.float32) @ np.ascontiguousarray(rows.T)).reshape(s2, 3, -1)
+        tx, ty = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]  # (s², N) texel coordinates of the samples
+        bg = (BACKGROUND_LEVEL,) * 4
+        vals = np.concatenate([  # cv2.remap takes maps of fewer than 2^15 columns
+            cv2.remap(tex, tx[:, i:i + _REMAP_COLS], ty[:, i:i + _REMAP_COLS], cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=bg) for i in range(0, tx.shape[1], _REMAP_COLS)],
+            axis=1)
+        sharp.reshape(-1)[found[:, 1] * sharp.shape[1] + found[:, 0]] = vals.sum(axis=0) * np.float32(1.0 / s2)
 
     def _draw_through(self, H: np.ndarray, tex: np.ndarray, roi: tuple[int, int, int, int]) -> np.ndarray:
         """``_draw`` when the target's plane passes behind the camera: per-subpixel rays, those meeting
