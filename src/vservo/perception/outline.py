@@ -29,7 +29,7 @@ class Outline:
     black: list[np.ndarray]  # closed loops (m_i, 2), even-odd interior black
 
     def rectangle(self, size_m: tuple[float, float]) -> np.ndarray:
-        """The closed loop (4 * 4 * SIDE_PIECES, 2) of a texture rectangle of ``size_m``, centred on the plane's origin."""
+        """The closed loop (4 * 4 * SIDE_PIECES, 2) of a texture rectangle of ``size_m`` centred on the origin."""
         w, h = 0.5 * size_m[0], 0.5 * size_m[1]
         corners = np.array([[-w, -h], [w, -h], [w, h], [-w, h]])
         return _subdivide(corners, 4 * SIDE_PIECES)

@@ -87,7 +87,7 @@ def _inverse3(H: np.ndarray) -> np.ndarray:
 
 
 def _radial_fold_r2(dist: np.ndarray) -> float:
-    """The smallest r² > 0 at which the lens's radial map r (1 + k1 r² + k2 r⁴ + k3 r⁶) stops increasing (inf if never)."""
+    """The smallest r² > 0 where the radial map r (1 + k1 r² + k2 r⁴ + k3 r⁶) stops increasing (inf: never)."""
     k1, k2, k3 = float(dist[0]), float(dist[1]), float(dist[4])
     roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if (k1, k2, k3) != (0.0, 0.0, 0.0) else np.zeros(0)
     real = [float(u.real) for u in np.atleast_1d(roots) if abs(u.imag) < 1e-12 and u.real > 0.0]
