@@ -259,3 +259,18 @@ def test_outline_and_image_classification_draw_the_same_image(pattern, points, d
         averaged += np.array([(by_outline[1] > 0).sum(), (by_image[1] > 0).sum()])
     assert outline_used >= 10
     assert averaged[0] <= 1.25 * averaged[1]  # and about as few pixels to average
+
+
+def test_renderers_of_one_camera_share_its_lens_maps():
+    from vservo.perception.lensmap import lens_maps
+    mild = [-0.06, 0.02, 0.0005, -0.0003, 0.0]
+    a, b = Renderer(make_problem(distortion=mild)), Renderer(make_problem(distortion=mild))
+    assert a._lens_maps() is b._lens_maps()  # undistorting the frame once per camera, not per run
+    assert not a.undistorted_grid().flags.writeable
+    other = Renderer(make_problem(distortion=[-0.25, 0.08, 0.001, -0.001, 0.0]))
+    assert other._lens_maps() is not a._lens_maps()
+    # the map is the lens's inverse where it converges
+    maps = lens_maps(a.camera, a.dist)
+    uv = np.array([[5.0, 7.0], [320.0, 240.0], [633.0, 471.0]])
+    ideal = maps.grid[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(float)
+    assert np.allclose(a.distort_pixels(ideal), uv, atol=0.01)

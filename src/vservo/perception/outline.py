@@ -14,12 +14,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .patterns import PlanarTarget
 
 SIDE_PIECES = 8  # pieces each side of a cell (or each quarter of the texture's side) is cut into
 CIRCLE_VERTICES = 64  # vertices of a dot's polygon
+# The band: pixels within BAND_PX // 2 (Chebyshev) of a pixel the thin outline passes through. A pixel's
+# subpixel samples and the texels they interpolate reach 1 px from its centre (texels of at most 1/2 px)
+# and the thin line lies within 0.5 px of the outline (plus the pieces' sag and rounding, < 0.15 px), so
+# every pixel an edge can touch is within 1 of a line pixel.
+BAND_PX = 3
+SHIFT = 4  # fractional bits of the outline's vertices when drawn
+MAX_DRAWN_PX = 1.0e6  # outline vertices farther than this from the region are left to the image path
 
 
 @dataclass(frozen=True)
@@ -94,3 +102,29 @@ def pattern_outline(drawn: PlanarTarget) -> Outline:
     angle = 2.0 * np.pi * np.arange(CIRCLE_VERTICES) / CIRCLE_VERTICES
     circle = drawn.dot_radius_m * np.column_stack([np.cos(angle), np.sin(angle)])
     return Outline(black=[centre + circle for centre in drawn.points_p])
+
+
+def draw_outline(uv: np.ndarray, splits: np.ndarray, size: tuple[int, int], levels: tuple[int, int, int],
+                 bad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(levels, band) over a region of ``size`` (rows, columns) from the outline's vertices ``uv`` (P, 2)
+    in the region's pixels: the texture's rectangle, then the black loops (``np.split`` at ``splits``).
+
+    Levels (float32): (background, white, black) ``levels`` by the even-odd rule, exact at every pixel
+    the band leaves out; band (uint8): nonzero at the pixels an edge may touch. ``bad`` pixels (the lens
+    model cannot undo them) are background and not in the band.
+    """
+    loops = np.split(np.rint(uv * (1 << SHIFT)).astype(np.int32), splits)
+    background, white, black = levels
+    out = np.full(size, background, np.uint8)
+    cv2.fillPoly(out, loops[:1], white, cv2.LINE_8, SHIFT)
+    cv2.fillPoly(out, loops[1:], black, cv2.LINE_8, SHIFT)  # even-odd: the black cells, merged
+    line = np.zeros(size, np.uint8)
+    cv2.polylines(line, loops, True, 255, 1, cv2.LINE_8, SHIFT)
+    band = cv2.dilate(line, _BAND_KERNEL)
+    if bad is not None:
+        out[bad] = background
+        band[bad] = 0
+    return out.astype(np.float32), band
+
+
+_BAND_KERNEL = np.ones((BAND_PX, BAND_PX), np.uint8)

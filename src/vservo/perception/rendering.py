@@ -10,11 +10,11 @@ levels; fresh per frame, or a window of a per-run ``noise.NoiseBank``) and round
 
 The pattern is sampled from a box-filtered texture whose texels project to between 0.7 and 1
 subpixel (1/``supersample`` px) where the target is nearest to the camera (textures are cached by
-resolution), so edges are anti-aliased and sit where the geometry puts them. Per frame: an 8-bit
-bilinear pass (the texture warped into a persistent canvas of the ideal image, then through the
-lens map) gives every pixel whose 3×3 neighbourhood is flat its exact level (the pattern's levels
-are whole grey levels); the pixels an edge crosses are then averaged over their area from s²
-samples of the float texture.
+resolution), so edges are anti-aliased and sit where the geometry puts them. Per frame, the
+pattern's outline (``outline.py``) is drawn through the pose and the lens: every pixel no edge can
+touch gets its level exactly (the pattern's levels are whole grey levels), and the pixels an edge
+may touch are averaged over their area from s² samples of the texture. (Where the lens model may
+fold, or the texture is capped coarser than a subpixel, a bilinear image's 3×3 flatness decides.)
 """
 
 from __future__ import annotations
@@ -29,8 +29,9 @@ import pinocchio as pin
 
 from ..problem import Problem
 from .lens import distort_normalised, distort_pixels
+from .lensmap import COARSE_STEP, NOWHERE, LensMaps, lens_maps
 from .noise import NoiseBank
-from .outline import SIDE_PIECES, pattern_outline
+from .outline import MAX_DRAWN_PX, SIDE_PIECES, draw_outline, pattern_outline
 from .patterns import PlanarTarget, draw_texture, planar_target
 
 BLACK_LEVEL = 30.0  # grey level of the pattern's black parts
@@ -39,17 +40,8 @@ BACKGROUND_LEVEL = 110.0  # everything that is not the target's plane
 MIN_DEPTH_M = 1e-3  # a pattern corner nearer than this (or behind) switches to the per-pixel ray test
 MAX_TEXELS = 8192  # cap on a texture's side
 MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
-UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge this well show background
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
-_NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
-# Pixels within BAND_PX // 2 of the pixels the pattern's drawn outline passes through (a disc) are averaged
-# over their area: a pixel's samples and their bilinear texels reach about 1.1 px from its centre.
-BAND_PX = 3
-_SHIFT = 4  # fractional bits of the outline's vertices when drawn
-_MAX_DRAWN_PX = 1.0e6  # outline vertices farther than this from the region are left to the image path
-OUTLINE_FOLD_FRACTION = 0.8  # the fast path maps outline vertices through the lens up to this fraction of its fold's r²
 _REMAP_COLS = 32000  # columns of a map cv2.remap takes at once (it needs fewer than 2^15)
-_COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
 
 
 def _axis_aligned(pts: np.ndarray) -> bool:
@@ -86,14 +78,6 @@ def _inverse3(H: np.ndarray) -> np.ndarray:
     return adj / np.abs(adj).max()
 
 
-def _radial_fold_r2(dist: np.ndarray) -> float:
-    """The smallest r² > 0 where the radial map r (1 + k1 r² + k2 r⁴ + k3 r⁶) stops increasing (inf: never)."""
-    k1, k2, k3 = float(dist[0]), float(dist[1]), float(dist[4])
-    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if (k1, k2, k3) != (0.0, 0.0, 0.0) else np.zeros(0)
-    real = [float(u.real) for u in np.atleast_1d(roots) if abs(u.imag) < 1e-12 and u.real > 0.0]
-    return min(real) if real else math.inf
-
-
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
     return oMc * pin.exp6(pin.Motion(np.asarray(twist, dtype=float) * tau))
 
@@ -126,19 +110,10 @@ class Renderer:
         self._lens_rows = np.array([[[1.0, 0.0, ou, ov, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, ou, ov, 0.0],
                                      [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]] for ou, ov in offsets])
         self._kernel = np.ones((3, 3), np.uint8)
-        self._band_kernel = np.ones((BAND_PX, BAND_PX), np.uint8)
-        self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
-        self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))  # into the canvas, fixed point
-        self._lens = np.zeros((0, 7), np.float32)  # per pixel (row-major): ideal x, y, derivatives, 1
+        self._maps: LensMaps | None = None  # the true lens's maps (shared by the renderers of this camera)
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
-        self._canvas_origin = (0, 0)
         self._last_view: tuple[np.ndarray, pin.SE3, np.ndarray] | None = None
         self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
-        self._coarse: np.ndarray | None = None
-        self._bad: np.ndarray | None = None  # (H, W) pixels whose undistortion does not converge, if any
-        self._r2_seen = -1.0  # largest normalised r² of an ideal point some pixel sees
-        self._r2_outline = -1.0  # ... of an outline vertex the fast path maps through the lens
-        self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
         s = np.linspace(-0.5, 0.5, 9)
         edge = np.concatenate([np.column_stack([s, np.full(9, -0.5)]), np.column_stack([np.full(9, 0.5), s]),
@@ -202,39 +177,14 @@ class Renderer:
 
     def undistorted_grid(self) -> np.ndarray:
         """(H, W, 2) float32: for every pixel of the true (distorted) image, the ideal pinhole pixel it sees."""
-        if self._undistorted is None:
-            vv, uu = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
-            uv = np.column_stack([uu.ravel(), vv.ravel()])
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-            ideal = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
-                                        criteria=crit).reshape(-1, 2)
-            back = self.camera.to_pixels(distort_normalised(self.camera.to_normalised(ideal), self.dist))
-            bad = ~(np.linalg.norm(back - uv, axis=1) <= UNDISTORT_TOLERANCE_PX)
-            ideal[bad] = _NOWHERE  # never inside a pattern: these pixels show background
-            grid = ideal.reshape(self.height, self.width, 2).astype(np.float32)
-            self._undistorted = grid
-            self._bad = bad.reshape(self.height, self.width) if bad.any() else None
-            valid = ideal[~bad]
-            self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
-            seen = self.camera.to_normalised(valid)
-            self._r2_seen = float(np.max(np.sum(seen * seen, axis=1))) if valid.size else -1.0
-            self._r2_outline = max(self._r2_seen, OUTLINE_FOLD_FRACTION * _radial_fold_r2(self.dist))
-            # The canvas holds the ideal image over every ideal pixel the camera sees (each frame draws
-            # the pattern's box into it); the lens map into it in fixed point, converted once.
-            lo, hi = self._ideal_range
-            ox, oy = math.floor(lo[0]) - 4, math.floor(lo[1]) - 4
-            cw, ch = max(1, math.ceil(hi[0]) + 6 - ox), max(1, math.ceil(hi[1]) + 6 - oy)
-            self._canvas = np.full((ch, cw), round(BACKGROUND_LEVEL), np.uint8)
-            self._canvas_origin = (ox, oy)
-            self._fixed = cv2.convertMaps(grid[..., 0] - np.float32(ox), grid[..., 1] - np.float32(oy), cv2.CV_16SC2)
-            # the map's Jacobian, for the subpixel samples of edge pixels
-            dx_dv, dx_du = np.gradient(grid[..., 0])
-            dy_dv, dy_du = np.gradient(grid[..., 1])
-            ones = np.ones_like(dx_du)
-            lens = np.stack([grid[..., 0], grid[..., 1], dx_du, dx_dv, dy_du, dy_dv, ones], axis=-1)
-            self._lens = np.ascontiguousarray(lens.reshape(-1, 7), dtype=np.float32)
-            self._coarse = self._undistorted[::_COARSE, ::_COARSE]
-        return self._undistorted
+        return self._lens_maps().grid
+
+    def _lens_maps(self) -> LensMaps:
+        if self._maps is None:
+            self._maps = lens_maps(self.camera, self.dist)
+            # each frame draws the pattern's box into the canvas of the ideal image (background elsewhere)
+            self._canvas = np.full(self._maps.canvas_shape, round(BACKGROUND_LEVEL), np.uint8)
+        return self._maps
 
     def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
         """Ideal pinhole pixels (n, 2) -> where the true lens puts them in the image."""
@@ -251,23 +201,22 @@ class Renderer:
         uv = self.camera.to_pixels(xy)
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         if self.distorted:
-            self.undistorted_grid()
-            assert self._coarse is not None
-            if float(np.max(np.sum(xy * xy, axis=1))) <= self._r2_seen:
+            maps = self._lens_maps()
+            if float(np.max(np.sum(xy * xy, axis=1))) <= maps.r2_seen:
                 # the outline lies where the lens is undone for some pixel: the lens puts it here (its
                 # sides bend by well under a pixel between the 9 samples a side; the pad covers that)
                 uv = self.camera.to_pixels(distort_normalised(xy, self.dist))
                 lo, hi = uv.min(axis=0), uv.max(axis=0)
             else:  # farther out the lens model may fold: the pixels whose ideal point is near the outline
-                c = self._coarse
-                g = _COARSE
+                c = maps.coarse
+                g = COARSE_STEP
                 inside = ((c[..., 0] >= lo[0] - g) & (c[..., 0] <= hi[0] + g)
                           & (c[..., 1] >= lo[1] - g) & (c[..., 1] <= hi[1] + g))
                 rows, cols = np.nonzero(inside)
                 if rows.size == 0:
                     return None
-                lo = np.array([cols.min() - 1, rows.min() - 1]) * _COARSE
-                hi = np.array([cols.max() + 1, rows.max() + 1]) * _COARSE
+                lo = np.array([cols.min() - 1, rows.min() - 1]) * COARSE_STEP
+                hi = np.array([cols.max() + 1, rows.max() + 1]) * COARSE_STEP
         pad = 2 + math.ceil(3.0 * self.settings.blur_px)
         x0, y0 = max(0, math.floor(lo[0]) - pad), max(0, math.floor(lo[1]) - pad)
         x1, y1 = min(self.width, math.ceil(hi[0]) + pad + 1), min(self.height, math.ceil(hi[1]) + pad + 1)
@@ -277,27 +226,19 @@ class Renderer:
 
     def _ideal_box(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """The box of the ideal (undistorted) image that the pattern covers and the camera's pixels see."""
-        self.undistorted_grid()
-        assert self._ideal_range is not None
+        seen_lo, seen_hi = self._lens_maps().ideal_range
         pc = self._view(oMc)[1]
         uv = self.camera.to_pixels(pc[:, :2] / pc[:, 2:3])
-        lo = np.maximum(self._ideal_range[0], uv.min(axis=0)) - 2.0
-        hi = np.minimum(self._ideal_range[1], uv.max(axis=0)) + 2.0
+        lo = np.maximum(seen_lo, uv.min(axis=0)) - 2.0
+        hi = np.minimum(seen_hi, uv.max(axis=0)) + 2.0
         if np.any(lo >= hi):
             return None
         return (math.floor(lo[0]), math.floor(lo[1]), math.ceil(hi[0]) + 1, math.ceil(hi[1]) + 1)
 
     def _draw(self, oMc: pin.SE3, roi: tuple[int, int, int, int]) -> np.ndarray:
-        """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels).
-
-        A pixel no edge of the pattern can touch has the pattern's exact level there (the pattern's
-        levels are whole grey levels). A pixel an edge may cross gets the average of s² samples of
-        the pattern over its area (s = ``supersample``; texels of at most 1/s px); with a lens, over
-        the area of the ideal pixel it sees (the lens map linearised over the pixel). Which pixels
-        are which comes from the pattern's outline drawn through the pose and the lens (fast), or,
-        where that is not safe (the lens model may fold there, or the texture is capped coarser than
-        a subpixel), from the flatness of each pixel's 3×3 neighbourhood in a bilinear image.
-        """
+        """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels): each pixel's exact
+        level, or, where an edge may touch it, the average of s² samples of the pattern over its area
+        (with a lens, over the area of the ideal pixel it sees: the lens map linearised over the pixel)."""
         cMp, pc = self._view(oMc)
         texture = self._texture(cMp)
         H = self.homography(oMc, texture.texel_to_plane)
@@ -314,7 +255,7 @@ class Renderer:
                              ) -> tuple[np.ndarray, np.ndarray] | None:
         """(levels, band) over ``roi`` from the pattern's loops drawn into the image, or None where that
         is not safe. Levels (float32): the exact level of every pixel away from the edges; band (uint8,
-        nonzero at the pixels an edge may touch): within ``BAND_PX // 2`` (Chebyshev) of a loop's pixels."""
+        nonzero at the pixels an edge may touch; ``outline.draw_outline``)."""
         if not texture.fine:
             return None
         x0, y0, x1, y1 = roi
@@ -323,28 +264,18 @@ class Renderer:
         if not np.all(hom[:, 2] > MIN_DEPTH_M):
             return None
         xy = hom[:, :2] / hom[:, 2:3]
-        if self.distorted:
-            self.undistorted_grid()
-            if float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._r2_outline:
+        maps = self._lens_maps() if self.distorted else None
+        if maps is not None:
+            if float(np.max(np.einsum("ij,ij->i", xy, xy))) > maps.r2_outline:
                 return None  # the lens model may fold there
             xy = distort_normalised(xy, self.dist)
         cam = self.camera
         uv = xy * np.array([cam.fx, cam.fy]) + np.array([cam.cx - x0, cam.cy - y0])
-        if not np.all(np.abs(uv) < _MAX_DRAWN_PX):
+        if not np.all(np.abs(uv) < MAX_DRAWN_PX):
             return None
-        loops = np.split(np.rint(uv * (1 << _SHIFT)).astype(np.int32), self._loop_splits)
-        size = (y1 - y0, x1 - x0)
-        levels = np.full(size, round(BACKGROUND_LEVEL), np.uint8)
-        cv2.fillPoly(levels, loops[:1], round(WHITE_LEVEL), cv2.LINE_8, _SHIFT)
-        cv2.fillPoly(levels, loops[1:], round(BLACK_LEVEL), cv2.LINE_8, _SHIFT)  # even-odd: the black cells
-        line = np.zeros(size, np.uint8)
-        cv2.polylines(line, loops, True, 255, 1, cv2.LINE_8, _SHIFT)
-        band = cv2.dilate(line, self._band_kernel)
-        if self._bad is not None:  # pixels the lens model cannot undo show background, as in the image path
-            bad = self._bad[y0:y1, x0:x1]
-            levels[bad] = round(BACKGROUND_LEVEL)
-            band[bad] = 0
-        return levels.astype(np.float32), band
+        bad = maps.bad[y0:y1, x0:x1] if maps is not None and maps.bad is not None else None
+        return draw_outline(uv, self._loop_splits, (y1 - y0, x1 - x0),
+                            (round(BACKGROUND_LEVEL), round(WHITE_LEVEL), round(BLACK_LEVEL)), bad)
 
     def _classify_by_image(self, oMc: pin.SE3, H: np.ndarray, texture: _Texture, roi: tuple[int, int, int, int]
                            ) -> tuple[np.ndarray, np.ndarray]:
@@ -361,7 +292,8 @@ class Renderer:
             box = self._ideal_box(oMc)
             if box is None:
                 return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32), np.zeros((size[1], size[0]), np.uint8)
-            ox, oy = self._canvas_origin
+            maps = self._lens_maps()
+            ox, oy = maps.canvas_origin
             ch, cw = self._canvas.shape
             X0, Y0 = max(box[0] - ox, 0), max(box[1] - oy, 0)  # the box in the canvas
             X1, Y1 = min(box[2] - ox, cw), min(box[3] - oy, ch)
@@ -371,7 +303,7 @@ class Renderer:
             shift = np.array([[1.0, 0.0, -X0 - ox], [0.0, 1.0, -Y0 - oy], [0.0, 0.0, 1.0]])
             cv2.warpPerspective(texture.grey_u8, shift @ H, (X1 - X0, Y1 - Y0), dst=view, flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
-            fixed, frac = self._fixed
+            fixed, frac = maps.fixed
             # the canvas's edge is background (its margin is never drawn): replicating it is the background,
             # and cv2.remap is faster so than with a constant border
             coarse_u8 = cv2.remap(self._canvas, fixed[y0:y1, x0:x1], frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
@@ -389,7 +321,7 @@ class Renderer:
         xs, ys = found[:, 0] + roi[0], found[:, 1] + roi[1]
         Hinv = _inverse3(H)  # (a projective map: any scale; one with entries up to 1 suits float32)
         if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
-            rows = self._lens.take(ys * self.width + xs, axis=0)
+            rows = self._lens_maps().rows.take(ys * self.width + xs, axis=0)
             maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
         else:
             rows = np.column_stack([xs, ys, np.ones(len(xs))]).astype(np.float32)
@@ -420,7 +352,7 @@ class Renderer:
         Hinv = np.linalg.inv(H)
         maps = cv2.perspectiveTransform(np.ascontiguousarray(ideal), Hinv)
         w = Hinv[2, 0] * ideal[..., 0] + Hinv[2, 1] * ideal[..., 1] + Hinv[2, 2]
-        maps[w <= 0] = _NOWHERE
+        maps[w <= 0] = NOWHERE
         fine = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=(BACKGROUND_LEVEL,) * 4)
         return np.asarray(cv2.resize(fine, size, interpolation=cv2.INTER_AREA))
