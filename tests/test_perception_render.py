@@ -246,7 +246,7 @@ def test_outline_and_image_classification_draw_the_same_image(pattern, points, d
             continue
         texture = r._texture(cMp)
         H = r.homography(oMc, texture.texel_to_plane)
-        by_outline = r._classify_by_outline(cMp, texture, roi)
+        by_outline = r._classify_by_outline(oMc, roi)
         if by_outline is None:
             continue
         outline_used += 1

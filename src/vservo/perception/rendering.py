@@ -113,6 +113,7 @@ class Renderer:
         self._maps: LensMaps | None = None  # the true lens's maps (shared by the renderers of this camera)
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
         self._last_view: tuple[np.ndarray, pin.SE3, np.ndarray] | None = None
+        self._last_outline: tuple[np.ndarray, tuple[_Texture, np.ndarray] | None] | None = None
         self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
         w, h = self.target.extent_m
         s = np.linspace(-0.5, 0.5, 9)
@@ -192,6 +193,10 @@ class Renderer:
 
     def _region(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
+        drawn = self._outline_pixels(oMc)
+        if drawn is not None:  # the box of the texture's rectangle, as the outline path draws it
+            rect = drawn[1][:self._loop_splits[0]]
+            return self._padded_box(rect.min(axis=0), rect.max(axis=0))
         pc = self._view(oMc)[1]
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
             if np.all(pc[:, 2] <= MIN_DEPTH_M):
@@ -217,6 +222,10 @@ class Renderer:
                     return None
                 lo = np.array([cols.min() - 1, rows.min() - 1]) * COARSE_STEP
                 hi = np.array([cols.max() + 1, rows.max() + 1]) * COARSE_STEP
+        return self._padded_box(lo, hi)
+
+    def _padded_box(self, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int, int, int] | None:
+        """The image's box around pixels lo..hi, padded for the blur and the edges' anti-aliasing."""
         pad = 2 + math.ceil(3.0 * self.settings.blur_px)
         x0, y0 = max(0, math.floor(lo[0]) - pad), max(0, math.floor(lo[1]) - pad)
         x1, y1 = min(self.width, math.ceil(hi[0]) + pad + 1), min(self.height, math.ceil(hi[1]) + pad + 1)
@@ -244,35 +253,57 @@ class Renderer:
         H = self.homography(oMc, texture.texel_to_plane)
         if np.any(pc[::9, 2] <= MIN_DEPTH_M):
             return self._draw_through(H, texture.grey, roi)
-        classified = self._classify_by_outline(cMp, texture, roi)
+        classified = self._classify_by_outline(oMc, roi)
         if classified is None:
             classified = self._classify_by_image(oMc, H, texture, roi)
         sharp, band = classified
         self._sample_area(sharp, band, roi, H, texture.grey)
         return sharp
 
-    def _classify_by_outline(self, cMp: pin.SE3, texture: _Texture, roi: tuple[int, int, int, int]
-                             ) -> tuple[np.ndarray, np.ndarray] | None:
-        """(levels, band) over ``roi`` from the pattern's loops drawn into the image, or None where that
-        is not safe. Levels (float32): the exact level of every pixel away from the edges; band (uint8,
-        nonzero at the pixels an edge may touch; ``outline.draw_outline``)."""
+    def _outline_pixels(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
+        """The texture for the view at ``oMc`` and its outline's vertices in image pixels (P, 2), or None
+        where drawing the outline is not safe: part of the plane at or behind the camera, a texture
+        capped coarser than a subpixel, or a vertex where the lens model may fold. Remembered for the
+        last pose."""
+        key = oMc.homogeneous
+        if self._last_outline is not None and np.array_equal(self._last_outline[0], key):
+            return self._last_outline[1]
+        self._last_outline = (key.copy(), self._project_outline(oMc))
+        return self._last_outline[1]
+
+    def _project_outline(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
+        cMp, pc = self._view(oMc)
+        if np.any(pc[::9, 2] <= MIN_DEPTH_M):
+            return None
+        texture = self._texture(cMp)
         if not texture.fine:
             return None
-        x0, y0, x1, y1 = roi
         M = np.column_stack([cMp.rotation[:, 0], cMp.rotation[:, 1], cMp.translation]) @ self._to_plane
         hom = texture.outline @ M[:, :2].T + M[:, 2]
         if not np.all(hom[:, 2] > MIN_DEPTH_M):
             return None
         xy = hom[:, :2] / hom[:, 2:3]
-        maps = self._lens_maps() if self.distorted else None
-        if maps is not None:
-            if float(np.max(np.einsum("ij,ij->i", xy, xy))) > maps.r2_outline:
+        if self.distorted:
+            if float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
                 return None  # the lens model may fold there
             xy = distort_normalised(xy, self.dist)
         cam = self.camera
-        uv = xy * np.array([cam.fx, cam.fy]) + np.array([cam.cx - x0, cam.cy - y0])
+        uv = xy * np.array([cam.fx, cam.fy]) + np.array([cam.cx, cam.cy])
         if not np.all(np.abs(uv) < MAX_DRAWN_PX):
             return None
+        return texture, uv
+
+    def _classify_by_outline(self, oMc: pin.SE3, roi: tuple[int, int, int, int]
+                             ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(levels, band) over ``roi`` from the pattern's loops drawn into the image, or None where that
+        is not safe. Levels (float32): the exact level of every pixel away from the edges; band (uint8,
+        nonzero at the pixels an edge may touch; ``outline.draw_outline``)."""
+        drawn = self._outline_pixels(oMc)
+        if drawn is None:
+            return None
+        x0, y0, x1, y1 = roi
+        uv = drawn[1] - np.array([x0, y0], dtype=float)
+        maps = self._lens_maps() if self.distorted else None
         bad = maps.bad[y0:y1, x0:x1] if maps is not None and maps.bad is not None else None
         return draw_outline(uv, self._loop_splits, (y1 - y0, x1 - x0),
                             (round(BACKGROUND_LEVEL), round(WHITE_LEVEL), round(BLACK_LEVEL)), bad)
