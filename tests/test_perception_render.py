@@ -241,10 +241,10 @@ def test_outline_and_image_classification_draw_the_same_image(pattern, points, d
         twist[2] = rng.uniform(-0.3, 0.6)
         oMc = problem.start_pose * pin.exp6(pin.Motion(twist))
         roi = r._region(oMc)
-        cMp, pc = r._view(oMc)
-        if roi is None or np.any(pc[:, 2] <= 1e-3):
+        view = r._view(oMc)
+        if roi is None or view.z_near <= 1e-3:
             continue
-        texture = r._texture(cMp)
+        texture = view.texture
         H = r.homography(oMc, texture.texel_to_plane)
         by_outline = r._classify_by_outline(oMc, roi)
         if by_outline is None:

@@ -66,8 +66,21 @@ class _Texture:
     grey_u8: np.ndarray
     texel_to_plane: np.ndarray
     ppm: float
-    outline: np.ndarray  # (P, 2) the texture's rectangle, then the black loops, on the drawn target's plane
+    outline: np.ndarray  # (P, 3) the texture's rectangle, then the black loops: (x, y, 1) on the target's plane
+    corners: np.ndarray  # (4, 3) the rectangle's corners, (x, y, 1)
     fine: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class _View:
+    """The target seen from one camera pose."""
+
+    key: np.ndarray  # the pose's homogeneous matrix
+    cMp: pin.SE3
+    pc: np.ndarray  # (36, 3) samples of the pattern's outline in the camera frame
+    z_near: float  # their smallest depth
+    plane_to_camera: np.ndarray  # 3×3 [r1 r2 t]: plane (x, y, 1) -> camera coordinates
+    texture: _Texture
 
 
 def _inverse3(H: np.ndarray) -> np.ndarray:
@@ -112,7 +125,9 @@ class Renderer:
         self._kernel = np.ones((3, 3), np.uint8)
         self._maps: LensMaps | None = None  # the true lens's maps (shared by the renderers of this camera)
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
-        self._last_view: tuple[np.ndarray, pin.SE3, np.ndarray] | None = None
+        self._last_view: _View | None = None
+        self._focal = np.array([self.camera.fx, self.camera.fy])
+        self._centre = np.array([self.camera.cx, self.camera.cy])
         self._last_outline: tuple[np.ndarray, tuple[_Texture, np.ndarray] | None] | None = None
         self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
         w, h = self.target.extent_m
@@ -139,41 +154,41 @@ class Renderer:
         self._loop_splits = np.cumsum(sizes)[:-1]
 
     # --- geometry ---------------------------------------------------------------------------------
-    def _cMp(self, oMc: pin.SE3) -> pin.SE3:
-        return self._view(oMc)[0]
+    def _view(self, oMc: pin.SE3) -> _View:
+        """What one pose asks for several times a frame (remembered for the last pose)."""
+        view = self._last_view
+        if view is not None and np.array_equal(view.key, oMc.homogeneous):
+            return view
+        cMp = oMc.actInv(self.target.oMp)
+        plane_to_camera = cMp.homogeneous[:3, [0, 1, 3]]  # (x, y, 1) on the plane -> camera coordinates
+        pc = self._outline_p @ plane_to_camera[:, :2].T + plane_to_camera[:, 2]
+        z_near = float(pc[:, 2].min())
+        view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera, self._texture(z_near))
+        self._last_view = view
+        return view
 
-    def _view(self, oMc: pin.SE3) -> tuple[pin.SE3, np.ndarray]:
-        """The plane's pose in the camera at ``oMc`` and the pattern's outline samples there (36, 3).
-
-        Remembered for the last pose (one frame asks for them several times)."""
-        key = oMc.homogeneous
-        if self._last_view is None or not np.array_equal(self._last_view[0], key):
-            cMp = oMc.actInv(self.target.oMp)
-            self._last_view = (key.copy(), cMp, self._outline_p @ cMp.rotation[:, :2].T + cMp.translation)
-        return self._last_view[1], self._last_view[2]
-
-    def _texture(self, cMp: pin.SE3) -> _Texture:
-        """The cached texture fine enough for this view (one texel per subpixel where the target is
-        nearest, unless ``MAX_TEXELS`` caps it)."""
-        z = (self._outline_p[::9] @ cMp.rotation[:, :2].T + cMp.translation)[:, 2]
-        z_near = max(float(np.min(z)), MIN_DEPTH_M)
-        needed = self.supersample * max(self.camera.fx, self.camera.fy) / z_near  # one texel per subpixel
+    def _texture(self, z_near: float) -> _Texture:
+        """The cached texture fine enough for a view whose nearest outline point is at depth ``z_near``
+        (one texel per subpixel there, unless ``MAX_TEXELS`` caps it)."""
+        needed = self.supersample * max(self.camera.fx, self.camera.fy) / max(z_near, MIN_DEPTH_M)
         level = math.ceil(2.0 * math.log2(needed / self._base_ppm) - 1e-9)
         level = min(level, math.floor(2.0 * math.log2(MAX_TEXELS / max(self.target.extent_m) / self._base_ppm)))
         if level not in self._textures:
             ppm = self._base_ppm * 2.0 ** (level / 2.0)
             tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self._drawn, ppm)
+            rectangle = self._outline.rectangle(self._drawn.size_m(ppm))
+            outline = _apply(self._to_plane, np.vstack([rectangle, *self._outline.black]))
+            corners = outline[:len(rectangle):len(rectangle) // 4]
             self._textures[level] = _Texture(tex.astype(np.float32), np.clip(np.rint(tex), 0, 255).astype(np.uint8),
                                              self._to_plane @ self._drawn.texel_to_plane(ppm), ppm,
-                                             np.vstack([self._outline.rectangle(self._drawn.size_m(ppm)),
-                                                        *self._outline.black]))
+                                             np.column_stack([outline, np.ones(len(outline))]),
+                                             np.column_stack([corners, np.ones(4)]))
         texture = self._textures[level]
         return texture if texture.ppm >= needed * (1.0 - 1e-9) else dataclasses.replace(texture, fine=False)
 
     def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
         """3×3 map from plane (x, y) in m (or texels, given their map to the plane) to ideal pixels at ``oMc``."""
-        cMp = self._cMp(oMc)
-        Hp = self.K @ np.column_stack([cMp.rotation[:, 0], cMp.rotation[:, 1], cMp.translation])
+        Hp = self.K @ self._view(oMc).plane_to_camera
         return Hp if texel_to_plane is None else Hp @ texel_to_plane
 
     def undistorted_grid(self) -> np.ndarray:
@@ -197,7 +212,7 @@ class Renderer:
         if drawn is not None:  # the box of the texture's rectangle, as the outline path draws it
             rect = drawn[1][:self._loop_splits[0]]
             return self._padded_box(rect.min(axis=0), rect.max(axis=0))
-        pc = self._view(oMc)[1]
+        pc = self._view(oMc).pc
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
             if np.all(pc[:, 2] <= MIN_DEPTH_M):
                 return None
@@ -236,7 +251,7 @@ class Renderer:
     def _ideal_box(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """The box of the ideal (undistorted) image that the pattern covers and the camera's pixels see."""
         seen_lo, seen_hi = self._lens_maps().ideal_range
-        pc = self._view(oMc)[1]
+        pc = self._view(oMc).pc
         uv = self.camera.to_pixels(pc[:, :2] / pc[:, 2:3])
         lo = np.maximum(seen_lo, uv.min(axis=0)) - 2.0
         hi = np.minimum(seen_hi, uv.max(axis=0)) + 2.0
@@ -248,10 +263,10 @@ class Renderer:
         """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels): each pixel's exact
         level, or, where an edge may touch it, the average of s² samples of the pattern over its area
         (with a lens, over the area of the ideal pixel it sees: the lens map linearised over the pixel)."""
-        cMp, pc = self._view(oMc)
-        texture = self._texture(cMp)
+        view = self._view(oMc)
+        texture = view.texture
         H = self.homography(oMc, texture.texel_to_plane)
-        if np.any(pc[::9, 2] <= MIN_DEPTH_M):
+        if view.z_near <= MIN_DEPTH_M:
             return self._draw_through(H, texture.grey, roi)
         classified = self._classify_by_outline(oMc, roi)
         if classified is None:
@@ -272,24 +287,24 @@ class Renderer:
         return self._last_outline[1]
 
     def _project_outline(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
-        cMp, pc = self._view(oMc)
-        if np.any(pc[::9, 2] <= MIN_DEPTH_M):
+        view = self._view(oMc)
+        texture = view.texture
+        if view.z_near <= MIN_DEPTH_M or not texture.fine:
             return None
-        texture = self._texture(cMp)
-        if not texture.fine:
+        # The other vertices lie inside the texture's rectangle: in front of the camera if its corners
+        # are, and (r² being convex over the rectangle's convex image) nearer the axis than one of them.
+        corners = texture.corners @ view.plane_to_camera.T
+        if float(corners[:, 2].min()) <= MIN_DEPTH_M:
             return None
-        M = np.column_stack([cMp.rotation[:, 0], cMp.rotation[:, 1], cMp.translation]) @ self._to_plane
-        hom = texture.outline @ M[:, :2].T + M[:, 2]
-        if not np.all(hom[:, 2] > MIN_DEPTH_M):
-            return None
+        xy = corners[:, :2] / corners[:, 2:3]
+        if self.distorted and float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
+            return None  # the lens model may fold there
+        hom = texture.outline @ view.plane_to_camera.T  # camera coordinates of the vertices
         xy = hom[:, :2] / hom[:, 2:3]
         if self.distorted:
-            if float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
-                return None  # the lens model may fold there
             xy = distort_normalised(xy, self.dist)
-        cam = self.camera
-        uv = xy * np.array([cam.fx, cam.fy]) + np.array([cam.cx, cam.cy])
-        if not np.all(np.abs(uv) < MAX_DRAWN_PX):
+        uv = xy * self._focal + self._centre
+        if not float(np.abs(uv).max()) < MAX_DRAWN_PX:  # (also NaN)
             return None
         return texture, uv
 
