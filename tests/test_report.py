@@ -156,6 +156,27 @@ def test_second_compare_runs_nothing_and_rerun_runs_all(small_report, tmp_path, 
     assert "6 runs (6 run now, 0 reused)" in capsys.readouterr().err
 
 
+def test_compare_removes_the_run_files_of_older_code(small_report, tmp_path, capsys):
+    """Runs of older code are never reused (their key carries the code): their trajectory and replay
+    files go, and so do files of no stored run; the current runs' files stay untouched."""
+    out = tmp_path / "stale"
+    shutil.copytree(small_report["out"], out)
+    with sqlite3.connect(out / "results.sqlite") as conn:
+        cols = [r[1] for r in conn.execute("PRAGMA table_info(runs)")]
+        row = list(conn.execute("SELECT * FROM runs LIMIT 1").fetchone())
+        row[cols.index("run_key")], row[cols.index("code")] = "0ld0ld0ld0ld0ld0ld0ld0ld", "000000000000"
+        conn.execute(f"INSERT INTO runs VALUES ({', '.join('?' * len(row))})", row)
+    for name in ("0ld0ld0ld0ld0ld0ld0ld0ld.npz", "0ld0ld0ld0ld0ld0ld0ld0ld.html", "nobody.npz"):
+        (out / "runs" / name).write_bytes(b"x")
+    current = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir() if p.stem[:3] not in ("0ld", "nob")}
+    args = ["compare", *map(str, SMALL), "--controllers", ",".join(CONTROLLERS), "--param", "ibvs.gain=2.0",
+            "--t-max", "3", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "6 runs (0 run now, 6 reused)" in err and "removed 3 file(s)" in err
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()} == current
+
+
 def _timings(out: Path) -> dict:
     with sqlite3.connect(out / "results.sqlite") as conn:
         return {r[0]: r[1:] for r in conn.execute("SELECT run_key, median_us, measured_at FROM step_timings")}

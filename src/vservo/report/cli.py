@@ -53,6 +53,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
           + (f"; {raised} run(s) raised (status 'error')" if raised else "")
           + (f"; {lost} run(s) lost by the harness (status 'failed': run the same command again to retry them)"
              if lost else ""), file=sys.stderr)
+    if result.pruned:
+        print(f"removed {result.pruned} file(s) of runs of older code from {out / 'runs'}", file=sys.stderr)
     if result.held_elsewhere:
         print(f"note: {result.held_elsewhere} run(s) were being run by another process on {out}: the report lacks "
               "them; run the same command again once it has finished", file=sys.stderr)

@@ -26,6 +26,7 @@ import pandas as pd
 
 from ..controllers import available_controllers
 from ..errors import ParameterError, ProblemError
+from ..fingerprint import code_fingerprint
 from ..problem import Problem, find_problems
 from ..sweep import run as run_sweep
 from ..sweep.executors import trajectory_path
@@ -49,6 +50,7 @@ class CompareResult:
     frame: pd.DataFrame = field(default_factory=pd.DataFrame, repr=False)  # the typed results table
     held_elsewhere: int = 0  # runs another process was running on the same results file (not in records)
     timing: dict[str, Any] = field(default_factory=dict)  # the step-time pass (see report.timing)
+    pruned: int = 0  # files removed from OUT/runs/: runs of older code, or of no stored run
 
 
 # --- building the grid ---------------------------------------------------------------------------
@@ -150,8 +152,28 @@ def run_grid(spec: SweepSpec, out: str | Path, *, rerun: bool = False, jobs: int
     records = frame_records(df)
     done, present = set(ran), set(df["run_key"])
     kept = [r for r in runs if r.key in present]
+    pruned = prune_stale_runs(out)
     return CompareResult(kept, records, [k for k in keys if k in done], [k for k in keys if k in present - done],
-                         time.perf_counter() - t0, frame=df, held_elsewhere=len(runs) - len(kept))
+                         time.perf_counter() - t0, frame=df, held_elsewhere=len(runs) - len(kept), pruned=pruned)
+
+
+def prune_stale_runs(out: str | Path) -> int:
+    """Delete the trajectory and replay files under ``OUT/runs/`` that no row of the current code holds:
+    runs of older code (their rows are never reused: the run key carries the code) and files of no
+    stored run. Returns how many files went. Runs of the current code stay, whichever report shows them."""
+    runs_dir = Path(out) / RUNS_DIR
+    path = results_path(out)
+    if not path.is_file() or not runs_dir.is_dir():
+        return 0
+    with ResultsStore(path) as store:
+        df = store.dataframe()
+    current = set(df.loc[df["code"] == code_fingerprint(), "run_key"])
+    removed = 0
+    for f in runs_dir.iterdir():
+        if f.is_file() and f.suffix in (".npz", ".html") and f.stem not in current:
+            f.unlink()
+            removed += 1
+    return removed
 
 
 def _without_trajectory(out: Path, keys: list[str]) -> set[str]:
