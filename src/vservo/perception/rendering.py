@@ -10,11 +10,11 @@ levels; fresh per frame, or a window of a per-run ``noise.NoiseBank``) and round
 
 The pattern is sampled from a box-filtered texture whose texels project to between 0.7 and 1
 subpixel (1/``supersample`` px) where the target is nearest to the camera (textures are cached by
-resolution), so edges are anti-aliased and sit where the geometry puts them. Per frame: an 8-bit
-bilinear pass (the texture warped into a persistent canvas of the ideal image, then through the
-lens map) gives every pixel whose 3×3 neighbourhood is flat its exact level (the pattern's levels
-are whole grey levels); the pixels an edge crosses are then averaged over their area from s²
-samples of the float texture.
+resolution), so edges are anti-aliased and sit where the geometry puts them. Per frame, the
+pattern's outline (``outline.py``) is drawn through the pose and the lens: every pixel no edge can
+touch gets its level exactly (the pattern's levels are whole grey levels), and the pixels an edge
+may touch are averaged over their area from s² samples of the texture. (Where the lens model may
+fold, or the texture is capped coarser than a subpixel, a bilinear image's 3×3 flatness decides.)
 """
 
 from __future__ import annotations
@@ -29,7 +29,9 @@ import pinocchio as pin
 
 from ..problem import Problem
 from .lens import distort_normalised, distort_pixels
+from .lensmap import COARSE_STEP, NOWHERE, LensMaps, lens_maps
 from .noise import NoiseBank
+from .outline import MAX_DRAWN_PX, SIDE_PIECES, draw_outline, pattern_outline
 from .patterns import PlanarTarget, draw_texture, planar_target
 
 BLACK_LEVEL = 30.0  # grey level of the pattern's black parts
@@ -38,11 +40,8 @@ BACKGROUND_LEVEL = 110.0  # everything that is not the target's plane
 MIN_DEPTH_M = 1e-3  # a pattern corner nearer than this (or behind) switches to the per-pixel ray test
 MAX_TEXELS = 8192  # cap on a texture's side
 MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
-UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge this well show background
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
-_NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
 _REMAP_COLS = 32000  # columns of a map cv2.remap takes at once (it needs fewer than 2^15)
-_COARSE = 8  # step of the coarse grid used to find the region a distorted target covers
 
 
 def _axis_aligned(pts: np.ndarray) -> bool:
@@ -56,6 +55,40 @@ def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """A 3×3 projective map applied to (n, 2) points."""
     p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
     return p[:, :2] / p[:, 2:3]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Texture:
+    """One resolution of the pattern: grey levels (float32 and rounded to 8 bits), its texel -> plane map,
+    its texels per metre, the outline's vertices and whether it is fine enough for the view."""
+
+    grey: np.ndarray
+    grey_u8: np.ndarray
+    texel_to_plane: np.ndarray
+    ppm: float
+    outline: np.ndarray  # (P, 3) the texture's rectangle, then the black loops: (x, y, 1) on the target's plane
+    corners: np.ndarray  # (4, 3) the rectangle's corners, (x, y, 1)
+    fine: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class _View:
+    """The target seen from one camera pose."""
+
+    key: np.ndarray  # the pose's homogeneous matrix
+    cMp: pin.SE3
+    pc: np.ndarray  # (36, 3) samples of the pattern's outline in the camera frame
+    z_near: float  # their smallest depth
+    plane_to_camera: np.ndarray  # 3×3 [r1 r2 t]: plane (x, y, 1) -> camera coordinates
+    texture: _Texture
+
+
+def _inverse3(H: np.ndarray) -> np.ndarray:
+    """The inverse of a 3×3 projective map up to scale (its adjugate), scaled to a largest entry of 1."""
+    (a, b, c), (d, e, f), (g, h, i) = H.tolist()
+    adj = np.array([[e * i - f * h, c * h - b * i, b * f - c * e], [f * g - d * i, a * i - c * g, c * d - a * f],
+                    [d * h - e * g, b * g - a * h, a * e - b * d]])
+    return adj / np.abs(adj).max()
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -79,7 +112,7 @@ class Renderer:
         self.distorted = bool(np.any(self.dist != 0.0))
         self.width, self.height = int(self.camera.width), int(self.camera.height)
         self._base_ppm = 1024.0 / max(self.target.extent_m)
-        self._textures: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._textures: dict[int, _Texture] = {}
         self._background = np.full((self.height, self.width), BACKGROUND_LEVEL, np.float32)
         self._noise = np.empty((self.height, self.width), np.float32)
         off = (np.arange(self.supersample, dtype=np.float64) + 0.5) / self.supersample - 0.5
@@ -90,16 +123,13 @@ class Renderer:
         self._lens_rows = np.array([[[1.0, 0.0, ou, ov, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, ou, ov, 0.0],
                                      [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]] for ou, ov in offsets])
         self._kernel = np.ones((3, 3), np.uint8)
-        self._undistorted: np.ndarray | None = None  # (H, W, 2) ideal pixel of each image pixel
-        self._fixed: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))  # into the canvas, fixed point
-        self._lens = np.zeros((0, 7), np.float32)  # per pixel (row-major): ideal x, y, derivatives, 1
+        self._maps: LensMaps | None = None  # the true lens's maps (shared by the renderers of this camera)
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
-        self._canvas_origin = (0, 0)
-        self._last_view: tuple[np.ndarray, pin.SE3, np.ndarray] | None = None
+        self._last_view: _View | None = None
+        self._focal = np.array([self.camera.fx, self.camera.fy])
+        self._centre = np.array([self.camera.cx, self.camera.cy])
+        self._last_outline: tuple[np.ndarray, tuple[_Texture, np.ndarray] | None] | None = None
         self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
-        self._coarse: np.ndarray | None = None
-        self._r2_seen = -1.0  # largest normalised r² of an ideal point some pixel sees
-        self._ideal_range: tuple[np.ndarray, np.ndarray] | None = None
         w, h = self.target.extent_m
         s = np.linspace(-0.5, 0.5, 9)
         edge = np.concatenate([np.column_stack([s, np.full(9, -0.5)]), np.column_stack([np.full(9, 0.5), s]),
@@ -109,7 +139,7 @@ class Renderer:
         # draw the exact square marker and map it onto the plane by the homography that puts its
         # corners on the points, instead of resampling a warped marker into the texture.
         self._drawn: PlanarTarget = self.target
-        self._to_plane: np.ndarray = np.eye(3)
+        self._to_plane: np.ndarray = np.eye(3)  # drawn target's plane -> the target's plane (homogeneous)
         pts = self.target.points_p
         if self.target.kind == "aruco" and not _axis_aligned(pts):
             side = float(np.mean(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)))
@@ -119,75 +149,58 @@ class Renderer:
             self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
             self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
             self._outline_p = _apply(self._to_plane, edge * np.array(extent))
+        self._outline = pattern_outline(self._drawn)
+        sizes = [4 * 4 * SIDE_PIECES] + [len(loop) for loop in self._outline.black]  # the rectangle first
+        self._loop_splits = np.cumsum(sizes)[:-1]
 
     # --- geometry ---------------------------------------------------------------------------------
-    def _cMp(self, oMc: pin.SE3) -> pin.SE3:
-        return self._view(oMc)[0]
+    def _view(self, oMc: pin.SE3) -> _View:
+        """What one pose asks for several times a frame (remembered for the last pose)."""
+        view = self._last_view
+        if view is not None and np.array_equal(view.key, oMc.homogeneous):
+            return view
+        cMp = oMc.actInv(self.target.oMp)
+        plane_to_camera = cMp.homogeneous[:3, [0, 1, 3]]  # (x, y, 1) on the plane -> camera coordinates
+        pc = self._outline_p @ plane_to_camera[:, :2].T + plane_to_camera[:, 2]
+        z_near = float(pc[:, 2].min())
+        view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera, self._texture(z_near))
+        self._last_view = view
+        return view
 
-    def _view(self, oMc: pin.SE3) -> tuple[pin.SE3, np.ndarray]:
-        """The plane's pose in the camera at ``oMc`` and the pattern's outline samples there (36, 3).
-
-        Remembered for the last pose (one frame asks for them several times)."""
-        key = oMc.homogeneous
-        if self._last_view is None or not np.array_equal(self._last_view[0], key):
-            cMp = oMc.actInv(self.target.oMp)
-            self._last_view = (key.copy(), cMp, self._outline_p @ cMp.rotation[:, :2].T + cMp.translation)
-        return self._last_view[1], self._last_view[2]
-
-    def _texture(self, cMp: pin.SE3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The cached texture fine enough for this view (float32 grey levels, and rounded to 8 bits) and its
-        texel -> plane map."""
-        z = (self._outline_p[::9] @ cMp.rotation[:, :2].T + cMp.translation)[:, 2]
-        z_near = max(float(np.min(z)), MIN_DEPTH_M)
-        needed = self.supersample * max(self.camera.fx, self.camera.fy) / z_near  # one texel per subpixel
+    def _texture(self, z_near: float) -> _Texture:
+        """The cached texture fine enough for a view whose nearest outline point is at depth ``z_near``
+        (one texel per subpixel there, unless ``MAX_TEXELS`` caps it)."""
+        needed = self.supersample * max(self.camera.fx, self.camera.fy) / max(z_near, MIN_DEPTH_M)
         level = math.ceil(2.0 * math.log2(needed / self._base_ppm) - 1e-9)
         level = min(level, math.floor(2.0 * math.log2(MAX_TEXELS / max(self.target.extent_m) / self._base_ppm)))
         if level not in self._textures:
             ppm = self._base_ppm * 2.0 ** (level / 2.0)
             tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self._drawn, ppm)
-            self._textures[level] = (tex.astype(np.float32), np.clip(np.rint(tex), 0, 255).astype(np.uint8),
-                                     self._to_plane @ self._drawn.texel_to_plane(ppm))
-        return self._textures[level]
+            rectangle = self._outline.rectangle(self._drawn.size_m(ppm))
+            outline = _apply(self._to_plane, np.vstack([rectangle, *self._outline.black]))
+            corners = outline[:len(rectangle):len(rectangle) // 4]
+            self._textures[level] = _Texture(tex.astype(np.float32), np.clip(np.rint(tex), 0, 255).astype(np.uint8),
+                                             self._to_plane @ self._drawn.texel_to_plane(ppm), ppm,
+                                             np.column_stack([outline, np.ones(len(outline))]),
+                                             np.column_stack([corners, np.ones(4)]))
+        texture = self._textures[level]
+        return texture if texture.ppm >= needed * (1.0 - 1e-9) else dataclasses.replace(texture, fine=False)
 
     def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
         """3×3 map from plane (x, y) in m (or texels, given their map to the plane) to ideal pixels at ``oMc``."""
-        cMp = self._cMp(oMc)
-        Hp = self.K @ np.column_stack([cMp.rotation[:, 0], cMp.rotation[:, 1], cMp.translation])
+        Hp = self.K @ self._view(oMc).plane_to_camera
         return Hp if texel_to_plane is None else Hp @ texel_to_plane
 
     def undistorted_grid(self) -> np.ndarray:
         """(H, W, 2) float32: for every pixel of the true (distorted) image, the ideal pinhole pixel it sees."""
-        if self._undistorted is None:
-            vv, uu = np.mgrid[0:self.height, 0:self.width].astype(np.float64)
-            uv = np.column_stack([uu.ravel(), vv.ravel()])
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-            ideal = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
-                                        criteria=crit).reshape(-1, 2)
-            back = self.camera.to_pixels(distort_normalised(self.camera.to_normalised(ideal), self.dist))
-            bad = ~(np.linalg.norm(back - uv, axis=1) <= UNDISTORT_TOLERANCE_PX)
-            ideal[bad] = _NOWHERE  # never inside a pattern: these pixels show background
-            grid = ideal.reshape(self.height, self.width, 2).astype(np.float32)
-            self._undistorted = grid
-            valid = ideal[~bad]
-            self._ideal_range = (valid.min(axis=0), valid.max(axis=0)) if valid.size else (np.zeros(2), -np.ones(2))
-            seen = self.camera.to_normalised(valid)
-            self._r2_seen = float(np.max(np.sum(seen * seen, axis=1))) if valid.size else -1.0
-            # The canvas holds the ideal image over every ideal pixel the camera sees (each frame draws
-            # the pattern's box into it); the lens map into it in fixed point, converted once.
-            lo, hi = self._ideal_range
-            ox, oy = math.floor(lo[0]) - 4, math.floor(lo[1]) - 4
-            cw, ch = max(1, math.ceil(hi[0]) + 6 - ox), max(1, math.ceil(hi[1]) + 6 - oy)
-            self._canvas = np.full((ch, cw), round(BACKGROUND_LEVEL), np.uint8)
-            self._canvas_origin = (ox, oy)
-            self._fixed = cv2.convertMaps(grid[..., 0] - np.float32(ox), grid[..., 1] - np.float32(oy), cv2.CV_16SC2)
-            # the map's Jacobian, for the subpixel samples of edge pixels
-            dx_dv, dx_du = np.gradient(grid[..., 0])
-            dy_dv, dy_du = np.gradient(grid[..., 1])
-            ones = np.ones_like(dx_du)
-            lens = np.stack([grid[..., 0], grid[..., 1], dx_du, dx_dv, dy_du, dy_dv, ones], axis=-1)
-            self._lens = np.ascontiguousarray(lens.reshape(-1, 7), dtype=np.float32)
-            self._coarse = self._undistorted[::_COARSE, ::_COARSE]
-        return self._undistorted
+        return self._lens_maps().grid
+
+    def _lens_maps(self) -> LensMaps:
+        if self._maps is None:
+            self._maps = lens_maps(self.camera, self.dist)
+            # each frame draws the pattern's box into the canvas of the ideal image (background elsewhere)
+            self._canvas = np.full(self._maps.canvas_shape, round(BACKGROUND_LEVEL), np.uint8)
+        return self._maps
 
     def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
         """Ideal pinhole pixels (n, 2) -> where the true lens puts them in the image."""
@@ -195,7 +208,11 @@ class Renderer:
 
     def _region(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
-        pc = self._view(oMc)[1]
+        drawn = self._outline_pixels(oMc)
+        if drawn is not None:  # the box of the texture's rectangle, as the outline path draws it
+            rect = drawn[1][:self._loop_splits[0]]
+            return self._padded_box(rect.min(axis=0), rect.max(axis=0))
+        pc = self._view(oMc).pc
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
             if np.all(pc[:, 2] <= MIN_DEPTH_M):
                 return None
@@ -204,23 +221,26 @@ class Renderer:
         uv = self.camera.to_pixels(xy)
         lo, hi = uv.min(axis=0), uv.max(axis=0)
         if self.distorted:
-            self.undistorted_grid()
-            assert self._coarse is not None
-            if float(np.max(np.sum(xy * xy, axis=1))) <= self._r2_seen:
+            maps = self._lens_maps()
+            if float(np.max(np.sum(xy * xy, axis=1))) <= maps.r2_seen:
                 # the outline lies where the lens is undone for some pixel: the lens puts it here (its
                 # sides bend by well under a pixel between the 9 samples a side; the pad covers that)
                 uv = self.camera.to_pixels(distort_normalised(xy, self.dist))
                 lo, hi = uv.min(axis=0), uv.max(axis=0)
             else:  # farther out the lens model may fold: the pixels whose ideal point is near the outline
-                c = self._coarse
-                g = _COARSE
+                c = maps.coarse
+                g = COARSE_STEP
                 inside = ((c[..., 0] >= lo[0] - g) & (c[..., 0] <= hi[0] + g)
                           & (c[..., 1] >= lo[1] - g) & (c[..., 1] <= hi[1] + g))
                 rows, cols = np.nonzero(inside)
                 if rows.size == 0:
                     return None
-                lo = np.array([cols.min() - 1, rows.min() - 1]) * _COARSE
-                hi = np.array([cols.max() + 1, rows.max() + 1]) * _COARSE
+                lo = np.array([cols.min() - 1, rows.min() - 1]) * COARSE_STEP
+                hi = np.array([cols.max() + 1, rows.max() + 1]) * COARSE_STEP
+        return self._padded_box(lo, hi)
+
+    def _padded_box(self, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int, int, int] | None:
+        """The image's box around pixels lo..hi, padded for the blur and the edges' anti-aliasing."""
         pad = 2 + math.ceil(3.0 * self.settings.blur_px)
         x0, y0 = max(0, math.floor(lo[0]) - pad), max(0, math.floor(lo[1]) - pad)
         x1, y1 = min(self.width, math.ceil(hi[0]) + pad + 1), min(self.height, math.ceil(hi[1]) + pad + 1)
@@ -230,80 +250,138 @@ class Renderer:
 
     def _ideal_box(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """The box of the ideal (undistorted) image that the pattern covers and the camera's pixels see."""
-        self.undistorted_grid()
-        assert self._ideal_range is not None
-        pc = self._view(oMc)[1]
+        seen_lo, seen_hi = self._lens_maps().ideal_range
+        pc = self._view(oMc).pc
         uv = self.camera.to_pixels(pc[:, :2] / pc[:, 2:3])
-        lo = np.maximum(self._ideal_range[0], uv.min(axis=0)) - 2.0
-        hi = np.minimum(self._ideal_range[1], uv.max(axis=0)) + 2.0
+        lo = np.maximum(seen_lo, uv.min(axis=0)) - 2.0
+        hi = np.minimum(seen_hi, uv.max(axis=0)) + 2.0
         if np.any(lo >= hi):
             return None
         return (math.floor(lo[0]), math.floor(lo[1]), math.ceil(hi[0]) + 1, math.ceil(hi[1]) + 1)
 
     def _draw(self, oMc: pin.SE3, roi: tuple[int, int, int, int]) -> np.ndarray:
-        """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels).
+        """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels): each pixel's exact
+        level, or, where an edge may touch it, the average of s² samples of the pattern over its area
+        (with a lens, over the area of the ideal pixel it sees: the lens map linearised over the pixel)."""
+        view = self._view(oMc)
+        texture = view.texture
+        H = self.homography(oMc, texture.texel_to_plane)
+        if view.z_near <= MIN_DEPTH_M:
+            return self._draw_through(H, texture.grey, roi)
+        classified = self._classify_by_outline(oMc, roi)
+        if classified is None:
+            classified = self._classify_by_image(oMc, H, texture, roi)
+        sharp, band = classified
+        self._sample_area(sharp, band, roi, H, texture.grey)
+        return sharp
 
-        A pixel whose 3×3 neighbourhood is flat in the bilinear image (8-bit) keeps that value: it
-        is the pattern's exact level there. A pixel an edge crosses gets the average of s² samples
-        of the pattern over its area (s = ``supersample``; texels of at most 1/s px); with a lens,
-        over the area of the ideal pixel it sees (the lens map linearised over the pixel).
-        """
+    def _outline_pixels(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
+        """The texture for the view at ``oMc`` and its outline's vertices in image pixels (P, 2), or None
+        where drawing the outline is not safe: part of the plane at or behind the camera, a texture
+        capped coarser than a subpixel, or a vertex where the lens model may fold. Remembered for the
+        last pose."""
+        key = oMc.homogeneous
+        if self._last_outline is not None and np.array_equal(self._last_outline[0], key):
+            return self._last_outline[1]
+        self._last_outline = (key.copy(), self._project_outline(oMc))
+        return self._last_outline[1]
+
+    def _project_outline(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
+        view = self._view(oMc)
+        texture = view.texture
+        if view.z_near <= MIN_DEPTH_M or not texture.fine:
+            return None
+        # The other vertices lie inside the texture's rectangle: in front of the camera if its corners
+        # are, and (r² being convex over the rectangle's convex image) nearer the axis than one of them.
+        corners = texture.corners @ view.plane_to_camera.T
+        if float(corners[:, 2].min()) <= MIN_DEPTH_M:
+            return None
+        xy = corners[:, :2] / corners[:, 2:3]
+        if self.distorted and float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
+            return None  # the lens model may fold there
+        hom = texture.outline @ view.plane_to_camera.T  # camera coordinates of the vertices
+        xy = hom[:, :2] / hom[:, 2:3]
+        if self.distorted:
+            xy = distort_normalised(xy, self.dist)
+        uv = xy * self._focal + self._centre
+        if not float(np.abs(uv).max()) < MAX_DRAWN_PX:  # (also NaN)
+            return None
+        return texture, uv
+
+    def _classify_by_outline(self, oMc: pin.SE3, roi: tuple[int, int, int, int]
+                             ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(levels, band) over ``roi`` from the pattern's loops drawn into the image, or None where that
+        is not safe. Levels (float32): the exact level of every pixel away from the edges; band (uint8,
+        nonzero at the pixels an edge may touch; ``outline.draw_outline``)."""
+        drawn = self._outline_pixels(oMc)
+        if drawn is None:
+            return None
         x0, y0, x1, y1 = roi
-        cMp, pc = self._view(oMc)
-        tex, tex_u8, texel_to_plane = self._texture(cMp)
-        H = self.homography(oMc, texel_to_plane)
-        if np.any(pc[::9, 2] <= MIN_DEPTH_M):
-            return self._draw_through(H, tex, roi)
+        uv = drawn[1] - np.array([x0, y0], dtype=float)
+        maps = self._lens_maps() if self.distorted else None
+        bad = maps.bad[y0:y1, x0:x1] if maps is not None and maps.bad is not None else None
+        return draw_outline(uv, self._loop_splits, (y1 - y0, x1 - x0),
+                            (round(BACKGROUND_LEVEL), round(WHITE_LEVEL), round(BLACK_LEVEL)), bad)
+
+    def _classify_by_image(self, oMc: pin.SE3, H: np.ndarray, texture: _Texture, roi: tuple[int, int, int, int]
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """(levels, band) over ``roi`` from the bilinear 8-bit image: a pixel whose 3×3 neighbourhood
+        is flat there has that level; the band marks the others."""
+        x0, y0, x1, y1 = roi
         size = (x1 - x0, y1 - y0)
         bg = (BACKGROUND_LEVEL,) * 4
         if not self.distorted:
             shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-            coarse_u8 = cv2.warpPerspective(tex_u8, shift @ H, size, flags=cv2.INTER_LINEAR,
+            coarse_u8 = cv2.warpPerspective(texture.grey_u8, shift @ H, size, flags=cv2.INTER_LINEAR,
                                             borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
         else:
             box = self._ideal_box(oMc)
             if box is None:
-                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
-            ox, oy = self._canvas_origin
+                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32), np.zeros((size[1], size[0]), np.uint8)
+            maps = self._lens_maps()
+            ox, oy = maps.canvas_origin
             ch, cw = self._canvas.shape
             X0, Y0 = max(box[0] - ox, 0), max(box[1] - oy, 0)  # the box in the canvas
             X1, Y1 = min(box[2] - ox, cw), min(box[3] - oy, ch)
             if X0 >= X1 or Y0 >= Y1:
-                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32)
+                return np.full((size[1], size[0]), BACKGROUND_LEVEL, np.float32), np.zeros((size[1], size[0]), np.uint8)
             view = self._canvas[Y0:Y1, X0:X1]
             shift = np.array([[1.0, 0.0, -X0 - ox], [0.0, 1.0, -Y0 - oy], [0.0, 0.0, 1.0]])
-            cv2.warpPerspective(tex_u8, shift @ H, (X1 - X0, Y1 - Y0), dst=view, flags=cv2.INTER_LINEAR,
+            cv2.warpPerspective(texture.grey_u8, shift @ H, (X1 - X0, Y1 - Y0), dst=view, flags=cv2.INTER_LINEAR,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=bg)
-            fixed, frac = self._fixed
+            fixed, frac = maps.fixed
             # the canvas's edge is background (its margin is never drawn): replicating it is the background,
             # and cv2.remap is faster so than with a constant border
             coarse_u8 = cv2.remap(self._canvas, fixed[y0:y1, x0:x1], frac[y0:y1, x0:x1], cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_REPLICATE)
             view[...] = round(BACKGROUND_LEVEL)  # the canvas is background outside the box again
-        coarse = coarse_u8.astype(np.float32)
-        # Pixels an edge crosses (their 3x3 neighbourhood is not flat) get their area's average.
-        found = cv2.findNonZero(cv2.morphologyEx(coarse_u8, cv2.MORPH_GRADIENT, self._kernel))
-        if found is not None:
-            found = np.asarray(found, dtype=np.intp).reshape(-1, 2)
-            xs, ys = found[:, 0] + x0, found[:, 1] + y0
-            Hinv = np.linalg.inv(H)
-            Hinv /= np.abs(Hinv).max()  # (a projective map: any scale; this one suits float32)
-            if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
-                rows = self._lens.take(ys * self.width + xs, axis=0)
-                maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
-            else:
-                rows = np.column_stack([xs, ys, np.ones(len(xs))]).astype(np.float32)
-                maps = Hinv @ self._plain_rows  # (s², 3, 3)
-            s2 = len(maps)
-            # (s², 3, N); a contiguous right operand keeps OpenBLAS on one thread (threads cost more here)
-            h = (maps.reshape(3 * s2, -1).astype(np.float32) @ np.ascontiguousarray(rows.T)).reshape(s2, 3, -1)
-            tx, ty = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]  # (s², N) texel coordinates of the samples
-            vals = np.concatenate([  # cv2.remap takes maps of fewer than 2^15 columns
-                cv2.remap(tex, tx[:, i:i + _REMAP_COLS], ty[:, i:i + _REMAP_COLS], cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=bg) for i in range(0, tx.shape[1], _REMAP_COLS)],
-                axis=1)
-            coarse.reshape(-1)[found[:, 1] * size[0] + found[:, 0]] = vals.sum(axis=0) * np.float32(1.0 / s2)
-        return coarse
+        return coarse_u8.astype(np.float32), cv2.morphologyEx(coarse_u8, cv2.MORPH_GRADIENT, self._kernel)
+
+    def _sample_area(self, sharp: np.ndarray, band: np.ndarray, roi: tuple[int, int, int, int], H: np.ndarray,
+                     tex: np.ndarray) -> None:
+        """Overwrite ``sharp`` (over ``roi``) with the area average of the pixels ``band`` marks (nonzero)."""
+        found = cv2.findNonZero(band)
+        if found is None:
+            return
+        found = np.asarray(found, dtype=np.intp).reshape(-1, 2)
+        xs, ys = found[:, 0] + roi[0], found[:, 1] + roi[1]
+        Hinv = _inverse3(H)  # (a projective map: any scale; one with entries up to 1 suits float32)
+        if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
+            rows = self._lens_maps().rows.take(ys * self.width + xs, axis=0)
+            maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
+        else:
+            rows = np.column_stack([xs, ys, np.ones(len(xs))]).astype(np.float32)
+            maps = Hinv @ self._plain_rows  # (s², 3, 3)
+        s2 = len(maps)
+        # (s², 3, N); a contiguous right operand keeps OpenBLAS on one thread (threads cost more here)
+        h = (maps.reshape(3 * s2, -1).astype(np.float32) @ np.ascontiguousarray(rows.T)).reshape(s2, 3, -1)
+        tx, ty = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]  # (s², N) texel coordinates of the samples
+        bg = (BACKGROUND_LEVEL,) * 4
+        vals = np.concatenate([  # cv2.remap takes maps of fewer than 2^15 columns
+            cv2.remap(tex, tx[:, i:i + _REMAP_COLS], ty[:, i:i + _REMAP_COLS], cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=bg) for i in range(0, tx.shape[1], _REMAP_COLS)],
+            axis=1)
+        sharp.reshape(-1)[found[:, 1] * sharp.shape[1] + found[:, 0]] = vals.sum(axis=0) * np.float32(1.0 / s2)
 
     def _draw_through(self, H: np.ndarray, tex: np.ndarray, roi: tuple[int, int, int, int]) -> np.ndarray:
         """``_draw`` when the target's plane passes behind the camera: per-subpixel rays, those meeting
@@ -320,7 +398,7 @@ class Renderer:
         Hinv = np.linalg.inv(H)
         maps = cv2.perspectiveTransform(np.ascontiguousarray(ideal), Hinv)
         w = Hinv[2, 0] * ideal[..., 0] + Hinv[2, 1] * ideal[..., 1] + Hinv[2, 2]
-        maps[w <= 0] = _NOWHERE
+        maps[w <= 0] = NOWHERE
         fine = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=(BACKGROUND_LEVEL,) * 4)
         return np.asarray(cv2.resize(fine, size, interpolation=cv2.INTER_AREA))
