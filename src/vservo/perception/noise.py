@@ -1,6 +1,6 @@
 """Sensor noise for a stream of frames: a bank of Gaussian noise drawn once per run (DESIGN §3c).
 
-Drawing a fresh 640×480 Gaussian field costs about 0.7 ms, half of what rendering the target
+Drawing a fresh 640×480 Gaussian field costs about 0.7 ms, two thirds of what rendering the target
 does, so the ``RenderedSensor`` draws a bank of ``BANK_SCALE``² frames' worth of N(0, σ²) values
 once per run (from the run's generator, so a run's images depend only on its seed; 6 MB at
 640×480 with its 8-bit copy) and gives each frame the frame-sized window of the bank at an offset
