@@ -289,7 +289,8 @@ class Renderer:
     def _project_outline(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
         view = self._view(oMc)
         texture = view.texture
-        if view.z_near <= MIN_DEPTH_M or not texture.fine:
+        # (the band's width, outline.BAND_PX, holds for texels and sample offsets of supersample >= 2)
+        if view.z_near <= MIN_DEPTH_M or not texture.fine or self.supersample < 2:
             return None
         # The other vertices lie inside the texture's rectangle: in front of the camera if its corners
         # are, and (r² being convex over the rectangle's convex image) nearer the axis than one of them.
