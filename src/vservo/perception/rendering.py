@@ -33,6 +33,7 @@ from .lensmap import COARSE_STEP, NOWHERE, LensMaps, lens_maps
 from .noise import NoiseBank
 from .outline import MAX_DRAWN_PX, SIDE_PIECES, draw_outline, pattern_outline
 from .patterns import PlanarTarget, draw_texture, planar_target
+from .sampling import SubpixelSamples
 
 BLACK_LEVEL = 30.0  # grey level of the pattern's black parts
 WHITE_LEVEL = 220.0  # ... of its white parts (below 255, so noise is not clipped)
@@ -41,7 +42,6 @@ MIN_DEPTH_M = 1e-3  # a pattern corner nearer than this (or behind) switches to 
 MAX_TEXELS = 8192  # cap on a texture's side
 MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
-_REMAP_COLS = 32000  # columns of a map cv2.remap takes at once (it needs fewer than 2^15)
 
 
 def _axis_aligned(pts: np.ndarray) -> bool:
@@ -83,14 +83,6 @@ class _View:
     texture: _Texture
 
 
-def _inverse3(H: np.ndarray) -> np.ndarray:
-    """The inverse of a 3×3 projective map up to scale (its adjugate), scaled to a largest entry of 1."""
-    (a, b, c), (d, e, f), (g, h, i) = H.tolist()
-    adj = np.array([[e * i - f * h, c * h - b * i, b * f - c * e], [f * g - d * i, a * i - c * g, c * d - a * f],
-                    [d * h - e * g, b * g - a * h, a * e - b * d]])
-    return adj / np.abs(adj).max()
-
-
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
     return oMc * pin.exp6(pin.Motion(np.asarray(twist, dtype=float) * tau))
 
@@ -115,13 +107,7 @@ class Renderer:
         self._textures: dict[int, _Texture] = {}
         self._background = np.full((self.height, self.width), BACKGROUND_LEVEL, np.float32)
         self._noise = np.empty((self.height, self.width), np.float32)
-        off = (np.arange(self.supersample, dtype=np.float64) + 0.5) / self.supersample - 0.5
-        offsets = np.stack(np.meshgrid(off, off), axis=-1).reshape(-1, 2)  # subpixel offsets (s², 2)
-        # each subpixel sample k as a linear map of (x, y, 1) ...
-        self._plain_rows = np.array([[[1.0, 0.0, ou], [0.0, 1.0, ov], [0.0, 0.0, 1.0]] for ou, ov in offsets])
-        # ... or of a lens row (x, y, dx/du, dx/dv, dy/du, dy/dv, 1): the lens map linearised over the pixel
-        self._lens_rows = np.array([[[1.0, 0.0, ou, ov, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0, ou, ov, 0.0],
-                                     [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]] for ou, ov in offsets])
+        self._samples = SubpixelSamples(self.supersample)
         self._kernel = np.ones((3, 3), np.uint8)
         self._maps: LensMaps | None = None  # the true lens's maps (shared by the renderers of this camera)
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
@@ -267,7 +253,8 @@ class Renderer:
         texture = view.texture
         H = self.homography(oMc, texture.texel_to_plane)
         if view.z_near <= MIN_DEPTH_M:
-            return self._draw_through(H, texture.grey, roi)
+            return self._samples.draw_through(H, texture.grey, roi, BACKGROUND_LEVEL, NOWHERE,
+                                              self.undistorted_grid() if self.distorted else None)
         classified = self._classify_by_outline(oMc, roi)
         if classified is None:
             classified = self._classify_by_image(oMc, H, texture, roi)
@@ -361,48 +348,8 @@ class Renderer:
     def _sample_area(self, sharp: np.ndarray, band: np.ndarray, roi: tuple[int, int, int, int], H: np.ndarray,
                      tex: np.ndarray) -> None:
         """Overwrite ``sharp`` (over ``roi``) with the area average of the pixels ``band`` marks (nonzero)."""
-        found = cv2.findNonZero(band)
-        if found is None:
-            return
-        found = np.asarray(found, dtype=np.intp).reshape(-1, 2)
-        xs, ys = found[:, 0] + roi[0], found[:, 1] + roi[1]
-        Hinv = _inverse3(H)  # (a projective map: any scale; one with entries up to 1 suits float32)
-        if self.distorted:  # per pixel (x, y, derivatives, 1) of the lens map
-            rows = self._lens_maps().rows.take(ys * self.width + xs, axis=0)
-            maps = Hinv @ self._lens_rows  # (s², 3, 7): sample k's homogeneous texel coordinates
-        else:
-            rows = np.column_stack([xs, ys, np.ones(len(xs))]).astype(np.float32)
-            maps = Hinv @ self._plain_rows  # (s², 3, 3)
-        s2 = len(maps)
-        # (s², 3, N); a contiguous right operand keeps OpenBLAS on one thread (threads cost more here)
-        h = (maps.reshape(3 * s2, -1).astype(np.float32) @ np.ascontiguousarray(rows.T)).reshape(s2, 3, -1)
-        tx, ty = h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]  # (s², N) texel coordinates of the samples
-        bg = (BACKGROUND_LEVEL,) * 4
-        vals = np.concatenate([  # cv2.remap takes maps of fewer than 2^15 columns
-            cv2.remap(tex, tx[:, i:i + _REMAP_COLS], ty[:, i:i + _REMAP_COLS], cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_CONSTANT, borderValue=bg) for i in range(0, tx.shape[1], _REMAP_COLS)],
-            axis=1)
-        sharp.reshape(-1)[found[:, 1] * sharp.shape[1] + found[:, 0]] = vals.sum(axis=0) * np.float32(1.0 / s2)
-
-    def _draw_through(self, H: np.ndarray, tex: np.ndarray, roi: tuple[int, int, int, int]) -> np.ndarray:
-        """``_draw`` when the target's plane passes behind the camera: per-subpixel rays, those meeting
-        the plane behind the camera see background."""
-        x0, y0, x1, y1 = roi
-        s = self.supersample
-        size = (x1 - x0, y1 - y0)
-        big = (size[0] * s, size[1] * s)
-        if self.distorted:
-            ideal = cv2.resize(self.undistorted_grid()[y0:y1, x0:x1], big, interpolation=cv2.INTER_LINEAR)
-        else:
-            vv, uu = np.mgrid[0:big[1], 0:big[0]].astype(np.float32)
-            ideal = np.dstack([(uu + 0.5) / s - 0.5 + x0, (vv + 0.5) / s - 0.5 + y0]).astype(np.float32)
-        Hinv = np.linalg.inv(H)
-        maps = cv2.perspectiveTransform(np.ascontiguousarray(ideal), Hinv)
-        w = Hinv[2, 0] * ideal[..., 0] + Hinv[2, 1] * ideal[..., 1] + Hinv[2, 2]
-        maps[w <= 0] = NOWHERE
-        fine = cv2.remap(tex, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                         borderValue=(BACKGROUND_LEVEL,) * 4)
-        return np.asarray(cv2.resize(fine, size, interpolation=cv2.INTER_AREA))
+        lens = self._lens_maps().rows if self.distorted else None
+        self._samples.average(sharp, band, (roi[0], roi[1]), H, tex, BACKGROUND_LEVEL, lens, self.width)
 
     def exposure_poses(self, oMc: pin.SE3, twist: np.ndarray | None) -> list[pin.SE3]:
         """The camera poses averaged over the exposure: enough that the image moves < 1 px between them."""
