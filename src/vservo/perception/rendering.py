@@ -81,6 +81,7 @@ class _View:
     z_near: float  # their smallest depth
     plane_to_camera: np.ndarray  # 3×3 [r1 r2 t]: plane (x, y, 1) -> camera coordinates
     texture: _Texture
+    outline: np.ndarray | None  # (P, 2) the outline's vertices in image pixels; None: not safe to draw
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -114,7 +115,6 @@ class Renderer:
         self._last_view: _View | None = None
         self._focal = np.array([self.camera.fx, self.camera.fy])
         self._centre = np.array([self.camera.cx, self.camera.cy])
-        self._last_outline: tuple[np.ndarray, tuple[_Texture, np.ndarray] | None] | None = None
         self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
         w, h = self.target.extent_m
         s = np.linspace(-0.5, 0.5, 9)
@@ -149,7 +149,9 @@ class Renderer:
         plane_to_camera = cMp.homogeneous[:3, [0, 1, 3]]  # (x, y, 1) on the plane -> camera coordinates
         pc = self._outline_p @ plane_to_camera[:, :2].T + plane_to_camera[:, 2]
         z_near = float(pc[:, 2].min())
-        view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera, self._texture(z_near))
+        texture = self._texture(z_near)
+        view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera, texture,
+                     self._project_outline(z_near, texture, plane_to_camera))
         self._last_view = view
         return view
 
@@ -194,9 +196,9 @@ class Renderer:
 
     def _region(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
-        drawn = self._outline_pixels(oMc)
+        drawn = self._view(oMc).outline
         if drawn is not None:  # the box of the texture's rectangle, as the outline path draws it
-            rect = drawn[1][:self._loop_splits[0]]
+            rect = drawn[:self._loop_splits[0]]
             return self._padded_box(rect.min(axis=0), rect.max(axis=0))
         pc = self._view(oMc).pc
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
@@ -262,50 +264,40 @@ class Renderer:
         self._sample_area(sharp, band, roi, H, texture.grey)
         return sharp
 
-    def _outline_pixels(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
-        """The texture for the view at ``oMc`` and its outline's vertices in image pixels (P, 2), or None
-        where drawing the outline is not safe: part of the plane at or behind the camera, a texture
-        capped coarser than a subpixel, or a vertex where the lens model may fold. Remembered for the
-        last pose."""
-        key = oMc.homogeneous
-        if self._last_outline is not None and np.array_equal(self._last_outline[0], key):
-            return self._last_outline[1]
-        self._last_outline = (key.copy(), self._project_outline(oMc))
-        return self._last_outline[1]
-
-    def _project_outline(self, oMc: pin.SE3) -> tuple[_Texture, np.ndarray] | None:
-        view = self._view(oMc)
-        texture = view.texture
+    def _project_outline(self, z_near: float, texture: _Texture, plane_to_camera: np.ndarray) -> np.ndarray | None:
+        """The outline's vertices in image pixels (P, 2) for a view (its nearest depth, texture and plane ->
+        camera map), or None where drawing the outline is not safe: part of the plane at or behind the
+        camera, a texture capped coarser than a subpixel, or a vertex where the lens model may fold."""
         # (the band's width, outline.BAND_PX, holds for texels and sample offsets of supersample >= 2)
-        if view.z_near <= MIN_DEPTH_M or not texture.fine or self.supersample < 2:
+        if z_near <= MIN_DEPTH_M or not texture.fine or self.supersample < 2:
             return None
         # The other vertices lie inside the texture's rectangle: in front of the camera if its corners
         # are, and (r² being convex over the rectangle's convex image) nearer the axis than one of them.
-        corners = texture.corners @ view.plane_to_camera.T
+        corners = texture.corners @ plane_to_camera.T
         if float(corners[:, 2].min()) <= MIN_DEPTH_M:
             return None
         xy = corners[:, :2] / corners[:, 2:3]
         if self.distorted and float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
             return None  # the lens model may fold there
-        hom = texture.outline @ view.plane_to_camera.T  # camera coordinates of the vertices
+        hom = texture.outline @ plane_to_camera.T  # camera coordinates of the vertices
         xy = hom[:, :2] / hom[:, 2:3]
         if self.distorted:
             xy = distort_normalised(xy, self.dist)
         uv = xy * self._focal + self._centre
         if not float(np.abs(uv).max()) < MAX_DRAWN_PX:  # (also NaN)
             return None
-        return texture, uv
+        return uv
 
     def _classify_by_outline(self, oMc: pin.SE3, roi: tuple[int, int, int, int]
                              ) -> tuple[np.ndarray, np.ndarray] | None:
         """(levels, band) over ``roi`` from the pattern's loops drawn into the image, or None where that
         is not safe. Levels (float32): the exact level of every pixel away from the edges; band (uint8,
         nonzero at the pixels an edge may touch; ``outline.draw_outline``)."""
-        drawn = self._outline_pixels(oMc)
+        drawn = self._view(oMc).outline
         if drawn is None:
             return None
         x0, y0, x1, y1 = roi
-        uv = drawn[1] - np.array([x0, y0], dtype=float)
+        uv = drawn - np.array([x0, y0], dtype=float)
         maps = self._lens_maps() if self.distorted else None
         bad = maps.bad[y0:y1, x0:x1] if maps is not None and maps.bad is not None else None
         return draw_outline(uv, self._loop_splits, (y1 - y0, x1 - x0),
