@@ -20,6 +20,7 @@ import numpy as np
 from .patterns import PlanarTarget
 
 SIDE_PIECES = 8  # pieces each side of a cell (or each quarter of the texture's side) is cut into
+RECTANGLE_VERTICES = 4 * 4 * SIDE_PIECES  # of the texture rectangle's loop
 CIRCLE_VERTICES = 64  # vertices of a dot's polygon
 # The band: pixels within BAND_PX // 2 (Chebyshev) of a pixel the thin outline passes through. A pixel's
 # subpixel samples and the texels they interpolate reach 1 px from its centre (texels of at most 1/2 px)
@@ -37,7 +38,7 @@ class Outline:
     black: list[np.ndarray]  # closed loops (m_i, 2), even-odd interior black
 
     def rectangle(self, size_m: tuple[float, float]) -> np.ndarray:
-        """The closed loop (4 * 4 * SIDE_PIECES, 2) of a texture rectangle of ``size_m`` centred on the origin."""
+        """The closed loop (RECTANGLE_VERTICES, 2) of a texture rectangle of ``size_m`` centred on the origin."""
         w, h = 0.5 * size_m[0], 0.5 * size_m[1]
         corners = np.array([[-w, -h], [w, -h], [w, h], [-w, h]])
         return _subdivide(corners, 4 * SIDE_PIECES)

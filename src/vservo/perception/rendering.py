@@ -31,7 +31,7 @@ from ..problem import Problem
 from .lens import distort_normalised, distort_pixels
 from .lensmap import COARSE_STEP, NOWHERE, LensMaps, lens_maps
 from .noise import NoiseBank
-from .outline import MAX_DRAWN_PX, SIDE_PIECES, draw_outline, pattern_outline
+from .outline import MAX_DRAWN_PX, RECTANGLE_VERTICES, draw_outline, pattern_outline
 from .patterns import PlanarTarget, draw_texture, planar_target
 from .sampling import SubpixelSamples
 
@@ -136,7 +136,7 @@ class Renderer:
             self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
             self._outline_p = _apply(self._to_plane, edge * np.array(extent))
         self._outline = pattern_outline(self._drawn)
-        sizes = [4 * 4 * SIDE_PIECES] + [len(loop) for loop in self._outline.black]  # the rectangle first
+        sizes = [RECTANGLE_VERTICES] + [len(loop) for loop in self._outline.black]  # the rectangle first
         self._loop_splits = np.cumsum(sizes)[:-1]
 
     # --- geometry ---------------------------------------------------------------------------------
@@ -198,7 +198,7 @@ class Renderer:
         """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
         drawn = self._view(oMc).outline
         if drawn is not None:  # the box of the texture's rectangle, as the outline path draws it
-            rect = drawn[:self._loop_splits[0]]
+            rect = drawn[:RECTANGLE_VERTICES]
             return self._padded_box(rect.min(axis=0), rect.max(axis=0))
         pc = self._view(oMc).pc
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
