@@ -9,7 +9,7 @@ import pytest
 
 from vservo.errors import ProblemError
 from vservo.perception import Renderer, planar_target, render, target_texture
-from vservo.perception.rendering import BACKGROUND_LEVEL, BLACK_LEVEL, WHITE_LEVEL
+from vservo.perception.rendering import BACKGROUND_LEVEL, BLACK_LEVEL, RECTANGLE_VERTICES, WHITE_LEVEL, defocus
 from vservo.problem import Problem, problem_from_dict
 
 SQUARE = [[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]]
@@ -216,7 +216,7 @@ def test_the_region_drawn_holds_the_whole_target(dist):
               np.r_[0.0, 0.0, 0.5, 0.0, 0.0, 0.3]]  # near: the marker 320 px wide
     for twist in twists:
         oMc = problem.start_pose * pin.exp6(pin.Motion(twist))
-        full = cv2.GaussianBlur(r._draw(oMc, (0, 0, 640, 480)), (0, 0), 0.7, borderType=cv2.BORDER_REPLICATE)
+        full = defocus(r._draw(oMc, (0, 0, 640, 480)), 0.7)
         img = r.render_float(oMc)
         assert np.abs(img - BACKGROUND_LEVEL).max() > 50.0  # the target is in view
         assert np.abs(img - full).max() < 1e-3, twist
@@ -225,40 +225,55 @@ def test_the_region_drawn_holds_the_whole_target(dist):
 SKEWED = [[-0.1, -0.1, 0.0], [0.12, -0.09, 0.0], [0.1, 0.11, 0.0], [-0.09, 0.1, 0.0]]
 
 
+def sampled_area_average(r: Renderer, oMc: pin.SE3, roi: tuple[int, int, int, int]) -> np.ndarray:
+    """The renderer's other path over ``roi``: s² samples of the texture at the pixels an edge may touch."""
+    view = r._view(oMc)
+    texture = r._texture(view.z_near)
+    H = r.homography(oMc, texture.texel_to_plane)
+    levels, band = r._classify_by_image(oMc, H, texture, roi)
+    r._sample_area(levels, band, roi, H, texture.grey)
+    return levels
+
+
 @pytest.mark.parametrize("pattern,points", [("aruco", SQUARE), ("aruco", SKEWED), ("dots", SQUARE)])
 @pytest.mark.parametrize("dist", [None, [-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0],
                                   [0.1, 0.0, 0.0, 0.0, 0.0]])
-def test_outline_and_image_classification_draw_the_same_image(pattern, points, dist):
-    """Which pixels are averaged over their area, from the drawn outline (the fast path) or from the
-    flatness of the bilinear image: the same sharp image, over turned, tilted, near, far and partly
-    visible views (the image test cannot see an edge on the region's own border, so that is left out)."""
+def test_exact_area_path_is_what_finer_area_sampling_converges_to(pattern, points, dist):
+    """The fast path's exact pixel areas (``coverage.py``) against the sampled path with 4² and 8² samples a
+    pixel, over turned, tilted, near, far and partly visible views: the sampled image approaches it
+    (about half the difference for twice the samples a side), flat pixels agree, and edge pixels
+    differ by a few grey levels at most. (The texture rounds the pattern's outer rectangle to whole
+    texels, so the pixels along it are left out.)"""
     problem = make_problem(points=points, distortion=dist, perception={"pattern": pattern})
-    r = Renderer(problem)
+    exact, coarse, fine = Renderer(problem), Renderer(problem, supersample=4), Renderer(problem, supersample=8)
     rng = np.random.default_rng(7)
-    outline_used, averaged = 0, np.zeros(2)
-    for _ in range(25):
+    used, mean_diff, worst = 0, np.zeros(2), 0.0
+    for _ in range(12):
         twist = np.r_[rng.normal(0.0, 0.25, 3), rng.normal(0.0, 0.35, 3)]
         twist[2] = rng.uniform(-0.3, 0.6)
         oMc = problem.start_pose * pin.exp6(pin.Motion(twist))
-        roi = r._region(oMc)
-        view = r._view(oMc)
-        if roi is None or view.z_near <= 1e-3:
+        roi = exact._region(oMc)
+        view = exact._view(oMc)
+        if roi is None or view.outline is None:
             continue
-        texture = view.texture
-        H = r.homography(oMc, texture.texel_to_plane)
-        by_outline = r._classify_by_outline(oMc, roi)
-        if by_outline is None:
-            continue
-        outline_used += 1
-        by_image = r._classify_by_image(oMc, H, texture, roi)
-        images = []
-        for levels, band in (by_outline, by_image):
-            r._sample_area(levels, band, roi, H, texture.grey)
-            images.append(levels)
-        assert np.abs(images[0] - images[1])[1:-1, 1:-1].max(initial=0.0) < 1e-3
-        averaged += np.array([(by_outline[1] > 0).sum(), (by_image[1] > 0).sum()])
-    assert outline_used >= 10
-    assert averaged[0] <= 1.25 * averaged[1]  # and about as few pixels to average
+        used += 1
+        image = exact._draw(oMc, roi)
+        x0, y0 = roi[:2]
+        rectangle = view.outline[:RECTANGLE_VERTICES] - np.array([x0, y0])
+        near = np.zeros(image.shape, np.uint8)
+        cv2.polylines(near, [np.rint(rectangle * 16).astype(np.int32)], True, 1, 1, cv2.LINE_8, 4)
+        keep = cv2.dilate(near, np.ones((5, 5), np.uint8)) == 0
+        keep[[0, -1], :] = keep[:, [0, -1]] = False  # (the sampled path cannot see an edge on the region's border)
+        for i, r in enumerate((coarse, fine)):
+            diff = np.abs(image - sampled_area_average(r, oMc, roi))[keep]
+            edge = diff > 1e-3
+            mean_diff[i] += diff[edge].mean() if edge.any() else 0.0
+            if r is fine:
+                worst = max(worst, float(diff.max(initial=0.0)))
+    assert used >= 6
+    assert worst < 6.0  # grey levels, of a contrast of 190
+    assert mean_diff[1] < 0.7 * used
+    assert mean_diff[1] < 0.65 * mean_diff[0]
 
 
 def test_renderers_of_one_camera_share_its_lens_maps():

@@ -1,20 +1,22 @@
 """The 8-bit grey image the true camera sees of a planar target (DESIGN §3c).
 
-Exact for planar targets: every image pixel looks up the pattern through the plane-to-image
-homography, after the true lens's distortion (k1 k2 p1 p2 k3, OpenCV's model) has been undone for
-that pixel by a map computed once per camera. Only the region the target covers is drawn; the rest
-of the frame is a uniform background. Then, in this order: motion blur (the average of the images
-seen from the poses the camera passes through during the exposure, centred on the frame's instant),
-defocus blur (Gaussian, sigma ``blur_px``), sensor noise (Gaussian, sigma ``image_noise`` grey
-levels; fresh per frame, or a window of a per-run ``noise.NoiseBank``) and rounding to 8 bits.
+Exact for planar targets. A pixel integrates the light over its area, as a sensor's pixel does: the
+pattern's regions (its white rectangle, its black cells or dots; ``outline.py``) are mapped through
+the plane-to-image homography and the true lens (k1 k2 p1 p2 k3, OpenCV's model), and every pixel
+gets the background plus each region's contrast times the exact area of the region inside it
+(``coverage.py``). Only the region the target covers is drawn; the rest of the frame is a uniform
+background. Then, in this order: motion blur (the average of the images seen from the poses the
+camera passes through during the exposure, centred on the frame's instant), defocus blur (Gaussian,
+sigma ``blur_px``), sensor noise (Gaussian, sigma ``image_noise`` grey levels; fresh per frame, or a
+window of a per-run ``noise.NoiseBank``) and rounding to 8 bits.
 
-The pattern is sampled from a box-filtered texture whose texels project to between 0.7 and 1
-subpixel (1/``supersample`` px) where the target is nearest to the camera (textures are cached by
-resolution), so edges are anti-aliased and sit where the geometry puts them. Per frame, the
-pattern's outline (``outline.py``) is drawn through the pose and the lens: every pixel no edge can
-touch gets its level exactly (the pattern's levels are whole grey levels), and the pixels an edge
-may touch are averaged over their area from s² samples of the texture. (Where the lens model may
-fold, or the texture is capped coarser than a subpixel, a bilinear image's 3×3 flatness decides.)
+Where mapping the outline is not safe (the plane reaching behind the camera, or the outline where
+the lens model may fold), the sampled path draws instead: every pixel looks up a box-filtered
+texture of the pattern through the homography, after the lens has been undone for that pixel by a
+map computed once per camera (``lensmap.py``); a pixel whose 3×3 neighbourhood is flat gets its
+level, the others the mean of s² samples over their area (``sampling.py``; s = ``supersample``, the
+texels project to between 0.7 and 1 subpixel where the target is nearest to the camera). It
+converges to the exact path as s grows (a test checks it).
 """
 
 from __future__ import annotations
@@ -28,10 +30,11 @@ import numpy as np
 import pinocchio as pin
 
 from ..problem import Problem
+from .coverage import loop_successors, polygon_coverage, signed_areas
 from .lens import distort_normalised, distort_pixels
 from .lensmap import COARSE_STEP, NOWHERE, LensMaps, lens_maps
 from .noise import NoiseBank
-from .outline import MAX_DRAWN_PX, RECTANGLE_VERTICES, draw_outline, pattern_outline
+from .outline import MAX_DRAWN_PX, RECTANGLE_VERTICES, pattern_outline
 from .patterns import PlanarTarget, draw_texture, planar_target
 from .sampling import SubpixelSamples
 
@@ -42,6 +45,14 @@ MIN_DEPTH_M = 1e-3  # a pattern corner nearer than this (or behind) switches to 
 MAX_TEXELS = 8192  # cap on a texture's side
 MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
+
+
+def defocus(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Defocus blur: a Gaussian of ``sigma_px`` over a kernel of radius round(3σ) px (at least 1), which
+    leaves out less than 0.3% of the light (0.04% at σ = 0.7 px); the image's border is replicated."""
+    radius = max(1, round(3.0 * sigma_px))
+    return np.asarray(cv2.GaussianBlur(image, (2 * radius + 1, 2 * radius + 1), sigma_px,
+                                       borderType=cv2.BORDER_REPLICATE))
 
 
 def _axis_aligned(pts: np.ndarray) -> bool:
@@ -59,16 +70,24 @@ def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class _Texture:
-    """One resolution of the pattern: grey levels (float32 and rounded to 8 bits), its texel -> plane map,
-    its texels per metre, the outline's vertices and whether it is fine enough for the view."""
+    """One resolution of the pattern: grey levels (float32 and rounded to 8 bits), its texel -> plane map
+    and its texels per metre."""
 
     grey: np.ndarray
     grey_u8: np.ndarray
     texel_to_plane: np.ndarray
     ppm: float
-    outline: np.ndarray  # (P, 3) the texture's rectangle, then the black loops: (x, y, 1) on the target's plane
+
+
+@dataclasses.dataclass(frozen=True)
+class _Polygons:
+    """The pattern's outline on the target's plane, as the exact path draws it (``coverage.py``)."""
+
+    vertices: np.ndarray  # (P, 3) the pattern's rectangle, then the black loops: (x, y, 1) on the target's plane
     corners: np.ndarray  # (4, 3) the rectangle's corners, (x, y, 1)
-    fine: bool = True
+    successor: np.ndarray  # (P,) each vertex's next on its loop
+    contrast: np.ndarray  # (P,) per side: its loop's contrast, signed so that the loop's interior on the plane gets it
+    plane_area: float  # the rectangle's signed area on the plane (its sign: the plane's orientation)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +99,6 @@ class _View:
     pc: np.ndarray  # (36, 3) samples of the pattern's outline in the camera frame
     z_near: float  # their smallest depth
     plane_to_camera: np.ndarray  # 3×3 [r1 r2 t]: plane (x, y, 1) -> camera coordinates
-    texture: _Texture
     outline: np.ndarray | None  # (P, 2) the outline's vertices in image pixels; None: not safe to draw
 
 
@@ -135,9 +153,25 @@ class Renderer:
             self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
             self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
             self._outline_p = _apply(self._to_plane, edge * np.array(extent))
-        self._outline = pattern_outline(self._drawn)
-        sizes = [RECTANGLE_VERTICES] + [len(loop) for loop in self._outline.black]  # the rectangle first
-        self._loop_splits = np.cumsum(sizes)[:-1]
+        self._polygons = self._outline_polygons()
+
+    def _outline_polygons(self) -> _Polygons:
+        """The pattern's rectangle (white on the background) and black loops on the target's plane, each
+        side with its loop's contrast, signed so that the loop's interior gets it (holes, given the
+        other way round, take it off)."""
+        outline = pattern_outline(self._drawn)
+        rectangle = outline.rectangle(self._drawn.extent_m)
+        sizes = [len(rectangle)] + [len(loop) for loop in outline.black]  # the rectangle first
+        assert sizes[0] == RECTANGLE_VERTICES
+        vertices = _apply(self._to_plane, np.vstack([rectangle, *outline.black]))
+        successor = loop_successors(np.cumsum(sizes)[:-1], int(np.sum(sizes)))
+        loop_of = np.repeat(np.arange(len(sizes)), sizes)
+        areas = signed_areas(vertices, successor, loop_of, len(sizes))
+        contrast = np.where(loop_of == 0, (WHITE_LEVEL - BACKGROUND_LEVEL) * np.sign(areas[0]),
+                            (BLACK_LEVEL - WHITE_LEVEL) * np.sign(areas[1:].sum()))
+        corners = vertices[:RECTANGLE_VERTICES:RECTANGLE_VERTICES // 4]
+        return _Polygons(np.column_stack([vertices, np.ones(len(vertices))]), np.column_stack([corners, np.ones(4)]),
+                         successor, contrast, float(areas[0]))
 
     # --- geometry ---------------------------------------------------------------------------------
     def _view(self, oMc: pin.SE3) -> _View:
@@ -149,9 +183,8 @@ class Renderer:
         plane_to_camera = cMp.homogeneous[:3, [0, 1, 3]]  # (x, y, 1) on the plane -> camera coordinates
         pc = self._outline_p @ plane_to_camera[:, :2].T + plane_to_camera[:, 2]
         z_near = float(pc[:, 2].min())
-        texture = self._texture(z_near)
-        view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera, texture,
-                     self._project_outline(z_near, texture, plane_to_camera))
+        view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera,
+                     self._project_outline(z_near, plane_to_camera))
         self._last_view = view
         return view
 
@@ -164,15 +197,9 @@ class Renderer:
         if level not in self._textures:
             ppm = self._base_ppm * 2.0 ** (level / 2.0)
             tex = BLACK_LEVEL + (WHITE_LEVEL - BLACK_LEVEL) / 255.0 * draw_texture(self._drawn, ppm)
-            rectangle = self._outline.rectangle(self._drawn.size_m(ppm))
-            outline = _apply(self._to_plane, np.vstack([rectangle, *self._outline.black]))
-            corners = outline[:len(rectangle):len(rectangle) // 4]
             self._textures[level] = _Texture(tex.astype(np.float32), np.clip(np.rint(tex), 0, 255).astype(np.uint8),
-                                             self._to_plane @ self._drawn.texel_to_plane(ppm), ppm,
-                                             np.column_stack([outline, np.ones(len(outline))]),
-                                             np.column_stack([corners, np.ones(4)]))
-        texture = self._textures[level]
-        return texture if texture.ppm >= needed * (1.0 - 1e-9) else dataclasses.replace(texture, fine=False)
+                                             self._to_plane @ self._drawn.texel_to_plane(ppm), ppm)
+        return self._textures[level]
 
     def homography(self, oMc: pin.SE3, texel_to_plane: np.ndarray | None = None) -> np.ndarray:
         """3×3 map from plane (x, y) in m (or texels, given their map to the plane) to ideal pixels at ``oMc``."""
@@ -197,7 +224,7 @@ class Renderer:
     def _region(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
         drawn = self._view(oMc).outline
-        if drawn is not None:  # the box of the texture's rectangle, as the outline path draws it
+        if drawn is not None:  # the box of the pattern's rectangle, as the exact path draws it
             rect = drawn[:RECTANGLE_VERTICES]
             return self._padded_box(rect.min(axis=0), rect.max(axis=0))
         pc = self._view(oMc).pc
@@ -248,38 +275,54 @@ class Renderer:
         return (math.floor(lo[0]), math.floor(lo[1]), math.ceil(hi[0]) + 1, math.ceil(hi[1]) + 1)
 
     def _draw(self, oMc: pin.SE3, roi: tuple[int, int, int, int]) -> np.ndarray:
-        """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels): each pixel's exact
-        level, or, where an edge may touch it, the average of s² samples of the pattern over its area
-        (with a lens, over the area of the ideal pixel it sees: the lens map linearised over the pixel)."""
+        """The sharp image of the pattern at ``oMc`` over ``roi`` (float32 grey levels): each pixel's level
+        averaged over its area, exactly from the outline's polygons (``coverage.py``) where drawing them
+        is safe, otherwise from s² samples of the texture at the pixels an edge may touch (with a lens,
+        over the area of the ideal pixel each sees: the lens map linearised over the pixel)."""
         view = self._view(oMc)
-        texture = view.texture
+        if view.outline is not None:
+            return self._cover(view, roi)
+        texture = self._texture(view.z_near)
         H = self.homography(oMc, texture.texel_to_plane)
         if view.z_near <= MIN_DEPTH_M:
             return self._samples.draw_through(H, texture.grey, roi, BACKGROUND_LEVEL, NOWHERE,
                                               self.undistorted_grid() if self.distorted else None)
-        classified = self._classify_by_outline(oMc, roi)
-        if classified is None:
-            classified = self._classify_by_image(oMc, H, texture, roi)
-        sharp, band = classified
+        sharp, band = self._classify_by_image(oMc, H, texture, roi)
         self._sample_area(sharp, band, roi, H, texture.grey)
         return sharp
 
-    def _project_outline(self, z_near: float, texture: _Texture, plane_to_camera: np.ndarray) -> np.ndarray | None:
-        """The outline's vertices in image pixels (P, 2) for a view (its nearest depth, texture and plane ->
-        camera map), or None where drawing the outline is not safe: part of the plane at or behind the
-        camera, a texture capped coarser than a subpixel, or a vertex where the lens model may fold."""
-        # (the band's width, outline.BAND_PX, holds for texels and sample offsets of supersample >= 2)
-        if z_near <= MIN_DEPTH_M or not texture.fine or self.supersample < 2:
+    def _cover(self, view: _View, roi: tuple[int, int, int, int]) -> np.ndarray:
+        """The region ``roi`` from the outline's polygons drawn through the pose and the lens: background,
+        plus each loop's contrast times the area of each pixel it covers."""
+        assert view.outline is not None
+        x0, y0, x1, y1 = roi
+        uv = view.outline - np.array([x0, y0], dtype=float)
+        polygons = self._polygons
+        rect = uv[:RECTANGLE_VERTICES]
+        image_area = float(np.dot(rect[:, 0], np.roll(rect[:, 1], -1)) - np.dot(np.roll(rect[:, 0], -1), rect[:, 1]))
+        flip = float(np.sign(image_area * polygons.plane_area))  # -1 where the view mirrors the plane
+        sharp = polygon_coverage(uv, polygons.successor, flip * polygons.contrast, (y1 - y0, x1 - x0))
+        sharp += np.float32(BACKGROUND_LEVEL)
+        maps = self._lens_maps() if self.distorted else None
+        if maps is not None and maps.bad is not None:
+            sharp[maps.bad[y0:y1, x0:x1]] = BACKGROUND_LEVEL  # pixels the lens model cannot undo see nothing
+        return sharp
+
+    def _project_outline(self, z_near: float, plane_to_camera: np.ndarray) -> np.ndarray | None:
+        """The outline's vertices in image pixels (P, 2) for a view (its nearest depth and plane -> camera
+        map), or None where drawing the outline is not safe: part of the plane at or behind the
+        camera, or a vertex where the lens model may fold."""
+        if z_near <= MIN_DEPTH_M:
             return None
-        # The other vertices lie inside the texture's rectangle: in front of the camera if its corners
+        # The other vertices lie inside the pattern's rectangle: in front of the camera if its corners
         # are, and (r² being convex over the rectangle's convex image) nearer the axis than one of them.
-        corners = texture.corners @ plane_to_camera.T
+        corners = self._polygons.corners @ plane_to_camera.T
         if float(corners[:, 2].min()) <= MIN_DEPTH_M:
             return None
         xy = corners[:, :2] / corners[:, 2:3]
         if self.distorted and float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
             return None  # the lens model may fold there
-        hom = texture.outline @ plane_to_camera.T  # camera coordinates of the vertices
+        hom = self._polygons.vertices @ plane_to_camera.T  # camera coordinates of the vertices
         xy = hom[:, :2] / hom[:, 2:3]
         if self.distorted:
             xy = distort_normalised(xy, self.dist)
@@ -287,21 +330,6 @@ class Renderer:
         if not float(np.abs(uv).max()) < MAX_DRAWN_PX:  # (also NaN)
             return None
         return uv
-
-    def _classify_by_outline(self, oMc: pin.SE3, roi: tuple[int, int, int, int]
-                             ) -> tuple[np.ndarray, np.ndarray] | None:
-        """(levels, band) over ``roi`` from the pattern's loops drawn into the image, or None where that
-        is not safe. Levels (float32): the exact level of every pixel away from the edges; band (uint8,
-        nonzero at the pixels an edge may touch; ``outline.draw_outline``)."""
-        drawn = self._view(oMc).outline
-        if drawn is None:
-            return None
-        x0, y0, x1, y1 = roi
-        uv = drawn - np.array([x0, y0], dtype=float)
-        maps = self._lens_maps() if self.distorted else None
-        bad = maps.bad[y0:y1, x0:x1] if maps is not None and maps.bad is not None else None
-        return draw_outline(uv, self._loop_splits, (y1 - y0, x1 - x0),
-                            (round(BACKGROUND_LEVEL), round(WHITE_LEVEL), round(BLACK_LEVEL)), bad)
 
     def _classify_by_image(self, oMc: pin.SE3, H: np.ndarray, texture: _Texture, roi: tuple[int, int, int, int]
                            ) -> tuple[np.ndarray, np.ndarray]:
@@ -375,7 +403,7 @@ class Renderer:
         if len(poses) > 1:
             acc *= 1.0 / len(poses)
         if self.settings.blur_px > 0.0:
-            acc = cv2.GaussianBlur(acc, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE)
+            acc = defocus(acc, self.settings.blur_px)
         return roi, acc
 
     def render_float(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> np.ndarray:
@@ -451,7 +479,7 @@ class Renderer:
             img = np.asarray(cv2.remap(img, fixed, frac, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                                        borderValue=(BACKGROUND_LEVEL,) * 4))
         if self.settings.blur_px > 0.0:
-            img = np.asarray(cv2.GaussianBlur(img, (0, 0), self.settings.blur_px, borderType=cv2.BORDER_REPLICATE))
+            img = defocus(img, self.settings.blur_px)
         return self.finish(img, rng)
 
 
