@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from vservo.perception.coverage import loop_successors, polygon_coverage, signed_areas
+from vservo.perception.coverage import chain_loops, polygon_coverage, signed_areas
 
 DENSE = 64  # reference: the fraction of DENSE × DENSE sample points per pixel inside the polygon
 DENSE_TOLERANCE = 0.03  # what that fraction can miss of a pixel's area: about 1.4 / DENSE where an edge crosses it
@@ -24,14 +24,14 @@ def dense_coverage(loops: list[np.ndarray], shape: tuple[int, int]) -> np.ndarra
 
 
 def coverage_of(loops: list[np.ndarray], shape: tuple[int, int], signs: list[float] | None = None) -> np.ndarray:
-    uv = np.vstack(loops)
     sizes = [len(loop) for loop in loops]
-    nxt = loop_successors(np.cumsum(sizes)[:-1], len(uv))
-    loop_of = np.repeat(np.arange(len(loops)), sizes)
-    areas = signed_areas(uv, nxt, loop_of, len(loops))
+    uv = np.vstack(loops)
+    areas = signed_areas(uv, sizes)
+    index, side = chain_loops(sizes)
+    loop_of = np.repeat(np.arange(len(loops)), np.asarray(sizes) + 1)
     # one orientation for all the loops: the sign that makes the first loop's area positive
-    sign = np.sign(areas[0]) if signs is None else np.asarray(signs)[loop_of]
-    return polygon_coverage(uv, nxt, np.full(len(uv), 1.0) * sign, shape)
+    weight = np.full(len(index), np.sign(areas[0])) if signs is None else np.asarray(signs, dtype=float)[loop_of]
+    return polygon_coverage(uv[index], weight * side, shape)
 
 
 def star(rng: np.random.Generator, centre: tuple[float, float], r_lo: float, r_hi: float, k: int) -> np.ndarray:
@@ -53,6 +53,14 @@ def test_coverage_is_the_area_of_each_pixel_inside_a_polygon():
         assert abs(float(cov.sum(dtype=np.float64)) - area) < 1e-3 * area
         assert cov.min() > -1e-5 and cov.max() < 1.0 + 1e-5
         assert np.abs(cov - dense_coverage([loop], (30, 40))).max() < DENSE_TOLERANCE
+
+
+def test_signed_areas_and_the_background():
+    square = np.array([[1.0, 1.0], [4.0, 1.0], [4.0, 3.0], [1.0, 3.0]])  # clockwise on the image (y down)
+    assert np.allclose(signed_areas(np.vstack([square, square[::-1] + 5.0]), [4, 4]), [6.0, -6.0])
+    cov = polygon_coverage(np.vstack([square, square[:1]]), np.r_[np.ones(4), 0.0], (6, 7), background=110.0)
+    assert np.allclose(cov - 110.0, coverage_of([square], (6, 7)), atol=1e-4)
+    assert np.allclose(cov[0], 110.0) and np.isclose(cov[2, 2], 111.0)
 
 
 def test_either_orientation_and_holes_given_the_other_way_round():

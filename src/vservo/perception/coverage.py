@@ -25,68 +25,80 @@ import cv2
 import numpy as np
 
 
-def _crossings(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray, limit: int
+def _crossings(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray, limit: int, drawn: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Where the sides (a0, b0) -> (a1, b1) cross the lines a = k for the integers k in [0, ``limit``]
-    strictly between a0 and a1: (side index, parameter t along the side, a there, b there)."""
+    """Where the ``drawn`` sides (a0, b0) -> (a1, b1) cross the lines a = k for the integers k in
+    [0, ``limit``] strictly between a0 and a1: (side index, parameter t along the side, a there, b there)."""
     lo, hi = np.minimum(a0, a1), np.maximum(a0, a1)
     first = np.maximum(np.floor(lo) + 1.0, 0.0)
-    count = np.maximum(np.minimum(np.ceil(hi) - 1.0, float(limit)) - first + 1.0, 0.0).astype(np.intp)
+    count = np.maximum(np.minimum(np.ceil(hi) - 1.0, float(limit)) - first + 1.0, 0.0).astype(np.intp) * drawn
     side = np.repeat(np.arange(len(a0)), count)
     k = first[side] + (np.arange(len(side)) - np.repeat(np.cumsum(count) - count, count))
     t = (k - a0[side]) / (a1 - a0)[side]
     return side, t, k, b0[side] + t * (b1 - b0)[side]
 
 
-def loop_successors(splits: np.ndarray, count: int) -> np.ndarray:
-    """For the ``count`` vertices of closed loops (split at ``splits``, as ``np.split``), each vertex's next."""
-    nxt = np.arange(1, count + 1)
-    starts = np.concatenate([[0], splits])
-    ends = np.concatenate([splits, [count]])
-    nxt[ends - 1] = starts
-    return nxt
+def chain_loops(sizes: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Closed loops of ``sizes`` vertices (stored one after the other) as one chain of points.
+
+    Returns (index, side): the vertex index of each point of the chain (every loop's vertices, then
+    its first vertex again), and for each point whether the side from it to the next point is one of
+    a loop's sides (False: the jump from a loop's end to the next loop's start, or the chain's end).
+    """
+    index, side = [], []
+    start = 0
+    for size in sizes:
+        index.extend([*range(start, start + size), start])
+        side.extend([True] * size + [False])
+        start += size
+    return np.array(index, dtype=np.intp), np.array(side, dtype=bool)
 
 
-def signed_areas(uv: np.ndarray, nxt: np.ndarray, loop_of: np.ndarray, loops: int) -> np.ndarray:
+def signed_areas(uv: np.ndarray, sizes: list[int]) -> np.ndarray:
     """Each loop's signed area (shoelace: positive for a loop clockwise on the image, y pointing down)."""
-    x, y = uv[:, 0], uv[:, 1]
-    cross = x * y[nxt] - x[nxt] * y
-    return 0.5 * np.bincount(loop_of, cross, minlength=loops)
+    index, side = chain_loops(sizes)
+    x, y = uv[index, 0], uv[index, 1]
+    cross = (x[:-1] * y[1:] - x[1:] * y[:-1]) * side[:-1]
+    return 0.5 * np.bincount(np.repeat(np.arange(len(sizes)), np.asarray(sizes) + 1)[:-1], cross,
+                             minlength=len(sizes))
 
 
-def polygon_coverage(uv: np.ndarray, nxt: np.ndarray, weight: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Σ over the sides' loops of weight × (signed) area of the loop's interior in each pixel.
+def polygon_coverage(points: np.ndarray, weight: np.ndarray, shape: tuple[int, int],
+                     background: float = 0.0) -> np.ndarray:
+    """``background`` plus Σ over the loops of weight × (signed) area of the loop's interior in each pixel.
 
-    ``uv`` (P, 2): the loops' vertices in the region's pixels; ``nxt`` (P,): each vertex's successor
-    on its loop (``loop_successors``); ``weight`` (P,): the weight of the side from each vertex (its
-    loop's contrast times its orientation's sign); ``shape``: (rows, columns). Returns float32.
-    A loop of positive signed area (``signed_areas``) adds +weight × its coverage, a negative one −weight ×.
+    ``points`` (M, 2): the loops' vertices in the region's pixels as one chain (``chain_loops``: each
+    loop closed by its first vertex again); ``weight`` (M,): the weight of the side from each point to
+    the next (its loop's contrast times its orientation's sign; 0 for the jumps between loops and at
+    the end); ``shape``: (rows, columns). Returns float32 (rows, columns). A loop of positive signed
+    area (``signed_areas``) adds +weight × its coverage, a negative one −weight ×.
     """
     h, w = shape
-    x0, y0 = uv[:, 0] + 0.5, uv[:, 1] + 0.5  # pixel i spans [i, i + 1)
-    x1, y1 = x0[nxt], y0[nxt]
-    n = len(x0)
-    sx, tx, xx, yx = _crossings(x0, x1, y0, y1, w)
-    sy, ty, yy, xy = _crossings(y0, y1, x0, x1, h)
-    # every side's start, its crossings and its end, sorted by side and then along it: consecutive
-    # points of one side bound a piece that lies in one pixel's square (or outside the region)
-    side = np.concatenate([np.arange(n), sx, sy, np.arange(n)])
-    order = np.argsort(side + 0.5 * np.concatenate([np.zeros(n), tx, ty, np.ones(n)]), kind="stable")
-    side = side[order]
+    x0, y0 = points[:-1, 0] + 0.5, points[:-1, 1] + 0.5  # pixel i spans [i, i + 1)
+    x1, y1 = points[1:, 0] + 0.5, points[1:, 1] + 0.5
+    drawn = weight[:-1] != 0.0
+    sx, tx, xx, yx = _crossings(x0, x1, y0, y1, w, drawn)
+    sy, ty, yy, xy = _crossings(y0, y1, x0, x1, h, drawn)
+    # every point of the chain and every crossing of a side, sorted along the chain: consecutive ones
+    # bound a piece of a side that lies in one pixel's square (or outside the region)
+    m = len(points)
+    order = np.argsort(np.concatenate([np.arange(m, dtype=float), sx + 0.5 * tx, sy + 0.5 * ty]), kind="stable")
+    side = np.concatenate([np.arange(m), sx, sy])[order[:-1]]
     # clamped to the region: a piece left of it covers its row's whole width, one above, below or
     # right of it nothing (its height or its share of the row is 0)
-    x = np.clip(np.concatenate([x0, xx, xy, x1])[order], 0.0, float(w))
-    y = np.clip(np.concatenate([y0, yx, yy, y1])[order], 0.0, float(h))
-    area = (y[:-1] - y[1:]) * weight[side[:-1]]  # (a side going up has a positive loop's interior to its right)
-    area[side[:-1] != side[1:]] = 0.0  # from one side's end to the next side's start: not a piece
+    x = np.clip(np.concatenate([points[:, 0] + 0.5, xx, xy])[order], 0.0, float(w))
+    y = np.clip(np.concatenate([points[:, 1] + 0.5, yx, yy])[order], 0.0, float(h))
+    area = (y[:-1] - y[1:]) * weight[side]  # (a side going up has a positive loop's interior to its right)
     xm = 0.5 * (x[:-1] + x[1:])
     col = np.floor(xm)
     # of a piece's cover, its pixel gets the part of its square right of the piece, the next pixels all
     after = area * (xm - col)
     cols = w + 2
     at = np.floor(0.5 * (y[:-1] + y[1:])).astype(np.intp) * cols + col.astype(np.intp)
-    # each contribution, and the same taken off the next row: the integral image then sums along rows only
-    sums = np.bincount(np.concatenate([at, at + 1, at + cols, at + (cols + 1)]),
-                       np.concatenate([area - after, after, after - area, -after]), minlength=(h + 2) * cols)
-    acc = sums.astype(np.float32).reshape(h + 2, cols)
-    return np.asarray(cv2.integral(acc[:h], sdepth=cv2.CV_32F))[1:, 1:w + 1]
+    # each contribution, and the same taken off the next row: the integral image then sums along rows
+    # only (and the background, put in the first pixel, reaches every pixel)
+    acc = np.zeros((h + 2) * cols, np.float32)
+    acc[0] = background
+    np.add.at(acc, np.concatenate([at, at + 1, at + cols, at + (cols + 1)]),
+              np.concatenate([area - after, after, after - area, -after], dtype=np.float32))  # (same dtype: fast)
+    return np.asarray(cv2.integral(acc.reshape(h + 2, cols)[:h], sdepth=cv2.CV_32F))[1:, 1:w + 1]

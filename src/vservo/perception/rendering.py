@@ -30,7 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..problem import Problem
-from .coverage import loop_successors, polygon_coverage, signed_areas
+from .coverage import chain_loops, polygon_coverage, signed_areas
 from .lens import distort_normalised, distort_pixels
 from .lensmap import COARSE_STEP, NOWHERE, LensMaps, lens_maps
 from .noise import NoiseBank
@@ -83,10 +83,9 @@ class _Texture:
 class _Polygons:
     """The pattern's outline on the target's plane, as the exact path draws it (``coverage.py``)."""
 
-    vertices: np.ndarray  # (P, 3) the pattern's rectangle, then the black loops: (x, y, 1) on the target's plane
-    corners: np.ndarray  # (4, 3) the rectangle's corners, (x, y, 1)
-    successor: np.ndarray  # (P,) each vertex's next on its loop
-    contrast: np.ndarray  # (P,) per side: its loop's contrast, signed so that the loop's interior on the plane gets it
+    chain: np.ndarray  # (M, 3) the rectangle's loop, then the black loops', as one chain (``coverage.chain_loops``)
+    corners: np.ndarray  # (4, 3) the rectangle's corners; (x, y, 1) on the target's plane
+    contrast: np.ndarray  # (M,) per side: its loop's contrast, signed so that the loop's interior on the plane gets it
     plane_area: float  # the rectangle's signed area on the plane (its sign: the plane's orientation)
 
 
@@ -99,7 +98,7 @@ class _View:
     pc: np.ndarray  # (36, 3) samples of the pattern's outline in the camera frame
     z_near: float  # their smallest depth
     plane_to_camera: np.ndarray  # 3×3 [r1 r2 t]: plane (x, y, 1) -> camera coordinates
-    outline: np.ndarray | None  # (P, 2) the outline's vertices in image pixels; None: not safe to draw
+    outline: np.ndarray | None  # (M, 2) the outline's chain in image pixels; None: not safe to draw
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -164,14 +163,15 @@ class Renderer:
         sizes = [len(rectangle)] + [len(loop) for loop in outline.black]  # the rectangle first
         assert sizes[0] == RECTANGLE_VERTICES
         vertices = _apply(self._to_plane, np.vstack([rectangle, *outline.black]))
-        successor = loop_successors(np.cumsum(sizes)[:-1], int(np.sum(sizes)))
-        loop_of = np.repeat(np.arange(len(sizes)), sizes)
-        areas = signed_areas(vertices, successor, loop_of, len(sizes))
+        areas = signed_areas(vertices, sizes)
+        index, side = chain_loops(sizes)
+        loop_of = np.repeat(np.arange(len(sizes)), np.asarray(sizes) + 1)
         contrast = np.where(loop_of == 0, (WHITE_LEVEL - BACKGROUND_LEVEL) * np.sign(areas[0]),
-                            (BLACK_LEVEL - WHITE_LEVEL) * np.sign(areas[1:].sum()))
+                            (BLACK_LEVEL - WHITE_LEVEL) * np.sign(areas[1:].sum())) * side
         corners = vertices[:RECTANGLE_VERTICES:RECTANGLE_VERTICES // 4]
-        return _Polygons(np.column_stack([vertices, np.ones(len(vertices))]), np.column_stack([corners, np.ones(4)]),
-                         successor, contrast, float(areas[0]))
+        chain = vertices[index]
+        return _Polygons(np.column_stack([chain, np.ones(len(chain))]), np.column_stack([corners, np.ones(4)]),
+                         contrast, float(areas[0]))
 
     # --- geometry ---------------------------------------------------------------------------------
     def _view(self, oMc: pin.SE3) -> _View:
@@ -301,8 +301,7 @@ class Renderer:
         rect = uv[:RECTANGLE_VERTICES]
         image_area = float(np.dot(rect[:, 0], np.roll(rect[:, 1], -1)) - np.dot(np.roll(rect[:, 0], -1), rect[:, 1]))
         flip = float(np.sign(image_area * polygons.plane_area))  # -1 where the view mirrors the plane
-        sharp = polygon_coverage(uv, polygons.successor, flip * polygons.contrast, (y1 - y0, x1 - x0))
-        sharp += np.float32(BACKGROUND_LEVEL)
+        sharp = polygon_coverage(uv, flip * polygons.contrast, (y1 - y0, x1 - x0), BACKGROUND_LEVEL)
         maps = self._lens_maps() if self.distorted else None
         if maps is not None and maps.bad is not None:
             sharp[maps.bad[y0:y1, x0:x1]] = BACKGROUND_LEVEL  # pixels the lens model cannot undo see nothing
@@ -322,7 +321,7 @@ class Renderer:
         xy = corners[:, :2] / corners[:, 2:3]
         if self.distorted and float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
             return None  # the lens model may fold there
-        hom = self._polygons.vertices @ plane_to_camera.T  # camera coordinates of the vertices
+        hom = self._polygons.chain @ plane_to_camera.T  # camera coordinates of the vertices
         xy = hom[:, :2] / hom[:, 2:3]
         if self.distorted:
             xy = distort_normalised(xy, self.dist)
