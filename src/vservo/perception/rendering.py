@@ -298,8 +298,8 @@ class Renderer:
         x0, y0, x1, y1 = roi
         uv = view.outline - np.array([x0, y0], dtype=float)
         polygons = self._polygons
-        rect = uv[:RECTANGLE_VERTICES]
-        image_area = float(np.dot(rect[:, 0], np.roll(rect[:, 1], -1)) - np.dot(np.roll(rect[:, 0], -1), rect[:, 1]))
+        rect = uv[:RECTANGLE_VERTICES + 1]  # (closed by its first vertex again)
+        image_area = float(np.dot(rect[:-1, 0], rect[1:, 1]) - np.dot(rect[1:, 0], rect[:-1, 1]))
         flip = float(np.sign(image_area * polygons.plane_area))  # -1 where the view mirrors the plane
         sharp = polygon_coverage(uv, flip * polygons.contrast, (y1 - y0, x1 - x0), BACKGROUND_LEVEL)
         maps = self._lens_maps() if self.distorted else None

@@ -54,8 +54,11 @@ class RenderedSensor:
         self.detector.reset()
         self.frames = 0
         self.frames_missing = 0
-        self.errors: list[np.ndarray] = []  # per frame (n,): |pixels - true_pixels|, NaN where not found
-        self.image_errors: list[np.ndarray] = []  # per frame (n,): detected vs true, in the lens-distorted image
+        # per frame (n, 2): the pixels handed over, the true projections and what was detected (the
+        # errors are computed from them when asked for, not in the loop)
+        self._pixels: list[np.ndarray] = []
+        self._true: list[np.ndarray] = []
+        self._detected: list[np.ndarray] = []
         self.times_us: list[float] = []  # per frame: render (measure only) + detect + undistort
         self.render_us: list[float] = []
         self.detect_us: list[float] = []  # detect + undistort
@@ -89,11 +92,27 @@ class RenderedSensor:
         found = np.all(np.isfinite(pixels), axis=1)
         if not found.all():
             self.frames_missing += 1
-        self.errors.append(np.linalg.norm(pixels - true, axis=1))
-        self.image_errors.append(np.linalg.norm(detected - self.renderer.distort_pixels(true), axis=1))
+        self._pixels.append(pixels)
+        self._true.append(true)
+        self._detected.append(detected)
         self.times_us.append(time_us)
         self.last_image, self.last_detected = image, detected
         return Measurement(pixels=pixels, true_pixels=true, depth=proj.depth.copy(), time_us=time_us)
+
+    @property
+    def errors(self) -> list[np.ndarray]:
+        """Per frame (n,): the distance of the pixels handed over to the true projections (NaN: not found)."""
+        if not self._pixels:
+            return []
+        return list(np.linalg.norm(np.array(self._pixels) - np.array(self._true), axis=2))
+
+    @property
+    def image_errors(self) -> list[np.ndarray]:
+        """Per frame (n,): the distance of the detected pixels to the true ones in the lens-distorted image."""
+        if not self._detected:
+            return []
+        true = self.renderer.distort_pixels(np.concatenate(self._true)).reshape(len(self._true), -1, 2)
+        return list(np.linalg.norm(np.array(self._detected) - true, axis=2))
 
     def detection_error_px(self) -> dict[str, float] | None:
         """{"median", "p99", "max"} distance of the features found to their true projections; None if none."""
