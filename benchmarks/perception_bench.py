@@ -11,8 +11,9 @@ per 10 ms; the dots row paints dots at the same 4 points. Prints medians and p99
 and times it on the same frames, interleaved frame by frame with the working tree's, then prints
 the ratios now/before; ``--fresh`` adds the working tree's sensor without its noise bank (fresh noise
 every frame), on the same frames too. The closed-loop table (skipped with ``--no-loop``) times whole ``qp`` runs
-of the problem with ideal and with rendered perception, alternating, and prints the ratio of their
-wall time per step (with ``--before``, the rendered run with REV's sensor too).
+of the problem with ideal and with rendered perception (with ``--before``, also with REV's sensor),
+interleaved, and prints the median over the repetitions of each rendered run's wall time per step
+over the ideal run's of the same repetition.
 """
 
 from __future__ import annotations
@@ -85,9 +86,10 @@ def main() -> None:
         rows.append({"detector": problem.perception.detector, **{k: v for k, v in timed.items()}})
     loop = None
     if not args.no_loop:
-        loop = {"now": closed_loop_cost(args.problem, "qp", args.loop_repeat)}
+        makers: dict[str, Any] = {"now": None}
         if before is not None:
-            loop["before"] = closed_loop_cost(args.problem, "qp", args.loop_repeat, make_sensor=before.RenderedSensor)
+            makers["before"] = before.RenderedSensor
+        loop = closed_loop_cost(args.problem, "qp", args.loop_repeat, makers)
     if args.json:
         print(json.dumps({"before": commit or None, "rows": rows, "closed_loop": loop}, indent=2))
         return
@@ -115,13 +117,13 @@ def main() -> None:
                 for k in ("render", "detect")) + f" {n['total']['median_us'] / b['total']['median_us']:10.2f} "
                 f"{n['total']['p10_us'] / b['total']['p10_us']:6.2f}   (now / before)")
     if loop:
-        print(f"\nclosed loop, qp on {loop['now']['problem']}: wall time per step, median of "
-              f"{args.loop_repeat} runs each, ideal and rendered alternating")
-        for which, c in loop.items():
-            statuses = sorted({r["status"] for rs in c["runs"].values() for r in rs})
-            print(f"  {which:6s} ideal {c['ideal_ms_per_step']:.3f} ms, rendered {c['rendered_ms_per_step']:.3f} ms: "
-                  f"rendered/ideal {c['ratio']:.1f}x  ({', '.join(statuses)})")
-
+        print(f"\nclosed loop, qp on {loop['problem']}: wall time per step, {args.loop_repeat} repetitions of an "
+              f"ideal run and each rendered one, interleaved")
+        print(f"  ideal  {loop['ms_per_step']['ideal']:.3f} ms a step (median)")
+        for which, ratio in loop["ratio"].items():
+            statuses = sorted({r["status"] for r in loop["runs"][which]})
+            print(f"  {which:6s} {loop['ms_per_step'][which]:.3f} ms a step; rendered/ideal {ratio:.1f}x "
+                  f"(median over the repetitions)  ({', '.join(statuses)})")
 
 if __name__ == "__main__":
     main()

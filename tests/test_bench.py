@@ -78,3 +78,24 @@ def test_bench_perception_rows_appear_next_to_the_controller_rows(capsys: pytest
 def test_bench_without_perception_has_no_perception_rows(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--steps", "3", "--controllers", "ibvs", "--json"]) == 0
     assert "perception" not in json.loads(capsys.readouterr().out)
+
+
+def test_closed_loop_cost_interleaves_ideal_and_each_rendered_sensor() -> None:
+    from vservo.perception import RenderedSensor
+    from vservo.perception.bench import closed_loop_cost
+
+    made: list[str] = []
+
+    def fresh(problem):  # a second rendered kind: the sensor without its noise bank
+        made.append(problem.perception.mode)
+        return RenderedSensor(problem, noise_bank=False)
+
+    cost = closed_loop_cost(repeat=2, sensors={"bank": None, "fresh": fresh})
+    assert made == ["rendered", "rendered"]  # built once per repetition, for a rendered problem
+    assert set(cost["ms_per_step"]) == {"ideal", "bank", "fresh"} and set(cost["ratio"]) == {"bank", "fresh"}
+    for kind, runs in cost["runs"].items():
+        assert len(runs) == 2 and all(r["status"] == "converged" and r["steps"] > 10 for r in runs), kind
+    ideal = [r["ms_per_step"] for r in cost["runs"]["ideal"]]
+    for kind in ("bank", "fresh"):  # the median of the per-repetition ratios (of two: their mean)
+        ratios = [r["ms_per_step"] / i for r, i in zip(cost["runs"][kind], ideal, strict=True)]
+        assert abs(cost["ratio"][kind] - sum(ratios) / 2) < 1e-9 * cost["ratio"][kind]

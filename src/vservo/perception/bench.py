@@ -103,29 +103,38 @@ def perception_rows(path: str | Path = DEFAULT_PROBLEM, frames: int = 300) -> li
 
 
 def closed_loop_cost(path: str | Path = DEFAULT_PROBLEM, controller: str = "qp", repeat: int = 2,
-                     make_sensor: Callable[[Problem], Any] | None = None) -> dict[str, Any]:
+                     sensors: Mapping[str, Callable[[Problem], Any] | None] | None = None) -> dict[str, Any]:
     """Wall time per step of whole ``vservo.simulate`` runs of ``controller`` with ideal and rendered perception.
 
-    The problem runs once with ``perception.mode = "ideal"`` to warm up, then ``repeat`` times each
-    way, alternating (ideal, rendered, ideal, ...). ``make_sensor`` builds the rendered run's sensor
-    (default: the problem's own, ``RenderedSensor``). Returns the median ms per step of each, their
-    ratio, and each run's status and step count.
+    ``sensors`` names the rendered runs' sensors by what builds them from the problem (None: the
+    problem's own, ``RenderedSensor``; default ``{"rendered": None}``). The problem runs once with
+    ``perception.mode = "ideal"`` to warm up; then, ``repeat`` times, once ideal and once with each
+    sensor, in an order that alternates between repetitions, so that the machine's load falls on all
+    of them alike. Returns per kind the median ms per step, and per sensor the median over the
+    repetitions of its time per step over the ideal run's of the same repetition (``ratio``), with
+    each run's status and step count.
     """
     from .. import make_controller, simulate
 
+    makers = dict(sensors) if sensors is not None else {"rendered": None}
     rendered = load_problem(path, {"perception.mode": "rendered"})
     ideal = rendered.with_overrides({"perception.mode": "ideal"})
     simulate(ideal, make_controller(controller))
-    runs: dict[str, list[dict[str, Any]]] = {"ideal": [], "rendered": []}
-    for _ in range(max(1, repeat)):
-        for mode, problem in (("ideal", ideal), ("rendered", rendered)):
-            sensor = make_sensor(problem) if make_sensor is not None and mode == "rendered" else None
+    kinds = ["ideal", *makers]
+    runs: dict[str, list[dict[str, Any]]] = {kind: [] for kind in kinds}
+    for k in range(max(1, repeat)):
+        for kind in kinds if k % 2 == 0 else kinds[::-1]:
+            make = makers.get(kind)
+            problem = ideal if kind == "ideal" else rendered
+            sensor = make(problem) if make is not None else None
             t0 = time.perf_counter()
             traj = simulate(problem, make_controller(controller), sensor=sensor)
             wall = time.perf_counter() - t0
             steps = max(1, len(traj.step_time_us))
-            runs[mode].append({"status": traj.metrics.status, "steps": steps, "ms_per_step": 1e3 * wall / steps})
-    per_step = {mode: float(np.median([r["ms_per_step"] for r in rs])) for mode, rs in runs.items()}
-    return {"problem": rendered.name, "controller": controller, "repeat": repeat,
-            "ideal_ms_per_step": per_step["ideal"], "rendered_ms_per_step": per_step["rendered"],
-            "ratio": per_step["rendered"] / per_step["ideal"], "runs": runs}
+            runs[kind].append({"status": traj.metrics.status, "steps": steps, "ms_per_step": 1e3 * wall / steps})
+    per_step = {kind: float(np.median([r["ms_per_step"] for r in rs])) for kind, rs in runs.items()}
+    ratio = {kind: float(np.median([r["ms_per_step"] / i["ms_per_step"] for r, i in zip(runs[kind], runs["ideal"],
+                                                                                        strict=True)]))
+             for kind in makers}
+    return {"problem": rendered.name, "controller": controller, "repeat": repeat, "ms_per_step": per_step,
+            "ratio": ratio, "runs": runs}
