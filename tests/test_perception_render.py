@@ -9,7 +9,7 @@ import pytest
 
 from vservo.errors import ProblemError
 from vservo.perception import Renderer, planar_target, render, target_texture
-from vservo.perception.rendering import BACKGROUND_LEVEL, BLACK_LEVEL, RECTANGLE_VERTICES, WHITE_LEVEL, defocus
+from vservo.perception.rendering import BACKGROUND_LEVEL, BLACK_LEVEL, MAX_SIDE_PIECES, WHITE_LEVEL, defocus
 from vservo.problem import Problem, problem_from_dict
 
 SQUARE = [[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0]]
@@ -259,7 +259,7 @@ def test_exact_area_path_is_what_finer_area_sampling_converges_to(pattern, point
         used += 1
         image = exact._draw(oMc, roi)
         x0, y0 = roi[:2]
-        rectangle = view.outline[:RECTANGLE_VERTICES] - np.array([x0, y0])
+        rectangle = view.outline[:view.polygons.rectangle] - np.array([x0, y0])
         near = np.zeros(image.shape, np.uint8)
         cv2.polylines(near, [np.rint(rectangle * 16).astype(np.int32)], True, 1, 1, cv2.LINE_8, 4)
         keep = cv2.dilate(near, np.ones((5, 5), np.uint8)) == 0
@@ -274,6 +274,55 @@ def test_exact_area_path_is_what_finer_area_sampling_converges_to(pattern, point
     assert worst < 6.0  # grey levels, of a contrast of 190
     assert mean_diff[1] < 0.7 * used
     assert mean_diff[1] < 0.65 * mean_diff[0]
+
+
+def test_the_lens_bend_bounds_how_far_chords_stray_from_the_curved_sides():
+    from vservo.perception.lens import distort_normalised
+    from vservo.perception.lensmap import bend_within, lens_maps
+
+    rng = np.random.default_rng(11)
+    for dist in ([-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0], [0.1, 0.0, 0.0, 0.0, 0.0]):
+        maps = lens_maps(Renderer(make_problem(distortion=dist)).camera, np.array(dist))
+        assert 0.0 < maps.r2_bend <= maps.r2_outline and np.all(np.diff(maps.bends) >= 0.0) and maps.bends[0] > 0.0
+        assert bend_within(maps, 1.01 * maps.r2_bend) == np.inf
+        worst = 0.0
+        for _ in range(400):  # chords between points of discs the bounds hold in
+            r2_disc = maps.r2_bend * rng.uniform(0.05, 1.0)
+            r = np.sqrt(r2_disc * rng.uniform(0.0, 1.0, 2))
+            angle = rng.uniform(0.0, 2.0 * np.pi, 2)
+            a, b = r[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+            t = np.linspace(0.0, 1.0, 101)[:, None]
+            curve = distort_normalised(a + t * (b - a), dist)
+            chord = curve[0] + t * (curve[-1] - curve[0])
+            bound = bend_within(maps, r2_disc) * float(np.sum((b - a) ** 2)) / 8.0
+            worst = max(worst, float(np.max(np.linalg.norm(curve - chord, axis=1))) / bound)
+        assert 0.1 < worst <= 1.0  # a bound, and not a loose one
+
+
+def test_sides_are_cut_as_finely_as_the_lens_needs():
+    """No lens: sides uncut. A lens: more pieces near the camera and near the image's edge, and the
+    image is the one drawn with the most pieces to a fraction of a grey level (chords within 0.01 px
+    of the curves)."""
+    views = [np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.3], np.r_[0.0, 0.0, 0.6, 0.1, 0.1, 0.2],
+             np.r_[0.3, 0.2, 0.3, 0.0, 0.0, 0.5], np.r_[0.0, 0.0, -0.8, 0.0, 0.0, 0.0]]
+    plain = Renderer(make_problem())
+    for twist in views:
+        view = plain._view(make_problem().start_pose * pin.exp6(pin.Motion(twist)))
+        assert view.polygons is not None and view.polygons.pieces == 1 and view.polygons.rectangle == 4 * 12  # a cell
+    for dist in ([-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0]):
+        problem = make_problem(distortion=dist)
+        r, finest = Renderer(problem), Renderer(problem)
+        finest._pieces = lambda z_near, r2: MAX_SIDE_PIECES  # type: ignore[method-assign]
+        used = []
+        for twist in views:
+            oMc = problem.start_pose * pin.exp6(pin.Motion(twist))
+            view = r._view(oMc)
+            assert view.polygons is not None
+            used.append(view.polygons.pieces)
+            roi = r._region(oMc)
+            assert np.abs(r._draw(oMc, roi) - finest._draw(oMc, roi)).max() < 0.02 * (WHITE_LEVEL - BLACK_LEVEL)
+        assert used[1] > used[0] >= used[3] and used[2] > used[0], used  # nearer, or farther out: more pieces
+        assert min(used) < MAX_SIDE_PIECES
 
 
 def test_renderers_of_one_camera_share_its_lens_maps():

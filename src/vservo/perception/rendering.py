@@ -32,9 +32,9 @@ import pinocchio as pin
 from ..problem import Problem
 from .coverage import chain_loops, polygon_coverage, signed_areas
 from .lens import distort_normalised, distort_pixels
-from .lensmap import COARSE_STEP, NOWHERE, LensMaps, lens_maps
+from .lensmap import COARSE_STEP, NOWHERE, LensMaps, bend_within, lens_maps
 from .noise import NoiseBank
-from .outline import MAX_DRAWN_PX, RECTANGLE_VERTICES, pattern_outline
+from .outline import MAX_DRAWN_PX, pattern_outline
 from .patterns import PlanarTarget, draw_texture, planar_target
 from .sampling import SubpixelSamples
 
@@ -44,6 +44,8 @@ BACKGROUND_LEVEL = 110.0  # everything that is not the target's plane
 MIN_DEPTH_M = 1e-3  # a pattern corner nearer than this (or behind) switches to the per-pixel ray test
 MAX_TEXELS = 8192  # cap on a texture's side
 MAX_EXPOSURE_SAMPLES = 16  # poses averaged over an exposure, at most
+SAG_TOLERANCE_PX = 0.01  # how far the outline's chords may stray from the curves the lens makes of its sides
+MAX_SIDE_PIECES = 32  # at most this many pieces a side (beyond the lens's bend bound: this many)
 SUPERSAMPLE = 2  # each edge pixel averages SUPERSAMPLE² samples of the pattern (its area, as a sensor's pixel does)
 
 
@@ -87,6 +89,9 @@ class _Polygons:
     corners: np.ndarray  # (4, 3) the rectangle's corners; (x, y, 1) on the target's plane
     contrast: np.ndarray  # (M,) per side: its loop's contrast, signed so that the loop's interior on the plane gets it
     plane_area: float  # the rectangle's signed area on the plane (its sign: the plane's orientation)
+    rectangle: int  # the rectangle loop's vertices (the chain's first ones)
+    pieces: int  # each side of a cell cut into this many
+    longest_m: float  # the longest of its sides on the plane, m
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +104,7 @@ class _View:
     z_near: float  # their smallest depth
     plane_to_camera: np.ndarray  # 3×3 [r1 r2 t]: plane (x, y, 1) -> camera coordinates
     outline: np.ndarray | None  # (M, 2) the outline's chain in image pixels; None: not safe to draw
+    polygons: _Polygons | None  # the outline that chain is of (its sides cut as the view needs)
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -152,26 +158,32 @@ class Renderer:
             self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
             self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
             self._outline_p = _apply(self._to_plane, edge * np.array(extent))
-        self._polygons = self._outline_polygons()
+        self._polygons: dict[int, _Polygons] = {}
+        self._longest_m = self._outline_polygons(1).longest_m
 
-    def _outline_polygons(self) -> _Polygons:
+    def _outline_polygons(self, pieces: int) -> _Polygons:
         """The pattern's rectangle (white on the background) and black loops on the target's plane, each
-        side with its loop's contrast, signed so that the loop's interior gets it (holes, given the
-        other way round, take it off)."""
-        outline = pattern_outline(self._drawn)
+        side of a cell cut into ``pieces``, each side with its loop's contrast, signed so that the loop's
+        interior gets it (holes, given the other way round, take it off). Cached."""
+        if pieces in self._polygons:
+            return self._polygons[pieces]
+        outline = pattern_outline(self._drawn, pieces)
         rectangle = outline.rectangle(self._drawn.extent_m)
         sizes = [len(rectangle)] + [len(loop) for loop in outline.black]  # the rectangle first
-        assert sizes[0] == RECTANGLE_VERTICES
         vertices = _apply(self._to_plane, np.vstack([rectangle, *outline.black]))
         areas = signed_areas(vertices, sizes)
         index, side = chain_loops(sizes)
         loop_of = np.repeat(np.arange(len(sizes)), np.asarray(sizes) + 1)
         contrast = np.where(loop_of == 0, (WHITE_LEVEL - BACKGROUND_LEVEL) * np.sign(areas[0]),
                             (BLACK_LEVEL - WHITE_LEVEL) * np.sign(areas[1:].sum())) * side
-        corners = vertices[:RECTANGLE_VERTICES:RECTANGLE_VERTICES // 4]
+        n = sizes[0]
+        corners = vertices[:n:n // 4]
         chain = vertices[index]
-        return _Polygons(np.column_stack([chain, np.ones(len(chain))]), np.column_stack([corners, np.ones(4)]),
-                         contrast, float(areas[0]))
+        longest = float(np.max(np.linalg.norm(np.diff(chain, axis=0), axis=1)[side[:-1]]))
+        polygons = _Polygons(np.column_stack([chain, np.ones(len(chain))]), np.column_stack([corners, np.ones(4)]),
+                             contrast, float(areas[0]), n, pieces, longest)
+        self._polygons[pieces] = polygons
+        return polygons
 
     # --- geometry ---------------------------------------------------------------------------------
     def _view(self, oMc: pin.SE3) -> _View:
@@ -184,7 +196,7 @@ class Renderer:
         pc = self._outline_p @ plane_to_camera[:, :2].T + plane_to_camera[:, 2]
         z_near = float(pc[:, 2].min())
         view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera,
-                     self._project_outline(z_near, plane_to_camera))
+                     *self._project_outline(z_near, plane_to_camera))
         self._last_view = view
         return view
 
@@ -223,9 +235,9 @@ class Renderer:
 
     def _region(self, oMc: pin.SE3) -> tuple[int, int, int, int] | None:
         """(x0, y0, x1, y1) of the image the pattern can cover at ``oMc`` (padded), None if off-image."""
-        drawn = self._view(oMc).outline
-        if drawn is not None:  # the box of the pattern's rectangle, as the exact path draws it
-            rect = drawn[:RECTANGLE_VERTICES]
+        view = self._view(oMc)
+        if view.outline is not None and view.polygons is not None:  # the box of the pattern's rectangle
+            rect = view.outline[:view.polygons.rectangle]
             return self._padded_box(rect.min(axis=0), rect.max(axis=0))
         pc = self._view(oMc).pc
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
@@ -297,8 +309,9 @@ class Renderer:
         assert view.outline is not None
         x0, y0, x1, y1 = roi
         uv = view.outline - np.array([x0, y0], dtype=float)
-        polygons = self._polygons
-        rect = uv[:RECTANGLE_VERTICES + 1]  # (closed by its first vertex again)
+        polygons = view.polygons
+        assert polygons is not None
+        rect = uv[:polygons.rectangle + 1]  # (closed by its first vertex again)
         image_area = float(np.dot(rect[:-1, 0], rect[1:, 1]) - np.dot(rect[1:, 0], rect[:-1, 1]))
         flip = float(np.sign(image_area * polygons.plane_area))  # -1 where the view mirrors the plane
         sharp = polygon_coverage(uv, flip * polygons.contrast, (y1 - y0, x1 - x0), BACKGROUND_LEVEL)
@@ -307,28 +320,54 @@ class Renderer:
             sharp[maps.bad[y0:y1, x0:x1]] = BACKGROUND_LEVEL  # pixels the lens model cannot undo see nothing
         return sharp
 
-    def _project_outline(self, z_near: float, plane_to_camera: np.ndarray) -> np.ndarray | None:
-        """The outline's vertices in image pixels (P, 2) for a view (its nearest depth and plane -> camera
-        map), or None where drawing the outline is not safe: part of the plane at or behind the
-        camera, or a vertex where the lens model may fold."""
+    def _project_outline(self, z_near: float, plane_to_camera: np.ndarray
+                         ) -> tuple[np.ndarray, _Polygons] | tuple[None, None]:
+        """The outline's chain in image pixels (M, 2) for a view (its nearest depth and plane -> camera
+        map), with the outline it is of, its sides cut so that the lens bends none of them by more
+        than SAG_TOLERANCE_PX (``_pieces``); or (None, None) where drawing it is not safe: part of the
+        plane at or behind the camera, or a vertex where the lens model may fold."""
         if z_near <= MIN_DEPTH_M:
-            return None
+            return None, None
         # The other vertices lie inside the pattern's rectangle: in front of the camera if its corners
         # are, and (r² being convex over the rectangle's convex image) nearer the axis than one of them.
-        corners = self._polygons.corners @ plane_to_camera.T
+        corners = self._outline_polygons(1).corners @ plane_to_camera.T
         if float(corners[:, 2].min()) <= MIN_DEPTH_M:
-            return None
+            return None, None
         xy = corners[:, :2] / corners[:, 2:3]
-        if self.distorted and float(np.max(np.einsum("ij,ij->i", xy, xy))) > self._lens_maps().r2_outline:
-            return None  # the lens model may fold there
-        hom = self._polygons.chain @ plane_to_camera.T  # camera coordinates of the vertices
+        r2 = float(np.max(np.einsum("ij,ij->i", xy, xy)))
+        if self.distorted and r2 > self._lens_maps().r2_outline:
+            return None, None  # the lens model may fold there
+        polygons = self._outline_polygons(self._pieces(z_near, r2))
+        hom = polygons.chain @ plane_to_camera.T  # camera coordinates of the vertices
         xy = hom[:, :2] / hom[:, 2:3]
         if self.distorted:
             xy = distort_normalised(xy, self.dist)
         uv = xy * self._focal + self._centre
         if not float(np.abs(uv).max()) < MAX_DRAWN_PX:  # (also NaN)
-            return None
-        return uv
+            return None, None
+        return uv, polygons
+
+    def _pieces(self, z_near: float, r2: float) -> int:
+        """Into how many pieces to cut each side of a cell for a view whose rectangle's nearest depth is
+        ``z_near`` and whose corners reach r² ``r2``: the fewest (a power of 2, up to MAX_SIDE_PIECES)
+        that keep the chords within SAG_TOLERANCE_PX of the curves the lens makes of the sides.
+
+        A side of length L on the plane, both ends in front at depth >= z_near and within radius r of
+        the axis (normalised), spans at most L (1 + r) / z_near in normalised coordinates; a chord of
+        length ℓ there strays at most bend · ℓ² / 8 from the lens's curve, the bend bounded over the
+        disc the rectangle's corners lie in (``lensmap.lens_bends``).
+        """
+        if not self.distorted:
+            return 1  # straight sides stay straight
+        bend = bend_within(self._lens_maps(), r2)
+        if not math.isfinite(bend):
+            return MAX_SIDE_PIECES
+        span = self._longest_m * (1.0 + math.sqrt(r2)) / z_near
+        needed = span * math.sqrt(max(self.camera.fx, self.camera.fy) * bend / (8.0 * SAG_TOLERANCE_PX))
+        pieces = 1
+        while pieces < needed and pieces < MAX_SIDE_PIECES:
+            pieces *= 2
+        return pieces
 
     def _classify_by_image(self, oMc: pin.SE3, H: np.ndarray, texture: _Texture, roi: tuple[int, int, int, int]
                            ) -> tuple[np.ndarray, np.ndarray]:
