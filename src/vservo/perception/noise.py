@@ -60,7 +60,7 @@ class NoiseBank:
         ``min_shift`` px from the last one along one axis (``MIN_SHIFT_PX``, or a quarter of the
         longer span of offsets for small frames)."""
         for _ in range(64):
-            dy, dx = rng.integers(self._span).tolist()  # (one call: both coordinates)
+            dy, dx = divmod(int(rng.integers(self._span[0] * self._span[1])), self._span[1])  # (one draw)
             last = self._last
             if last is None or max(abs(dy - last[0]), abs(dx - last[1])) >= self.min_shift:
                 break
