@@ -1,6 +1,7 @@
-"""The pattern averaged over a pixel's area: s² subpixel samples of the texture (DESIGN §3c).
+"""The pattern averaged over a pixel's area from s² subpixel samples of the texture: the renderer's
+sampled path, where its exact one (``coverage.py``) is not safe (DESIGN §3c).
 
-A sensor's pixel integrates the light over its area. The renderer gives each pixel an edge may touch
+A sensor's pixel integrates the light over its area. The sampled path gives each pixel an edge may touch
 the mean of ``SubpixelSamples.count`` samples of the box-filtered texture at the centres of an s×s
 grid over the pixel; with a lens, over the ideal pixel it sees (the lens map linearised over the
 pixel, from its per-pixel rows ``x, y, dx/du, dx/dv, dy/du, dy/dv, 1``). A plane that passes behind
