@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .coverage import chain_loops, signed_areas
 from .patterns import PlanarTarget
 
 DOTS_RECTANGLE_CUTS = 4  # a dot pattern's rectangle: each side cut into quarters (then each into ``pieces``)
@@ -102,3 +103,65 @@ def pattern_outline(drawn: PlanarTarget, pieces: int = 1) -> Outline:
     circle = radius * np.column_stack([np.cos(angle), np.sin(angle)])
     return Outline(black=[centre + circle for centre in drawn.points_p], pieces=pieces,
                    rectangle_cuts=DOTS_RECTANGLE_CUTS)
+
+
+def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """A 3×3 projective map applied to (n, 2) points."""
+    p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
+    return p[:, :2] / p[:, 2:3]
+
+
+@dataclass(frozen=True)
+class Polygons:
+    """The pattern's outline on the target's plane as the exact path draws it (``coverage.py``)."""
+
+    chain: np.ndarray  # (M, 3) the rectangle's loop, then the black loops', as one chain (``coverage.chain_loops``)
+    corners: np.ndarray  # (4, 3) the rectangle's corners; (x, y, 1) on the target's plane
+    contrast: np.ndarray  # (M,) per side: its loop's contrast, signed so that the loop's interior on the plane gets it
+    plane_area: float  # the rectangle's signed area on the plane (its sign: the plane's orientation)
+    rectangle: int  # the rectangle loop's vertices (the chain's first ones)
+    pieces: int  # each side of a cell cut into this many
+    longest_m: float  # the longest of its sides on the plane, m
+
+
+def outline_polygons(drawn: PlanarTarget, to_plane: np.ndarray, pieces: int, white: float, black: float
+                     ) -> Polygons:
+    """The rectangle of ``drawn`` (contrast ``white`` on the background) and its black loops (``black``
+    on the white), mapped onto the target's plane by the homography ``to_plane``, each side of a cell
+    cut into ``pieces``; a side's contrast is signed so that its loop's interior gets it (holes,
+    given the other way round, take it off)."""
+    outline = pattern_outline(drawn, pieces)
+    rectangle = outline.rectangle(drawn.extent_m)
+    sizes = [len(rectangle)] + [len(loop) for loop in outline.black]  # the rectangle first
+    vertices = apply_homography(to_plane, np.vstack([rectangle, *outline.black]))
+    areas = signed_areas(vertices, sizes)
+    index, side = chain_loops(sizes)
+    loop_of = np.repeat(np.arange(len(sizes)), np.asarray(sizes) + 1)
+    contrast = np.where(loop_of == 0, white * np.sign(areas[0]), black * np.sign(areas[1:].sum())) * side
+    n = sizes[0]
+    chain = vertices[index]
+    longest = float(np.max(np.linalg.norm(np.diff(chain, axis=0), axis=1)[side[:-1]]))
+    return Polygons(np.column_stack([chain, np.ones(len(chain))]), np.column_stack([vertices[:n:n // 4], np.ones(4)]),
+                    contrast, float(areas[0]), n, pieces, longest)
+
+
+def side_pieces(longest_m: float, z_near: float, r2: float, focal_px: float, bend: float, tolerance_px: float,
+                most: int) -> int:
+    """Into how many pieces to cut each side (the longest ``longest_m`` on the plane) for a view whose
+    rectangle's nearest depth is ``z_near`` and whose corners reach r² ``r2`` (normalised): the fewest,
+    a power of 2 up to ``most``, that keep the chords within ``tolerance_px`` of the curves a lens of
+    bend ``bend`` there makes of the sides (``lensmap.lens_bends``; inf: ``most``; 0: 1).
+
+    A side of length L, both ends in front at depth >= z_near and within radius r of the axis, spans
+    at most L (1 + r) / z_near in normalised coordinates; a chord of length ℓ there strays at most
+    bend · ℓ² / 8 from the lens's curve, focal_px times that in pixels.
+    """
+    if not math.isfinite(bend):
+        return most
+    span = longest_m * (1.0 + math.sqrt(r2)) / z_near
+    needed = span * math.sqrt(focal_px * bend / (8.0 * tolerance_px))
+    pieces = 1
+    while pieces < needed and pieces < most:
+        pieces *= 2
+    return pieces
+

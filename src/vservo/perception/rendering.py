@@ -30,11 +30,11 @@ import numpy as np
 import pinocchio as pin
 
 from ..problem import Problem
-from .coverage import chain_loops, polygon_coverage, signed_areas
+from .coverage import polygon_coverage
 from .lens import distort_normalised, distort_pixels
 from .lensmap import COARSE_STEP, NOWHERE, LensMaps, bend_within, lens_maps
 from .noise import NoiseBank
-from .outline import MAX_DRAWN_PX, pattern_outline
+from .outline import MAX_DRAWN_PX, Polygons, apply_homography, outline_polygons, side_pieces
 from .patterns import PlanarTarget, draw_texture, planar_target
 from .sampling import SubpixelSamples
 
@@ -64,12 +64,6 @@ def _axis_aligned(pts: np.ndarray) -> bool:
     return bool(abs(tl[1] - tr[1]) + abs(bl[1] - br[1]) + abs(tl[0] - bl[0]) + abs(tr[0] - br[0]) < 1e-6 * side)
 
 
-def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """A 3×3 projective map applied to (n, 2) points."""
-    p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
-    return p[:, :2] / p[:, 2:3]
-
-
 @dataclasses.dataclass(frozen=True)
 class _Texture:
     """One resolution of the pattern: grey levels (float32 and rounded to 8 bits), its texel -> plane map
@@ -82,19 +76,6 @@ class _Texture:
 
 
 @dataclasses.dataclass(frozen=True)
-class _Polygons:
-    """The pattern's outline on the target's plane, as the exact path draws it (``coverage.py``)."""
-
-    chain: np.ndarray  # (M, 3) the rectangle's loop, then the black loops', as one chain (``coverage.chain_loops``)
-    corners: np.ndarray  # (4, 3) the rectangle's corners; (x, y, 1) on the target's plane
-    contrast: np.ndarray  # (M,) per side: its loop's contrast, signed so that the loop's interior on the plane gets it
-    plane_area: float  # the rectangle's signed area on the plane (its sign: the plane's orientation)
-    rectangle: int  # the rectangle loop's vertices (the chain's first ones)
-    pieces: int  # each side of a cell cut into this many
-    longest_m: float  # the longest of its sides on the plane, m
-
-
-@dataclasses.dataclass(frozen=True)
 class _View:
     """The target seen from one camera pose."""
 
@@ -104,7 +85,7 @@ class _View:
     z_near: float  # their smallest depth
     plane_to_camera: np.ndarray  # 3×3 [r1 r2 t]: plane (x, y, 1) -> camera coordinates
     outline: np.ndarray | None  # (M, 2) the outline's chain in image pixels; None: not safe to draw
-    polygons: _Polygons | None  # the outline that chain is of (its sides cut as the view needs)
+    polygons: Polygons | None  # the outline that chain is of (its sides cut as the view needs)
 
 
 def _se3_exp(oMc: pin.SE3, twist: np.ndarray, tau: float) -> pin.SE3:
@@ -157,33 +138,16 @@ class Renderer:
             extent = (float(self.target.extent_m[0] * grow[0]), float(self.target.extent_m[1] * grow[1]))
             self._drawn = dataclasses.replace(self.target, points_p=square, extent_m=extent)
             self._to_plane = cv2.getPerspectiveTransform(square.astype(np.float32), pts.astype(np.float32))
-            self._outline_p = _apply(self._to_plane, edge * np.array(extent))
-        self._polygons: dict[int, _Polygons] = {}
+            self._outline_p = apply_homography(self._to_plane, edge * np.array(extent))
+        self._polygons: dict[int, Polygons] = {}
         self._longest_m = self._outline_polygons(1).longest_m
 
-    def _outline_polygons(self, pieces: int) -> _Polygons:
-        """The pattern's rectangle (white on the background) and black loops on the target's plane, each
-        side of a cell cut into ``pieces``, each side with its loop's contrast, signed so that the loop's
-        interior gets it (holes, given the other way round, take it off). Cached."""
-        if pieces in self._polygons:
-            return self._polygons[pieces]
-        outline = pattern_outline(self._drawn, pieces)
-        rectangle = outline.rectangle(self._drawn.extent_m)
-        sizes = [len(rectangle)] + [len(loop) for loop in outline.black]  # the rectangle first
-        vertices = _apply(self._to_plane, np.vstack([rectangle, *outline.black]))
-        areas = signed_areas(vertices, sizes)
-        index, side = chain_loops(sizes)
-        loop_of = np.repeat(np.arange(len(sizes)), np.asarray(sizes) + 1)
-        contrast = np.where(loop_of == 0, (WHITE_LEVEL - BACKGROUND_LEVEL) * np.sign(areas[0]),
-                            (BLACK_LEVEL - WHITE_LEVEL) * np.sign(areas[1:].sum())) * side
-        n = sizes[0]
-        corners = vertices[:n:n // 4]
-        chain = vertices[index]
-        longest = float(np.max(np.linalg.norm(np.diff(chain, axis=0), axis=1)[side[:-1]]))
-        polygons = _Polygons(np.column_stack([chain, np.ones(len(chain))]), np.column_stack([corners, np.ones(4)]),
-                             contrast, float(areas[0]), n, pieces, longest)
-        self._polygons[pieces] = polygons
-        return polygons
+    def _outline_polygons(self, pieces: int) -> Polygons:
+        """The pattern's outline on the target's plane, each side of a cell cut into ``pieces`` (cached)."""
+        if pieces not in self._polygons:
+            self._polygons[pieces] = outline_polygons(self._drawn, self._to_plane, pieces,
+                                                      WHITE_LEVEL - BACKGROUND_LEVEL, BLACK_LEVEL - WHITE_LEVEL)
+        return self._polygons[pieces]
 
     # --- geometry ---------------------------------------------------------------------------------
     def _view(self, oMc: pin.SE3) -> _View:
@@ -321,10 +285,10 @@ class Renderer:
         return sharp
 
     def _project_outline(self, z_near: float, plane_to_camera: np.ndarray
-                         ) -> tuple[np.ndarray, _Polygons] | tuple[None, None]:
+                         ) -> tuple[np.ndarray, Polygons] | tuple[None, None]:
         """The outline's chain in image pixels (M, 2) for a view (its nearest depth and plane -> camera
         map), with the outline it is of, its sides cut so that the lens bends none of them by more
-        than SAG_TOLERANCE_PX (``_pieces``); or (None, None) where drawing it is not safe: part of the
+        than SAG_TOLERANCE_PX (``outline.side_pieces``); or (None, None) where drawing it is not safe: part of the
         plane at or behind the camera, or a vertex where the lens model may fold."""
         if z_near <= MIN_DEPTH_M:
             return None, None
@@ -348,26 +312,11 @@ class Renderer:
         return uv, polygons
 
     def _pieces(self, z_near: float, r2: float) -> int:
-        """Into how many pieces to cut each side of a cell for a view whose rectangle's nearest depth is
-        ``z_near`` and whose corners reach r² ``r2``: the fewest (a power of 2, up to MAX_SIDE_PIECES)
-        that keep the chords within SAG_TOLERANCE_PX of the curves the lens makes of the sides.
-
-        A side of length L on the plane, both ends in front at depth >= z_near and within radius r of
-        the axis (normalised), spans at most L (1 + r) / z_near in normalised coordinates; a chord of
-        length ℓ there strays at most bend · ℓ² / 8 from the lens's curve, the bend bounded over the
-        disc the rectangle's corners lie in (``lensmap.lens_bends``).
-        """
+        """How finely to cut the outline's sides for a view (``outline.side_pieces``): not at all without a lens."""
         if not self.distorted:
             return 1  # straight sides stay straight
-        bend = bend_within(self._lens_maps(), r2)
-        if not math.isfinite(bend):
-            return MAX_SIDE_PIECES
-        span = self._longest_m * (1.0 + math.sqrt(r2)) / z_near
-        needed = span * math.sqrt(max(self.camera.fx, self.camera.fy) * bend / (8.0 * SAG_TOLERANCE_PX))
-        pieces = 1
-        while pieces < needed and pieces < MAX_SIDE_PIECES:
-            pieces *= 2
-        return pieces
+        return side_pieces(self._longest_m, z_near, r2, max(self.camera.fx, self.camera.fy),
+                           bend_within(self._lens_maps(), r2), SAG_TOLERANCE_PX, MAX_SIDE_PIECES)
 
     def _classify_by_image(self, oMc: pin.SE3, H: np.ndarray, texture: _Texture, roi: tuple[int, int, int, int]
                            ) -> tuple[np.ndarray, np.ndarray]:
