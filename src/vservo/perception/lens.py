@@ -108,7 +108,8 @@ def lens_for(camera: PinholeCamera) -> Lens:
         return Lens(camera)
 
 
-def distort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] | None = None) -> np.ndarray:
+def distort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] | np.ndarray | None = None
+                   ) -> np.ndarray:
     """Ideal pinhole pixels (n, 2) -> where the lens ``dist`` (default ``camera.distortion``) images them."""
     d = camera.distortion if dist is None else dist
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
@@ -117,7 +118,8 @@ def distort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] 
     return camera.to_pixels(distort_normalised(camera.to_normalised(uv), d))
 
 
-def undistort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] | None = None) -> np.ndarray:
+def undistort_pixels(uv: np.ndarray, camera: PinholeCamera, dist: Sequence[float] | np.ndarray | None = None
+                     ) -> np.ndarray:
     """Image pixels (n, 2; NaN rows kept) -> ideal pinhole pixels, undoing the lens ``dist`` (default the camera's)."""
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
     if dist is None:

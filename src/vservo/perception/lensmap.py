@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ..camera import PinholeCamera
-from .lens import distort_normalised
+from .lens import distort_normalised, distort_pixels, undistort_pixels
 
 UNDISTORT_TOLERANCE_PX = 0.01  # pixels whose undistortion does not converge this well show background
 NOWHERE = -2.0e4  # ideal coordinate of the pixels the lens model cannot undo (fits cv2's int16 maps)
@@ -104,12 +104,10 @@ def radial_fold_r2(dist: np.ndarray) -> float:
 
 def _compute(camera: PinholeCamera, dist: np.ndarray) -> LensMaps:
     height, width = int(camera.height), int(camera.width)
-    K = camera.K
     vv, uu = np.mgrid[0:height, 0:width].astype(np.float64)
     uv = np.column_stack([uu.ravel(), vv.ravel()])
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    ideal = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, R=None, P=K, criteria=crit).reshape(-1, 2)
-    back = camera.to_pixels(distort_normalised(camera.to_normalised(ideal), dist))
+    ideal = undistort_pixels(uv, camera, dist)
+    back = distort_pixels(ideal, camera, dist)
     bad = ~(np.linalg.norm(back - uv, axis=1) <= UNDISTORT_TOLERANCE_PX)
     ideal[bad] = NOWHERE  # never inside a pattern: these pixels show background
     grid = ideal.reshape(height, width, 2).astype(np.float32)

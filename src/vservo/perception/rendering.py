@@ -203,7 +203,7 @@ class Renderer:
         if view.outline is not None and view.polygons is not None:  # the box of the pattern's rectangle
             rect = view.outline[:view.polygons.rectangle]
             return self._padded_box(rect.min(axis=0), rect.max(axis=0))
-        pc = self._view(oMc).pc
+        pc = view.pc
         if np.any(pc[:, 2] <= MIN_DEPTH_M):
             if np.all(pc[:, 2] <= MIN_DEPTH_M):
                 return None
