@@ -14,28 +14,85 @@ pixel's square the region covers. That fraction is computed exactly, by signed-a
   inside it (a loop traversed the other way gives the negative; loops are oriented by their signed
   area, so holes, given the other way round, subtract).
 
-The sum along rows is done as a 2D integral image (``cv2.integral``) of the contributions minus the
-row above's, which is what makes it cheap. Pixel (i, j) is the square [i - 0.5, i + 0.5] ×
-[j - 0.5, j + 0.5], OpenCV's convention.
+The pieces are found by walking each side through the pixel squares it crosses, in one compiled loop
+(Numba): each adds its share of cover to two pixels and takes it off the same two of the next row,
+and a 2D integral image (``cv2.integral``) of those contributions then sums them along the rows
+only. Pixel (i, j) is the square [i - 0.5, i + 0.5] × [j - 0.5, j + 0.5], OpenCV's convention.
 """
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
+from numba import njit
 
 
-def _crossings(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray, limit: int, drawn: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Where the ``drawn`` sides (a0, b0) -> (a1, b1) cross the lines a = k for the integers k in
-    [0, ``limit``] strictly between a0 and a1: (side index, parameter t along the side, a there, b there)."""
-    lo, hi = np.minimum(a0, a1), np.maximum(a0, a1)
-    first = np.maximum(np.floor(lo) + 1.0, 0.0)
-    count = np.maximum(np.minimum(np.ceil(hi) - 1.0, float(limit)) - first + 1.0, 0.0).astype(np.intp) * drawn
-    side = np.repeat(np.arange(len(a0)), count)
-    k = first[side] + (np.arange(len(side)) - np.repeat(np.cumsum(count) - count, count))
-    t = (k - a0[side]) / (a1 - a0)[side]
-    return side, t, k, b0[side] + t * (b1 - b0)[side]
+@njit(cache=True, nogil=True)
+def _add_piece(acc: np.ndarray, xa: float, ya: float, xb: float, yb: float, weight: float) -> None:
+    """One piece of a side, (xa, ya) -> (xb, yb) within one pixel's square (clamped to the region):
+    its cover, ``weight`` per unit of area, to its pixel and the next one in its row, and the same
+    taken off the row below."""
+    area = (ya - yb) * weight  # (a side going up has a positive loop's interior to its right)
+    if area == 0.0:
+        return
+    xm = 0.5 * (xa + xb)
+    col = math.floor(xm)
+    row = math.floor(0.5 * (ya + yb))
+    after = area * (xm - col)  # of its cover, its pixel gets the part of its square right of the piece
+    c = int(col)
+    r = int(row)
+    acc[r, c] += area - after
+    acc[r, c + 1] += after
+    acc[r + 1, c] -= area - after
+    acc[r + 1, c + 1] -= after
+
+
+@njit(cache=True, nogil=True)
+def _first_last(a0: float, a1: float, limit: int) -> tuple[float, float, float]:
+    """The integers k in [0, ``limit``] strictly between a0 and a1, in the order a side from a0 to a1
+    meets them: (first, step, count)."""
+    if a1 > a0:
+        first, last = max(math.floor(a0) + 1.0, 0.0), min(math.ceil(a1) - 1.0, float(limit))
+        return first, 1.0, max(last - first + 1.0, 0.0)
+    if a1 < a0:
+        first, last = min(math.ceil(a0) - 1.0, float(limit)), max(math.floor(a1) + 1.0, 0.0)
+        return first, -1.0, max(first - last + 1.0, 0.0)
+    return 0.0, 0.0, 0.0
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(points: np.ndarray, weight: np.ndarray, h: int, w: int, acc: np.ndarray) -> None:
+    """Every drawn side's pieces into ``acc`` ((h + 2) × (w + 2)); points in pixels, pixel i spanning [i, i + 1)."""
+    fw, fh = float(w), float(h)
+    for i in range(points.shape[0] - 1):
+        wt = weight[i]
+        if wt == 0.0:
+            continue
+        xa, ya = points[i, 0] + 0.5, points[i, 1] + 0.5
+        xb, yb = points[i + 1, 0] + 0.5, points[i + 1, 1] + 0.5
+        dx, dy = xb - xa, yb - ya
+        kx, sx, nx = _first_last(xa, xb, w)  # the column lines it crosses inside the region
+        ky, sy, ny = _first_last(ya, yb, h)  # ... and the row lines
+        px, py = min(max(xa, 0.0), fw), min(max(ya, 0.0), fh)
+        while nx > 0.0 or ny > 0.0:  # the next crossing along the side (of a column line first, on a tie)
+            tx = (kx - xa) / dx if nx > 0.0 else math.inf
+            ty = (ky - ya) / dy if ny > 0.0 else math.inf
+            if tx <= ty:
+                qx, qy = kx, ya + tx * dy
+                kx += sx
+                nx -= 1.0
+            else:
+                qx, qy = xa + ty * dx, ky
+                ky += sy
+                ny -= 1.0
+            # clamped to the region: a piece left of it covers its row's whole width, one above, below or
+            # right of it nothing (its height, or its share of the row, is 0)
+            qx, qy = min(max(qx, 0.0), fw), min(max(qy, 0.0), fh)
+            _add_piece(acc, px, py, qx, qy, wt)
+            px, py = qx, qy
+        _add_piece(acc, px, py, min(max(xb, 0.0), fw), min(max(yb, 0.0), fh), wt)  # the last piece, to its end
 
 
 def chain_loops(sizes: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -73,32 +130,12 @@ def polygon_coverage(points: np.ndarray, weight: np.ndarray, shape: tuple[int, i
     the end); ``shape``: (rows, columns). Returns float32 (rows, columns). A loop of positive signed
     area (``signed_areas``) adds +weight × its coverage, a negative one −weight ×.
     """
-    h, w = shape
-    x0, y0 = points[:-1, 0] + 0.5, points[:-1, 1] + 0.5  # pixel i spans [i, i + 1)
-    x1, y1 = points[1:, 0] + 0.5, points[1:, 1] + 0.5
-    drawn = weight[:-1] != 0.0
-    sx, tx, xx, yx = _crossings(x0, x1, y0, y1, w, drawn)
-    sy, ty, yy, xy = _crossings(y0, y1, x0, x1, h, drawn)
-    # every point of the chain and every crossing of a side, sorted along the chain: consecutive ones
-    # bound a piece of a side that lies in one pixel's square (or outside the region)
-    m = len(points)
-    order = np.argsort(np.concatenate([np.arange(m, dtype=float), sx + 0.5 * tx, sy + 0.5 * ty]), kind="stable")
-    side = np.concatenate([np.arange(m), sx, sy])[order[:-1]]
-    # clamped to the region: a piece left of it covers its row's whole width, one above, below or
-    # right of it nothing (its height or its share of the row is 0)
-    x = np.clip(np.concatenate([points[:, 0] + 0.5, xx, xy])[order], 0.0, float(w))
-    y = np.clip(np.concatenate([points[:, 1] + 0.5, yx, yy])[order], 0.0, float(h))
-    area = (y[:-1] - y[1:]) * weight[side]  # (a side going up has a positive loop's interior to its right)
-    xm = 0.5 * (x[:-1] + x[1:])
-    col = np.floor(xm)
-    # of a piece's cover, its pixel gets the part of its square right of the piece, the next pixels all
-    after = area * (xm - col)
-    cols = w + 2
-    at = np.floor(0.5 * (y[:-1] + y[1:])).astype(np.intp) * cols + col.astype(np.intp)
-    # each contribution, and the same taken off the next row: the integral image then sums along rows
-    # only (and the background, put in the first pixel, reaches every pixel)
-    acc = np.zeros((h + 2) * cols, np.float32)
-    acc[0] = background
-    np.add.at(acc, np.concatenate([at, at + 1, at + cols, at + (cols + 1)]),
-              np.concatenate([area - after, after, after - area, -after], dtype=np.float32))  # (same dtype: fast)
-    return np.asarray(cv2.integral(acc.reshape(h + 2, cols)[:h], sdepth=cv2.CV_32F))[1:, 1:w + 1]
+    h, w = int(shape[0]), int(shape[1])
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    weight = np.ascontiguousarray(weight, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2 or weight.shape != (len(points),):
+        raise ValueError(f"points, weight: expected (M, 2) and (M,), got {points.shape} and {weight.shape}")
+    acc = np.zeros((h + 2, w + 2), np.float32)
+    acc[0, 0] = background  # (the integral image takes it to every pixel)
+    _accumulate(points, weight, h, w, acc)
+    return np.asarray(cv2.integral(acc[:h], sdepth=cv2.CV_32F))[1:, 1:w + 1]
