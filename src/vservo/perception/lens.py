@@ -12,6 +12,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from numba import njit
 
 from ..camera import PinholeCamera
 
@@ -22,17 +23,27 @@ _FIXED_TOLERANCE_PX = 1e-9
 _MAX_FIXED_ITERATIONS = 40
 
 
-def distort_normalised(xy: np.ndarray, dist: Sequence[float] | np.ndarray) -> np.ndarray:
-    """Apply the lens to normalised coordinates (n, 2): ideal -> distorted."""
-    k1, k2, p1, p2, k3 = (float(d) for d in dist)
-    xy = np.asarray(xy, dtype=float)
-    x, y = xy[:, 0], xy[:, 1]
+@njit(cache=True, nogil=True)
+def distort_xy(x: float, y: float, k1: float, k2: float, p1: float, p2: float, k3: float) -> tuple[float, float]:
+    """The lens (k1 k2 p1 p2 k3) on one ideal normalised point: where it is imaged, normalised."""
     xx, yy, xy2 = x * x, y * y, 2.0 * x * y
     r2 = xx + yy
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return x * radial + p1 * xy2 + p2 * (r2 + 2.0 * xx), y * radial + p1 * (r2 + 2.0 * yy) + p2 * xy2
+
+
+@njit(cache=True, nogil=True)
+def _distort_all(xy: np.ndarray, k1: float, k2: float, p1: float, p2: float, k3: float, out: np.ndarray) -> None:
+    for i in range(xy.shape[0]):
+        out[i, 0], out[i, 1] = distort_xy(xy[i, 0], xy[i, 1], k1, k2, p1, p2, k3)
+
+
+def distort_normalised(xy: np.ndarray, dist: Sequence[float] | np.ndarray) -> np.ndarray:
+    """Apply the lens to normalised coordinates (n, 2): ideal -> distorted."""
+    k1, k2, p1, p2, k3 = (float(d) for d in dist)
+    xy = np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
     out = np.empty_like(xy)
-    out[:, 0] = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * xx)
-    out[:, 1] = y * radial + p1 * (r2 + 2.0 * yy) + p2 * xy2
+    _distort_all(xy, k1, k2, p1, p2, k3, out)
     return out
 
 
@@ -85,14 +96,9 @@ class Lens:
         """One ideal pixel -> where the lens images it (``distort_pixels``'s arithmetic, on floats)."""
         if not self.active:
             return u, v
-        k1, k2, p1, p2, k3 = self._coeffs
         fx, fy, cx, cy, ifx, ify = self._intrinsics
-        x, y = (u - cx) * ifx, (v - cy) * ify
-        xx, yy, xy2 = x * x, y * y, 2.0 * x * y
-        r2 = xx + yy
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        return ((x * radial + p1 * xy2 + p2 * (r2 + 2.0 * xx)) * fx + cx,
-                (y * radial + p1 * (r2 + 2.0 * yy) + p2 * xy2) * fy + cy)
+        x, y = distort_xy((u - cx) * ifx, (v - cy) * ify, *self._coeffs)
+        return x * fx + cx, y * fy + cy
 
 
 @lru_cache(maxsize=64)

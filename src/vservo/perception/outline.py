@@ -15,8 +15,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .coverage import chain_loops, signed_areas
+from .lens import distort_xy
 from .patterns import PlanarTarget
 
 DOTS_RECTANGLE_CUTS = 4  # a dot pattern's rectangle: each side cut into quarters (then each into ``pieces``)
@@ -109,6 +111,39 @@ def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """A 3×3 projective map applied to (n, 2) points."""
     p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
     return p[:, :2] / p[:, 2:3]
+
+
+@njit(cache=True, nogil=True)
+def _project(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, fx: float, fy: float, cx: float,
+             cy: float, out: np.ndarray) -> float:
+    m = plane_to_camera
+    k1, k2, p1, p2, k3 = lens[0], lens[1], lens[2], lens[3], lens[4]
+    distorted = k1 != 0.0 or k2 != 0.0 or p1 != 0.0 or p2 != 0.0 or k3 != 0.0
+    far = 0.0
+    for i in range(chain.shape[0]):
+        px, py = chain[i, 0], chain[i, 1]  # (x, y, 1) on the plane
+        z = m[2, 0] * px + m[2, 1] * py + m[2, 2]
+        x = (m[0, 0] * px + m[0, 1] * py + m[0, 2]) / z
+        y = (m[1, 0] * px + m[1, 1] * py + m[1, 2]) / z
+        if distorted:
+            x, y = distort_xy(x, y, k1, k2, p1, p2, k3)
+        u, v = x * fx + cx, y * fy + cy
+        out[i, 0], out[i, 1] = u, v
+        if not (abs(u) < math.inf and abs(v) < math.inf):  # (NaN as well)
+            return math.inf
+        far = max(far, abs(u), abs(v))
+    return far
+
+
+def project_to_image(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, focal: tuple[float, float],
+                     centre: tuple[float, float]) -> tuple[np.ndarray, float]:
+    """Points (x, y, 1) on a plane (M, 3), its plane -> camera map (3×3), through the lens (k1 k2 p1 p2 k3;
+    all 0: none) and the intrinsics: their pixels (M, 2) and the largest |coordinate| (inf if not finite)."""
+    out = np.empty((len(chain), 2))
+    far = _project(np.ascontiguousarray(chain, dtype=float), np.ascontiguousarray(plane_to_camera, dtype=float),
+                   np.ascontiguousarray(lens, dtype=float), float(focal[0]), float(focal[1]), float(centre[0]),
+                   float(centre[1]), out)
+    return out, float(far)
 
 
 @dataclass(frozen=True)

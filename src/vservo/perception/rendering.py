@@ -34,7 +34,7 @@ from .coverage import polygon_coverage
 from .lens import distort_normalised, distort_pixels
 from .lensmap import COARSE_STEP, NOWHERE, LensMaps, bend_within, lens_maps
 from .noise import NoiseBank
-from .outline import MAX_DRAWN_PX, Polygons, apply_homography, outline_polygons, side_pieces
+from .outline import MAX_DRAWN_PX, Polygons, apply_homography, outline_polygons, project_to_image, side_pieces
 from .patterns import PlanarTarget, draw_texture, planar_target
 from .sampling import SubpixelSamples
 
@@ -117,8 +117,8 @@ class Renderer:
         self._maps: LensMaps | None = None  # the true lens's maps (shared by the renderers of this camera)
         self._canvas = np.zeros((0, 0), np.uint8)  # the ideal image's reachable range; background outside the box
         self._last_view: _View | None = None
-        self._focal = np.array([self.camera.fx, self.camera.fy])
-        self._centre = np.array([self.camera.cx, self.camera.cy])
+        self._focal = (float(self.camera.fx), float(self.camera.fy))
+        self._centre = (float(self.camera.cx), float(self.camera.cy))
         self._fixed_image: tuple[np.ndarray, np.ndarray] | None = None  # apply_camera's lens map
         w, h = self.target.extent_m
         s = np.linspace(-0.5, 0.5, 9)
@@ -302,12 +302,8 @@ class Renderer:
         if self.distorted and r2 > self._lens_maps().r2_outline:
             return None, None  # the lens model may fold there
         polygons = self._outline_polygons(self._pieces(z_near, r2))
-        hom = polygons.chain @ plane_to_camera.T  # camera coordinates of the vertices
-        xy = hom[:, :2] / hom[:, 2:3]
-        if self.distorted:
-            xy = distort_normalised(xy, self.dist)
-        uv = xy * self._focal + self._centre
-        if not float(np.abs(uv).max()) < MAX_DRAWN_PX:  # (also NaN)
+        uv, far = project_to_image(polygons.chain, plane_to_camera, self.dist, self._focal, self._centre)
+        if not far < MAX_DRAWN_PX:
             return None, None
         return uv, polygons
 

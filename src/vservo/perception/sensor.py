@@ -9,8 +9,11 @@ projections, the true depths, and per frame the detection error.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 
+import cv2
 import numpy as np
 import pinocchio as pin
 
@@ -20,6 +23,22 @@ from .detectors import Detector
 from .lens import undistort_pixels
 from .noise import NoiseBank
 from .rendering import BACKGROUND_LEVEL, Renderer
+
+
+@contextlib.contextmanager
+def opencv_sequential() -> Iterator[None]:
+    """OpenCV without its thread pool meanwhile (``cv2.setNumThreads(0)``), as it was after.
+
+    A frame's regions are small: splitting them over threads gains nothing (a 250×250 blur takes
+    the same 36 µs either way), while the pool's idle workers spin on ``sched_yield`` between
+    calls (about 130 calls a frame, 0.15–0.2 ms of system time a frame in a closed loop on 2 cores).
+    """
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(0)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(threads)
 
 
 class RenderedSensor:
@@ -67,17 +86,20 @@ class RenderedSensor:
 
     def measure(self, oMc: pin.SE3, twist: np.ndarray | None = None) -> Measurement:
         """Render the frame the true camera takes at ``oMc`` (moving with ``twist``) and measure it."""
-        t0 = time.perf_counter_ns()
-        sigma = self.problem.perception.image_noise
-        if self.noise is None and self.noise_bank and sigma > 0.0:
-            self.noise = NoiseBank((self.renderer.height, self.renderer.width), sigma, self.rng, BACKGROUND_LEVEL)
-        image = self.renderer.render(oMc, twist, self.rng, self.noise)
-        self.render_us.append((time.perf_counter_ns() - t0) / 1e3)
-        return self._measure(image, oMc, t0)
+        with opencv_sequential():
+            t0 = time.perf_counter_ns()
+            sigma = self.problem.perception.image_noise
+            if self.noise is None and self.noise_bank and sigma > 0.0:
+                self.noise = NoiseBank((self.renderer.height, self.renderer.width), sigma, self.rng,
+                                       BACKGROUND_LEVEL)
+            image = self.renderer.render(oMc, twist, self.rng, self.noise)
+            self.render_us.append((time.perf_counter_ns() - t0) / 1e3)
+            return self._measure(image, oMc, t0)
 
     def measure_image(self, image: np.ndarray, oMc: pin.SE3) -> Measurement:
         """Measure an image taken at ``oMc`` (for the truth and the metrics); ``time_us`` is detection only."""
-        return self._measure(image, oMc, time.perf_counter_ns())
+        with opencv_sequential():
+            return self._measure(image, oMc, time.perf_counter_ns())
 
     def _measure(self, image: np.ndarray, oMc: pin.SE3, t0: int) -> Measurement:
         t1 = time.perf_counter_ns()
