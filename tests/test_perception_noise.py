@@ -25,6 +25,9 @@ def test_bank_values_are_gaussian_and_follow_the_generator():
     same = NoiseBank((240, 320), 3.0, np.random.default_rng(5), BACKGROUND_LEVEL)
     other = NoiseBank((240, 320), 3.0, np.random.default_rng(6), BACKGROUND_LEVEL)
     assert np.array_equal(bank.values, same.values) and not np.array_equal(bank.values, other.values)
+    # banks of the same draw share one read-only copy (runs of one seed do not draw it again)
+    assert np.shares_memory(bank.values, same.values) and not np.shares_memory(bank.values, other.values)
+    assert not bank.values.flags.writeable and not bank.values_u8.flags.writeable
     # the 8-bit background is the rounded sum, as cv2.add(noise, background) gives it
     assert np.array_equal(bank.values_u8, np.clip(np.rint(BACKGROUND_LEVEL + bank.values), 0, 255).astype(np.uint8))
     with pytest.raises(ValueError, match="sigma"):
@@ -41,6 +44,13 @@ def test_windows_are_uniform_and_consecutive_ones_far_apart():
     big = NoiseBank((480, 640), 2.0, rng, BACKGROUND_LEVEL)
     steps = np.max(np.abs(np.diff([big.offset(rng) for _ in range(2000)], axis=0)), axis=1)
     assert big.min_shift == MIN_SHIFT_PX and steps.min() >= MIN_SHIFT_PX
+    # the offsets are drawn (in batches) from the generator each call is given, reproducibly
+    a, b = np.random.default_rng(9), np.random.default_rng(9)
+    first, second = NoiseBank((48, 64), 2.0, a, BACKGROUND_LEVEL), NoiseBank((48, 64), 2.0, b, BACKGROUND_LEVEL)
+    assert [first.offset(a) for _ in range(600)] == [second.offset(b) for _ in range(600)]
+    untouched, c = np.random.default_rng(10), np.random.default_rng(10)
+    first.offset(c)
+    assert c.integers(1 << 30) != untouched.integers(1 << 30) and a.integers(1 << 30) == b.integers(1 << 30)
     w = bank.window(tuple(offsets[0]))
     assert w.shape == (48, 64) and np.shares_memory(w, bank.values)
     frame = bank.window_u8(tuple(offsets[0]))

@@ -1,10 +1,11 @@
 """Sensor noise for a stream of frames: a bank of Gaussian noise drawn once per run (DESIGN §3c).
 
-Drawing a fresh 640×480 Gaussian field costs about 0.7 ms, two thirds of what rendering the target
+Drawing a fresh 640×480 Gaussian field costs about 0.7 ms, more than rendering the target
 does, so the ``RenderedSensor`` draws a bank of ``BANK_SCALE``² frames' worth of N(0, σ²) values
 once per run (from the run's generator, so a run's images depend only on its seed; 6 MB at
-640×480 with its 8-bit copy) and gives each frame the frame-sized window of the bank at an offset
-drawn uniformly from the same generator (among the offsets far enough from the last one, below).
+640×480 with its 8-bit copy; runs of the same seed share it) and gives each frame the frame-sized
+window of the bank at an offset drawn uniformly from the same generator (among the offsets far
+enough from the last one, below).
 
 What that noise is, honestly:
 
@@ -23,11 +24,27 @@ What that noise is, honestly:
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
 BANK_SCALE = 2  # the bank is BANK_SCALE times the frame along each axis
 MIN_SHIFT_PX = 64  # consecutive frames' windows are at least this far apart along one axis
+OFFSET_BATCH = 256  # offsets drawn from the generator at a time
+
+
+@lru_cache(maxsize=2)
+def _bank(shape: tuple[int, int], sigma: float, background: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The bank's float32 N(0, sigma²) values (cv2.randn seeded with ``seed``) and its 8-bit frame levels
+    (background + noise, rounded); read-only, shared by the banks of the same draw."""
+    values = np.empty(shape, np.float32)
+    cv2.setRNGSeed(seed)
+    cv2.randn(values, 0.0, sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
+    values_u8 = np.asarray(cv2.add(values, background, dtype=cv2.CV_8U))
+    values.flags.writeable = False
+    values_u8.flags.writeable = False
+    return values, values_u8
 
 
 class NoiseBank:
@@ -47,20 +64,25 @@ class NoiseBank:
         self.sigma = float(sigma)
         self.background = float(background)
         h, w = self.shape
-        self.values = np.empty((scale * h, scale * w), np.float32)
-        cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
-        cv2.randn(self.values, 0.0, self.sigma)  # type: ignore[call-overload]  # (stubs want a tuple mean)
-        self.values_u8 = np.asarray(cv2.add(self.values, self.background, dtype=cv2.CV_8U))
+        # the same draw gives the same bank: runs of one seed share it (drawing one costs about 5 ms)
+        self.values, self.values_u8 = _bank((scale * h, scale * w), self.sigma, self.background,
+                                            int(rng.integers(0, 2**31 - 1)))
         self._span = ((scale - 1) * h + 1, (scale - 1) * w + 1)
         self._last: tuple[int, int] | None = None
         self.min_shift = min(MIN_SHIFT_PX, max(self._span) // 4)
+        self._draws: list[int] = []  # offsets drawn ahead (as codes row · columns + column), from _draws_rng
+        self._draws_rng: np.random.Generator | None = None
 
     def offset(self, rng: np.random.Generator) -> tuple[int, int]:
         """The next frame's window (row, column) in the bank: uniform over the windows at least
         ``min_shift`` px from the last one along one axis (``MIN_SHIFT_PX``, or a quarter of the
         longer span of offsets for small frames)."""
+        if rng is not self._draws_rng:
+            self._draws, self._draws_rng = [], rng
         for _ in range(64):
-            dy, dx = divmod(int(rng.integers(self._span[0] * self._span[1])), self._span[1])  # (one draw)
+            if not self._draws:  # drawn OFFSET_BATCH at a time: one draw costs as much as a batch
+                self._draws = rng.integers(self._span[0] * self._span[1], size=OFFSET_BATCH).tolist()[::-1]
+            dy, dx = divmod(self._draws.pop(), self._span[1])
             last = self._last
             if last is None or max(abs(dy - last[0]), abs(dx - last[1])) >= self.min_shift:
                 break
