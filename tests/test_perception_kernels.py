@@ -65,3 +65,19 @@ def test_opencv_runs_sequentially_inside_and_as_before_after():
         assert cv2.getNumThreads() == 2
     finally:
         cv2.setNumThreads(before)
+
+
+@pytest.mark.parametrize("dist", LENSES[1:])
+def test_fixed_count_undistortion_is_opencvs_iteration(dist):
+    camera = PinholeCamera(fx=600.0, fy=590.0, cx=320.0, cy=240.0, width=640, height=480, distortion=dist)
+    lens = Lens(camera)
+    rng = np.random.default_rng(5)
+    uv = rng.uniform([-400.0, -300.0], [1040.0, 780.0], (400, 2))  # far outside too, where a lens may fold
+    inside = rng.uniform([0.0, 0.0], [640.0, 480.0], (100, 2))
+    lens.undistort_inside(inside)
+    criteria = lens._inside_criteria
+    assert criteria is not None and criteria[0] == cv2.TERM_CRITERIA_COUNT
+    for points in (inside, uv):
+        ref = cv2.undistortPoints(points.reshape(-1, 1, 2), lens.K, lens.dist, R=None, P=lens.K,
+                                  criteria=criteria).reshape(-1, 2)
+        np.testing.assert_allclose(lens.undistort_inside(points), ref, rtol=0.0, atol=1e-9)

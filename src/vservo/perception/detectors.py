@@ -202,8 +202,7 @@ def _refine_marker(grey: np.ndarray, quad: np.ndarray, detector: Detector, cells
         sub, ok_sub = st, [True] * len(st)
     begin = [s if ok else p for s, ok, p in zip(sub, ok_sub, st, strict=True)]
     x0, y0, x1, y1 = detector._box(start, 0.3 * cell + 8)
-    crop = grey[y0:y1, x0:x1].astype(np.float32)
-    lines, ok_lines = fit_quad(crop, begin, detector.lens, cells, (x0, y0))
+    lines, ok_lines = fit_quad(grey[y0:y1, x0:x1], begin, detector.lens, cells, (x0, y0))
     bound = max(PLAUSIBLE_SHIFT_PX + 1.0, cell)
     out = []
     for i, ((u, v), (u0, v0)) in enumerate(zip(lines, st, strict=True)):
@@ -292,7 +291,7 @@ class ArucoMarkerDetector(Detector):
         widths = cell_widths(st, self.cells)
         cell = min(widths)
         x0, y0, x1, y1 = self._box(start, 0.3 * cell + 8)
-        crop = grey[y0:y1, x0:x1].astype(np.float32)
+        crop = grey[y0:y1, x0:x1]
         corners, ok = fit_quad(crop, st, self.lens, self.cells, (x0, y0))
         if all(ok):
             moved = max(math.hypot(u - u0, v - v0) for (u, v), (u0, v0) in zip(corners, st, strict=True))

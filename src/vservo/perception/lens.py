@@ -38,6 +38,26 @@ def _distort_all(xy: np.ndarray, k1: float, k2: float, p1: float, p2: float, k3:
         out[i, 0], out[i, 1] = distort_xy(xy[i, 0], xy[i, 1], k1, k2, p1, p2, k3)
 
 
+@njit(cache=True, nogil=True)
+def _undistort_fixed(uv: np.ndarray, fx: float, fy: float, cx: float, cy: float, ifx: float, ify: float, k1: float,
+                     k2: float, p1: float, p2: float, k3: float, iterations: int, out: np.ndarray) -> None:
+    """OpenCV's fixed-point undistortion (``cv2.undistortPoints`` with P = K and a count-only criterion):
+    ``iterations`` steps of x = (x_d - tangential(x)) / radial(x), in normalised coordinates."""
+    for i in range(uv.shape[0]):
+        x0, y0 = (uv[i, 0] - cx) * ifx, (uv[i, 1] - cy) * ify
+        x, y = x0, y0
+        for _ in range(iterations):
+            r2 = x * x + y * y
+            icdist = 1.0 / (1.0 + ((k3 * r2 + k2) * r2 + k1) * r2)
+            if icdist < 0.0:  # (where the model folds OpenCV keeps the distorted point)
+                x, y = x0, y0
+                break
+            dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+            x, y = (x0 - dx) * icdist, (y0 - dy) * icdist
+        out[i, 0], out[i, 1] = x * fx + cx, y * fy + cy
+
+
 def distort_normalised(xy: np.ndarray, dist: Sequence[float] | np.ndarray) -> np.ndarray:
     """Apply the lens to normalised coordinates (n, 2): ideal -> distorted."""
     k1, k2, p1, p2, k3 = (float(d) for d in dist)
@@ -89,8 +109,15 @@ class Lens:
             return np.array(uv, dtype=float).reshape(-1, 2)
         if self._inside_criteria is None:
             self._inside_criteria = self._fixed_criteria()
-        return cv2.undistortPoints(np.asarray(uv, dtype=float).reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
-                                   criteria=self._inside_criteria).reshape(-1, 2)
+        points = np.ascontiguousarray(uv, dtype=float).reshape(-1, 2)
+        if self._inside_criteria[0] != cv2.TERM_CRITERIA_COUNT:  # (no fixed count converged: OpenCV's own test)
+            return cv2.undistortPoints(points.reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
+                                       criteria=self._inside_criteria).reshape(-1, 2)
+        out = np.empty_like(points)
+        fx, fy, cx, cy, ifx, ify = self._intrinsics
+        k1, k2, p1, p2, k3 = self._coeffs
+        _undistort_fixed(points, fx, fy, cx, cy, ifx, ify, k1, k2, p1, p2, k3, self._inside_criteria[1], out)
+        return out
 
     def distort_point(self, u: float, v: float) -> tuple[float, float]:
         """One ideal pixel -> where the lens images it (``distort_pixels``'s arithmetic, on floats)."""

@@ -12,17 +12,17 @@ slanted edges); the line fit brings the median to a few hundredths of a pixel on
 (tests/test_perception_detect.py).
 
 This runs on every frame of a tracked marker, so the work on the 4 corners and sides is done on
-Python floats, and the arrays (the profiles' samples, their sums, the sides' moments) each come from
-one OpenCV or matrix call.
+Python floats, the profiles are sampled (bilinear, from the 8-bit image itself) and summed in one
+compiled loop, and the sides' moments come from one matrix product.
 """
 
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import cv2
 import numpy as np
+from numba import njit
 
 from ..camera import PinholeCamera
 from .lens import Lens, lens_for
@@ -91,7 +91,7 @@ _N_TAU = 25  # samples along each profile
 _K_END = max(2, _N_TAU // 6)  # samples at each end that give the dark and the light level
 # The profiles' sums from one product: the trapezoid sum less (_N_TAU - 1) × the dark level (the
 # normalised profile's integral times the contrast), and the contrast (light level - dark level).
-_PROFILE_WEIGHTS = np.zeros((2, _N_TAU), np.float32)
+_PROFILE_WEIGHTS = np.zeros((2, _N_TAU))
 _PROFILE_WEIGHTS[0] = 1.0
 _PROFILE_WEIGHTS[0, [0, -1]] = 0.5
 _PROFILE_WEIGHTS[0, :_K_END] -= (_N_TAU - 1) / _K_END  # (no weight is 0: a NaN sample makes the sum NaN)
@@ -114,26 +114,61 @@ def start_tolerance_px(widths: list[float], blur_px: float) -> float:
     return _PLATEAU * half - _CLEAR_SIGMAS * math.sqrt(blur_px * blur_px + 1.0 / 12.0)
 
 
-@lru_cache(maxsize=64)
-def _bases(n_prof: int) -> tuple[np.ndarray, np.ndarray]:
-    """For n_prof profiles of _N_TAU samples: rows (1, s, tau, 1) of every sample, tau-major, and (1, s, 0, 0)
-    of every profile's centre.
+@njit(cache=True, nogil=True)
+def _inside(h: int, w: int, x: float, y: float) -> bool:
+    """Whether bilinear interpolation at (x, y) has its 4 neighbours in an h × w image (NaN: no)."""
+    return 0.0 <= x and x <= w - 1.0 and 0.0 <= y and y <= h - 1.0
 
-    A side's samples are then base + s · step + tau · reach - origin (its 4 coefficient rows), s in
-    [0, 1] along the side and tau in [-1, 1] across it; its centres base + s · step.
-    """
-    s = np.linspace(0.0, 1.0, n_prof)
-    tau = np.linspace(-1.0, 1.0, _N_TAU)
-    ones = np.ones(n_prof * _N_TAU)
-    samples = np.column_stack([ones, np.tile(s, _N_TAU), np.repeat(tau, n_prof), ones])
-    return samples, np.column_stack([np.ones(n_prof), s, np.zeros((n_prof, 2))])
+
+# reassociated sums, fused multiply-adds and reciprocals: 2.5× faster; NaN and inf keep their meaning
+_FAST = {"contract", "reassoc", "nsz", "arcp"}
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _profile_edges(img: np.ndarray, coeffs: np.ndarray, n_prof: int, weights: np.ndarray, min_contrast: float,
+                   edge: np.ndarray, good: np.ndarray) -> None:
+    """For each side i (``coeffs`` rows 2i, 2i + 1: u and v of base, step, reach and origin) and each of its
+    ``n_prof`` profiles: sample the profile (bilinear), weigh it (``weights``: the trapezoid sum less
+    the dark level's, and the contrast) and place the edge where its normalised integral says. A
+    profile that leaves the image is not good (the image is convex: its ends tell)."""
+    h, w = img.shape
+    n_tau = weights.shape[1]
+    for i in range(4):
+        bu, su, ru, ou = coeffs[2 * i, 0], coeffs[2 * i, 1], coeffs[2 * i, 2], coeffs[2 * i, 3]
+        bv, sv, rv, ov = coeffs[2 * i + 1, 0], coeffs[2 * i + 1, 1], coeffs[2 * i + 1, 2], coeffs[2 * i + 1, 3]
+        for k in range(n_prof):
+            s = k / (n_prof - 1)
+            cu, cv = bu + s * su, bv + s * sv  # the profile's centre
+            u0, v0 = cu - ru + ou, cv - rv + ov  # its first sample (tau = -1), in the image's pixels
+            edge[k, i, 0] = cu
+            edge[k, i, 1] = cv
+            good[k, i] = False
+            if not (_inside(h, w, u0, v0) and _inside(h, w, u0 + 2.0 * ru, v0 + 2.0 * rv)):
+                continue
+            du, dv = 2.0 * ru / (n_tau - 1), 2.0 * rv / (n_tau - 1)
+            num = 0.0
+            contrast = 0.0
+            for j in range(n_tau):
+                x, y = u0 + j * du, v0 + j * dv
+                c, r = min(int(x), w - 2), min(int(y), h - 2)  # (x = w - 1 exactly: the last cell, at its end)
+                ax, ay = x - c, y - r
+                top = (1.0 - ax) * float(img[r, c]) + ax * float(img[r, c + 1])
+                bottom = (1.0 - ax) * float(img[r + 1, c]) + ax * float(img[r + 1, c + 1])
+                value = (1.0 - ay) * top + ay * bottom
+                num += weights[0, j] * value
+                contrast += weights[1, j] * value
+            if contrast > min_contrast:
+                e_over_half = 1.0 - (2.0 / (n_tau - 1)) * num / contrast
+                edge[k, i, 0] = cu + e_over_half * ru
+                edge[k, i, 1] = cv + e_over_half * rv
+                good[k, i] = True
 
 
 def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple[int, int] = (0, 0)
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
 
-    ``c`` are the corners in the image's pixels, ``img`` (float32) starts at pixel ``origin`` of the
+    ``c`` are the corners in the image's pixels, ``img`` (uint8 or float32) starts at pixel ``origin`` of the
     image, ``widths`` are the cells' widths across each side (``border_widths``). Each profile
     reaches 0.45 of a cell to either side of the edge (the black border's inner edge and the data
     cells stay out of it) and starts far enough from the corners to miss the other sides. Returns
@@ -173,17 +208,11 @@ def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple
     if shortest < 4.0:
         return none
     n_prof = int(min(max(shortest, 6.0), 40.0))
-    samples, centres = _bases(n_prof)
-    C = np.array([base, step, reach, [-origin[0], -origin[1]] * 4])  # (4, 8): columns side 0 u, v, side 1 u, ...
-    # sample (tau, profile, side) of row tau, column (profile, side), in the crop's pixels
-    maps = (samples @ C).astype(np.float32).reshape(1, -1, 2)  # (one row: remap's fastest shape)
-    prof = cv2.remap(img, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=(float("nan"),) * 4).reshape(_N_TAU, 4 * n_prof)
-    num, contrast = (_PROFILE_WEIGHTS @ prof).reshape(2, n_prof, 4)
-    good = (contrast > MIN_EDGE_CONTRAST) & np.isfinite(num)  # NaN: profiles leaving the image
-    # the profile normalised to [0, 1] integrates (trapezoids) to half - e over [-half, half] for a step at e
-    e_over_half = np.where(good, 1.0 - (2.0 / (_N_TAU - 1)) * num / np.where(good, contrast, 1.0), 0.0)
-    edge = (centres @ C).reshape(n_prof, 4, 2) + e_over_half[..., None] * C[2].reshape(4, 2)
+    # (8, 4): per side its u row and its v row of (base, step, reach, origin)
+    coeffs = np.ascontiguousarray(np.array([base, step, reach, [-origin[0], -origin[1]] * 4]).T)
+    edge = np.empty((n_prof, 4, 2))
+    good = np.empty((n_prof, 4), dtype=np.bool_)
+    _profile_edges(img, coeffs, n_prof, _PROFILE_WEIGHTS, MIN_EDGE_CONTRAST, edge, good)
     return edge, good
 
 
@@ -219,7 +248,8 @@ def _fit_lines(points: np.ndarray, good: np.ndarray) -> tuple[list[tuple[float, 
 
 def fit_quad(img: np.ndarray, c: Corners, lens: Lens, cells: int, origin: tuple[int, int] = (0, 0)
              ) -> tuple[Corners, list[bool]]:
-    """``refine_quad`` on corners given as [u, v] lists, ``img`` (float32) starting at pixel ``origin``.
+    """``refine_quad`` on corners given as [u, v] lists, ``img`` (uint8 or float32 grey levels, a view is
+    fine) starting at pixel ``origin``.
 
     Returns the corners (those not refined as given) and which were refined.
     """
@@ -252,7 +282,7 @@ def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cel
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine the 4 outer corners (4, 2) of a dark square marker on a light border by fitting its sides.
 
-    ``img`` is the grey image (float32 preferred), ``camera`` the calibration (intrinsics and
+    ``img`` is the grey image (H×W; uint8 or float32 are read as they are), ``camera`` the calibration (intrinsics and
     ``distortion``) used to straighten the sides, ``cells`` the marker's width in cells (the black
     border included). Returns the corners and which were refined; rows that cannot be (a NaN
     corner, a side too short or leaving the image) keep their input value.
@@ -260,5 +290,10 @@ def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cel
     corners = np.asarray(corners, dtype=float)
     if corners.shape != (4, 2) or not np.all(np.isfinite(corners)):
         return corners.copy(), np.zeros(len(corners), dtype=bool)
-    out, ok = fit_quad(np.asarray(img, dtype=np.float32), corners.tolist(), lens_for(camera), cells)
+    grey = np.asarray(img)
+    if grey.ndim != 2:
+        raise ValueError(f"img: expected a grey image (H, W), got shape {grey.shape}")
+    if grey.dtype not in (np.uint8, np.float32):
+        grey = grey.astype(np.float32)
+    out, ok = fit_quad(grey, corners.tolist(), lens_for(camera), cells)
     return np.array(out), np.array(ok, dtype=bool)
