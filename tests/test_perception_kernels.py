@@ -8,7 +8,7 @@ import pytest
 
 from vservo.camera import PinholeCamera
 from vservo.perception.lens import Lens, distort_normalised, distort_pixels
-from vservo.perception.outline import project_to_image
+from vservo.perception.outline import depth_and_reach, project_to_image
 from vservo.perception.sensor import opencv_sequential
 
 LENSES = [(0.0, 0.0, 0.0, 0.0, 0.0), (-0.12, 0.03, 0.0005, -0.0003, 0.0), (-0.3, 0.12, 0.002, -0.001, -0.02),
@@ -30,6 +30,10 @@ def test_outline_projection_is_opencvs_projection(dist):
         ref = cv2.projectPoints(np.column_stack([xy, np.zeros(50)]), rvec, tvec, K, np.array(dist))[0].reshape(-1, 2)
         np.testing.assert_allclose(uv, ref, atol=1e-9)
         assert far == pytest.approx(np.abs(ref).max(), abs=1e-9)
+        camera_xyz = chain @ plane_to_camera.T
+        depth, r2 = depth_and_reach(chain, plane_to_camera)
+        assert depth == pytest.approx(camera_xyz[:, 2].min(), abs=1e-12)
+        assert r2 == pytest.approx(np.max(np.sum((camera_xyz[:, :2] / camera_xyz[:, 2:]) ** 2, axis=1)), rel=1e-12)
 
 
 def test_outline_projection_reports_points_it_cannot_place():

@@ -135,6 +135,22 @@ def _project(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, f
     return far
 
 
+@njit(cache=True, nogil=True)
+def depth_and_reach(points: np.ndarray, plane_to_camera: np.ndarray) -> tuple[float, float]:
+    """Of points (x, y, 1) on a plane (n, 3) seen through its plane -> camera map: the smallest depth and
+    the largest r² = x² + y² of their normalised coordinates (meaningful when that depth is positive)."""
+    m = plane_to_camera
+    z_min, r2_max = math.inf, 0.0
+    for i in range(points.shape[0]):
+        px, py = points[i, 0], points[i, 1]
+        z = m[2, 0] * px + m[2, 1] * py + m[2, 2]
+        x = (m[0, 0] * px + m[0, 1] * py + m[0, 2]) / z
+        y = (m[1, 0] * px + m[1, 1] * py + m[1, 2]) / z
+        z_min = min(z_min, z)
+        r2_max = max(r2_max, x * x + y * y)
+    return z_min, r2_max
+
+
 def project_to_image(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, focal: tuple[float, float],
                      centre: tuple[float, float]) -> tuple[np.ndarray, float]:
     """Points (x, y, 1) on a plane (M, 3), its plane -> camera map (3×3), through the lens (k1 k2 p1 p2 k3;

@@ -34,7 +34,15 @@ from .coverage import polygon_coverage
 from .lens import distort_normalised, distort_pixels
 from .lensmap import COARSE_STEP, NOWHERE, LensMaps, bend_within, lens_maps
 from .noise import NoiseBank
-from .outline import MAX_DRAWN_PX, Polygons, apply_homography, outline_polygons, project_to_image, side_pieces
+from .outline import (
+    MAX_DRAWN_PX,
+    Polygons,
+    apply_homography,
+    depth_and_reach,
+    outline_polygons,
+    project_to_image,
+    side_pieces,
+)
 from .patterns import PlanarTarget, draw_texture, planar_target
 from .sampling import SubpixelSamples
 
@@ -156,7 +164,7 @@ class Renderer:
         if view is not None and np.array_equal(view.key, oMc.homogeneous):
             return view
         cMp = oMc.actInv(self.target.oMp)
-        plane_to_camera = cMp.homogeneous[:3, [0, 1, 3]]  # (x, y, 1) on the plane -> camera coordinates
+        plane_to_camera = np.ascontiguousarray(cMp.homogeneous[:3, [0, 1, 3]])  # (x, y, 1) on the plane -> camera
         pc = self._outline_p @ plane_to_camera[:, :2].T + plane_to_camera[:, 2]
         z_near = float(pc[:, 2].min())
         view = _View(oMc.homogeneous.copy(), cMp, pc, z_near, plane_to_camera,
@@ -294,11 +302,9 @@ class Renderer:
             return None, None
         # The other vertices lie inside the pattern's rectangle: in front of the camera if its corners
         # are, and (r² being convex over the rectangle's convex image) nearer the axis than one of them.
-        corners = self._outline_polygons(1).corners @ plane_to_camera.T
-        if float(corners[:, 2].min()) <= MIN_DEPTH_M:
+        depth, r2 = depth_and_reach(self._outline_polygons(1).corners, plane_to_camera)
+        if not depth > MIN_DEPTH_M:  # (also NaN)
             return None, None
-        xy = corners[:, :2] / corners[:, 2:3]
-        r2 = float(np.max(np.einsum("ij,ij->i", xy, xy)))
         if self.distorted and r2 > self._lens_maps().r2_outline:
             return None, None  # the lens model may fold there
         polygons = self._outline_polygons(self._pieces(z_near, r2))
