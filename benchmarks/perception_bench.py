@@ -2,6 +2,7 @@
 
     PYTHONPATH=src python benchmarks/perception_bench.py [--frames 300] [--problem PATH] [--before REV]
                                                          [--fresh] [--loop-repeat 2] [--no-loop]
+                                                         [--loop-detectors aruco,corners,dots]
 
 The camera of problems/perception/rotz-90-rendered.toml (AprilTag 36h11, 0.2 m at 1 m, noise 2,
 blur 0.7 px, mild lens) turns about its optical axis at 0.5 rad/s and drifts sideways, one frame
@@ -10,10 +11,10 @@ per 10 ms; the dots row paints dots at the same 4 points. Prints medians and p99
 ``--before REV`` also loads ``src/vservo/perception`` as it is at git revision REV (e.g. ``main``)
 and times it on the same frames, interleaved frame by frame with the working tree's, then prints
 the ratios now/before; ``--fresh`` adds the working tree's sensor without its noise bank (fresh noise
-every frame), on the same frames too. The closed-loop table (skipped with ``--no-loop``) times whole ``qp`` runs
-of the problem with ideal and with rendered perception (with ``--before``, also with REV's sensor),
-interleaved, and prints the median over the repetitions of each rendered run's wall time per step
-over the ideal run's of the same repetition.
+every frame), on the same frames too. The closed-loop tables (skipped with ``--no-loop``; one per
+``--loop-detectors`` entry) time whole ``qp`` runs of the problem with ideal and with rendered
+perception (with ``--before``, also with REV's sensor), interleaved, and print the median over the
+repetitions of each rendered run's wall time per step over the ideal run's of the same repetition.
 """
 
 from __future__ import annotations
@@ -31,7 +32,14 @@ from types import ModuleType
 from typing import Any
 
 from vservo.perception import RenderedSensor
-from vservo.perception.bench import DEFAULT_PROBLEM, closed_loop_cost, detector_problems, time_sensors
+from vservo.perception.bench import (
+    DEFAULT_PROBLEM,
+    DETECTOR_PATTERNS,
+    closed_loop_cost,
+    detector_overrides,
+    detector_problems,
+    time_sensors,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -72,6 +80,9 @@ def main() -> None:
                         help="also time the working tree's sensor drawing fresh noise per frame (no noise bank)")
     parser.add_argument("--loop-repeat", type=int, default=2, help="closed-loop runs of each kind (default 2)")
     parser.add_argument("--no-loop", action="store_true", help="skip the closed-loop table")
+    parser.add_argument("--loop-detectors", default="aruco", metavar="LIST",
+                        help="comma-separated detectors to time closed loops with (default aruco; "
+                             f"any of {','.join(DETECTOR_PATTERNS)})")
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
     args = parser.parse_args()
     before, commit = load_revision(args.before) if args.before else (None, "")
@@ -84,14 +95,16 @@ def main() -> None:
             sensors["before"] = before.RenderedSensor(problem)
         timed = time_sensors(problem, sensors, args.frames)
         rows.append({"detector": problem.perception.detector, **{k: v for k, v in timed.items()}})
-    loop = None
+    loops = []
     if not args.no_loop:
         makers: dict[str, Any] = {"now": None}
         if before is not None:
             makers["before"] = before.RenderedSensor
-        loop = closed_loop_cost(args.problem, "qp", args.loop_repeat, makers)
+        for detector in args.loop_detectors.split(","):
+            loops.append(closed_loop_cost(args.problem, "qp", args.loop_repeat, makers,
+                                          detector_overrides(detector.strip())))
     if args.json:
-        print(json.dumps({"before": commit or None, "rows": rows, "closed_loop": loop}, indent=2))
+        print(json.dumps({"before": commit or None, "rows": rows, "closed_loops": loops}, indent=2))
         return
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     first = rows[0]["now"]
@@ -116,9 +129,9 @@ def main() -> None:
                 f"{n[k]['median_us'] / b[k]['median_us']:11.2f} {n[k]['p10_us'] / b[k]['p10_us']:6.2f}"
                 for k in ("render", "detect")) + f" {n['total']['median_us'] / b['total']['median_us']:10.2f} "
                 f"{n['total']['p10_us'] / b['total']['p10_us']:6.2f}   (now / before)")
-    if loop:
-        print(f"\nclosed loop, qp on {loop['problem']}: wall time per step, {args.loop_repeat} repetitions of an "
-              f"ideal run and each rendered one, interleaved")
+    for loop in loops:
+        print(f"\nclosed loop, qp on {loop['problem']} ({loop['detector']}): wall time per step, {args.loop_repeat} "
+              f"repetitions of an ideal run and each rendered one, interleaved")
         print(f"  ideal  {loop['ms_per_step']['ideal']:.3f} ms a step (median)")
         for which, ratio in loop["ratio"].items():
             statuses = sorted({r["status"] for r in loop["runs"][which]})

@@ -99,3 +99,12 @@ def test_closed_loop_cost_interleaves_ideal_and_each_rendered_sensor() -> None:
     for kind in ("bank", "fresh"):  # the median of the per-repetition ratios (of two: their mean)
         ratios = [r["ms_per_step"] / i for r, i in zip(cost["runs"][kind], ideal, strict=True)]
         assert abs(cost["ratio"][kind] - sum(ratios) / 2) < 1e-9 * cost["ratio"][kind]
+
+
+def test_closed_loop_cost_times_the_detector_asked_for() -> None:
+    from vservo.perception.bench import closed_loop_cost, detector_overrides
+
+    cost = closed_loop_cost(repeat=1, overrides=detector_overrides("dots"))
+    assert cost["detector"] == "dots" and cost["runs"]["rendered"][0]["status"] == "converged"
+    with pytest.raises(ValueError, match="detector: expected one of aruco, corners, dots"):
+        detector_overrides("blobs")

@@ -90,11 +90,20 @@ def time_perception(problem: Problem, frames: int = 300, rate_rad_s: float = 0.5
     return time_sensors(problem, {"sensor": RenderedSensor(problem)}, frames, rate_rad_s)["sensor"]
 
 
+DETECTOR_PATTERNS = {"aruco": "aruco", "corners": "aruco", "dots": "dots"}  # each detector's pattern
+
+
+def detector_overrides(detector: str) -> dict[str, Any]:
+    """The overrides that render a problem for ``detector`` (aruco and corners on the marker, dots on dots)."""
+    if detector not in DETECTOR_PATTERNS:
+        raise ValueError(f"detector: expected one of {', '.join(DETECTOR_PATTERNS)}, got {detector!r}")
+    return {"perception.mode": "rendered", "perception.detector": detector,
+            "perception.pattern": DETECTOR_PATTERNS[detector]}
+
+
 def detector_problems(path: str | Path = DEFAULT_PROBLEM) -> list[Problem]:
     """The problem file rendered with each detector: aruco and corners on the marker, dots on a dot pattern."""
-    return [load_problem(path, {"perception.mode": "rendered", "perception.detector": detector,
-                                "perception.pattern": pattern})
-            for detector, pattern in (("aruco", "aruco"), ("corners", "aruco"), ("dots", "dots"))]
+    return [load_problem(path, detector_overrides(detector)) for detector in DETECTOR_PATTERNS]
 
 
 def perception_rows(path: str | Path = DEFAULT_PROBLEM, frames: int = 300) -> list[dict[str, Any]]:
@@ -103,7 +112,8 @@ def perception_rows(path: str | Path = DEFAULT_PROBLEM, frames: int = 300) -> li
 
 
 def closed_loop_cost(path: str | Path = DEFAULT_PROBLEM, controller: str = "qp", repeat: int = 2,
-                     sensors: Mapping[str, Callable[[Problem], Any] | None] | None = None) -> dict[str, Any]:
+                     sensors: Mapping[str, Callable[[Problem], Any] | None] | None = None,
+                     overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Wall time per step of whole ``vservo.simulate`` runs of ``controller`` with ideal and rendered perception.
 
     ``sensors`` names the rendered runs' sensors by what builds them from the problem (None: the
@@ -112,12 +122,13 @@ def closed_loop_cost(path: str | Path = DEFAULT_PROBLEM, controller: str = "qp",
     sensor, in an order that alternates between repetitions, so that the machine's load falls on all
     of them alike. Returns per kind the median ms per step, and per sensor the median over the
     repetitions of its time per step over the ideal run's of the same repetition (``ratio``), with
-    each run's status and step count.
+    each run's status and step count. ``overrides`` apply to the problem file first (e.g.
+    ``detector_overrides("dots")``).
     """
     from .. import make_controller, simulate
 
     makers = dict(sensors) if sensors is not None else {"rendered": None}
-    rendered = load_problem(path, {"perception.mode": "rendered"})
+    rendered = load_problem(path, {**dict(overrides or {}), "perception.mode": "rendered"})
     ideal = rendered.with_overrides({"perception.mode": "ideal"})
     simulate(ideal, make_controller(controller))
     kinds = ["ideal", *makers]
@@ -136,5 +147,6 @@ def closed_loop_cost(path: str | Path = DEFAULT_PROBLEM, controller: str = "qp",
     ratio = {kind: float(np.median([r["ms_per_step"] / i["ms_per_step"] for r, i in zip(runs[kind], runs["ideal"],
                                                                                         strict=True)]))
              for kind in makers}
-    return {"problem": rendered.name, "controller": controller, "repeat": repeat, "ms_per_step": per_step,
+    return {"problem": rendered.name, "controller": controller, "detector": rendered.perception.detector,
+            "repeat": repeat, "ms_per_step": per_step,
             "ratio": ratio, "runs": runs}
