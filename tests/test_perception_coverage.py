@@ -102,3 +102,14 @@ def test_vertices_on_pixel_boundaries_and_sides_along_them():
     tri = coverage_of([loops[1]], (12, 20))
     assert abs(float(tri.sum()) - 18.0) < 1e-4
     assert np.abs(tri - dense_coverage([loops[1]], (12, 20))).max() < DENSE_TOLERANCE
+
+
+def test_bad_outlines_are_refused_not_drawn():
+    square = np.array([[1.0, 1.0], [4.0, 1.0], [4.0, 4.0], [1.0, 4.0], [1.0, 1.0]])
+    weight = np.r_[np.ones(4), 0.0]
+    with pytest.raises(ValueError, match="finite"):
+        polygon_coverage(np.where(square == 4.0, np.nan, square), weight, (6, 6))
+    with pytest.raises(ValueError, match="finite"):
+        polygon_coverage(square, np.r_[np.inf, np.ones(3), 0.0], (6, 6))
+    with pytest.raises(ValueError, match=r"\(M, 2\) and \(M,\)"):
+        polygon_coverage(square, weight[:-1], (6, 6))

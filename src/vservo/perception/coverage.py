@@ -135,6 +135,8 @@ def polygon_coverage(points: np.ndarray, weight: np.ndarray, shape: tuple[int, i
     weight = np.ascontiguousarray(weight, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 2 or weight.shape != (len(points),):
         raise ValueError(f"points, weight: expected (M, 2) and (M,), got {points.shape} and {weight.shape}")
+    if not (np.isfinite(points).all() and np.isfinite(weight).all()):  # (the kernel indexes by them)
+        raise ValueError("points, weight: expected finite values")
     acc = np.zeros((h + 2, w + 2), np.float32)
     acc[0, 0] = background  # (the integral image takes it to every pixel)
     _accumulate(points, weight, h, w, acc)
