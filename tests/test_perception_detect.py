@@ -252,6 +252,35 @@ def test_a_tracked_marker_is_fitted_again_when_it_moved_farther_than_the_start_t
     assert start_tolerance_px([9.0] * 4, 1.2) < 0.0
 
 
+def test_a_marker_moving_steadily_is_tracked_from_where_its_motion_carries_it(monkeypatch):
+    """8 px a frame is beyond the tracker's shift bound from the last corners (0.3 cell, 6 px), not
+    from where the last two frames' motion puts them: after two frames every one is tracked, none
+    detected again, and as accurately."""
+    problem = make_problem(perception={"image_noise": 2.0})
+    renderer = Renderer(problem)
+    rng = np.random.default_rng(3)
+    det = Detector.from_problem(problem)
+    finds = []
+    find = det._find
+
+    def counted(*args, **kwargs):
+        finds.append(1)
+        return find(*args, **kwargs)
+
+    monkeypatch.setattr(det, "_find", counted)
+    errors = []
+    for k in range(8):
+        oMc = view(problem, np.r_[0.01 * k, 0.0, 0.0, 0.0, 0.0, 0.3])
+        found = det.detect(renderer.render(oMc, rng=rng))
+        errors.append(np.max(np.linalg.norm(found - true_pixels(problem, oMc), axis=1)))
+        if k == 1:
+            assert 7.0 < np.max(np.linalg.norm(det.last - det.before_last, axis=1)) < 9.0
+            finds.clear()
+    assert finds == [] and max(errors) < 0.1
+    det.reset()
+    assert det.last is None and det.before_last is None
+
+
 @pytest.mark.parametrize("dist", [[-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0],
                                   [-0.4, 0.2, 0.0, 0.0, -0.05], [0.0] * 5])
 def test_the_prepared_lens_agrees_with_the_lens_functions(dist):

@@ -77,6 +77,7 @@ class Detector:
         start = problem.controller_robot.camera_pose(problem.q0)
         self.reference = distort_pixels(cam.to_pixels(cam.project(start, problem.target_points).xy), cam)
         self.last: np.ndarray | None = None
+        self.before_last: np.ndarray | None = None  # the result of the frame before (for the motion)
 
     @classmethod
     def from_problem(cls, problem: Problem) -> Detector:
@@ -96,11 +97,14 @@ class Detector:
     def reset(self) -> None:
         """Forget the previous frames (the next detection starts from the expected start view)."""
         self.last = None
+        self.before_last = None
 
     def detect(self, image: np.ndarray, predicted: np.ndarray | None = None) -> np.ndarray:
         """(n, 2) pixels of the target's points in ``image``, [target] order, NaN rows for points not found.
 
-        ``predicted`` (n, 2; NaN rows allowed) says where to look; by default near the last result.
+        ``predicted`` (n, 2; NaN rows allowed) says where to look; by default where the last two
+        results' motion carries the last one (constant velocity; the last result itself for a point
+        found in only one of them).
         """
         grey = as_grey(image)
         if grey.shape != (self.height, self.width):
@@ -113,16 +117,20 @@ class Detector:
         guesses = self._complete(self._guesses(grey, predicted))
         out = self._detect(grey, guesses)
         self._after(grey, out)
-        self.last = out.copy()
+        self.before_last, self.last = self.last, out.copy()
         return out
 
     # --- for subclasses ---------------------------------------------------------------------------
     def _guesses(self, grey: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
         if predicted is not None:
             return predicted.copy()
-        if self.last is not None:
-            return self.last.copy()
-        return self.reference.copy()
+        if self.last is None:
+            return self.reference.copy()
+        guesses = self.last.copy()
+        if self.before_last is not None:  # a point found in both frames moves on as it moved
+            both = np.all(np.isfinite(self.last) & np.isfinite(self.before_last), axis=1)
+            guesses[both] += self.last[both] - self.before_last[both]
+        return guesses
 
     def _complete(self, guesses: np.ndarray) -> np.ndarray:
         """Predict missing rows from the others: the map that takes the reference view onto them.

@@ -35,7 +35,7 @@ __all__ = ["ALL_STATUSES", "PENALTY_FACTOR", "Table", "failures_table", "metadat
            "perception_variants", "problem_variants", "runs_table", "shifted_geometric_mean", "summary_tables"]
 
 PACKAGES = ("numpy", "scipy", "pin", "example-robot-data-loaders", "casadi", "qpsolvers", "osqp", "daqp",
-            "proxsuite", "clarabel", "matplotlib", "pandas", "tqdm")
+            "proxsuite", "clarabel", "opencv-python-headless", "numba", "mujoco", "matplotlib", "pandas", "tqdm")
 
 
 @dataclass
