@@ -66,6 +66,13 @@ def test_sensor_undistorts_with_the_controllers_calibration():
         assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.3  # the ideal pinhole pixels
         assert np.allclose(m.depth, problem.camera.transform(oMc, problem.target_points)[:, 2])
         assert m.time_us > 0.0
+        # the detections undistorted as undistort_pixels does, to 1e-9 px (a missing row stays NaN)
+        assert np.max(np.abs(m.pixels - undistort_pixels(sensor.last_detected, problem.controller_camera))) < 1e-8
+    partial = sensor.last_detected.copy()
+    partial[2] = np.nan
+    expected = undistort_pixels(partial, problem.controller_camera)
+    got = sensor._undistort(partial)
+    assert np.isnan(got[2]).all() and np.nanmax(np.abs(got - expected)) < 1e-8
     stats = sensor.detection_error_px()
     assert stats is not None and stats["median"] < 0.1 and sensor.frames_missing == 0
     # with a calibration 5 % off, the pixels are the detections undistorted with the wrong model

@@ -20,7 +20,7 @@ import pinocchio as pin
 from ..problem import Problem
 from ..sensing import Measurement
 from .detectors import Detector
-from .lens import undistort_pixels
+from .lens import lens_for
 from .noise import NoiseBank
 from .rendering import BACKGROUND_LEVEL, Renderer
 
@@ -60,6 +60,7 @@ class RenderedSensor:
         self.renderer = Renderer(problem)
         self.detector = Detector.from_problem(problem)
         self.calibration = problem.controller_camera
+        self.lens = lens_for(self.calibration)
         self.camera = problem.camera
         self.seed = problem.sim.seed if seed is None else int(seed)
         self.noise_bank = bool(noise_bank)
@@ -104,7 +105,7 @@ class RenderedSensor:
     def _measure(self, image: np.ndarray, oMc: pin.SE3, t0: int) -> Measurement:
         t1 = time.perf_counter_ns()
         detected = self.detector.detect(image)
-        pixels = undistort_pixels(detected, self.calibration)
+        pixels = self._undistort(detected)
         t2 = time.perf_counter_ns()
         self.detect_us.append((t2 - t1) / 1e3)
         time_us = (t2 - t0) / 1e3
@@ -120,6 +121,17 @@ class RenderedSensor:
         self.times_us.append(time_us)
         self.last_image, self.last_detected = image, detected
         return Measurement(pixels=pixels, true_pixels=true, depth=proj.depth.copy(), time_us=time_us)
+
+    def _undistort(self, detected: np.ndarray) -> np.ndarray:
+        """Detected pixels (NaN rows kept) -> the calibration's ideal pixels. Detections lie in the image,
+        where ``Lens.undistort_inside`` is within 1e-9 px of the converged undistortion."""
+        found = np.all(np.isfinite(detected), axis=1)
+        if found.all():
+            return self.lens.undistort_inside(detected)
+        pixels = np.full(detected.shape, np.nan)
+        if found.any():
+            pixels[found] = self.lens.undistort_inside(detected[found])
+        return pixels
 
     @property
     def errors(self) -> list[np.ndarray]:
