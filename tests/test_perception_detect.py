@@ -288,6 +288,25 @@ def test_a_marker_moving_steadily_is_tracked_from_where_its_motion_carries_it(mo
     assert det.last is None and det.before_last is None
 
 
+def test_a_marker_turned_nearly_edge_on_is_tracked_from_its_last_corners_not_their_motion():
+    """Where a corner is sharper than MIN_CORNER_SINE the side fits are poorly conditioned: following their
+    motion let the tracker drift with its own errors (to 4 px over 5 frames on a marker turning edge-on
+    in rotz-180-harsh), so the start is the last corners themselves."""
+    from vservo.perception.refine import MIN_CORNER_SINE, has_sharp_corner
+
+    det = Detector.from_problem(make_problem())
+    square = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 200.0], [100.0, 200.0]])
+    angle = 0.4 * np.arcsin(MIN_CORNER_SINE)  # a sliver: corners 0 and 2 at 0.8 of the sharpest angle allowed
+    sliver = np.array([[100.0, 100.0], [200.0, 100.0 + 100.0 * np.tan(angle)], [300.0, 100.0],
+                       [200.0, 100.0 - 100.0 * np.tan(angle)]])
+    assert not has_sharp_corner(square.tolist()) and has_sharp_corner(sliver.tolist())
+    assert has_sharp_corner([[0.0, 0.0], [0.0, 0.0], [1.0, 1.0], [0.0, 1.0]])  # a side of no length
+    step = np.array([3.0, -1.0])
+    for quad, expected in ((square, square + 2 * step), (sliver, sliver + step)):
+        det.before_last, det.last = quad.copy(), quad + step
+        assert np.allclose(det._guesses(np.zeros((480, 640), np.uint8), None), expected)
+
+
 @pytest.mark.parametrize("dist", [[-0.06, 0.02, 0.0005, -0.0003, 0.0], [-0.25, 0.08, 0.001, -0.001, 0.0],
                                   [-0.4, 0.2, 0.0, 0.0, -0.05], [0.0] * 5])
 def test_the_prepared_lens_agrees_with_the_lens_functions(dist):

@@ -34,7 +34,7 @@ from ..errors import ProblemError
 from ..problem import Problem
 from .lens import distort_pixels, lens_for
 from .patterns import _marker_cells, planar_target
-from .refine import border_widths, cell_widths, fit_quad, start_tolerance_px, subpix, windows_for
+from .refine import border_widths, cell_widths, fit_quad, has_sharp_corner, start_tolerance_px, subpix, windows_for
 
 BORDER_PX = 2  # features nearer the image border than this are not trusted
 # How far refinement may move a pixel-level marker corner (OpenCV's polygon vertices of oblique markers
@@ -252,6 +252,14 @@ class ArucoMarkerDetector(Detector):
         self._params = params
         self._tracker = cv2.aruco.ArucoDetector(dictionary, params)
         self.marker_id = problem.perception.marker_id
+
+    def _guesses(self, grey: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
+        """``Detector._guesses``, but the last corners when one is sharper than MIN_CORNER_SINE: their fits are
+        poorly conditioned there, and their motion would carry the tracker along its errors (edge-on)."""
+        if predicted is None and self.last is not None and np.isfinite(self.last).all() \
+                and has_sharp_corner(self.last.tolist()):
+            return self.last.copy()
+        return super()._guesses(grey, predicted)
 
     def _find(self, grey: np.ndarray, box: tuple[int, int, int, int], near: np.ndarray,
               scale: int = 1, window: int = 0) -> np.ndarray | None:

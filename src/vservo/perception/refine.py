@@ -31,6 +31,9 @@ _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
 _NEXT, _NEXT2, _PREV = [1, 2, 3, 0], [2, 3, 0, 1], [3, 0, 1, 2]  # neighbours of corners 0..3
 MAX_LINE_RMS_PX = 0.35  # edge points farther than this (RMS) from their fitted line: not a straight side
 MIN_EDGE_CONTRAST = 20.0  # grey levels between the two sides of an edge for a profile to count
+# corners sharper than this (the sine of their angle) keep the profiles only this far from them: the
+# profiles near such a corner see the other side, and its two lines meet at a shallow angle
+MIN_CORNER_SINE = 0.3
 
 Corners = list[list[float]]  # 4 × [u, v]
 
@@ -164,6 +167,17 @@ def _profile_edges(img: np.ndarray, coeffs: np.ndarray, n_prof: int, weights: np
                 good[k, i] = True
 
 
+def has_sharp_corner(c: Corners) -> bool:
+    """Whether a corner of a quad (4 × [u, v], finite) is sharper than MIN_CORNER_SINE (or a side has no length)."""
+    for i in range(4):
+        (ax, ay), (bx, by), (px, py) = c[i], c[_NEXT[i]], c[_PREV[i]]
+        ux, uy, vx, vy = bx - ax, by - ay, ax - px, ay - py
+        norm = math.hypot(ux, uy) * math.hypot(vx, vy)
+        if not abs(ux * vy - uy * vx) >= MIN_CORNER_SINE * norm or norm == 0.0:
+            return True
+    return False
+
+
 def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple[int, int] = (0, 0)
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
@@ -198,7 +212,7 @@ def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple
     reach: list[float] = []
     shortest = math.inf
     for i in range(4):
-        keep = (halves[i] + 2.0) / max(min(sines[i], sines[_NEXT[i]]), 0.3)
+        keep = (halves[i] + 2.0) / max(min(sines[i], sines[_NEXT[i]]), MIN_CORNER_SINE)
         span = lengths[i] - 2.0 * keep
         shortest = min(shortest, span)
         (tx, ty), (nx, ny), h = tangents[i], normals[i], halves[i]
