@@ -85,3 +85,31 @@ def test_fixed_count_undistortion_is_opencvs_iteration(dist):
         ref = cv2.undistortPoints(points.reshape(-1, 1, 2), lens.K, lens.dist, R=None, P=lens.K,
                                   criteria=criteria).reshape(-1, 2)
         np.testing.assert_allclose(lens.undistort_inside(points), ref, rtol=0.0, atol=1e-9)
+
+
+def test_sensors_measuring_in_several_threads_restore_opencvs_threads_once_all_are_done():
+    import threading
+
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(2)
+        inside, release = threading.Barrier(3), threading.Event()
+        seen = []
+
+        def measure():
+            with opencv_sequential():
+                inside.wait()
+                release.wait()
+                seen.append(cv2.getNumThreads())
+
+        workers = [threading.Thread(target=measure) for _ in range(2)]
+        for w in workers:
+            w.start()
+        inside.wait()  # both inside: sequential, whatever order they entered in
+        assert cv2.getNumThreads() == 1
+        release.set()
+        for w in workers:
+            w.join()
+        assert seen == [1, 1] and cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)

@@ -10,6 +10,7 @@ projections, the true depths, and per frame the detection error.
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 from collections.abc import Iterator
 
@@ -24,6 +25,9 @@ from .lens import lens_for
 from .noise import NoiseBank
 from .rendering import BACKGROUND_LEVEL, Renderer
 
+_SEQUENTIAL_LOCK = threading.Lock()
+_sequential = {"depth": 0, "threads": 0}  # sensors measuring now, and OpenCV's thread count before the first
+
 
 @contextlib.contextmanager
 def opencv_sequential() -> Iterator[None]:
@@ -32,13 +36,21 @@ def opencv_sequential() -> Iterator[None]:
     A frame's regions are small: splitting them over threads gains nothing (a 250×250 blur takes
     the same 36 µs either way), while the pool's idle workers spin on ``sched_yield`` between
     calls (about 130 calls a frame, 0.15–0.2 ms of system time a frame in a closed loop on 2 cores).
+    Sensors measuring at once in several threads share it: the first saves the count, the last
+    restores it.
     """
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(0)
+    with _SEQUENTIAL_LOCK:
+        if _sequential["depth"] == 0:
+            _sequential["threads"] = cv2.getNumThreads()
+            cv2.setNumThreads(0)
+        _sequential["depth"] += 1
     try:
         yield
     finally:
-        cv2.setNumThreads(threads)
+        with _SEQUENTIAL_LOCK:
+            _sequential["depth"] -= 1
+            if _sequential["depth"] == 0:
+                cv2.setNumThreads(_sequential["threads"])
 
 
 class RenderedSensor:
