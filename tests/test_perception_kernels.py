@@ -113,3 +113,20 @@ def test_sensors_measuring_in_several_threads_restore_opencvs_threads_once_all_a
         assert seen == [1, 1] and cv2.getNumThreads() == 2
     finally:
         cv2.setNumThreads(before)
+
+
+def test_kernels_compile_without_a_writable_cache_folder(monkeypatch):
+    """Where Numba finds no folder to cache a kernel in, ``compiled`` compiles it per process instead."""
+    import numba.core.caching as caching
+    from numba import njit
+
+    from vservo.perception.compiled import compiled
+
+    monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])
+
+    def add_one(x):
+        return x + 1
+
+    with pytest.raises(RuntimeError, match="no locator"):  # what numba does on its own
+        njit(cache=True)(add_one)
+    assert compiled()(add_one)(41) == 42

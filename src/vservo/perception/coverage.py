@@ -26,10 +26,11 @@ import math
 
 import cv2
 import numpy as np
-from numba import njit
+
+from .compiled import compiled
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _add_piece(acc: np.ndarray, xa: float, ya: float, xb: float, yb: float, weight: float) -> None:
     """One piece of a side, (xa, ya) -> (xb, yb) within one pixel's square (clamped to the region):
     its cover, ``weight`` per unit of area, to its pixel and the next one in its row, and the same
@@ -49,7 +50,7 @@ def _add_piece(acc: np.ndarray, xa: float, ya: float, xb: float, yb: float, weig
     acc[r + 1, c + 1] -= after
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _first_last(a0: float, a1: float, limit: int) -> tuple[float, float, float]:
     """The integers k in [0, ``limit``] strictly between a0 and a1, in the order a side from a0 to a1
     meets them: (first, step, count)."""
@@ -62,7 +63,7 @@ def _first_last(a0: float, a1: float, limit: int) -> tuple[float, float, float]:
     return 0.0, 0.0, 0.0
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _accumulate(points: np.ndarray, weight: np.ndarray, h: int, w: int, acc: np.ndarray) -> None:
     """Every drawn side's pieces into ``acc`` ((h + 2) × (w + 2)); points in pixels, pixel i spanning [i, i + 1)."""
     fw, fh = float(w), float(h)

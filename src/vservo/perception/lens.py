@@ -12,9 +12,9 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from numba import njit
 
 from ..camera import PinholeCamera
+from .compiled import compiled
 
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 # ``Lens.undistort_inside``: the fewest fixed iterations that agree with _CRITERIA's result to this
@@ -23,7 +23,7 @@ _FIXED_TOLERANCE_PX = 1e-9
 _MAX_FIXED_ITERATIONS = 40
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def distort_xy(x: float, y: float, k1: float, k2: float, p1: float, p2: float, k3: float) -> tuple[float, float]:
     """The lens (k1 k2 p1 p2 k3) on one ideal normalised point: where it is imaged, normalised."""
     xx, yy, xy2 = x * x, y * y, 2.0 * x * y
@@ -32,13 +32,13 @@ def distort_xy(x: float, y: float, k1: float, k2: float, p1: float, p2: float, k
     return x * radial + p1 * xy2 + p2 * (r2 + 2.0 * xx), y * radial + p1 * (r2 + 2.0 * yy) + p2 * xy2
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _distort_all(xy: np.ndarray, k1: float, k2: float, p1: float, p2: float, k3: float, out: np.ndarray) -> None:
     for i in range(xy.shape[0]):
         out[i, 0], out[i, 1] = distort_xy(xy[i, 0], xy[i, 1], k1, k2, p1, p2, k3)
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _undistort_fixed(uv: np.ndarray, fx: float, fy: float, cx: float, cy: float, ifx: float, ify: float, k1: float,
                      k2: float, p1: float, p2: float, k3: float, iterations: int, out: np.ndarray) -> None:
     """OpenCV's fixed-point undistortion (``cv2.undistortPoints`` with P = K and a count-only criterion):

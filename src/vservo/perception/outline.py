@@ -15,8 +15,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from .compiled import compiled
 from .coverage import chain_loops, signed_areas
 from .lens import distort_xy
 from .patterns import PlanarTarget
@@ -113,7 +113,7 @@ def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:3]
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _project(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, fx: float, fy: float, cx: float,
              cy: float, out: np.ndarray) -> float:
     m = plane_to_camera
@@ -135,7 +135,7 @@ def _project(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, f
     return far
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def depth_and_reach(points: np.ndarray, plane_to_camera: np.ndarray) -> tuple[float, float]:
     """Of points (x, y, 1) on a plane (n, 3) seen through its plane -> camera map: the smallest depth and
     the largest r² = x² + y² of their normalised coordinates (meaningful when that depth is positive)."""

@@ -22,9 +22,9 @@ import math
 
 import cv2
 import numpy as np
-from numba import njit
 
 from ..camera import PinholeCamera
+from .compiled import compiled
 from .lens import Lens, lens_for
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
@@ -117,7 +117,7 @@ def start_tolerance_px(widths: list[float], blur_px: float) -> float:
     return _PLATEAU * half - _CLEAR_SIGMAS * math.sqrt(blur_px * blur_px + 1.0 / 12.0)
 
 
-@njit(cache=True, nogil=True)
+@compiled()
 def _inside(h: int, w: int, x: float, y: float) -> bool:
     """Whether bilinear interpolation at (x, y) has its 4 neighbours in an h × w image (NaN: no)."""
     return 0.0 <= x and x <= w - 1.0 and 0.0 <= y and y <= h - 1.0
@@ -127,7 +127,7 @@ def _inside(h: int, w: int, x: float, y: float) -> bool:
 _FAST = {"contract", "reassoc", "nsz", "arcp"}
 
 
-@njit(cache=True, nogil=True, fastmath=_FAST)
+@compiled(fastmath=_FAST)
 def _profile_edges(img: np.ndarray, coeffs: np.ndarray, n_prof: int, weights: np.ndarray, min_contrast: float,
                    edge: np.ndarray, good: np.ndarray) -> None:
     """For each side i (``coeffs`` rows 2i, 2i + 1: u and v of base, step, reach and origin) and each of its
