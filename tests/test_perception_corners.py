@@ -110,3 +110,16 @@ def test_small_motions_are_tracked_on_one_level_and_a_jump_on_the_pyramids():
     # frame 0 detects, frame 1 follows a detection (no motion yet): pyramids; then one level,
     # except the jump (tried on one level, not tracked there) and the frame after it
     assert used == [(), (), (True,), (True,), (True,), (False,), (), (True,), (True,), (True,)]
+
+
+def test_window_borders_mirror_like_numpy_even_past_a_tiny_image():
+    from vservo.perception.corners import _reflect
+
+    for n in range(1, 7):
+        for r in (1, 2, 5, 12):  # more than one reflection once r >= n
+            expected = np.pad(np.arange(n), r, mode="reflect")
+            assert [_reflect(i, n) for i in range(-r, n + r)] == expected.tolist(), (n, r)
+    # a window larger than the image: the response is still OpenCV's
+    img = np.random.default_rng(2).integers(0, 256, (3, 4), dtype=np.uint8)
+    ref = cv2.cornerMinEigenVal(img, 7, ksize=3).astype(np.float64)
+    assert np.max(np.abs(min_eigenvalue(img, 7) - ref)) <= 1e-5 * max(float(np.abs(ref).max()), 1e-12)

@@ -164,3 +164,15 @@ def test_sensor_noise_and_blur_apply_and_motion_blur_is_refused() -> None:
     with pytest.raises(ProblemError) as err:
         _measure(small_problem("panda-look-down", **{"perception.exposure_s": 0.01}))
     assert err.value.key == "perception.exposure_s"
+
+
+def test_a_machine_without_an_offscreen_gl_context_gets_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    from vservo.errors import SetupError
+    from vservo.twin import scene
+
+    def no_context(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("Attempt to call an undefined function OSMesaCreateContextExt")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_context)
+    with pytest.raises(SetupError, match=r"libosmesa6.*MUJOCO_GL=osmesa"):
+        scene.TwinRenderer(MujocoBody(small_problem("ur5-approach")).model, small_problem("ur5-approach"))

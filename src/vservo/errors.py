@@ -60,6 +60,11 @@ class UsageError(InputError):
         super().__init__(f"{argument}: {message}")
 
 
+class SetupError(VservoError):
+    """This machine lacks something a command needs (a system library, a rendering backend): exit 1,
+    with what is missing and how to provide it."""
+
+
 class InsufficientFeatures(VservoError):
     """Fewer usable features than a controller needs in this frame (the robot is stopped for the step).
 

@@ -4,7 +4,8 @@ At each pixel, M = Σ_window [[I_u², I_u I_v], [I_u I_v, I_v²]] sums the image
 product over a window; a corner is where both eigenvalues of M are large, i.e. where the smaller
 one, λ_min = (a + c)/2 − √(((a − c)/2)² + b²), is (the Shi–Tomasi response). The gradient is the 3×3
 Sobel operator and the window a box, scaled as OpenCV's ``cornerMinEigenVal`` scales them so the
-two responses can be compared (tests/test_perception_corners.py).
+two responses can be compared (tests/test_perception_corners.py); the sums are one compiled pass
+(``_tensor_sums``: running window sums along rows, then columns).
 
 ``CornerDetector`` finds the 4 outer corners of the target's marker: it tracks last frame's corners
 into the new frame with pyramidal Lucas–Kanade (``cv2.calcOpticalFlowPyrLK``, checked forwards and
@@ -16,13 +17,13 @@ when all four are found, fits the marker's sides (``refine.refine_quad``).
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 
 import cv2
 import numpy as np
 
 from ..errors import ProblemError
 from ..problem import Problem
+from .compiled import compiled
 from .detectors import BORDER_PX, Detector, refine_marker
 from .patterns import _marker_cells
 from .refine import cell_widths, subpix, windows_for
@@ -45,52 +46,72 @@ LK_FLAT_MOTION = 0.5
 LK_TILE_HALF_PX = 2 * (LK_WINDOW[0] // 2) + 4
 
 
-def _box_sums(a: np.ndarray, block: int) -> np.ndarray:
-    """Sums over a block×block window centred on each pixel of the images stacked in ``a`` (..., H, W);
-    ``a`` is already padded by block // 2 (reflected) on its last two axes, the result is not."""
+@compiled()
+def _reflect(i: int, n: int) -> int:
+    """Index i of a length-n axis extended by mirroring without repeating the edge (BORDER_REFLECT_101)."""
+    if n == 1:
+        return 0
+    period = 2 * (n - 1)
+    i = abs(i) % period
+    return period - i if i >= n else i
+
+
+@compiled()
+def _tensor_sums(images: np.ndarray, block: int, scale: float, out: np.ndarray) -> None:
+    """``out`` (3, k, H, W) = Σ I_u², Σ I_u I_v, Σ I_v² over a block × block window of each of k images
+    (k, H, W): I_u, I_v the 3×3 Sobel derivatives times ``scale``, borders mirrored (REFLECT_101) for
+    the derivatives and again for the window, as OpenCV's corner functions do. The window sums run
+    along rows, then along columns, each as a running sum."""
+    k, h, w = images.shape
     r = block // 2
-    h, w = a.shape[-2:]
-    # one box filter over the images stacked as rows: a window never reaches past an image's padding
-    sums = cv2.boxFilter(np.ascontiguousarray(a).reshape(-1, w), -1, (block, block), normalize=False,
-                         borderType=cv2.BORDER_REFLECT_101).reshape(a.shape)
-    return sums[..., r:h - r, r:w - r]
-
-
-def _reflect_index(n: int, r: int) -> np.ndarray:
-    """Indices of a length-n axis padded by r, mirrored without repeating the edge (needs r < n)."""
-    i = np.abs(np.arange(-r, n + r))
-    return np.where(i > n - 1, 2 * (n - 1) - i, i)
-
-
-@lru_cache(maxsize=64)
-def _reflect_flat(count: int, h: int, w: int, r: int) -> np.ndarray:
-    """Flat indices into ``count`` stacked h×w images of the same images padded by r (reflected)."""
-    rows, cols = _reflect_index(h, r), _reflect_index(w, r)
-    return (np.arange(count)[:, None, None] * (h * w) + rows[None, :, None] * w + cols[None, None, :]).ravel()
-
-
-def _reflect_pad(images: np.ndarray, r: int) -> np.ndarray:
-    """Pad the last two axes of a stack of images by r pixels, mirrored without repeating the edge
-    (numpy's "reflect", OpenCV's BORDER_REFLECT_101)."""
-    if r == 0:
-        return images
-    h, w = images.shape[-2:]
-    if min(h, w) <= r:  # more than one reflection
-        return np.pad(images, ((0, 0),) * (images.ndim - 2) + ((r, r), (r, r)), mode="reflect")
-    lead = images.shape[:-2]
-    flat = _reflect_flat(int(np.prod(lead, dtype=np.int64)), h, w, r)
-    return np.ascontiguousarray(images).reshape(-1).take(flat).reshape(lead + (h + 2 * r, w + 2 * r))
+    up = np.array([_reflect(i - 1, h) for i in range(h)])
+    down = np.array([_reflect(i + 1, h) for i in range(h)])
+    left = np.array([_reflect(j - 1, w) for j in range(w)])
+    right = np.array([_reflect(j + 1, w) for j in range(w)])
+    rows = np.array([_reflect(i - r, h) for i in range(h + 2 * r)])  # the window's padded rows and columns
+    cols = np.array([_reflect(j - r, w) for j in range(w + 2 * r)])
+    grad = np.empty((2, h, w))
+    prod = np.empty((3, w + 2 * r))
+    across = np.empty((3, h + 2 * r, w))  # the products summed along each padded row's windows
+    for n in range(k):
+        img = images[n]
+        for i in range(h):
+            above, row, below = img[up[i]], img[i], img[down[i]]
+            for j in range(w):
+                jl, jr = left[j], right[j]
+                a, b, c = float(above[jl]), float(above[j]), float(above[jr])
+                d, f = float(row[jl]), float(row[jr])
+                g, m, q = float(below[jl]), float(below[j]), float(below[jr])
+                grad[0, i, j] = scale * ((c - a) + 2.0 * (f - d) + (q - g))
+                grad[1, i, j] = scale * ((g - a) + 2.0 * (m - b) + (q - c))
+        for p in range(h + 2 * r):
+            i = rows[p]
+            for t in range(w + 2 * r):
+                x, y = grad[0, i, cols[t]], grad[1, i, cols[t]]
+                prod[0, t], prod[1, t], prod[2, t] = x * x, x * y, y * y
+            for e in range(3):
+                run = 0.0
+                for t in range(block):
+                    run += prod[e, t]
+                across[e, p, 0] = run
+                for j in range(1, w):
+                    run += prod[e, j + block - 1] - prod[e, j - 1]
+                    across[e, p, j] = run
+        for e in range(3):  # down the columns, a row of running sums at a time
+            column = out[e, n]
+            column[0, :] = 0.0
+            for p in range(block):
+                column[0, :] += across[e, p]
+            for i in range(1, h):
+                for j in range(w):
+                    column[i, j] = column[i - 1, j] + across[e, i + block - 1, j] - across[e, i - 1, j]
 
 
 def _tensors(images: np.ndarray, block: int, scale: float) -> np.ndarray:
     """(3, k, H, W): Σ I_u², Σ I_u I_v, Σ I_v² of k images (k, H, W) (borders reflected, OpenCV's REFLECT_101)."""
-    k, h, w = images.shape
-    # the images padded by 1 and stacked as rows: each interior pixel's 3x3 Sobel stays in its own image
-    tall = _reflect_pad(images, 1).reshape(k * (h + 2), w + 2)
-    iu = cv2.Sobel(tall, cv2.CV_64F, 1, 0, ksize=3, scale=scale).reshape(k, h + 2, w + 2)[:, 1:-1, 1:-1]
-    iv = cv2.Sobel(tall, cv2.CV_64F, 0, 1, ksize=3, scale=scale).reshape(k, h + 2, w + 2)[:, 1:-1, 1:-1]
-    # (reflecting the products is reflecting the gradients, then multiplying)
-    return _box_sums(_reflect_pad(np.stack([iu * iu, iu * iv, iv * iv]), block // 2), block)
+    out = np.empty((3,) + images.shape)
+    _tensor_sums(np.ascontiguousarray(images), block, float(scale), out)
+    return out
 
 
 def _check_block(block_size: int) -> None:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from ..errors import ProblemError
+from ..errors import ProblemError, SetupError
 from ..problem import Problem
 from .model import require_mujoco
 
@@ -173,7 +173,16 @@ class TwinRenderer:
         _offscreen_backend()
         self.window = camera_window(problem)
         self.width, self.height = problem.camera.width, problem.camera.height
-        self._renderer: Any = mj.Renderer(model, self.window.render_height, self.window.render_width)
+        self._renderer: Any = None
+        try:
+            self._renderer = mj.Renderer(model, self.window.render_height, self.window.render_width)
+        except Exception as exc:  # noqa: BLE001 (the GL bindings raise their own types: NullFunctionError...)
+            backend = os.environ.get("MUJOCO_GL", "")
+            raise SetupError(
+                f"MuJoCo cannot open an offscreen OpenGL context (MUJOCO_GL={backend or '<unset>'}): "
+                f"{type(exc).__name__}: {exc}. The twin's camera renders on the CPU through OSMesa: "
+                "install Debian's libosmesa6 (apt-get install libosmesa6) and set MUJOCO_GL=osmesa, "
+                "or set MUJOCO_GL=egl on a machine with a GPU") from exc
         self._camera = mj.mj_name2id(model, mj.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         _OPEN_RENDERERS.add(self)
 
