@@ -123,3 +123,54 @@ def test_window_borders_mirror_like_numpy_even_past_a_tiny_image():
     img = np.random.default_rng(2).integers(0, 256, (3, 4), dtype=np.uint8)
     ref = cv2.cornerMinEigenVal(img, 7, ksize=3).astype(np.float64)
     assert np.max(np.abs(min_eigenvalue(img, 7) - ref)) <= 1e-5 * max(float(np.abs(ref).max()), 1e-12)
+
+
+def _nearest_peak_by_dilation(img: np.ndarray, block: int, edge: int, near: tuple[float, float], radius: float
+                              ) -> list[float]:
+    """The corner detector's peak rule written with OpenCV: λ_min from cornerMinEigenVal, 3×3 dilation."""
+    from vservo.perception.corners import MIN_RESPONSE, QUALITY
+
+    resp = cv2.cornerMinEigenVal(img, block, ksize=3).astype(np.float64)
+    h, w = img.shape
+    inner = np.zeros((h, w), np.float32)
+    inner[edge:h - edge, edge:w - edge] = resp[edge:h - edge, edge:w - edge]
+    floor = np.float32(max(MIN_RESPONSE, QUALITY * resp.max()))
+    v, u = np.nonzero((inner >= cv2.dilate(inner, np.ones((3, 3), np.uint8))) & (inner >= floor))
+    if u.size == 0:
+        return [np.nan, np.nan]
+    d = np.hypot(u - near[0], v - near[1])
+    k = int(np.argmin(d))  # the first of the nearest, row by row
+    return [float(u[k]), float(v[k])] if d[k] <= radius else [np.nan, np.nan]
+
+
+def test_the_compiled_peak_search_finds_the_nearest_dilation_peak():
+    from vservo.perception.corners import MIN_RESPONSE, QUALITY, _nearest_peaks, _scale
+
+    rng = np.random.default_rng(5)
+    found = 0
+    for trial in range(150):
+        block = (3, 5)[trial % 2]
+        h, w = (int(x) for x in rng.integers(14, 40, 2))
+        stack = np.zeros((3, h, w), np.uint8)
+        for n in range(3):  # a blurred, noisy corner of a random quadrant pattern
+            a, b = rng.integers(4, h - 4), rng.integers(4, w - 4)
+            stack[n, a:, b:] = stack[n, :a, :b] = 200
+            if trial % 3:  # else sharp and noise-free: plateaus of equal response
+                blurred = cv2.GaussianBlur(stack[n].astype(np.float64), (0, 0), 0.8) + rng.normal(0, 2, (h, w))
+                stack[n] = np.clip(blurred, 0, 255).astype(np.uint8)
+        near = rng.uniform(0, [w, h], (3, 2))
+        radius = float(rng.integers(2, 11))
+        out = np.empty((3, 2))
+        _nearest_peaks(stack, block, _scale(stack, block), block // 2 + 1, QUALITY, MIN_RESPONSE, near, radius, out)
+        for n in range(3):
+            ref = _nearest_peak_by_dilation(stack[n], block, block // 2 + 1, tuple(near[n]), radius)
+            np.testing.assert_array_equal(out[n], ref)
+            found += int(np.isfinite(ref[0]))
+    assert found > 100  # most searches find a peak: the comparison is not all NaN
+    # a square's 4 corners, equally strong and equally far from its centre: the first row by row wins
+    square = np.zeros((1, 30, 30), np.uint8)
+    square[0, 10:20, 10:20] = 200
+    out = np.empty((1, 2))
+    _nearest_peaks(square, 3, _scale(square, 3), 2, QUALITY, MIN_RESPONSE, np.array([[14.5, 14.5]]), 10.0, out)
+    ref = _nearest_peak_by_dilation(square[0], 3, 2, (14.5, 14.5), 10.0)
+    assert out[0].tolist() == ref and ref[0] < 14.5 and ref[1] < 14.5

@@ -107,6 +107,49 @@ def _tensor_sums(images: np.ndarray, block: int, scale: float, out: np.ndarray) 
                     column[i, j] = column[i - 1, j] + across[e, i + block - 1, j] - across[e, i - 1, j]
 
 
+@compiled()
+def _nearest_peaks(images: np.ndarray, block: int, scale: float, edge: int, quality: float, floor: float,
+                   near: np.ndarray, radius: float, out: np.ndarray) -> None:
+    """``out[n]`` = the (u, v) of image n's corner peak nearest ``near[n]`` within ``radius``, else NaN.
+
+    A peak is a pixel at least ``edge`` from the image's border whose λ_min (float32, as OpenCV's
+    dilation compares it) is the largest of its 3×3 neighbourhood and at least max(``floor``,
+    ``quality`` × the image's largest λ_min); the first of equally near peaks, row by row, wins.
+    """
+    k, h, w = images.shape
+    sums = np.empty((3, k, h, w))
+    _tensor_sums(images, block, scale, sums)
+    resp = np.zeros((h, w), np.float32)
+    for n in range(k):
+        top = -np.inf
+        for i in range(h):
+            for j in range(w):
+                half = 0.5 * (sums[0, n, i, j] - sums[2, n, i, j])
+                lam = 0.5 * (sums[0, n, i, j] + sums[2, n, i, j]) - math.sqrt(half * half + sums[1, n, i, j] ** 2)
+                top = max(top, lam)
+                resp[i, j] = np.float32(lam) if edge <= i < h - edge and edge <= j < w - edge else np.float32(0.0)
+        least = np.float32(max(floor, quality * top))
+        best, bu, bv = np.inf, np.nan, np.nan
+        for i in range(edge, h - edge):
+            for j in range(edge, w - edge):
+                r = resp[i, j]
+                if r < least:
+                    continue
+                peak = True
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        if resp[i + di, j + dj] > r:
+                            peak = False
+                if peak:
+                    d = math.sqrt((j - near[n, 0]) ** 2 + (i - near[n, 1]) ** 2)
+                    if d < best:
+                        best, bu, bv = d, float(j), float(i)
+        if best <= radius:
+            out[n, 0], out[n, 1] = bu, bv
+        else:
+            out[n, 0], out[n, 1] = np.nan, np.nan
+
+
 def _tensors(images: np.ndarray, block: int, scale: float) -> np.ndarray:
     """(3, k, H, W): Σ I_u², Σ I_u I_v, Σ I_v² of k images (k, H, W) (borders reflected, OpenCV's REFLECT_101)."""
     out = np.empty((3,) + images.shape)
@@ -205,10 +248,14 @@ class CornerDetector(Detector):
         p0 = np.array(start, dtype=np.float32).reshape(-1, 1, 2)
         p1, st, _ = cv2.calcOpticalFlowPyrLK(b, n, p0, None, winSize=LK_WINDOW, maxLevel=0, criteria=LK_CRITERIA)
         back, st2, _ = cv2.calcOpticalFlowPyrLK(n, b, p1, None, winSize=LK_WINDOW, maxLevel=0, criteria=LK_CRITERIA)
-        a, z = p0.reshape(-1, 2), p1.reshape(-1, 2)
-        good = ((st.ravel() == 1) & (st2.ravel() == 1) & (np.abs(z - a).max(axis=1) <= reach)
-                & (np.linalg.norm(back.reshape(-1, 2) - a, axis=1) <= LK_BACKTRACK_PX))
-        return z + np.array(offset) if good.all() else None
+        if not (st.all() and st2.all()):
+            return None
+        tracked = p1.reshape(-1, 2).tolist()
+        for (u0, v0), (u1, v1), (ub, vb) in zip(p0.reshape(-1, 2).tolist(), tracked, back.reshape(-1, 2).tolist(),
+                                                  strict=True):
+            if not (max(abs(u1 - u0), abs(v1 - v0)) <= reach and math.hypot(ub - u0, vb - v0) <= LK_BACKTRACK_PX):
+                return None  # (a NaN fails too)
+        return np.array(tracked) + np.array(offset)
 
     def _guesses(self, grey: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
         if predicted is not None or self.prev is None or self.last is None:
@@ -264,31 +311,16 @@ class CornerDetector(Detector):
         by_shape: dict[tuple[int, int], list[int]] = {}
         for i, (x0, y0, x1, y1) in boxes.items():
             by_shape.setdefault((y1 - y0, x1 - x0), []).append(i)
-        found: list[list[float]] = [[math.nan, math.nan] for _ in g]
-        best = [math.inf] * len(g)
+        found = np.full((len(g), 2), np.nan)
         e = block // 2 + 1  # no peaks this near a patch's edge
-        for (h, w), idx in by_shape.items():
+        for idx in by_shape.values():
             stack = np.stack([grey[boxes[i][1]:boxes[i][3], boxes[i][0]:boxes[i][2]] for i in idx])
-            resp = _min_eigenvalues(stack, block, _scale(grey, block))
-            inner = np.zeros(resp.shape, np.float32)
-            inner[:, e:h - e, e:w - e] = resp[:, e:h - e, e:w - e]
-            floor = np.array([max(MIN_RESPONSE, QUALITY * m) for m in resp.max(axis=(1, 2)).tolist()], np.float32)
-            # local_maxima of each patch: the patches stacked as rows, a 3×3 window around an inner
-            # pixel stays inside its own patch
-            dil = cv2.dilate(inner.reshape(-1, w), self._peak_kernel).reshape(inner.shape)
-            hit = (inner >= dil) & (inner >= floor[:, None, None])
-            # the peak nearest each prediction (the first of equals, row by row), within radius
-            for n, v, u in zip(*(a.tolist() for a in np.nonzero(hit)), strict=True):
-                i = idx[n]
-                pu, pv = u + boxes[i][0], v + boxes[i][1]
-                du, dv = pu - g[i][0], pv - g[i][1]
-                d = math.sqrt(du * du + dv * dv)
-                if d < best[i]:
-                    best[i], found[i] = d, [float(pu), float(pv)]
-        for i, d in enumerate(best):
-            if not d <= radius:
-                found[i] = [math.nan, math.nan]
-        out, _ = subpix(grey, np.array(found), window, zero)
+            near = np.array([(g[i][0] - boxes[i][0], g[i][1] - boxes[i][1]) for i in idx], dtype=np.float64)
+            peaks = np.empty((len(idx), 2))
+            _nearest_peaks(stack, block, _scale(grey, block), e, QUALITY, MIN_RESPONSE, near, float(radius), peaks)
+            for n, i in enumerate(idx):
+                found[i] = peaks[n] + (boxes[i][0], boxes[i][1])
+        out, _ = subpix(grey, found, window, zero)
         for i, (u, v) in enumerate(out.tolist()):
             du, dv = u - g[i][0], v - g[i][1]
             if not math.sqrt(du * du + dv * dv) <= radius + 1.0:
