@@ -56,3 +56,18 @@ def chromium_available() -> str:
         pytest.skip("Chromium is not installed (apt-get install chromium): the browser test needs /usr/bin/chromium")
     pytest.importorskip("websocket", reason="websocket-client is not installed (pip install -e '.[test]')")
     return exe
+
+
+@pytest.fixture(scope="session")
+def offscreen_gl() -> None:
+    """Skip unless MuJoCo can open an offscreen OpenGL context (OSMesa: Debian's libosmesa6)."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+    mujoco = pytest.importorskip("mujoco")
+    try:
+        renderer = mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>"), 8, 8)
+    except Exception as exc:  # noqa: BLE001 (the GL bindings raise their own types)
+        pytest.skip(f"MuJoCo cannot render offscreen (MUJOCO_GL={os.environ['MUJOCO_GL']}; apt-get install "
+                    f"libosmesa6): {type(exc).__name__}")
+    renderer.close()

@@ -20,6 +20,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.skipif(not hasattr(vservo.plant, "ma
 PROBLEM = ROOT / "problems" / "twin" / "ur5-approach.toml"
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_run_drives_the_twin_and_reports_the_rendered_metrics(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", str(PROBLEM), "--controller", "ibvs", "--param", "gain=2.0", "--json"]) == 0
     m = json.loads(capsys.readouterr().out)

@@ -22,6 +22,7 @@ def _final_error_px(traj) -> float:
 
 @pytest.mark.parametrize("name, controller", [("panda-look-down", "ibvs"), ("ur5-approach", "ibvs"),
                                               ("panda-rotz-90", "qp")])
+@pytest.mark.usefixtures("offscreen_gl")
 def test_controller_drives_the_twin_to_the_goal(name: str, controller: str) -> None:
     problem = small_problem(name)  # [plant] model = "mujoco", [perception] mode = "rendered"
     run = run_twin(problem, vservo.make_controller(controller, gain=2.0))  # the perception stream's detector
@@ -43,6 +44,7 @@ def test_controller_drives_the_twin_to_the_goal(name: str, controller: str) -> N
     assert run.wall_s > run.sensor_s > 0 and run.real_time_factor > 0
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_simulate_runs_the_twin_from_the_problem_alone() -> None:
     """One loop: vservo.simulate on a mujoco/rendered problem is the twin run (run_twin only keeps frames)."""
     problem = small_problem("panda-look-down", **{"sim.t_max": 0.5})
@@ -60,6 +62,7 @@ def test_simulate_runs_the_twin_from_the_problem_alone() -> None:
     assert np.max(np.abs(traj.qdot_executed - traj.qdot)) > np.max(np.abs(kin.qdot_executed - kin.qdot))
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_frame_hook_keeps_one_image_per_step_only_when_asked() -> None:
     problem = small_problem("panda-look-down", **{"sim.t_max": 0.2})
     body = MujocoBody(problem)
@@ -73,6 +76,7 @@ def test_frame_hook_keeps_one_image_per_step_only_when_asked() -> None:
     assert set(sensor.first_middle_last()) == {0, len(traj.t) // 2, len(traj.t) - 1}
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_lost_target_stops_the_arm_and_ends_the_run() -> None:
     # the camera on the hand's axis: the fingers hide the marker from the first frame
     problem = small_problem("panda-look-down", **{"robot.camera_mount": {"xyz": [0.0, 0.0, 0.0]},
@@ -86,6 +90,7 @@ def test_lost_target_stops_the_arm_and_ends_the_run() -> None:
 README_BLOCKS = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_readme_real_robot_loop_runs_against_the_twin() -> None:
     """The README's real-robot snippet, as written, then its loop continued with the twin's image and joints."""
     block = next(b for b in README_BLOCKS if "controller.step(" in b and "controller.reset(" in b)
@@ -113,6 +118,7 @@ def test_readme_real_robot_loop_runs_against_the_twin() -> None:
     assert np.all(np.diff(errors[5:]) < 0.5)  # the error keeps falling once the arm is moving
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_twin_beside_the_kinematic_plant() -> None:
     from vservo.twin.report import compare_plants
 

@@ -15,6 +15,7 @@ from vservo.twin.page import write_twin_report
 pytestmark = pytest.mark.slow
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_report_has_the_difference_table_and_three_frames_per_run(tmp_path) -> None:
     problems = [small_problem("ur5-approach", **{"sim.t_max": 0.4})]  # short: both plants time out
     out = tmp_path / "twin"
@@ -45,6 +46,7 @@ def test_report_has_the_difference_table_and_three_frames_per_run(tmp_path) -> N
         assert not np.array_equal(first, last)  # the camera moved between the first and last frame
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_twin_report_command_writes_the_folder(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     problem = tmp_path / "short.toml"
     from test_twin_support import ROOT

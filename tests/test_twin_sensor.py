@@ -24,6 +24,7 @@ def _measure(problem, q=None, detector=None) -> tuple[Measurement, TwinSensor]:
     return sensor.measure(problem.robot.camera_pose(q), np.zeros(problem.robot.nv)), sensor
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 @pytest.mark.parametrize("name", ["panda-look-down", "ur5-approach"])
 def test_rendered_target_is_detected_where_it_projects(name: str) -> None:
     problem = small_problem(name)
@@ -39,6 +40,7 @@ def test_rendered_target_is_detected_where_it_projects(name: str) -> None:
     assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_principal_point_off_centre_is_rendered_by_cropping() -> None:
     problem = small_problem("panda-look-down", **{"camera.cx": 150.5, "camera.cy": 131.0})
     m, sensor = _measure(problem)
@@ -46,6 +48,7 @@ def test_principal_point_off_centre_is_rendered_by_cropping() -> None:
     assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_true_lens_distorts_and_the_calibration_undistorts() -> None:
     lens = [-0.2, 0.05, 0.0, 0.0, 0.0]
     problem = small_problem("ur5-approach", **{"perception.distortion": lens, "camera.distortion": lens})
@@ -56,6 +59,7 @@ def test_true_lens_distorts_and_the_calibration_undistorts() -> None:
     assert np.max(np.linalg.norm(raw - m.true_pixels, axis=1)) > 1.0
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_feature_hidden_by_the_arm_is_reported_missing() -> None:
     # Dots at the 4 target points; the camera 1 cm off the hand's axis looks past the (locked, closed)
     # fingers, which hide the two dots on the left of the image.
@@ -79,6 +83,7 @@ def test_feature_hidden_by_the_arm_is_reported_missing() -> None:
     assert np.max(np.linalg.norm(m2.pixels - m2.true_pixels, axis=1)) < 0.25
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_marker_hidden_by_the_arm_is_missing_as_a_whole() -> None:
     # On the hand's axis the fingers cover the marker's middle: no corner of it can be read.
     problem = small_problem("panda-look-down", **{"robot.camera_mount": {"xyz": [0.0, 0.0, 0.0]}})
@@ -114,6 +119,7 @@ def test_without_mujoco_the_plant_says_how_to_install_it(monkeypatch: pytest.Mon
     assert err.value.file is not None and err.value.file.endswith("panda-look-down.toml")
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_renders_offscreen_when_mujoco_was_imported_first(tmp_path) -> None:
     # MuJoCo picks its GL backend at import; without MUJOCO_GL and a display, the twin still renders.
     import subprocess
@@ -137,6 +143,7 @@ def test_renders_offscreen_when_mujoco_was_imported_first(tmp_path) -> None:
     assert float(out.stdout.strip().splitlines()[-1]) < 0.5
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_free_camera_sees_the_target_in_front_of_its_backdrop() -> None:
     from vservo.problem import problem_from_dict
 
@@ -151,6 +158,7 @@ def test_free_camera_sees_the_target_in_front_of_its_backdrop() -> None:
     assert np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < 0.5
 
 
+@pytest.mark.usefixtures("offscreen_gl")
 def test_sensor_noise_and_blur_apply_and_motion_blur_is_refused() -> None:
     problem = small_problem("panda-look-down", **{"perception.image_noise": 3.0, "perception.blur_px": 0.8})
     m, sensor = _measure(problem)
