@@ -80,6 +80,9 @@ class Lens:
         self._coeffs = tuple(float(d) for d in self.dist)
         self._intrinsics = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
                             1.0 / float(camera.fx), 1.0 / float(camera.fy))
+        # the same as arrays, for the compiled kernels: fx fy cx cy 1/fx 1/fy, and k1 k2 p1 p2 k3
+        self.intrinsics = np.array(self._intrinsics)
+        self.coefficients = np.array(self._coeffs)
         self._inside_criteria: tuple[int, int, float] | None = None  # found at the first undistort_inside
 
     def _fixed_criteria(self) -> tuple[int, int, float]:

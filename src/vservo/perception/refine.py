@@ -11,9 +11,9 @@ foreshortened markers ``cornerSubPix`` alone stays 0.1-0.3 px off (its gradient 
 slanted edges); the line fit brings the median to a few hundredths of a pixel on rendered images
 (tests/test_perception_detect.py).
 
-This runs on every frame of a tracked marker, so the work on the 4 corners and sides is done on
-Python floats, the profiles are sampled (bilinear, from the 8-bit image itself) and summed in one
-compiled loop, and the sides' moments come from one matrix product.
+This runs on every frame of a tracked marker, so it is compiled: the profiles' placement, their
+sampling (bilinear, from the 8-bit image itself) and sums, and the sides' moments, lines and
+intersections; only the lens's undistortion of the edge points runs between them.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 
 from ..camera import PinholeCamera
 from .compiled import compiled
-from .lens import Lens, lens_for
+from .lens import Lens, distort_xy, lens_for
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
 _NEXT, _NEXT2, _PREV = [1, 2, 3, 0], [2, 3, 0, 1], [3, 0, 1, 2]  # neighbours of corners 0..3
@@ -178,86 +178,112 @@ def has_sharp_corner(c: Corners) -> bool:
     return False
 
 
-def _edge_points(img: np.ndarray, c: Corners, widths: list[float], origin: tuple[int, int] = (0, 0)
-                 ) -> tuple[np.ndarray, np.ndarray]:
+@compiled()
+def _edge_points(img: np.ndarray, c: np.ndarray, widths: np.ndarray, ox: float, oy: float, weights: np.ndarray,
+                 min_contrast: float, min_sine: float) -> tuple[np.ndarray, np.ndarray]:
     """Subpixel points on each side i (corner i to i + 1; dark inside, light outside), from profiles across it.
 
-    ``c`` are the corners in the image's pixels, ``img`` (uint8 or float32) starts at pixel ``origin`` of the
-    image, ``widths`` are the cells' widths across each side (``border_widths``). Each profile
-    reaches 0.45 of a cell to either side of the edge (the black border's inner edge and the data
-    cells stay out of it) and starts far enough from the corners to miss the other sides. Returns
-    the points (P, 4, 2; image pixels; P profiles on each of the 4 sides) and which of them were
-    found (P, 4); P = 0 when the sides are too short.
+    ``c`` (4, 2) are the corners in the image's pixels, ``img`` (uint8 or float32) starts at pixel
+    (``ox``, ``oy``) of the image, ``widths`` are the cells' widths across each side
+    (``border_widths``). Each profile reaches 0.45 of a cell to either side of the edge (the black
+    border's inner edge and the data cells stay out of it) and starts far enough from the corners
+    to miss the other sides. Returns the points (P, 4, 2; image pixels; P profiles on each of the 4
+    sides) and which of them were found (P, 4); P = 0 when the sides are too short.
     """
-    none = (np.zeros((0, 4, 2)), np.zeros((0, 4), dtype=bool))
-    gx = 0.25 * (c[0][0] + c[1][0] + c[2][0] + c[3][0])
-    gy = 0.25 * (c[0][1] + c[1][1] + c[2][1] + c[3][1])
-    tangents, normals, lengths, halves = [], [], [], []
+    none = (np.zeros((0, 4, 2)), np.zeros((0, 4), dtype=np.bool_))
+    gx = 0.25 * (c[0, 0] + c[1, 0] + c[2, 0] + c[3, 0])
+    gy = 0.25 * (c[0, 1] + c[1, 1] + c[2, 1] + c[3, 1])
+    tangents = np.empty((4, 2))
+    normals = np.empty((4, 2))
+    lengths = np.empty(4)
+    halves = np.empty(4)
     for i in range(4):
-        (ax, ay), (bx, by) = c[i], c[_NEXT[i]]
+        j = (i + 1) % 4
+        ax, ay, bx, by = c[i, 0], c[i, 1], c[j, 0], c[j, 1]
         length = math.hypot(bx - ax, by - ay)
-        if length < 6.0:
+        if not length >= 6.0:
             return none
         tx, ty = (bx - ax) / length, (by - ay) / length
         out = ty * (0.5 * (ax + bx) - gx) - tx * (0.5 * (ay + by) - gy)
-        sign = (out > 0.0) - (out < 0.0)  # the normal (ty, -tx) turned outward
-        tangents.append((tx, ty))
-        normals.append((ty * sign, -tx * sign))
-        lengths.append(length)
-        halves.append(min(max(0.45 * widths[i], 1.0), 6.0))
-    sines = [abs(tangents[i][0] * tangents[_PREV[i]][1] - tangents[i][1] * tangents[_PREV[i]][0])
-             for i in range(4)]  # at corner i
-    base: list[float] = []  # per side, its coefficient rows, side after side
-    step: list[float] = []
-    reach: list[float] = []
+        sign = 1.0 if out > 0.0 else -1.0 if out < 0.0 else 0.0  # the normal (ty, -tx) turned outward
+        tangents[i, 0], tangents[i, 1] = tx, ty
+        normals[i, 0], normals[i, 1] = ty * sign, -tx * sign
+        lengths[i] = length
+        halves[i] = min(max(0.45 * widths[i], 1.0), 6.0)
+    sines = np.empty(4)  # at corner i
+    for i in range(4):
+        k = (i + 3) % 4
+        sines[i] = abs(tangents[i, 0] * tangents[k, 1] - tangents[i, 1] * tangents[k, 0])
+    coeffs = np.empty((8, 4))  # per side its u row and its v row of (base, step, reach, origin)
     shortest = math.inf
     for i in range(4):
-        keep = (halves[i] + 2.0) / max(min(sines[i], sines[_NEXT[i]]), MIN_CORNER_SINE)
+        keep = (halves[i] + 2.0) / max(min(sines[i], sines[(i + 1) % 4]), min_sine)
         span = lengths[i] - 2.0 * keep
         shortest = min(shortest, span)
-        (tx, ty), (nx, ny), h = tangents[i], normals[i], halves[i]
-        base += (c[i][0] + keep * tx, c[i][1] + keep * ty)
-        step += (span * tx, span * ty)
-        reach += (h * nx, h * ny)
+        for axis in range(2):
+            coeffs[2 * i + axis, 0] = c[i, axis] + keep * tangents[i, axis]
+            coeffs[2 * i + axis, 1] = span * tangents[i, axis]
+            coeffs[2 * i + axis, 2] = halves[i] * normals[i, axis]
+        coeffs[2 * i, 3], coeffs[2 * i + 1, 3] = -ox, -oy
     if shortest < 4.0:
         return none
     n_prof = int(min(max(shortest, 6.0), 40.0))
-    # (8, 4): per side its u row and its v row of (base, step, reach, origin)
-    coeffs = np.ascontiguousarray(np.array([base, step, reach, [-origin[0], -origin[1]] * 4]).T)
     edge = np.empty((n_prof, 4, 2))
     good = np.empty((n_prof, 4), dtype=np.bool_)
-    _profile_edges(img, coeffs, n_prof, _PROFILE_WEIGHTS, MIN_EDGE_CONTRAST, edge, good)
+    _profile_edges(img, coeffs, n_prof, weights, min_contrast, edge, good)
     return edge, good
 
 
-def _fit_lines(points: np.ndarray, good: np.ndarray) -> tuple[list[tuple[float, float, float]], list[bool]]:
-    """Total-least-squares lines a x + b y + c = 0 through the good points (P, 4, 2) of each of the 4 sides,
-    and which exist.
+@compiled()
+def _corners_from_sides(points: np.ndarray, good: np.ndarray, c: np.ndarray, bound: float, intrinsics: np.ndarray,
+                        lens: np.ndarray, distorted: bool, max_rms: float, out: np.ndarray, ok: np.ndarray) -> None:
+    """Total-least-squares lines through the good points (P, 4, 2; ideal pixels) of each side, intersected.
 
     A side has no line with fewer than 4 good points or when they are not on a line (RMS distance >
-    MAX_LINE_RMS_PX). The lines come from each side's moments: one (3, 3) matrix Σ (1, x, y)ᵀ (1, x, y)
-    over its good points (pixel coordinates in the hundreds: the centred sums keep 1e-9 of the
-    smallest, ~0.1 px²).
+    ``max_rms``). Each line comes from its side's moments Σ (1, x, y)ᵀ (1, x, y), centred (pixel
+    coordinates in the hundreds: the centred sums keep 1e-9 of the smallest, ~0.1 px²). Corner i
+    (side i - 1 meets side i) is put back through the lens (``distorted``: ``intrinsics`` fx fy cx cy
+    1/fx 1/fy, ``lens`` k1 k2 p1 p2 k3) and kept in ``out`` (``ok``) within ``bound`` of ``c``'s;
+    else ``out`` keeps ``c``'s.
     """
-    a = np.ones(points.shape[:2] + (3,))
-    a[..., 1:] = points
-    moments = ((a * good[..., None]).transpose(1, 2, 0) @ a.transpose(1, 0, 2)).tolist()  # (4, 3, 3)
-    lines: list[tuple[float, float, float]] = []
-    ok: list[bool] = []
+    lines = np.zeros((4, 3))
+    has = np.zeros(4, dtype=np.bool_)
     for i in range(4):
-        (n, sx, sy), (_, sxx, sxy), (_, _, syy) = moments[i]
-        if n < 4:
-            lines.append((0.0, 1.0, 0.0))
-            ok.append(False)
+        n = sx = sy = sxx = sxy = syy = 0.0
+        for k in range(points.shape[0]):
+            if good[k, i]:
+                x, y = points[k, i, 0], points[k, i, 1]
+                n += 1.0
+                sx += x
+                sy += y
+                sxx += x * x
+                sxy += x * y
+                syy += y * y
+        if n < 4.0:
             continue
         mx, my = sx / n, sy / n
         sxx, sxy, syy = sxx - sx * mx, sxy - sx * my, syy - sy * my  # about the centroid
         theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of largest spread
         nx, ny = -math.sin(theta), math.cos(theta)
         across = sxx * nx * nx + 2.0 * sxy * nx * ny + syy * ny * ny  # sum of squared distances from the line
-        ok.append(math.sqrt(max(across, 0.0) / n) <= MAX_LINE_RMS_PX)  # else not one straight edge
-        lines.append((nx, ny, -(nx * mx + ny * my)))
-    return lines, ok
+        has[i] = math.sqrt(max(across, 0.0) / n) <= max_rms  # else not one straight edge
+        lines[i, 0], lines[i, 1], lines[i, 2] = nx, ny, -(nx * mx + ny * my)
+    fx, fy, cx, cy, ifx, ify = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4], intrinsics[5]
+    for i in range(4):
+        out[i, 0], out[i, 1] = c[i, 0], c[i, 1]
+        ok[i] = False
+        p = (i + 3) % 4
+        a0, b0, c0, a1, b1, c1 = lines[p, 0], lines[p, 1], lines[p, 2], lines[i, 0], lines[i, 1], lines[i, 2]
+        w = a0 * b1 - a1 * b0
+        if not (has[p] and has[i] and abs(w) > 1e-9):
+            continue
+        u, v = (b0 * c1 - b1 * c0) / w, (a1 * c0 - a0 * c1) / w
+        if distorted:
+            x, y = distort_xy((u - cx) * ifx, (v - cy) * ify, lens[0], lens[1], lens[2], lens[3], lens[4])
+            u, v = x * fx + cx, y * fy + cy
+        if math.hypot(u - c[i, 0], v - c[i, 1]) <= bound:
+            out[i, 0], out[i, 1] = u, v
+            ok[i] = True
 
 
 def fit_quad(img: np.ndarray, c: Corners, lens: Lens, cells: int, origin: tuple[int, int] = (0, 0)
@@ -267,29 +293,21 @@ def fit_quad(img: np.ndarray, c: Corners, lens: Lens, cells: int, origin: tuple[
 
     Returns the corners (those not refined as given) and which were refined.
     """
-    out = [list(p) for p in c]
     if len(c) != 4 or not all(math.isfinite(v) for p in c for v in p):
-        return out, [False] * len(c)
+        return [list(p) for p in c], [False] * len(c)
     widths = cell_widths(c, cells)
-    cell = min(widths)
-    points, good = _edge_points(img, c, widths, origin)
+    corners = np.array(c, dtype=np.float64)
+    points, good = _edge_points(img, corners, np.array(widths), float(origin[0]), float(origin[1]),
+                                _PROFILE_WEIGHTS, MIN_EDGE_CONTRAST, MIN_CORNER_SINE)
+    if points.shape[0] == 0:
+        return [list(p) for p in c], [False] * 4
     if lens.active and good.any():  # straighten the sides: the lines are fitted in the calibration's ideal pixels
         points = lens.undistort_inside(points.reshape(-1, 2)).reshape(points.shape)
-    if points.shape[0] == 0:
-        return out, [False] * 4
-    lines, has_line = _fit_lines(points, good)
-    ok = [False] * 4
-    bound = max(4.0, cell)
-    for i in range(4):  # corner i: side i - 1 meets side i
-        (a0, b0, c0), (a1, b1, c1) = lines[_PREV[i]], lines[i]
-        w = a0 * b1 - a1 * b0
-        if not (has_line[_PREV[i]] and has_line[i] and abs(w) > 1e-9):
-            continue
-        u, v = lens.distort_point((b0 * c1 - b1 * c0) / w, (a1 * c0 - a0 * c1) / w)
-        if math.hypot(u - c[i][0], v - c[i][1]) <= bound:
-            out[i] = [u, v]
-            ok[i] = True
-    return out, ok
+    out = np.empty((4, 2))
+    ok = np.empty(4, dtype=np.bool_)
+    _corners_from_sides(points, good, corners, max(4.0, min(widths)), lens.intrinsics, lens.coefficients, lens.active,
+                        MAX_LINE_RMS_PX, out, ok)
+    return out.tolist(), ok.tolist()
 
 
 def refine_quad(img: np.ndarray, corners: np.ndarray, camera: PinholeCamera, cells: int
