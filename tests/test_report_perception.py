@@ -55,7 +55,7 @@ def test_variants_pair_rendered_problems_with_the_ideal_case_they_render():
 
 def test_summary_table_counts_each_variant_over_the_cases_compared_in_all():
     summary, side = perception_tables(RECORDS, ["ibvs", "qp"], perception_variants(PROBLEMS))
-    assert summary.title == "Ideal vs rendered perception"
+    assert summary.title == "Ideal vs rendered, per controller"  # (the section itself is "... perception")
     assert summary.columns[:5] == ["controller", "ideal: success", "ideal: time to converge, sgm (s)",
                                    "ideal: detection error p99 (px)", "ideal: frames missing"]
     assert [c.split(":")[0] for c in summary.columns[1::4]] == ["ideal", "rendered", "harsh"]

@@ -295,7 +295,7 @@ def perception_tables(records: list[dict], controllers: list[str],
     for label in labels:
         columns += [f"{label}: success", f"{label}: time to converge, sgm (s)", f"{label}: detection error p99 (px)",
                     f"{label}: frames missing"]
-    summary = Table("Ideal vs rendered perception", columns, rows, note=(
+    summary = Table("Ideal vs rendered, per controller", columns, rows, note=(
         f"the same {len(common)} case(s) under each perception: 'ideal' = exact projections (plus the problem's "
         "pixel noise), the others rendered, detected and undistorted (problem names <case>-<variant>, "
         "[perception] mode = \"rendered\"); success = converged with every [limits] bound respected; time to "
