@@ -9,7 +9,7 @@ import pytest
 
 from test_perception_render import SQUARE, make_problem, true_pixels
 from vservo.errors import ProblemError
-from vservo.perception import Detector, RenderedSensor, Renderer, detectors, distort_pixels, undistort_pixels
+from vservo.perception import Detector, RenderedSensor, Renderer, detectors, distort_pixels, dots, undistort_pixels
 from vservo.perception.lens import lens_for
 from vservo.perception.refine import cell_widths, fit_quad, start_tolerance_px
 
@@ -334,7 +334,8 @@ def test_dots_percentiles_from_the_histogram_are_numpys():
         values = rng.integers(0, 256, shape, dtype=np.uint8)
         for view_ in (values, values[::2, ::2]):
             expected = np.percentile(view_, [1.0, 50.0, 99.0])
-            assert np.allclose(detectors._percentiles_u8(view_, (1.0, 50.0, 99.0)), expected, rtol=0, atol=1e-9)
+            got = dots._percentiles_u8(view_, np.array([1.0, 50.0, 99.0]))
+            assert np.allclose(got, expected, rtol=0, atol=1e-9)
 
 
 def test_dots_components_from_contours_are_the_labelled_components():
@@ -357,4 +358,58 @@ def test_dots_components_from_contours_are_the_labelled_components():
             if w * h >= 3:
                 expected.append((x, y, w, h, (int(u), int(v))))
         expected.sort(key=lambda c: (c[4][1], c[4][0]))
-        assert len(expected) >= 3 and detectors._components(img, 3) == expected
+        assert len(expected) >= 3 and dots._components(img, 3) == expected
+
+
+def _dot_centroids_by_labelling(patch: np.ndarray, dark_max: int, weight: np.ndarray, area_lo: float,
+                                area_hi: float, x0: int, y0: int, width: int, height: int, border: int) -> list:
+    """``dots._dot_candidates``'s rule written with OpenCV: labelled components, their stats, a 5x5 dilation."""
+    dark = (patch <= dark_max).astype(np.uint8)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(dark, connectivity=8)
+    ph, pw = patch.shape
+    found = []
+    for k in range(1, count):
+        x, y, w, h, area = stats[k].tolist()
+        if w * h < area_lo or not area_lo <= area <= area_hi:
+            continue
+        if x == 0 or y == 0 or x + w >= pw or y + h >= ph:
+            continue
+        if x0 + x < border or y0 + y < border or x0 + x + w > width - border or y0 + y + h > height - border:
+            continue
+        mask = cv2.dilate((labels == k).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        wgt = np.where(mask, weight[patch], 0.0)
+        total = wgt.sum()
+        if total > 0.0:
+            v, u = np.argwhere(labels == k)[0]  # the first pixel row by row
+            found.append(((int(v), int(u)), [float((wgt.sum(axis=0) @ np.arange(pw)) / total + x0),
+                                             float((wgt.sum(axis=1) @ np.arange(ph)) / total + y0)]))
+    return [c for _, c in sorted(found)]
+
+
+def test_dot_centroids_are_those_of_the_labelled_components():
+    """The compiled flood fills and centroids against OpenCV's labelling: components of every size (the
+    area bounds), at the patch's edge and at the image border (both cut), a blob in a ring's hole."""
+    rng = np.random.default_rng(4)
+    weight = np.clip(200.0 - np.arange(256.0), 0.0, 180.0)
+    patches = []
+    for p in (0.05, 0.2, 0.45):  # random dark speckle on a light ground, blurred into blobs
+        speckle = np.where(rng.random((70, 90)) < p, 20.0, 220.0)
+        patches.append(np.clip(cv2.GaussianBlur(speckle, (0, 0), 1.2) + rng.normal(0, 3, (70, 90)), 0, 255
+                               ).astype(np.uint8))
+    ring = np.full((50, 50), 220, np.uint8)
+    cv2.circle(ring, (25, 25), 14, 20, thickness=3)
+    ring[23:28, 23:28] = 20  # a blob inside the ring's hole
+    ring[0, :5] = 20  # at the patch's edge
+    patches.append(ring)
+    compared = 0
+    for patch in patches:
+        for area_lo, area_hi in ((3.0, 400.0), (10.0, 60.0)):
+            for x0, y0, border in ((100, 100, 0), (2, 3, 8)):  # the second cuts the components near the border
+                args = (patch, 120, weight, area_lo, area_hi, x0, y0, 640, 480, border)
+                expected = _dot_centroids_by_labelling(*args)
+                got = dots._dot_candidates(*args)
+                assert len(got) == len(expected)
+                np.testing.assert_allclose(np.array(got).reshape(-1, 2), np.array(expected).reshape(-1, 2),
+                                           rtol=0, atol=1e-9)
+                compared += len(expected)
+    assert compared > 50

@@ -11,7 +11,8 @@
 from __future__ import annotations
 
 from .corners import CornerDetector, local_maxima, min_eigenvalue, structure_tensor
-from .detectors import ArucoMarkerDetector, Detector, DotsDetector, as_grey
+from .detectors import ArucoMarkerDetector, Detector, as_grey
+from .dots import DotsDetector
 from .lens import distort_pixels, undistort_pixels
 from .patterns import PlanarTarget, planar_target, target_texture
 from .rendering import Renderer, render, renderer_for

@@ -13,7 +13,7 @@ are in *this* image (through the lens); the sensor undistorts them with the cont
   corner moved more than a fraction of a cell, and the cells read through the new corners are the
   marker's bits; otherwise OpenCV detects it again (near, then anywhere).
 - ``dots``: dark blobs on the light border, their grey-level weighted centroids, each matched to the
-  nearest prediction.
+  nearest prediction (``dots.py``).
 - ``corners``: the seed's structure-tensor corners (``corners.py``), tracked frame to frame.
 
 Detectors keep the last frame's result and search near it (a missing point is predicted from the
@@ -25,7 +25,6 @@ image, or which is not found near it, is NaN: never guessed.
 from __future__ import annotations
 
 import math
-import statistics
 
 import cv2
 import numpy as np
@@ -33,7 +32,7 @@ import numpy as np
 from ..errors import ProblemError
 from ..problem import Problem
 from .lens import distort_pixels, lens_for
-from .patterns import _marker_cells, planar_target
+from .patterns import _marker_cells
 from .refine import border_widths, cell_widths, fit_quad, has_sharp_corner, start_tolerance_px, subpix, windows_for
 
 BORDER_PX = 2  # features nearer the image border than this are not trusted
@@ -86,6 +85,8 @@ class Detector:
         if kind == "aruco":
             return ArucoMarkerDetector(problem)
         if kind == "dots":
+            from .dots import DotsDetector
+
             return DotsDetector(problem)
         if kind == "corners":
             from .corners import CornerDetector
@@ -353,140 +354,3 @@ class ArucoMarkerDetector(Detector):
         quad = refine_marker(grey, quad, self, self.cells)
         quad[~self._inside(quad, BORDER_PX)] = np.nan
         return quad
-
-
-class DotsDetector(Detector):
-    """Dark discs on a light ground: blob centroids (grey-level weighted), matched by nearest prediction."""
-
-    name = "dots"
-
-    def __init__(self, problem: Problem) -> None:
-        super().__init__(problem)
-        if problem.perception.pattern != "dots":
-            raise ProblemError(problem.source, "perception.detector", "'dots' needs perception.pattern = 'dots'")
-        self.radius_m = problem.perception.dot_radius_m
-        pts = planar_target(problem).points_p
-        self._plane_dist = np.linalg.norm(pts[:, None] - pts[None], axis=2).tolist()
-        self._dilate = np.ones((5, 5), np.uint8)
-        self._ramp = np.arange(max(self.width, self.height), dtype=float)  # pixel indices, for the centroids
-        self._reference_scale = self._scale(self.reference)
-
-    def _scale(self, guesses: np.ndarray) -> float:
-        """Pixels per metre on the target near the guesses (median over the pairs of points)."""
-        pts = [(i, u, v) for i, (u, v) in enumerate(np.asarray(guesses, dtype=float).tolist())
-               if math.isfinite(u) and math.isfinite(v)]
-        if len(pts) < 2:
-            return self._reference_scale
-        return statistics.median(math.hypot(u - u2, v - v2) / self._plane_dist[i][j]
-                                 for k, (i, u, v) in enumerate(pts) for j, u2, v2 in pts[k + 1:])
-
-    def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
-        out = np.full((self.n, 2), np.nan)
-        usable = self._inside(guesses, BORDER_PX)
-        if not usable.any():
-            return out
-        r_px = max(self.radius_m * self._scale(guesses), 1.0)
-        x0, y0, x1, y1 = self._box(guesses[usable], 3.0 * r_px + 8)
-        patch = grey[y0:y1, x0:x1]
-        lo, hi = _percentiles_u8(patch[::2, ::2], (1.0, 99.0))
-        if hi - lo < 20.0:
-            return out
-        thr = 0.5 * (lo + hi)
-        # dark pixels: grey < thr (for 8-bit values, <= ceil(thr) - 1)
-        _, dark = cv2.threshold(patch, math.ceil(thr) - 1, 1, cv2.THRESH_BINARY_INV)
-        ph, pw = patch.shape
-        area_lo, area_hi = np.pi * r_px * r_px * 0.3, np.pi * r_px * r_px * 3.0
-        weight = np.clip(hi - np.arange(256.0), 0.0, hi - lo)  # of each grey level: how dark, up to the contrast
-        cands = []
-        for x, y, w, h, first in _components(dark, area_lo):
-            if x == 0 or y == 0 or x + w >= pw or y + h >= ph:
-                continue  # not a whole dot: cut by the search region
-            if x0 + x < BORDER_PX or y0 + y < BORDER_PX or x0 + x + w > self.width - BORDER_PX \
-                    or y0 + y + h > self.height - BORDER_PX:
-                continue  # cut by the image border: its centroid would be biased
-            sl = (slice(max(0, y - 2), min(ph, y + h + 2)), slice(max(0, x - 2), min(pw, x + w + 2)))
-            # the component labelled in its own window (it lies inside its box): its area and pixels
-            _, labels, stats, _ = cv2.connectedComponentsWithStats(dark[sl], connectivity=8, ltype=cv2.CV_16U)
-            k = int(labels[first[1] - sl[0].start, first[0] - sl[1].start])
-            if not area_lo <= int(stats[k, cv2.CC_STAT_AREA]) <= area_hi:
-                continue  # too small or large for a dot
-            mask = cv2.dilate((labels == k).view(np.uint8), self._dilate)  # 0 / 1
-            wgt = weight[patch[sl]] * mask
-            cols, rows = wgt.sum(axis=0), wgt.sum(axis=1)
-            total = float(cols.sum())
-            if total <= 0.0:
-                continue
-            cands.append((float(cols @ self._ramp[sl[1]]) / total + x0, float(rows @ self._ramp[sl[0]]) / total + y0))
-        if not cands:
-            return out
-        return _match_nearest(guesses, cands, usable, _gate(guesses, usable))
-
-
-def _components(binary: np.ndarray, min_area: float) -> list[tuple[int, int, int, int, tuple[int, int]]]:
-    """(x, y, w, h, first pixel (u, v)) of the 8-connected components of a 0/1 image whose box holds
-    ``min_area`` pixels, in the order of their first pixel row by row.
-
-    From the components' outer boundaries (``findContours``, 5x cheaper than labelling the image): each
-    component has one, traced from its first pixel, nested ones included (RETR_CCOMP: holes are the
-    second level), and its bounding rectangle is the component's.
-    """
-    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
-    if hierarchy is None:
-        return []
-    out = []
-    for contour, parent in zip(contours, hierarchy[0, :, 3].tolist(), strict=True):
-        if parent != -1:
-            continue  # a hole's boundary
-        x, y, w, h = cv2.boundingRect(contour)
-        if w * h >= min_area:
-            u, v = contour[0, 0].tolist()
-            out.append((v, u, x, y, w, h))
-    out.sort()
-    return [(x, y, w, h, (u, v)) for v, u, x, y, w, h in out]
-
-
-def _percentiles_u8(values: np.ndarray, qs: tuple[float, ...]) -> tuple[float, ...]:
-    """``np.percentile(values, qs)`` (linear interpolation) of 8-bit values, from their histogram."""
-    values = np.asarray(values, dtype=np.uint8)
-    if values.size < 2 ** 24:  # (counts exact in calcHist's float32)
-        hist = cv2.calcHist([np.ascontiguousarray(values)], [0], None, [256], [0, 256]).ravel().astype(np.int64)
-    else:
-        hist = np.bincount(values.ravel(), minlength=256)
-    cum = np.cumsum(hist)
-    n = int(cum[-1])
-    out = []
-    for q in qs:
-        pos = q / 100.0 * (n - 1)
-        i = math.floor(pos)
-        lo, hi = np.searchsorted(cum, [i, min(i + 1, n - 1)], side="right")  # the i-th and next order statistics
-        out.append(float(lo) + (pos - i) * float(hi - lo))
-    return tuple(out)
-
-
-def _gate(guesses: np.ndarray, usable: np.ndarray) -> float:
-    """How far a feature may be from its prediction: under half the smallest gap between predictions."""
-    g = [(u, v) for u, v in np.asarray(guesses, dtype=float).tolist() if math.isfinite(u) and math.isfinite(v)]
-    if len(g) < 2:
-        return 20.0
-    return 0.45 * min(math.hypot(u - u2, v - v2) for k, (u, v) in enumerate(g) for u2, v2 in g[k + 1:])
-
-
-def _match_nearest(guesses: np.ndarray, cands: list[tuple[float, float]], usable: np.ndarray,
-                   gate: float) -> np.ndarray:
-    """Greedy one-to-one matching of candidates to predictions, nearest pairs first, within ``gate`` px."""
-    out = np.full((len(guesses), 2), np.nan)
-    pairs = sorted((math.hypot(u - cu, v - cv), i, j)
-                   for i, ((u, v), use) in enumerate(zip(np.asarray(guesses, dtype=float).tolist(), usable.tolist(),
-                                                         strict=True))
-                   if use and math.isfinite(u) and math.isfinite(v) for j, (cu, cv) in enumerate(cands))
-    taken_i: set[int] = set()
-    taken_j: set[int] = set()
-    for dist, i, j in pairs:  # (ties: the lower prediction, then the lower candidate, first)
-        if not dist <= gate:
-            break
-        if i in taken_i or j in taken_j:
-            continue
-        out[i] = cands[j]
-        taken_i.add(i)
-        taken_j.add(j)
-    return out
