@@ -108,6 +108,22 @@ def _tensor_sums(images: np.ndarray, block: int, scale: float, out: np.ndarray) 
 
 
 @compiled()
+def _lambda_min(a: float, b: float, c: float) -> float:
+    """The smaller eigenvalue of the symmetric 2×2 matrix [[a, b], [b, c]]."""
+    half = 0.5 * (a - c)
+    return 0.5 * (a + c) - math.sqrt(half * half + b * b)
+
+
+@compiled()
+def _lambda_min_map(sums: np.ndarray, out: np.ndarray) -> None:
+    """``out`` (k, H, W) = λ_min of the structure tensors ``sums`` (3, k, H, W)."""
+    for n in range(sums.shape[1]):
+        for i in range(sums.shape[2]):
+            for j in range(sums.shape[3]):
+                out[n, i, j] = _lambda_min(sums[0, n, i, j], sums[1, n, i, j], sums[2, n, i, j])
+
+
+@compiled()
 def _nearest_peaks(images: np.ndarray, block: int, scale: float, edge: int, quality: float, floor: float,
                    near: np.ndarray, radius: float, out: np.ndarray) -> None:
     """``out[n]`` = the (u, v) of image n's corner peak nearest ``near[n]`` within ``radius``, else NaN.
@@ -124,8 +140,7 @@ def _nearest_peaks(images: np.ndarray, block: int, scale: float, edge: int, qual
         top = -np.inf
         for i in range(h):
             for j in range(w):
-                half = 0.5 * (sums[0, n, i, j] - sums[2, n, i, j])
-                lam = 0.5 * (sums[0, n, i, j] + sums[2, n, i, j]) - math.sqrt(half * half + sums[1, n, i, j] ** 2)
+                lam = _lambda_min(sums[0, n, i, j], sums[1, n, i, j], sums[2, n, i, j])
                 top = max(top, lam)
                 resp[i, j] = np.float32(lam) if edge <= i < h - edge and edge <= j < w - edge else np.float32(0.0)
         least = np.float32(max(floor, quality * top))
@@ -181,9 +196,9 @@ def structure_tensor(image: np.ndarray, block_size: int = 3) -> tuple[np.ndarray
 
 
 def _min_eigenvalues(images: np.ndarray, block_size: int, scale: float) -> np.ndarray:
-    a, b, c = _tensors(images, block_size, scale)
-    half = 0.5 * (a - c)
-    return 0.5 * (a + c) - np.sqrt(half * half + b * b)
+    out = np.empty(images.shape)
+    _lambda_min_map(_tensors(images, block_size, scale), out)
+    return out
 
 
 def min_eigenvalue(image: np.ndarray, block_size: int = 3) -> np.ndarray:
@@ -216,7 +231,6 @@ class CornerDetector(Detector):
         self.cells = int(_marker_cells(problem).shape[0])
         self.prev: np.ndarray | None = None
         self.motion: float | None = None  # how far the corners moved between the last two frames (px)
-        self._peak_kernel = np.ones((3, 3), np.uint8)
 
     def reset(self) -> None:
         super().reset()

@@ -39,10 +39,13 @@ def _distort_all(xy: np.ndarray, k1: float, k2: float, p1: float, p2: float, k3:
 
 
 @compiled()
-def _undistort_fixed(uv: np.ndarray, fx: float, fy: float, cx: float, cy: float, ifx: float, ify: float, k1: float,
-                     k2: float, p1: float, p2: float, k3: float, iterations: int, out: np.ndarray) -> None:
+def _undistort_fixed(uv: np.ndarray, intrinsics: np.ndarray, lens: np.ndarray, iterations: int, out: np.ndarray
+                     ) -> None:
     """OpenCV's fixed-point undistortion (``cv2.undistortPoints`` with P = K and a count-only criterion):
-    ``iterations`` steps of x = (x_d - tangential(x)) / radial(x), in normalised coordinates."""
+    ``iterations`` steps of x = (x_d - tangential(x)) / radial(x), in normalised coordinates
+    (``intrinsics`` fx fy cx cy 1/fx 1/fy, ``lens`` k1 k2 p1 p2 k3)."""
+    fx, fy, cx, cy, ifx, ify = intrinsics[0], intrinsics[1], intrinsics[2], intrinsics[3], intrinsics[4], intrinsics[5]
+    k1, k2, p1, p2, k3 = lens[0], lens[1], lens[2], lens[3], lens[4]
     for i in range(uv.shape[0]):
         x0, y0 = (uv[i, 0] - cx) * ifx, (uv[i, 1] - cy) * ify
         x, y = x0, y0
@@ -80,7 +83,7 @@ class Lens:
         self._coeffs = tuple(float(d) for d in self.dist)
         self._intrinsics = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
                             1.0 / float(camera.fx), 1.0 / float(camera.fy))
-        # the same as arrays, for the compiled kernels: fx fy cx cy 1/fx 1/fy, and k1 k2 p1 p2 k3
+        # the same as arrays, for the compiled kernels (the tuples serve the per-point Python calls)
         self.intrinsics = np.array(self._intrinsics)
         self.coefficients = np.array(self._coeffs)
         self._inside_criteria: tuple[int, int, float] | None = None  # found at the first undistort_inside
@@ -117,9 +120,7 @@ class Lens:
             return cv2.undistortPoints(points.reshape(-1, 1, 2), self.K, self.dist, R=None, P=self.K,
                                        criteria=self._inside_criteria).reshape(-1, 2)
         out = np.empty_like(points)
-        fx, fy, cx, cy, ifx, ify = self._intrinsics
-        k1, k2, p1, p2, k3 = self._coeffs
-        _undistort_fixed(points, fx, fy, cx, cy, ifx, ify, k1, k2, p1, p2, k3, self._inside_criteria[1], out)
+        _undistort_fixed(points, self.intrinsics, self.coefficients, self._inside_criteria[1], out)
         return out
 
     def distort_point(self, u: float, v: float) -> tuple[float, float]:

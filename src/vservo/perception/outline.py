@@ -114,6 +114,14 @@ def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 @compiled()
+def _to_camera(plane_to_camera: np.ndarray, px: float, py: float) -> tuple[float, float, float]:
+    """A point (px, py, 1) on a plane through its plane -> camera map: its normalised x, y and its depth."""
+    m = plane_to_camera
+    z = m[2, 0] * px + m[2, 1] * py + m[2, 2]
+    return (m[0, 0] * px + m[0, 1] * py + m[0, 2]) / z, (m[1, 0] * px + m[1, 1] * py + m[1, 2]) / z, z
+
+
+@compiled()
 def _project(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, fx: float, fy: float, cx: float,
              cy: float, out: np.ndarray) -> float:
     m = plane_to_camera
@@ -121,10 +129,7 @@ def _project(chain: np.ndarray, plane_to_camera: np.ndarray, lens: np.ndarray, f
     distorted = k1 != 0.0 or k2 != 0.0 or p1 != 0.0 or p2 != 0.0 or k3 != 0.0
     far = 0.0
     for i in range(chain.shape[0]):
-        px, py = chain[i, 0], chain[i, 1]  # (x, y, 1) on the plane
-        z = m[2, 0] * px + m[2, 1] * py + m[2, 2]
-        x = (m[0, 0] * px + m[0, 1] * py + m[0, 2]) / z
-        y = (m[1, 0] * px + m[1, 1] * py + m[1, 2]) / z
+        x, y, _ = _to_camera(m, chain[i, 0], chain[i, 1])
         if distorted:
             x, y = distort_xy(x, y, k1, k2, p1, p2, k3)
         u, v = x * fx + cx, y * fy + cy
@@ -142,10 +147,7 @@ def depth_and_reach(points: np.ndarray, plane_to_camera: np.ndarray) -> tuple[fl
     m = plane_to_camera
     z_min, r2_max = math.inf, 0.0
     for i in range(points.shape[0]):
-        px, py = points[i, 0], points[i, 1]
-        z = m[2, 0] * px + m[2, 1] * py + m[2, 2]
-        x = (m[0, 0] * px + m[0, 1] * py + m[0, 2]) / z
-        y = (m[1, 0] * px + m[1, 1] * py + m[1, 2]) / z
+        x, y, z = _to_camera(m, points[i, 0], points[i, 1])
         z_min = min(z_min, z)
         r2_max = max(r2_max, x * x + y * y)
     return z_min, r2_max
