@@ -32,7 +32,7 @@ from types import ModuleType
 from typing import Any
 
 from vservo.perception import RenderedSensor
-from vservo.perception.bench import (
+from vservo.perception_bench import (
     DEFAULT_PROBLEM,
     DETECTOR_PATTERNS,
     closed_loop_cost,

@@ -60,14 +60,19 @@ def chromium_available() -> str:
 
 @pytest.fixture(scope="session")
 def offscreen_gl() -> None:
-    """Skip unless MuJoCo can open an offscreen OpenGL context (OSMesa: Debian's libosmesa6)."""
+    """Skip unless MuJoCo can open an offscreen OpenGL context: the backend the twin picks itself
+    (EGL, then OSMesa) unless MUJOCO_GL is set, as on a user's machine."""
     import os
 
-    os.environ.setdefault("MUJOCO_GL", "osmesa")
-    mujoco = pytest.importorskip("mujoco")
+    pytest.importorskip("mujoco", reason="mujoco is not installed (pip install 'vservo[twin]')")
+    from vservo.twin.gl import INSTALL_HINT, choose_backend
+
+    choose_backend()  # before mujoco is first imported
+    import mujoco
+
     try:
         renderer = mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>"), 8, 8)
     except Exception as exc:  # noqa: BLE001 (the GL bindings raise their own types)
-        pytest.skip(f"MuJoCo cannot render offscreen (MUJOCO_GL={os.environ['MUJOCO_GL']}; apt-get install "
-                    f"libosmesa6): {type(exc).__name__}")
+        pytest.skip(f"MuJoCo cannot render offscreen (MUJOCO_GL={os.environ.get('MUJOCO_GL', '<unset>')}): "
+                    f"{type(exc).__name__}; {INSTALL_HINT}")
     renderer.close()

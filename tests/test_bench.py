@@ -82,7 +82,7 @@ def test_bench_without_perception_has_no_perception_rows(capsys: pytest.CaptureF
 
 def test_closed_loop_cost_interleaves_ideal_and_each_rendered_sensor() -> None:
     from vservo.perception import RenderedSensor
-    from vservo.perception.bench import closed_loop_cost
+    from vservo.perception_bench import closed_loop_cost
 
     made: list[str] = []
 
@@ -102,7 +102,7 @@ def test_closed_loop_cost_interleaves_ideal_and_each_rendered_sensor() -> None:
 
 
 def test_closed_loop_cost_times_the_detector_asked_for() -> None:
-    from vservo.perception.bench import closed_loop_cost, detector_overrides
+    from vservo.perception_bench import closed_loop_cost, detector_overrides
 
     cost = closed_loop_cost(repeat=1, overrides=detector_overrides("dots"))
     assert cost["detector"] == "dots" and cost["runs"]["rendered"][0]["status"] == "converged"

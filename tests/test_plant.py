@@ -12,9 +12,10 @@ import pytest
 from vservo import load_problem, make_controller, simulate
 from vservo.controllers.base import Controller, Param, StepInfo
 from vservo.errors import InsufficientFeatures, ProblemError
-from vservo.plant import Actuator, KinematicBody, make_body, rate_scale, velocity_scale
+from vservo.plant import Actuator, KinematicBody, rate_scale, velocity_scale
 from vservo.problem import ActuatorLimits
 from vservo.sensing import IdealSensor
+from vservo.simulate import make_body
 
 ROOT = Path(__file__).resolve().parents[1]
 ROTZ = ROOT / "problems/seed/rotz-90.toml"
@@ -124,9 +125,11 @@ def test_substeps_alone_keep_the_free_camera_motion() -> None:
 
 
 def test_mujoco_model_without_the_twin_names_the_key(monkeypatch) -> None:
+    from vservo.errors import MissingExtra
+
     p = load_problem(PANDA, {"plant.model": "mujoco"})
-    monkeypatch.setitem(sys.modules, "vservo.twin", None)  # an import of it fails
-    with pytest.raises(ProblemError, match=r"plant\.model.*pip install mujoco"):
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # an import of it fails as if it were not installed
+    with pytest.raises(MissingExtra, match=r"plant\.model.*pip install 'vservo\[twin\]'"):
         make_body(p)
 
 

@@ -1,7 +1,6 @@
 """`vservo run` on twin problems: the [plant] model = "mujoco" path end to end, and its bad input (exit 2).
 
-These run once the plant stream's loop (``vservo.plant.make_body``, simulate with a Body and a
-Sensor) is in the tree; the twin's own loop is tested in test_twin_loop.py.
+The twin's own loop is tested in test_twin_loop.py.
 """
 
 from __future__ import annotations
@@ -11,12 +10,10 @@ import sys
 
 import pytest
 
-import vservo.plant
 from test_twin_support import ROOT
 from vservo.cli import main
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(not hasattr(vservo.plant, "make_body"),
-                                                   reason="needs the plant stream's body factory and loop")]
+pytestmark = pytest.mark.slow
 PROBLEM = ROOT / "problems" / "twin" / "ur5-approach.toml"
 
 

@@ -182,5 +182,5 @@ def test_a_machine_without_an_offscreen_gl_context_gets_a_clear_error(monkeypatc
         raise RuntimeError("Attempt to call an undefined function OSMesaCreateContextExt")
 
     monkeypatch.setattr(mujoco, "Renderer", no_context)
-    with pytest.raises(SetupError, match=r"libosmesa6.*MUJOCO_GL=osmesa"):
+    with pytest.raises(SetupError, match=r"libegl-mesa0.*libosmesa6"):
         scene.TwinRenderer(MujocoBody(small_problem("ur5-approach")).model, small_problem("ur5-approach"))

@@ -6,7 +6,6 @@ must not depend on them; the tests in this file check the helpers themselves.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -14,12 +13,14 @@ import pinocchio as pin
 import pytest
 
 from vservo.problem import Problem, load_problem
+from vservo.twin.gl import choose_backend
 
 ROOT = Path(__file__).resolve().parents[1]
 MARKER_PX = 240  # marker side in texture pixels
 BORDER_PX = 48  # white border around it
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # before mujoco is first imported: it picks the GL backend then
+pytest.importorskip("mujoco", reason="mujoco is not installed (pip install 'vservo[twin]')")
+choose_backend()  # before mujoco is first imported (it picks the GL backend then), as the twin does
 mujoco = pytest.importorskip("mujoco")
 cv2 = pytest.importorskip("cv2")
 

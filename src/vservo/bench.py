@@ -13,9 +13,10 @@ import numpy as np
 from .controllers import available_controllers, make_controller
 from .errors import ParameterError
 from .problem import Problem, load_problem
+from .resources import bundled_problem
 from .simulate import simulate
 
-DEFAULT_BENCH_PROBLEM = Path(__file__).resolve().parents[2] / "problems" / "bench" / "panda-bench.toml"
+DEFAULT_BENCH_PROBLEM = bundled_problem("bench/panda-bench.toml")
 
 
 def record_states(problem: Problem, steps: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -172,11 +173,11 @@ def run_horizons(problem_path: str | Path, horizons: list[int], steps: int = 300
 
 def add_perception_rows(result: dict[str, Any], frames: int = 300) -> dict[str, Any]:
     """Add ``result["perception"]``: render and detect times per detector (aruco, corners, dots) at
-    640×480 (``vservo.perception.bench.perception_rows`` on its default problem), ``frames`` frames each.
+    640×480 (``vservo.perception_bench.perception_rows`` on its default problem), ``frames`` frames each.
 
     The controller rows are left as they are; needs OpenCV (ImportError otherwise).
     """
-    from .perception.bench import perception_rows
+    from .perception_bench import perception_rows
 
     result["perception"] = perception_rows(frames=frames)
     return result

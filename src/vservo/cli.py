@@ -8,32 +8,23 @@ import json
 import os
 import signal
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from .errors import InputError, ProblemError, UsageError, VservoError
+from .keyvalue import parse_param, parse_params
 from .safety import check_output_path, dumps
 
-# Modules that add subcommands: each has add_parser(subparsers).
-_EXTENSIONS = ("vservo.report.cli", "vservo.sweep.cli", "vservo.replay", "vservo.twin.cli")
-
-
-def parse_param(text: str) -> tuple[str, Any]:
-    """``key=value`` with the value parsed as TOML (a bare word is taken as a string)."""
-    if "=" not in text:
-        raise UsageError("--param", f"expected key=value, got {text!r}")
-    key, raw = text.split("=", 1)
-    key = key.strip()
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
-    return key, value
-
-
-def parse_params(items: list[str] | None) -> dict[str, Any]:
-    return dict(parse_param(p) for p in items or [])
+# Commands that other modules add (each module has add_parser(subparsers)), with their one-line help.
+# A module is imported only when its command runs, so `vservo --help` loads none of them
+# (tests/test_cli_startup.py holds these lines to what each module registers).
+_EXTENSIONS: dict[str, tuple[str, str]] = {
+    "compare": ("vservo.report.cli", "run problems x controllers and write a comparison report"),
+    "sweep": ("vservo.sweep.cli", "parametric sweeps: run, summarise, export"),
+    "replay": ("vservo.replay", "a self-contained HTML page that plays a saved run in 3D"),
+    "twin-report": ("vservo.twin.cli", "kinematic plant vs MuJoCo twin: table of differences and the twin's "
+                                       "camera frames (needs mujoco)"),
+}
 
 
 def _num(v: Any, spec: str, unit: str = "") -> str:
@@ -87,16 +78,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_problems(args: argparse.Namespace) -> int:
     from .problem import find_problems, load_problem
+    from .resources import problems_dir
 
-    root = Path(args.dir)
+    root = Path(args.dir) if args.dir is not None else problems_dir()
     if not root.exists():
         raise ProblemError(str(root), None, "no such file or folder")
     for path in find_problems(root):
+        shown = str(path.relative_to(root)) if root.is_dir() and path.is_relative_to(root) else str(path)
         try:
             p = load_problem(path)
-            print(f"{str(path):<50} {p.name:<28} {p.description}")
+            print(f"{shown:<50} {p.name:<28} {p.description}")
         except ProblemError as exc:
-            print(f"{str(path):<50} INVALID: {exc}")
+            print(f"{shown:<50} INVALID: {exc}")
     try:
         from .suites import suite_counts
 
@@ -143,11 +136,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         load_problem(args.problem)  # a bad file: exit 2 naming it, before the bench starts
     if args.perception:
-        try:
-            import vservo.perception.bench  # noqa: F401 (checked before any state is recorded)
-        except ImportError as exc:
-            raise UsageError("--perception", f"needs vservo.perception and OpenCV (pip install opencv-python): "
-                                             f"{exc}") from None
+        from .errors import require_extra
+
+        for module in ("cv2", "numba"):  # checked before any state is recorded
+            require_extra(module, "perception", "vservo bench --perception")
     from .bench import (
         DEFAULT_BENCH_PROBLEM,
         add_perception_rows,
@@ -187,8 +179,24 @@ def _cmd_schema(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _VersionAction(argparse.Action):
+    """``--version``: the installed version, read only when asked for."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help="print the version and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: Any, **kwargs: Any) -> None:
+        from . import __version__
+
+        print(f"vservo {__version__}")
+        parser.exit()
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser; ``command`` (the word after ``vservo``) selects which extension module
+    is imported to define its full options (None: every extension, as the documentation needs)."""
     parser = argparse.ArgumentParser(prog="vservo", description="Constrained visual servoing: run, compare, sweep.")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="simulate one problem with one controller")
@@ -203,7 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("problems", help="list problem files and suites")
-    p.add_argument("dir", nargs="?", default="problems")
+    p.add_argument("dir", nargs="?", help="a folder of problem files (default: the problems that ship with vservo)")
     p.set_defaults(func=_cmd_problems)
 
     p = sub.add_parser("controllers", help="list controllers, their parameters and defaults")
@@ -226,13 +234,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", "-o", metavar="FILE.json", help="write it to a file instead")
     p.set_defaults(func=_cmd_schema)
 
-    for mod in _EXTENSIONS:
-        try:
-            importlib.import_module(mod).add_parser(sub)
-        except ModuleNotFoundError as exc:
-            if exc.name is None or not mod.startswith(exc.name):
-                raise
+    for name, (mod, help_text) in _EXTENSIONS.items():
+        if command is not None and command != name:
+            # listed for `vservo --help`; its options are defined when it is the command given
+            sub.add_parser(name, help=help_text, add_help=False)
+            continue
+        importlib.import_module(mod).add_parser(sub)
     return parser
+
+
+def _command_word(argv: list[str]) -> str:
+    """The subcommand in ``argv`` ("" when there is none: then only the main help or version is asked for)."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word
+    return ""
 
 
 def _is_bad_input(exc: VservoError) -> bool:
@@ -258,8 +274,9 @@ def _broken_pipe() -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; exit 0 when the command completed, 2 for bad input, 1 for an internal error."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = sys.argv[1:] if argv is None else argv
+    parser = build_parser(_command_word(words))
+    args = parser.parse_args(words)
     try:
         code = int(args.func(args) or 0)
         sys.stdout.flush()

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
+from types import ModuleType
+
 
 class VservoError(Exception):
     """Root of every error vservo raises on purpose."""
@@ -75,3 +78,27 @@ class InsufficientFeatures(VservoError):
         self.found = found
         self.needed = needed
         super().__init__(message or f"{found} usable feature(s) in this frame; at least {needed} needed")
+
+
+class MissingExtra(InputError):
+    """A feature needs an optional dependency that is not installed (the CLI exits 2 with the install line)."""
+
+    def __init__(self, feature: str, extra: str, module: str) -> None:
+        self.feature = feature
+        self.extra = extra
+        self.module = module
+        super().__init__(f"{feature} needs the '{module}' package, which is not installed: "
+                         f"pip install 'vservo[{extra}]'")
+
+
+def require_extra(module: str, extra: str, feature: str) -> ModuleType:
+    """Import ``module`` for ``feature``; MissingExtra naming ``vservo[extra]`` where it is not installed.
+
+    Only a missing module counts: a module that is installed but fails to load raises its own error.
+    """
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and module.split(".")[0] == exc.name.split(".")[0]:
+            raise MissingExtra(feature, extra, exc.name) from None
+        raise

@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from .errors import ProblemError
 from .problem import ACTUATOR_MODES
 
 if TYPE_CHECKING:
@@ -217,20 +216,3 @@ class KinematicBody:
             self.q = self.robot.integrate(self.q, self._v, h)
             total += self._v
         self.velocity = total / self.substeps
-
-
-def make_body(problem: Problem) -> Body:
-    """The body of ``problem.plant.model``: kinematic, or the MuJoCo twin (needs ``vservo.twin`` and mujoco)."""
-    plant = problem.plant
-    if plant.model == "kinematic":
-        return KinematicBody(problem.robot, plant.tracking_time_constant_s, plant.substeps)
-    if plant.model == "mujoco":
-        try:  # vservo.twin first: it picks MuJoCo's GL backend before mujoco is imported
-            from .twin import MujocoBody  # type: ignore[import-not-found,attr-defined,unused-ignore]
-        except ImportError as exc:
-            raise ProblemError(problem.source, "plant.model",
-                               f"model 'mujoco' needs the MuJoCo twin (vservo.twin) and the mujoco package "
-                               f"(pip install mujoco): {exc}") from None
-        body: Body = MujocoBody(problem)  # raises ProblemError naming plant.model without mujoco
-        return body
-    raise ProblemError(problem.source, "plant.model", f"expected one of kinematic, mujoco, got {plant.model!r}")

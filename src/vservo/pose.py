@@ -8,6 +8,11 @@ import pinocchio as pin
 from .features import interaction_matrix
 
 
+def se3_from_xyz_rpy(xyz, rpy) -> pin.SE3:
+    """Pose from a translation and roll-pitch-yaw angles (rad)."""
+    return pin.SE3(pin.rpy.rpyToMatrix(*[float(a) for a in rpy]), np.asarray(xyz, dtype=float))
+
+
 def _normalise_rows(A: np.ndarray) -> np.ndarray:
     return A / np.linalg.norm(A, axis=-1, keepdims=True)
 

@@ -9,12 +9,9 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg.lapack import dposv as _dposv
 
+from .pose import se3_from_xyz_rpy  # noqa: F401 (also vservo.robots.se3_from_xyz_rpy)
+
 CAMERA_FRAME_NAME = "vservo_camera"
-
-
-def se3_from_xyz_rpy(xyz, rpy) -> pin.SE3:
-    """Pose from a translation and roll-pitch-yaw angles (rad)."""
-    return pin.SE3(pin.rpy.rpyToMatrix(*[float(a) for a in rpy]), np.asarray(xyz, dtype=float))
 
 
 class Robot(ABC):

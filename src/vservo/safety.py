@@ -8,8 +8,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .errors import UsageError
 
 
@@ -22,10 +20,10 @@ def json_safe(obj: Any) -> Any:
         return obj
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
-    if isinstance(obj, np.generic):
-        return json_safe(obj.item())
-    if isinstance(obj, np.ndarray):
-        return json_safe(obj.tolist())
+    if type(obj).__module__ == "numpy":  # scalars and arrays; numpy itself need not be imported here
+        tolist = getattr(obj, "tolist", None)
+        if tolist is not None:
+            return json_safe(tolist())
     if isinstance(obj, dict):
         return {str(k) if not isinstance(k, str) else k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):

@@ -68,7 +68,7 @@ class Pose:
     @property
     def se3(self) -> pin.SE3:
         """The transform as a Pinocchio SE3."""
-        from .robots import se3_from_xyz_rpy
+        from .pose import se3_from_xyz_rpy
 
         rpy = self.rpy if self.rpy is not None else [math.radians(a) for a in (self.rpy_deg or (0.0, 0.0, 0.0))]
         return se3_from_xyz_rpy(list(self.xyz), list(rpy))

@@ -57,19 +57,3 @@ class IdealSensor:
         uv = self.camera.to_pixels(proj.xy)
         pixels = uv + self.rng.normal(0.0, self.noise_px, uv.shape) if self.noise_px > 0 else uv
         return Measurement(pixels=pixels, true_pixels=uv, depth=proj.depth, time_us=0.0)
-
-
-def make_sensor(problem: Problem) -> Sensor:
-    """The sensor of ``problem.perception.mode``: ideal, or the rendered sensor of ``vservo.perception``."""
-    if problem.perception.mode == "rendered":
-        from .errors import ProblemError
-
-        try:
-            from .perception import RenderedSensor  # type: ignore[import-not-found,attr-defined,unused-ignore]
-        except ImportError as exc:
-            raise ProblemError(problem.source, "perception.mode",
-                               f"mode 'rendered' needs vservo.perception and OpenCV (pip install "
-                               f"opencv-python): {exc}") from None
-        sensor: Sensor = RenderedSensor(problem)
-        return sensor
-    return IdealSensor(problem)

@@ -18,14 +18,45 @@ import numpy as np
 
 from .camera import MIN_DEPTH_M
 from .controllers.base import Controller
-from .plant import Actuator, Body, make_body
+from .errors import ProblemError
+from .plant import Actuator, Body, KinematicBody
 from .problem import Problem
-from .sensing import Measurement, Sensor, make_sensor
+from .sensing import IdealSensor, Measurement, Sensor
 from .trajectory import Trajectory
 
 # A state this far from the target, or a command this large, counts as diverged.
 DIVERGED_DISTANCE_M = 1e3
 DIVERGED_COMMAND = 1e4
+
+
+
+def make_body(problem: Problem) -> Body:
+    """The body of ``problem.plant.model``: kinematic, or the MuJoCo twin (needs ``vservo.twin`` and mujoco)."""
+    plant = problem.plant
+    if plant.model == "kinematic":
+        return KinematicBody(problem.robot, plant.tracking_time_constant_s, plant.substeps)
+    if plant.model == "mujoco":
+        from .errors import require_extra
+
+        require_extra("mujoco", "twin", f"{problem.source or '<problem>'}: plant.model = 'mujoco'")
+        from .twin.body import MujocoBody  # the twin picks MuJoCo's GL backend before mujoco is imported
+        body: Body = MujocoBody(problem)  # raises ProblemError naming plant.model without mujoco
+        return body
+    raise ProblemError(problem.source, "plant.model", f"expected one of kinematic, mujoco, got {plant.model!r}")
+
+
+def make_sensor(problem: Problem) -> Sensor:
+    """The sensor of ``problem.perception.mode``: ideal, or the rendered sensor of ``vservo.perception``."""
+    if problem.perception.mode == "rendered":
+        from .errors import require_extra
+
+        for module in ("cv2", "numba"):  # checked first: the error names the extra, not an import chain
+            require_extra(module, "perception", f"{problem.source or '<problem>'}: perception.mode = 'rendered'")
+        from .perception import RenderedSensor  # type: ignore[import-not-found,attr-defined,unused-ignore]
+
+        sensor: Sensor = RenderedSensor(problem)
+        return sensor
+    return IdealSensor(problem)
 
 
 @dataclass

@@ -1,6 +1,7 @@
 """Named problem suites: ``vservo compare --suite NAME`` and ``vservo problems``.
 
-A suite is a list of glob patterns relative to the problems folder (the repository's ``problems/``).
+A suite is a list of glob patterns relative to the problems folder that ships in the package
+(``vservo.resources``; in a checkout, the repository's ``problems/``).
 Patterns with a wildcard may match nothing (a folder another part of the library has not filled yet);
 a plain file name must exist, so a suite never silently loses a problem it names.
 
@@ -15,7 +16,6 @@ ideal plant.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -122,14 +122,10 @@ def load_suite(name: str, root: str | Path | None = None) -> list[Problem]:
 
 
 def problems_root() -> Path:
-    """The problems folder: ``$VSERVO_PROBLEMS``, else ``./problems``, else the repository's ``problems/``."""
-    env = os.environ.get("VSERVO_PROBLEMS")
-    if env:
-        return Path(env)
-    cwd = Path("problems")
-    if cwd.is_dir():
-        return cwd
-    return Path(__file__).resolve().parents[2] / "problems"
+    """The problems folder of the named suites: the package's own (``$VSERVO_PROBLEMS`` replaces it)."""
+    from .resources import problems_dir
+
+    return problems_dir()
 
 
 def _has_wildcard(pattern: str) -> bool:

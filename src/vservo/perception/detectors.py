@@ -25,6 +25,7 @@ image, or which is not found near it, is NaN: never guessed.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -60,6 +61,10 @@ def as_grey(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+#: detectors by ``[perception] detector`` name (filled as each subclass is defined)
+DETECTORS: dict[str, type[Detector]] = {}
+
+
 class Detector:
     """Finds the target's points in camera images; build it with ``Detector.from_problem(problem)``."""
 
@@ -82,18 +87,17 @@ class Detector:
     def from_problem(cls, problem: Problem) -> Detector:
         """The detector ``problem.perception.detector`` names, set up for the problem's target and camera."""
         kind = problem.perception.detector
-        if kind == "aruco":
-            return ArucoMarkerDetector(problem)
-        if kind == "dots":
-            from .dots import DotsDetector
+        detector = DETECTORS.get(kind)
+        if detector is None:
+            raise ProblemError(problem.source, "perception.detector",
+                               f"expected one of {', '.join(DETECTORS)}, got {kind!r}")
+        return detector(problem)
 
-            return DotsDetector(problem)
-        if kind == "corners":
-            from .corners import CornerDetector
-
-            return CornerDetector(problem)
-        raise ProblemError(problem.source, "perception.detector",
-                           f"expected one of aruco, dots, corners, got {kind!r}")
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        # Each detector registers under its name as its module loads; vservo.perception imports them all,
+        # so the registry is complete whenever any perception module is in use.
+        super().__init_subclass__(**kwargs)
+        DETECTORS[cls.name] = cls
 
     def reset(self) -> None:
         """Forget the previous frames (the next detection starts from the expected start view)."""

@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.patches import Polygon, Rectangle
 from matplotlib.ticker import MaxNLocator
 
-from . import RETREAT_SHOWN_M, RunCurves, style
+from .common import RETREAT_SHOWN_M, RunCurves, style
 
 if TYPE_CHECKING:
     from ..problem import Problem

@@ -16,6 +16,7 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from . import save, style
+from .levels import _levels, _success
 
 # (column, y label, aggregation) of the per-parameter plots.
 PLOTS = (("success", "success rate", "mean"), ("max_retreat_m", "max retreat (m), median", "median"),
@@ -46,8 +47,6 @@ def _slug(key: str) -> str:
 
 
 def _prepare(df: pd.DataFrame, key: str) -> tuple[pd.DataFrame, list, bool]:
-    from ..sweep.summary import _levels, _success
-
     lev, levels, numeric = _levels(df[key])
     d = df.assign(_level=lev, success=_success(df)).dropna(subset=["_level"])
     return d, levels, numeric

@@ -10,8 +10,8 @@ from ..errors import ParameterError, ProblemError
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from ..cli import parse_param
     from ..controllers import available_controllers
+    from ..keyvalue import parse_param
     from ..suites import suite_files
     from ..sweep.paths import output_dir
     from ..sweep.spec import suite_overrides

@@ -313,6 +313,9 @@ class DaskExecutor:
         """Execute ``tasks`` on the cluster; ``on_result`` is called in this process once per task."""
         if not tasks:
             return
+        from ..errors import require_extra
+
+        require_extra("distributed", "sweep", "--executor dask")
         import dask
         from distributed import Client, KilledWorker, LocalCluster, as_completed
 

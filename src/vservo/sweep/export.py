@@ -29,6 +29,10 @@ def export(results: str | Path, output: str | Path, fmt: str) -> int:
     if fmt not in FORMATS:
         raise SpecError("sweep arguments", "format", f"expected one of {', '.join(FORMATS)}, got {fmt!r}")
     output = output_file(output, "--output")  # its folder must exist: never created here
+    if fmt == "parquet":
+        from ..errors import require_extra
+
+        require_extra("pyarrow", "sweep", "--format parquet")
     df = flat_table(read_results(results))
     if fmt == "csv":
         df.to_csv(output, index=False)

@@ -100,8 +100,13 @@ class SweepSpec:
 
 # --- parsing ------------------------------------------------------------------------------------
 def load_spec(path: str | Path) -> SweepSpec:
-    """Read and validate a sweep spec file (raises SpecError naming the file and key)."""
+    """Read and validate a sweep spec file (raises SpecError naming the file and key); a name that is no
+    file, such as ``retreat-vs-gain``, is one of the specs that ship with vservo (``vservo.resources``)."""
     path = Path(path)
+    if not path.exists() and path.parent == Path("."):
+        from ..resources import bundled_specs
+
+        path = bundled_specs().get(path.name.removesuffix(".toml"), path)
     return parse_spec(read_toml(path, SpecError, "the sweep spec"), path)
 
 

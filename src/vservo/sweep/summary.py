@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
+from ..plots.levels import _levels, _success
 from ..trajectory import STATUSES
 from .paths import slug
 from .store import ERROR_STATUS, FAILED_STATUS
@@ -31,13 +32,7 @@ ALL_STATUSES = (*STATUSES, *NO_METRICS)
 PLANT_SUMMARY = (("peak_velocity_ratio", "max"), ("peak_acceleration_ratio", "max"), ("peak_speed_m_s", "max"),
                  ("peak_angular_speed_rad_s", "max"), ("saturated_fraction", "mean"),
                  ("detection_error_px_p99", "max"), ("frames_missing", "sum"))
-MAX_LEVELS = 12  # a key with more distinct values than this is binned
-N_BINS = 8
 MAX_HEATMAPS = 6
-
-
-def _success(df: pd.DataFrame) -> pd.Series:
-    return df["converged"].astype("boolean").fillna(False).astype(bool)
 
 
 def shifted_geometric_mean(values: list[float] | np.ndarray, shift: float) -> float:
@@ -118,24 +113,6 @@ def controller_table(df: pd.DataFrame, controllers: list[str] | None = None,
         best = finite.min() if len(finite) else math.nan
         table[key + "_norm"] = table[key] / best if best > 0 else math.nan
     return table.set_index("controller")
-
-
-def _levels(values: pd.Series) -> tuple[pd.Series, list, bool]:
-    """Map a parameter column to plot levels: (level per row, ordered levels, numeric axis?)."""
-    present = values.dropna()
-    numeric = bool(len(present)) and all(isinstance(v, int | float) and not isinstance(v, bool) for v in present)
-    distinct = sorted(set(present), key=lambda v: (str(type(v)), v)) if len(present) else []
-    if numeric and len(distinct) > MAX_LEVELS:
-        num = pd.to_numeric(values, errors="coerce")
-        bins = pd.qcut(num, q=N_BINS, duplicates="drop")
-        centres = bins.map(lambda iv: float(num[(num > iv.left) & (num <= iv.right)].median())
-                           if isinstance(iv, pd.Interval) else None)
-        lev = sorted(set(centres.dropna()))
-        return centres, lev, True
-    if numeric:
-        return values, distinct, True
-    as_text = values.map(lambda v: None if v is None or (isinstance(v, float) and math.isnan(v)) else str(v))
-    return as_text, sorted(set(as_text.dropna())), False
 
 
 def param_table(df: pd.DataFrame, key: str) -> pd.DataFrame:

@@ -11,19 +11,39 @@ the twin beside the kinematic plant, ``page.write_twin_report`` (``vservo twin-r
 Rooms: ``model`` (URDF -> MjSpec, the velocity servo and its gains), ``scene`` (floor, lights,
 target, camera window, rendering), ``body``, ``sensor``, ``loop``, ``report``, ``page``, ``cli``.
 
-Rendering is offscreen; ``MUJOCO_GL`` defaults to ``osmesa`` (CPU, Debian's ``libosmesa6``). MuJoCo
-picks its GL backend when it is first imported, so import ``vservo.twin`` before ``mujoco``.
+Rendering is offscreen: unless ``MUJOCO_GL`` is set, ``gl.choose_backend`` picks EGL (a GPU, or Mesa's
+software device) or else OSMesa, whichever opens a context here. MuJoCo picks its GL backend when it
+is first imported, so import ``vservo.twin`` before ``mujoco``.
 """
 
 from __future__ import annotations
 
-import os
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")
+from .gl import choose_backend
 
-from .body import MujocoBody  # noqa: E402
-from .loop import TwinRun, run_twin  # noqa: E402
-from .model import require_mujoco  # noqa: E402
-from .sensor import TwinSensor  # noqa: E402
+choose_backend()  # before anything imports mujoco
+
+if TYPE_CHECKING:
+    from .body import MujocoBody
+    from .loop import TwinRun, run_twin
+    from .model import require_mujoco
+    from .sensor import TwinSensor
+
+# Resolved on first use: importing the twin's body (the plant's floor) must not import its loop,
+# which runs vservo.simulate one floor up.
+_EXPORTS = {"MujocoBody": "body", "TwinRun": "loop", "run_twin": "loop", "require_mujoco": "model",
+            "TwinSensor": "sensor"}
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'vservo.twin' has no attribute {name!r}")
+    value = getattr(import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
 
 __all__ = ["MujocoBody", "TwinRun", "TwinSensor", "require_mujoco", "run_twin"]

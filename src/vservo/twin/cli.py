@@ -20,8 +20,8 @@ DEFAULT_CONTROLLERS = "ibvs,qp,mpc"
 
 
 def _cmd_twin_report(args: argparse.Namespace) -> int:
-    from ..cli import parse_params
     from ..controllers import make_controller
+    from ..keyvalue import parse_params
     from ..problem import load_problem
     from ..suites import suite_files
     from .page import write_twin_report

@@ -2,7 +2,7 @@
 
 There is one closed loop, ``vservo.simulate`` (sensor -> controller -> actuator -> body). A problem
 with ``[plant] model = "mujoco"`` and ``[perception] mode = "rendered"`` runs on the twin there by
-itself (``plant.make_body`` builds the ``MujocoBody``, whose ``sensor()`` renders and detects), and
+itself (``simulate.make_body`` builds the ``MujocoBody``, whose ``sensor()`` renders and detects), and
 gives the same Trajectory and metrics as the kinematic plant. ``run_twin`` is a convenience over
 that call for reports and the benchmark: it builds the body, switches on the sensor's frame hook
 (``TwinSensor.keep_frames``), calls ``simulate(problem, controller, sensor=..., body=...)`` and

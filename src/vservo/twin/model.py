@@ -16,7 +16,6 @@ each joint's velocity loop is close to a first-order lag of 15 ms (measured in t
 
 from __future__ import annotations
 
-import os
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import lru_cache
@@ -29,8 +28,9 @@ import pinocchio as pin
 from ..errors import ProblemError
 from ..problem import Problem
 from ..robots import ArmCamera
+from .gl import choose_backend
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")  # offscreen rendering on the CPU unless the user chose
+choose_backend()  # before mujoco is imported: MuJoCo reads MUJOCO_GL once
 
 try:
     import mujoco

@@ -29,6 +29,7 @@ import pinocchio as pin
 
 from ..errors import ProblemError, SetupError
 from ..problem import Problem
+from .gl import INSTALL_HINT, choose_backend
 from .model import require_mujoco
 
 TEXTURE_PX_PER_M = 2000.0  # resolution of the target texture handed to MuJoCo...
@@ -141,19 +142,26 @@ _OPEN_RENDERERS: weakref.WeakSet = weakref.WeakSet()
 
 
 def _offscreen_backend() -> None:
-    """Use OSMesa when mujoco was imported before MUJOCO_GL was set and there is no display.
+    """Point MuJoCo's renderer at an offscreen context when mujoco was imported before the twin chose one.
 
     MuJoCo picks its OpenGL backend once, at import, from MUJOCO_GL; unset, it picks GLFW, which
-    needs a display. The twin sets MUJOCO_GL=osmesa on import, which is too late if the caller
-    imported mujoco first: then the renderer module is pointed at the OSMesa context here.
+    needs a display. The twin chooses on import (``gl.choose_backend``), which is too late if the
+    caller imported mujoco first: then the renderer module is given the chosen backend's context here.
     """
-    if os.environ.get("DISPLAY") or os.environ.get("MUJOCO_GL", "osmesa").lower() != "osmesa":
+    if os.environ.get("DISPLAY"):
         return
     try:
         from mujoco.rendering.classic import gl_context, renderer
     except ImportError:  # another layout of the bindings: leave MuJoCo's own choice
         return
-    if getattr(gl_context, "_MUJOCO_GL", "osmesa") == "":
+    if getattr(gl_context, "_MUJOCO_GL", None) != "":
+        return
+    choice = choose_backend()
+    if choice == "egl":
+        import mujoco.egl
+
+        renderer.gl_context.GLContext = mujoco.egl.GLContext
+    elif choice == "osmesa":
         import mujoco.osmesa
 
         renderer.gl_context.GLContext = mujoco.osmesa.GLContext
@@ -180,9 +188,8 @@ class TwinRenderer:
             backend = os.environ.get("MUJOCO_GL", "")
             raise SetupError(
                 f"MuJoCo cannot open an offscreen OpenGL context (MUJOCO_GL={backend or '<unset>'}): "
-                f"{type(exc).__name__}: {exc}. The twin's camera renders on the CPU through OSMesa: "
-                "install Debian's libosmesa6 (apt-get install libosmesa6) and set MUJOCO_GL=osmesa, "
-                "or set MUJOCO_GL=egl on a machine with a GPU") from exc
+                f"{type(exc).__name__}: {exc}. The twin's camera renders offscreen through EGL or OSMesa, "
+                f"on the CPU too: {INSTALL_HINT} (and leave MUJOCO_GL unset, or set it to egl or osmesa)") from exc
         self._camera = mj.mj_name2id(model, mj.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         _OPEN_RENDERERS.add(self)
 

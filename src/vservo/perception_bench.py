@@ -17,10 +17,11 @@ from typing import Any, Protocol
 import numpy as np
 import pinocchio as pin
 
-from ..problem import Problem, load_problem
-from .sensor import RenderedSensor
+from .perception.sensor import RenderedSensor
+from .problem import Problem, load_problem
+from .resources import bundled_problem
 
-DEFAULT_PROBLEM = Path(__file__).resolve().parents[3] / "problems" / "perception" / "rotz-90-rendered.toml"
+DEFAULT_PROBLEM = bundled_problem("perception/rotz-90-rendered.toml")
 
 
 class TimedSensor(Protocol):
@@ -125,7 +126,8 @@ def closed_loop_cost(path: str | Path = DEFAULT_PROBLEM, controller: str = "qp",
     each run's status and step count. ``overrides`` apply to the problem file first (e.g.
     ``detector_overrides("dots")``).
     """
-    from .. import make_controller, simulate
+    from .controllers import make_controller
+    from .simulate import simulate
 
     makers = dict(sensors) if sensors is not None else {"rendered": None}
     rendered = load_problem(path, {**dict(overrides or {}), "perception.mode": "rendered"})
