@@ -91,7 +91,7 @@ def _square(angle: float, half: float = 0.1) -> np.ndarray:
 
 
 def test_segment_angle_rate_is_minus_wz_and_sigma_is_invariant() -> None:
-    """DESIGN §2b: a rotation about the optical axis gives theta' = -w_z; sigma does not change."""
+    """docs/conventions.md: a rotation about the optical axis gives theta' = -w_z; sigma does not change."""
     xy = _square(0.3) + 0.05
     L = interaction_matrix(xy, np.ones(4))
     pair = longest_segment(xy)

@@ -1,4 +1,4 @@
-"""One meaning of ``gain`` (DESIGN §4b): the image error decays at λ while no constraint is active.
+"""One meaning of ``gain`` (docs/conventions.md): the image error decays at λ while no constraint is active.
 
 Free camera, ideal actuator, small unconstrained motions: a pure translation and a small rotation.
 """

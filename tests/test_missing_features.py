@@ -1,4 +1,4 @@
-"""Every controller works on the features it has (DESIGN §3c; issue 11.9, issue 12.3).
+"""Every controller works on the features it has (docs/perception.md; issue 11.9, issue 12.3).
 
 A frame with NaN pixel rows gives the controller only the usable features (``ServoState.index``);
 ibvs, partitioned, pbvs and qp command a finite velocity from them (ibvs and qp: the command of the

@@ -179,7 +179,7 @@ def test_infeasible_step_is_relaxed_and_recorded():
 @pytest.mark.slow
 @pytest.mark.parametrize("angle", ROTATIONS)
 def test_rotation_about_the_optical_axis(angle):
-    """mpc converges within every bound. Its gain means what qp's does (DESIGN §4b: the error decays at
+    """mpc converges within every bound. Its gain means what qp's does (docs/conventions.md: the error decays at
     gain while no bound is active), and on these turns both ride the retreat bound: the same time to
     converge within 10% (like for like)."""
     p = rotz_problem(angle, t_max=10.0)
@@ -203,7 +203,7 @@ def test_arm_joint_limit_problems(problems_dir, robot):
         m = tr.metrics
         assert m.converged, (rti, m.status, tr.message)
         assert m.joint_limit_violation_rad <= 1e-6
-        assert m.retreat_violation_m <= 1e-6 and m.visibility_violation_px <= 1e-6  # (far inside DESIGN §4)
+        assert m.retreat_violation_m <= 1e-6 and m.visibility_violation_px <= 1e-6  # (far inside the tolerances)
         finals.append(m.final_error_px)
     assert abs(finals[0] - finals[1]) < 0.05
 

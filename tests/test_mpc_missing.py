@@ -1,4 +1,4 @@
-"""The MPC on the features it has (issue 12 item 3, DESIGN §3c): a NaN pixel row weighs nothing in its cost."""
+"""The MPC on the features it has (issue 12 item 3, docs/perception.md): a NaN pixel row weighs nothing in its cost."""
 
 from __future__ import annotations
 

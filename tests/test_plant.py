@@ -1,4 +1,4 @@
-"""The plant (DESIGN §3b): actuator modes, the kinematic body, the ideal sensor, latency, the loop's stops."""
+"""The plant (docs/plant.md): actuator modes, the kinematic body, the ideal sensor, latency, the loop's stops."""
 
 from __future__ import annotations
 

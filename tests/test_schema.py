@@ -50,7 +50,7 @@ def test_json_schema_refuses_what_the_loader_refuses() -> None:
         assert not validator.is_valid(bad), (section, key)
 
 
-def test_schema_table_lists_every_key_of_design_3() -> None:
+def test_schema_table_lists_every_documented_key() -> None:
     expected = {
         "camera": {"width", "height", "fx", "fy", "cx", "cy", "distortion"},
         "robot": {"type", "name", "urdf", "camera_frame", "camera_mount", "q0", "locked_joints", "velocity_max",

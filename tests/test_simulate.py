@@ -56,7 +56,7 @@ def test_timeout_run_layout_and_metrics() -> None:
     assert set(m.to_dict()) == set(Metrics.keys())
     assert m.time_to_converge_s is None and not m.converged
     np.testing.assert_allclose(traj.t, np.arange(21) * 0.01)
-    # retreat as DESIGN §2: mean depth above max(mean Z(0), mean Z*)
+    # retreat as docs/conventions.md: mean depth above max(mean Z(0), mean Z*)
     ref = max(traj.depth[0].mean(), p.goal_depth.mean())
     np.testing.assert_allclose(traj.retreat_m, np.maximum(0, traj.depth.mean(axis=1) - ref))
     assert m.max_retreat_m == pytest.approx(traj.retreat_m.max())

@@ -1,6 +1,6 @@
 """Write problems/perception/ and problems/perception-harsh/: the standard suite's planar cases, rendered.
 
-Each standard case whose target is planar becomes a rendered-perception case (DESIGN §3c): the 4
+Each standard case whose target is planar becomes a rendered-perception case (docs/perception.md): the 4
 target points are the outer corners of an AprilTag 36h11 marker, the camera image is rendered and
 the marker detected with OpenCV's aruco module.
 

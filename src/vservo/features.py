@@ -7,7 +7,7 @@ from scipy.linalg.lapack import dposv as _dposv
 
 
 def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """Stacked interaction matrix (2n, 6) of n points in normalised coordinates (DESIGN §2).
+    """Stacked interaction matrix (2n, 6) of n points in normalised coordinates (docs/conventions.md).
 
     Row pair i maps the camera twist (v, w), in the camera frame, to (x_i', y_i').
     """

@@ -1,4 +1,4 @@
-"""Trajectory -> Metrics: the run-metrics contract (DESIGN §4), exactly its keys."""
+"""Trajectory -> Metrics: the run-metrics contract (docs/metrics.md), exactly its keys."""
 
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ from .safety import json_safe
 if TYPE_CHECKING:  # annotations only: trajectory imports this module, never the other way round
     from .trajectory import Trajectory
 
-#: how a run can end (DESIGN §4 ``status``)
+#: how a run can end (docs/metrics.md ``status``)
 STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault")
 
-# A bound counts as violated only beyond these (DESIGN §4).
+# A bound counts as violated only beyond these (docs/metrics.md).
 RETREAT_TOL_M = 1e-3
 MARGIN_TOL_PX = 0.5
 JOINT_TOL_RAD = 1e-3
@@ -88,7 +88,7 @@ def _peak_ratio(values: np.ndarray, limit: np.ndarray) -> float:
 
 
 def plant_metrics(traj: Trajectory) -> dict[str, Any]:
-    """The commanded-against-limits and executed-motion keys of DESIGN §4.
+    """The commanded-against-limits and executed-motion keys of docs/metrics.md.
 
     Ratios compare the controller's commands with ``problem.actuator_limits``: velocity per
     component, and acceleration as the change of the command per period (from rest before the first

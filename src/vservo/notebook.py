@@ -43,7 +43,7 @@ def _fmt(v: Any) -> str:
 
 
 def trajectory_html(traj: Trajectory) -> str:
-    """A card: the run's identity and the metrics of the contract (DESIGN §4)."""
+    """A card: the run's identity and the metrics of the contract (docs/metrics.md)."""
     m = traj.metrics.to_dict()
     keys = ("status", "converged", "time_to_converge_s", "final_error_px", "max_retreat_m", "min_image_margin_px",
             "visibility_violation_px", "joint_limit_violation_rad", "retreat_violation_m", "camera_path_m",

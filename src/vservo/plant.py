@@ -1,4 +1,4 @@
-"""The robot as it executes commands (DESIGN §3b): actuator limits, velocity-loop lag, substeps.
+"""The robot as it executes commands (docs/plant.md): actuator limits, velocity-loop lag, substeps.
 
 One control period of the plant: the controller's command goes through the :class:`Actuator`
 (``ideal``: as given; ``clip``: scaled down as a whole to the velocity limits, then its change
@@ -59,7 +59,7 @@ class ActuatorFault:
 
 
 class Actuator:
-    """The robot's own command handling: ``ideal``, ``clip`` or ``fault`` (DESIGN §3b).
+    """The robot's own command handling: ``ideal``, ``clip`` or ``fault`` (docs/plant.md).
 
     ``apply(command)`` returns the velocity the robot is asked to track this period and sets
     ``saturated`` (clip changed the command) and ``fault`` (an :class:`ActuatorFault`, fault mode).

@@ -1,4 +1,4 @@
-"""Problem files (DESIGN §3): load, validate, resolve the robot, the start and the goal."""
+"""Problem files (docs/problem-files.md): load, validate, resolve the robot, the start and the goal."""
 
 from __future__ import annotations
 
@@ -321,7 +321,7 @@ def _camera(c: Any, file: str) -> PinholeCamera:
 
 
 def _check_feasible(f: ProblemFile, camera: PinholeCamera, robot: Robot, n_points: int, file: str) -> None:
-    """Cross-key ranges: what each key may hold given the others (DESIGN §3, issue 11.2-11.3)."""
+    """Cross-key ranges: what each key may hold given the others (docs/problem-files.md, issue 11.2-11.3)."""
     lim, sim = f.limits, f.sim
     half = min(camera.width, camera.height) / 2
     if lim.image_margin_px >= half:

@@ -1,4 +1,4 @@
-"""The declarative model of problem files (DESIGN §3, §3b, §3c): every key, its type and range, once.
+"""The declarative model of problem files (docs/problem-files.md): every key, its type and range, once.
 
 The sections are pydantic dataclasses: they validate the parsed TOML (unknown keys are refused,
 ``robot`` is a union on ``robot.type``), they are the settings objects a :class:`~vservo.problem.Problem`
@@ -178,7 +178,7 @@ class GoalSection:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class Limits:
-    """The bounds every controller is judged by (DESIGN §3 [limits])."""
+    """The bounds every controller is judged by (docs/problem-files.md [limits])."""
 
     image_margin_px: Annotated[F, Field(ge=0)] = _doc(
         "visibility bound, px", 0.0, expect="a number >= 0, below half the image")
@@ -197,7 +197,7 @@ class Limits:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class SimSettings:
-    """Closed-loop settings (DESIGN §3 [sim]) plus calibration errors seen only by the controller."""
+    """Closed-loop settings (docs/problem-files.md [sim]) plus calibration errors seen only by the controller."""
 
     dt: Annotated[F, Field(ge=1e-5, le=1e3)] = _doc("control period, s", 0.01, expect="a control period >= 1e-5 s")
     t_max: Annotated[F, Field(gt=0)] = _doc("run length, s", 10.0, expect="a positive number of seconds")
@@ -217,7 +217,7 @@ class SimSettings:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class PlantSettings:
-    """How the simulated robot executes commands (DESIGN §3b [plant])."""
+    """How the simulated robot executes commands (docs/plant.md [plant])."""
 
     actuator: Literal["ideal", "clip", "fault"] = _doc("ideal | clip | fault", "clip")
     latency_steps: Annotated[I, Field(ge=0, le=1000)] = _doc(
@@ -231,7 +231,7 @@ class PlantSettings:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class PerceptionSettings:
-    """How features are measured (DESIGN §3c [perception]); ``distortion`` is the true lens."""
+    """How features are measured (docs/perception.md [perception]); ``distortion`` is the true lens."""
 
     mode: Literal["ideal", "rendered"] = _doc("ideal | rendered", "ideal")
     pattern: Literal["aruco", "dots"] = _doc("what the target looks like", "aruco")
@@ -248,7 +248,7 @@ class PerceptionSettings:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class ProblemFile:
-    """A problem file (DESIGN §3): one visual-servoing scenario."""
+    """A problem file (docs/problem-files.md): one visual-servoing scenario."""
 
     target: TargetSection = _doc("required: the target points")
     name: Str | None = _doc("the problem's name (default: the file's stem)", None)

@@ -2,7 +2,7 @@
 
 ``IdealSensor`` projects the target exactly (plus the problem's pixel noise); the rendered sensor of
 ``vservo.perception`` draws the camera image and detects the features in it; the MuJoCo twin renders
-its own scene. A feature that was not found is NaN in ``Measurement.pixels`` (DESIGN §3c).
+its own scene. A feature that was not found is NaN in ``Measurement.pixels`` (docs/perception.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Each period the sensor measures the target from the body's true pose; the controller gets the
 measurement of ``plant.latency_steps`` periods ago (the first frame until the delay has passed) and
 the current joint configuration; the actuator turns its command into what the robot executes
-(ideal, clip or fault, DESIGN §3b); the body integrates it over the period.
+(ideal, clip or fault, docs/plant.md); the body integrates it over the period.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """ServoState: one evaluation per control step, shared by every controller's computation.
 
-Missing features (DESIGN §3c, PLAN): a NaN (or infinite) pixel row, and under the ``current`` depth
+Missing features (docs/perception.md): a NaN (or infinite) pixel row, and under the ``current`` depth
 policy a non-finite or non-positive depth, mean "this feature was not found". The state holds only
 the usable features (``index`` says which target points they are); below :data:`MIN_FEATURES` usable
 points :meth:`ServoContext.observe` raises :class:`~vservo.errors.InsufficientFeatures`, which

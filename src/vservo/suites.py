@@ -66,7 +66,7 @@ SUITES: dict[str, tuple[str, ...]] = {
     "standard": STANDARD,
     "latency": LATENCY,
     "arms": ("arms/*.toml", "arms-extra/*.toml", "montecarlo/panda-*.toml", "montecarlo/ur5-*.toml"),
-    "perception": ("perception/*.toml",),  # the standard cases rendered (DESIGN §3c)
+    "perception": ("perception/*.toml",),  # the standard cases rendered (docs/perception.md)
     "perception-harsh": ("perception-harsh/*.toml",),
     # ideal and rendered side by side (issue 12.5): the same cases under the same physical limits
     "perception-compare": (*STANDARD, "perception/*.toml", "perception-harsh/*.toml"),

@@ -41,7 +41,7 @@ class Trajectory:
     step_info: list[dict[str, Any]]  # (N,) active / relaxed constraints, failures
     status: str
     message: str = ""
-    # What the plant did with the commands (DESIGN §3b); default: executed as commanded.
+    # What the plant did with the commands (docs/plant.md); default: executed as commanded.
     qdot_executed: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N, nv) mean velocity the robot executed over each period
     twist_executed: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N, 6) the camera twist it realised (J(q_k) qdot_executed)
     saturated: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N,) bool: the actuator scaled the command down
@@ -87,12 +87,12 @@ class Trajectory:
 
     @property
     def retreat_m(self) -> np.ndarray:
-        """(N+1,) camera retreat (DESIGN §2)."""
+        """(N+1,) camera retreat (docs/conventions.md)."""
         return np.maximum(0.0, self.mean_depth - self.problem.retreat_reference_m)
 
     @property
     def metrics(self) -> Metrics:
-        """The run-metrics contract (DESIGN §4)."""
+        """The run-metrics contract (docs/metrics.md)."""
         if self._metrics is None:
             self._metrics = compute_metrics(self)
         return self._metrics

@@ -1,4 +1,4 @@
-"""Constraint objects shared by the QP and MPC controllers (DESIGN §5): one registry, two kinds.
+"""Constraint objects shared by the QP and MPC controllers (docs/architecture.md): one registry, two kinds.
 
 :class:`BoxConstraint` (bounds on the velocity command: joint position, velocity, acceleration, the
 free camera's twist; hard) and :class:`RowConstraint` (general linear rows: visibility and camera

@@ -1,4 +1,4 @@
-"""The two kinds of constraint: general linear rows, and boxes on the velocity command (DESIGN §5).
+"""The two kinds of constraint: general linear rows, and boxes on the velocity command (docs/architecture.md).
 
 Every constraint is built from a :class:`~vservo.problem.Problem` and gives two views of one bound:
 

@@ -1,4 +1,4 @@
-"""Soft rows on what the camera sees: visibility of every feature, and the camera retreat (DESIGN §2).
+"""Soft rows on what the camera sees: visibility of every feature, and the camera retreat (docs/conventions.md).
 
 Linearisations of the QP rows (each keeps the *next* measured state inside the bound to first order):
 
@@ -6,7 +6,7 @@ Linearisations of the QP rows (each keeps the *next* measured state inside the b
   ``image_margin_px`` inside every border (intrinsics of the controller's camera model).
 - ``RetreatLimit``: ``mean Z_{k+1} ≈ mean Z + dt·mean(Ż)``, ``Ż = −v_z − Z (w_x y − w_y x)``,
   ``v = J u``, on the controller's depths (``state.depth``), below ``reference + retreat_max_m``
-  with reference = max(mean start depth, mean goal depth) (DESIGN §2).
+  with reference = max(mean start depth, mean goal depth) (docs/conventions.md).
 
 The MPC forms bound the predicted pixels and mean depth of each stage directly.
 """
@@ -135,7 +135,7 @@ class VisibilityLimit(RowConstraint):
 
 
 class RetreatLimit(RowConstraint):
-    """The mean depth of the target points stays below ``reference + retreat_max_m`` (soft; DESIGN §2).
+    """The mean depth of the target points stays below ``reference + retreat_max_m`` (soft; docs/conventions.md).
 
     ``reference`` = max(mean start depth, mean goal depth) of the problem. Row (m):
     ``dt·mean_i(a_i)·J u <= reference + retreat_max − mean Z`` with

@@ -1,4 +1,4 @@
-"""Controller registry: every controller by name (DESIGN §4b)."""
+"""Controller registry: every controller by name (docs/conventions.md)."""
 
 from __future__ import annotations
 

@@ -87,7 +87,7 @@ class Partitioned(TwistController):
             if abs(err) > 2.0 * math.pi:
                 err = wrap_angle(raw)
         self._angle_error = err
-        # theta' = -w_z in these conventions (DESIGN §2b), so w_z = gain_wz (theta - theta*)
+        # theta' = -w_z in these conventions (docs/conventions.md), so w_z = gain_wz (theta - theta*)
         w_z = self.params["gain_wz"] * err
         sigma = polygon_sigma(state.xy)
         v_z = self.params["gain_z"] * math.log(self.sigma_star / sigma) if sigma > 0 else 0.0

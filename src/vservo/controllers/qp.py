@@ -30,7 +30,7 @@ bound with a nonzero multiplier, where the backend gives duals.
 Per step: the matrices are filled in place (each constraint writes its rows into views of one
 stacked G, h), so the work is a handful of small numpy operations plus the backend's solve.
 
-Missing features (DESIGN §3c): the step's state holds the m usable features; the image jacobian and
+Missing features (docs/perception.md): the step's state holds the m usable features; the image jacobian and
 error are over those, the visibility rows of a missing feature are inactive (zero, a large bound:
 the row count, and so the solver's sparsity, never changes) and the retreat row averages the usable
 features' depths. A frame with every feature takes the unchanged fast path.

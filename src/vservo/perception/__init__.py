@@ -1,4 +1,4 @@
-"""Rendered perception (DESIGN §3c): the target's pattern, camera images of it, and feature detectors.
+"""Rendered perception (docs/perception.md): the target's pattern, camera images of it, and feature detectors.
 
 - ``target_texture(problem)``: the pattern on the target plane (marker or dots), its frame and size.
 - ``render(problem, oMc, twist=..., rng=...)``: the 8-bit image the true camera sees (``Renderer``).

@@ -1,4 +1,4 @@
-"""Exact area coverage of polygons on a pixel grid: the renderer's fast path (DESIGN §3c).
+"""Exact area coverage of polygons on a pixel grid: the renderer's fast path (docs/perception.md).
 
 A sensor's pixel integrates the light over its area. For a pattern whose regions are polygons in the
 image (the pattern's outline mapped through the pose and the lens, ``outline.py``), the light a pixel

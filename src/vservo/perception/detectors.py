@@ -1,7 +1,7 @@
 """Feature detectors that work on any grey or colour numpy image, a real camera's frame included.
 
 ``Detector.from_problem(problem).detect(image)`` gives the (n, 2) image pixels of the target's
-points in [target] order, NaN for a point not found (DESIGN §3c). The pixels are where the points
+points in [target] order, NaN for a point not found (docs/perception.md). The pixels are where the points
 are in *this* image (through the lens); the sensor undistorts them with the controller's calibration.
 
 - ``aruco``: OpenCV's aruco module finds the marker by its id; its 4 corners come in OpenCV's order

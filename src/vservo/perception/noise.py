@@ -1,4 +1,4 @@
-"""Sensor noise for a stream of frames: a bank of Gaussian noise drawn once per run (DESIGN §3c).
+"""Sensor noise for a stream of frames: a bank of Gaussian noise drawn once per run (docs/perception.md).
 
 Drawing a fresh 640×480 Gaussian field costs about 0.7 ms, more than rendering the target
 does, so the ``RenderedSensor`` draws a bank of ``BANK_SCALE``² frames' worth of N(0, σ²) values

@@ -1,4 +1,4 @@
-"""What the target looks like on its plane: a square marker or dots, with a white border (DESIGN §3c).
+"""What the target looks like on its plane: a square marker or dots, with a white border (docs/perception.md).
 
 ``target_texture(problem)`` gives the pattern as an 8-bit grey image, the pose of its plane and its
 size; the renderer of this package and the MuJoCo twin both paint the target plane with it.

@@ -1,4 +1,4 @@
-"""The 8-bit grey image the true camera sees of a planar target (DESIGN §3c).
+"""The 8-bit grey image the true camera sees of a planar target (docs/perception.md).
 
 Exact for planar targets. A pixel integrates the light over its area, as a sensor's pixel does: the
 pattern's regions (its white rectangle, its black cells or dots; ``outline.py``) are mapped through

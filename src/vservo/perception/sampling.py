@@ -1,5 +1,5 @@
 """The pattern averaged over a pixel's area from s² subpixel samples of the texture: the renderer's
-sampled path, where its exact one (``coverage.py``) is not safe (DESIGN §3c).
+sampled path, where its exact one (``coverage.py``) is not safe (docs/perception.md).
 
 A sensor's pixel integrates the light over its area. The sampled path gives each pixel an edge may touch
 the mean of ``SubpixelSamples.count`` samples of the box-filtered texture at the centres of an s×s

@@ -1,4 +1,4 @@
-"""``RenderedSensor``: the ``vservo.sensing.Sensor`` of ``perception.mode = "rendered"`` (DESIGN §3c).
+"""``RenderedSensor``: the ``vservo.sensing.Sensor`` of ``perception.mode = "rendered"`` (docs/perception.md).
 
 Each frame: render the true camera's image (true intrinsics, true lens, blur, noise), detect the
 target's points in it, undistort them with the controller's own calibration
@@ -63,7 +63,7 @@ class RenderedSensor:
     more per 640×480 frame). Either way a run's images depend only on the seed. ``measure_image``
     takes an image rendered elsewhere (the MuJoCo twin's; ``renderer.apply_camera`` adds this
     problem's lens, blur and noise to an ideal pinhole image first). After a run,
-    ``detection_error_px()`` and ``frames_missing`` give the DESIGN §4 metrics and ``errors`` the
+    ``detection_error_px()`` and ``frames_missing`` give the metrics of docs/metrics.md and ``errors`` the
     per-frame distances.
     """
 

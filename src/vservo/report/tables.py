@@ -67,7 +67,7 @@ def succeeded(rec: dict) -> bool:
     return bool(rec.get("converged"))
 
 
-# Plant and perception metrics (DESIGN §4): (summary column, summary title, runs-table title, record key, digits).
+# Plant and perception metrics (docs/metrics.md): (summary column, summary title, runs-table title, record key, digits).
 PLANT_COLUMNS = (
     ("peak_velocity_ratio_max", "peak velocity / limit, max", "peak velocity / limit", "peak_velocity_ratio", 2),
     ("peak_acceleration_ratio_max", "peak accel. / limit, max", "peak accel. / limit", "peak_acceleration_ratio", 2),

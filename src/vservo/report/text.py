@@ -1,9 +1,9 @@
 """Prose shared by the HTML and Markdown reports."""
 
 HOW_TO_READ = (
-    "Every problem was run with every controller in a closed loop on the problem's plant (DESIGN §3b: in the "
+    "Every problem was run with every controller in a closed loop on the problem's plant (docs/plant.md: in the "
     "standard suite the 'clip' actuator under the robot's own velocity and acceleration limits) and its "
-    "perception (§3c), and judged by the metrics of DESIGN §4. "
+    "perception (docs/perception.md), and judged by the metrics of docs/metrics.md. "
     "A run succeeds when every feature ends within the problem's tolerance of its goal and no [limits] bound "
     "(image margin, camera retreat, joint limits less the margin) was violated on the way; a run that converged "
     "but violated a bound is listed with status 'converged' and success 'no'. "

@@ -26,7 +26,7 @@ from ..errors import VservoError
 from ..metrics import Metrics
 
 SCHEMA_VERSION = 2
-# Metrics-contract columns (DESIGN §4) with their SQL types; step_time_us and detection_error_px are
+# Metrics-contract columns (docs/metrics.md) with their SQL types; step_time_us and detection_error_px are
 # split into one column per statistic. Keys a Metrics object lacks (an older plant) are stored as NULL.
 METRIC_COLUMNS: dict[str, str] = {
     "status": "TEXT", "converged": "INTEGER", "time_to_converge_s": "REAL", "final_error_px": "REAL",

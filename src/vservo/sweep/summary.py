@@ -27,7 +27,7 @@ TIME_SHIFT_S = 1.0  # shift of the geometric mean of times to converge
 STEP_SHIFT_US = 10.0  # shift of the geometric mean of step times
 NO_METRICS = (ERROR_STATUS, FAILED_STATUS)  # statuses of runs that produced no metrics
 ALL_STATUSES = (*STATUSES, *NO_METRICS)
-# Plant and perception metrics (DESIGN §4) summarised per controller: (column, aggregation).
+# Plant and perception metrics (docs/metrics.md) summarised per controller: (column, aggregation).
 PLANT_SUMMARY = (("peak_velocity_ratio", "max"), ("peak_acceleration_ratio", "max"), ("peak_speed_m_s", "max"),
                  ("peak_angular_speed_rad_s", "max"), ("saturated_fraction", "mean"),
                  ("detection_error_px_p99", "max"), ("frames_missing", "sum"))

@@ -1,4 +1,4 @@
-"""The MuJoCo digital twin (DESIGN §3b ``plant.model = "mujoco"``, §3c rendered perception).
+"""The MuJoCo digital twin (``plant.model = "mujoco"``, docs/plant.md; rendered perception, docs/perception.md).
 
 ``MujocoBody(problem)`` is the plant's ``Body`` on rigid-body dynamics (the arm from the problem's
 URDF, a joint velocity servo with gravity compensation, joint and torque limits), in a scene with

@@ -1,4 +1,4 @@
-"""``MujocoBody``: the plant's ``Body`` (DESIGN §3b) on MuJoCo rigid-body dynamics.
+"""``MujocoBody``: the plant's ``Body`` (docs/plant.md) on MuJoCo rigid-body dynamics.
 
 An arm tracks the commanded joint velocities through the joint-space PD with gravity compensation
 of ``twin.model`` (gains ``kp``, ``kd`` per joint, stated there), physics in substeps of at most

@@ -3,7 +3,7 @@
 Arms stand on a floor at z = 0 (lowered below the target if it is lower); the free camera's target
 hangs 2 cm in front of a backdrop parallel to it.
 
-The target texture is the §3c pattern of ``vservo.perception.patterns.target_texture``: an image,
+The target texture is the rendered perception's pattern of ``vservo.perception.patterns.target_texture``: an image,
 the plane's pose ``oMp`` and its size. The plane frame has its x axis along the image's columns,
 y along its rows (downwards in the picture) and the printed side towards -z (the side a camera at
 the goal sees). MuJoCo draws a plane on its +z side, so the plane geom sits at ``oMp * Rx(pi)``.
@@ -46,7 +46,7 @@ def _wxyz(R: np.ndarray) -> list[float]:
 
 
 def default_texture(problem: Problem, px_per_m: float) -> tuple[np.ndarray, pin.SE3, tuple[float, float]]:
-    """The perception stream's pattern drawing (§3c); a target that is not planar is a ProblemError there."""
+    """The rendered pattern (docs/perception.md); a target that is not planar is a ProblemError there."""
     from ..perception.patterns import target_texture
 
     image, oMp, size = target_texture(problem, px_per_m=px_per_m)

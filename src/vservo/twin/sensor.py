@@ -28,7 +28,7 @@ class TwinSensor:
     (``renderer.apply_camera``: true lens, blur, noise; ``measure_image``: detect, undistort, keep the
     statistics), so the twin and the rendered perception measure alike. ``detector`` replaces the
     problem's detector (anything with ``detect(image, predicted) -> (n, 2)``, NaN = not found).
-    ``last_image`` keeps the last frame; ``frames_missing`` and ``detection_error_px()`` the §4 metrics.
+    ``last_image`` keeps the last frame; ``frames_missing`` and ``detection_error_px()`` the metrics of docs/metrics.md.
 
     ``keep_frames = True`` is the hook reports record camera frames through: every image this sensor
     measures is then kept in ``frames`` (one per ``measure`` since ``reset``, so ``frames[k]`` is

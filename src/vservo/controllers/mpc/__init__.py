@@ -21,7 +21,7 @@ with ``s`` the normalised features. Prediction models (``model``):
 - ``local``: the interaction matrix (and the camera Jacobian) of the current step frozen over the
   horizon: ``s_{k+1} = s_k + Tp L J u_k``, ``Z_{k+1} = Z_k + Tp Ż(u_k)``.
 
-One meaning of ``gain`` (DESIGN §4b): the horizon tracks the reference ``r_k = s* + e·exp(−gain·k Tp)``,
+One meaning of ``gain`` (docs/conventions.md): the horizon tracks the reference ``r_k = s* + e·exp(−gain·k Tp)``,
 ``e`` the image error now, so that while no constraint is active the error decays as
 ``e(0)·exp(−gain·t)``, as with the classic laws, and the first command is the classic law's
 (``−(1 − exp(−gain·Tp))/Tp · (L J)⁺ e``). The error costs ``Tp`` per stage, the last stage
@@ -82,7 +82,7 @@ Solvers (``solver``):
   iteration limit is hit (or the step vanishes), the last iterate is used only if it is finite,
   within every bound and lowers the cost of the warm start (``StepInfo.extra["inexact"]``).
 
-Missing features (DESIGN §3c): the cost covers only the features of the frame (``state.index``).
+Missing features (docs/perception.md): the cost covers only the features of the frame (``state.index``).
 The models still predict every target point, the missing ones placed where the rigid pose fitted to
 the usable points (Kabsch, on ``problem.target_points``) puts them, so the structure, the compiled
 code and the visibility and retreat rows stay those of n points; the missing features' residuals
