@@ -36,6 +36,18 @@ def fmt_value(v: Any) -> str:
     return str(v)
 
 
+def relative_luminance(rgb: Any) -> float:
+    """WCAG 2 relative luminance of an sRGB colour (components in 0..1; alpha ignored)."""
+    lin = [c / 12.92 if c <= 0.04045 else ((c + 0.055) / 1.055) ** 2.4 for c in (float(x) for x in tuple(rgb)[:3])]
+    return 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]
+
+
+def label_color(cell_rgb: Any) -> str:
+    """Black or white, whichever contrasts more with a cell of colour ``cell_rgb`` (WCAG contrast ratio)."""
+    lum = relative_luminance(cell_rgb)
+    return "black" if (lum + 0.05) / 0.05 >= 1.05 / (lum + 0.05) else "white"
+
+
 def is_log(levels: list, numeric: bool) -> bool:
     """Log axis for positive values spanning more than a decade (a logspace in the spec)."""
     return bool(numeric and levels and min(levels) > 0 and max(levels) / min(levels) >= 10)
@@ -112,7 +124,7 @@ def plot_heatmap(df: pd.DataFrame, kx: str, ky: str, out: Path) -> Path | None:
         _grid_axes(ax, levels_x, levels_y)
         for (iy, ix), v in np.ndenumerate(grid):
             if np.isfinite(v):
-                ax.text(ix, iy, f"{v:.2f}", ha="center", va="center", fontsize=7, color="black" if v > 0.6 else "white")
+                ax.text(ix, iy, f"{v:.2f}", ha="center", va="center", fontsize=7, color=label_color(im.to_rgba(v)))
         ax.set_xlabel(kx)
         ax.set_ylabel(ky)
         ax.set_title(f"{name}: success rate", color=style(str(name)).color)
@@ -152,8 +164,9 @@ def plot_per_problem(df: pd.DataFrame, key: str, out: Path) -> Path | None:
         im = ax.imshow(rate, vmin=0.0, vmax=1.0, cmap="RdYlGn", aspect="auto")
         _grid_axes(ax, levels, problems)
         for (iy, ix), v in np.ndenumerate(retreat):
-            if np.isfinite(v):
-                ax.text(ix, iy, f"{1000 * v:.0f}", ha="center", va="center", fontsize=7)
+            if np.isfinite(v):  # a cell without a rate is blank (white)
+                cell = im.to_rgba(rate[iy, ix]) if np.isfinite(rate[iy, ix]) else (1.0, 1.0, 1.0)
+                ax.text(ix, iy, f"{1000 * v:.0f}", ha="center", va="center", fontsize=7, color=label_color(cell))
         ax.set_xlabel(key)
         ax.set_title(f"{name}", color=style(str(name)).color)
     if im is not None:

@@ -31,11 +31,14 @@ CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 1.5em auto; max-width: 1400px;
        padding: 0 1em; color: #222; }
 h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; margin-top: 2em; } h3 { margin-top: 1.5em; }
-table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.85em; }
-th, td { border: 1px solid #ccc; padding: 3px 7px; text-align: right; }
-th { background: #f0f0f0; position: sticky; top: 0; }
+div.table { max-width: 100%; overflow-x: auto; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.76em; }
+th, td { border: 1px solid #ccc; padding: 2px 4px; text-align: right; }
+th { background: #f0f0f0; font-weight: 600; vertical-align: bottom; }
+th.group { background: #e4e8ee; text-align: center; }
 td:first-child, td:nth-child(2), th:first-child { text-align: left; }
-table.meta td { text-align: left; } table.meta td:first-child { font-weight: 600; white-space: nowrap; }
+table.meta td { text-align: left; }
+table.meta td:first-child { font-weight: 600; white-space: nowrap; }
 tr.fail td { background: #fdecea; } tr.ok td:nth-child(4) { color: #1a7f37; }
 p.note { font-size: 0.8em; color: #555; max-width: 70em; }
 nav ul { columns: 3; font-size: 0.9em; }
@@ -47,10 +50,47 @@ p.replays { font-size: 0.9em; }
 """ + ANIM_CSS
 
 
+def prefix_groups(columns: list[str]) -> tuple[list[tuple[str, int]], list[str]]:
+    """Groups of consecutive columns named ``<group>: <name>`` (the perception tables), and the short names."""
+    groups: list[tuple[str, int]] = []
+    short = []
+    for c in columns:
+        label, sep, rest = c.partition(": ")
+        label, name = (label, rest) if sep else ("", c)
+        if groups and groups[-1][0] == label:
+            groups[-1] = (label, groups[-1][1] + 1)
+        else:
+            groups.append((label, 1))
+        short.append(name)
+    return (groups, short) if any(label for label, _ in groups) else ([], list(columns))
+
+
+def _head(t: Table) -> str:
+    """The ``<thead>``: one row, or a row of group labels above the columns' short headers."""
+    groups, short = (t.groups, t.short or list(t.columns)) if t.groups else prefix_groups(t.columns)
+    if len(short) != len(t.columns) or (groups and sum(n for _, n in groups) != len(t.columns)):
+        raise ValueError(f"table {t.title!r}: groups/short headers do not cover its {len(t.columns)} columns")
+
+    def th(i: int, extra: str = "") -> str:
+        tip = f' title="{escape(t.columns[i])}"' if short[i] != t.columns[i] else ""
+        return f"<th{extra}{tip}>{escape(short[i])}</th>"
+
+    if not groups:
+        return "<thead><tr>" + "".join(th(i) for i in range(len(short))) + "</tr></thead>"
+    top, below, i = [], [], 0
+    for label, span in groups:
+        if label:
+            top.append(f'<th class="group" colspan="{span}">{escape(label)}</th>')
+            below += [th(j, ' class="first"' if j == i else "") for j in range(i, i + span)]
+        else:
+            top += [th(j, ' rowspan="2"') for j in range(i, i + span)]
+        i += span
+    return f"<thead><tr>{''.join(top)}</tr><tr>{''.join(below)}</tr></thead>"
+
+
 def html_table(t: Table, table_id: str = "") -> str:
-    """A titled table (``<h3>`` title, ``<table>``, note)."""
+    """A titled table (``<h3>`` title, ``<table>`` in a box that scrolls on a narrow screen, note)."""
     ident = f' id="{escape(table_id)}"' if table_id else ""
-    head = "".join(f"<th>{escape(c)}</th>" for c in t.columns)
     body = []
     for i, row in enumerate(t.rows):
         cls = f' class="{t.row_classes[i]}"' if i < len(t.row_classes) and t.row_classes[i] else ""
@@ -58,8 +98,8 @@ def html_table(t: Table, table_id: str = "") -> str:
     if not t.rows:
         body.append(f'<tr><td colspan="{len(t.columns)}">(none)</td></tr>')
     note = f'<p class="note">{escape(t.note)}</p>' if t.note else ""
-    return (f"<h3>{escape(t.title)}</h3>\n<table{ident} data-title=\"{escape(t.title)}\">"
-            f"<thead><tr>{head}</tr></thead>\n<tbody>\n" + "\n".join(body) + f"\n</tbody></table>\n{note}\n")
+    return (f"<h3>{escape(t.title)}</h3>\n<div class=\"table\"><table{ident} data-title=\"{escape(t.title)}\">"
+            f"{_head(t)}\n<tbody>\n" + "\n".join(body) + f"\n</tbody></table></div>\n{note}\n")
 
 
 def render_html(title: str, meta: list[tuple[str, str]], summary: list[Table], runs: list[Table],

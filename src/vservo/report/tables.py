@@ -40,13 +40,20 @@ PACKAGES = ("numpy", "scipy", "pin", "example-robot-data-loaders", "casadi", "qp
 
 @dataclass
 class Table:
-    """A titled table of text cells; ``row_classes`` mark rows (``fail``) for the HTML styling."""
+    """A titled table of text cells; ``row_classes`` mark rows (``fail``) for the HTML styling.
+
+    ``groups`` (HTML only): (label, span) over consecutive columns, drawn as a header row above them ("":
+    ungrouped); ``short``: the column headers shown under their group (default: ``columns``), the full
+    name staying in each header's tooltip. Markdown and tests read ``columns``.
+    """
 
     title: str
     columns: list[str]
     rows: list[list[str]]
     row_classes: list[str] = field(default_factory=list)
     note: str = ""
+    groups: list[tuple[str, int]] = field(default_factory=list)
+    short: list[str] = field(default_factory=list)
 
 
 def fmt(x: Any, digits: int = 3) -> str:
@@ -79,6 +86,9 @@ PLANT_COLUMNS = (
      "detection_error_px_p99", 2),
     ("frames_missing_sum", "frames missing, total", "frames missing", "frames_missing", 0),
 )
+# Their headers under a "plant and perception" group of the HTML tables (same order).
+PLANT_SHORT = ("velocity / limit", "accel. / limit", "speed (m/s)", "angular speed (rad/s)", "saturated steps (%)",
+               "detection p99 (px)", "frames missing")
 
 
 def _plant_cell(value: Any, key: str, digits: int) -> str:
@@ -124,7 +134,11 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
         Table("Summary per controller",
               ["controller", "success", "success rate (%)", "visibility violations", "retreat violations",
                "joint-limit violations", "time to converge, sgm (s)", "time norm.", "step time, sgm (us)",
-               "step time norm.", *(t for _, t, _, _, _ in PLANT_COLUMNS)], rows, note=note),
+               "step time norm.", *(t for _, t, _, _, _ in PLANT_COLUMNS)], rows, note=note,
+              groups=[("", 1), ("success", 2), ("runs violating", 3), ("time to converge, sgm", 2),
+                      ("step time, sgm", 2), ("plant and perception, worst run", len(PLANT_COLUMNS))],
+              short=["controller", "count", "rate (%)", "visibility", "retreat", "joint limits", "s", "norm.", "µs",
+                     "norm.", *PLANT_SHORT[:4], "saturated steps, mean (%)", *PLANT_SHORT[5:]]),
         Table("Run status counts per controller", ["controller", *statuses], counts,
               note="status: how each run ended (metrics contract); 'error': the run raised before or outside "
                    "the controller's steps (see the run's message); 'failed': the harness lost the run (its "
@@ -158,10 +172,18 @@ def run_row(rec: dict) -> list[str]:
             *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in PLANT_COLUMNS), *step_cells(rec)]
 
 
+# The HTML header of the runs tables: groups over RUN_COLUMNS and the headers under them.
+RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 3), ("[limits] violated by", 3),
+              ("plant and perception, peak", len(PLANT_COLUMNS)), ("step time", 2)]
+RUN_SHORT = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
+             "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "visibility (px)", "retreat (m)",
+             "joints (rad)", *PLANT_SHORT, "median (µs)", "spread (%)"]
+
+
 def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller") -> Table:
     """Every run, in grid order; runs that did not succeed are marked."""
     return Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
-                 ["ok" if succeeded(r) else "fail" for r in records],
+                 ["ok" if succeeded(r) else "fail" for r in records], groups=list(RUN_GROUPS), short=list(RUN_SHORT),
                  note="joint-limit margin: smallest distance of any joint to the model's limits over the run "
                       "(— for the free camera); violations: how far a [limits] bound was exceeded (0 if never); "
                       "step median: the controller's step (CPU time) in the single-process timing pass, median of "

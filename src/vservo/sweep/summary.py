@@ -9,7 +9,6 @@ HTML page titled with the sweep's name.
 
 from __future__ import annotations
 
-import html
 import itertools
 import math
 from pathlib import Path
@@ -148,16 +147,14 @@ def param_table(df: pd.DataFrame, key: str) -> pd.DataFrame:
     return agg.rename_axis(["controller", key])
 
 
-def _html_frame(frame: pd.DataFrame, **kw) -> str:
-    """A table as HTML with its index levels printed as given in the spec (fmt_value)."""
+def _shown_index(frame: pd.DataFrame) -> pd.DataFrame:
+    """The table with its index levels printed as given in the spec (fmt_value), for the page."""
     from ..plots.sweep import fmt_value
 
     if isinstance(frame.index, pd.MultiIndex):
-        frame = frame.set_axis(pd.MultiIndex.from_tuples([tuple(fmt_value(v) for v in t) for t in frame.index],
-                                                         names=frame.index.names))
-    else:
-        frame = frame.set_axis(pd.Index([fmt_value(v) for v in frame.index], name=frame.index.name))
-    return frame.to_html(float_format=lambda v: f"{v:.4g}", **kw)
+        return frame.set_axis(pd.MultiIndex.from_tuples([tuple(fmt_value(v) for v in t) for t in frame.index],
+                                                        names=frame.index.names))
+    return frame.set_axis(pd.Index([fmt_value(v) for v in frame.index], name=frame.index.name))
 
 
 def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Path:
@@ -166,6 +163,7 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
     The page is titled with the sweep's name (from the results); ``title`` (e.g. the results file's
     name) is used only when the results carry none."""
     from ..plots.sweep import per_problem_table, plot_heatmap, plot_param, plot_per_problem
+    from .page import render_page
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -193,32 +191,10 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
             per_problem.append((k, p, pp))
     names = sorted(set(df["sweep"].dropna().astype(str))) if "sweep" in df else []
     page_title = ", ".join(names) if names else title
-    versions = ", ".join(sorted(set(df["vservo_version"].dropna()))) if "vservo_version" in df else ""
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(page_title)}</title>",
-             "<style>body{font-family:sans-serif;margin:1.5em;max-width:110em}table{border-collapse:collapse;"
-             "font-size:0.85em}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
-             "img{max-width:100%;margin:0.5em 0}</style></head><body>",
-             f"<h1>Sweep summary: {html.escape(page_title)}</h1>",
-             f"<p>{len(df)} runs; problems: {html.escape(', '.join(sorted(set(df['problem']))))}; "
-             f"varied: {html.escape(', '.join(keys) or 'nothing')}; vservo {html.escape(versions)}</p>",
-             "<h2>Per controller</h2>", table.to_html(float_format=lambda v: f"{v:.4g}")]
-    errors = df[df["status"].isin(["error", "failed"])]
-    if len(errors):
-        parts.append(f"<h2>Runs without metrics ({len(errors)})</h2>")
-        parts.append(errors[["problem", "controller", "status", "varied", "error"]].head(50)
-                     .to_html(index=False))
-    for (k, p), (_, pt) in zip(param_plots, param_tables, strict=True):
-        parts.append(f"<h2>Against {html.escape(k)}</h2><img src='{p.name}' alt='metrics against {html.escape(k)}'>")
-        parts.append(_html_frame(pt))
-    for (kx, ky), p in heatmaps:
-        parts.append(f"<h2>Success rate: {html.escape(kx)} x {html.escape(ky)}</h2>"
-                     f"<img src='{p.name}' alt='success heatmap {html.escape(kx)} x {html.escape(ky)}'>")
-    for k, p, pp in per_problem:
-        parts.append(f"<h2>Per problem, against {html.escape(k)}</h2><p>Each problem on its own (pooling "
-                     "problems hides, e.g., the rotation angle a sweep varies).</p>"
-                     f"<img src='{p.name}' alt='per-problem success against {html.escape(k)}'>")
-        parts.append("<details><summary>table</summary>" + _html_frame(pp) + "</details>")
-    parts.append("</body></html>")
+    text = render_page(page_title, df, keys, table,
+                       [(k, p, _shown_index(pt), f"param-{slug(k)}.csv")
+                        for (k, p), (_, pt) in zip(param_plots, param_tables, strict=True)],
+                       heatmaps, [(k, p, _shown_index(pp), f"problems-{slug(k)}.csv") for k, p, pp in per_problem])
     index = out / "index.html"
-    index.write_text("\n".join(parts))
+    index.write_text(text)
     return index
