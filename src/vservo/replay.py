@@ -34,6 +34,10 @@ if TYPE_CHECKING:
 
 FPS = 30  # frames stored per second of recorded time (the player interpolates nothing: it picks frames)
 MAX_TRIANGLES = 700  # per link after decimation
+# The view frames the camera's whole path unless it runs off (a diverging law): then the part within
+# FRAME_REACH x the start/goal distance to the target; beyond DRAW_REACH x that distance it is not drawn.
+FRAME_REACH = 6.0
+DRAW_REACH = 60.0
 PLAYER = Path(__file__).with_name("replay_player.js")
 # Arrays stored as int16: the factor per component of the last axis (repeated to its length).
 QUANTISED = {"poses": (2000.0, 2000.0, 2000.0, 32767.0, 32767.0, 32767.0, 32767.0),
@@ -272,9 +276,11 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
     centre = problem.target_points.mean(axis=0)
     reach = max(float(np.linalg.norm(problem.start_pose.translation - centre)),
                 float(np.linalg.norm(problem.goal_pose.translation - centre)), 0.05)
-    near = np.asarray(run.oMc[:, :3, 3], dtype=float)
-    near = near[np.isfinite(near).all(axis=1) & (np.linalg.norm(near - centre, axis=1) < 3 * reach)]
-    shown = [problem.target_points, problem.goal_pose.translation[None], near]
+    path = np.asarray(run.oMc[:, :3, 3], dtype=float)
+    path = path[np.isfinite(path).all(axis=1)]
+    away = np.linalg.norm(path - centre, axis=1) if len(path) else np.zeros(0)
+    framed = path[away <= FRAME_REACH * reach]
+    shown = [problem.target_points, problem.goal_pose.translation[None], problem.start_pose.translation[None], framed]
     if not is_free:
         shown.append(joints[0].astype(float))
     allp = np.vstack(shown)
@@ -289,6 +295,8 @@ def scene(run: ReplayRun, fps: int = FPS) -> tuple[dict[str, Any], bytes]:
         "free": is_free, "up": [0, -1, 0] if is_free else [0, 0, 1], "layout": layout,
         "intrinsics": {"w": cam.width, "h": cam.height, "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
         "frustum_depth": 0.3 * reach if not is_free else 0.25 * reach,
+        "frame_radius": FRAME_REACH * reach, "draw_radius": DRAW_REACH * reach,
+        "path_reach": float(away.max()) if len(away) else 0.0,
     }
     return header, bytes(buf)
 
@@ -302,14 +310,17 @@ def render_page(header: dict[str, Any], buffer: bytes) -> str:
             '<meta name="viewport" content="width=device-width, initial-scale=1">\n<style>'
             "body{margin:0;font-family:system-ui,sans-serif;background:#fafafa;color:#222}"
             "#bar{display:flex;gap:.8em;align-items:center;padding:.4em .8em;font-size:14px}"
-            "#slider{flex:1}canvas{display:block;width:100%;height:calc(100vh - 5.2em);background:#fff}"
+            "#bar b{overflow:hidden;text-overflow:ellipsis;white-space:nowrap;min-width:0}"
+            "#slider{flex:1;min-width:6em}"
+            "canvas{display:block;width:100%;height:calc(100vh - 5.2em);background:#fff}"
             "#help{font-size:12px;color:#666;padding:0 .8em}</style>\n</head>\n<body>\n"
             f'<div id="bar"><b>{escape(title)}</b><button id="play">pause</button>'
             '<select id="speed"><option value="0.25">0.25x</option><option value="0.5">0.5x</option>'
             '<option value="1" selected>1x</option><option value="2">2x</option></select>'
             '<input id="slider" type="range" min="0" value="0"><span id="time"></span></div>\n'
-            '<canvas id="view"></canvas>\n<div id="help">drag: orbit, wheel: zoom, space: play/pause. '
-            "Camera: its viewing pyramid (goal: dashed); path: grey ahead, coloured behind; target: black.</div>\n"
+            '<canvas id="view"></canvas>\n<div id="help">drag: orbit, wheel: zoom, double-click: frame the whole '
+            "run, space: play/pause. Camera: its viewing pyramid (goal: dashed); path: grey ahead, coloured behind; "
+            'target: black.<span id="far"></span></div>\n'
             f'<script id="replay-meta" type="application/json">{meta}</script>\n'
             f'<script id="replay-data" type="application/octet-stream">{blob}</script>\n'
             f"<script>\n{PLAYER.read_text()}\n</script>\n</body>\n</html>\n")

@@ -43,19 +43,68 @@
   const c0 = meta.centre, size = meta.size; // from the target, the goal, the arm and the nearby path
   const up = meta.up;
   const e1 = norm(Math.abs(up[0]) < 0.9 ? cross(up, [1, 0, 0]) : cross(up, [0, 1, 0])), e2 = cross(up, e1);
-  const view = { az: meta.free ? 0.9 : -2.3, el: 0.45, dist: 3.4 * size, centre: c0 };
+  // auto: the view frames the run (again on resize) until the user zooms or orbits
+  const view = { az: meta.free ? 0.9 : -2.3, el: 0.45, dist: 3.4 * size, centre: c0, auto: true };
   const canvas = document.getElementById("view"), ctx = canvas.getContext("2d");
   let W = 0, H = 0, F = 1, eye, R, U, Fw;
+  function axes() { // view direction (centre -> eye), right and up of the screen
+    const ce = Math.cos(view.el), se = Math.sin(view.el), ca = Math.cos(view.az), sa = Math.sin(view.az);
+    const dir = [0, 1, 2].map((a) => ce * (ca * e1[a] + sa * e2[a]) + se * up[a]);
+    const fw = [-dir[0], -dir[1], -dir[2]], r = norm(cross(fw, up));
+    return [dir, r, cross(r, fw)];
+  }
+  // what the view must hold: the target, the camera's pyramid at every frame (the goal's too), the arm's
+  // joints, the path (up to meta.frame_radius from the target: a diverging run is framed where it starts)
+  const pyramid = (c, o) => { const d = meta.frustum_depth;
+    return [[c[o], c[o + 1], c[o + 2]], ...[[0, 0], [K.w, 0], [K.w, K.h], [0, K.h]].map(([u, v]) =>
+      rot(c, o, (u - K.cx) / K.fx * d, (v - K.cy) / K.fy * d, d))]; };
+  const held = [...tpts, ...pyramid(goal, 0)];
+  const near = (p) => p.every(Number.isFinite) && Math.hypot(...sub(p, c0)) <= meta.frame_radius;
+  for (let k = 0; k < nf; k++) if (near([cams[7 * k], cams[7 * k + 1], cams[7 * k + 2]])) held.push(...pyramid(cams, 7 * k));
+  if (meta.free && tpts.length) { // the world axes drawn at the target
+    const o = [0, 1, 2].map((a) => tpts.reduce((m, p) => m + p[a] / tpts.length, 0));
+    for (let a = 0; a < 3; a++) { const e = o.slice(); e[a] += 0.3 * size; held.push(e); }
+  }
+  for (let i = 0; i < path.length; i += 3) {
+    const p = [path[i], path[i + 1], path[i + 2]];
+    if (near(p)) held.push(p);
+  }
+  if (joints) for (let i = 0; i < joints.length; i += 3) held.push([joints[i], joints[i + 1], joints[i + 2]]);
+  for (const k of new Set([0, nf >> 1, nf - 1])) { // the meshes at the start, middle and end (every 4th vertex)
+    for (let l = 0; l < nl; l++) {
+      const v = links[l].v, o = (k * nl + l) * 7;
+      for (let i = 0; i < v.length; i += 12) held.push(rot(poses, o, v[i], v[i + 1], v[i + 2]));
+    }
+  }
+  function fit() { // centre and distance that put every held point inside the canvas (8 % margin)
+    const [dir, r, u] = axes();
+    const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
+    const pr = held.map((p) => [dot(p, r), dot(p, u), dot(p, dir)]);
+    for (const q of pr) for (let a = 0; a < 3; a++) { lo[a] = Math.min(lo[a], q[a]); hi[a] = Math.max(hi[a], q[a]); }
+    const mid = [0, 1, 2].map((a) => (lo[a] + hi[a]) / 2);
+    view.centre = [0, 1, 2].map((a) => mid[0] * r[a] + mid[1] * u[a] + mid[2] * dir[a]);
+    const w = canvas.clientWidth || 1, h = canvas.clientHeight || 1, f = (h / 2) / Math.tan(0.35);
+    let dist = 0.2 * size;
+    for (const q of pr) {
+      const depth = q[2] - mid[2]; // towards the eye
+      dist = Math.max(dist, depth + f * Math.abs(q[0] - mid[0]) / (0.42 * w), depth + f * Math.abs(q[1] - mid[1]) / (0.42 * h),
+                      depth + 0.05 * size);
+    }
+    view.dist = dist;
+  }
   function setup() {
     const dpr = window.devicePixelRatio || 1;
     W = canvas.clientWidth; H = canvas.clientHeight;
     canvas.width = Math.round(W * dpr); canvas.height = Math.round(H * dpr);
     ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
     F = (H / 2) / Math.tan(0.35);
-    const ce = Math.cos(view.el), se = Math.sin(view.el), ca = Math.cos(view.az), sa = Math.sin(view.az);
-    const dir = [0, 1, 2].map((a) => ce * (ca * e1[a] + sa * e2[a]) + se * up[a]);
+    const [dir, r, u] = axes();
     eye = [0, 1, 2].map((a) => view.centre[a] + view.dist * dir[a]);
-    Fw = norm(sub(view.centre, eye)); R = norm(cross(Fw, up)); U = cross(R, Fw);
+    Fw = [-dir[0], -dir[1], -dir[2]]; R = r; U = u;
+  }
+  if (meta.path_reach > meta.frame_radius) {
+    document.getElementById("far").textContent = ` The camera's path leaves the view: it goes ${meta.path_reach.toPrecision(3)} m ` +
+      `from the target (framed: up to ${meta.frame_radius.toPrecision(2)} m).`;
   }
   function proj(p) { // world -> [sx, sy, depth] (depth <= 0: behind the eye)
     const r = sub(p, eye), z = dot(r, Fw);
@@ -136,7 +185,7 @@
     const now = meta.index[k], np = path.length / 3;
     for (let i = 1; i < np; i++) {
       const a = [path[3 * i - 3], path[3 * i - 2], path[3 * i - 1]], b = [path[3 * i], path[3 * i + 1], path[3 * i + 2]];
-      if (Math.hypot(...sub(b, c0)) > 6 * size || Math.hypot(...sub(a, c0)) > 6 * size) continue;
+      if (Math.hypot(...sub(b, c0)) > meta.draw_radius || Math.hypot(...sub(a, c0)) > meta.draw_radius) continue;
       line(a, b, i <= now ? meta.color : "#bbbbbb", i <= now ? 2.5 : 1.5);
     }
     for (let i = 0; i < tpts.length; i++) line(tpts[i], tpts[(i + 1) % tpts.length], "#111", 1.5);
@@ -169,10 +218,12 @@
   canvas.addEventListener("pointermove", (e) => {
     if (!drag) return;
     view.az -= (e.clientX - drag[0]) * 0.008; view.el = Math.max(-1.5, Math.min(1.5, view.el + (e.clientY - drag[1]) * 0.008));
-    drag = [e.clientX, e.clientY]; state.dirty = true;
+    drag = [e.clientX, e.clientY]; view.auto = false; state.dirty = true;
   });
-  canvas.addEventListener("wheel", (e) => { e.preventDefault(); view.dist *= Math.exp(e.deltaY * 0.001); state.dirty = true; }, { passive: false });
-  window.addEventListener("resize", () => { state.dirty = true; });
+  canvas.addEventListener("wheel", (e) => { e.preventDefault(); view.dist *= Math.exp(e.deltaY * 0.001); view.auto = false;
+    state.dirty = true; }, { passive: false });
+  canvas.addEventListener("dblclick", () => { view.auto = true; fit(); state.dirty = true; });
+  window.addEventListener("resize", () => { if (view.auto) fit(); state.dirty = true; });
   let last = null;
   function tick(now) {
     if (last !== null && state.playing) {
@@ -185,8 +236,12 @@
     if (state.dirty) draw();
     requestAnimationFrame(tick);
   }
+  // framed(): the share of the held points that project inside the canvas (1 = the whole run is in view)
+  const framed = () => { setup(); return held.filter((p) => { const s = proj(p);
+    return s[2] > 0 && s[0] >= 0 && s[0] <= W && s[1] >= 0 && s[1] <= H; }).length / held.length; };
   window.vservoReplay = { meta, links: links.map((l) => l.name), skeleton: meta.skeleton, frames: nf, state, setFrame,
-    draw: () => { draw(); return state.drawnTriangles; }, ready: true };
+    draw: () => { draw(); return state.drawnTriangles; }, framed, view, ready: true };
+  fit();
   draw();
   requestAnimationFrame(tick);
 })().catch((err) => { console.error("replay failed: " + err); document.body.insertAdjacentHTML("beforeend", `<p>replay failed: ${err}</p>`); });
