@@ -10,6 +10,7 @@ import base64
 import json
 import shutil
 import subprocess
+import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -156,6 +157,69 @@ def open_in_chromium(html: Path, screenshot: Path) -> dict:
             proc.kill()
 
 
+WIDTHS = (1400, 1920)
+# The page's width against the viewport's (without its scrollbar), and any table box that scrolls inside.
+FIT_JS = ("JSON.stringify({scroll: document.documentElement.scrollWidth, client: document.documentElement.clientWidth, "
+          "inner: innerWidth, boxes: Array.from(document.querySelectorAll('div.table')).filter(d => d.scrollWidth > "
+          "d.clientWidth + 1).map(d => (d.querySelector('table') || {}).dataset?.title || d.scrollWidth)})")
+
+
+def page_fits(html: Path, folder: Path, name: str, widths: tuple[int, ...] = WIDTHS, height: int = 1000,
+              scroll_to: tuple[int, ...] = (0,), expression: str | None = None) -> dict[int, dict]:
+    """Load ``html`` at each viewport width: its widths (FIT_JS), the value of ``expression`` (if any), console
+    errors, and screenshots ``<name>-<width>-<i>.png`` in ``folder`` after scrolling to each y of ``scroll_to``."""
+    exe = _chromium()
+    assert exe is not None
+    folder.mkdir(parents=True, exist_ok=True)
+    profile = Path(tempfile.mkdtemp(prefix="vservo-chromium-"))
+    proc, port = _start_chromium(exe, profile)
+    out: dict[int, dict] = {}
+    try:
+        dt = DevTools(_page_ws(port))
+        for domain in ("Page", "Runtime", "Log"):
+            dt.call(f"{domain}.enable")
+        for w in widths:
+            dt.call("Emulation.setDeviceMetricsOverride", width=w, height=height, deviceScaleFactor=1, mobile=False)
+            dt.events.clear()
+            dt.call("Page.navigate", url=html.resolve().as_uri())
+            dt.wait_event("Page.loadEventFired", timeout=60)
+            dt.drain(0.5)
+            res = json.loads(dt.call("Runtime.evaluate", expression=FIT_JS, returnByValue=True)["result"]["value"])
+            end = time.monotonic() + 30
+            while expression is not None:  # null: not ready yet (the replay player starts asynchronously)
+                got = dt.call("Runtime.evaluate", expression=expression, returnByValue=True)["result"]
+                res["value"] = got.get("value")
+                if res["value"] is not None or time.monotonic() > end:
+                    break
+                time.sleep(0.2)
+            res["shots"] = []
+            for i, y in enumerate(scroll_to):
+                dt.call("Runtime.evaluate", expression=f"window.scrollTo(0, {int(y)})")
+                time.sleep(0.2)
+                shot = folder / f"{name}-{w}-{i}.png"
+                shot.write_bytes(base64.b64decode(dt.call("Page.captureScreenshot", format="png")["data"]))
+                res["shots"].append(shot)
+            res["errors"] = page_problems(dt.events)[0]
+            out[w] = res
+        dt.close()
+        return out
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def assert_fits(res: dict[int, dict]) -> None:
+    """No horizontal scrolling at any width: the page within the viewport, no table box scrolling inside."""
+    for w, r in res.items():
+        assert r["inner"] == w, r
+        assert r["scroll"] <= r["client"], f"{w} px: the page is {r['scroll']} px wide ({r['client']} px visible)"
+        assert not r["boxes"], f"{w} px: tables wider than the page: {r['boxes']}"
+        assert not r["errors"], r["errors"]
+
 
 @pytest.fixture(scope="session")
 def report(tmp_path_factory) -> dict:
@@ -188,3 +252,42 @@ def test_broken_image_is_detected(chromium_available, tmp_path):
     res = open_in_chromium(page, tmp_path / "broken.png")
     assert res["images"] == [{"src": "missing.png", "complete": True, "w": 0, "h": 0}]
     assert any("missing.png" in e or "ERR_FILE_NOT_FOUND" in e for e in res["errors"]), res["errors"]
+
+
+@pytest.mark.slow
+def test_report_fits_1400_and_1920(chromium_available, report, tmp_path):
+    """The comparison report: no horizontal scrolling at 1400 and 1920 px; grouped table headers."""
+    res = page_fits(report["out"] / "index.html", tmp_path, "report", scroll_to=(0, 2000, 3000))
+    print(f"screenshots: {tmp_path}")
+    assert_fits(res)
+    html = (report["out"] / "index.html").read_text()
+    assert '<th class="group" colspan="7">plant and perception, peak</th>' in html
+    assert all(p.stat().st_size > 20_000 for r in res.values() for p in r["shots"])
+
+
+@pytest.mark.slow
+def test_sweep_summary_fits_1400_and_1920(chromium_available, tmp_path):
+    """The sweep summary: grouped readable tables, the raw table as a download, no horizontal scrolling."""
+    from test_sweep_figures import fake_results
+    from vservo.sweep.summary import write_summary
+
+    index = write_summary(fake_results(), tmp_path / "summary", title="s")
+    page = index.read_text()
+    assert '<a href="controllers.csv" download>' in page and "success rate (%)" in page
+    assert "sgm_time_s" not in page and "visibility_violations" not in page  # no snake_case headers
+    res = page_fits(index, tmp_path, "sweep", scroll_to=(0, 1200, 2400))
+    print(f"screenshots: {tmp_path}")
+    assert_fits(res)
+    assert all(p.stat().st_size > 10_000 for r in res.values() for p in r["shots"])
+
+
+@pytest.mark.slow
+def test_too_wide_page_is_detected(chromium_available, tmp_path):
+    """The fit check can fail: a 2000 px wide table scrolls the page at 1400 px but not at 2100 px."""
+    page = tmp_path / "wide.html"
+    page.write_text('<!DOCTYPE html><html><head><meta charset="utf-8"><title>t</title></head><body>'
+                    '<table style="width:2000px"><tr><td>x</td></tr></table></body></html>')
+    res = page_fits(page, tmp_path, "wide", widths=(1400, 2100))
+    assert res[1400]["scroll"] > res[1400]["client"] and res[2100]["scroll"] <= res[2100]["client"]
+    with pytest.raises(AssertionError, match="1400 px: the page is"):
+        assert_fits(res)

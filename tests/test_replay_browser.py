@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import vservo
-from test_browser import DevTools, _chromium, _page_ws, _start_chromium, page_problems
+from test_browser import DevTools, _chromium, _page_ws, _start_chromium, assert_fits, page_fits, page_problems
 from vservo.cli import main
 from vservo.replay import write_replay
 
@@ -104,6 +104,54 @@ def test_free_camera_replay_is_its_frustum_alone(chromium_available, tmp_path):
     res = open_replay(page, tmp_path / "replay-free.png")
     assert not res["errors"], res["errors"]
     assert res["state"]["links"] == [] and res["state"]["triangles"] == 0
+
+
+FRAMED = "window.vservoReplay && vservoReplay.ready ? vservoReplay.framed() : null"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", ["ibvs", "qp"])
+def test_free_camera_replay_frames_the_whole_path(chromium_available, tmp_path, controller):
+    """At 1400 and 1920 px the page does not scroll sideways and the view holds the target, the camera's
+    pyramid at every frame and its whole path (ibvs: the retreat along the axis; qp: its sideways detour)."""
+    problem = vservo.load_problem(ROOT / "problems/seed/rotz-90.toml")
+    traj = vservo.simulate(problem, vservo.make_controller(controller))
+    page = write_replay(traj, tmp_path / "free.html")
+    zoomed = ("window.vservoReplay && vservoReplay.ready ? JSON.stringify([vservoReplay.framed(), "
+              "(vservoReplay.view.dist /= 4, vservoReplay.framed()), (vservoReplay.view.dist *= 4, 0)]) : null")
+    res = page_fits(page, tmp_path, f"replay-free-{controller}", height=900, expression=zoomed)
+    print(f"screenshots: {tmp_path}")
+    assert_fits(res)
+    for w, r in res.items():
+        whole, close_up, _ = json.loads(r["value"])
+        assert whole == 1 and close_up < 0.9, (w, whole, close_up)  # the check sees a view that cuts the run
+    path = traj.oMc[:, :3, 3]
+    assert np.linalg.norm(path - path[0], axis=1).max() > 0.05  # a path worth framing
+
+
+@pytest.mark.slow
+def test_arm_replay_frames_the_arm_at_both_widths(chromium_available, tmp_path):
+    problem = vservo.load_problem(ROOT / "problems/arms/panda-rotz.toml", {"sim.t_max": 1.0})
+    traj = vservo.simulate(problem, vservo.make_controller("partitioned"))
+    page = write_replay(traj, tmp_path / "panda.html")
+    res = page_fits(page, tmp_path, "replay-panda", height=900, expression=FRAMED)
+    print(f"screenshots: {tmp_path}")
+    assert_fits(res)
+    assert all(r["value"] == 1 for r in res.values()), {w: r["value"] for w, r in res.items()}
+
+
+@pytest.mark.slow
+def test_diverging_path_is_framed_where_it_starts_and_says_how_far(chromium_available, tmp_path):
+    problem = vservo.load_problem(ROOT / "problems/seed/rotz-180.toml")
+    traj = vservo.simulate(problem, vservo.make_controller("ibvs"))
+    page = write_replay(traj, tmp_path / "far.html")
+    res = page_fits(page, tmp_path, "replay-far", widths=(1400,), height=900,
+                    expression="window.vservoReplay && vservoReplay.ready ? JSON.stringify([vservoReplay.framed(), "
+                               "document.getElementById('far').textContent]) : null")
+    framed, far = json.loads(res[1400]["value"])
+    reach = np.linalg.norm(traj.oMc[:, :3, 3] - problem.target_points.mean(axis=0), axis=1).max()
+    assert reach > 20, reach  # the classic law runs off on a 180 deg turn
+    assert framed == 1 and "leaves the view" in far, far
 
 
 def test_replay_of_a_file_without_the_problem_is_a_clear_error(tmp_path, capsys):

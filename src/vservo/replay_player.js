@@ -237,8 +237,9 @@
     requestAnimationFrame(tick);
   }
   // framed(): the share of the held points that project inside the canvas (1 = the whole run is in view)
-  const framed = () => { setup(); return held.filter((p) => { const s = proj(p);
-    return s[2] > 0 && s[0] >= 0 && s[0] <= W && s[1] >= 0 && s[1] <= H; }).length / held.length; };
+  const framed = () => { setup(); state.dirty = true; // setup() cleared the canvas: draw again
+    return held.filter((p) => { const s = proj(p);
+      return s[2] > 0 && s[0] >= 0 && s[0] <= W && s[1] >= 0 && s[1] <= H; }).length / held.length; };
   window.vservoReplay = { meta, links: links.map((l) => l.name), skeleton: meta.skeleton, frames: nf, state, setFrame,
     draw: () => { draw(); return state.drawnTriangles; }, framed, view, ready: true };
   fit();
