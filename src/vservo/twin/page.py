@@ -94,6 +94,7 @@ def _html(comparisons: list[PlantComparison], frames: list[list[tuple[int, float
                     f'twin {e(c.status[1] + why)}</h3><div class="frames">{figs}</div></section>')
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>vservo twin report</title>
+<meta name="viewport" content="width=device-width, initial-scale=1">
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 1.5em; color: #222; }}
 table {{ border-collapse: collapse; font-size: 13px; }}
@@ -101,7 +102,7 @@ th, td {{ border: 1px solid #ccc; padding: 3px 6px; text-align: right; }}
 td:nth-child(-n+2) {{ text-align: left; }}
 th {{ background: #f2f2f2; }}
 td.diff {{ background: #fde2e2; }}
-.frames {{ display: flex; gap: 8px; }}
+.frames {{ display: flex; flex-wrap: wrap; gap: 8px; }} img {{ max-width: 100%; height: auto; }}
 figure {{ margin: 0; }} figcaption {{ font-size: 12px; color: #555; }}
 h3 {{ font-size: 15px; margin: 1.2em 0 0.4em; }}
 </style></head><body>
