@@ -13,12 +13,13 @@ from pathlib import Path
 
 import pytest
 
-from test_browser import DevTools, _chromium, _page_ws, _start_chromium
+from test_browser import DevTools, _chromium, _page_ws, _start_chromium, assert_fits, page_fits
 from test_replay_browser import open_replay
 from test_report import build_small_report
 
 ROOT = Path(__file__).resolve().parents[1]
 STANDARD = ROOT / "reports" / "standard"
+PERCEPTION = ROOT / "reports" / "perception"
 
 
 
@@ -111,3 +112,38 @@ def test_standard_report_screenshots(chromium_available):
             shot = STANDARD / "screenshots" / f"replay-panda-rotz-{controller}.png"
             rep = open_replay(STANDARD / rel, shot, frame=45)
             assert not rep["errors"] and len(rep["state"]["links"]) >= 8
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (PERCEPTION / "results.csv").is_file(), reason="reports/perception not built")
+def test_widest_tables_fit_1400_and_1920(chromium_available, tmp_path):
+    """The tables of the committed perception report (135 runs, the longest problem names, the ideal vs
+    rendered tables) rendered into a page of their own: no horizontal scrolling at 1400 and 1920 px."""
+    import pandas as pd
+
+    from vservo.report.html import render_html
+    from vservo.report.tables import (
+        failures_table,
+        metadata,
+        perception_tables,
+        perception_variants,
+        runs_table,
+        summary_tables,
+    )
+
+    df = pd.read_csv(PERCEPTION / "results.csv").assign(t_max=10.0)  # t_max: only the penalty, not the layout
+    recs = [{k: None if isinstance(v, float) and v != v else v for k, v in r.items()} for r in df.to_dict("records")]
+    controllers = list(dict.fromkeys(df["controller"]))
+    problems = list(dict.fromkeys(zip(df["problem_hash"], df["problem"], strict=True)))
+    modes = [(h, n, "rendered" if n.endswith(("-rendered", "-harsh")) else "ideal") for h, n in problems]
+    perception = perception_tables(recs, controllers, perception_variants(modes))
+    assert perception and max(len(n) for _, n in problems) >= 25
+    sections = [{"name": n, "anchor": n, "description": "", "tags": [], "file": "", "figures": [],
+                 "table": runs_table([r for r in recs if r["problem_hash"] == h], title=f"Runs of {n}")}
+                for h, n in problems]
+    page = tmp_path / "index.html"
+    page.write_text(render_html("widest tables", metadata({}), summary_tables(df, controllers),
+                                [runs_table(recs), failures_table(recs)], sections, perception))
+    res = page_fits(page, tmp_path, "tables", scroll_to=(0, 1250, 2500))
+    print(f"screenshots: {tmp_path}")
+    assert_fits(res)

@@ -33,11 +33,12 @@ body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 1.
 h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; margin-top: 2em; } h3 { margin-top: 1.5em; }
 div.table { max-width: 100%; overflow-x: auto; }
 table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.76em; }
-th, td { border: 1px solid #ccc; padding: 2px 4px; text-align: right; }
+th, td { border: 1px solid #ccc; padding: 2px 3px; text-align: right; }
+td:first-child { min-width: 8.5em; }  /* problem names: one line unless long (they wrap at hyphens) */
 th { background: #f0f0f0; font-weight: 600; vertical-align: bottom; }
 th.group { background: #e4e8ee; text-align: center; }
 td:first-child, td:nth-child(2), th:first-child { text-align: left; }
-table.meta td { text-align: left; }
+table.meta td { text-align: left; white-space: normal; }
 table.meta td:first-child { font-weight: 600; white-space: nowrap; }
 tr.fail td { background: #fdecea; } tr.ok td:nth-child(4) { color: #1a7f37; }
 p.note { font-size: 0.8em; color: #555; max-width: 70em; }
