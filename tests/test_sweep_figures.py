@@ -77,3 +77,45 @@ def test_param_plot_uses_the_report_styles_and_a_log_axis(tmp_path):
     assert [t.get_text() for t in ax.get_xticklabels()] == ["0.25", "0.5", "1", "2", "4"]
     colors = {line.get_label(): line.get_color() for line in ax.get_lines()}
     assert colors == {"ibvs": style("ibvs").color, "partitioned": style("partitioned").color}
+
+
+def _contrast(a, b) -> float:
+    from vservo.plots.sweep import relative_luminance
+
+    la, lb = sorted((relative_luminance(a), relative_luminance(b)), reverse=True)
+    return (la + 0.05) / (lb + 0.05)
+
+
+def test_heatmap_labels_contrast_with_their_cells(tmp_path):
+    """Every number printed on a heatmap cell reaches WCAG's 4.5:1 against that cell (white on dark red,
+    black on light green); the check fails for black on the dark red of a failing cell."""
+    from matplotlib import colormaps
+    from matplotlib.colors import to_rgb
+    from matplotlib.figure import Figure
+
+    import vservo.plots.sweep as ps
+
+    captured: list[Figure] = []
+    original = ps.save
+    ps.save = lambda fig, path, dpi=100: (captured.append(fig), original(fig, path, dpi))[1]
+    try:
+        ps.plot_per_problem(fake_results(), "controller.gain", tmp_path)
+        ps.plot_heatmap(fake_results(), "controller.gain", "sim.noise_px", tmp_path)
+    finally:
+        ps.save = original
+    checked, colours = 0, set()
+    for fig in captured:
+        for ax in fig.axes:
+            if not ax.images:
+                continue  # the colour bar
+            im = ax.images[0]
+            grid = im.get_array()
+            for text in ax.texts:
+                x, y = text.get_position()
+                cell = im.to_rgba(grid[int(round(y)), int(round(x))])
+                assert _contrast(to_rgb(text.get_color()), cell) >= 4.5, (text.get_text(), text.get_color(), cell)
+                colours.add(text.get_color())
+                checked += 1
+    assert checked >= 40 and colours == {"black", "white"}
+    assert _contrast((0, 0, 0), colormaps["RdYlGn"](0.0)) < 4.5 < _contrast((1, 1, 1), colormaps["RdYlGn"](0.0))
+    assert ps.label_color(colormaps["RdYlGn"](0.0)) == "white"
