@@ -11,7 +11,7 @@ import pytest
 
 from vservo import load_problem, make_controller, simulate
 from vservo.controllers.base import Controller, Param, StepInfo
-from vservo.errors import InsufficientFeatures, ProblemError
+from vservo.errors import InsufficientFeatures
 from vservo.plant import Actuator, KinematicBody, rate_scale, velocity_scale
 from vservo.problem import ActuatorLimits
 from vservo.sensing import IdealSensor
