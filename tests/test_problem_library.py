@@ -16,7 +16,8 @@ from vservo.suites import STANDARD, SUITES, suite_counts, suite_files
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"
-GENERATORS = {"gans.py": "gans", "montecarlo.py": "montecarlo", "arms_extra.py": "arms-extra"}
+GENERATORS = {"gans.py": "gans", "montecarlo.py": "montecarlo", "arms_extra.py": "arms-extra",
+              "constrained.py": "constrained"}
 
 
 @pytest.mark.parametrize("script, folder", sorted(GENERATORS.items()))
@@ -107,7 +108,7 @@ def test_suites_resolve_to_existing_problem_files():
     full = set(suite_files("full", PROBLEMS))
     std = suite_files("standard", PROBLEMS)
     assert [p.relative_to(PROBLEMS).as_posix() for p in std] == list(STANDARD)
-    assert 8 <= len(std) <= 16 and set(std) <= full
+    assert 15 <= len(std) <= 20 and set(std) <= full
     for name in SUITES:
         files = suite_files(name, PROBLEMS)
         assert len(files) == len(set(files))

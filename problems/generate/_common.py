@@ -132,3 +132,39 @@ def generator_main(description: str, make: Callable[[], dict[str, dict[str, Any]
     args = argument_parser(description).parse_args(argv)
     for path in write_problems(make(), args.out / folder, script):
         print(path)
+
+
+# Real wrist cameras (issue 24). An Intel RealSense D435's colour camera: Intel's D400-series datasheet
+# (doc. 337029) gives the RGB sensor's field of view as 69 x 42 deg (H x V) at 16:9 (1920x1080). Its
+# 640x480 stream is a 4:3 crop of that frame scaled to 480 rows, so it keeps the 42 deg vertical field:
+# fy = 240 / tan(21 deg) = 625 px, square pixels (fx = fy), hence about 54 x 42 deg at 640x480
+# (a factory calibration reads about 615 px: the datasheet's angles are nominal).
+D435_F_PX = 625.0
+
+
+def d435_camera() -> dict[str, Any]:
+    """The D435 colour camera at 640x480 (see D435_F_PX), principal point at the centre."""
+    return {"width": 640, "height": 480, "fx": D435_F_PX, "fy": D435_F_PX}
+
+
+# eMc of a D435 on a bracket at the side of the wrist, looking along the tool axis, its long side across:
+# - panda_hand (the Franka Hand's base, on the flange): the fingers close along the hand's y axis and reach
+#   0.1034 m along z (Franka's hand-to-TCP offset), the hand body is about 0.06 m deep along x, so the camera
+#   sits 0.07 m out along x and 0.045 m down z; the fingertips are then 50 deg off its axis, out of its
+#   21 deg half-height view.
+# - ur5 tool0 and xarm7 link_eef (bare flanges, no gripper in the model): a bracket 0.065 m off the
+#   axis and 0.03 m out, as a flange ring adapter holds it beside a tool.
+# rpy_deg turns the camera's x (the D435's long side) across the bracket.
+MOUNTS: dict[str, dict[str, list[float]]] = {
+    "panda": {"xyz": [0.07, 0.0, 0.045], "rpy_deg": [0.0, 0.0, 90.0]},
+    "ur5": {"xyz": [0.0, 0.065, 0.03], "rpy_deg": [0.0, 0.0, 0.0]},
+    "xarm7": {"xyz": [0.065, 0.0, 0.03], "rpy_deg": [0.0, 0.0, 90.0]},
+}
+
+
+def mount_se3(name: str):
+    """The mount of arm ``name`` as a Pinocchio SE3 (eMc)."""
+    from vservo.schema import Pose
+
+    m = MOUNTS[name]
+    return Pose(xyz=tuple(m["xyz"]), rpy_deg=tuple(m["rpy_deg"])).se3

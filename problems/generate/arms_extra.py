@@ -7,7 +7,8 @@
 - ``<arm>-image-border``: the start puts a feature 12..25 px from the image border (the margin is
   10 px) with the goal centred: a controller whose feature paths bulge outwards leaves the image.
 
-The target (a 0.1 m square) lies 0.45 m in front of the camera at the goal. Image-border starts are
+The camera is a RealSense D435 on a wrist bracket (``_common.MOUNTS``); the target (a 0.1 m square)
+lies 0.45 m in front of it at the goal. Image-border starts are
 drawn from a seeded stream until they fit, so the files only depend on the seed.
 
 Run ``python problems/generate/arms_extra.py`` to rewrite ``problems/arms-extra/``.
@@ -16,7 +17,7 @@ Run ``python problems/generate/arms_extra.py`` to rewrite ``problems/arms-extra/
 from __future__ import annotations
 
 import numpy as np
-from _common import check_valid, free_camera, generator_main, num
+from _common import MOUNTS, check_valid, d435_camera, generator_main, mount_se3, num
 
 SEED = 7
 ARMS = {
@@ -37,7 +38,7 @@ def _arm(name: str):
     from vservo.robots import ArmCamera
 
     frame, locked, _, _ = ARMS[name]
-    return ArmCamera.from_example_robot_data(name, frame, None, locked)
+    return ArmCamera.from_example_robot_data(name, frame, mount_se3(name), locked)
 
 
 def _target(arm, q_goal: np.ndarray) -> list[list[float]]:
@@ -48,14 +49,14 @@ def _target(arm, q_goal: np.ndarray) -> list[list[float]]:
 
 def _problem(name: str, description: str, tags: list[str], q0, q_goal, points) -> dict:
     frame, locked, _, _ = ARMS[name]
-    robot = {"type": "example-robot-data", "name": name, "camera_frame": frame}
+    robot = {"type": "example-robot-data", "name": name, "camera_frame": frame, "camera_mount": MOUNTS[name]}
     if locked:
         robot["locked_joints"] = locked
     robot["q0"] = [num(v) for v in q0]
     return {
         "description": description,
         "tags": ["arm", name, *tags],
-        "camera": free_camera(),
+        "camera": d435_camera(),
         "robot": robot,
         "target": {"points": points},
         "goal": {"q": [num(v) for v in q_goal]},

@@ -7,8 +7,8 @@ the margin), so the files only depend on the seed.
 
 - Free camera: goal 1 m in front of a 0.2 m square; start = goal moved by up to 0.15 m sideways,
   0.3 m along the axis, tilted by up to 15 deg and turned by up to 90 deg about the optical axis.
-- Arms: the goal is a nominal configuration looking down; the 0.1 m square target lies 0.45 m in
-  front of the camera there; the start perturbs every joint by up to 0.3 rad.
+- Arms: a RealSense D435 on a wrist bracket (``_common.MOUNTS``); the goal is a nominal configuration
+  looking down; the 0.1 m square target lies 0.45 m in front of the camera there; the start perturbs every joint by up to 0.3 rad.
 
 Run ``python problems/generate/montecarlo.py`` to rewrite ``problems/montecarlo/``.
 """
@@ -16,7 +16,7 @@ Run ``python problems/generate/montecarlo.py`` to rewrite ``problems/montecarlo/
 from __future__ import annotations
 
 import numpy as np
-from _common import check_valid, free_camera, generator_main, num, pose, square
+from _common import MOUNTS, check_valid, d435_camera, free_camera, generator_main, mount_se3, num, pose, square
 
 SEED = 20240611
 N_FREE = 8
@@ -67,11 +67,11 @@ def _arm(name: str, rng: np.random.Generator, i: int) -> dict:
     from vservo.robots import ArmCamera
 
     frame, locked, q_goal = ARMS[name]
-    arm = ArmCamera.from_example_robot_data(name, frame, None, locked)
+    arm = ArmCamera.from_example_robot_data(name, frame, mount_se3(name), locked)
     oMc = arm.camera_pose(np.array(q_goal))
     points_c = np.array([[x, y, 0.45] for x, y in ((-0.05, -0.05), (0.05, -0.05), (0.05, 0.05), (-0.05, 0.05))])
     points = [[num(v) for v in oMc.act(p)] for p in points_c]
-    robot = {"type": "example-robot-data", "name": name, "camera_frame": frame}
+    robot = {"type": "example-robot-data", "name": name, "camera_frame": frame, "camera_mount": MOUNTS[name]}
     if locked:
         robot["locked_joints"] = locked
     while True:
@@ -79,7 +79,7 @@ def _arm(name: str, rng: np.random.Generator, i: int) -> dict:
         prob = {
             "description": f"Monte-Carlo start {i} around a nominal {name} pose looking down at a 0.1 m square",
             "tags": ["montecarlo", "arm", name],
-            "camera": free_camera(),
+            "camera": d435_camera(),
             "robot": {**robot, "q0": q0},
             "target": {"points": points},
             "goal": {"q": list(q_goal)},

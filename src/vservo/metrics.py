@@ -52,6 +52,7 @@ class Metrics:
     detection_error_px: dict[str, float]
     frames_missing: int
     final_error_reason: str | None = None  # why final_error_px is None
+    path_efficiency: float | None = None  # straight start-to-end distance over the camera path; None: it did not move
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON object of ``vservo run --json``: strict JSON (non-finite values become None)."""
@@ -60,6 +61,23 @@ class Metrics:
     @classmethod
     def keys(cls) -> list[str]:
         return list(cls.__dataclass_fields__)
+
+
+#: below this camera path (m) the camera did not move and path_efficiency is None
+STILL_PATH_M = 1e-6
+
+
+def path_efficiency(positions: np.ndarray) -> float | None:
+    """Straight-line distance from the first to the last camera position over the length of the path
+    travelled between them: 1 on a straight path, towards 0 the more it detours; None when the camera did
+    not move (a path shorter than STILL_PATH_M, e.g. a turn in place) or the path is not finite."""
+    pos = np.asarray(positions, dtype=float)
+    if len(pos) < 2 or not np.all(np.isfinite(pos)):
+        return None
+    travelled = float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
+    if travelled < STILL_PATH_M:
+        return None
+    return min(1.0, float(np.linalg.norm(pos[-1] - pos[0])) / travelled)  # min: rounding of a straight path
 
 
 def _finite_or(x: float, default: float) -> float:
@@ -170,7 +188,7 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         max_retreat_m=_finite_or(max_retreat, 1e9),
         min_image_margin_px=_finite_or(min_margin, -1e9), visibility_violation_px=_finite_or(vis_violation, 1e9),
         joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
-        camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),
+        camera_path_m=_finite_or(camera_path, 1e9), path_efficiency=path_efficiency(pos), image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
         **plant_metrics(traj), **perception_metrics(traj),
     )

@@ -34,15 +34,19 @@ FREE_CAMERA_LIMITS: dict[str, Any] = {
 #: What every problem of a suite runs with (keys of the problem files); arms keep their own limits.
 PHYSICAL: dict[str, Any] = {"plant.actuator": "clip"}
 
-# The representative set `make demo` runs: every kind of problem once, short enough to run all
-# controllers in a few minutes on two cores.
+#: Problems where one bound decides the outcome (problems/generate/constrained.py; issue 24).
+CONSTRAINED: tuple[str, ...] = ("constrained/*.toml",)
+
+#: The representative set `make demo` runs: every kind of problem once, short enough to run all
+#: controllers in a few minutes on two cores; at most 4 pure turns about the optical axis (which pbvs
+#: and the partitioned law solve by construction) and 4 constrained cases (visibility with a tilt,
+#: binding velocity limits, a joint-limit conflict, a joint starting near its limit).
 STANDARD: tuple[str, ...] = (
     "seed/rotz-90.toml",
     "seed/rotz-180.toml",
     "visp/complex.toml",
     "visp/trans-x-pure.toml",
     "rvc/rotz-2rad.toml",
-    "rotz/rotz-2p5.toml",
     "gans/gans-tz-040cm.toml",
     "montecarlo/free-mc-00.toml",
     "montecarlo/panda-mc-00.toml",
@@ -52,6 +56,10 @@ STANDARD: tuple[str, ...] = (
     "arms/ur5-elbow-fold.toml",
     "arms-extra/panda-image-border.toml",
     "arms-extra/xarm7-joint-limit.toml",
+    "constrained/free-border-tilt-0.toml",
+    "constrained/free-velocity-0.toml",
+    "constrained/panda-joint-conflict.toml",
+    "constrained/ur5-joint-near-limit.toml",
 )
 
 # Delayed images at 30 Hz (a common camera): 2 to 4 periods of latency (problems/latency/).
@@ -65,6 +73,7 @@ SUITES: dict[str, tuple[str, ...]] = {
     "montecarlo": ("montecarlo/*.toml",),
     "standard": STANDARD,
     "latency": LATENCY,
+    "constrained": CONSTRAINED,
     "arms": ("arms/*.toml", "arms-extra/*.toml", "montecarlo/panda-*.toml", "montecarlo/ur5-*.toml"),
     "perception": ("perception/*.toml",),  # the standard cases rendered (docs/perception.md)
     "perception-harsh": ("perception-harsh/*.toml",),
@@ -76,7 +85,7 @@ SUITES: dict[str, tuple[str, ...]] = {
 
 
 #: suites whose problems run under equal physical limits (PHYSICAL, FREE_CAMERA_LIMITS)
-PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency", "perception-compare")
+PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency", "perception-compare", "constrained")
 
 
 def overrides_for(name: str, data: dict[str, Any]) -> dict[str, Any]:
