@@ -20,14 +20,17 @@ Each case is built from the geometry of the bound it tests, never from a control
   inverse kinematics), corners 262 px from the centre: the same visibility/retreat pair as on the free
   camera.
 - ``<arm>-joint-near-limit``: the start has one joint 0.02-0.06 rad inside its limit less the margin, the
-  goal 0.02-0.15 rad, the other joints up to 0.8 rad apart, and the straight Cartesian path to the goal (the resolved-rate motion q' = J+ log(oMc^-1 oMc*), which a
-  classic law follows to first order) drives it past that limit.
+  goal 0.02-0.15 rad, the other joints up to 0.8 rad apart, and the straight Cartesian path to the goal
+  (the resolved-rate motion q' = J+ log(oMc^-1 oMc*), which a classic law follows to first order) drives
+  it past that limit.
 - ``<arm>-joint-conflict``: the same with the joint 0.08-0.15 rad inside: the straight path passes the
   limit by at least 0.02 rad, the goal (0.02-0.15 rad inside, as for near-limit) is inside it; the 7-DOF
   panda can reach the goal by its redundancy, the ur5 only by a curved camera path (panda and ur5 only:
   on the xarm7 no such start kept the target in view).
 
-Arms carry a RealSense D435 on a wrist bracket (``_common.MOUNTS``). Seeded sampling: the files only
+Arms carry a RealSense D435 on a wrist bracket (``_common.MOUNTS``); a sampled arm start is kept only if
+the MuJoCo twin's rendered camera finds every feature (the arm's links can hide the target), so this
+script needs the twin extra. Seeded sampling: the files only
 depend on SEED. Run ``python problems/generate/constrained.py`` to rewrite ``problems/constrained/``.
 """
 
@@ -157,8 +160,8 @@ def velocity(k: int, rng: np.random.Generator) -> dict:
         prob["sim"]["t_max"] = t_max
         prob["description"] = (f"Binding velocity limits ({V_MAX} m/s, {W_MAX} rad/s per component): the limits allow "
                                f"the move in {t_fast:.1f} s, t_max = {t_max} s is three times that plus the "
-                               f"exponential tail; a classic law scales its whole twist to the most limited component and "
-                               f"moves every component at the slowest pace")
+                               f"exponential tail; a classic law scales its whole twist to the most limited "
+                               f"component and moves every component at the slowest pace")
         return prob
     raise RuntimeError(f"free-velocity-{k}: no start found in {MAX_DRAWS} draws")
 
@@ -274,8 +277,27 @@ def joint_limit_case(name: str, rng: np.random.Generator, inside: tuple[float, f
             check_valid(problem_from_dict(prob))
         except Exception:  # noqa: BLE001 (outside the limits, behind the camera or the image: draw again)
             continue
-        return prob
+        if _twin_sees(prob):
+            return prob
     raise RuntimeError(f"{name}-joint-{kind}: no start found in {MAX_DRAWS} draws")
+
+
+def _twin_sees(prob: dict) -> bool:
+    """Whether the MuJoCo twin's rendered camera finds every feature at q0 (the arm's own links can hide the
+    target where the kinematic model sees it)."""
+    from vservo.problem import problem_from_dict
+    from vservo.twin.gl import choose_backend
+
+    choose_backend()
+    from vservo.twin import MujocoBody
+
+    problem = problem_from_dict(prob).with_overrides({"plant.model": "mujoco", "perception.mode": "rendered"})
+    body = MujocoBody(problem)
+    sensor = body.sensor()
+    body.reset(problem.q0)
+    sensor.reset()
+    m = sensor.measure(problem.robot.camera_pose(problem.q0), np.zeros(problem.robot.nv))
+    return bool(np.all(np.isfinite(m.pixels)))
 
 
 def problems() -> dict[str, dict]:

@@ -8,7 +8,8 @@ the margin), so the files only depend on the seed.
 - Free camera: goal 1 m in front of a 0.2 m square; start = goal moved by up to 0.15 m sideways,
   0.3 m along the axis, tilted by up to 15 deg and turned by up to 90 deg about the optical axis.
 - Arms: a RealSense D435 on a wrist bracket (``_common.MOUNTS``); the goal is a nominal configuration
-  looking down; the 0.1 m square target lies 0.45 m in front of the camera there; the start perturbs every joint by up to 0.3 rad.
+  looking down; the 0.1 m square target lies 0.45 m in front of the camera there; the start perturbs
+  every joint by up to 0.3 rad.
 
 Run ``python problems/generate/montecarlo.py`` to rewrite ``problems/montecarlo/``.
 """

@@ -188,7 +188,8 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         max_retreat_m=_finite_or(max_retreat, 1e9),
         min_image_margin_px=_finite_or(min_margin, -1e9), visibility_violation_px=_finite_or(vis_violation, 1e9),
         joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
-        camera_path_m=_finite_or(camera_path, 1e9), path_efficiency=path_efficiency(pos), image_path_px=_finite_or(image_path, 1e9),
+        camera_path_m=_finite_or(camera_path, 1e9), path_efficiency=path_efficiency(pos),
+        image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
         **plant_metrics(traj), **perception_metrics(traj),
     )
