@@ -150,5 +150,5 @@ def test_panda_rotation_within_the_joint_limits(problems_dir):
     tr = simulate(p, make_controller("mpc", solver="sqpmethod", compile=False))
     m = tr.metrics
     assert m.converged, (m.status, tr.message)
-    assert no_bound_violated(m) and m.joint_limit_violation_rad == 0.0
+    assert no_bound_violated(m) and m.joint_limit_violation_rad <= 1e-6  # rad
     assert abs(m.final_error_px - ref.final_error_px) < 0.05

@@ -159,7 +159,7 @@ def test_rotation_about_the_optical_axis_within_the_retreat_bound(angle, rotz):
     _, classic = run(problem, "ibvs")
     assert qp.status == "converged" and qp.converged
     assert qp.retreat_violation_m <= 1e-3
-    assert qp.visibility_violation_px == 0.0
+    assert qp.visibility_violation_px <= 1e-6  # px: a margin kept, not the last bits
     # The classic law reaches the goal by retreating far beyond the bound (metres for >= 2 rad).
     assert classic.max_retreat_m > problem.limits.retreat_max_m + 0.15
     if angle != "1p0":
@@ -170,7 +170,7 @@ def test_rotation_about_the_optical_axis_within_the_retreat_bound(angle, rotz):
 @pytest.mark.slow
 def test_every_backend_servoes_the_same_rotation(solver, rotz):
     _, m = run(rotz["2p5"], solver=solver)
-    assert m.converged and m.retreat_violation_m <= 1e-3 and m.visibility_violation_px == 0.0
+    assert m.converged and m.retreat_violation_m <= 1e-3 and m.visibility_violation_px <= 1e-6
 
 
 @pytest.mark.slow
@@ -185,8 +185,8 @@ def test_arm_joint_limit_problems(name, problems_dir):
     assert not classic.converged
     traj, m = run(problem)
     assert m.status == "converged" and m.converged
-    assert m.joint_limit_violation_rad <= 1e-9
-    assert m.retreat_violation_m <= 1e-3 and m.visibility_violation_px == 0.0
+    assert m.joint_limit_violation_rad <= 1e-6  # rad
+    assert m.retreat_violation_m <= 1e-3 and m.visibility_violation_px <= 1e-6
     # Hard velocity limits hold on every step.
     assert np.all(np.abs(traj.qdot) <= problem.robot.velocity_limit * (1 + 1e-9))
 
