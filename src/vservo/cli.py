@@ -48,10 +48,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for path, flag in ((args.save, "--save"), (args.plot, "--plot")):
         if path:
             check_output_path(path, flag)
-    overrides = {k: v for k, v in (("plant.model", args.plant), ("perception.mode", args.perception)) if v}
+    if args.t_max is not None and not args.t_max > 0:
+        raise UsageError("--t-max", f"expected a positive number of seconds, got {args.t_max}")
+    overrides: dict[str, Any] = {k: v for k, v in (("plant.model", args.plant), ("perception.mode", args.perception))
+                                 if v}
+    if args.t_max is not None:
+        overrides["sim.t_max"] = float(args.t_max)
     problem = load_problem(args.problem, overrides)
     controller = make_controller(args.controller, **parse_params(args.param))
-    traj = simulate(problem, controller)
+    from .progress import RunProgress
+
+    progress = RunProgress(problem.name, problem.sim.dt, enabled=not args.no_progress)
+    with progress:
+        traj = simulate(problem, controller, on_step=progress.step)
     m = traj.metrics.to_dict()
     if args.save:
         traj.save(args.save)
@@ -59,6 +68,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from .plots import plot_run
 
         plot_run(traj, args.plot)
+    if progress.interrupted:
+        kept = f"; the run so far is saved in {args.save}" if args.save else ""
+        print(f"vservo run: interrupted at t = {traj.t[-1]:.2f} s (status 'interrupted'){kept}; run the same "
+              "command again to start it over (--t-max caps the simulated time)", file=sys.stderr)
+        if args.json:
+            print(dumps(m))
+        return 130
     if args.json:
         print(dumps(m))
         return 0
@@ -200,6 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="OUT.png", help="draw the report's figures of this run into one image")
     p.add_argument("--plant", choices=("kinematic", "mujoco"), help="override [plant] model")
     p.add_argument("--perception", choices=("ideal", "rendered"), help="override [perception] mode")
+    p.add_argument("--t-max", type=float, metavar="SECONDS", help="override sim.t_max (simulated seconds)")
+    p.add_argument("--no-progress", action="store_true", help="no progress display for long runs")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("problems", help="list problem files and suites")

@@ -15,7 +15,8 @@ if TYPE_CHECKING:  # annotations only: trajectory imports this module, never the
     from .trajectory import Trajectory
 
 #: how a run can end (DESIGN §4 ``status``)
-STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault")
+STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault",
+            "interrupted")
 
 # A bound counts as violated only beyond these (DESIGN §4).
 RETREAT_TOL_M = 1e-3

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .errors import ParameterError, ProblemError
+from .safety import atomic_write_text, check_output_path
 
 if TYPE_CHECKING:
     from .problem import Problem
@@ -58,26 +58,28 @@ def load_run(source: Trajectory | str | Path) -> ReplayRun:
 
     if isinstance(source, Trajectory):
         return ReplayRun(source.problem, source.controller, source.status, source.t, source.q, source.oMc)
-    path = Path(source)
-    if not path.is_file():
-        raise ParameterError("replay", str(path), "no such file (expected an .npz written by Trajectory.save)")
     from .problem import problem_from_dict
+    from .trajectory import TrajectoryFileError, read_npz
 
+    path = Path(source)
+    data = read_npz(path, ("t", "q", "oMc", "problem_data"), what="an .npz written by `vservo run --save` "
+                                                                 "(Trajectory.save), which stores the problem")
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise ProblemError(str(path), None, f"not an .npz file ({exc})") from exc
-    with data:
-        missing = [k for k in ("t", "q", "oMc", "problem_data") if k not in data.files]
-        if missing:
-            raise ProblemError(str(path), missing[0], "missing: a replay needs an .npz written by Trajectory.save "
-                                                      "(vservo run --save), which stores the problem")
         pdata = json.loads(str(data["problem_data"]))
-        ppath = str(data["problem_path"]) if "problem_path" in data.files else ""
-        problem = problem_from_dict(pdata, Path(ppath) if ppath else None,
-                                    name=str(data["problem_name"]) if "problem_name" in data.files else None)
-        return ReplayRun(problem, str(data["controller"]) if "controller" in data.files else "?",
-                         str(data["status"]) if "status" in data.files else "?", data["t"], data["q"], data["oMc"])
+    except ValueError:
+        raise TrajectoryFileError(str(path), "problem_data", "expected the problem's table as JSON") from None
+    if not isinstance(pdata, dict):
+        raise TrajectoryFileError(str(path), "problem_data", "expected the problem's table as JSON")
+    ppath = str(data["problem_path"]) if "problem_path" in data else ""
+    problem = problem_from_dict(pdata, Path(ppath) if ppath else None,
+                                name=str(data["problem_name"]) if "problem_name" in data else None)
+    t, q, oMc = (np.asarray(data[k]) for k in ("t", "q", "oMc"))
+    if t.ndim != 1 or q.ndim != 2 or oMc.shape[1:] != (4, 4) or not len(t) == len(q) == len(oMc) or \
+            not all(np.issubdtype(a.dtype, np.number) for a in (t, q, oMc)):
+        raise TrajectoryFileError(str(path), "oMc", f"expected numeric t (N,), q (N, nq), oMc (N, 4, 4); got "
+                                                    f"{t.shape}, {q.shape}, {oMc.shape}")
+    return ReplayRun(problem, str(data["controller"]) if "controller" in data else "?",
+                     str(data["status"]) if "status" in data else "?", t, q, oMc)
 
 
 # --- meshes --------------------------------------------------------------------------------------
@@ -321,13 +323,14 @@ def write_replay(traj_or_npz: Trajectory | str | Path, out_path: str | Path, fps
     header, buf = scene(run, fps)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_page(header, buf))
+    atomic_write_text(out, render_page(header, buf))
     return out
 
 
 # --- command line --------------------------------------------------------------------------------
 def _cmd_replay(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.run).with_suffix(".html")
+    check_output_path(out, "--out")  # before the run file is read and the scene built
     path = write_replay(args.run, out, fps=args.fps)
     print(f"replay written to {path} ({path.stat().st_size / 1024:.0f} kB)")
     return 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 import traceback
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -74,7 +75,8 @@ class _Record:
 
 
 def simulate(problem: Problem, controller: Controller, *, t_max: float | None = None, max_failures: int = 5,
-             sensor: Sensor | None = None, body: Body | None = None) -> Trajectory:
+             sensor: Sensor | None = None, body: Body | None = None,
+             on_step: Callable[[int, int], bool | None] | None = None) -> Trajectory:
     """Run ``controller`` on ``problem`` until convergence, ``t_max`` or a physical failure.
 
     Never raises for a controller's failure: an exception inside the controller stops the robot and
@@ -82,6 +84,8 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     ``sim.max_missing_frames`` consecutive frames the controller could not use end it as
     ``feature_lost``; a command the ``fault`` actuator rejects ends it as ``actuator_fault``.
     ``sensor`` and ``body`` default to the problem's (``[perception] mode``, ``[plant] model``).
+    ``on_step(k, n_steps)`` is called before each step (progress); returning False ends the run there
+    as ``interrupted`` (the CLI's Ctrl-C), with the steps run so far.
     """
     if max_failures < 1:
         raise ValueError(f"simulate: max_failures must be >= 1, got {max_failures!r}")
@@ -113,6 +117,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         oMc = robot.camera_pose(q)
         meas = sensor.measure(oMc, twist_now)
         rec.state(q, oMc, meas)
+        if on_step is not None and on_step(k, n_steps) is False:
+            status, message = "interrupted", f"stopped by the user at t = {k * sim.dt:.2f} s"
+            break
         in_front = bool(np.all(meas.depth > MIN_DEPTH_M))
         if not in_front or np.min(camera.margins_px(meas.true_pixels)) < 0.0:
             status, message = "feature_lost", ("a feature went behind the camera" if not in_front

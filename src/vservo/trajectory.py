@@ -9,12 +9,64 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .errors import ProblemError
 from .metrics import STATUSES, Metrics, compute_metrics
 
 if TYPE_CHECKING:
     from .problem import Problem
 
-__all__ = ["STATUSES", "Trajectory"]
+__all__ = ["STATUSES", "Trajectory", "TrajectoryFileError", "read_npz"]
+
+# The arrays Trajectory.load needs (the others default as in the constructor).
+LOAD_KEYS = ("t", "q", "oMc", "pixels", "measured_pixels", "depth", "depth_used", "qdot", "twist", "step_time_us",
+             "status", "problem_data")
+
+
+class TrajectoryFileError(ProblemError):
+    """A saved run (.npz) cannot be read: names the file, the array (key) and what was expected."""
+
+
+def read_npz(path: str | Path, required: tuple[str, ...] = (), what: str = "an .npz written by Trajectory.save "
+             "(vservo run --save)") -> dict[str, np.ndarray]:
+    """Every array of an .npz file, read eagerly and without pickles; ``required`` arrays must be there.
+
+    Any defect (no such file, not a zip, a truncated or corrupt member, an object array) raises
+    :class:`TrajectoryFileError` naming the file: numpy's, zipfile's and zlib's own exceptions never leak.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise TrajectoryFileError(str(path), None, f"no such file (expected {what})")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            names = list(data.files)
+            arrays: dict[str, np.ndarray] = {}
+            for k in names:
+                try:
+                    arrays[k] = data[k]
+                except ValueError as exc:
+                    if "pickle" in str(exc):  # an object array: never unpickled from a file vservo did not write
+                        raise TrajectoryFileError(str(path), k, f"holds Python objects (a pickled array); expected "
+                                                               f"{what}, which holds plain arrays only") from None
+                    raise
+    except TrajectoryFileError:
+        raise
+    except Exception as exc:  # noqa: BLE001 (zipfile, zlib, numpy and OS errors alike: the file is unusable)
+        detail = str(exc).split("\n")[0]
+        if "pickle" in detail:
+            detail = "it is not a zip of plain arrays"
+        raise TrajectoryFileError(str(path), None, f"not a readable .npz file ({type(exc).__name__}: {detail}); "
+                                                   f"expected {what}") from None
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise TrajectoryFileError(str(path), missing[0], f"missing array(s) {', '.join(missing)}; expected {what}")
+    return arrays
+
+
+def _json_field(arrays: dict[str, np.ndarray], key: str, path: Path) -> Any:
+    try:
+        return json.loads(str(arrays[key]))
+    except (ValueError, TypeError):
+        raise TrajectoryFileError(str(path), key, "expected a JSON text (as Trajectory.save writes)") from None
 
 
 @dataclass
@@ -120,7 +172,50 @@ class Trajectory:
         return overview_figure(self.problem, [run_curves(self)], title=f"{self.problem.name} / {self.controller}")
 
     def save(self, path: str | Path) -> None:
-        """Write the arrays (and metrics as JSON) to an .npz file."""
+        """Write the arrays (and metrics as JSON) to an .npz file, atomically (a reader or a crash never
+        leaves a half-written file)."""
+        from .safety import atomic_path
+
+        with atomic_path(path) as tmp:
+            self._savez(tmp)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Trajectory:
+        """A run saved by :meth:`save`; the problem is rebuilt from the data stored in the file.
+
+        A bad file (missing, not an .npz, corrupt, lacking an array, holding pickled objects) raises
+        :class:`TrajectoryFileError` (a :class:`~vservo.errors.ProblemError`) naming the file and the array.
+        """
+        from .problem import problem_from_dict
+
+        path = Path(path)
+        a = read_npz(path, LOAD_KEYS)
+        pdata = _json_field(a, "problem_data", path)
+        ppath = str(a["problem_path"]) if "problem_path" in a else ""
+        if not isinstance(pdata, dict):
+            raise TrajectoryFileError(str(path), "problem_data", "expected the problem's table as JSON")
+        try:
+            problem = problem_from_dict(pdata, Path(ppath) if ppath else None,
+                                        name=str(a["problem_name"]) if "problem_name" in a else None)
+        except ProblemError as exc:
+            raise TrajectoryFileError(str(path), "problem_data", f"the stored problem is invalid: {exc}") from None
+        info = _json_field(a, "step_info", path) if "step_info" in a else [{} for _ in range(len(a["qdot"]))]
+        params = _json_field(a, "params", path) if "params" in a else {}
+        n, nv = len(a["qdot"]), problem.robot.nv
+        if len(a["t"]) != n + 1 or a["q"].shape[:1] != (n + 1,) or a["oMc"].shape[1:] != (4, 4) or \
+                a["qdot"].ndim != 2 or a["qdot"].shape[1] != nv:
+            raise TrajectoryFileError(str(path), "qdot", f"array shapes do not fit together (t {a['t'].shape}, q "
+                                                         f"{a['q'].shape}, qdot {a['qdot'].shape}, robot nv {nv})")
+        opt = {k: a[k] for k in ("qdot_executed", "twist_executed", "saturated", "perception_time_us",
+                                 "detected_pixels") if k in a}
+        return cls(problem=problem, controller=str(a["controller"]) if "controller" in a else "?",
+                   params=params if isinstance(params, dict) else {}, t=a["t"], q=a["q"], oMc=a["oMc"],
+                   pixels=a["pixels"], measured_pixels=a["measured_pixels"], depth=a["depth"],
+                   depth_used=a["depth_used"], qdot=a["qdot"], twist=a["twist"], step_time_us=a["step_time_us"],
+                   step_info=info if isinstance(info, list) else [], status=str(a["status"]),
+                   message=str(a["message"]) if "message" in a else "", **opt)
+
+    def _savez(self, path: Path) -> None:
         np.savez_compressed(
             path, t=self.t, q=self.q, oMc=self.oMc, pixels=self.pixels, measured_pixels=self.measured_pixels,
             depth=self.depth, depth_used=self.depth_used, qdot=self.qdot, twist=self.twist,
@@ -128,7 +223,8 @@ class Trajectory:
             saturated=self.saturated, perception_time_us=self.perception_time_us,
             detected_pixels=self.detected_pixels, goal_pixels=self.problem.goal_pixels,
             error_px=self.error_px, margins_px=self.margins_px, retreat_m=self.retreat_m,
-            status=np.array(self.status), metrics=np.array(json.dumps(self.metrics.to_dict())),
+            status=np.array(self.status), message=np.array(self.message),
+            metrics=np.array(json.dumps(self.metrics.to_dict())),
             step_info=np.array(json.dumps(self.step_info, default=_json_default)), **self._replay_fields())
 
     def _replay_fields(self) -> dict[str, Any]:

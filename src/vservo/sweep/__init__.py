@@ -168,6 +168,6 @@ def run(spec: str | Path | SweepSpec | dict[str, Any], out: str | Path | None = 
 def _progress(total: int, name: str, enabled: bool) -> Any:
     if not enabled or total == 0:
         return None
-    from tqdm import tqdm
+    from ..progress import progress_bar
 
-    return tqdm(total=total, desc=name, unit="run", dynamic_ncols=True, smoothing=0.1)
+    return progress_bar(total, name, "run")
