@@ -24,6 +24,7 @@ import pandas as pd
 
 from ..metrics import Metrics
 from ..problem import Problem
+from ..safety import atomic_write_text
 from ..sweep.paths import output_dir, slug
 from ..sweep.store import ERROR_STATUS, FAILED_STATUS, STAT_METRICS, STATS, ResultsStore
 from .compare import (
@@ -212,10 +213,10 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
     meta = metadata(settings)
     title = title or f"vservo comparison: {settings.get('suite', '')}".rstrip(": ")
     files = {"index.html": out / "index.html", "README.md": out / "README.md", "results.csv": out / "results.csv"}
-    files["index.html"].write_text(render_html(title, meta, summary, runs, sections, perception))
+    atomic_write_text(files["index.html"], render_html(title, meta, summary, runs, sections, perception))
     md_sections = [{**s, "figures": [(c, rel) for c, rel, _, _ in s["figures"]]} for s in sections]
-    files["README.md"].write_text(render_markdown(title, meta, summary, runs, md_sections, perception))
-    files["results.csv"].write_text(csv_text(records))
+    atomic_write_text(files["README.md"], render_markdown(title, meta, summary, runs, md_sections, perception))
+    atomic_write_text(files["results.csv"], csv_text(records))
     return files
 
 

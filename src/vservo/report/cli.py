@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from ..errors import ParameterError, ProblemError
+from ..safety import folder_lock
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
@@ -43,9 +44,17 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     if args.jobs is not None and args.jobs < 1:
         raise ParameterError("compare", "--jobs", f"expected an integer >= 1, got {args.jobs}")
     out = Path(args.out) if args.out else Path("reports") / (args.suite or "compare")
-    output_dir(out, "--out", create=False)  # a bad path fails before anything runs
-    result = compare(files, controllers, params, out, rerun=args.rerun, jobs=args.jobs, overrides=overrides,
-                     progress=not args.no_progress, suite=args.suite)
+    output_dir(out, "--out", create=False)  # a bad (or unwritable) path fails before anything runs
+    try:
+        # One compare at a time per folder: another one waits (saying so) rather than pruning, or
+        # overwriting, what this one writes.
+        with folder_lock(out, "this report folder"):
+            result = compare(files, controllers, params, out, rerun=args.rerun, jobs=args.jobs,
+                             overrides=overrides, progress=not args.no_progress, suite=args.suite)
+    except KeyboardInterrupt:
+        print(f"vservo compare: interrupted; the finished runs are kept in {out / 'results.sqlite'}; run the "
+              "same command again to resume (only the missing runs are run)", file=sys.stderr)
+        raise
     raised = sum(r["status"] == "error" for r in result.records)
     lost = sum(r["status"] == "failed" for r in result.records)
     print(f"{len(result.records)} runs ({len(result.ran)} run now, {len(result.reused)} reused) in "

@@ -28,6 +28,7 @@ from ..controllers import available_controllers
 from ..errors import ParameterError, ProblemError
 from ..fingerprint import code_fingerprint
 from ..problem import Problem, find_problems
+from ..safety import folder_lock
 from ..sweep import run as run_sweep
 from ..sweep.executors import trajectory_path
 from ..sweep.spec import RunSpec, SweepSpec, expand, validate
@@ -138,8 +139,12 @@ def results_path(out: str | Path) -> Path:
 def run_grid(spec: SweepSpec, out: str | Path, *, rerun: bool = False, jobs: int | None = None,
              progress: bool = True) -> CompareResult:
     """Run every run of ``spec`` not already in ``out`` (all of them with ``rerun``); collect the records."""
+    with folder_lock(out, "this report folder"):  # reentrant: the CLI may hold it already
+        return _run_grid(spec, Path(out), rerun, jobs, progress)
+
+
+def _run_grid(spec: SweepSpec, out: Path, rerun: bool, jobs: int | None, progress: bool) -> CompareResult:
     t0 = time.perf_counter()
-    out = Path(out)
     runs_dir = out / RUNS_DIR
     runs_dir.mkdir(parents=True, exist_ok=True)
     runs = expand(spec)

@@ -25,7 +25,7 @@ import pandas as pd
 from ..fingerprint import code_fingerprint
 from .executors import DaskExecutor, LocalExecutor, RunFunction, execute_run, make_executor
 from .paths import output_file
-from .spec import RunSpec, SpecError, SweepSpec, expand, load_spec, parse_spec, run_key
+from .spec import MAX_RUNS, RunSpec, SpecError, SweepSpec, expand, load_spec, parse_spec, run_key
 from .store import (
     ERROR_STATUS,
     FAILED_STATUS,
@@ -47,13 +47,14 @@ def _version() -> str:
     return __version__
 
 
-def as_spec(spec: str | Path | SweepSpec | dict[str, Any]) -> SweepSpec:
-    """A SweepSpec from a spec file path, a parsed dict (globs relative to the current folder) or a SweepSpec."""
+def as_spec(spec: str | Path | SweepSpec | dict[str, Any], max_runs: int = MAX_RUNS) -> SweepSpec:
+    """A SweepSpec from a spec file path, a parsed dict (globs relative to the current folder) or a SweepSpec;
+    a spec of more than ``max_runs`` runs is refused before it is expanded."""
     if isinstance(spec, SweepSpec):
         return spec
     if isinstance(spec, dict):
-        return parse_spec(spec)
-    return load_spec(spec)
+        return parse_spec(spec, max_runs=max_runs)
+    return load_spec(spec, max_runs=max_runs)
 
 
 def result_row(run: RunSpec, result: dict[str, Any], sweep: str, version: str) -> dict[str, Any]:
@@ -77,7 +78,7 @@ def run(spec: str | Path | SweepSpec | dict[str, Any], out: str | Path | None = 
         workers: int | None = None, scheduler: str | None = None, progress: bool = True,
         retry_failed: bool = False, on_result: Callable[[dict[str, Any]], None] | None = None,
         run_function: RunFunction = execute_run, redo: Iterable[str] = (), task_extra: dict[str, Any] | None = None,
-        start_method: str = "spawn", lease_s: float = LEASE_S) -> pd.DataFrame:
+        start_method: str = "spawn", lease_s: float = LEASE_S, max_runs: int = MAX_RUNS) -> pd.DataFrame:
     """Run a sweep; return the results of all its runs (those found in ``out`` and the new ones).
 
     ``spec``: a spec file, a parsed spec dict, or a SweepSpec (validated before anything runs).
@@ -93,7 +94,7 @@ def run(spec: str | Path | SweepSpec | dict[str, Any], out: str | Path | None = 
     metrics-contract key (``step_time_us`` as ``step_time_us_median/_p99/_max``), one per varied key,
     and ``df.attrs["sweep"]`` statistics.
     """
-    sweep = as_spec(spec)
+    sweep = as_spec(spec, max_runs)
     ex = make_executor(executor, workers, scheduler, run_function, start_method)
     runs = expand(sweep)
     tmp = None

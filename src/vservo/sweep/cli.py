@@ -7,14 +7,19 @@ import sys
 from pathlib import Path
 
 from .paths import output_dir, output_file
-from .spec import SpecError
+from .spec import MAX_RUNS, SpecError
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from . import load_spec, run
     from .spec import expand
 
-    spec = load_spec(args.spec)
+    if args.max_runs is not None and args.max_runs < 1:
+        raise SpecError(None, "--max-runs", f"expected an integer >= 1, got {args.max_runs}")
+    if args.t_max is not None and not args.t_max > 0:
+        raise SpecError(None, "--t-max", f"expected a positive number of seconds, got {args.t_max}")
+    spec = load_spec(args.spec, max_runs=args.max_runs or MAX_RUNS,
+                     overrides={"sim.t_max": float(args.t_max)} if args.t_max is not None else None)
     output_file(args.out, "--out", create_parents=True)
     if args.dry_run:
         runs = expand(spec)
@@ -90,6 +95,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         "(status failed: a worker died) are always run again")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--dry-run", action="store_true", help="validate the spec and count its runs, run nothing")
+    r.add_argument("--max-runs", type=int, metavar="N",
+                   help=f"accept a sweep of up to N runs (default limit: {MAX_RUNS:,}; larger sweeps are refused "
+                        "before they are expanded)")
+    r.add_argument("--t-max", type=float, metavar="SECONDS", help="override every run's sim.t_max (s)")
     r.set_defaults(func=_cmd_run)
 
     s = sub.add_parser("summary", help="tables and plots of a results file (PNG + HTML)")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from ..safety import atomic_path
 from .paths import output_file
 from .spec import SpecError
 from .store import read_results
@@ -30,8 +31,9 @@ def export(results: str | Path, output: str | Path, fmt: str) -> int:
         raise SpecError("sweep arguments", "format", f"expected one of {', '.join(FORMATS)}, got {fmt!r}")
     output = output_file(output, "--output")  # its folder must exist: never created here
     df = flat_table(read_results(results))
-    if fmt == "csv":
-        df.to_csv(output, index=False)
-    else:
-        df.to_parquet(output, index=False, engine="pyarrow")
+    with atomic_path(output) as tmp:  # never half a file where the last export was
+        if fmt == "csv":
+            df.to_csv(tmp, index=False)
+        else:
+            df.to_parquet(tmp, index=False, engine="pyarrow")
     return len(df)

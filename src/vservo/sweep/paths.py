@@ -6,7 +6,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from ..errors import ProblemError
+from ..errors import ProblemError, UsageError
+from ..safety import check_writable_dir
 
 
 class OutputPathError(ProblemError):
@@ -35,12 +36,23 @@ def _check_ancestors(path: Path, option: str) -> None:
         raise OutputPathError(option, path, f"{anc} is a file, not a folder")
 
 
+def _check_writable(path: Path, option: str) -> None:
+    """The nearest existing folder at or above ``path`` must take new files (tried for real)."""
+    anc = _first_existing(path)
+    try:
+        check_writable_dir(anc, option)
+    except UsageError as exc:
+        raise OutputPathError(option, path, exc.detail) from None
+
+
 def output_dir(path: str | Path, option: str, *, create: bool = True) -> Path:
-    """A folder to write into: an existing folder, or one that can be created (``create``: it is)."""
+    """A folder to write into: an existing folder, or one that can be created (``create``: it is);
+    either way one vservo can write in, checked before any work."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OutputPathError(option, p, "is a file; expected a folder")
     _check_ancestors(p, option)
+    _check_writable(p, option)
     if create:
         try:
             p.mkdir(parents=True, exist_ok=True)
@@ -55,6 +67,7 @@ def output_file(path: str | Path, option: str, *, create_parents: bool = False) 
     if p.is_dir():
         raise OutputPathError(option, p, "is a folder; expected a file name")
     _check_ancestors(p, option)
+    _check_writable(p.parent, option)
     if not p.parent.is_dir():
         if not create_parents:
             raise OutputPathError(option, p, f"the folder {p.parent} does not exist")

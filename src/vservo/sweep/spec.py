@@ -14,6 +14,7 @@ import hashlib
 import itertools
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,10 @@ SWEEP_KEYS = {"name": "a string", "description": "a string", "problems": "a list
               "controllers": "a list of controller names"}
 # Beyond this many distinct override combinations per problem, each value is validated alone.
 MAX_FULL_VALIDATION = 500
+# A sweep of more runs than this is refused (its size is counted before anything is expanded) unless
+# the caller raises the limit (``vservo sweep run --max-runs N``): a typo like 1000 x 1000 values must
+# not take hours and gigabytes before a word is said.
+MAX_RUNS = 100_000
 
 
 class SpecError(ProblemError):
@@ -99,15 +104,43 @@ class SweepSpec:
 
 
 # --- parsing ------------------------------------------------------------------------------------
-def load_spec(path: str | Path) -> SweepSpec:
-    """Read and validate a sweep spec file (raises SpecError naming the file and key)."""
+def load_spec(path: str | Path, max_runs: int = MAX_RUNS, overrides: dict[str, Any] | None = None) -> SweepSpec:
+    """Read and validate a sweep spec file (raises SpecError naming the file and key); ``overrides``
+    (e.g. ``{"sim.t_max": 5.0}``, the CLI's --t-max) apply to every problem, under the varied keys."""
     path = Path(path)
-    return parse_spec(read_toml(path, SpecError, "the sweep spec"), path)
+    return parse_spec(read_toml(path, SpecError, "the sweep spec"), path, max_runs=max_runs, overrides=overrides)
 
 
-def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: str | Path | None = None) -> SweepSpec:
+def _axis_size(value: Any) -> int:
+    """How many values a [grid] entry stands for, without building them (1 for what is not a list or a
+    well-formed linspace / logspace: those are reported by the full parse)."""
+    if isinstance(value, list):
+        return max(1, len(value))
+    if isinstance(value, dict) and len(value) == 1:
+        args = next(iter(value.values()))
+        if isinstance(args, list) and len(args) == 3 and isinstance(args[2], int) and args[2] >= 1:
+            return args[2]
+    return 1
+
+
+def count_runs(data: dict[str, Any], n_problems: int, n_controllers: int) -> int:
+    """Runs a spec stands for at most (before duplicates are merged), from the sizes alone."""
+    grid = data.get("grid", {})
+    n = n_problems * n_controllers
+    if isinstance(grid, dict):
+        n *= math.prod(_axis_size(v) for v in grid.values())
+    rnd = data.get("random", {})
+    count = rnd.get("count") if isinstance(rnd, dict) else None
+    if isinstance(count, int) and not isinstance(count, bool) and count > 1:
+        n *= count
+    return n
+
+
+def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: str | Path | None = None,
+               max_runs: int = MAX_RUNS, overrides: dict[str, Any] | None = None) -> SweepSpec:
     """Validate a spec given as a dict (as parsed from TOML); globs are relative to ``base_dir``
-    (default: the spec file's folder, else the current folder)."""
+    (default: the spec file's folder, else the current folder). A spec of more than ``max_runs`` runs
+    is refused before its grid is built."""
     path = Path(path) if path is not None else None
     file = str(path) if path else "<sweep spec>"
     base = Path(base_dir) if base_dir is not None else (path.parent if path else Path.cwd())
@@ -129,6 +162,12 @@ def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: s
     problem_overrides: dict[Path, dict[str, Any]] = {}
     problems = resolve_problems(sw.get("problems"), base, file, problem_overrides)
     controllers = _controllers(sw.get("controllers"), file)
+    total = count_runs(data, len(problems), len(controllers))
+    if total > max_runs:
+        raise SpecError(file, "grid", f"this sweep has {total:,} runs ({len(problems)} problem(s) x "
+                                      f"{len(controllers)} controller(s) x the [grid] and [random] values), more "
+                                      f"than the limit of {max_runs:,}; pass --max-runs {total} (Python: "
+                                      f"max_runs={total}) to run it anyway, or use fewer values")
 
     grid_d = data.get("grid", {})
     if not isinstance(grid_d, dict):
@@ -153,7 +192,7 @@ def parse_spec(data: dict[str, Any], path: str | Path | None = None, base_dir: s
 
     spec = SweepSpec(name=name, path=path, problems=problems, controllers=controllers, grid=grid,
                      random_count=count, random_seed=seed, random=random, description=desc,
-                     problem_overrides=problem_overrides)
+                     problem_overrides=problem_overrides, overrides=dict(overrides or {}))
     validate(spec, file)
     return spec
 
@@ -328,11 +367,13 @@ def _canon(overrides: dict[str, Any]) -> str:
 def _problem_override_sets(spec: SweepSpec, keys: list[str]) -> list[dict[str, Any]]:
     if not keys:
         return []
-    full = [{k: v for k, v in run.items() if k in keys} for run in _value_sets(spec)]
-    unique = list({_canon(o): o for o in full}.values())
-    if len(unique) <= MAX_FULL_VALIDATION:
-        return unique
-    return [{k: v} for k in keys for v in _candidate_values(spec, k)]
+    unique: dict[str, dict[str, Any]] = {}
+    for run in _value_sets(spec):  # streamed: stops as soon as there are too many to build each
+        o = {k: v for k, v in run.items() if k in keys}
+        unique.setdefault(_canon(o), o)
+        if len(unique) > MAX_FULL_VALIDATION:
+            return [{k: v} for k in keys for v in _candidate_values(spec, k)]
+    return list(unique.values())
 
 
 # --- expansion ----------------------------------------------------------------------------------
@@ -359,12 +400,19 @@ def random_samples(spec: SweepSpec) -> list[dict[str, Any]]:
 
 def grid_points(spec: SweepSpec) -> list[dict[str, Any]]:
     """The Cartesian product of the grid (one empty point when there is no grid)."""
+    return list(iter_grid_points(spec))
+
+
+def iter_grid_points(spec: SweepSpec) -> Iterator[dict[str, Any]]:
+    """The grid's points one at a time: expansion streams rather than building the product."""
     keys = list(spec.grid)
-    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(spec.grid[k] for k in keys))]
+    for combo in itertools.product(*(spec.grid[k] for k in keys)):
+        yield dict(zip(keys, combo, strict=True))
 
 
-def _value_sets(spec: SweepSpec) -> list[dict[str, Any]]:
-    return [{**g, **r} for g in grid_points(spec) for r in random_samples(spec)]
+def _value_sets(spec: SweepSpec) -> Iterator[dict[str, Any]]:
+    samples = random_samples(spec)  # drawn once, crossed with every grid point
+    return ({**g, **r} for g in iter_grid_points(spec) for r in samples)
 
 
 def run_key(problem_hash: str, controller: str, params: dict[str, Any], code: str | None = None) -> str:
@@ -382,12 +430,11 @@ def expand(spec: SweepSpec) -> list[RunSpec]:
     that differ only in that key are the same run (same key) and appear once.
     """
     classes = available_controllers()
-    values = _value_sets(spec)
     runs: dict[str, RunSpec] = {}
     for path in spec.problems:
         fixed = spec.fixed_overrides(path)
         base: Problem = spec.loaded.get(path) or load_problem(path, fixed or None)
-        for vals in values:
+        for vals in _value_sets(spec):
             varied_problem = {k: v for k, v in vals.items() if not k.startswith(CONTROLLER_PREFIX)}
             problem = base
             if varied_problem:

@@ -145,6 +145,7 @@ class ResultsStore:
         self.path = Path(path)
         if not create and not self.path.is_file():
             raise StoreError(f"{self.path}: no such results file")
+        _check_header(self.path, create)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.owner = owner_id()
         # isolation_level=None: explicit transactions, one per committed run.
@@ -153,9 +154,18 @@ class ResultsStore:
             self.conn.execute("PRAGMA journal_mode=WAL")
             self.conn.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable against process death
             self._init_schema(create)
+            # Overwritten pages show up here, not as a traceback in the middle of a sweep or a summary.
+            bad = [r[0] for r in self.conn.execute("PRAGMA quick_check(5)")]
+            if bad != ["ok"]:
+                raise StoreError(f"{self.path}: the results database is corrupt ({'; '.join(bad)[:200]}); expected "
+                                 "an intact SQLite file: restore it, or write to a new --out file")
         except sqlite3.DatabaseError as exc:
             self.conn.close()
-            raise StoreError(f"{self.path}: not a sweep results database ({exc})") from exc
+            raise StoreError(f"{self.path}: not a sweep results database, or a corrupt one ({exc}); expected a "
+                             "file written by `vservo sweep run` or `vservo compare`") from None
+        except StoreError:
+            self.conn.close()
+            raise
 
     def _init_schema(self, create: bool) -> None:
         tables = {r[0] for r in self.conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -287,7 +297,10 @@ class ResultsStore:
 
     def dataframe(self, keys: Iterable[str] | None = None) -> pd.DataFrame:
         """The runs (all, or those with the given keys) as a DataFrame, see :func:`read_results`."""
-        df = pd.read_sql_query("SELECT * FROM runs ORDER BY finished_at, run_key", self.conn)
+        try:
+            df = pd.read_sql_query("SELECT * FROM runs ORDER BY finished_at, run_key", self.conn)
+        except (sqlite3.DatabaseError, pd.errors.DatabaseError) as exc:
+            raise StoreError(f"{self.path}: cannot read the runs ({exc}); the results database is damaged") from None
         if keys is not None:
             order = {k: i for i, k in enumerate(keys)}
             df = df[df["run_key"].isin(order)].copy()
@@ -303,6 +316,29 @@ class ResultsStore:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def _check_header(path: Path, create: bool) -> None:
+    """Refuse, before SQLite touches it, a file that is not an SQLite database: an empty file given to a
+    reader (``sweep summary``, ``export``) would otherwise be turned into one; any other file would be
+    reported half-way through the work."""
+    if not path.is_file():
+        return
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(SQLITE_HEADER))
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot read the results file ({exc.strerror or exc})") from None
+    if not head:
+        if not create:
+            raise StoreError(f"{path}: an empty file; expected a results database written by `vservo sweep run`")
+        return  # an empty file given as a sweep's --out: the new database goes there
+    if head != SQLITE_HEADER:
+        raise StoreError(f"{path}: not an SQLite database (its first bytes are {head[:8]!r}); expected a results "
+                         "database written by `vservo sweep run` or `vservo compare`")
 
 
 def decode(df: pd.DataFrame) -> pd.DataFrame:

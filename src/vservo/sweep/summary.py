@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
+from ..safety import atomic_path, atomic_write_text
 from ..trajectory import STATUSES
 from .paths import slug
 from .store import ERROR_STATUS, FAILED_STATUS
@@ -160,6 +161,11 @@ def _html_frame(frame: pd.DataFrame, **kw) -> str:
     return frame.to_html(float_format=lambda v: f"{v:.4g}", **kw)
 
 
+def _write_csv(frame: pd.DataFrame, path: Path) -> None:
+    with atomic_path(path) as tmp:  # a reader never sees half a table
+        frame.to_csv(tmp)
+
+
 def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Path:
     """Write the tables (CSV), plots (PNG) and ``index.html`` to ``out``; return the page's path.
 
@@ -171,12 +177,12 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
     out.mkdir(parents=True, exist_ok=True)
     keys = [k for k in df.attrs.get("varied_keys", []) if k in df.columns and df[k].nunique(dropna=True) > 1]
     table = controller_table(df)
-    table.to_csv(out / "controllers.csv")
+    _write_csv(table, out / "controllers.csv")
     param_plots, param_tables = [], []
     for k in keys:
         param_plots.append((k, plot_param(df, k, out)))
         pt = param_table(df, k)
-        pt.to_csv(out / f"param-{slug(k)}.csv")
+        _write_csv(pt, out / f"param-{slug(k)}.csv")
         param_tables.append((k, pt))
     heatmaps = []
     for kx, ky in itertools.islice(itertools.combinations(keys, 2), MAX_HEATMAPS):
@@ -189,7 +195,7 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
         p = plot_per_problem(df, k, out)
         if p is not None:
             pp = per_problem_table(df, k)
-            pp.to_csv(out / f"problems-{slug(k)}.csv")
+            _write_csv(pp, out / f"problems-{slug(k)}.csv")
             per_problem.append((k, p, pp))
     names = sorted(set(df["sweep"].dropna().astype(str))) if "sweep" in df else []
     page_title = ", ".join(names) if names else title
@@ -220,5 +226,5 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
         parts.append("<details><summary>table</summary>" + _html_frame(pp) + "</details>")
     parts.append("</body></html>")
     index = out / "index.html"
-    index.write_text("\n".join(parts))
+    atomic_write_text(index, "\n".join(parts))
     return index
