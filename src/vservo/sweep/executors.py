@@ -17,6 +17,7 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
 import tomllib
 import traceback
@@ -40,6 +41,7 @@ RunFunction = Callable[[Task], Result]
 OnResult = Callable[[Result], None]
 Claim = Callable[[Task], bool]
 MAX_ATTEMPTS = 2  # a run whose worker died is retried once
+CONNECT_TIMEOUT_S = 5.0  # a Dask scheduler that does not answer within this is taken as a wrong address
 STARTUP_TIMEOUT_S = 300.0
 _READY = "vservo-sweep-worker-ready"
 ARGS = "sweep arguments"  # the "file" named by errors in the executor options
@@ -152,9 +154,38 @@ def failed_result(task: Task, message: str, attempts: int) -> Result:
 
 
 # --- local process pool -------------------------------------------------------------------------
-def _worker_main(conn: Connection, fn: RunFunction) -> None:
+PARENT_CHECK_S = 1.0  # how often a worker looks whether its sweep process is still there
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """End this process when ``parent_pid`` (the sweep process) is gone, even in the middle of a run.
+
+    On Linux the kernel does it (``PR_SET_PDEATHSIG``: SIGKILL the moment the parent dies); everywhere a
+    daemon thread also checks every second that the parent is still ours (a killed parent re-parents us).
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent_pid:  # it died before the above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_CHECK_S)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="vservo-parent-watch", daemon=True).start()
+
+
+def _worker_main(conn: Connection, fn: RunFunction, parent_pid: int | None = None) -> None:
     # Ctrl-C reaches the whole process group: the sweep process decides, workers keep quiet.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     try:
         conn.send(_READY)
     except OSError:
@@ -201,7 +232,7 @@ class LocalExecutor:
     def _spawn(self) -> _Slot:
         ctx: Any = mp.get_context(self.start_method)
         parent, child = ctx.Pipe(duplex=True)
-        proc = ctx.Process(target=_worker_main, args=(child, self.run_function), daemon=True,
+        proc = ctx.Process(target=_worker_main, args=(child, self.run_function, os.getpid()), daemon=True,
                            name="vservo-sweep-worker")
         proc.start()
         child.close()  # only the worker holds its end: its death shows up as EOF here
@@ -302,7 +333,7 @@ class DaskExecutor:
     run_function: RunFunction = execute_run
     window: int | None = None  # batches in flight (default: 4 per worker thread, at least 8)
     batch: int | None = None  # runs per task (default: from the sweep's size, at most 8)
-    connect_timeout_s: float = 30.0
+    connect_timeout_s: float = CONNECT_TIMEOUT_S
     _n_threads: int = field(default=0, init=False)
 
     def describe(self) -> str:
@@ -324,10 +355,14 @@ class DaskExecutor:
         with dask.config.set({"distributed.scheduler.allowed-failures": 0,
                               "distributed.scheduler.worker-saturation": 1.0}):
             if self.scheduler:
+                print(f"vservo: connecting to the Dask scheduler at {self.scheduler} (timeout "
+                      f"{self.connect_timeout_s:g} s)", file=sys.stderr, flush=True)
                 try:
                     client = Client(self.scheduler, timeout=self.connect_timeout_s)
-                except (OSError, TimeoutError) as exc:
-                    raise VservoError(f"--scheduler {self.scheduler}: cannot connect ({exc})") from exc
+                except (OSError, TimeoutError, ValueError) as exc:
+                    raise SpecError(None, "--scheduler", f"{self.scheduler}: no Dask scheduler answered within "
+                                                         f"{self.connect_timeout_s:g} s ({exc}); expected the "
+                                                         "address of a running scheduler, tcp://HOST:PORT") from None
             else:
                 n = max(1, self.workers or os.cpu_count() or 1)
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
