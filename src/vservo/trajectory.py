@@ -45,17 +45,16 @@ def read_npz(path: str | Path, required: tuple[str, ...] = (), what: str = "an .
                     arrays[k] = data[k]
                 except ValueError as exc:
                     if "pickle" in str(exc):  # an object array: never unpickled from a file vservo did not write
-                        raise TrajectoryFileError(str(path), k, f"holds Python objects (a pickled array); expected "
-                                                               f"{what}, which holds plain arrays only") from None
+                        raise TrajectoryFileError(str(path), k, f"holds pickled Python objects, which vservo never "
+                                                               f"loads from a file; expected {what}") from None
                     raise
     except TrajectoryFileError:
         raise
     except Exception as exc:  # noqa: BLE001 (zipfile, zlib, numpy and OS errors alike: the file is unusable)
-        detail = str(exc).split("\n")[0]
-        if "pickle" in detail:
-            detail = "it is not a zip of plain arrays"
-        raise TrajectoryFileError(str(path), None, f"not a readable .npz file ({type(exc).__name__}: {detail}); "
-                                                   f"expected {what}") from None
+        detail = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        if "pickle" in detail:  # numpy's guess for unknown bytes; never suggest unpickling them
+            detail = "unknown bytes: neither a zip of arrays nor an array"
+        raise TrajectoryFileError(str(path), None, f"not a readable .npz file ({detail}); expected {what}") from None
     missing = [k for k in required if k not in arrays]
     if missing:
         raise TrajectoryFileError(str(path), missing[0], f"missing array(s) {', '.join(missing)}; expected {what}")

@@ -36,9 +36,10 @@ def _check_ancestors(path: Path, option: str) -> None:
         raise OutputPathError(option, path, f"{anc} is a file, not a folder")
 
 
-def _check_writable(path: Path, option: str) -> None:
-    """The nearest existing folder at or above ``path`` must take new files (tried for real)."""
-    anc = _first_existing(path)
+def _check_writable(path: Path, option: str, folder: Path | None = None) -> None:
+    """The nearest existing folder at or above ``folder`` (default ``path``) must take new files (tried
+    for real); the error names ``path``."""
+    anc = _first_existing(folder if folder is not None else path)
     try:
         check_writable_dir(anc, option)
     except UsageError as exc:
@@ -67,7 +68,7 @@ def output_file(path: str | Path, option: str, *, create_parents: bool = False) 
     if p.is_dir():
         raise OutputPathError(option, p, "is a folder; expected a file name")
     _check_ancestors(p, option)
-    _check_writable(p.parent, option)
+    _check_writable(p, option, p.parent)
     if not p.parent.is_dir():
         if not create_parents:
             raise OutputPathError(option, p, f"the folder {p.parent} does not exist")
