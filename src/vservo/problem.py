@@ -295,6 +295,25 @@ def _in_front(camera: PinholeCamera, oMc: pin.SE3, points: np.ndarray, file: str
     return z
 
 
+def _check_same_side(points: np.ndarray, start: pin.SE3, goal: pin.SE3, file: str, key: str) -> None:
+    """A planar target is seen from one side of its plane at the start; a goal that sees it from the other
+    side has its image mirrored (the points in the opposite cyclic order). A camera reaches that view only
+    by crossing the plane, where the target is seen edge-on and then from behind (not visible): refused."""
+    centre = points.mean(axis=0)
+    _, sv, vt = np.linalg.svd(points - centre)
+    if len(points) < 3 or sv[2] > 1e-6 * max(sv[0], 1e-12):
+        return  # not planar: the image of a 3D point set has no such mirror
+    normal = vt[2]
+    side_start = float(normal @ (start.translation - centre))
+    side_goal = float(normal @ (goal.translation - centre))
+    edge = 1e-9 * max(1.0, float(sv[0]))
+    if abs(side_start) > edge and abs(side_goal) > edge and (side_start > 0) != (side_goal > 0):
+        raise ProblemError(file, key, "unreachable goal: its image is the mirror image of the target as the start "
+                                      "sees it (the points in the opposite cyclic order, as seen only from behind "
+                                      "the target's plane); no rigid motion reaches it with the target in view. "
+                                      "Expected the goal image with the points in the start's cyclic order")
+
+
 def _check_q(robot: Robot, q: list, file: str, key: str) -> np.ndarray:
     if len(q) != robot.nq:
         raise ProblemError(file, key, f"expected {robot.nq} values (the model's nq), got {len(q)}")
@@ -418,8 +437,10 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
             bad_fit = True
         if bad_fit:
             raise ProblemError(file, "goal.pixels", "no camera pose projects target.points onto these pixels "
-                                                    "(within 1 px); expected the image of the target at the goal")
+                                                    "(within 1 px); expected the image of the target at the goal, one "
+                                                    "pixel per target point in [target] order")
     goal_depth = _in_front(camera, goal_pose, points, file, f"goal.{given[0]}")
+    _check_same_side(points, robot.camera_pose(q0), goal_pose, file, f"goal.{given[0]}")
     goal_pixels = (np.asarray(goal.pixels, dtype=float) if goal.pixels is not None
                    else camera.to_pixels(camera.project(goal_pose, points).xy))
 
