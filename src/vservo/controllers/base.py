@@ -120,7 +120,9 @@ class Controller(ABC):
         except InsufficientFeatures as exc:  # stop the robot for this frame
             self.last_state = None
             self.last_info = StepInfo(unusable=True, message=str(exc))
-            u = np.zeros(self.robot.nv)
+            u = self.braking_command()
+            if np.any(u):  # the depth estimate must know the robot still moves while it brakes
+                self.ctx.commanded(self.robot.camera_jacobian(self.ctx.check_q(q)) @ u)
             self.last_command = u
             return u.copy()
         self.last_state = state
@@ -144,6 +146,17 @@ class Controller(ABC):
         out = np.full(self.problem.n_points, np.nan)
         out[np.asarray(index, dtype=int)] = state.depth
         return out
+
+    def braking_command(self) -> np.ndarray:
+        """The stop for a frame without enough features: the last command brought to zero as fast as the
+        acceleration limits allow (zero at once when they are unbounded), so that the command stays what
+        the robot can do and the next frame starts from the velocity the robot really has."""
+        prev = self.last_command if self.last_command is not None else np.zeros(self.robot.nv)
+        acc = np.asarray(self.problem.actuator_limits.acceleration, dtype=float) * self.problem.sim.dt
+        zero = np.zeros_like(prev)
+        if prev.shape != acc.shape or not np.any(prev):
+            return zero
+        return prev + rate_scale(zero, prev, acc) * (zero - prev)
 
     def limit_command(self, u: np.ndarray) -> np.ndarray:
         """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
