@@ -17,6 +17,7 @@ when all four are found, fits the marker's sides (``refine.refine_quad``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -44,6 +45,23 @@ LK_MARGIN_PX = 72
 # the pyramids.
 LK_FLAT_MOTION = 0.5
 LK_TILE_HALF_PX = 2 * (LK_WINDOW[0] // 2) + 4
+# The motion model: between two frames the marker's four corners move as one plane, which over a frame
+# is an affine map to well under a pixel. Tracked corners that leave more than this of residual (one of
+# them snapped to a wrong peak after a jump), or a corner lost, send the frame to a full detection.
+JUMP_RESIDUAL_PX = 0.25  # a single corner off by d leaves about d / 4 on a square: d >= 1 px is caught
+FULL_AGREE_PX = 3.0  # refined corners of a full detection stay this close to OpenCV's pixel-level ones
+
+
+def motion_residual_px(before: np.ndarray, after: np.ndarray) -> float:
+    """Largest distance (px) of a corner in ``after`` from the affine map that best takes ``before``
+    onto ``after`` (4 corners: 8 equations, 6 unknowns; 0 for a motion of the plane that is affine;
+    infinite when a corner is missing)."""
+    a = np.column_stack([np.asarray(before, dtype=float), np.ones(len(before))])
+    b = np.asarray(after, dtype=float)
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return math.inf
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    return float(np.max(np.linalg.norm(a @ sol - b, axis=1)))
 
 
 @compiled()
@@ -231,6 +249,8 @@ class CornerDetector(Detector):
         self.cells = int(_marker_cells(problem).shape[0])
         self.prev: np.ndarray | None = None
         self.motion: float | None = None  # how far the corners moved between the last two frames (px)
+        self._finder: Any = None  # the ArUco detector of the full-frame fallback (made when first needed)
+        self.full_detections = 0  # frames that fell back to a full detection
 
     def reset(self) -> None:
         super().reset()
@@ -309,6 +329,31 @@ class CornerDetector(Detector):
         return max(min(cell_widths(g, self.cells)), 2.0)
 
     def _detect(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
+        """The corners near ``guesses``; when they fail the motion model (a corner lost, or the four not
+        moved as one plane: see :func:`motion_residual_px`) after a jump, those of a full detection."""
+        out = self._detect_near(grey, guesses)
+        if np.isfinite(out).all() and (self.last is None or not np.isfinite(self.last).all()
+                                       or motion_residual_px(self.last, out) <= JUMP_RESIDUAL_PX):
+            return out
+        found = self._full_detection(grey, guesses)
+        if found is None:
+            return out
+        fresh = self._detect_near(grey, found)
+        if np.isfinite(fresh).sum() > np.isfinite(out).sum() or (
+                np.isfinite(fresh).all() and np.max(np.linalg.norm(fresh - found, axis=1)) <= FULL_AGREE_PX):
+            return fresh
+        return out
+
+    def _full_detection(self, grey: np.ndarray, near: np.ndarray) -> np.ndarray | None:
+        """The marker's corners found in the whole frame by OpenCV's ArUco detection (pixel level)."""
+        if self._finder is None:
+            from .detectors import ArucoMarkerDetector
+
+            self._finder = ArucoMarkerDetector(self.problem)
+        self.full_detections += 1
+        return self._finder._find(grey, (0, 0, self.width, self.height), near)
+
+    def _detect_near(self, grey: np.ndarray, guesses: np.ndarray) -> np.ndarray:
         cell = self._cell_px(guesses)
         window, zero = windows_for(cell, self.blur_px)
         radius = min(max(round(0.5 * cell), 2), 10)
