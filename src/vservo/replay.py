@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .safety import atomic_write_text, check_output_path
+from .safety import atomic_write_text
 
 if TYPE_CHECKING:
     from .problem import Problem
@@ -330,7 +330,9 @@ def write_replay(traj_or_npz: Trajectory | str | Path, out_path: str | Path, fps
 # --- command line --------------------------------------------------------------------------------
 def _cmd_replay(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.run).with_suffix(".html")
-    check_output_path(out, "--out")  # before the run file is read and the scene built
+    from .sweep.paths import output_file
+
+    output_file(out, "--out", create_parents=True)  # writable, before the run file is read and the scene built
     path = write_replay(args.run, out, fps=args.fps)
     print(f"replay written to {path} ({path.stat().st_size / 1024:.0f} kB)")
     return 0
