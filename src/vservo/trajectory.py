@@ -205,14 +205,16 @@ class Trajectory:
                 a["qdot"].ndim != 2 or a["qdot"].shape[1] != nv:
             raise TrajectoryFileError(str(path), "qdot", f"array shapes do not fit together (t {a['t'].shape}, q "
                                                          f"{a['q'].shape}, qdot {a['qdot'].shape}, robot nv {nv})")
-        opt = {k: a[k] for k in ("qdot_executed", "twist_executed", "saturated", "perception_time_us",
-                                 "detected_pixels") if k in a}
-        return cls(problem=problem, controller=str(a["controller"]) if "controller" in a else "?",
+        traj = cls(problem=problem, controller=str(a["controller"]) if "controller" in a else "?",
                    params=params if isinstance(params, dict) else {}, t=a["t"], q=a["q"], oMc=a["oMc"],
                    pixels=a["pixels"], measured_pixels=a["measured_pixels"], depth=a["depth"],
                    depth_used=a["depth_used"], qdot=a["qdot"], twist=a["twist"], step_time_us=a["step_time_us"],
                    step_info=info if isinstance(info, list) else [], status=str(a["status"]),
-                   message=str(a["message"]) if "message" in a else "", **opt)
+                   message=str(a["message"]) if "message" in a else "")
+        for k in ("qdot_executed", "twist_executed", "saturated", "perception_time_us", "detected_pixels"):
+            if k in a:  # what the plant did (older files: as commanded, the constructor's default)
+                setattr(traj, k, a[k])
+        return traj
 
     def _savez(self, path: Path) -> None:
         np.savez_compressed(

@@ -346,7 +346,7 @@ def decode(df: pd.DataFrame) -> pd.DataFrame:
     varied key (``controller.gain``, ``sim.noise_px``...) from the ``varied`` JSON."""
     df = df.reset_index(drop=True)
     df["converged"] = df["converged"].map(lambda v: None if v is None or pd.isna(v) else bool(v)).astype("boolean")
-    varied = [json.loads(v) if isinstance(v, str) else {} for v in df.get("varied", [])]
+    varied: list[dict[str, Any]] = [json.loads(v) if isinstance(v, str) else {} for v in df.get("varied", [])]
     keys = list(dict.fromkeys(k for d in varied for k in d))
     for k in keys:
         df[k] = [d.get(k) for d in varied]
