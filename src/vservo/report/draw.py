@@ -11,6 +11,7 @@ problem without figures and a message, never the report unwritten.
 from __future__ import annotations
 
 import json
+import sys
 import traceback
 from pathlib import Path
 from typing import Any
@@ -92,6 +93,8 @@ def draw_all(tasks: list[dict[str, Any]], jobs: int, start_method: str = "spawn"
             what = "its worker died" if result["status"] == FAILED_STATUS else "it raised"
             errors[key] = f"figures not drawn ({what}): {result.get('error')}"
 
+    if todo:  # a stage of its own that takes seconds: say so (a log keeps the line)
+        print(f"vservo: drawing the figures of {len(todo)} problem(s)", file=sys.stderr, flush=True)
     if jobs <= 1 or len(todo) <= 1:
         for t in todo:
             done(draw_task(t))

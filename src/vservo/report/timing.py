@@ -157,9 +157,9 @@ def time_runs(problems: Iterable[tuple[Problem, list[RunSpec]]], store: ResultsS
     todo = [(p, runs) for p, runs in items if runs and not all(
         r.key in have and have[r.key]["host"] == host for r in runs)]
     if progress and todo:
-        from tqdm import tqdm
+        from ..progress import progress_bar
 
-        bar = tqdm(total=len(todo), desc="step times", unit="problem", dynamic_ncols=True)
+        bar = progress_bar(len(todo), "step times", "problem")
     t0 = time.perf_counter()
     try:
         for problem, runs in todo:
