@@ -15,7 +15,8 @@ if TYPE_CHECKING:  # annotations only: trajectory imports this module, never the
     from .trajectory import Trajectory
 
 #: how a run can end (docs/metrics.md ``status``)
-STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault")
+STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault",
+            "interrupted")
 
 # A bound counts as violated only beyond these (docs/metrics.md).
 RETREAT_TOL_M = 1e-3

@@ -18,6 +18,7 @@ import pandas as pd
 
 from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
 from ..plots.levels import _levels, _success
+from ..safety import atomic_path, atomic_write_text
 from ..trajectory import STATUSES
 from .paths import slug
 from .store import ERROR_STATUS, FAILED_STATUS
@@ -134,6 +135,11 @@ def _shown_index(frame: pd.DataFrame) -> pd.DataFrame:
     return frame.set_axis(pd.Index([fmt_value(v) for v in frame.index], name=frame.index.name))
 
 
+def _write_csv(frame: pd.DataFrame, path: Path) -> None:
+    with atomic_path(path) as tmp:  # a reader never sees half a table
+        frame.to_csv(tmp)
+
+
 def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Path:
     """Write the tables (CSV), plots (PNG) and ``index.html`` to ``out``; return the page's path.
 
@@ -146,12 +152,12 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
     out.mkdir(parents=True, exist_ok=True)
     keys = [k for k in df.attrs.get("varied_keys", []) if k in df.columns and df[k].nunique(dropna=True) > 1]
     table = controller_table(df)
-    table.to_csv(out / "controllers.csv")
+    _write_csv(table, out / "controllers.csv")
     param_plots, param_tables = [], []
     for k in keys:
         param_plots.append((k, plot_param(df, k, out)))
         pt = param_table(df, k)
-        pt.to_csv(out / f"param-{slug(k)}.csv")
+        _write_csv(pt, out / f"param-{slug(k)}.csv")
         param_tables.append((k, pt))
     heatmaps = []
     for kx, ky in itertools.islice(itertools.combinations(keys, 2), MAX_HEATMAPS):
@@ -164,7 +170,7 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
         p = plot_per_problem(df, k, out)
         if p is not None:
             pp = per_problem_table(df, k)
-            pp.to_csv(out / f"problems-{slug(k)}.csv")
+            _write_csv(pp, out / f"problems-{slug(k)}.csv")
             per_problem.append((k, p, pp))
     names = sorted(set(df["sweep"].dropna().astype(str))) if "sweep" in df else []
     page_title = ", ".join(names) if names else title
@@ -173,5 +179,5 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
                         for (k, p), (_, pt) in zip(param_plots, param_tables, strict=True)],
                        heatmaps, [(k, p, _shown_index(pp), f"problems-{slug(k)}.csv") for k, p, pp in per_problem])
     index = out / "index.html"
-    index.write_text(text)
+    atomic_write_text(index, text)
     return index
