@@ -1,9 +1,11 @@
-"""Point features: interaction matrix, derived features of the partitioned law, perceptibility."""
+"""Point features: interaction matrix, derived features of the partitioned law, perceptibility, and the
+task features that see rotation (polar coordinates and point-set moments, each with its interaction matrix)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
 
 
 def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -27,20 +29,29 @@ def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return L.reshape(2 * n, 6)
 
 
-def solve_least_squares(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """L^+ b: (L^T L)^-1 L^T b for a tall full-rank L (Cholesky), L^-1 b when square, and the
-    minimum-norm solution for a wide or rank-deficient L."""
-    k, m = L.shape
-    if k > m:
-        _, x, info = _dposv(L.T @ L, L.T @ b)
-        if info == 0:
-            return x
-    elif k == m:
-        try:
-            return np.linalg.solve(L, b)
-        except np.linalg.LinAlgError:
-            pass
-    return np.linalg.lstsq(L, b, rcond=None)[0]
+#: relative cut-off of the singular values in :func:`solve_least_squares` (``np.linalg.lstsq``'s ``rcond``):
+#: far below the 1/cond of any interaction matrix a servo loop meets (2e9 at worst on the retreat of the
+#: classic law), so the solution is the exact pseudo-inverse's; a singular value below ``RCOND * s_max``
+#: counts as zero (the minimum-norm solution).
+RCOND = 1e-13
+
+
+def solve_least_squares(L: np.ndarray, b: np.ndarray, rcond: float = RCOND) -> np.ndarray:
+    """L^+ b by the SVD (``np.linalg.lstsq``): the least-squares solution of minimum norm.
+
+    Not the normal equations, which square the condition number of ``L`` (DESIGN §2b writes
+    L^+ = (L^T L)^-1 L^T; this computes the same matrix applied to ``b``, to rounding of cond(L) eps
+    rather than cond(L)^2 eps).
+    """
+    return np.linalg.lstsq(L, b, rcond=rcond)[0]
+
+
+def least_squares_rank(L: np.ndarray, b: np.ndarray, rcond: float) -> tuple[np.ndarray, int, float]:
+    """(L^+ b, numerical rank, condition number) by the SVD: singular values below ``rcond * s_max`` count
+    as zero, so the solution never amplifies e by more than 1 / (rcond s_max) (a truncated pseudo-inverse)."""
+    x, _, rank, sv = np.linalg.lstsq(L, b, rcond=rcond)
+    cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
+    return x, int(rank), cond
 
 
 def depth_rates(points_c: np.ndarray, twist: np.ndarray) -> np.ndarray:
@@ -157,3 +168,117 @@ class DepthEstimator:
         """Record the camera twist applied until the next measurement (a non-finite twist counts as zero)."""
         tw = np.asarray(twist, dtype=float).copy()
         self._prev_twist = tw if np.all(np.isfinite(tw)) else np.zeros_like(tw)
+
+
+# --- task features that see rotation (polar coordinates, point-set moments) -----------------------
+#: the feature types a task can servo on (``[task] features``)
+TASK_FEATURES: tuple[str, ...] = ("points", "polar", "moments")
+#: smallest radius used in the polar interaction matrix (normalised units): the angle of a point at the
+#: image centre is undefined and its row would be infinite
+RHO_MIN = 1e-6
+
+
+def wrap_to(a: np.ndarray, period: float) -> np.ndarray:
+    """Angles (array) wrapped to (-period/2, period/2]."""
+    half = 0.5 * period
+    w = np.mod(np.asarray(a, dtype=float) + half, period) - half
+    return np.where(w == -half, half, w)
+
+
+def polar_features(xy: np.ndarray) -> np.ndarray:
+    """(rho_0, theta_0, rho_1, ...) (2n,) of n points: rho = |(x, y)|, theta = atan2(y, x)."""
+    rho = np.hypot(xy[:, 0], xy[:, 1])
+    return np.stack([rho, np.arctan2(xy[:, 1], xy[:, 0])], axis=1).ravel()
+
+
+def polar_interaction(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Interaction matrix (2n, 6) of :func:`polar_features` (P. Corke, RVC, the IBVS chapter's polar form).
+
+    From the point rows L_x, L_y: L_rho = (x L_x + y L_y) / rho, L_theta = (x L_y - y L_x) / rho^2
+    (rho floored at :data:`RHO_MIN`). A rotation w_z about the optical axis gives theta' = -w_z and
+    rho' = 0: a turn in place is a straight line in this feature space.
+    """
+    L = interaction_matrix(xy, depth).reshape(-1, 2, 6)
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    rho = np.maximum(np.hypot(x, y), RHO_MIN)
+    out = np.empty_like(L)
+    out[:, 0] = (x * L[:, 0] + y * L[:, 1]) / rho
+    out[:, 1] = (x * L[:, 1] - y * L[:, 0]) / (rho * rho)
+    return out.reshape(-1, 6)
+
+
+def polar_error(s: np.ndarray, s_star: np.ndarray) -> np.ndarray:
+    """s - s* of polar features with the angle errors wrapped on one common branch.
+
+    Each angle error is wrapped to within pi of the errors' circular mean: on a turn by pi every point's
+    error is +-pi up to rounding, and wrapping each alone could give some +pi and some -pi, which cancel
+    in L^+ e; about their mean they all turn the same way.
+    """
+    e = s - s_star
+    d = e[1::2]
+    mean = float(np.arctan2(np.sin(d).sum(), np.cos(d).sum()))
+    e[1::2] = mean + wrap_to(d - mean, 2.0 * np.pi)
+    return e
+
+
+@dataclass(frozen=True)
+class MomentValues:
+    """Centred second moments of a point set and the task's moment features (Tahri-Chaumette 2005).
+
+    ``grad`` (4, 2n): derivatives of (x_n, y_n, a_n, alpha) with respect to (x_0, y_0, x_1, ...).
+    """
+
+    s: np.ndarray  # (x_n, y_n, a_n, alpha)
+    area: float  # a = mu20 + mu02 (the point set's "area" moment)
+    anisotropy: float  # sqrt((mu20 - mu02)^2 + 4 mu11^2) / a: 0 for isotropic sets, where alpha is undefined
+    grad: np.ndarray
+
+
+def point_moments(xy: np.ndarray, depth_star: float, area_star: float | None = None) -> MomentValues:
+    """Moment features of n points: x_n = a_n x_g, y_n = a_n y_g, a_n = Z* sqrt(a*/a),
+    alpha = 1/2 atan2(2 mu11, mu20 - mu02).
+
+    (x_g, y_g) is the centroid, mu_pq = mean((x - x_g)^p (y - y_g)^q) the centred moments, a = mu20 + mu02;
+    ``depth_star`` Z* and ``area_star`` a* are the goal's (a* = a when None: the goal itself), so that a_n
+    is the depth of a target parallel to the image, x_n and y_n its lateral position (O. Tahri and F.
+    Chaumette, T-RO 2005; F. Chaumette, T-RO 2004 for alpha). alpha is defined modulo pi.
+    """
+    n = xy.shape[0]
+    x, y = xy[:, 0], xy[:, 1]
+    xg, yg = float(x.mean()), float(y.mean())
+    dx, dy = x - xg, y - yg
+    mu20, mu02, mu11 = float(dx @ dx) / n, float(dy @ dy) / n, float(dx @ dy) / n
+    a = mu20 + mu02
+    a_ref = a if area_star is None else area_star
+    an = depth_star * np.sqrt(a_ref / a) if a > 0 else np.inf
+    dm = mu20 - mu02
+    r2 = dm * dm + 4.0 * mu11 * mu11
+    alpha = 0.5 * float(np.arctan2(2.0 * mu11, dm))
+    g = np.zeros((4, n, 2))
+    # d mu20 = 2 dx/n (x), d mu02 = 2 dy/n (y), d mu11 = (dy, dx)/n: the centroid's own terms cancel
+    d_a = np.stack([2.0 * dx, 2.0 * dy], axis=1) / n
+    d_an = -0.5 * an / a * d_a if a > 0 else np.zeros((n, 2))
+    g[0] = xg * d_an
+    g[0, :, 0] += an / n
+    g[1] = yg * d_an
+    g[1, :, 1] += an / n
+    g[2] = d_an
+    d_mu11 = np.stack([dy, dx], axis=1) / n
+    d_dm = np.stack([2.0 * dx, -2.0 * dy], axis=1) / n
+    # d alpha = (dm d mu11 - mu11 d dm) / (dm^2 + 4 mu11^2); floored where the set is (nearly) isotropic
+    g[3] = (dm * d_mu11 - mu11 * d_dm) / max(r2, (1e-9 * a) ** 2, 1e-300)
+    return MomentValues(s=np.array([an * xg, an * yg, an, alpha]), area=a,
+                        anisotropy=float(np.sqrt(r2) / a) if a > 0 else 0.0, grad=g.reshape(4, 2 * n))
+
+
+def moments_interaction(xy: np.ndarray, depth: np.ndarray, depth_star: float, area_star: float) -> np.ndarray:
+    """Interaction matrix (4, 6) of :func:`point_moments`: the chain rule through the points' rows,
+    L_s = (ds/d(x, y)) L_points, exact for moments of a point set whatever the target's shape."""
+    return point_moments(xy, depth_star, area_star).grad @ interaction_matrix(xy, depth)
+
+
+def moments_error(s: np.ndarray, s_star: np.ndarray) -> np.ndarray:
+    """s - s* of moment features, the orientation's error wrapped to (-pi/2, pi/2] (alpha is modulo pi)."""
+    e = s - s_star
+    e[3] = float(wrap_to(e[3], np.pi))
+    return e

@@ -31,6 +31,7 @@ from .schema import (
     Pose,
     ProblemFile,
     SimSettings,
+    TaskSettings,
     UrdfRobot,
     check_value,
     choices,
@@ -64,6 +65,9 @@ MAX_TRAJECTORY_BYTES = 2 * 1024**3
 # estimate gives 2.6 kB per step for 4 points on the free camera, where tracemalloc measured a peak of
 # 2.3 kB per step (visp/trans-x-pure, 1000 steps).
 STEP_OVERHEAD_BYTES = 1500
+#: smallest anisotropy sqrt((mu20 - mu02)^2 + 4 mu11^2) / (mu20 + mu02) of the goal image for a 'moments'
+#: task: below it the orientation alpha (from the second moments) turns by degrees per pixel of noise
+MIN_ANISOTROPY = 0.05
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,7 @@ class Problem:
     actuator_limits: ActuatorLimits
     plant: PlantSettings = field(default_factory=PlantSettings)
     perception: PerceptionSettings = field(default_factory=PerceptionSettings)
+    task: TaskSettings = field(default_factory=TaskSettings)
     _controller_robot: Robot | None = field(default=None, repr=False)
 
     def _repr_html_(self) -> str:
@@ -366,6 +371,33 @@ def _check_feasible(f: ProblemFile, camera: PinholeCamera, robot: Robot, n_point
                                               f"increase sim.dt)")
 
 
+def _check_task(f: ProblemFile, xy_goal: np.ndarray, file: str) -> None:
+    """The task's features must be defined at the goal; the view-angle bound must leave the target visible."""
+    bound = f.limits.view_angle_max_deg
+    if math.isfinite(bound) and bound >= 90.0:
+        raise ProblemError(file, "limits.view_angle_max_deg", f"expected an angle below 90 deg (a planar target "
+                                                              f"seen at 90 deg or more is not visible) or inf, "
+                                                              f"got {bound:g}")
+    kind = f.task.features
+    if kind == "polar":
+        rho = np.hypot(xy_goal[:, 0], xy_goal[:, 1])
+        i = int(np.argmin(rho))
+        if rho[i] * max(f.camera.fx, f.camera.fy) < 1.0:
+            raise ProblemError(file, "task.features", f"'polar': target point {i} lies within 1 px of the principal "
+                                                      f"point at the goal, where its angle theta is undefined; "
+                                                      f"expected 'points' or 'moments' for this goal")
+    elif kind == "moments":
+        from .features import point_moments
+
+        mv = point_moments(xy_goal, 1.0)
+        if mv.anisotropy < MIN_ANISOTROPY:
+            raise ProblemError(file, "task.features", f"'moments': the target's centred second moments are "
+                                                      f"isotropic at the goal (anisotropy {mv.anisotropy:.2g} < "
+                                                      f"{MIN_ANISOTROPY:g}, e.g. a square), so its orientation "
+                                                      f"alpha is undefined; expected 'points' or 'polar' for "
+                                                      f"this target")
+
+
 def problem_from_dict(data: dict, path: Path | None = None, name: str | None = None) -> Problem:
     """Validate a problem's contents (as parsed from TOML) and resolve it."""
     file = str(path) if path else "<problem>"
@@ -424,6 +456,7 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
                    else camera.to_pixels(camera.project(goal_pose, points).xy))
 
     _check_feasible(f, camera, robot, len(points), file)
+    _check_task(f, camera.to_normalised(goal_pixels), file)
     if robot.is_free:
         robot = FreeCamera(f.limits.v_max, f.limits.w_max)
     actuator_limits = _actuator_limits(robot, f.robot, file)
@@ -435,7 +468,7 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
         description=f.description, tags=list(f.tags), path=path, data=data,
         camera=camera, robot=robot, target_points=points, q0=q0, goal_pose=goal_pose, goal_q=goal_q,
         goal_pixels=goal_pixels, goal_depth=goal_depth, limits=f.limits, sim=f.sim,
-        actuator_limits=actuator_limits, plant=f.plant, perception=perception)
+        actuator_limits=actuator_limits, plant=f.plant, perception=perception, task=f.task)
 
 
 def _actuator_limits(robot: Robot, r: FreeRobot | ErdRobot | UrdfRobot, file: str) -> ActuatorLimits:

@@ -193,6 +193,9 @@ class Limits:
     w_max: Annotated[FI, Field(gt=0)] = _doc(
         "free camera angular speed bound, rad/s (free camera only)", math.inf,
         expect="a positive number (inf: unbounded)")
+    view_angle_max_deg: Annotated[FI, Field(gt=0)] = _doc(
+        "largest angle between the target plane's normal and the line of sight to the target's centroid, deg",
+        math.inf, expect="a number of degrees in (0, 90) (inf: unbounded)")
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
@@ -230,6 +233,15 @@ class PlantSettings:
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
+class TaskSettings:
+    """What the controllers servo on (DESIGN §3d [task])."""
+
+    features: Literal["points", "polar", "moments"] = _doc(
+        "points (image coordinates) | polar (rho, theta of each point) | moments (centroid, area, orientation "
+        "of the point set)", "points")
+
+
+@dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class PerceptionSettings:
     """How features are measured (DESIGN §3c [perception]); ``distortion`` is the true lens."""
 
@@ -262,11 +274,12 @@ class ProblemFile:
     sim: SimSettings = _doc("the closed loop", factory=SimSettings)
     plant: PlantSettings = _doc("the simulated robot", factory=PlantSettings)
     perception: PerceptionSettings = _doc("how features are measured", factory=PerceptionSettings)
+    task: TaskSettings = _doc("the features every controller servoes on", factory=TaskSettings)
 
 
 SECTIONS: dict[str, type] = {"camera": CameraSection, "target": TargetSection, "start": StartSection,
                              "goal": GoalSection, "limits": Limits, "sim": SimSettings, "plant": PlantSettings,
-                             "perception": PerceptionSettings}
+                             "perception": PerceptionSettings, "task": TaskSettings}
 TOP_KEYS = ("name", "description", "tags")
 
 
@@ -315,7 +328,8 @@ def _literal_values(ann: Any) -> tuple[str, ...]:
 def schema_table() -> dict[str, dict[str, str]]:
     """Every key by section ("" for the top level): its expectation in words."""
     out = {}
-    for section in ("", "camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception"):
+    for section in ("", "camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception",
+                    "task"):
         classes = [ProblemFile] if not section else (
             list(ROBOT_CLASSES.values()) if section == "robot" else [SECTIONS[section]])
         meta = {f.name: f.metadata for cls in classes for f in dataclasses.fields(cls)}

@@ -17,7 +17,15 @@ import pinocchio as pin
 
 from .camera import PinholeCamera
 from .errors import InsufficientFeatures
-from .features import DepthEstimator, interaction_matrix
+from .features import (
+    DepthEstimator,
+    interaction_matrix,
+    moments_error,
+    point_moments,
+    polar_error,
+    polar_features,
+    polar_interaction,
+)
 from .problem import Limits, Problem
 from .robots import Robot
 
@@ -45,11 +53,76 @@ class ServoState:
     e: np.ndarray  # (2m,) xy - xy*, normalised
     t: float  # time since reset, s
     index: np.ndarray  # (m,) target-point indices of the usable features, increasing
+    # The task's features ([task] features; the points' own when None): s, s*, e = s - s* (angles wrapped)
+    # and their interaction matrix. ``L`` and ``e`` above stay the points' (the image constraints' rows).
+    task_s: np.ndarray | None = None
+    task_s_star: np.ndarray | None = None
+    task_e: np.ndarray | None = None
+    task_L: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.task_L is None:  # a points task: the same arrays, no copies
+            self.task_L, self.task_e = self.L, self.e
+            self.task_s = self.xy.reshape(-1)
+            self.task_s_star = self.task_s - self.e
 
     @cached_property
     def LJ(self) -> np.ndarray:  # noqa: N802 (the matrix's usual name)
         """``L @ J`` (2m, nv): feature velocities per unit of the velocity command, computed once."""
         return self.L @ self.J
+
+    @cached_property
+    def task_LJ(self) -> np.ndarray:  # noqa: N802
+        """``task_L @ J``: the task features' velocities per unit of the velocity command (``LJ`` for points)."""
+        assert self.task_L is not None
+        return self.LJ if self.task_L is self.L else self.task_L @ self.J
+
+
+class Task:
+    """The features a controller servoes on (``[task] features``): per frame s, s*, e and L.
+
+    ``points``: the image coordinates (DESIGN §2); ``polar``: (rho, theta) of each point; ``moments``:
+    (x_n, y_n, a_n, alpha) of the point set (:func:`~vservo.features.point_moments`). On a frame with
+    missing features the goal is that of the same subset of points (its centroid, its area, its angles).
+    """
+
+    def __init__(self, kind: str, xy_star: np.ndarray, depth_star: np.ndarray) -> None:
+        self.kind = kind
+        self.xy_star = np.asarray(xy_star, dtype=float)
+        self.depth_star = np.asarray(depth_star, dtype=float)
+        self.z_star = float(np.mean(self.depth_star))
+        self._goal: dict[bytes, tuple[np.ndarray, np.ndarray, float]] = {}
+
+    def goal(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """(s*, L* at the goal, the goal's area moment a*) of the target points ``index``."""
+        key = np.asarray(index, dtype=np.intp).tobytes()
+        hit = self._goal.get(key)
+        if hit is None:
+            xy, z = self.xy_star[index], self.depth_star[index]
+            area = 0.0
+            if self.kind == "polar":
+                s, L = polar_features(xy), polar_interaction(xy, z)
+            elif self.kind == "moments":
+                mv = point_moments(xy, self.z_star)
+                area = mv.area
+                s, L = mv.s, mv.grad @ interaction_matrix(xy, z)
+            else:
+                s, L = xy.ravel(), interaction_matrix(xy, z)
+            hit = self._goal[key] = (s, L, area)
+        return hit
+
+    def evaluate(self, xy: np.ndarray, depth: np.ndarray, index: np.ndarray, L_points: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(s, s*, e, L) of the task on the usable features ``xy`` (m, 2) with depths (m,) of points ``index``."""
+        s_star, _, area_star = self.goal(index)
+        if self.kind == "polar":
+            s = polar_features(xy)
+            return s, s_star, polar_error(s, s_star), polar_interaction(xy, depth)
+        if self.kind == "moments":
+            mv = point_moments(xy, self.z_star, area_star)
+            return mv.s, s_star, moments_error(mv.s, s_star), mv.grad @ L_points
+        s = xy.ravel()
+        return s, s_star, s - s_star, L_points
 
 
 def _array(value: object, shape: tuple[int, ...], what: str, text: str) -> np.ndarray:
@@ -82,6 +155,7 @@ class ServoContext:
         self.depth_star = problem.goal_depth.copy()
         self.L_star = interaction_matrix(self.xy_star, self.depth_star)
         self.n = problem.n_points
+        self.task = Task(problem.task.features, self.xy_star, self.depth_star)
         self.estimator = DepthEstimator(self.depth_star) if self.depth_policy == "estimated" else None
         self.reset()
 
@@ -96,6 +170,10 @@ class ServoContext:
         if index is None or index.size == self.n:
             return self.L_star
         return self.L_star.reshape(self.n, 2, 6)[index].reshape(-1, 6)
+
+    def task_desired_interaction(self, index: np.ndarray | None = None) -> np.ndarray:
+        """The task's interaction matrix at the goal over the target points ``index`` (all when None)."""
+        return self.task.goal(np.arange(self.n) if index is None else index)[1]
 
     def goal_xy(self, index: np.ndarray | None = None) -> np.ndarray:
         """Normalised goal features (m, 2) of the target points ``index`` (all when None)."""
@@ -156,7 +234,11 @@ class ServoContext:
             last[index] = depth
             self.last_depth = last
         L = interaction_matrix(xy_m, depth)
-        return ServoState(pixels=px_m, xy=xy_m, depth=depth, q=q, oMc=oMc, J=J, L=L, e=e, t=t, index=index)
+        if self.task.kind == "points":
+            return ServoState(pixels=px_m, xy=xy_m, depth=depth, q=q, oMc=oMc, J=J, L=L, e=e, t=t, index=index)
+        s, s_star, e_task, L_task = self.task.evaluate(xy_m, depth, index, L)
+        return ServoState(pixels=px_m, xy=xy_m, depth=depth, q=q, oMc=oMc, J=J, L=L, e=e, t=t, index=index,
+                          task_s=s, task_s_star=s_star, task_e=e_task, task_L=L_task)
 
     def commanded(self, twist: np.ndarray) -> None:
         """The camera twist applied until the next measurement (feeds the depth estimator)."""

@@ -8,7 +8,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..errors import InsufficientFeatures, ParameterError
+from ..errors import InsufficientFeatures, ParameterError, ProblemError
+from ..features import TASK_FEATURES
 from ..plant import rate_scale, velocity_scale
 from ..problem import Problem
 from ..state import ServoContext, ServoState
@@ -66,6 +67,10 @@ class Controller(ABC):
     name: ClassVar[str]
     summary: ClassVar[str] = ""
     PARAMS: ClassVar[dict[str, Param]] = {}
+    #: the ``[task] features`` this controller servoes on (a problem with another task is refused)
+    TASKS: ClassVar[tuple[str, ...]] = ("points",)
+    #: why the other tasks are not supported (appended to the refusal)
+    TASKS_WHY: ClassVar[str] = "not supported by this controller"
 
     def __init__(self, **params: Any) -> None:
         spec = self.param_spec()
@@ -95,7 +100,17 @@ class Controller(ABC):
         return self._ctx
 
     def reset(self, problem: Problem) -> None:
-        """Set up for a problem (robot, camera, goal, limits); clears any internal state."""
+        """Set up for a problem (robot, camera, goal, limits); clears any internal state.
+
+        A problem whose ``[task] features`` this controller cannot servo on raises ProblemError.
+        """
+        kind = problem.task.features
+        if kind not in self.TASKS:
+            others = [t for t in TASK_FEATURES if t not in self.TASKS]
+            raise ProblemError(problem.source, "task.features",
+                               f"controller '{self.name}' servoes on {' or '.join(map(repr, self.TASKS))} "
+                               f"features only, got {kind!r} ({', '.join(others)}: {self.TASKS_WHY}; "
+                               f"expected one of: {', '.join(self.TASKS)})")
         self.problem = problem
         self._ctx = ServoContext(problem)
         self.robot = self._ctx.robot
@@ -180,9 +195,20 @@ class TwistController(Controller):
     def param_spec(cls) -> dict[str, Param]:
         return {**cls.PARAMS, **TwistController.PARAMS, **COMMON_PARAMS}
 
+    #: set by ``twist`` when the law has no command this step (e.g. a singular interaction matrix): the
+    #: robot is stopped and the step counts as failed, with this message and data
+    _stop: tuple[str, dict[str, Any]] | None = None
+    #: set by ``twist``: data for this step's ``StepInfo.extra`` (e.g. a singular L that still made progress)
+    _note: dict[str, Any] | None = None
+
     def compute(self, state: ServoState) -> np.ndarray:
+        self._stop = self._note = None
         twist = self.twist(state)
-        self.last_info = StepInfo(extra={"twist": twist})
+        if self._stop is not None:
+            message, extra = self._stop
+            self.last_info = StepInfo(failed=True, message=message, extra=extra)
+            return np.zeros(self.robot.nv)
+        self.last_info = StepInfo(extra={"twist": twist, **(self._note or {})})
         if self.robot.is_free:
             u = twist
         else:

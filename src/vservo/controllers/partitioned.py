@@ -15,6 +15,8 @@ Two details of the implementation matter on small targets (features near the ima
   below 0.5/s; ``mu`` vanishes when no rotation about the optical axis is commanded (translations,
   and at the goal), where the law is the seed's exact one. The price: while w_z is large the orbit
   direction is slow, so displacements that need both (ViSP's ROT_X and COMPLEX) converge slowly.
+* The xy part servoes on the problem's task: ``points`` (the seed's law) or ``polar`` (rho, theta of each
+  point, whose L_z columns absorb the z-part's rotation); ``moments`` is refused (``TASKS_WHY``).
 * The longest segment of a square is either diagonal; the pair is kept until another becomes clearly
   longer (``hysteresis``), and the angle error is followed continuously so that a rotation by pi
   does not flip the sign of w_z from one step to the next.
@@ -41,6 +43,10 @@ class Partitioned(TwistController):
     """w_z = gain_wz (theta - theta*), v_z = gain_z ln(sigma*/sigma), xi_xy = -L_xy^+ (gain e + L_z xi_z)."""
 
     name = "partitioned"
+    TASKS: ClassVar[tuple[str, ...]] = ("points", "polar")
+    TASKS_WHY: ClassVar[str] = ("the partitioned law's z-part already servoes the area and the orientation, and "
+                                "its xy part needs features that fix v_x, v_y, w_x, w_y, which the 4 moment "
+                                "features do not")
     summary = "partitioned (Corke-Hutchinson): z-axis from segment angle and polygon size"
     PARAMS: ClassVar[dict[str, Param]] = {
         "gain": Param(1.0, "lambda of the xy part, 1/s", minimum=0.0),
@@ -105,8 +111,9 @@ class Partitioned(TwistController):
     def twist(self, state: ServoState) -> np.ndarray:
         v_z, w_z, _ = self.z_twist(state)
         xi_z = np.array([v_z, w_z])
-        L = state.L
-        rhs = self.params["gain"] * state.e + L[:, _Z] @ xi_z
+        L, e = state.task_L, state.task_e  # the task's features ('points' or 'polar') for the xy part
+        assert L is not None and e is not None
+        rhs = self.params["gain"] * e + L[:, _Z] @ xi_z
         twist = np.empty(6)
         twist[_XY] = self.xy_twist(L, rhs, w_z)
         twist[_Z] = xi_z

@@ -7,6 +7,7 @@ from typing import ClassVar
 import numpy as np
 import pinocchio as pin
 
+from ..features import TASK_FEATURES
 from ..pose import estimate_pose
 from ..state import ServoState
 from . import register
@@ -18,6 +19,8 @@ class PBVS(TwistController):
     """e = (t, theta u) of c*Mc (estimated); v = -gain R^T t, w = -gain theta u: a straight camera path."""
 
     name = "pbvs"
+    #: its error is the estimated pose, whatever features the task names: every task is accepted
+    TASKS: ClassVar[tuple[str, ...]] = TASK_FEATURES
     summary = "PBVS on the PnP pose estimate (straight-line camera path)"
     PARAMS: ClassVar[dict[str, Param]] = {
         "gain": Param(1.0, "lambda, 1/s", minimum=0.0),

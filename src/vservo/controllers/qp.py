@@ -2,7 +2,7 @@
 
 Each step solves, over u (q̇ for an arm, the camera twist for the free camera)::
 
-    minimise  ½‖L J u + gain·e‖² + ½·damping·‖u‖²
+    minimise  ½‖L J u + gain·e‖² + ½·damping·‖u‖²     (L, e: the task's features, [task] features)
     s.t.      G u <= h          (the rows of every constraint object, vservo.constraints)
               lb <= u <= ub     (the box constraints: joint position, velocity and acceleration, camera twist)
 
@@ -50,9 +50,9 @@ from ..constraints import (
     JointAccelerationLimit,
     VisibilityLimit,
     constraints_for,
-    image_jacobian,
 )
 from ..errors import SolverError
+from ..features import TASK_FEATURES
 from ..qpsolve import BIG, QPSolution, UnknownBackend, available_backends, make_backend, with_slack
 from ..qpsolve import QP as QPProblem
 from ..state import ServoState
@@ -74,6 +74,7 @@ class QP(Controller):
     """Constrained IBVS as a QP per step (module docstring)."""
 
     name = "qp"
+    TASKS: ClassVar[tuple[str, ...]] = TASK_FEATURES
     summary = "QP: min |L J u + gain e|^2 + damping |u|^2 s.t. joint, velocity, visibility and retreat bounds"
     PARAMS: ClassVar[dict[str, Param]] = {
         "gain": Param(1.0, "lambda, 1/s: the task asks for e' = -gain e", minimum=0.0),
@@ -212,10 +213,10 @@ class QP(Controller):
 
     def compute(self, state: ServoState) -> np.ndarray:
         p = self.params
-        A = image_jacobian(state)
+        A = state.task_LJ  # the cost is the task's ([task] features); the image rows stay on the points
         P = A.T @ A
         P += p["damping"] * self.eye
-        q = p["gain"] * (A.T @ state.e)
+        q = p["gain"] * (A.T @ state.task_e)
         relaxed_solve = False
         lb, ub = self._build(state)
         hard = QPProblem(P, q, self.G, self._no_rows, self.h, lb, ub)
