@@ -10,6 +10,7 @@ import numpy as np
 
 from .features import interaction_matrix, perceptibility
 from .safety import json_safe
+from .sensing import TargetPlane
 
 if TYPE_CHECKING:  # annotations only: trajectory imports this module, never the other way round
     from .trajectory import Trajectory
@@ -51,6 +52,7 @@ class Metrics:
     saturated_fraction: float
     detection_error_px: dict[str, float]
     frames_missing: int
+    max_view_angle_deg: float = 0.0  # largest view angle of the true camera over the run (vservo.sensing)
     final_error_reason: str | None = None  # why final_error_px is None
 
     def to_dict(self) -> dict[str, Any]:
@@ -160,6 +162,8 @@ def compute_metrics(traj: Trajectory) -> Metrics:
     for k in range(len(xy)):
         if np.all(np.isfinite(xy[k])) and np.all(traj.depth[k] > 0):
             rho.append(perceptibility(interaction_matrix(xy[k], traj.depth[k])))
+    angles = TargetPlane.from_problem(p).view_angle_deg(pos) if len(pos) else np.zeros(0)
+    max_view = float(np.nanmax(angles)) if np.any(np.isfinite(angles)) else 0.0
     return Metrics(
         problem=p.name, controller=traj.controller, params=dict(traj.params), status=traj.status,
         converged=bool(converged),
@@ -172,5 +176,5 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
         camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
-        **plant_metrics(traj), **perception_metrics(traj),
+        **plant_metrics(traj), **perception_metrics(traj), max_view_angle_deg=max_view,
     )

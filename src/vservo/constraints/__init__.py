@@ -2,7 +2,7 @@
 
 :class:`BoxConstraint` (bounds on the velocity command: joint position, velocity, acceleration, the
 free camera's twist; hard) and :class:`RowConstraint` (general linear rows: visibility and camera
-retreat; soft). Each gives QP rows and CasADi expressions of the same meaning (``base`` module
+retreat, view angle; soft). Each gives QP rows and CasADi expressions of the same meaning (``base`` module
 docstring for the two views). :func:`constraints_for` gives the applicable set for a problem.
 """
 
@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 from .base import BoxConstraint, Constraint, RowConstraint, image_jacobian
 from .image import RetreatLimit, VisibilityLimit
 from .joints import CameraTwistLimit, JointAccelerationLimit, JointPositionLimit, JointVelocityLimit
+from .view import ViewAngleLimit
 
 if TYPE_CHECKING:
     from ..problem import Problem
@@ -29,6 +30,7 @@ __all__ = [
     "JointVelocityLimit",
     "RetreatLimit",
     "RowConstraint",
+    "ViewAngleLimit",
     "VisibilityLimit",
     "constraints_for",
     "image_jacobian",
@@ -37,7 +39,7 @@ __all__ = [
 #: every constraint by name, in the order ``constraints_for`` returns them (hard before soft)
 CONSTRAINT_TYPES: dict[str, type[Constraint]] = {
     c.name: c for c in (JointPositionLimit, JointVelocityLimit, JointAccelerationLimit, CameraTwistLimit,
-                        VisibilityLimit, RetreatLimit)
+                        VisibilityLimit, RetreatLimit, ViewAngleLimit)
 }
 #: what ``constraints_for(problem)`` builds without names (the acceleration limit is asked for by name)
 DEFAULT_CONSTRAINTS: tuple[str, ...] = tuple(n for n, c in CONSTRAINT_TYPES.items() if c.default)

@@ -131,7 +131,7 @@ class QP(Controller):
         opts = {"joint_position": {"gain": p["joint_gain"], "brake": brake},
                 "visibility": {"activation_px": p["visibility_activation_px"] or math.inf,
                                "gain": damper},
-                "retreat": {"gain": damper}}
+                "retreat": {"gain": damper}, "view_angle": {"gain": damper}}
         cons = constraints_for(self.problem, names, options=opts)
         self.constraints: list[Constraint] = cons
         self.boxes: list[BoxConstraint] = [c for c in cons if isinstance(c, BoxConstraint)]

@@ -37,7 +37,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "peak_velocity_ratio": "REAL", "peak_acceleration_ratio": "REAL", "peak_speed_m_s": "REAL",
     "peak_angular_speed_rad_s": "REAL", "saturated_fraction": "REAL", "detection_error_px_median": "REAL",
     "detection_error_px_p99": "REAL", "detection_error_px_max": "REAL", "frames_missing": "INTEGER",
-    "final_error_reason": "TEXT",
+    "final_error_reason": "TEXT", "max_view_angle_deg": "REAL",
 }
 # Metrics keys whose value is {"median", "p99", "max"}.
 STAT_METRICS = ("step_time_us", "detection_error_px")
