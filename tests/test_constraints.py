@@ -321,7 +321,7 @@ def test_braking_keeps_the_joint_inside_under_the_acceleration_limit(panda):
 
 
 def test_registry_kinds_and_defaults():
-    assert all(issubclass(c, BoxConstraint) == (c.name not in ("visibility", "retreat"))
+    assert all(issubclass(c, BoxConstraint) == (c.name not in ("visibility", "retreat", "view_angle"))
                for c in CONSTRAINT_TYPES.values())
     assert "joint_acceleration" in CONSTRAINT_TYPES and "joint_acceleration" not in DEFAULT_CONSTRAINTS
     from vservo.controllers.qp import CONSTRAINT_CHOICES
