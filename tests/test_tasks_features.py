@@ -146,3 +146,8 @@ def test_least_squares_matches_an_svd_pseudo_inverse_on_an_ill_conditioned_matri
     # a singular value below rcond x the largest counts as zero (the minimum-norm solution)
     _, rank, _ = least_squares_rank(L, b, 1e-8)
     assert rank == 5
+    x5 = np.linalg.pinv(L, rcond=1e-8) @ b
+    np.testing.assert_allclose(least_squares_rank(L, b, 1e-8)[0], x5, rtol=0, atol=1e-6 * np.linalg.norm(x5))
+    # a wide L (the 4 moment features): the minimum-norm solution
+    W = rng.normal(size=(4, 6))
+    np.testing.assert_allclose(solve_least_squares(W, b[:4]), np.linalg.pinv(W) @ b[:4], rtol=0, atol=1e-12)

@@ -3,9 +3,11 @@ task features that see rotation (polar coordinates and point-set moments, each w
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.lapack import dgelss as _dgelss
 
 
 def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -29,29 +31,46 @@ def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return L.reshape(2 * n, 6)
 
 
-#: relative cut-off of the singular values in :func:`solve_least_squares` (``np.linalg.lstsq``'s ``rcond``):
+#: relative cut-off of the singular values in :func:`solve_least_squares` (``rcond`` as in ``np.linalg.lstsq``):
 #: far below the 1/cond of any interaction matrix a servo loop meets (2e9 at worst on the retreat of the
 #: classic law), so the solution is the exact pseudo-inverse's; a singular value below ``RCOND * s_max``
 #: counts as zero (the minimum-norm solution).
 RCOND = 1e-13
 
 
+def _least_squares(L: np.ndarray, b: np.ndarray, rcond: float) -> tuple[np.ndarray, int, np.ndarray]:
+    """(x, numerical rank, singular values) of the minimum-norm min |L x - b| by the SVD (LAPACK dgelss).
+
+    Called directly, without ``np.linalg.lstsq``'s wrapper (about 10x the solve itself on 8 x 6), it costs
+    about 1.6x the normal equations' Cholesky (15 against 10 us CPU here).
+    """
+    k, m = L.shape
+    total = float(L.sum()) + float(b.sum())
+    if not math.isfinite(total):  # LAPACK would print its own complaint and fail
+        raise np.linalg.LinAlgError(f"least squares: non-finite entries in L ({k} x {m}) or b")
+    rhs = b if k >= m else np.concatenate([b, np.zeros(m - k)])
+    _, x, sv, rank, _, info = _dgelss(L, rhs, cond=rcond)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"least squares: the SVD did not converge (LAPACK dgelss info {info})")
+    return np.asarray(x, dtype=float).reshape(-1)[:m], int(rank), sv
+
+
 def solve_least_squares(L: np.ndarray, b: np.ndarray, rcond: float = RCOND) -> np.ndarray:
-    """L^+ b by the SVD (``np.linalg.lstsq``): the least-squares solution of minimum norm.
+    """L^+ b, the least-squares solution of minimum norm, by the SVD (LAPACK dgelss).
 
     Not the normal equations, which square the condition number of ``L`` (DESIGN §2b writes
     L^+ = (L^T L)^-1 L^T; this computes the same matrix applied to ``b``, to rounding of cond(L) eps
-    rather than cond(L)^2 eps).
+    rather than cond(L)^2 eps). Singular values below ``rcond`` times the largest count as zero.
     """
-    return np.linalg.lstsq(L, b, rcond=rcond)[0]
+    return _least_squares(L, b, rcond)[0]
 
 
 def least_squares_rank(L: np.ndarray, b: np.ndarray, rcond: float) -> tuple[np.ndarray, int, float]:
     """(L^+ b, numerical rank, condition number) by the SVD: singular values below ``rcond * s_max`` count
-    as zero, so the solution never amplifies e by more than 1 / (rcond s_max) (a truncated pseudo-inverse)."""
-    x, _, rank, sv = np.linalg.lstsq(L, b, rcond=rcond)
-    cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
-    return x, int(rank), cond
+    as zero, so the solution never amplifies b by more than 1 / (rcond s_max) (a truncated pseudo-inverse)."""
+    x, rank, sv = _least_squares(L, b, rcond)
+    cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else math.inf
+    return x, rank, cond
 
 
 def depth_rates(points_c: np.ndarray, twist: np.ndarray) -> np.ndarray:

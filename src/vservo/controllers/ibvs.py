@@ -1,7 +1,8 @@
 """Classic image-based law xi = -lambda L^+ e (seed §11.5), with ViSP's choices of L and inverse.
 
 L and e are the problem's task ([task] features: points, polar or moments). The ``pinv`` inverse is the
-SVD's (``np.linalg.lstsq``), never the normal equations, which square cond(L). A singular value below
+minimum-norm least-squares solution by the SVD (``features.solve_least_squares``, LAPACK dgelss), never
+the normal equations, which square cond(L). A singular value below
 ``singular_tol`` times the largest counts as zero; a step with a singular L reports it in
 ``last_info.extra`` (``singular``, ``rank``, ``condition_number``) and, when no command reduces the
 error (e outside the range of L: the mean L at a turn by pi), stops the robot as a failed step.
