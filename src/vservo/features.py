@@ -32,8 +32,8 @@ def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
 
 #: relative cut-off of the singular values in :func:`solve_least_squares` (``rcond`` as in ``np.linalg.lstsq``):
-#: far below the 1/cond of any interaction matrix a servo loop meets (2e9 at worst on the retreat of the
-#: classic law), so the solution is the exact pseudo-inverse's; a singular value below ``RCOND * s_max``
+#: far below the 1/cond of the interaction matrices a servo loop meets (4e8 on seed/rotz-180's retreat
+#: under the classic law, before it diverges), so the solution is the exact pseudo-inverse's; a singular value below ``RCOND * s_max``
 #: counts as zero (the minimum-norm solution).
 RCOND = 1e-13
 
@@ -41,8 +41,8 @@ RCOND = 1e-13
 def _least_squares(L: np.ndarray, b: np.ndarray, rcond: float) -> tuple[np.ndarray, int, np.ndarray]:
     """(x, numerical rank, singular values) of the minimum-norm min |L x - b| by the SVD (LAPACK dgelss).
 
-    Called directly, without ``np.linalg.lstsq``'s wrapper (about 10x the solve itself on 8 x 6), it costs
-    about 1.6x the normal equations' Cholesky (15 against 10 us CPU here).
+    On 8 x 6, measured here in CPU time: 30 us with this function's checks (the LAPACK call 16 us), against
+    47 us for ``np.linalg.lstsq`` and 10 us for the normal equations' Cholesky it replaces.
     """
     k, m = L.shape
     total = float(L.sum()) + float(b.sum())
