@@ -112,3 +112,15 @@ def test_run_json_reports_max_view_angle(tmp_path: Path) -> None:
     goal = float(TargetPlane.from_problem(problem).view_angle_deg(problem.goal_pose.translation))
     assert goal == pytest.approx(45.5, abs=0.1)
     assert record["max_view_angle_deg"] == pytest.approx(goal, abs=0.5)  # it ends at the goal's, its largest
+
+
+def test_max_view_angle_reaches_the_store_and_the_runs_table() -> None:
+    from vservo.report.tables import runs_table
+    from vservo.sweep.store import metrics_row
+
+    metrics = simulate(load_problem(ROOT / "problems/visp/complex.toml"), make_controller("qp")).metrics.to_dict()
+    row = metrics_row(metrics)
+    assert row["max_view_angle_deg"] == pytest.approx(metrics["max_view_angle_deg"])
+    table = runs_table([{**metrics, **row}])
+    cell = dict(zip(table.columns, table.rows[0], strict=True))["max view angle (deg)"]
+    assert cell == f"{metrics['max_view_angle_deg']:.1f}"
