@@ -182,7 +182,8 @@ def test_rotation_about_the_optical_axis(angle):
     """mpc converges within every bound. Its gain means what qp's does (DESIGN §4b: the error decays at
     gain while no bound is active), and on these turns both ride the retreat bound: the same time to
     converge within 10% (like for like)."""
-    p = rotz_problem(angle, t_max=10.0)
+    # the camera must stay in front of the planar target, which neither sees from behind (3.1: the orbit passes 90 deg)
+    p = rotz_problem(angle, t_max=10.0).with_overrides({"limits.view_angle_max_deg": 85.0})
     tr = simulate(p, make_controller("mpc", rti=True))
     m = tr.metrics
     assert m.converged, (m.status, tr.message)

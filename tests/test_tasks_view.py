@@ -103,6 +103,12 @@ def test_qp_keeps_the_view_angle_bound() -> None:
     assert bounded.max_view_angle_deg <= 10.0 + 0.05  # the linearised row over one step: 0.05 deg
 
 
+def test_mpc_keeps_the_view_angle_bound() -> None:  # the constraint's CasADi expression in the MPC's stages
+    m = simulate(load_problem(MC, {"limits.view_angle_max_deg": 10.0}), make_controller("mpc")).metrics
+    assert m.status == "converged" and m.converged
+    assert m.max_view_angle_deg <= 10.0 + 0.05
+
+
 def test_run_json_reports_max_view_angle(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-m", "vservo.cli", "run", str(ROOT / "problems/visp/complex.toml"),
                           "-c", "ibvs", "--json"], capture_output=True, text=True, timeout=300)

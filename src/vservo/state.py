@@ -40,7 +40,10 @@ class ServoState:
     Every per-feature array covers the m usable features only: ``index`` (m,) are their target-point
     indices (rows of ``problem.target_points`` and of the goal), ``pixels`` and ``xy`` (normalised) the
     measurements, ``depth`` the depths used in ``L`` (per the problem's depth policy), ``L`` (2m, 6) and
-    ``e`` (2m,) over them. ``J`` is the camera Jacobian (6, nv) at ``q``.
+    ``e`` (2m,) over them. ``J`` is the camera Jacobian (6, nv) at ``q``. ``task_s``, ``task_s_star``,
+    ``task_e`` and ``task_L`` are the same for the problem's task (``[task] features``, :class:`Task`):
+    the points' own arrays for ``points``, (rho, theta) per point for ``polar``, the 4 moment features
+    for ``moments``; the controllers' laws and costs use these, the image constraints ``L`` and ``e``.
     """
 
     pixels: np.ndarray  # (m, 2)
