@@ -154,7 +154,8 @@ def run(problem, name="qp", **params):
 @pytest.mark.slow
 @pytest.mark.parametrize("angle", ["1p0", "2p0", "2p5", "3p0"])
 def test_rotation_about_the_optical_axis_within_the_retreat_bound(angle, rotz):
-    problem = rotz[angle]
+    # in front of the planar target, which is not seen from behind (3p0: qp's orbit passes 90 deg)
+    problem = rotz[angle].with_overrides({"limits.view_angle_max_deg": 85.0})
     _, qp = run(problem)
     _, classic = run(problem, "ibvs")
     assert qp.status == "converged" and qp.converged
