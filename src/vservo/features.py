@@ -33,8 +33,8 @@ def interaction_matrix(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
 #: relative cut-off of the singular values in :func:`solve_least_squares` (``rcond`` as in ``np.linalg.lstsq``):
 #: far below the 1/cond of the interaction matrices a servo loop meets (4e8 on seed/rotz-180's retreat
-#: under the classic law, before it diverges), so the solution is the exact pseudo-inverse's; a singular value below ``RCOND * s_max``
-#: counts as zero (the minimum-norm solution).
+#: under the classic law, before it diverges), so the solution is the exact pseudo-inverse's; a singular
+#: value below ``RCOND * s_max`` counts as zero (the minimum-norm solution).
 RCOND = 1e-13
 
 

@@ -72,8 +72,8 @@ class IBVS(TwistController):
     def _singular_step(self, L: np.ndarray, e: np.ndarray, direction: np.ndarray, rank: int, cond: float) -> None:
         """A singular L: the truncated pseudo-inverse still moves the features when e has a part in L's range
         (the mean L at a turn by pi/2); when it has none (the mean L at a turn by pi: its v_z and w_z columns
-        vanish, and e lies outside the range of the rest) the law commands nothing and only rounding would move the robot,
-        into an unstable loop: the robot is stopped and the step fails, saying why."""
+        vanish, and e lies outside the range of the rest) the law commands nothing and only rounding would
+        move the robot, into an unstable loop: the robot is stopped and the step fails, saying why."""
         info = {"singular": True, "condition_number": cond, "rank": rank}
         moved = float(np.linalg.norm(L @ direction))
         if moved <= STALL_RATIO * float(np.linalg.norm(e)):
