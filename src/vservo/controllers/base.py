@@ -125,8 +125,8 @@ class Controller(ABC):
     def step(self, pixels: np.ndarray, q: np.ndarray, depths: np.ndarray | None = None) -> np.ndarray:
         """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,).
 
-        A frame with too few usable features (``InsufficientFeatures``) commands zero velocity and sets
-        ``last_info.unusable``; the simulator ends the run after ``sim.max_missing_frames`` such frames.
+        A frame with too few usable features (``InsufficientFeatures``) stops the robot (braking within the
+        acceleration limits of ``problem.actuator_limits``) and sets ``last_info.unusable``; the simulator ends the run after ``sim.max_missing_frames`` such frames.
         """
         if self._ctx is None:
             raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
@@ -135,7 +135,10 @@ class Controller(ABC):
         except InsufficientFeatures as exc:  # stop the robot for this frame
             self.last_state = None
             self.last_info = StepInfo(unusable=True, message=str(exc))
-            u = np.zeros(self.robot.nv)
+            # stop, braking within the acceleration limits (a target lost from behind is lost at speed)
+            u = self.limit_command(np.zeros(self.robot.nv))
+            if np.any(u):  # the depth estimator learns the motion while braking (observe() recorded a stop)
+                self.ctx.commanded(self.robot.pose_and_jacobian(self.ctx.check_q(q))[1] @ u)
             self.last_command = u
             return u.copy()
         self.last_state = state
