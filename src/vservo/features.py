@@ -58,7 +58,7 @@ def _least_squares(L: np.ndarray, b: np.ndarray, rcond: float) -> tuple[np.ndarr
 def solve_least_squares(L: np.ndarray, b: np.ndarray, rcond: float = RCOND) -> np.ndarray:
     """L^+ b, the least-squares solution of minimum norm, by the SVD (LAPACK dgelss).
 
-    Not the normal equations, which square the condition number of ``L`` (DESIGN §2b writes
+    Not the normal equations, which square the condition number of ``L`` (the textbook writes
     L^+ = (L^T L)^-1 L^T; this computes the same matrix applied to ``b``, to rounding of cond(L) eps
     rather than cond(L)^2 eps). Singular values below ``rcond`` times the largest count as zero.
     """

@@ -234,7 +234,7 @@ class PlantSettings:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class TaskSettings:
-    """What the controllers servo on (DESIGN §3d [task])."""
+    """What the controllers servo on ([task]: the features and their interaction matrices)."""
 
     features: Literal["points", "polar", "moments"] = _doc(
         "points (image coordinates) | polar (rho, theta of each point) | moments (centroid, area, orientation "

@@ -84,7 +84,7 @@ class ServoState:
 class Task:
     """The features a controller servoes on (``[task] features``): per frame s, s*, e and L.
 
-    ``points``: the image coordinates (DESIGN §2); ``polar``: (rho, theta) of each point; ``moments``:
+    ``points``: the image coordinates; ``polar``: (rho, theta) of each point; ``moments``:
     (x_n, y_n, a_n, alpha) of the point set (:func:`~vservo.features.point_moments`). On a frame with
     missing features the goal is that of the same subset of points (its centroid, its area, its angles).
     """

@@ -126,7 +126,8 @@ class Controller(ABC):
         """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,).
 
         A frame with too few usable features (``InsufficientFeatures``) stops the robot (braking within the
-        acceleration limits of ``problem.actuator_limits``) and sets ``last_info.unusable``; the simulator ends the run after ``sim.max_missing_frames`` such frames.
+        acceleration limits of ``problem.actuator_limits``) and sets ``last_info.unusable``; the simulator
+        ends the run after ``sim.max_missing_frames`` such frames.
         """
         if self._ctx is None:
             raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
