@@ -341,7 +341,7 @@ def write_replay(traj_or_npz: Trajectory | str | Path, out_path: str | Path, fps
 # --- command line --------------------------------------------------------------------------------
 def _cmd_replay(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.run).with_suffix(".html")
-    from .sweep.paths import output_file
+    from .outputs import output_file
 
     output_file(out, "--out", create_parents=True)  # writable, before the run file is read and the scene built
     path = write_replay(args.run, out, fps=args.fps)

@@ -23,9 +23,9 @@ from typing import Any
 import pandas as pd
 
 from ..metrics import Metrics
+from ..outputs import output_dir, slug
 from ..problem import Problem
 from ..safety import atomic_write_text
-from ..sweep.paths import output_dir, slug
 from ..sweep.store import ERROR_STATUS, FAILED_STATUS, STAT_METRICS, STATS, ResultsStore
 from .compare import (
     CompareResult,

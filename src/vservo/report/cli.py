@@ -13,8 +13,8 @@ from ..safety import folder_lock
 def _cmd_compare(args: argparse.Namespace) -> int:
     from ..controllers import available_controllers
     from ..keyvalue import parse_param
+    from ..outputs import output_dir
     from ..suites import suite_files
-    from ..sweep.paths import output_dir
     from ..sweep.spec import suite_overrides
     from . import compare
     from .compare import parse_controller_params

@@ -23,8 +23,8 @@ from typing import Any
 import pandas as pd
 
 from ..fingerprint import code_fingerprint
+from ..outputs import output_file
 from .executors import DaskExecutor, LocalExecutor, RunFunction, execute_run, make_executor
-from .paths import output_file
 from .spec import MAX_RUNS, RunSpec, SpecError, SweepSpec, expand, load_spec, parse_spec, run_key
 from .store import (
     ERROR_STATUS,

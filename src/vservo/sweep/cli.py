@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .paths import output_dir, output_file
+from ..outputs import output_dir, output_file
 from .spec import MAX_RUNS, SpecError
 
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from ..outputs import output_file
 from ..safety import atomic_path
-from .paths import output_file
 from .spec import SpecError
 from .store import read_results
 

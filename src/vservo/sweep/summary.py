@@ -17,10 +17,10 @@ import numpy as np
 import pandas as pd
 
 from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
+from ..outputs import slug
 from ..plots.levels import _levels, _success
 from ..safety import atomic_path, atomic_write_text
 from ..trajectory import STATUSES
-from .paths import slug
 from .store import ERROR_STATUS, FAILED_STATUS
 
 PENALTY_FACTOR = 2.0  # a run that did not succeed counts as PENALTY_FACTOR * t_max in time to converge

@@ -1,13 +1,13 @@
-"""Output paths of ``compare`` and ``sweep``: checked before anything runs, one clear error each; and
-the one way vservo turns a name into a file name."""
+"""Output paths of every command that writes files (compare, sweep, replay): checked before anything
+runs, one clear error each; and the one way vservo turns a name into a file name."""
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
 
-from ..errors import ProblemError, UsageError
-from ..safety import check_writable_dir
+from .errors import ProblemError, UsageError
+from .safety import check_writable_dir
 
 
 class OutputPathError(ProblemError):
