@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from vservo import load_problem, make_controller, simulate
-from vservo.sensing import Measurement, make_sensor
+from vservo.sensing import Measurement
+from vservo.simulate import make_sensor
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD_FRAME = 20
