@@ -20,6 +20,10 @@ class DataSheet:
     acceleration: tuple[float, ...] | None
     jerk: tuple[float, ...] | None
     source: str
+    #: hand speed limits (m/s, rad/s), None: not published
+    cartesian: tuple[float, float] | None = None
+    #: the rate the robot takes commands at (Hz), None: not published (the control rate is used)
+    rate_hz: float | None = None
 
 
 DATASHEETS: dict[str, DataSheet] = {
@@ -29,6 +33,8 @@ DATASHEETS: dict[str, DataSheet] = {
         acceleration=(15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0),
         jerk=(7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0),
         source="Franka Control Interface documentation, 'Robot and interface specifications', joint space limits",
+        cartesian=(1.7, 2.5),  # the same page's Cartesian limits: translation m/s, rotation rad/s
+        rate_hz=1000.0,  # libfranka's real-time loop
     ),
     "ur5": DataSheet(
         joints=("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",

@@ -51,6 +51,10 @@ class Metrics:
     saturated_fraction: float
     detection_error_px: dict[str, float]
     frames_missing: int
+    peak_jerk_ratio: float
+    peak_cartesian_ratio: float
+    clipped_fraction: float
+    max_clip_excess: float
     final_error_reason: str | None = None  # why final_error_px is None
 
     def to_dict(self) -> dict[str, Any]:
@@ -91,15 +95,33 @@ def plant_metrics(traj: Trajectory) -> dict[str, Any]:
     """The commanded-against-limits and executed-motion keys of DESIGN §4.
 
     Ratios compare the controller's commands with ``problem.actuator_limits``: velocity per
-    component, and acceleration as the change of the command per period (from rest before the first
-    step). Speeds are norms of the camera twist the plant executed.
+    component, acceleration as the change of the command per period (from rest before the first
+    step), jerk as the change of that acceleration within one robot period (the plant ramps each
+    command over the period at the robot's rate), the Cartesian ratio as the commanded camera
+    twist's translation and rotation norms over ``cartesian`` (the larger). Speeds are norms of the
+    camera twist the plant executed. ``clipped_fraction``: the share of robot periods in which the
+    clip actuator changed the command; ``max_clip_excess``: the largest such change of a component,
+    relative to its velocity limit.
     """
     lim = traj.problem.actuator_limits
     u = np.asarray(traj.qdot, dtype=float)
     rate = np.diff(np.vstack([np.zeros((1, u.shape[1])), u]), axis=0) / traj.problem.sim.dt if len(u) else u
     tw = np.asarray(traj.twist_executed, dtype=float)
     sat = np.asarray(traj.saturated, dtype=bool)
+    # jerk as the plant checks it: the change of the ramp's acceleration within one robot period
+    h = traj.problem.sim.dt / lim.robot_periods(traj.problem.sim.dt)
+    jerk = np.diff(np.vstack([np.zeros((1, rate.shape[1])), rate]), axis=0) / h if len(u) else u
+    twc = np.asarray(traj.twist, dtype=float)
+    cart = np.asarray(lim.cartesian, dtype=float)
+    speeds = (np.column_stack([np.linalg.norm(twc[:, :3], axis=1), np.linalg.norm(twc[:, 3:], axis=1)])
+              if len(twc) else np.zeros((0, 2)))
+    clipped = np.asarray(traj.clipped, dtype=float)
+    excess = np.asarray(traj.clip_excess, dtype=float)
     return {
+        "peak_jerk_ratio": _finite_or(_peak_ratio(jerk, lim.jerk), 1e9),
+        "peak_cartesian_ratio": _finite_or(_peak_ratio(speeds, cart), 1e9),
+        "clipped_fraction": float(clipped.mean()) if clipped.size else 0.0,
+        "max_clip_excess": _finite_or(float(excess.max()) if excess.size else 0.0, 1e9),
         "peak_velocity_ratio": _finite_or(_peak_ratio(u, lim.velocity), 1e9),
         "peak_acceleration_ratio": _finite_or(_peak_ratio(rate, lim.acceleration), 1e9),
         "peak_speed_m_s": _finite_or(float(np.max(np.linalg.norm(tw[:, :3], axis=1))) if len(tw) else 0.0, 1e9),

@@ -67,7 +67,8 @@ class Actuator:
     """
 
     def __init__(self, mode: str, limits: ActuatorLimits, dt: float, labels: list[str] | None = None,
-                 rotational: np.ndarray | None = None) -> None:
+                 rotational: np.ndarray | None = None, robot_periods: int = 1,
+                 cartesian: np.ndarray | None = None) -> None:
         if mode not in ACTUATOR_MODES:
             raise ValueError(f"Actuator: mode must be one of {', '.join(ACTUATOR_MODES)}, got {mode!r}")
         if not dt > 0:
@@ -87,6 +88,14 @@ class Actuator:
         self._neg_v = -self.v_max
         self._has_a = bool(np.isfinite(self.a_max).any())
         self._has_j = bool(np.isfinite(self.j_max).any())
+        self.cartesian = np.full(2, np.inf) if cartesian is None else np.asarray(cartesian, dtype=float)
+        self._has_c = bool(np.isfinite(self.cartesian).any())
+        if robot_periods < 1:
+            raise ValueError(f"Actuator: robot_periods must be >= 1, got {robot_periods!r}")
+        #: robot periods per control period, and the robot's period (s)
+        self.periods = int(robot_periods)
+        self.h = self.dt / self.periods
+        self._vref = np.where(np.isfinite(self.v_max), self.v_max, np.nan)
         self.reset()
 
     @classmethod
@@ -94,7 +103,9 @@ class Actuator:
         """The actuator of ``problem.plant.actuator`` under ``problem.actuator_limits``, one period ``sim.dt``."""
         robot = problem.robot
         rot = np.array([False, False, False, True, True, True]) if robot.is_free else None
-        return cls(problem.plant.actuator, problem.actuator_limits, problem.sim.dt, robot.joint_names(), rot)
+        lim = problem.actuator_limits
+        return cls(problem.plant.actuator, lim, problem.sim.dt, robot.joint_names(), rot,
+                   lim.robot_periods(problem.sim.dt), lim.cartesian)
 
     def reset(self) -> None:
         nv = self.v_max.size
@@ -102,24 +113,102 @@ class Actuator:
         self._last_change = np.zeros(nv)  # its change over the last period
         self.saturated = False
         self.fault: ActuatorFault | None = None
+        self._vel = np.zeros(nv)  # robot rate: the velocity the robot executes, and its acceleration
+        self._acc = np.zeros(nv)
+        self.profile = np.zeros((1, nv))  # the velocity of each robot period of the last control period
+        self.clipped_periods = 0  # robot periods of the last control period in which clip changed the command
+        self.clip_excess = 0.0  # the largest change clip made to a component, relative to its limit
 
-    def apply(self, command: np.ndarray) -> np.ndarray:
-        """The velocity the robot tracks this period for the controller's ``command`` (nv,)."""
+    def apply(self, command: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
+        """The velocity the robot tracks this period for the controller's ``command`` (nv,).
+
+        ``J`` (6, nv): the camera Jacobian, for the Cartesian limits (None: not checked). At a robot rate
+        above the control rate (``periods`` > 1) the ``clip`` and ``fault`` actuators ramp the command from
+        the last one over the period, one value per robot period (``profile``); ``clip`` rate-limits each
+        joint at every robot period, ``fault`` checks each one. Returns the period's last velocity.
+        """
         u = np.asarray(command, dtype=float)
         self.saturated = False
         self.fault = None
+        self.clipped_periods = 0
+        self.clip_excess = 0.0
         if self.mode == "ideal":
             out = u.copy()
         elif self.mode == "fault":
-            self.fault = self._check(u)
+            self.fault = self._check(u, J)
             out = np.zeros_like(u) if self.fault is not None else u.copy()
-        else:
-            out = self._clip(u)
+        elif self.periods == 1:
+            out = self._clip(u, J)
             self.saturated = bool((np.abs(out - u) - FAULT_TOLERANCE * np.abs(u)).max() > FAULT_TOLERANCE)
-        if self._has_j or self.mode == "fault":
+            if self.saturated:
+                self.clipped_periods, self.clip_excess = 1, self._excess(out, u)
+        else:
+            out = self._clip_at_robot_rate(u, J)
+        if self.periods > 1 and self.mode != "ideal":
+            if self.mode == "fault":
+                self.profile = self._ramp(self.previous, out)
+        else:
+            self.profile = out[None, :]
+        if self._has_j or self.mode == "fault" or self.periods > 1:
             self._last_change = out - self.previous
         self.previous = out
         return out
+
+    def _ramp(self, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+        """(periods, nv): the command ramped from ``start`` to ``end`` over the robot periods of one control period."""
+        f = (np.arange(1, self.periods + 1) / self.periods)[:, None]
+        return start[None, :] + f * (end - start)[None, :]
+
+    def _excess(self, out: np.ndarray, asked: np.ndarray) -> float:
+        """The largest |out − asked| of a component relative to its velocity limit (to |asked|_inf where unbounded)."""
+        d = np.abs(out - asked)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = d / self._vref
+        fin = np.isfinite(r)
+        ref = float(np.max(np.abs(asked))) or 1.0
+        return float(max(np.max(r[fin]) if fin.any() else 0.0, np.max(d[~fin]) / ref if (~fin).any() else 0.0))
+
+    def _cartesian_scale(self, u: np.ndarray, J: np.ndarray | None) -> float:
+        """max(|J_v u| / c_v, |J_w u| / c_w) (0 without Cartesian limits or J)."""
+        if not self._has_c or J is None:
+            return 0.0
+        tw = J @ u
+        return float(max(np.linalg.norm(tw[:3]) / self.cartesian[0], np.linalg.norm(tw[3:]) / self.cartesian[1]))
+
+    def _clip_at_robot_rate(self, u: np.ndarray, J: np.ndarray | None) -> np.ndarray:
+        """Scale to the velocity and Cartesian limits, ramp from the last command, and at each robot period
+        limit each joint's velocity, acceleration and jerk against what it executed the period before
+        (libfranka's ``limitRate``)."""
+        worst = max(float((np.abs(u) * self._inv_v).max()), self._cartesian_scale(u, J))
+        target = u / worst if worst > 1.0 else u
+        ramp, asked = self._ramp(self.previous, target), self._ramp(self.previous, u)
+        h = self.h
+        v, acc = self._vel, self._acc
+        jh, a, vmax = self.j_max * h, self.a_max, self.v_max
+        out = np.empty_like(ramp)
+        clipped, excess = 0, 0.0
+        for i in range(self.periods):
+            want = ramp[i]
+            new_acc = (want - v) / h
+            np.minimum(new_acc, acc + jh, out=new_acc)
+            np.maximum(new_acc, acc - jh, out=new_acc)
+            np.minimum(new_acc, a, out=new_acc)
+            np.maximum(new_acc, -a, out=new_acc)
+            nv_ = np.minimum(np.maximum(v + new_acc * h, -vmax), vmax)
+            acc = (nv_ - v) / h
+            v = nv_
+            out[i] = v
+            d = np.abs(v - asked[i])
+            if float((d - FAULT_TOLERANCE * np.abs(asked[i])).max()) > FAULT_TOLERANCE:
+                clipped += 1
+                excess = max(excess, self._excess(v, asked[i]))
+        self._vel, self._acc = v, acc
+        self.profile = out
+        self.clipped_periods = min(clipped, self.periods)
+        self.clip_excess = excess
+        self.saturated = self.clipped_periods > 0
+        # the next ramp starts from the command the robot was asked for (the user's stream, as libfranka sees it)
+        return target.copy() if not self.saturated else out[-1].copy()
 
     @property
     def previous_rate(self) -> np.ndarray:
@@ -130,10 +219,13 @@ class Actuator:
         base = "rad" if self._rot[i] else "m"
         return f"{base}/{per}"
 
-    def _check(self, u: np.ndarray) -> ActuatorFault | None:
-        """The first limit the command breaks (velocity, then acceleration, then jerk), if any."""
+    def _check(self, u: np.ndarray, J: np.ndarray | None = None) -> ActuatorFault | None:
+        """The first limit the command breaks (velocity, acceleration, jerk, then the Cartesian speeds), if any.
+
+        The command is ramped over the period at the robot's rate: its acceleration is the change over
+        the period, and its jerk the change of that acceleration within one robot period ``h``."""
         rate = (u - self.previous) / self.dt
-        jerk = (rate - self.previous_rate) / self.dt
+        jerk = (rate - self.previous_rate) / self.h
         for what, value, bound, per in (("velocity", u, self.v_max, "s"), ("acceleration", rate, self.a_max, "s^2"),
                                         ("jerk", jerk, self.j_max, "s^3")):
             excess = np.abs(value) - bound * (1.0 + FAULT_TOLERANCE) - 1e-12
@@ -141,14 +233,23 @@ class Actuator:
             if bad.size:
                 i = int(bad[np.argmax(excess[bad])])
                 return ActuatorFault(self.labels[i], what, float(abs(value[i])), float(bound[i]), self._unit(i, per))
+        if self._has_c and J is not None:
+            tw = J @ u
+            for part, name, unit, bound in ((slice(0, 3), "hand translation", "m/s", self.cartesian[0]),
+                                            (slice(3, 6), "hand rotation", "rad/s", self.cartesian[1])):
+                speed = float(np.linalg.norm(tw[part]))
+                if speed - bound * (1.0 + FAULT_TOLERANCE) - 1e-12 > 0:
+                    return ActuatorFault(name, "Cartesian speed", speed, float(bound), unit)
         return None
 
-    def _clip(self, u: np.ndarray) -> np.ndarray:
+    def _clip(self, u: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
         """Scale to the velocity limits (direction kept), then rate-limit per component (jerk, acceleration).
 
         Written with in-place ufuncs (``np.clip`` costs a few µs per call on arrays this small).
         """
         worst = float((np.abs(u) * self._inv_v).max())
+        if self._has_c:
+            worst = max(worst, self._cartesian_scale(u, J))
         out = u / worst if worst > 1.0 else u.copy()
         if not (self._has_a or self._has_j):
             return out
@@ -217,6 +318,23 @@ class KinematicBody:
             self.q = self.robot.integrate(self.q, self._v, h)
             total += self._v
         self.velocity = total / self.substeps
+
+    def advance_profile(self, profile: np.ndarray, dt: float) -> None:
+        """Follow ``profile`` (periods, nv), one velocity per robot period of ``dt / periods``, through the
+        velocity loop (``substeps`` integration steps per dt in all, at least one per robot period)."""
+        profile = np.asarray(profile, dtype=float)
+        m = profile.shape[0]
+        h = dt / m
+        sub = max(1, -(-self.substeps // m))
+        hs = h / sub
+        alpha = 1.0 if self.tau == 0.0 else 1.0 - math.exp(-hs / self.tau)
+        total = np.zeros(profile.shape[1])
+        for row in profile:
+            for _ in range(sub):
+                self._v = row.copy() if alpha == 1.0 else self._v + alpha * (row - self._v)
+                self.q = self.robot.integrate(self.q, self._v, hs)
+                total += self._v
+        self.velocity = total / (m * sub)
 
 
 def make_body(problem: Problem) -> Body:

@@ -77,11 +77,21 @@ class ActuatorLimits:
     acceleration: np.ndarray  # (nv,) per s
     jerk: np.ndarray  # (nv,) per s^2
     source: str = ""
+    #: the hand's (camera frame's) speed limits: translation m/s, rotation rad/s (inf: unbounded)
+    cartesian: np.ndarray = field(default_factory=lambda: np.full(2, np.inf))
+    #: the robot's own rate (Hz): the plant filters and checks the command at this rate (inf: the control rate)
+    rate_hz: float = math.inf
 
     @property
     def bounded(self) -> bool:
         return bool(np.isfinite(self.velocity).any() or np.isfinite(self.acceleration).any()
-                    or np.isfinite(self.jerk).any())
+                    or np.isfinite(self.jerk).any() or np.isfinite(self.cartesian).any())
+
+    def robot_periods(self, dt: float) -> int:
+        """Robot periods per control period ``dt`` (1: the robot runs at the control rate)."""
+        if not math.isfinite(self.rate_hz):
+            return 1
+        return max(1, int(round(self.rate_hz * dt)))
 
 
 @dataclass
@@ -426,7 +436,7 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
     _check_feasible(f, camera, robot, len(points), file)
     if robot.is_free:
         robot = FreeCamera(f.limits.v_max, f.limits.w_max)
-    actuator_limits = _actuator_limits(robot, f.robot, file)
+    actuator_limits = _actuator_limits(robot, f.robot, file, f.plant.robot_rate_hz, f.sim.dt)
     perception = f.perception
     if perception.distortion is None:  # the true lens defaults to the calibration
         perception = dataclasses.replace(perception, distortion=camera.distortion)
@@ -438,8 +448,10 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
         actuator_limits=actuator_limits, plant=f.plant, perception=perception)
 
 
-def _actuator_limits(robot: Robot, r: FreeRobot | ErdRobot | UrdfRobot, file: str) -> ActuatorLimits:
-    """[robot] velocity_max / acceleration_max / jerk_max, defaulting to the URDF and the data sheets."""
+def _actuator_limits(robot: Robot, r: FreeRobot | ErdRobot | UrdfRobot, file: str, rate_hz: float | None = None,
+                     dt: float = 0.0) -> ActuatorLimits:
+    """[robot] velocity_max / acceleration_max / jerk_max / cartesian_velocity_max and the robot's rate
+    (plant.robot_rate_hz), defaulting to the URDF and the data sheets; inconsistent values raise naming the key."""
     nv = robot.nv
     sheet = None if robot.is_free else datasheet_for(robot.joint_names())
     sources = []
@@ -460,6 +472,21 @@ def _actuator_limits(robot: Robot, r: FreeRobot | ErdRobot | UrdfRobot, file: st
             sources.append(f"{attr}: {sheet.source}")
         else:
             resolved[attr] = np.full(nv, np.inf)
+    if r.cartesian_velocity_max is not None:
+        resolved["cartesian"] = np.asarray(r.cartesian_velocity_max, dtype=float)
+        sources.append("cartesian: problem file")
+    elif sheet is not None and sheet.cartesian is not None:
+        resolved["cartesian"] = np.asarray(sheet.cartesian, dtype=float)
+        sources.append(f"cartesian: {sheet.source}")
+    control_hz = 1.0 / dt if dt > 0 else math.inf
+    if rate_hz is not None:
+        # the robot cannot take commands slower than they come (1e-9: 1 / dt's rounding)
+        if rate_hz < control_hz * (1.0 - 1e-9):
+            raise ProblemError(file, "plant.robot_rate_hz", f"expected a rate at least the control rate 1 / sim.dt "
+                                                            f"= {control_hz:g} Hz, got {rate_hz:g} Hz")
+        resolved["rate_hz"] = float(rate_hz)
+    elif sheet is not None and sheet.rate_hz is not None and sheet.rate_hz >= control_hz * (1.0 - 1e-9):
+        resolved["rate_hz"] = float(sheet.rate_hz)
     return ActuatorLimits(**resolved, source="; ".join(sources) or "unbounded")
 
 

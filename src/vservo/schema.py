@@ -40,6 +40,8 @@ FloatList = Annotated[list[Annotated[float, Strict(), Field(allow_inf_nan=False,
                       Expect("a list of finite numbers (|x| <= 1e4)")]
 PosFloatList = Annotated[list[Annotated[float, Strict(), Field(gt=0)]], Field(min_length=1),
                          Expect("a list of positive numbers (inf: unbounded)")]
+CartesianMax = Annotated[tuple[Annotated[float, Strict(), Field(gt=0)], Annotated[float, Strict(), Field(gt=0)]],
+                         Expect("two positive numbers [m/s, rad/s] (inf: unbounded)")]
 Distortion = Annotated[tuple[Annotated[float, Strict(), Field(allow_inf_nan=False, ge=-1e3, le=1e3)], ...],
                        Field(min_length=5, max_length=5), Expect("a list of 5 numbers (k1 k2 p1 p2 k3, |k| <= 1e3)")]
 Points3 = Annotated[list[tuple[Coordinate, Coordinate, Coordinate]], Field(min_length=3, max_length=10_000),
@@ -108,6 +110,8 @@ class _RobotLimits:
     velocity_max: PosFloatList | None = _doc("per velocity component, rad/s (arm) or vx..wz (free camera)", None)
     acceleration_max: PosFloatList | None = _doc("per velocity component, per s (default: data sheet)", None)
     jerk_max: PosFloatList | None = _doc("per velocity component, per s^2", None)
+    cartesian_velocity_max: CartesianMax | None = _doc(
+        "hand (camera frame) speed limits [m/s, rad/s] (default: data sheet, else unbounded)", None)
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
@@ -227,6 +231,9 @@ class PlantSettings:
     substeps: Annotated[I, Field(gt=0, le=1000)] = _doc(
         "integration substeps per dt", 1, expect="an integer in [1, 1000]")
     model: Literal["kinematic", "mujoco"] = _doc("kinematic | mujoco", "kinematic")
+    robot_rate_hz: Annotated[F, Field(gt=0, le=1e6)] | None = _doc(
+        "the robot's own rate, Hz (default: its data sheet, else the control rate 1 / sim.dt)", None,
+        expect="a positive number (<= 1e6)")
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)

@@ -44,6 +44,8 @@ class _Record:
     executed: list = field(default_factory=list)
     executed_twists: list = field(default_factory=list)
     saturated: list = field(default_factory=list)
+    clipped: list = field(default_factory=list)  # per step: the share of its robot periods clip changed
+    clip_excess: list = field(default_factory=list)  # per step: the largest relative change clip made
     perception_us: list = field(default_factory=list)
     times: list = field(default_factory=list)
     infos: list = field(default_factory=list)
@@ -139,7 +141,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             break
         rec.times.append((time.perf_counter_ns() - t0) / 1e3)
         info = asdict(controller.last_info)
-        info.pop("extra", None)
+        extra = info.pop("extra", None) or {}
+        if "projection" in extra:  # what the final projection changed of the solver's answer
+            info["projection"] = extra["projection"]
         u = np.asarray(u, dtype=float)
         if not np.all(np.isfinite(u)) or np.max(np.abs(u)) > DIVERGED_COMMAND:
             status, message = "diverged", "non-finite or exploding command"
@@ -155,7 +159,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         missing = missing + 1 if controller.last_info.unusable else 0
         depth_used = controller.depth_used
         used = given.depth if depth_used is None else depth_used
-        executed = actuator.apply(u)
+        executed = actuator.apply(u, J)
         if actuator.fault is not None:
             rec.infos[-1] = {**info, "fault": actuator.fault.message}
             status, message = "actuator_fault", actuator.fault.message
@@ -170,8 +174,14 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
                 message = f"{missing} consecutive frames with too few features: {controller.last_info.message}"
             rec.stopped(given, used, u, J, q, oMc, meas)
             break
-        body.advance(executed, sim.dt)
+        profile = actuator.profile
+        if profile.shape[0] > 1 and hasattr(body, "advance_profile"):  # the robot's own rate (DESIGN §3b)
+            body.advance_profile(profile, sim.dt)
+        else:
+            body.advance(executed, sim.dt)
         rec.command(given, used, u, np.asarray(body.velocity, dtype=float).copy(), J, actuator.saturated, meas)
+        rec.clipped.append(actuator.clipped_periods / actuator.periods)
+        rec.clip_excess.append(actuator.clip_excess)
         twist_now = rec.executed_twists[-1]
         q = np.array(body.q, dtype=float)
         if not np.all(np.isfinite(q)) or np.linalg.norm(robot.camera_pose(q).translation - centre) > \
@@ -199,7 +209,15 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         qdot_executed=np.array(rec.executed).reshape(-1, nv),
         twist_executed=np.array(rec.executed_twists).reshape(-1, 6),
         saturated=np.array(rec.saturated, dtype=bool), perception_time_us=np.array(rec.perception_us, dtype=float),
-        detected_pixels=np.array(rec.detected).reshape(-1, n, 2))
+        detected_pixels=np.array(rec.detected).reshape(-1, n, 2),
+        clipped=_padded(rec.clipped, len(rec.qdots)), clip_excess=_padded(rec.clip_excess, len(rec.qdots)))
+
+
+def _padded(values: list, n: int) -> np.ndarray:
+    """(n,) floats: ``values`` then zeros for the steps that ended the run without executing a command."""
+    out = np.zeros(n)
+    out[:len(values)] = values
+    return out
 
 
 def _final_state(rec: _Record, robot: Any, q: np.ndarray, sensor: Sensor, twist: np.ndarray) -> None:

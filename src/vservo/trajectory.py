@@ -48,6 +48,10 @@ class Trajectory:
     perception_time_us: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__
     # (N, n, 2) the sensor's pixels of each step's own frame (before the latency buffer; NaN: not found)
     detected_pixels: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__  # (N,) the sensor's compute time of each step's frame
+    # (N,) per step: the share of its robot periods in which the clip actuator changed the command, and the
+    # largest change it made to a component relative to its velocity limit (DESIGN §4)
+    clipped: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__
+    clip_excess: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__
     _metrics: Metrics | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -60,6 +64,10 @@ class Trajectory:
             self.saturated = np.zeros(n, dtype=bool)
         if self.perception_time_us is None:
             self.perception_time_us = np.zeros(n)
+        if self.clipped is None:
+            self.clipped = np.zeros(n)
+        if self.clip_excess is None:
+            self.clip_excess = np.zeros(n)
         if self.detected_pixels is None:
             self.detected_pixels = np.array(self.measured_pixels, dtype=float)
 
@@ -125,7 +133,8 @@ class Trajectory:
             path, t=self.t, q=self.q, oMc=self.oMc, pixels=self.pixels, measured_pixels=self.measured_pixels,
             depth=self.depth, depth_used=self.depth_used, qdot=self.qdot, twist=self.twist,
             step_time_us=self.step_time_us, qdot_executed=self.qdot_executed, twist_executed=self.twist_executed,
-            saturated=self.saturated, perception_time_us=self.perception_time_us,
+            saturated=self.saturated, clipped=self.clipped, clip_excess=self.clip_excess,
+            perception_time_us=self.perception_time_us,
             detected_pixels=self.detected_pixels, goal_pixels=self.problem.goal_pixels,
             error_px=self.error_px, margins_px=self.margins_px, retreat_m=self.retreat_m,
             status=np.array(self.status), metrics=np.array(json.dumps(self.metrics.to_dict())),

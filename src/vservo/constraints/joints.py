@@ -73,7 +73,8 @@ class JointPositionLimit(BoxConstraint):
     name = "joint_position"
 
     def __init__(self, robot: Robot, margin_rad: float = 0.0, gain: float = 1.0, recovery: float = 0.5,
-                 velocity: np.ndarray | None = None, acceleration: np.ndarray | None = None) -> None:
+                 velocity: np.ndarray | None = None, acceleration: np.ndarray | None = None,
+                 jerk: np.ndarray | None = None, ramp_periods: int = 1) -> None:
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"JointPositionLimit: gain must be in (0, 1], got {gain!r}")
         if not 0.0 < recovery <= 1.0:
@@ -91,6 +92,14 @@ class JointPositionLimit(BoxConstraint):
         self._neg_recovery_rate = -self._recovery_rate
         self._finite_recovery_rate = np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG)
         self.acceleration = None if acceleration is None else np.asarray(acceleration, dtype=float)[self.index]
+        # The jerk at the robot's rate (jerk x robot period per control period, rad/s^3 as the acceleration
+        # builds up over the control periods): it delays full braking by t_r = 2a/J (from +a to −a) and lets
+        # the speed grow by a²/(2J) meanwhile, so the braking distance is taken from w = v + a²/(2J).
+        self.jerk = None if jerk is None else np.asarray(jerk, dtype=float)[self.index]
+        if ramp_periods < 1:
+            raise ValueError(f"JointPositionLimit: ramp_periods must be >= 1, got {ramp_periods!r}")
+        #: the plant ramps each command over this many robot periods (1: the command is held over dt)
+        self.ramp_periods = int(ramp_periods)
         self._brake_dt: float | None = None
         self._brake: tuple = ()
         self._prev = np.zeros(self.index.size)
@@ -100,12 +109,38 @@ class JointPositionLimit(BoxConstraint):
 
     @classmethod
     def from_problem(cls, problem: Problem, *, brake: bool = False, **options: Any) -> JointPositionLimit:
-        """``brake``: also bound the approach by the braking distance under the robot's acceleration limits."""
+        """``brake``: also bound the approach by the braking distance under the robot's acceleration limits
+        (and its jerk limits at the robot's rate); the rows plan with the plant's ramp of the command."""
         lim = problem.actuator_limits
+        dt = problem.sim.dt
+        m = lim.robot_periods(dt) if problem.plant.actuator != "ideal" else 1
+        jerk = None
+        if brake and np.isfinite(lim.jerk).any():
+            jerk = np.asarray(lim.jerk, dtype=float) * (dt / lim.robot_periods(dt)) / dt
         con = cls(problem.controller_robot, problem.limits.joint_margin_rad, velocity=lim.velocity,
-                  acceleration=lim.acceleration if brake else None, **options)
-        con.dt = problem.sim.dt
+                  acceleration=lim.acceleration if brake else None, jerk=jerk, ramp_periods=m, **options)
+        con.dt = dt
         return con
+
+    def hold(self, dt: float) -> float:
+        """How far (s) the new command moves a joint over one period: the plant ramps it from the last one
+        over ``ramp_periods`` robot periods, so ``Δq = hold·u + (dt − hold)·u_prev`` (hold = dt: held)."""
+        m = self.ramp_periods
+        return dt if m == 1 else dt * (m + 1) / (2 * m)
+
+    def brake_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(a, t_r, dv) per joint: the braking acceleration, the time to reach it under the jerk limit (2a/J) and
+        the speed gained meanwhile (a²/(2J)); the braking distance from speed v is w·t_r + w²/(2a), w = v + dv."""
+        a = self.acceleration
+        assert a is not None
+        if self.jerk is None:
+            zero = np.zeros_like(a)
+            return a, zero, zero
+        J = self.jerk
+        fin = np.isfinite(J) & np.isfinite(a)
+        tr = np.where(fin, 2.0 * a / np.where(fin, J, 1.0), 0.0)
+        dv = np.where(fin, a * a / (2.0 * np.where(fin, J, 1.0)), 0.0)
+        return a, tr, dv
 
     @classmethod
     def applies_to(cls, problem: Problem) -> bool:
@@ -128,17 +163,22 @@ class JointPositionLimit(BoxConstraint):
 
     def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
         q = state.q[self.iq]
-        s = self.gain / dt
+        c = self.hold(dt)
+        carry = (dt - c) * self._prev  # what the ramp from the last command moves whatever u is
         room_up, room_dn = self.upper - q, q - self.lower
-        up, dn = s * room_up, -s * room_dn
+        up = (self.gain * room_up - carry) / c
+        dn = -(self.gain * room_dn + carry) / c
         if self.acceleration is not None:
-            ad, ad2, a2, reach, fin = self._braking(dt)
-            # dt·v + v²/(2a) <= room: v <= −a dt + sqrt((a dt)² + 2 a room)
-            brake_up = np.sqrt(ad2 + a2 * np.maximum(room_up, 0.0)) - ad
-            brake_dn = np.sqrt(ad2 + a2 * np.maximum(room_dn, 0.0)) - ad
+            _, _, _, reach, fin = self._braking(dt)
+            a, tr, dv = self.brake_terms()
+            af = np.where(np.isfinite(a), a, 1.0)
+            # c·v + w·t_r + w²/(2a) <= room − carry, w = v + dv: w <= −a(t_r + c) + sqrt(a²(t_r + c)² + 2a(room' + c dv))
+            k = af * (tr + c)
+            brake_up = np.sqrt(k * k + 2.0 * af * np.maximum(room_up - carry + c * dv, 0.0)) - k - dv
+            brake_dn = np.sqrt(k * k + 2.0 * af * np.maximum(room_dn + carry + c * dv, 0.0)) - k - dv
             if fin is None:
-                np.minimum(up, brake_up, out=up)
-                np.maximum(dn, -brake_dn, out=dn)
+                up = np.minimum(up, brake_up)
+                dn = np.maximum(dn, -brake_dn)
             else:
                 up = np.where(fin, np.minimum(up, brake_up), up)
                 dn = np.where(fin, np.maximum(dn, -brake_dn), dn)
@@ -173,8 +213,18 @@ class JointPositionLimit(BoxConstraint):
         # that is feasible: the position bound within recovery·dt of the margin, the recovery rate beyond.
         dt = float(pred.get("dt", self.dt))
         inv_dt = 1.0 / dt if dt > 0 else 1.0
-        upper = cs.fmin((q - cs.DM(self.upper)) * inv_dt, u - ceil)  # <= 0: inside, or coming back down
-        lower = cs.fmax((q - cs.DM(self.lower)) * inv_dt, u - floor)  # >= 0: inside, or coming back up
+        q_up, q_dn = q, q
+        if self.acceleration is not None:  # viability: from every stage the joint can still stop inside
+            a, tr, dv = self.brake_terms()
+            fin = np.isfinite(a)
+            af = cs.DM(np.where(fin, a, 1.0))
+            on = cs.DM(fin.astype(float))
+            w_up = cs.fmax(u + cs.DM(dv), 0.0)
+            w_dn = cs.fmax(-u + cs.DM(dv), 0.0)
+            q_up = q + on * (w_up * cs.DM(tr) + w_up * w_up / (2.0 * af))
+            q_dn = q - on * (w_dn * cs.DM(tr) + w_dn * w_dn / (2.0 * af))
+        upper = cs.fmin((q_up - cs.DM(self.upper)) * inv_dt, u - ceil)  # <= 0: inside, or coming back down
+        lower = cs.fmax((q_dn - cs.DM(self.lower)) * inv_dt, u - floor)  # >= 0: inside, or coming back up
         return (cs.vertcat(upper, lower), np.concatenate([np.full(k, -np.inf), np.zeros(k)]),
                 np.concatenate([np.zeros(k), np.full(k, np.inf)]))
 

@@ -102,6 +102,7 @@ class Controller(ABC):
         self.last_info = StepInfo()
         self.last_state = None
         self.last_command = np.zeros(self.robot.nv)
+        self.command_before = np.zeros(self.robot.nv)  # the command before the last one (the jerk)
         self.setup()
 
     def setup(self) -> None:  # noqa: B027 (optional hook)
@@ -129,6 +130,7 @@ class Controller(ABC):
             self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
             u = np.zeros(self.robot.nv)
         self.ctx.commanded(state.J @ u)
+        self.command_before = self.last_command
         self.last_command = np.array(u, dtype=float)
         return u
 
@@ -147,7 +149,8 @@ class Controller(ABC):
 
     def limit_command(self, u: np.ndarray) -> np.ndarray:
         """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
-        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept).
+        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept), then
+        that change moved towards the last one within the jerk limits at the robot's rate.
 
         Both limits come from ``problem.actuator_limits``; unbounded components never scale.
         """
@@ -157,9 +160,17 @@ class Controller(ABC):
         if s < 1.0:
             u = u * s
         prev = self.last_command if self.last_command is not None else np.zeros_like(u)
-        a = rate_scale(u, prev, np.asarray(limits.acceleration) * self.problem.sim.dt)
+        dt = self.problem.sim.dt
+        a = rate_scale(u, prev, np.asarray(limits.acceleration) * dt)
         if a < 1.0:
             u = prev + a * (u - prev)
+        if np.isfinite(limits.jerk).any():  # the change's change, at the robot's rate (plant: ramped commands)
+            before = getattr(self, "command_before", None)
+            last = prev - (before if before is not None else np.zeros_like(u))
+            h = dt / limits.robot_periods(dt)
+            j = rate_scale(u - prev, last, np.asarray(limits.jerk) * dt * h)
+            if j < 1.0:
+                u = prev + last + j * (u - prev - last)
         return u
 
     @abstractmethod

@@ -24,7 +24,10 @@ depth, closes at most ``dt / damper_time_s`` of its distance to the bound per st
 Backends: any of ``vservo.qpsolve`` (``daqp-native``, ``osqp-native`` and the installed
 ``qpsolvers`` backends), warm-started from the previous step's solution or active set where the
 backend takes one. The solution is finally projected onto the box bounds, so the hard joint and
-twist bounds hold exactly whatever the backend's tolerance. The active rows are those at their
+twist bounds hold exactly whatever the backend's tolerance; under the robot's acceleration limits
+onto the robot's hard boxes (``constraints.feasible``: velocity, acceleration, jerk at the robot's
+rate, Cartesian speeds) shrunk by a margin rounding cannot eat, and ``StepInfo.extra["projection"]``
+says whether and by how much that changed the solver's answer. The active rows are those at their
 bound with a nonzero multiplier, where the backend gives duals.
 
 Per step: the matrices are filled in place (each constraint writes its rows into views of one
@@ -52,6 +55,7 @@ from ..constraints import (
     constraints_for,
     image_jacobian,
 )
+from ..constraints.feasible import CommandBoxes
 from ..errors import SolverError
 from ..qpsolve import BIG, QPSolution, UnknownBackend, available_backends, make_backend, with_slack
 from ..qpsolve import QP as QPProblem
@@ -183,6 +187,11 @@ class QP(Controller):
         except UnknownBackend as exc:
             raise ParameterError(self.name, "solver", str(exc)) from exc
         self._no_rows = np.full(m, -BIG)
+        # The robot's hard boxes (velocity, acceleration, jerk at its rate, Cartesian): in the QP's bounds and
+        # the final projection (constraints.feasible); with the acceleration rows only (as asked for).
+        self.command_boxes = CommandBoxes.from_problem(self.problem) if brake else None
+        self._u2 = np.zeros(nv)  # the command before the last one (the jerk box)
+        self._u1 = np.zeros(nv)
 
     # -- one step ---------------------------------------------------------------------------------
     def _build(self, state: ServoState) -> tuple[np.ndarray, np.ndarray]:
@@ -206,6 +215,9 @@ class QP(Controller):
             else:
                 lb[idx] = np.maximum(lb[idx], lo)
                 ub[idx] = np.minimum(ub[idx], hi)
+        if self.command_boxes is not None:  # the rate boxes win where the others leave them (feasible.py)
+            lo, hi = self.command_boxes.box(prev, self._u2, lb, ub)
+            lb[:], ub[:] = lo, hi
         # Boxes of different constraints may cross (a joint far beyond its margin under a tight velocity
         # limit): the hard problem is then infeasible, which the solver reports as a failed step.
         return lb, ub
@@ -217,6 +229,8 @@ class QP(Controller):
         P += p["damping"] * self.eye
         q = p["gain"] * (A.T @ state.e)
         relaxed_solve = False
+        prev = self.last_command if self.last_command is not None else np.zeros(self.nv)
+        self._u2, self._u1 = self._u1, prev.copy()  # one compute per step: the commands sent, newest first
         lb, ub = self._build(state)
         hard = QPProblem(P, q, self.G, self._no_rows, self.h, lb, ub)
         try:
@@ -235,10 +249,16 @@ class QP(Controller):
         u = np.asarray(x[: self.nv], dtype=float)
         # First-order backends (OSQP) meet the box only to their tolerance: project onto it, so the hard
         # joint and twist bounds hold exactly whatever the backend (a change of the order of that tolerance).
-        np.clip(u, lb, ub, out=u)
+        projection = None
+        if self.command_boxes is not None:  # onto the hard boxes with a margin rounding cannot eat
+            u, projection = self.command_boxes.project(u, self._u1, self._u2, state.J, lb, ub)
+        else:
+            np.clip(u, lb, ub, out=u)
         partial = state.index.size != self.ctx.n  # missing features: their visibility rows are inactive
         self.last_info = self._info(u, relaxed_solve, x[self.nv:] if relaxed_solve else None,
                                     None if relaxed_solve else sol, partial)
+        if projection is not None:
+            self.last_info.extra["projection"] = projection.as_dict()
         return u
 
     def _soft_problem(self, hard: QPProblem) -> QPProblem:

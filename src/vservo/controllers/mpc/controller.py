@@ -12,6 +12,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ...constraints import constraints_for, image_jacobian
+from ...constraints.feasible import CommandBoxes
 from ...constraints.joints import JointPositionLimit
 from ...errors import ParameterError
 from ...features import interaction_matrix
@@ -108,14 +109,17 @@ class MPC(Controller):
                                                              f"{self.qp_backend!r}")
         self.dt = self.ctx.dt
         self.Tp = self.dt * p["period_steps"]
-        self.constraints = constraints_for(self.problem)
+        limits = self.problem.actuator_limits
+        # with acceleration limits every predicted state must keep a way to stop inside (viability)
+        brake = bool(np.isfinite(limits.acceleration).any())
+        self.constraints = constraints_for(self.problem, options={"joint_position": {"brake": brake}})
+        self.command_boxes = CommandBoxes.from_problem(self.problem)
         rows = StageRows(self.name, self.robot, self.constraints, self.ctx.n)
         self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp, self.dt)
         nv = self.robot.nv
         self.U = np.zeros((p["horizon"], nv))
-        limits = self.problem.actuator_limits
         self.rates = InputRates(p["horizon"], nv, self.dt, self.Tp, limits.acceleration, limits.jerk,
-                                _velocity_labels(self.robot))
+                                _velocity_labels(self.robot), self.command_boxes.robot_dt)
         #: per component, the rate a joint beyond its margin comes back at (inf: no such joint)
         self.recovery_level = np.full(nv, np.inf)
         for c in rows.stage_cons:
@@ -263,6 +267,11 @@ class MPC(Controller):
                 info = StepInfo(failed=True, message="mpc: non-finite solution")
             self.U[:] = 0.0
             u = np.zeros(nv)
+        else:  # onto the robot's hard boxes with a margin rounding cannot eat (constraints.feasible)
+            u, projection = self.command_boxes.project(u, self.sent[-1], self.sent[-2], state.J,
+                                                       self.model.rows.lb_u, self.model.rows.ub_u)
+            info.extra["projection"] = projection.as_dict()
+            self.U[0] = u
         self.sent.append(u.copy())
         self.last_info = info
         return u

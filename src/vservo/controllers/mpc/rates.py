@@ -4,14 +4,16 @@ With ``u_{-1}``, ``u_{-2}`` the commands sent at the two previous control steps,
 ``U = (u_0 … u_{N-1})`` are, per component j with a finite limit::
 
     |u_0 − u_{-1}| <= a_j dt            |u_k − u_{k-1}| <= a_j Tp            (k = 1 … N−1)
-    |u_0 − 2u_{-1} + u_{-2}| <= j_j dt²  |u_k − 2u_{k-1} + u_{k-2}| <= j_j Tp²  (k = 1 … N−1)
+    |u_0 − 2u_{-1} + u_{-2}| <= j_j dt h  |u_k − 2u_{k-1} + u_{k-2}| <= j_j Tp h  (k = 1 … N−1)
 
-(the first stage changes over one control period, the later ones over one prediction period). They
+(the first stage changes over one control period, the later ones over one prediction period; h is the
+robot's period, over which the plant's ramp of the commands changes its acceleration, h = dt when the
+robot runs at the control rate). They
 are linear and constant in U, so they enter the QP as fixed rows ``D U`` whose bounds move with the
 commands sent.
 
 A jerk row of stage k >= 1 is implied by the acceleration rows of stages k and k−1 when
-``a_j (step_k + step_(k−1)) <= j_j step_k²`` (``|Δ²u_k| <= |Δu_k| + |Δu_(k−1)|``): on the panda's
+``a_j (step_k + step_(k−1)) <= j_j step_k h`` (``|Δ²u_k| <= |Δu_k| + |Δu_(k−1)|``): on the panda's
 data sheet (a <= 20 rad/s², j >= 3750 rad/s³ at a 10 ms stage) every one of them is. :attr:`InputRates.needed`
 marks the rows a QP without slack must carry; the dense QP's cost grows with its rows.
 
@@ -32,8 +34,12 @@ class InputRates:
     """The acceleration and jerk rows of one MPC (module docstring); ``rows == 0`` when nothing is bounded."""
 
     def __init__(self, horizon: int, nv: int, dt: float, Tp: float, acceleration: np.ndarray, jerk: np.ndarray,
-                 labels: list[str]) -> None:
+                 labels: list[str], robot_dt: float | None = None) -> None:
         N = horizon
+        # the plant ramps each command over the period at the robot's rate: the acceleration changes between
+        # two stages within one robot period h, so a jerk row bounds Δ²u by j·step·h (h = step: held commands)
+        h = dt if robot_dt is None else float(robot_dt)
+        self.h = h
         acc = np.broadcast_to(np.asarray(acceleration, dtype=float), (nv,))
         jerk = np.broadcast_to(np.asarray(jerk, dtype=float), (nv,))
         D, lim, names = [], [], []
@@ -54,7 +60,7 @@ class InputRates:
                             c2 = ci
                     D.append(row)
                     step = dt if k == 0 else Tp
-                    lim.append(lims[j] * step ** order)
+                    lim.append(lims[j] * (step if order == 1 else step * min(h, step)))
                     names.append(f"{kind}[{labels[j]}]@{k + 1}")
                     self._c1.append(c1)
                     self._c2.append(c2)
@@ -67,7 +73,7 @@ class InputRates:
             j = self._comp[i]
             if name.startswith("jerk") and k >= 1 and np.isfinite(acc[j]) and acc[j] > 0:
                 step, prev = (Tp, dt if k == 1 else Tp)
-                self.needed[i] = not acc[j] * (step + prev) <= jerk[j] * step * step
+                self.needed[i] = not acc[j] * (step + prev) <= jerk[j] * step * min(h, step)
         self.limit = np.array(lim)
         self.names = names
         self.rows = len(names)
@@ -97,9 +103,13 @@ class InputRates:
         cf = load_or_compile("mpc_rate_extremes", structure_key({"N": N, "n2": n2, "f": f.serialize()}), lambda: f,
                              compile=compile)
         self._compiled = BufferedCall(cf.function)
-        self._limits2 = [np.tile(v, 2) for v in (self._acc * self.dt, self._acc * self.Tp, self._jerk * self.dt ** 2,
-                                                 self._jerk * self.Tp ** 2)]
+        self._limits2 = [np.tile(v, 2) for v in (self._acc * self.dt, self._acc * self.Tp, self._jerk * self.dt * self._h(self.dt),
+                                                 self._jerk * self.Tp * self._h(self.Tp))]
         return cf.status
+
+    def _h(self, step: float) -> float:
+        """The time over which the acceleration changes between two stages of length ``step``."""
+        return min(self.h, step)
 
     def bounds(self, u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) of ``D U`` given the previous commands u_{-1} = u1 and u_{-2} = u2."""
@@ -126,8 +136,8 @@ class InputRates:
         the rows' bounds."""
         u, d = u1.copy(), u1 - u2
         out = np.empty((self.N, *u.shape))
-        steps = {self.dt: (self._acc * self.dt, self._jerk * self.dt * self.dt),
-                 self.Tp: (self._acc * self.Tp, self._jerk * self.Tp * self.Tp)}
+        steps = {self.dt: (self._acc * self.dt, self._jerk * self.dt * self._h(self.dt)),
+                 self.Tp: (self._acc * self.Tp, self._jerk * self.Tp * self._h(self.Tp))}
         mx, mn = np.maximum, np.minimum  # clip(x, lo, hi) = min(max(x, lo), hi), without np.clip's overhead
         with np.errstate(invalid="ignore"):
             for k in range(self.N):
