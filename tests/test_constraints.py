@@ -113,6 +113,7 @@ def test_retreat_row_predicts_the_mean_depth(which, request):
 def test_joint_position_rows_keep_the_next_configuration_inside(panda):
     rng = np.random.default_rng(3)
     con = JointPositionLimit.from_problem(panda)
+    con.ramp_periods = 1  # the command held over the period, as `moved` integrates it
     m = panda.limits.joint_margin_rad
     lo, hi = panda.robot.position_lower[con.iq] + m, panda.robot.position_upper[con.iq] - m
     for _ in range(5):
@@ -236,6 +237,7 @@ def _expr_function(con, problem):
 def test_joint_position_rows_and_expressions_mean_the_same(panda):
     """At gain 1, u passes the QP bounds at q exactly when the stage it ends (q + dt u) passes the MPC form."""
     con = JointPositionLimit.from_problem(panda)
+    con.ramp_periods = 1  # the MPC's stages hold their command over the period
     g, lower, upper = _expr_function(con, panda)
     rng = np.random.default_rng(5)
     dt, agree = 0.01, 0

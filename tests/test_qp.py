@@ -271,7 +271,9 @@ def test_warm_start_does_not_change_the_steps(solver, problems_dir):
         warm.last_command = cold.last_command = traj.qdot[k - 1] if k else np.zeros(problem.robot.nv)
         sw, sc = warm.ctx.observe(*args), cold.ctx.observe(*args)
         uw, uc = warm.compute(sw), cold.compute(sc)
-        assert warm.last_info.active == cold.last_info.active or solver in ("osqp", "osqp-native")
+        # OSQP and ProxQP stop up to ~1e-6 inside a bound the projection keeps 1e-6 inside: their active rows
+        # there are a matter of the backend's tolerance
+        assert warm.last_info.active == cold.last_info.active or solver in ("osqp", "osqp-native", "proxqp")
 
         def objective(u, st=sc):
             r = st.L @ st.J @ u + st.e

@@ -65,6 +65,8 @@ class CommandBoxes:
         self.cartesian = c * keep
         self.has_rates = bool(np.isfinite(self.a_step).any() or np.isfinite(self.j_step).any())
         self.has_cartesian = bool(np.isfinite(self.cartesian).any())
+        self._has_jerk = bool((np.isfinite(self.j_step) & np.isfinite(self.v)).any())
+        self._js = np.where(np.isfinite(self.j_step) & np.isfinite(self.v), self.j_step, np.inf)
         vel = np.asarray(velocity, dtype=float)
         self._scale = np.where(np.isfinite(vel), vel, np.nan)
 
@@ -75,6 +77,18 @@ class CommandBoxes:
         dt = problem.sim.dt
         m = lim.robot_periods(dt)
         return cls(lim.velocity, lim.acceleration, lim.jerk, dt, dt / m, lim.cartesian)
+
+    def _jerk_velocity_box(self, u1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The velocity box as the jerk lets it be approached: after a change d, the following changes shrink by
+        at most js = j·dt·h each, so the speed grows by up to d²/(2 js) more; u + d²/(2 js) <= v with d = u − u₁
+        gives d <= −js + sqrt(js² + 2 js (v − u₁)) (and the mirror below)."""
+        js = self._js
+        with np.errstate(invalid="ignore"):
+            up = u1 + np.sqrt(js * js + 2.0 * js * np.maximum(self.v - u1, 0.0)) - js
+            dn = u1 - np.sqrt(js * js + 2.0 * js * np.maximum(self.v + u1, 0.0)) + js
+        hi = np.where(np.isfinite(js), np.minimum(up, self.v), self.v)
+        lo = np.where(np.isfinite(js), np.maximum(dn, -self.v), -self.v)
+        return lo, hi
 
     def rate_box(self, u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi): the acceleration and jerk boxes from the last two commands u₁, u₂, never empty (the
@@ -95,6 +109,8 @@ class CommandBoxes:
         """(lo, hi): the velocity box, any further box (lb, ub: the controller's own, e.g. the joint positions)
         and the rate boxes intersected; where they do not meet, the rate box's point nearest the others."""
         lo, hi = -self.v, self.v.copy()
+        if self._has_jerk:  # the velocity box reached no faster than the jerk lets the acceleration die out
+            lo, hi = self._jerk_velocity_box(u1)
         if lb is not None:
             lo = np.maximum(lo, lb)
         if ub is not None:

@@ -191,7 +191,7 @@ class JointPositionLimit(BoxConstraint):
         return lo, hi
 
     def _row_scale(self, dt: float) -> float:
-        return dt  # rows in rad: dt·q̇ <= (upper − q)·gain
+        return self.hold(dt)  # rows in rad: hold·q̇ <= (upper − q)·gain − (dt − hold)·u_prev
 
     @property
     def expr_names(self) -> list[str]:
