@@ -210,6 +210,14 @@ class Actuator:
         # the next ramp starts from the command the robot was asked for (the user's stream, as libfranka sees it)
         return target.copy() if not self.saturated else out[-1].copy()
 
+    def assume_moving(self, u: np.ndarray) -> None:
+        """After :meth:`reset`: the robot already moves at ``u`` (nv,), steadily (no acceleration)."""
+        v = np.array(u, dtype=float)
+        self.previous = v.copy()
+        self._vel = v.copy()
+        self._last_change = np.zeros_like(v)
+        self._acc = np.zeros_like(v)
+
     @property
     def previous_rate(self) -> np.ndarray:
         """The last command's change per second (its acceleration) over the last period."""
@@ -303,6 +311,11 @@ class KinematicBody:
         self.q = np.array(q0, dtype=float)
         self.velocity = np.zeros(self.robot.nv)
         self._v = np.zeros(self.robot.nv)
+
+    def assume_moving(self, u: np.ndarray) -> None:
+        """After :meth:`reset`: the body already moves at ``u`` (nv,)."""
+        self._v = np.array(u, dtype=float)
+        self.velocity = self._v.copy()
 
     def advance(self, command: np.ndarray, dt: float) -> None:
         command = np.asarray(command, dtype=float)

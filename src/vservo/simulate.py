@@ -76,7 +76,8 @@ class _Record:
 
 
 def simulate(problem: Problem, controller: Controller, *, t_max: float | None = None, max_failures: int = 5,
-             sensor: Sensor | None = None, body: Body | None = None) -> Trajectory:
+             sensor: Sensor | None = None, body: Body | None = None,
+             initial_velocity: np.ndarray | None = None) -> Trajectory:
     """Run ``controller`` on ``problem`` until convergence, ``t_max`` or a physical failure.
 
     Never raises for a controller's failure: an exception inside the controller stops the robot and
@@ -84,6 +85,8 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     ``sim.max_missing_frames`` consecutive frames the controller could not use end it as
     ``feature_lost``; a command the ``fault`` actuator rejects ends it as ``actuator_fault``.
     ``sensor`` and ``body`` default to the problem's (``[perception] mode``, ``[plant] model``).
+    ``initial_velocity`` (nv,): the run starts with the robot moving at it, as if it had been commanded so far
+    (a kinematic body only).
     """
     if max_failures < 1:
         raise ValueError(f"simulate: max_failures must be >= 1, got {max_failures!r}")
@@ -103,6 +106,16 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     controller.reset(problem)
     sensor.reset()
     body.reset(problem.q0)
+    if initial_velocity is not None:
+        v0 = np.asarray(initial_velocity, dtype=float)
+        if v0.shape != (robot.nv,):
+            raise ValueError(f"simulate: initial_velocity must have shape ({robot.nv},), got {v0.shape}")
+        moving = getattr(body, "assume_moving", None)
+        if moving is None:
+            raise ValueError("simulate: initial_velocity needs a body that can start in motion (the kinematic one)")
+        moving(v0)
+        actuator.assume_moving(v0)
+        controller.assume_moving(v0)
     frames: deque[Measurement] = deque(maxlen=delay + 1)
     rec = _Record()
     status, message = "timeout", ""

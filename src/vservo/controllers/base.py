@@ -103,7 +103,14 @@ class Controller(ABC):
         self.last_state = None
         self.last_command = np.zeros(self.robot.nv)
         self.command_before = np.zeros(self.robot.nv)  # the command before the last one (the jerk)
+        self._boxes: Any = None  # limit_command's hard boxes, built on first use
         self.setup()
+
+    def assume_moving(self, u: np.ndarray) -> None:
+        """After :meth:`reset`: the robot already moves at ``u`` (nv,), the command sent so far (a run that
+        starts in motion, e.g. the near-limit benchmark)."""
+        self.last_command = np.array(u, dtype=float)
+        self.command_before = self.last_command.copy()
 
     def setup(self) -> None:  # noqa: B027 (optional hook)
         """Hook run by reset() once the context exists."""
@@ -149,8 +156,9 @@ class Controller(ABC):
 
     def limit_command(self, u: np.ndarray) -> np.ndarray:
         """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
-        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept), then
-        that change moved towards the last one within the jerk limits at the robot's rate.
+        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept); under
+        jerk limits then clipped per component into the robot's hard boxes (``constraints.feasible``: the jerk
+        at the robot's rate lets no command change its acceleration at once).
 
         Both limits come from ``problem.actuator_limits``; unbounded components never scale.
         """
@@ -164,13 +172,13 @@ class Controller(ABC):
         a = rate_scale(u, prev, np.asarray(limits.acceleration) * dt)
         if a < 1.0:
             u = prev + a * (u - prev)
-        if np.isfinite(limits.jerk).any():  # the change's change, at the robot's rate (plant: ramped commands)
+        if np.isfinite(limits.jerk).any():  # the jerk at the robot's rate: per component into the hard boxes
+            if self._boxes is None:
+                from ..constraints.feasible import CommandBoxes
+
+                self._boxes = CommandBoxes.from_problem(self.problem)
             before = getattr(self, "command_before", None)
-            last = prev - (before if before is not None else np.zeros_like(u))
-            h = dt / limits.robot_periods(dt)
-            j = rate_scale(u - prev, last, np.asarray(limits.jerk) * dt * h)
-            if j < 1.0:
-                u = prev + last + j * (u - prev - last)
+            u, _ = self._boxes.project(u, prev, before if before is not None else np.zeros_like(u))
         return u
 
     @abstractmethod

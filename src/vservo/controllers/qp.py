@@ -193,6 +193,11 @@ class QP(Controller):
         self._u2 = np.zeros(nv)  # the command before the last one (the jerk box)
         self._u1 = np.zeros(nv)
 
+    def assume_moving(self, u: np.ndarray) -> None:
+        super().assume_moving(u)
+        self._u1 = np.array(u, dtype=float)
+        self._u2 = self._u1.copy()
+
     # -- one step ---------------------------------------------------------------------------------
     def _build(self, state: ServoState) -> tuple[np.ndarray, np.ndarray]:
         """Fill G, h (general rows) and return lb, ub (the intersection of the boxes) for this state."""

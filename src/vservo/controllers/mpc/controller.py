@@ -149,6 +149,13 @@ class MPC(Controller):
         self._dense_products = not (isinstance(self.optimizer, SqpSolver) and self.optimizer.banded
                                     and not self.robot.is_free)
 
+    def assume_moving(self, u: np.ndarray) -> None:
+        super().assume_moving(u)
+        v = np.array(u, dtype=float)
+        for _ in range(self.sent.maxlen or 2):
+            self.sent.append(v.copy())
+        self.U[:] = v
+
     # -- public seams -------------------------------------------------------------------------------
     def predict(self, state: ServoState, U: np.ndarray) -> Prediction:
         """The horizon the model predicts from ``state`` under inputs U (N, nv), with its Jacobians
