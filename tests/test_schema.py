@@ -54,11 +54,11 @@ def test_schema_table_lists_every_key_of_design_3() -> None:
     expected = {
         "camera": {"width", "height", "fx", "fy", "cx", "cy", "distortion"},
         "robot": {"type", "name", "urdf", "camera_frame", "camera_mount", "q0", "locked_joints", "velocity_max",
-                  "acceleration_max", "jerk_max"},
+                  "acceleration_max", "jerk_max", "cartesian_velocity_max"},
         "limits": {"image_margin_px", "retreat_max_m", "joint_margin_rad", "v_max", "w_max"},
         "sim": {"dt", "t_max", "tol_px", "noise_px", "depth", "seed", "focal_error", "principal_error_px",
                 "mount_error", "max_missing_frames"},
-        "plant": {"actuator", "latency_steps", "tracking_time_constant_s", "substeps", "model"},
+        "plant": {"actuator", "latency_steps", "tracking_time_constant_s", "substeps", "model", "robot_rate_hz"},
         "perception": {"mode", "pattern", "dictionary", "marker_id", "dot_radius_m", "detector", "image_noise",
                        "blur_px", "exposure_s", "distortion"},
     }

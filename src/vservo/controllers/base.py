@@ -154,16 +154,23 @@ class Controller(ABC):
         out[np.asarray(index, dtype=int)] = state.depth
         return out
 
-    def limit_command(self, u: np.ndarray) -> np.ndarray:
+    def limit_command(self, u: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
         """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
         scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept); under
         jerk limits then clipped per component into the robot's hard boxes (``constraints.feasible``: the jerk
         at the robot's rate lets no command change its acceleration at once).
 
-        Both limits come from ``problem.actuator_limits``; unbounded components never scale.
+        ``J`` (6, nv): the camera Jacobian; with it the command is first scaled to the hand's Cartesian limits.
+        The limits come from ``problem.actuator_limits``; unbounded components never scale.
         """
         limits = self.problem.actuator_limits
         u = np.asarray(u, dtype=float)
+        if J is not None and np.isfinite(limits.cartesian).any():  # the hand's speeds (camera frame)
+            tw = J @ u
+            worst = max(float(np.linalg.norm(tw[:3])) / limits.cartesian[0],
+                        float(np.linalg.norm(tw[3:])) / limits.cartesian[1])
+            if worst > 1.0:
+                u = u / worst
         s = velocity_scale(u, limits.velocity)
         if s < 1.0:
             u = u * s
@@ -178,7 +185,7 @@ class Controller(ABC):
 
                 self._boxes = CommandBoxes.from_problem(self.problem)
             before = getattr(self, "command_before", None)
-            u, _ = self._boxes.project(u, prev, before if before is not None else np.zeros_like(u))
+            u, _ = self._boxes.project(u, prev, before if before is not None else np.zeros_like(u), J)
         return u
 
     @abstractmethod
@@ -206,7 +213,7 @@ class TwistController(Controller):
             u = twist
         else:
             u = self.robot.twist_to_velocity(state.q, twist, self.params["joint_damping"], state.J)
-        return self.limit_command(u) if self.params["saturate"] else u
+        return self.limit_command(u, state.J) if self.params["saturate"] else u
 
     @abstractmethod
     def twist(self, state: ServoState) -> np.ndarray:

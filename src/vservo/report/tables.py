@@ -78,13 +78,17 @@ PLANT_COLUMNS = (
     ("detection_error_px_p99_max", "detection error p99, max (px)", "detection error p99 (px)",
      "detection_error_px_p99", 2),
     ("frames_missing_sum", "frames missing, total", "frames missing", "frames_missing", 0),
+    ("peak_jerk_ratio_max", "peak jerk / limit, max", "peak jerk / limit", "peak_jerk_ratio", 2),
+    ("peak_cartesian_ratio_max", "peak Cartesian / limit, max", "peak Cartesian / limit", "peak_cartesian_ratio", 2),
+    ("clipped_fraction_mean", "clipped robot periods, mean (%)", "clipped robot periods (%)", "clipped_fraction", 2),
+    ("max_clip_excess_max", "largest clip change, max", "largest clip change", "max_clip_excess", 3),
 )
 
 
 def _plant_cell(value: Any, key: str, digits: int) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "—"
-    if key.startswith("saturated_fraction"):
+    if key.startswith(("saturated_fraction", "clipped_fraction")):
         return fmt(100.0 * float(value), digits)
     if digits == 0:
         return str(int(value))
@@ -107,7 +111,8 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
         s = summ.loc[c]
         rate = 100.0 * s["success_rate"] if s["runs"] else math.nan
         rows.append([c, f"{int(s['success'])}/{int(s['runs'])}", fmt(rate, 1), str(int(s["visibility_violations"])),
-                     str(int(s["retreat_violations"])), str(int(s["joint_violations"])), fmt(s["sgm_time_s"], 2),
+                     str(int(s["retreat_violations"])), str(int(s["joint_violations"])),
+                     f"{int(s.get('kept_by_controller', 0))}/{int(s['runs'])}", fmt(s["sgm_time_s"], 2),
                      fmt(s["sgm_time_s_norm"], 2), fmt(s["sgm_step_us"], 1), fmt(s["sgm_step_us_norm"], 2),
                      *(_plant_cell(s[col], col, d) for col, _, _, _, d in PLANT_COLUMNS)])
         counts.append([c, *(str(int(s.get(f"n_{st}", 0))) for st in statuses)])
@@ -118,12 +123,17 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
             f"{PENALTY_FACTOR:g} x its t_max; step time: shifted geometric mean (shift {STEP_SHIFT_US:g} us) of "
             f"{timed}; 'norm.' = ratio to the best controller (1.00 = best). Peak ratios: the largest commanded "
             "velocity (acceleration) component over its limit, above 1 the robot was asked for more than it can "
-            "do; saturated steps: the share of steps in which the plant scaled the command down; '—': not "
-            "measured (no limit); under ideal perception the detection error is the problem's pixel noise.")
+            "do; saturated steps: the share of steps in which the plant scaled the command down; clipped robot "
+            "periods: the share of the robot's own periods in which the clip actuator changed the command, the "
+            "largest clip change its largest change of a component relative to the velocity limit; hard limits "
+            "kept by the controller: runs in which no command asked beyond a velocity, acceleration, jerk or "
+            "Cartesian limit, the plant repaired none, and no joint passed its position limit (a bound counts as "
+            "kept by a controller only where the plant did not repair its commands); '—': not measured (no "
+            "limit); under ideal perception the detection error is the problem's pixel noise.")
     return [
         Table("Summary per controller",
               ["controller", "success", "success rate (%)", "visibility violations", "retreat violations",
-               "joint-limit violations", "time to converge, sgm (s)", "time norm.", "step time, sgm (us)",
+               "joint-limit violations", "hard limits kept by the controller", "time to converge, sgm (s)", "time norm.", "step time, sgm (us)",
                "step time norm.", *(t for _, t, _, _, _ in PLANT_COLUMNS)], rows, note=note),
         Table("Run status counts per controller", ["controller", *statuses], counts,
               note="status: how each run ended (metrics contract); 'error': the run raised before or outside "

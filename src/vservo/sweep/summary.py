@@ -30,7 +30,10 @@ ALL_STATUSES = (*STATUSES, *NO_METRICS)
 # Plant and perception metrics (DESIGN §4) summarised per controller: (column, aggregation).
 PLANT_SUMMARY = (("peak_velocity_ratio", "max"), ("peak_acceleration_ratio", "max"), ("peak_speed_m_s", "max"),
                  ("peak_angular_speed_rad_s", "max"), ("saturated_fraction", "mean"),
-                 ("detection_error_px_p99", "max"), ("frames_missing", "sum"))
+                 ("detection_error_px_p99", "max"), ("frames_missing", "sum"), ("peak_jerk_ratio", "max"),
+                 ("peak_cartesian_ratio", "max"), ("clipped_fraction", "mean"), ("max_clip_excess", "max"))
+#: a commanded ratio above 1 by more than this counts as asking beyond the limit (the projection's margin is 1e-6)
+RATIO_TOL = 1e-6
 MAX_LEVELS = 12  # a key with more distinct values than this is binned
 N_BINS = 8
 MAX_HEATMAPS = 6
@@ -62,6 +65,18 @@ def violation_flags(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({"visibility": over("visibility_violation_px", MARGIN_TOL_PX),
                          "retreat": over("retreat_violation_m", RETREAT_TOL_M),
                          "joints": over("joint_limit_violation_rad", JOINT_TOL_RAD)}, index=df.index)
+
+
+def kept_by_controller(df: pd.DataFrame) -> pd.Series:
+    """Per run: the controller itself kept every hard limit of the robot: no command beyond a velocity,
+    acceleration, jerk or Cartesian limit, none the plant had to repair (clipped or scaled), no actuator fault
+    and no joint past its position limit. Where the plant repaired a command, the bound held only thanks to it."""
+    ok = ~df["status"].isin(["actuator_fault", "joint_limit", *NO_METRICS])
+    for col in ("peak_velocity_ratio", "peak_acceleration_ratio", "peak_jerk_ratio", "peak_cartesian_ratio"):
+        ok &= _col(df, col).fillna(0.0) <= 1.0 + RATIO_TOL
+    for col in ("clipped_fraction", "saturated_fraction"):
+        ok &= _col(df, col).fillna(0.0) == 0.0
+    return ok
 
 
 def _col(g: pd.DataFrame, name: str) -> pd.Series:
@@ -106,6 +121,7 @@ def controller_table(df: pd.DataFrame, controllers: list[str] | None = None,
             "sgm_time_s": shifted_geometric_mean(times.to_numpy(), TIME_SHIFT_S) if len(times) else math.nan,
             "sgm_step_us": shifted_geometric_mean(steps.to_numpy(), STEP_SHIFT_US) if len(steps) else math.nan,
         }
+        row["kept_by_controller"] = int(kept_by_controller(g).sum())
         for col, how in PLANT_SUMMARY:
             series = _col(g, col).dropna()
             row[f"{col}_{how}"] = getattr(series, how)() if len(series) else math.nan
