@@ -74,7 +74,7 @@ class JointPositionLimit(BoxConstraint):
 
     def __init__(self, robot: Robot, margin_rad: float = 0.0, gain: float = 1.0, recovery: float = 0.5,
                  velocity: np.ndarray | None = None, acceleration: np.ndarray | None = None,
-                 jerk: np.ndarray | None = None, ramp_periods: int = 1) -> None:
+                 jerk: np.ndarray | None = None, ramp_periods: int = 1, lag_s: float = 0.0) -> None:
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"JointPositionLimit: gain must be in (0, 1], got {gain!r}")
         if not 0.0 < recovery <= 1.0:
@@ -100,6 +100,11 @@ class JointPositionLimit(BoxConstraint):
             raise ValueError(f"JointPositionLimit: ramp_periods must be >= 1, got {ramp_periods!r}")
         #: the plant ramps each command over this many robot periods (1: the command is held over dt)
         self.ramp_periods = int(ramp_periods)
+        if not lag_s >= 0.0:
+            raise ValueError(f"JointPositionLimit: lag_s must be >= 0, got {lag_s!r}")
+        #: the robot's velocity loop lags the command by this time constant: braking, it runs on τ·v farther
+        #: than the command (∫(command − velocity) dt = −τ·v for a first-order lag that comes to rest)
+        self.lag_s = float(lag_s)
         self._brake_dt: float | None = None
         self._brake: tuple = ()
         self._prev = np.zeros(self.index.size)
@@ -118,7 +123,8 @@ class JointPositionLimit(BoxConstraint):
         if brake and np.isfinite(lim.jerk).any():
             jerk = np.asarray(lim.jerk, dtype=float) * (dt / lim.robot_periods(dt)) / dt
         con = cls(problem.controller_robot, problem.limits.joint_margin_rad, velocity=lim.velocity,
-                  acceleration=lim.acceleration if brake else None, jerk=jerk, ramp_periods=m, **options)
+                  acceleration=lim.acceleration if brake else None, jerk=jerk, ramp_periods=m,
+                  lag_s=problem.plant.tracking_time_constant_s if brake else 0.0, **options)
         con.dt = dt
         return con
 
@@ -129,18 +135,19 @@ class JointPositionLimit(BoxConstraint):
         return dt if m == 1 else dt * (m + 1) / (2 * m)
 
     def brake_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(a, t_r, dv) per joint: the braking acceleration, the time to reach it under the jerk limit (2a/J) and
-        the speed gained meanwhile (a²/(2J)); the braking distance from speed v is w·t_r + w²/(2a), w = v + dv."""
+        """(a, t_r, dv) per joint: the braking acceleration, the time to reach it under the jerk limit (2a/J) plus
+        the velocity loop's lag τ, and the speed gained meanwhile (a²/(2J)); the braking distance from speed v is
+        w·t_r + w²/(2a), w = v + dv."""
         a = self.acceleration
         assert a is not None
+        lag = np.full_like(a, self.lag_s)
         if self.jerk is None:
-            zero = np.zeros_like(a)
-            return a, zero, zero
+            return a, lag, np.zeros_like(a)
         J = self.jerk
         fin = np.isfinite(J) & np.isfinite(a)
         tr = np.where(fin, 2.0 * a / np.where(fin, J, 1.0), 0.0)
         dv = np.where(fin, a * a / (2.0 * np.where(fin, J, 1.0)), 0.0)
-        return a, tr, dv
+        return a, tr + lag, dv
 
     @classmethod
     def applies_to(cls, problem: Problem) -> bool:
