@@ -455,7 +455,7 @@ def _actuator_limits(robot: Robot, r: FreeRobot | ErdRobot | UrdfRobot, file: st
     nv = robot.nv
     sheet = None if robot.is_free else datasheet_for(robot.joint_names())
     sources = []
-    resolved = {}
+    resolved: dict[str, Any] = {}
     for key, attr in (("velocity_max", "velocity"), ("acceleration_max", "acceleration"), ("jerk_max", "jerk")):
         values = getattr(r, key)
         if values is not None:

@@ -179,7 +179,8 @@ class JointPositionLimit(BoxConstraint):
             _, _, _, reach, fin = self._braking(dt)
             a, tr, dv = self.brake_terms()
             af = np.where(np.isfinite(a), a, 1.0)
-            # c·v + w·t_r + w²/(2a) <= room − carry, w = v + dv: w <= −a(t_r + c) + sqrt(a²(t_r + c)² + 2a(room' + c dv))
+            # c·v + w·t_r + w²/(2a) <= room − carry, w = v + dv:
+            # w <= −a(t_r + c) + sqrt(a²(t_r + c)² + 2a(room' + c dv))
             k = af * (tr + c)
             brake_up = np.sqrt(k * k + 2.0 * af * np.maximum(room_up - carry + c * dv, 0.0)) - k - dv
             brake_dn = np.sqrt(k * k + 2.0 * af * np.maximum(room_dn + carry + c * dv, 0.0)) - k - dv

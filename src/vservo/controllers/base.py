@@ -137,7 +137,7 @@ class Controller(ABC):
             self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
             u = np.zeros(self.robot.nv)
         self.ctx.commanded(state.J @ u)
-        self.command_before = self.last_command
+        self.command_before = self.last_command if self.last_command is not None else np.zeros_like(u)
         self.last_command = np.array(u, dtype=float)
         return u
 

@@ -108,8 +108,8 @@ def _timing_columns(row: dict[str, Any] | None) -> dict[str, Any]:
 # Beyond the metrics contract: what each column holds is in its name (``converged``: the run ended with
 # status converged; ``success``: it did, and respected every [limits] bound, the contract's flag).
 PLANT_METRICS = ("peak_velocity_ratio", "peak_acceleration_ratio", "peak_speed_m_s", "peak_angular_speed_rad_s",
-                 "saturated_fraction", "detection_error_px", "frames_missing", "peak_jerk_ratio", "peak_cartesian_ratio",
-                 "clipped_fraction", "max_clip_excess")
+                 "saturated_fraction", "detection_error_px", "frames_missing", "peak_jerk_ratio",
+                 "peak_cartesian_ratio", "clipped_fraction", "max_clip_excess")
 TIMING_CSV = ["bench_step_us_median", "bench_step_us_min", "bench_step_us_max"]
 EXTRA_COLUMNS = ["min_joint_margin_rad", "message", "problem_file", "problem_hash", "key", "wall_time_s"]
 

@@ -133,7 +133,8 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
     return [
         Table("Summary per controller",
               ["controller", "success", "success rate (%)", "visibility violations", "retreat violations",
-               "joint-limit violations", "hard limits kept by the controller", "time to converge, sgm (s)", "time norm.", "step time, sgm (us)",
+               "joint-limit violations", "hard limits kept by the controller",
+               "time to converge, sgm (s)", "time norm.", "step time, sgm (us)",
                "step time norm.", *(t for _, t, _, _, _ in PLANT_COLUMNS)], rows, note=note),
         Table("Run status counts per controller", ["controller", *statuses], counts,
               note="status: how each run ended (metrics contract); 'error': the run raised before or outside "

@@ -103,7 +103,8 @@ class InputRates:
         cf = load_or_compile("mpc_rate_extremes", structure_key({"N": N, "n2": n2, "f": f.serialize()}), lambda: f,
                              compile=compile)
         self._compiled = BufferedCall(cf.function)
-        self._limits2 = [np.tile(v, 2) for v in (self._acc * self.dt, self._acc * self.Tp, self._jerk * self.dt * self._h(self.dt),
+        self._limits2 = [np.tile(v, 2) for v in (self._acc * self.dt, self._acc * self.Tp,
+                                                 self._jerk * self.dt * self._h(self.dt),
                                                  self._jerk * self.Tp * self._h(self.Tp))]
         return cf.status
 
