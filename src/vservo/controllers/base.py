@@ -166,11 +166,7 @@ class Controller(ABC):
         limits = self.problem.actuator_limits
         u = np.asarray(u, dtype=float)
         if J is not None and np.isfinite(limits.cartesian).any():  # the hand's speeds (camera frame)
-            tw = J @ u
-            worst = max(float(np.linalg.norm(tw[:3])) / limits.cartesian[0],
-                        float(np.linalg.norm(tw[3:])) / limits.cartesian[1])
-            if worst > 1.0:
-                u = u / worst
+            u = self._cartesian_scaled(u, J)
         s = velocity_scale(u, limits.velocity)
         if s < 1.0:
             u = u * s
@@ -187,6 +183,30 @@ class Controller(ABC):
             before = getattr(self, "command_before", None)
             u, _ = self._boxes.project(u, prev, before if before is not None else np.zeros_like(u), J)
         return u
+
+    def _cartesian_scaled(self, u: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """``u`` scaled (direction kept) so that the hand's speeds stay within ``cartesian`` as the jerk lets
+        them be approached: a speed s rising by d per period can shrink its rise by only about js per period
+        (js: the joints' jerk steps j·dt·h seen through J, shared among them), so it is capped at
+        s₁ − js + sqrt(js² + 2 js (c − s₁)) from the last command's s₁ (the velocity box's rule)."""
+        limits = self.problem.actuator_limits
+        dt = self.problem.sim.dt
+        h = dt / limits.robot_periods(dt)
+        jstep = np.where(np.isfinite(limits.jerk), limits.jerk * dt * h, np.inf)
+        prev = self.last_command if self.last_command is not None else np.zeros_like(u)
+        tw, tw1 = J @ u, J @ prev
+        worst = 0.0
+        for part, c in ((slice(0, 3), float(limits.cartesian[0])), (slice(3, 6), float(limits.cartesian[1]))):
+            if not np.isfinite(c):
+                continue
+            ceiling = c
+            if np.isfinite(jstep).all():
+                js = float(np.linalg.norm(J[part] @ jstep)) / max(1, u.size)
+                s1 = float(np.linalg.norm(tw1[part]))
+                ceiling = min(c, s1 - js + float(np.sqrt(js * js + 2.0 * js * max(c - s1, 0.0))))
+            ceiling = max(ceiling, 1e-12) * (1.0 - 1e-6)
+            worst = max(worst, float(np.linalg.norm(tw[part])) / ceiling)
+        return u / worst if worst > 1.0 else u
 
     @abstractmethod
     def compute(self, state: ServoState) -> np.ndarray:
