@@ -93,8 +93,7 @@ class JointPositionLimit(BoxConstraint):
         self._finite_recovery_rate = np.where(np.isfinite(self._recovery_rate), self._recovery_rate, _BIG)
         self.acceleration = None if acceleration is None else np.asarray(acceleration, dtype=float)[self.index]
         # The jerk at the robot's rate (jerk x robot period per control period, rad/s^3 as the acceleration
-        # builds up over the control periods): it delays full braking by t_r = 2a/J (from +a to −a) and lets
-        # the speed grow by a²/(2J) meanwhile, so the braking distance is taken from w = v + a²/(2J).
+        # builds up over the control periods): it delays full braking by up to t_r = 2a/J (from +a to −a).
         self.jerk = None if jerk is None else np.asarray(jerk, dtype=float)[self.index]
         if ramp_periods < 1:
             raise ValueError(f"JointPositionLimit: ramp_periods must be >= 1, got {ramp_periods!r}")
@@ -136,8 +135,8 @@ class JointPositionLimit(BoxConstraint):
 
     def brake_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, t_r, dv) per joint: the braking acceleration, the time to reach it under the jerk limit (2a/J) plus
-        the velocity loop's lag τ, and the speed gained meanwhile (a²/(2J)); the braking distance from speed v is
-        w·t_r + w²/(2a), w = v + dv."""
+        the velocity loop's lag τ, and a speed allowance dv (0, see below); the braking distance from speed v
+        is w·t_r + w²/(2a), w = v + dv."""
         a = self.acceleration
         assert a is not None
         lag = np.full_like(a, self.lag_s)
@@ -146,8 +145,10 @@ class JointPositionLimit(BoxConstraint):
         J = self.jerk
         fin = np.isfinite(J) & np.isfinite(a)
         tr = np.where(fin, 2.0 * a / np.where(fin, J, 1.0), 0.0)
-        dv = np.where(fin, a * a / (2.0 * np.where(fin, J, 1.0)), 0.0)
-        return a, tr + lag, dv
+        # No speed allowance: counting the rise a²/(2J) of a joint still accelerating at +a kept every joint
+        # a few mrad off its margin at rest (the MPC stalled 20 px short on panda-rotz); that rise's travel,
+        # 2a³/(3J²) (5 mrad on the panda's wrist), stays well inside joint_margin_rad.
+        return a, tr + lag, np.zeros_like(a)
 
     @classmethod
     def applies_to(cls, problem: Problem) -> bool:
