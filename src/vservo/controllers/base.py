@@ -117,7 +117,15 @@ class Controller(ABC):
         self.last_info = StepInfo()
         self.last_state = None
         self.last_command = np.zeros(self.robot.nv)
+        self.command_before = np.zeros(self.robot.nv)  # the command before the last one (the jerk)
+        self._boxes: Any = None  # limit_command's hard boxes, built on first use
         self.setup()
+
+    def assume_moving(self, u: np.ndarray) -> None:
+        """After :meth:`reset`: the robot already moves at ``u`` (nv,), the command sent so far (a run that
+        starts in motion, e.g. the near-limit benchmark)."""
+        self.last_command = np.array(u, dtype=float)
+        self.command_before = self.last_command.copy()
 
     def setup(self) -> None:  # noqa: B027 (optional hook)
         """Hook run by reset() once the context exists."""
@@ -147,6 +155,7 @@ class Controller(ABC):
             self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
             u = np.zeros(self.robot.nv)
         self.ctx.commanded(state.J @ u)
+        self.command_before = self.last_command if self.last_command is not None else np.zeros_like(u)
         self.last_command = np.array(u, dtype=float)
         return u
 
@@ -174,22 +183,59 @@ class Controller(ABC):
             return zero
         return prev + rate_scale(zero, prev, acc) * (zero - prev)
 
-    def limit_command(self, u: np.ndarray) -> np.ndarray:
+    def limit_command(self, u: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
         """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
-        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept).
+        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept); under
+        jerk limits then clipped per component into the robot's hard boxes (``constraints.feasible``: the jerk
+        at the robot's rate lets no command change its acceleration at once).
 
-        Both limits come from ``problem.actuator_limits``; unbounded components never scale.
+        ``J`` (6, nv): the camera Jacobian; with it the command is first scaled to the hand's Cartesian limits.
+        The limits come from ``problem.actuator_limits``; unbounded components never scale.
         """
         limits = self.problem.actuator_limits
         u = np.asarray(u, dtype=float)
+        if J is not None and np.isfinite(limits.cartesian).any():  # the hand's speeds (camera frame)
+            u = self._cartesian_scaled(u, J)
         s = velocity_scale(u, limits.velocity)
         if s < 1.0:
             u = u * s
         prev = self.last_command if self.last_command is not None else np.zeros_like(u)
-        a = rate_scale(u, prev, np.asarray(limits.acceleration) * self.problem.sim.dt)
+        dt = self.problem.sim.dt
+        a = rate_scale(u, prev, np.asarray(limits.acceleration) * dt)
         if a < 1.0:
             u = prev + a * (u - prev)
+        if np.isfinite(limits.jerk).any():  # the jerk at the robot's rate: per component into the hard boxes
+            if self._boxes is None:
+                from ..constraints.feasible import CommandBoxes
+
+                self._boxes = CommandBoxes.from_problem(self.problem)
+            before = getattr(self, "command_before", None)
+            u, _ = self._boxes.project(u, prev, before if before is not None else np.zeros_like(u), J)
         return u
+
+    def _cartesian_scaled(self, u: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """``u`` scaled (direction kept) so that the hand's speeds stay within ``cartesian`` as the jerk lets
+        them be approached: a speed s rising by d per period can shrink its rise by only about js per period
+        (js: the joints' jerk steps j·dt·h seen through J, shared among them), so it is capped at
+        s₁ − js + sqrt(js² + 2 js (c − s₁)) from the last command's s₁ (the velocity box's rule)."""
+        limits = self.problem.actuator_limits
+        dt = self.problem.sim.dt
+        h = dt / limits.robot_periods(dt)
+        jstep = np.where(np.isfinite(limits.jerk), limits.jerk * dt * h, np.inf)
+        prev = self.last_command if self.last_command is not None else np.zeros_like(u)
+        tw, tw1 = J @ u, J @ prev
+        worst = 0.0
+        for part, c in ((slice(0, 3), float(limits.cartesian[0])), (slice(3, 6), float(limits.cartesian[1]))):
+            if not np.isfinite(c):
+                continue
+            ceiling = c
+            if np.isfinite(jstep).all():
+                js = float(np.linalg.norm(J[part] @ jstep)) / max(1, u.size)
+                s1 = float(np.linalg.norm(tw1[part]))
+                ceiling = min(c, s1 - js + float(np.sqrt(js * js + 2.0 * js * max(c - s1, 0.0))))
+            ceiling = max(ceiling, 1e-12) * (1.0 - 1e-6)
+            worst = max(worst, float(np.linalg.norm(tw[part])) / ceiling)
+        return u / worst if worst > 1.0 else u
 
     @abstractmethod
     def compute(self, state: ServoState) -> np.ndarray:
@@ -227,7 +273,7 @@ class TwistController(Controller):
             u = twist
         else:
             u = self.robot.twist_to_velocity(state.q, twist, self.params["joint_damping"], state.J)
-        return self.limit_command(u) if self.params["saturate"] else u
+        return self.limit_command(u, state.J) if self.params["saturate"] else u
 
     @abstractmethod
     def twist(self, state: ServoState) -> np.ndarray:
