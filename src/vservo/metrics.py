@@ -10,12 +10,14 @@ import numpy as np
 
 from .features import interaction_matrix, perceptibility
 from .safety import json_safe
+from .sensing import TargetPlane
 
 if TYPE_CHECKING:  # annotations only: trajectory imports this module, never the other way round
     from .trajectory import Trajectory
 
 #: how a run can end (docs/metrics.md ``status``)
-STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault")
+STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault",
+            "interrupted")
 
 # A bound counts as violated only beyond these (docs/metrics.md).
 RETREAT_TOL_M = 1e-3
@@ -51,6 +53,11 @@ class Metrics:
     saturated_fraction: float
     detection_error_px: dict[str, float]
     frames_missing: int
+    peak_jerk_ratio: float
+    peak_cartesian_ratio: float
+    clipped_fraction: float
+    max_clip_excess: float
+    max_view_angle_deg: float = 0.0  # largest view angle of the true camera over the run (vservo.sensing)
     final_error_reason: str | None = None  # why final_error_px is None
     path_efficiency: float | None = None  # straight start-to-end distance over the camera path; None: it did not move
 
@@ -109,15 +116,33 @@ def plant_metrics(traj: Trajectory) -> dict[str, Any]:
     """The commanded-against-limits and executed-motion keys of docs/metrics.md.
 
     Ratios compare the controller's commands with ``problem.actuator_limits``: velocity per
-    component, and acceleration as the change of the command per period (from rest before the first
-    step). Speeds are norms of the camera twist the plant executed.
+    component, acceleration as the change of the command per period (from rest before the first
+    step), jerk as the change of that acceleration within one robot period (the plant ramps each
+    command over the period at the robot's rate), the Cartesian ratio as the commanded camera
+    twist's translation and rotation norms over ``cartesian`` (the larger). Speeds are norms of the
+    camera twist the plant executed. ``clipped_fraction``: the share of robot periods in which the
+    clip actuator changed the command; ``max_clip_excess``: the largest such change of a component,
+    relative to its velocity limit.
     """
     lim = traj.problem.actuator_limits
     u = np.asarray(traj.qdot, dtype=float)
     rate = np.diff(np.vstack([np.zeros((1, u.shape[1])), u]), axis=0) / traj.problem.sim.dt if len(u) else u
     tw = np.asarray(traj.twist_executed, dtype=float)
     sat = np.asarray(traj.saturated, dtype=bool)
+    # jerk as the plant checks it: the change of the ramp's acceleration within one robot period
+    h = traj.problem.sim.dt / lim.robot_periods(traj.problem.sim.dt)
+    jerk = np.diff(np.vstack([np.zeros((1, rate.shape[1])), rate]), axis=0) / h if len(u) else u
+    twc = np.asarray(traj.twist, dtype=float)
+    cart = np.asarray(lim.cartesian, dtype=float)
+    speeds = (np.column_stack([np.linalg.norm(twc[:, :3], axis=1), np.linalg.norm(twc[:, 3:], axis=1)])
+              if len(twc) else np.zeros((0, 2)))
+    clipped = np.asarray(traj.clipped, dtype=float)
+    excess = np.asarray(traj.clip_excess, dtype=float)
     return {
+        "peak_jerk_ratio": _finite_or(_peak_ratio(jerk, lim.jerk), 1e9),
+        "peak_cartesian_ratio": _finite_or(_peak_ratio(speeds, cart), 1e9),
+        "clipped_fraction": float(clipped.mean()) if clipped.size else 0.0,
+        "max_clip_excess": _finite_or(float(excess.max()) if excess.size else 0.0, 1e9),
         "peak_velocity_ratio": _finite_or(_peak_ratio(u, lim.velocity), 1e9),
         "peak_acceleration_ratio": _finite_or(_peak_ratio(rate, lim.acceleration), 1e9),
         "peak_speed_m_s": _finite_or(float(np.max(np.linalg.norm(tw[:, :3], axis=1))) if len(tw) else 0.0, 1e9),
@@ -178,6 +203,8 @@ def compute_metrics(traj: Trajectory) -> Metrics:
     for k in range(len(xy)):
         if np.all(np.isfinite(xy[k])) and np.all(traj.depth[k] > 0):
             rho.append(perceptibility(interaction_matrix(xy[k], traj.depth[k])))
+    angles = TargetPlane.from_problem(p).view_angle_deg(pos) if len(pos) else np.zeros(0)
+    max_view = float(np.nanmax(angles)) if np.any(np.isfinite(angles)) else 0.0
     return Metrics(
         problem=p.name, controller=traj.controller, params=dict(traj.params), status=traj.status,
         converged=bool(converged),
@@ -191,5 +218,5 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         camera_path_m=_finite_or(camera_path, 1e9), path_efficiency=path_efficiency(pos),
         image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
-        **plant_metrics(traj), **perception_metrics(traj),
+        **plant_metrics(traj), **perception_metrics(traj), max_view_angle_deg=max_view,
     )

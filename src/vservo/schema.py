@@ -40,6 +40,8 @@ FloatList = Annotated[list[Annotated[float, Strict(), Field(allow_inf_nan=False,
                       Expect("a list of finite numbers (|x| <= 1e4)")]
 PosFloatList = Annotated[list[Annotated[float, Strict(), Field(gt=0)]], Field(min_length=1),
                          Expect("a list of positive numbers (inf: unbounded)")]
+CartesianMax = Annotated[tuple[Annotated[float, Strict(), Field(gt=0)], Annotated[float, Strict(), Field(gt=0)]],
+                         Expect("two positive numbers [m/s, rad/s] (inf: unbounded)")]
 Distortion = Annotated[tuple[Annotated[float, Strict(), Field(allow_inf_nan=False, ge=-1e3, le=1e3)], ...],
                        Field(min_length=5, max_length=5), Expect("a list of 5 numbers (k1 k2 p1 p2 k3, |k| <= 1e3)")]
 Points3 = Annotated[list[tuple[Coordinate, Coordinate, Coordinate]], Field(min_length=3, max_length=10_000),
@@ -108,6 +110,8 @@ class _RobotLimits:
     velocity_max: PosFloatList | None = _doc("per velocity component, rad/s (arm) or vx..wz (free camera)", None)
     acceleration_max: PosFloatList | None = _doc("per velocity component, per s (default: data sheet)", None)
     jerk_max: PosFloatList | None = _doc("per velocity component, per s^2", None)
+    cartesian_velocity_max: CartesianMax | None = _doc(
+        "hand (camera frame) speed limits [m/s, rad/s] (default: data sheet, else unbounded)", None)
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
@@ -193,6 +197,9 @@ class Limits:
     w_max: Annotated[FI, Field(gt=0)] = _doc(
         "free camera angular speed bound, rad/s (free camera only)", math.inf,
         expect="a positive number (inf: unbounded)")
+    view_angle_max_deg: Annotated[FI, Field(gt=0)] = _doc(
+        "largest angle between the target plane's normal and the line of sight to the target's centroid, deg",
+        math.inf, expect="a number of degrees in (0, 90) (inf: unbounded)")
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
@@ -227,6 +234,18 @@ class PlantSettings:
     substeps: Annotated[I, Field(gt=0, le=1000)] = _doc(
         "integration substeps per dt", 1, expect="an integer in [1, 1000]")
     model: Literal["kinematic", "mujoco"] = _doc("kinematic | mujoco", "kinematic")
+    robot_rate_hz: Annotated[F, Field(gt=0, le=1e6)] | None = _doc(
+        "the robot's own rate, Hz (default: its data sheet, else the control rate 1 / sim.dt)", None,
+        expect="a positive number (<= 1e6)")
+
+
+@dataclass(frozen=True, config=_CONFIG, kw_only=True)
+class TaskSettings:
+    """What the controllers servo on ([task]: the features and their interaction matrices)."""
+
+    features: Literal["points", "polar", "moments"] = _doc(
+        "points (image coordinates) | polar (rho, theta of each point) | moments (centroid, area, orientation "
+        "of the point set)", "points")
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
@@ -262,11 +281,12 @@ class ProblemFile:
     sim: SimSettings = _doc("the closed loop", factory=SimSettings)
     plant: PlantSettings = _doc("the simulated robot", factory=PlantSettings)
     perception: PerceptionSettings = _doc("how features are measured", factory=PerceptionSettings)
+    task: TaskSettings = _doc("the features every controller servoes on", factory=TaskSettings)
 
 
 SECTIONS: dict[str, type] = {"camera": CameraSection, "target": TargetSection, "start": StartSection,
                              "goal": GoalSection, "limits": Limits, "sim": SimSettings, "plant": PlantSettings,
-                             "perception": PerceptionSettings}
+                             "perception": PerceptionSettings, "task": TaskSettings}
 TOP_KEYS = ("name", "description", "tags")
 
 
@@ -315,7 +335,8 @@ def _literal_values(ann: Any) -> tuple[str, ...]:
 def schema_table() -> dict[str, dict[str, str]]:
     """Every key by section ("" for the top level): its expectation in words."""
     out = {}
-    for section in ("", "camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception"):
+    for section in ("", "camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception",
+                    "task"):
         classes = [ProblemFile] if not section else (
             list(ROBOT_CLASSES.values()) if section == "robot" else [SECTIONS[section]])
         meta = {f.name: f.metadata for cls in classes for f in dataclasses.fields(cls)}

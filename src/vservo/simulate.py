@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 import traceback
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -75,6 +76,8 @@ class _Record:
     executed: list = field(default_factory=list)
     executed_twists: list = field(default_factory=list)
     saturated: list = field(default_factory=list)
+    clipped: list = field(default_factory=list)  # per step: the share of its robot periods clip changed
+    clip_excess: list = field(default_factory=list)  # per step: the largest relative change clip made
     perception_us: list = field(default_factory=list)
     times: list = field(default_factory=list)
     infos: list = field(default_factory=list)
@@ -105,7 +108,9 @@ class _Record:
 
 
 def simulate(problem: Problem, controller: Controller, *, t_max: float | None = None, max_failures: int = 5,
-             sensor: Sensor | None = None, body: Body | None = None) -> Trajectory:
+             sensor: Sensor | None = None, body: Body | None = None,
+             on_step: Callable[[int, int], bool | None] | None = None,
+             initial_velocity: np.ndarray | None = None) -> Trajectory:
     """Run ``controller`` on ``problem`` until convergence, ``t_max`` or a physical failure.
 
     Never raises for a controller's failure: an exception inside the controller stops the robot and
@@ -113,6 +118,10 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     ``sim.max_missing_frames`` consecutive frames the controller could not use end it as
     ``feature_lost``; a command the ``fault`` actuator rejects ends it as ``actuator_fault``.
     ``sensor`` and ``body`` default to the problem's (``[perception] mode``, ``[plant] model``).
+    ``on_step(k, n_steps)`` is called before each step (progress); returning False ends the run there
+    as ``interrupted`` (the CLI's Ctrl-C), with the steps run so far.
+    ``initial_velocity`` (nv,): the run starts with the robot moving at it, as if it had been commanded so far
+    (a kinematic body only).
     """
     if max_failures < 1:
         raise ValueError(f"simulate: max_failures must be >= 1, got {max_failures!r}")
@@ -132,6 +141,16 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     controller.reset(problem)
     sensor.reset()
     body.reset(problem.q0)
+    if initial_velocity is not None:
+        v0 = np.asarray(initial_velocity, dtype=float)
+        if v0.shape != (robot.nv,):
+            raise ValueError(f"simulate: initial_velocity must have shape ({robot.nv},), got {v0.shape}")
+        moving = getattr(body, "assume_moving", None)
+        if moving is None:
+            raise ValueError("simulate: initial_velocity needs a body that can start in motion (the kinematic one)")
+        moving(v0)
+        actuator.assume_moving(v0)
+        controller.assume_moving(v0)
     frames: deque[Measurement] = deque(maxlen=delay + 1)
     rec = _Record()
     status, message = "timeout", ""
@@ -144,6 +163,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         oMc = robot.camera_pose(q)
         meas = sensor.measure(oMc, twist_now)
         rec.state(q, oMc, meas)
+        if on_step is not None and on_step(k, n_steps) is False:
+            status, message = "interrupted", f"stopped by the user at t = {k * sim.dt:.2f} s"
+            break
         in_front = bool(np.all(meas.depth > MIN_DEPTH_M))
         if not in_front or np.min(camera.margins_px(meas.true_pixels)) < 0.0:
             status, message = "feature_lost", ("a feature went behind the camera" if not in_front
@@ -170,7 +192,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             break
         rec.times.append((time.perf_counter_ns() - t0) / 1e3)
         info = asdict(controller.last_info)
-        info.pop("extra", None)
+        extra = info.pop("extra", None) or {}
+        if "projection" in extra:  # what the final projection changed of the solver's answer
+            info["projection"] = extra["projection"]
         u = np.asarray(u, dtype=float)
         if not np.all(np.isfinite(u)) or np.max(np.abs(u)) > DIVERGED_COMMAND:
             status, message = "diverged", "non-finite or exploding command"
@@ -186,7 +210,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         missing = missing + 1 if controller.last_info.unusable else 0
         depth_used = controller.depth_used
         used = given.depth if depth_used is None else depth_used
-        executed = actuator.apply(u)
+        executed = actuator.apply(u, J)
         if actuator.fault is not None:
             rec.infos[-1] = {**info, "fault": actuator.fault.message}
             status, message = "actuator_fault", actuator.fault.message
@@ -201,8 +225,14 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
                 message = f"{missing} consecutive frames with too few features: {controller.last_info.message}"
             rec.stopped(given, used, u, J, q, oMc, meas)
             break
-        body.advance(executed, sim.dt)
+        profile = actuator.profile
+        if profile.shape[0] > 1 and hasattr(body, "advance_profile"):  # the robot's own rate (docs/plant.md)
+            body.advance_profile(profile, sim.dt)
+        else:
+            body.advance(executed, sim.dt)
         rec.command(given, used, u, np.asarray(body.velocity, dtype=float).copy(), J, actuator.saturated, meas)
+        rec.clipped.append(actuator.clipped_periods / actuator.periods)
+        rec.clip_excess.append(actuator.clip_excess)
         twist_now = rec.executed_twists[-1]
         q = np.array(body.q, dtype=float)
         if not np.all(np.isfinite(q)) or np.linalg.norm(robot.camera_pose(q).translation - centre) > \
@@ -230,7 +260,15 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         qdot_executed=np.array(rec.executed).reshape(-1, nv),
         twist_executed=np.array(rec.executed_twists).reshape(-1, 6),
         saturated=np.array(rec.saturated, dtype=bool), perception_time_us=np.array(rec.perception_us, dtype=float),
-        detected_pixels=np.array(rec.detected).reshape(-1, n, 2))
+        detected_pixels=np.array(rec.detected).reshape(-1, n, 2),
+        clipped=_padded(rec.clipped, len(rec.qdots)), clip_excess=_padded(rec.clip_excess, len(rec.qdots)))
+
+
+def _padded(values: list, n: int) -> np.ndarray:
+    """(n,) floats: ``values`` then zeros for the steps that ended the run without executing a command."""
+    out = np.zeros(n)
+    out[:len(values)] = values
+    return out
 
 
 def _final_state(rec: _Record, robot: Any, q: np.ndarray, sensor: Sensor, twist: np.ndarray) -> None:

@@ -8,7 +8,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..errors import InsufficientFeatures, ParameterError
+from ..errors import InsufficientFeatures, ParameterError, ProblemError
+from ..features import TASK_FEATURES
 from ..plant import rate_scale, velocity_scale
 from ..problem import Problem
 from ..state import ServoContext, ServoState
@@ -66,6 +67,10 @@ class Controller(ABC):
     name: ClassVar[str]
     summary: ClassVar[str] = ""
     PARAMS: ClassVar[dict[str, Param]] = {}
+    #: the ``[task] features`` this controller servoes on (a problem with another task is refused)
+    TASKS: ClassVar[tuple[str, ...]] = ("points",)
+    #: why the other tasks are not supported (appended to the refusal)
+    TASKS_WHY: ClassVar[str] = "not supported by this controller"
 
     def __init__(self, **params: Any) -> None:
         spec = self.param_spec()
@@ -95,14 +100,32 @@ class Controller(ABC):
         return self._ctx
 
     def reset(self, problem: Problem) -> None:
-        """Set up for a problem (robot, camera, goal, limits); clears any internal state."""
+        """Set up for a problem (robot, camera, goal, limits); clears any internal state.
+
+        A problem whose ``[task] features`` this controller cannot servo on raises ProblemError.
+        """
+        kind = problem.task.features
+        if kind not in self.TASKS:
+            others = [t for t in TASK_FEATURES if t not in self.TASKS]
+            raise ProblemError(problem.source, "task.features",
+                               f"controller '{self.name}' servoes on {' or '.join(map(repr, self.TASKS))} "
+                               f"features only, got {kind!r} ({', '.join(others)}: {self.TASKS_WHY}; "
+                               f"expected one of: {', '.join(self.TASKS)})")
         self.problem = problem
         self._ctx = ServoContext(problem)
         self.robot = self._ctx.robot
         self.last_info = StepInfo()
         self.last_state = None
         self.last_command = np.zeros(self.robot.nv)
+        self.command_before = np.zeros(self.robot.nv)  # the command before the last one (the jerk)
+        self._boxes: Any = None  # limit_command's hard boxes, built on first use
         self.setup()
+
+    def assume_moving(self, u: np.ndarray) -> None:
+        """After :meth:`reset`: the robot already moves at ``u`` (nv,), the command sent so far (a run that
+        starts in motion, e.g. the near-limit benchmark)."""
+        self.last_command = np.array(u, dtype=float)
+        self.command_before = self.last_command.copy()
 
     def setup(self) -> None:  # noqa: B027 (optional hook)
         """Hook run by reset() once the context exists."""
@@ -110,8 +133,9 @@ class Controller(ABC):
     def step(self, pixels: np.ndarray, q: np.ndarray, depths: np.ndarray | None = None) -> np.ndarray:
         """One control period: measured pixels (n, 2), configuration q, optional depths -> velocity (nv,).
 
-        A frame with too few usable features (``InsufficientFeatures``) commands zero velocity and sets
-        ``last_info.unusable``; the simulator ends the run after ``sim.max_missing_frames`` such frames.
+        A frame with too few usable features (``InsufficientFeatures``) stops the robot (braking within the
+        acceleration limits of ``problem.actuator_limits``) and sets ``last_info.unusable``; the simulator
+        ends the run after ``sim.max_missing_frames`` such frames.
         """
         if self._ctx is None:
             raise RuntimeError(f"controller '{self.name}': call reset(problem) before step()")
@@ -120,7 +144,9 @@ class Controller(ABC):
         except InsufficientFeatures as exc:  # stop the robot for this frame
             self.last_state = None
             self.last_info = StepInfo(unusable=True, message=str(exc))
-            u = np.zeros(self.robot.nv)
+            u = self.braking_command()
+            if np.any(u):  # the depth estimate must know the robot still moves while it brakes
+                self.ctx.commanded(self.robot.camera_jacobian(self.ctx.check_q(q)) @ u)
             self.last_command = u
             return u.copy()
         self.last_state = state
@@ -129,6 +155,7 @@ class Controller(ABC):
             self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
             u = np.zeros(self.robot.nv)
         self.ctx.commanded(state.J @ u)
+        self.command_before = self.last_command if self.last_command is not None else np.zeros_like(u)
         self.last_command = np.array(u, dtype=float)
         return u
 
@@ -145,22 +172,70 @@ class Controller(ABC):
         out[np.asarray(index, dtype=int)] = state.depth
         return out
 
-    def limit_command(self, u: np.ndarray) -> np.ndarray:
-        """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
-        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept).
+    def braking_command(self) -> np.ndarray:
+        """The stop for a frame without enough features: the last command brought to zero as fast as the
+        acceleration limits allow (zero at once when they are unbounded), so that the command stays what
+        the robot can do and the next frame starts from the velocity the robot really has."""
+        prev = self.last_command if self.last_command is not None else np.zeros(self.robot.nv)
+        acc = np.asarray(self.problem.actuator_limits.acceleration, dtype=float) * self.problem.sim.dt
+        zero = np.zeros_like(prev)
+        if prev.shape != acc.shape or not np.any(prev):
+            return zero
+        return prev + rate_scale(zero, prev, acc) * (zero - prev)
 
-        Both limits come from ``problem.actuator_limits``; unbounded components never scale.
+    def limit_command(self, u: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
+        """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
+        scaled as a whole to the acceleration limits (ViSP's saturation; the direction of each is kept); under
+        jerk limits then clipped per component into the robot's hard boxes (``constraints.feasible``: the jerk
+        at the robot's rate lets no command change its acceleration at once).
+
+        ``J`` (6, nv): the camera Jacobian; with it the command is first scaled to the hand's Cartesian limits.
+        The limits come from ``problem.actuator_limits``; unbounded components never scale.
         """
         limits = self.problem.actuator_limits
         u = np.asarray(u, dtype=float)
+        if J is not None and np.isfinite(limits.cartesian).any():  # the hand's speeds (camera frame)
+            u = self._cartesian_scaled(u, J)
         s = velocity_scale(u, limits.velocity)
         if s < 1.0:
             u = u * s
         prev = self.last_command if self.last_command is not None else np.zeros_like(u)
-        a = rate_scale(u, prev, np.asarray(limits.acceleration) * self.problem.sim.dt)
+        dt = self.problem.sim.dt
+        a = rate_scale(u, prev, np.asarray(limits.acceleration) * dt)
         if a < 1.0:
             u = prev + a * (u - prev)
+        if np.isfinite(limits.jerk).any():  # the jerk at the robot's rate: per component into the hard boxes
+            if self._boxes is None:
+                from ..constraints.feasible import CommandBoxes
+
+                self._boxes = CommandBoxes.from_problem(self.problem)
+            before = getattr(self, "command_before", None)
+            u, _ = self._boxes.project(u, prev, before if before is not None else np.zeros_like(u), J)
         return u
+
+    def _cartesian_scaled(self, u: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """``u`` scaled (direction kept) so that the hand's speeds stay within ``cartesian`` as the jerk lets
+        them be approached: a speed s rising by d per period can shrink its rise by only about js per period
+        (js: the joints' jerk steps j·dt·h seen through J, shared among them), so it is capped at
+        s₁ − js + sqrt(js² + 2 js (c − s₁)) from the last command's s₁ (the velocity box's rule)."""
+        limits = self.problem.actuator_limits
+        dt = self.problem.sim.dt
+        h = dt / limits.robot_periods(dt)
+        jstep = np.where(np.isfinite(limits.jerk), limits.jerk * dt * h, np.inf)
+        prev = self.last_command if self.last_command is not None else np.zeros_like(u)
+        tw, tw1 = J @ u, J @ prev
+        worst = 0.0
+        for part, c in ((slice(0, 3), float(limits.cartesian[0])), (slice(3, 6), float(limits.cartesian[1]))):
+            if not np.isfinite(c):
+                continue
+            ceiling = c
+            if np.isfinite(jstep).all():
+                js = float(np.linalg.norm(J[part] @ jstep)) / max(1, u.size)
+                s1 = float(np.linalg.norm(tw1[part]))
+                ceiling = min(c, s1 - js + float(np.sqrt(js * js + 2.0 * js * max(c - s1, 0.0))))
+            ceiling = max(ceiling, 1e-12) * (1.0 - 1e-6)
+            worst = max(worst, float(np.linalg.norm(tw[part])) / ceiling)
+        return u / worst if worst > 1.0 else u
 
     @abstractmethod
     def compute(self, state: ServoState) -> np.ndarray:
@@ -180,14 +255,25 @@ class TwistController(Controller):
     def param_spec(cls) -> dict[str, Param]:
         return {**cls.PARAMS, **TwistController.PARAMS, **COMMON_PARAMS}
 
+    #: set by ``twist`` when the law has no command this step (e.g. a singular interaction matrix): the
+    #: robot is stopped and the step counts as failed, with this message and data
+    _stop: tuple[str, dict[str, Any]] | None = None
+    #: set by ``twist``: data for this step's ``StepInfo.extra`` (e.g. a singular L that still made progress)
+    _note: dict[str, Any] | None = None
+
     def compute(self, state: ServoState) -> np.ndarray:
+        self._stop = self._note = None
         twist = self.twist(state)
-        self.last_info = StepInfo(extra={"twist": twist})
+        if self._stop is not None:
+            message, extra = self._stop
+            self.last_info = StepInfo(failed=True, message=message, extra=extra)
+            return np.zeros(self.robot.nv)
+        self.last_info = StepInfo(extra={"twist": twist, **(self._note or {})})
         if self.robot.is_free:
             u = twist
         else:
             u = self.robot.twist_to_velocity(state.q, twist, self.params["joint_damping"], state.J)
-        return self.limit_command(u) if self.params["saturate"] else u
+        return self.limit_command(u, state.J) if self.params["saturate"] else u
 
     @abstractmethod
     def twist(self, state: ServoState) -> np.ndarray:

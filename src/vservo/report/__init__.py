@@ -23,8 +23,9 @@ from typing import Any
 import pandas as pd
 
 from ..metrics import Metrics
+from ..outputs import output_dir, slug
 from ..problem import Problem
-from ..sweep.paths import output_dir, slug
+from ..safety import atomic_write_text
 from ..sweep.store import ERROR_STATUS, FAILED_STATUS, STAT_METRICS, STATS, ResultsStore
 from .compare import (
     CompareResult,
@@ -108,7 +109,8 @@ def _timing_columns(row: dict[str, Any] | None) -> dict[str, Any]:
 # Beyond the metrics contract: what each column holds is in its name (``converged``: the run ended with
 # status converged; ``success``: it did, and respected every [limits] bound, the contract's flag).
 PLANT_METRICS = ("peak_velocity_ratio", "peak_acceleration_ratio", "peak_speed_m_s", "peak_angular_speed_rad_s",
-                 "saturated_fraction", "detection_error_px", "frames_missing")
+                 "saturated_fraction", "detection_error_px", "frames_missing", "peak_jerk_ratio",
+                 "peak_cartesian_ratio", "clipped_fraction", "max_clip_excess")
 TIMING_CSV = ["bench_step_us_median", "bench_step_us_min", "bench_step_us_max"]
 EXTRA_COLUMNS = ["min_joint_margin_rad", "message", "problem_file", "problem_hash", "key", "wall_time_s"]
 
@@ -212,10 +214,10 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
     meta = metadata(settings)
     title = title or f"vservo comparison: {settings.get('suite', '')}".rstrip(": ")
     files = {"index.html": out / "index.html", "README.md": out / "README.md", "results.csv": out / "results.csv"}
-    files["index.html"].write_text(render_html(title, meta, summary, runs, sections, perception))
+    atomic_write_text(files["index.html"], render_html(title, meta, summary, runs, sections, perception))
     md_sections = [{**s, "figures": [(c, rel) for c, rel, _, _ in s["figures"]]} for s in sections]
-    files["README.md"].write_text(render_markdown(title, meta, summary, runs, md_sections, perception))
-    files["results.csv"].write_text(csv_text(records))
+    atomic_write_text(files["README.md"], render_markdown(title, meta, summary, runs, md_sections, perception))
+    atomic_write_text(files["results.csv"], csv_text(records))
     return files
 
 

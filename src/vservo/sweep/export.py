@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from .paths import output_file
+from ..outputs import output_file
+from ..safety import atomic_path
 from .spec import SpecError
 from .store import read_results
 
@@ -34,8 +35,9 @@ def export(results: str | Path, output: str | Path, fmt: str) -> int:
 
         require_extra("pyarrow", "sweep", "--format parquet")
     df = flat_table(read_results(results))
-    if fmt == "csv":
-        df.to_csv(output, index=False)
-    else:
-        df.to_parquet(output, index=False, engine="pyarrow")
+    with atomic_path(output) as tmp:  # never half a file where the last export was
+        if fmt == "csv":
+            df.to_csv(tmp, index=False)
+        else:
+            df.to_parquet(tmp, index=False, engine="pyarrow")
     return len(df)

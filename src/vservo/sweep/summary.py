@@ -17,9 +17,10 @@ import numpy as np
 import pandas as pd
 
 from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
+from ..outputs import slug
 from ..plots.levels import _levels, _success
+from ..safety import atomic_path, atomic_write_text
 from ..trajectory import STATUSES
-from .paths import slug
 from .store import ERROR_STATUS, FAILED_STATUS
 
 PENALTY_FACTOR = 2.0  # a run that did not succeed counts as PENALTY_FACTOR * t_max in time to converge
@@ -30,7 +31,10 @@ ALL_STATUSES = (*STATUSES, *NO_METRICS)
 # Plant and perception metrics (docs/metrics.md) summarised per controller: (column, aggregation).
 PLANT_SUMMARY = (("peak_velocity_ratio", "max"), ("peak_acceleration_ratio", "max"), ("peak_speed_m_s", "max"),
                  ("peak_angular_speed_rad_s", "max"), ("saturated_fraction", "mean"),
-                 ("detection_error_px_p99", "max"), ("frames_missing", "sum"))
+                 ("detection_error_px_p99", "max"), ("frames_missing", "sum"), ("peak_jerk_ratio", "max"),
+                 ("peak_cartesian_ratio", "max"), ("clipped_fraction", "mean"), ("max_clip_excess", "max"))
+#: a commanded ratio above 1 by more than this counts as asking beyond the limit (the projection's margin is 1e-6)
+RATIO_TOL = 1e-6
 MAX_HEATMAPS = 6
 
 
@@ -56,6 +60,18 @@ def violation_flags(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame({"visibility": over("visibility_violation_px", MARGIN_TOL_PX),
                          "retreat": over("retreat_violation_m", RETREAT_TOL_M),
                          "joints": over("joint_limit_violation_rad", JOINT_TOL_RAD)}, index=df.index)
+
+
+def kept_by_controller(df: pd.DataFrame) -> pd.Series:
+    """Per run: the controller itself kept every hard limit of the robot: no command beyond a velocity,
+    acceleration, jerk or Cartesian limit, none the plant had to repair (clipped or scaled), no actuator fault
+    and no joint past its position limit. Where the plant repaired a command, the bound held only thanks to it."""
+    ok = ~df["status"].isin(["actuator_fault", "joint_limit", *NO_METRICS])
+    for col in ("peak_velocity_ratio", "peak_acceleration_ratio", "peak_jerk_ratio", "peak_cartesian_ratio"):
+        ok &= _col(df, col).fillna(0.0) <= 1.0 + RATIO_TOL
+    for col in ("clipped_fraction", "saturated_fraction"):
+        ok &= _col(df, col).fillna(0.0) == 0.0
+    return ok
 
 
 def _col(g: pd.DataFrame, name: str) -> pd.Series:
@@ -100,6 +116,7 @@ def controller_table(df: pd.DataFrame, controllers: list[str] | None = None,
             "sgm_time_s": shifted_geometric_mean(times.to_numpy(), TIME_SHIFT_S) if len(times) else math.nan,
             "sgm_step_us": shifted_geometric_mean(steps.to_numpy(), STEP_SHIFT_US) if len(steps) else math.nan,
         }
+        row["kept_by_controller"] = int(kept_by_controller(g).sum())
         for col, how in PLANT_SUMMARY:
             series = _col(g, col).dropna()
             row[f"{col}_{how}"] = getattr(series, how)() if len(series) else math.nan
@@ -134,6 +151,11 @@ def _shown_index(frame: pd.DataFrame) -> pd.DataFrame:
     return frame.set_axis(pd.Index([fmt_value(v) for v in frame.index], name=frame.index.name))
 
 
+def _write_csv(frame: pd.DataFrame, path: Path) -> None:
+    with atomic_path(path) as tmp:  # a reader never sees half a table
+        frame.to_csv(tmp)
+
+
 def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Path:
     """Write the tables (CSV), plots (PNG) and ``index.html`` to ``out``; return the page's path.
 
@@ -146,12 +168,12 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
     out.mkdir(parents=True, exist_ok=True)
     keys = [k for k in df.attrs.get("varied_keys", []) if k in df.columns and df[k].nunique(dropna=True) > 1]
     table = controller_table(df)
-    table.to_csv(out / "controllers.csv")
+    _write_csv(table, out / "controllers.csv")
     param_plots, param_tables = [], []
     for k in keys:
         param_plots.append((k, plot_param(df, k, out)))
         pt = param_table(df, k)
-        pt.to_csv(out / f"param-{slug(k)}.csv")
+        _write_csv(pt, out / f"param-{slug(k)}.csv")
         param_tables.append((k, pt))
     heatmaps = []
     for kx, ky in itertools.islice(itertools.combinations(keys, 2), MAX_HEATMAPS):
@@ -164,7 +186,7 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
         p = plot_per_problem(df, k, out)
         if p is not None:
             pp = per_problem_table(df, k)
-            pp.to_csv(out / f"problems-{slug(k)}.csv")
+            _write_csv(pp, out / f"problems-{slug(k)}.csv")
             per_problem.append((k, p, pp))
     names = sorted(set(df["sweep"].dropna().astype(str))) if "sweep" in df else []
     page_title = ", ".join(names) if names else title
@@ -173,5 +195,5 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
                         for (k, p), (_, pt) in zip(param_plots, param_tables, strict=True)],
                        heatmaps, [(k, p, _shown_index(pp), f"problems-{slug(k)}.csv") for k, p, pp in per_problem])
     index = out / "index.html"
-    index.write_text(text)
+    atomic_write_text(index, text)
     return index
