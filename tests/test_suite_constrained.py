@@ -104,3 +104,22 @@ def test_run_metrics_carry_path_efficiency():
     turn = load_problem(PROBLEMS / "seed/rotz-90.toml", {"sim.t_max": 0.3})
     m = simulate(turn, make_controller("pbvs")).metrics.to_dict()
     assert m["path_efficiency"] is None or m["camera_path_m"] < 1e-3
+
+
+def test_runs_table_renders_with_view_angle_and_path_efficiency():
+    from vservo.controllers import make_controller
+    from vservo.report.html import html_table
+    from vservo.report.tables import runs_table
+    from vservo.simulate import simulate
+    from vservo.sweep.store import metrics_row
+
+    p = load_problem(PROBLEMS / "visp/trans-x-pure.toml", {"sim.t_max": 0.5})
+    metrics = simulate(p, make_controller("ibvs")).metrics.to_dict()
+    row = metrics_row(metrics)
+    assert row["path_efficiency"] == pytest.approx(metrics["path_efficiency"])
+    table = runs_table([{**metrics, **row}])
+    cells = dict(zip(table.columns, table.rows[0], strict=True))
+    assert cells["path efficiency"] == f"{metrics['path_efficiency']:.2f}"
+    assert cells["max view angle (deg)"] == f"{metrics['max_view_angle_deg']:.1f}"
+    html = html_table(table)  # the group header covers every column (it raises otherwise)
+    assert "path efficiency" in html and "max view angle" in html
