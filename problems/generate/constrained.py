@@ -65,6 +65,7 @@ ARM_DEPTH_M = 0.45
 # xarm7: no start 0.08-0.15 rad inside a limit was found whose straight path passes it with the target in view
 CONFLICT_ARMS = ("panda", "ur5")
 MAX_DRAWS = 600
+TWIN_DETECTION_TOL_PX = 1.0  # a corner the twin's camera finds counts as seen within this of its true projection
 
 
 def _free(description: str, tags: list[str], half: float, start, goal, limits: dict, t_max: float = 10.0,
@@ -283,8 +284,9 @@ def joint_limit_case(name: str, rng: np.random.Generator, inside: tuple[float, f
 
 
 def _twin_sees(prob: dict) -> bool:
-    """Whether the MuJoCo twin's rendered camera finds every feature at q0 (the arm's own links can hide the
-    target where the kinematic model sees it)."""
+    """Whether the MuJoCo twin's rendered camera finds every feature at q0, each within
+    TWIN_DETECTION_TOL_PX of its true projection (the arm's own links can hide the target, or part of it,
+    where the kinematic model sees it)."""
     from vservo.problem import problem_from_dict
     from vservo.twin.gl import choose_backend
 
@@ -297,7 +299,10 @@ def _twin_sees(prob: dict) -> bool:
     body.reset(problem.q0)
     sensor.reset()
     m = sensor.measure(problem.robot.camera_pose(problem.q0), np.zeros(problem.robot.nv))
-    return bool(np.all(np.isfinite(m.pixels)))
+    if not np.all(np.isfinite(m.pixels)):
+        return False
+    # a corner the arm hides in part is still "found", off its true place: that is not seeing it
+    return bool(np.max(np.linalg.norm(m.pixels - m.true_pixels, axis=1)) < TWIN_DETECTION_TOL_PX)
 
 
 def problems() -> dict[str, dict]:
