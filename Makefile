@@ -27,7 +27,7 @@ lock: $(BIN)/python
 		--python-version 3.11 --quiet -o $(LOCK)
 
 demo: $(STAMP)
-	$(BIN)/vservo compare --suite standard --out reports/standard
+	$(BIN)/vservo compare --suite standard --out reports/standard --where-it-breaks
 
 test: $(STAMP)
 	$(BIN)/ruff check src tests $(wildcard benchmarks)

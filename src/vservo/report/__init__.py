@@ -40,6 +40,8 @@ from .compare import (
 )
 from .tables import (
     PENALTY_FACTOR,
+    Table,
+    constrained_tables,
     failures_table,
     metadata,
     perception_tables,
@@ -56,12 +58,14 @@ __all__ = ["CompareResult", "compare", "compare_spec", "csv_columns", "frame_rec
 def compare(problem_files: Sequence[ProblemItem], controllers: Sequence[str] | None = None,
             params: dict[str, dict] | None = None, out: str | Path = "reports/compare", *, rerun: bool = False,
             jobs: int | None = None, overrides: dict[str, Any] | None = None, progress: bool = True,
-            suite: str | None = None) -> CompareResult:
+            suite: str | None = None, where_it_breaks: bool = False) -> CompareResult:
     """Run the grid (reusing finished runs in ``out`` unless ``rerun``), time the controllers in a
     separate single-process pass, and write the report there.
 
     ``problem_files``: files or folders, or ``(file, overrides)`` pairs for problems that carry their own
     overrides (a suite's settings); ``overrides`` apply to every problem, after a problem's own.
+    ``where_it_breaks``: also run the sweeps along the axes of difficulty (:mod:`vservo.report.breaking`,
+    into ``OUT/breaking.sqlite``) and show per controller the hardest setting it succeeds at.
     """
     from .timing import time_runs
 
@@ -94,7 +98,15 @@ def compare(problem_files: Sequence[ProblemItem], controllers: Sequence[str] | N
         "step times": timing.describe(),
         "penalty": f"a run that did not succeed counts {PENALTY_FACTOR:g} x t_max in time to converge",
     }
-    write_report(out, problems, names, result.records, settings, jobs=jobs)
+    extra: list = []
+    if where_it_breaks:
+        from .breaking import AXES, BREAKING_FILE, breaking_tables, run_axes
+
+        axes = run_axes(out, names, params, jobs=jobs, progress=progress)
+        extra = breaking_tables(axes, names)
+        settings["where it breaks"] = (f"{len(AXES)} sweeps along axes of difficulty, "
+                                       f"{sum(len(v) for v in axes.values())} runs in {out / BREAKING_FILE}")
+    write_report(out, problems, names, result.records, settings, jobs=jobs, extra_summary=extra)
     return result
 
 
@@ -164,8 +176,10 @@ def _problem_ids(problems: list[Problem]) -> dict[str, str]:
 
 
 def write_report(out: str | Path, problems: list[Problem], controllers: list[str], records: list[dict],
-                 settings: dict[str, Any], title: str | None = None, jobs: int | None = None) -> dict[str, Path]:
-    """Figures, index.html, README.md and results.csv in ``out`` from finished records."""
+                 settings: dict[str, Any], title: str | None = None, jobs: int | None = None,
+                 extra_summary: Sequence[Table] = ()) -> dict[str, Path]:
+    """Figures, index.html, README.md and results.csv in ``out`` from finished records; ``extra_summary``
+    tables follow the summary's own (the where-it-breaks tables)."""
     from PIL import Image
 
     from .draw import draw_all
@@ -209,6 +223,7 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
                          "table": runs_table(recs, title=f"Runs of {p.name}"),
                          **problem_extras(out, p, recs)})
     summary = summary_tables(pd.DataFrame(records) if records else _empty_frame(), controllers)
+    summary += constrained_tables(records, controllers, problems) + list(extra_summary)
     runs = [runs_table(records), failures_table(records)]
     perception = perception_tables(records, controllers, problem_variants(problems))  # [] if none rendered
     meta = metadata(settings)

@@ -50,7 +50,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         # overwriting, what this one writes.
         with folder_lock(out, "this report folder"):
             result = compare(files, controllers, params, out, rerun=args.rerun, jobs=args.jobs,
-                             overrides=overrides, progress=not args.no_progress, suite=args.suite)
+                             overrides=overrides, progress=not args.no_progress, suite=args.suite,
+                             where_it_breaks=args.where_it_breaks)
     except KeyboardInterrupt:
         print(f"vservo compare: interrupted; the finished runs are kept in {out / 'results.sqlite'}; run the "
               "same command again to resume (only the missing runs are run)", file=sys.stderr)
@@ -90,4 +91,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--jobs", "-j", type=int, help="worker processes (default: min(2, CPU count))")
     p.add_argument("--t-max", type=float, help="override every problem's sim.t_max (s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--where-it-breaks", action="store_true",
+                   help="also sweep each axis of difficulty (rotation, image border, joint margin, noise) and "
+                        "show per controller the hardest setting it succeeds at (OUT/breaking.sqlite)")
     p.set_defaults(func=_cmd_compare)

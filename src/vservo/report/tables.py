@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pandas as pd
 
@@ -31,8 +31,12 @@ from ..sweep.summary import (
     shifted_geometric_mean,
 )
 
-__all__ = ["ALL_STATUSES", "PENALTY_FACTOR", "Table", "failures_table", "metadata", "perception_tables",
-           "perception_variants", "problem_variants", "runs_table", "shifted_geometric_mean", "summary_tables"]
+if TYPE_CHECKING:
+    from ..problem import Problem
+
+__all__ = ["ALL_STATUSES", "PENALTY_FACTOR", "Table", "constrained_tables", "failures_table", "metadata",
+           "perception_tables", "perception_variants", "problem_variants", "runs_table", "shifted_geometric_mean",
+           "summary_tables"]
 
 PACKAGES = ("numpy", "scipy", "pin", "example-robot-data-loaders", "casadi", "qpsolvers", "osqp", "daqp",
             "proxsuite", "clarabel", "opencv-python-headless", "numba", "mujoco", "matplotlib", "pandas", "tqdm")
@@ -157,6 +161,23 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
                    "the controller's steps (see the run's message); 'failed': the harness lost the run (its "
                    "worker died on every attempt), a plain rerun runs it again."),
     ]
+
+
+def constrained_tables(records: list[dict], controllers: Sequence[str], problems: Sequence[Problem]) -> list[Table]:
+    """Per controller, its successes on the problems tagged ``constrained`` (one bound decides each:
+    problems/generate/constrained.py) and the ones it fails; [] when the report has none."""
+    names = {p.content_hash() for p in problems if "constrained" in p.tags}
+    recs = [r for r in records if r.get("problem_hash") in names]
+    if not recs:
+        return []
+    rows = []
+    for c in controllers:
+        mine = [r for r in recs if r["controller"] == c]
+        failed = sorted(r["problem"] for r in mine if not succeeded(r))
+        rows.append([c, f"{len(mine) - len(failed)}/{len(mine)}", ", ".join(failed) or "—"])
+    return [Table("Constrained problems (one bound decides each)", ["controller", "success", "failed on"], rows,
+                  note="the problems tagged 'constrained' (problems/constrained/): each description says which "
+                       "bound it tests and why a classic law fails there.")]
 
 
 RUN_COLUMNS = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
