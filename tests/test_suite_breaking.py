@@ -77,9 +77,15 @@ def test_border_axis_puts_the_corners_where_its_labels_say():
         r = np.linalg.norm(uv - [cam.cx, cam.cy], axis=1)
         assert r == pytest.approx(np.full(4, radius), abs=0.01)
         assert float(label) == pytest.approx(HALF_HEIGHT_PX - MARGIN_PX - radius, abs=0.5)
-    # the last setting needs more retreat than the bound allows; the one before does not
+        start = cam.margins_px(cam.to_pixels(cam.project(p.start_pose, p.target_points).xy))
+        assert np.min(start) >= p.limits.image_margin_px  # every setting starts inside the margin
+    # the axis runs past what backing straight off allows under the retreat bound, up to the start's limit
     bound = load_problem(PROBLEMS / axis.problem).limits.retreat_max_m
-    assert BORDER_RADIUS_PX[-1] / (HALF_HEIGHT_PX - MARGIN_PX) - 1 > bound > BORDER_RADIUS_PX[-2] / 230.0 - 1
+    assert BORDER_RADIUS_PX[-1] / (HALF_HEIGHT_PX - MARGIN_PX) - 1 > bound
+    last = load_problem(PROBLEMS / axis.problem, {axis.key: axis.values[-1]})
+    cam = last.camera
+    start = cam.margins_px(cam.to_pixels(cam.project(last.start_pose, last.target_points).xy))
+    assert np.min(start) - last.limits.image_margin_px < 1.0
 
 
 def test_rotation_axis_turns_the_goal_about_the_optical_axis():

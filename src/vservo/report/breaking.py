@@ -53,9 +53,11 @@ def _square_px(radius_px: float) -> list[list[float]]:
 
 ROTATION_DEG = (30, 60, 90, 120, 150, 165, 180)
 # Corner radii (px) of the border axis: the clearance an in-place turn leaves to the image margin is
-# (240 - 10) - r; backing off by r / 230 - 1 of the depth keeps the corners in, which the problem's 0.15 m
-# retreat bound allows up to r = 264.5 px: the last setting (265 px) has no solution within the bounds.
-BORDER_RADIUS_PX = (170.0, 200.0, 230.0, 240.0, 249.0, 258.0, 265.0)
+# (240 - 10) - r. Backing straight off along the optical axis by r / 230 - 1 of the depth keeps the
+# corners in, which the problem's 0.15 m retreat bound allows up to r = 264.5 px; beyond, a path must also
+# move sideways. The axis ends where the start itself reaches the margin: the start's corner at 55 deg
+# from the image's x axis is r sin 55 deg = 229.4 px from the centre line at r = 280 px.
+BORDER_RADIUS_PX = (170.0, 200.0, 230.0, 240.0, 249.0, 258.0, 265.0, 272.0, 280.0)
 JOINT_MARGIN_RAD = (0.05, 0.15, 0.25, 0.35, 0.45, 0.55)
 NOISE_PX = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)
 
@@ -67,8 +69,8 @@ AXES: tuple[Axis, ...] = (
          tuple(_square_px(r) for r in BORDER_RADIUS_PX),
          tuple(f"{HALF_HEIGHT_PX - MARGIN_PX - r:+.0f}" for r in BORDER_RADIUS_PX),
          "constrained/free-border-turn-100 with a larger square: how far inside (+) or outside (-) the image "
-         "margin a 100 deg turn in place carries the corners; below -34.5 px no path within the 0.15 m retreat "
-         "bound exists"),
+         "margin a 100 deg turn in place carries the corners; below -34.5 px backing straight off would break "
+         "the 0.15 m retreat bound; at -50 px the start's corners touch the margin"),
     Axis("joint margin", "rad", "arms/panda-wrist-limit.toml", "limits.joint_margin_rad", JOINT_MARGIN_RAD,
          tuple(f"{m:.2f}" for m in JOINT_MARGIN_RAD),
          "arms/panda-wrist-limit (last joint 0.60 rad from its limit, a 1.2 rad turn) with a wider joint margin"),
