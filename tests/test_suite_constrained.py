@@ -123,3 +123,14 @@ def test_runs_table_renders_with_view_angle_and_path_efficiency():
     assert cells["max view angle (deg)"] == f"{metrics['max_view_angle_deg']:.1f}"
     html = html_table(table)  # the group header covers every column (it raises otherwise)
     assert "path efficiency" in html and "max view angle" in html
+
+
+def test_constrained_twin_suite_runs_the_constrained_arm_problems_on_the_twin():
+    twin = suite_files("constrained-twin", PROBLEMS)
+    arms = [f for f in _constrained() if not load_problem(f).robot.is_free]
+    assert twin == sorted(arms) and len(twin) >= 7
+    extra = suites.suite_overrides("constrained-twin", PROBLEMS)
+    for f in twin:
+        p = load_problem(f, extra[f])
+        assert (p.plant.model, p.perception.mode, p.plant.actuator) == ("mujoco", "rendered", "clip")
+    assert suites.suite_overrides("constrained", PROBLEMS)[twin[0]] == {"plant.actuator": "clip"}

@@ -36,6 +36,12 @@ PHYSICAL: dict[str, Any] = {"plant.actuator": "clip"}
 
 #: Problems where one bound decides the outcome (problems/generate/constrained.py; issue 24).
 CONSTRAINED: tuple[str, ...] = ("constrained/*.toml",)
+#: The constrained arm problems on the MuJoCo twin with rendered perception (needs the twin extra):
+#: ``vservo twin-report --suite constrained-twin`` sets each beside its kinematic, ideal-perception run.
+CONSTRAINED_TWIN: tuple[str, ...] = ("constrained/panda-*.toml", "constrained/ur5-*.toml",
+                                     "constrained/xarm7-*.toml")
+#: What the twin suites set on top of the physical limits: the MuJoCo arm and its rendered camera.
+TWIN_PLANT: dict[str, Any] = {"plant.model": "mujoco", "perception.mode": "rendered"}
 
 #: The representative set `make demo` runs: every kind of problem once, short enough to run all
 #: controllers in a few minutes on two cores; at most 4 pure turns about the optical axis (which pbvs
@@ -74,6 +80,7 @@ SUITES: dict[str, tuple[str, ...]] = {
     "standard": STANDARD,
     "latency": LATENCY,
     "constrained": CONSTRAINED,
+    "constrained-twin": CONSTRAINED_TWIN,
     "arms": ("arms/*.toml", "arms-extra/*.toml", "montecarlo/panda-*.toml", "montecarlo/ur5-*.toml"),
     "perception": ("perception/*.toml",),  # the standard cases rendered (docs/perception.md)
     "perception-harsh": ("perception-harsh/*.toml",),
@@ -85,7 +92,9 @@ SUITES: dict[str, tuple[str, ...]] = {
 
 
 #: suites whose problems run under equal physical limits (PHYSICAL, FREE_CAMERA_LIMITS)
-PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency", "perception-compare", "constrained")
+PHYSICAL_SUITES: tuple[str, ...] = ("standard", "latency", "perception-compare", "constrained", "constrained-twin")
+#: suites that also run their problems on the MuJoCo twin with rendered perception (TWIN_PLANT)
+TWIN_SUITES: tuple[str, ...] = ("constrained-twin",)
 
 
 def overrides_for(name: str, data: dict[str, Any]) -> dict[str, Any]:
@@ -104,6 +113,8 @@ def overrides_for(name: str, data: dict[str, Any]) -> dict[str, Any]:
         section, _, key = dotted.partition(".")
         if key not in data.get(section, {}):
             out[dotted] = value
+    if name in TWIN_SUITES:  # the suite's point: these win over the file's own plant and perception
+        out.update(TWIN_PLANT)
     return out
 
 

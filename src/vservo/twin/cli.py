@@ -23,7 +23,7 @@ def _cmd_twin_report(args: argparse.Namespace) -> int:
     from ..controllers import make_controller
     from ..keyvalue import parse_params
     from ..problem import load_problem
-    from ..suites import suite_files
+    from ..suites import suite_files, suite_overrides
     from .page import write_twin_report
 
     if bool(args.suite) == bool(args.problems):
@@ -40,7 +40,8 @@ def _cmd_twin_report(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError("--out", f"expected a folder, {out} is a file")
-    problems = [load_problem(f) for f in files]
+    own = suite_overrides(args.suite) if args.suite else {}  # a suite's own settings (e.g. the clip actuator)
+    problems = [load_problem(f, own.get(f)) for f in files]
     t0 = time.perf_counter()
     comparisons = write_twin_report(out, problems, controllers, **params)
     wall = time.perf_counter() - t0
