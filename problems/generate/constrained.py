@@ -7,6 +7,10 @@ Each case is built from the geometry of the bound it tests, never from a control
   high image (visibility: pbvs and the partitioned law turn in place); the classic IBVS law moves the
   points on chords and retreats by 1/cos(deg/2) - 1 of the depth, beyond the retreat bound. Backing off
   by 249/230 - 1 = 0.083 m is enough to stay inside, well under the 0.15 m bound.
+- ``free-view-turn-<deg>``: the same square turned by 170 and 175 deg under a view-angle bound of 85 deg
+  (``limits.view_angle_max_deg``): the in-place turn leaves the image, the classic IBVS law retreats
+  10 m and more, and a path that backs off by swinging the camera round the target must keep the line of
+  sight within 85 deg of the target's normal (at 90 deg the planar target is edge-on and lost).
 - ``free-retreat-turn-<deg>``: a small square turned by 120-150 deg under a 5 cm retreat bound: the
   classic law's retreat is 1 m and more; pbvs and the partitioned law turn without retreating.
 - ``free-border-tilt-<k>``: seeded starts tilted and turned by 60-120 deg about the optical axis with a
@@ -91,6 +95,18 @@ def border_turn(deg: float) -> dict:
                  f"IBVS law retreats {ibvs_retreat:.2f} m (bound 0.15 m); backing off 0.083 m is enough",
                  ["visibility", "rotation"], 0.22, pose([0, 0, -1.0], [0, 0, deg]), pose([0, 0, -1.0], [0, 0, 0]),
                  {"retreat_max_m": 0.15})
+
+
+def view_turn(deg: float) -> dict:
+    """The border turn's square turned by ``deg`` with the view angle bounded at 85 deg."""
+    ibvs_retreat = 1.0 / math.cos(math.radians(deg) / 2) - 1.0
+    return _free(f"View angle and visibility: corners 249 px from the centre turned {deg:.0f} deg about the optical "
+                 f"axis, view_angle_max_deg = 85; a turn in place (pbvs, partitioned) sweeps them out of the 480 px "
+                 f"high image, the classic IBVS law retreats {ibvs_retreat:.1f} m (bound 0.15 m); a path that backs "
+                 f"off by swinging the camera round the target must stay within 85 deg of its normal (at 90 deg "
+                 f"the planar target is edge-on and lost)",
+                 ["visibility", "view-angle", "rotation"], 0.22, pose([0, 0, -1.0], [0, 0, deg]),
+                 pose([0, 0, -1.0], [0, 0, 0]), {"retreat_max_m": 0.15, "view_angle_max_deg": 85.0})
 
 
 def retreat_turn(deg: float) -> dict:
@@ -310,6 +326,8 @@ def problems() -> dict[str, dict]:
     out: dict[str, dict] = {}
     for deg in (80, 100, 160):
         out[f"free-border-turn-{deg:03d}"] = border_turn(deg)
+    for deg in (170, 175):
+        out[f"free-view-turn-{deg:03d}"] = view_turn(deg)
     for deg in (120, 150):
         out[f"free-retreat-turn-{deg:03d}"] = retreat_turn(deg)
     rng = np.random.default_rng([SEED, 0])
