@@ -123,6 +123,18 @@ def test_runs_table_renders_with_view_angle_and_path_efficiency():
     assert cells["max view angle (deg)"] == f"{metrics['max_view_angle_deg']:.1f}"
     html = html_table(table)  # the group header covers every column (it raises otherwise)
     assert "path efficiency" in html and "max view angle" in html
+    # the report shows the row in two tables that fit a page: outcome and bounds, then plant and perception
+    outcome, plant = (runs_table([{**metrics, **row}], part=part) for part in ("outcome", "plant"))
+    assert outcome.columns[:4] == plant.columns[:4] == table.columns[:4]
+    assert set(outcome.columns) | set(plant.columns) == set(table.columns)
+    assert len(outcome.columns) + len(plant.columns) == len(table.columns) + 4
+    assert "path efficiency" in outcome.columns and "peak velocity / limit" in plant.columns
+    assert "peak velocity / limit" not in outcome.columns and "path efficiency" not in plant.columns
+    for t in (outcome, plant):
+        assert dict(zip(t.columns, t.rows[0], strict=True)).items() <= cells.items()
+        html_table(t)
+    with pytest.raises(ValueError, match="part"):
+        runs_table([], part="some")
 
 
 def test_constrained_twin_suite_runs_the_constrained_arm_problems_on_the_twin():

@@ -220,11 +220,12 @@ def write_report(out: str | Path, problems: list[Problem], controllers: list[str
         description = p.description + (f" [{draw_errors[h]}]" if h in draw_errors else "")
         sections.append({"name": p.name, "anchor": ids[h], "description": description, "tags": p.tags,
                          "file": str(p.path) if p.path else "", "figures": figs,
-                         "table": runs_table(recs, title=f"Runs of {p.name}"),
+                         "table": runs_table(recs, title=f"Runs of {p.name}", part="outcome"),
                          **problem_extras(out, p, recs)})
     summary = summary_tables(pd.DataFrame(records) if records else _empty_frame(), controllers)
     summary += constrained_tables(records, controllers, problems) + list(extra_summary)
-    runs = [runs_table(records), failures_table(records)]
+    runs = [runs_table(records, part="outcome"),
+            runs_table(records, title="Runs: plant and perception", part="plant"), failures_table(records)]
     perception = perception_tables(records, controllers, problem_variants(problems))  # [] if none rendered
     meta = metadata(settings)
     title = title or f"vservo comparison: {settings.get('suite', '')}".rstrip(": ")

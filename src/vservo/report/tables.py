@@ -216,9 +216,33 @@ RUN_SHORT = ["problem", "controller", "status", "success", "time to converge (s)
              "joints (rad)", *PLANT_SHORT, "median (µs)", "spread (%)"]
 
 
-def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller") -> Table:
-    """Every run, in grid order; runs that did not succeed are marked."""
-    return Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
+# Where the plant and perception columns sit in RUN_COLUMNS (the split tables of the report, which fit a
+# 1400 px page where the whole row does not).
+_PLANT_START = 4 + 2 + 5 + 3
+_PLANT_END = _PLANT_START + len(PLANT_COLUMNS)
+
+
+def _split(t: Table, part: str) -> Table:
+    """The columns of ``part`` of a full runs table: "outcome" (all but the plant and perception
+    columns) or "plant" (the first four, then the plant and perception columns)."""
+    if part == "outcome":
+        keep = [*range(_PLANT_START), *range(_PLANT_END, len(t.columns))]
+        groups = [g for g in t.groups if g[0] != "plant and perception, peak"]
+    else:
+        keep = [*range(4), *range(_PLANT_START, _PLANT_END)]
+        groups = [("", 4), ("plant and perception, peak", len(PLANT_COLUMNS))]
+    return Table(t.title, [t.columns[i] for i in keep], [[r[i] for i in keep] for r in t.rows], list(t.row_classes),
+                 note=t.note, groups=groups, short=[t.short[i] for i in keep])
+
+
+def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller",
+               part: str = "all") -> Table:
+    """Every run, in grid order; runs that did not succeed are marked. ``part``: "all" the columns,
+    "outcome" (without the plant and perception columns) or "plant" (problem, controller, status, success,
+    then the plant and perception columns)."""
+    if part not in ("all", "outcome", "plant"):
+        raise ValueError(f"part: expected 'all', 'outcome' or 'plant', got {part!r}")
+    full = Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
                  ["ok" if succeeded(r) else "fail" for r in records], groups=list(RUN_GROUPS), short=list(RUN_SHORT),
                  note="joint-limit margin: smallest distance of any joint to the model's limits over the run "
                       "(— for the free camera); view angle: between the target plane's normal and the line of "
@@ -227,6 +251,17 @@ def runs_table(records: list[dict], title: str = "Runs: one row per problem and 
                       "violations: how far a [limits] bound was exceeded (0 if never); "
                       "step median: the controller's step (CPU time) in the single-process timing pass, median of "
                       "the passes' medians; spread: the range of the passes' medians over their median.")
+    if part == "all":
+        return full
+    split = _split(full, part)
+    if part == "plant":
+        split.note = PLANT_RUNS_NOTE
+    return split
+
+
+PLANT_RUNS_NOTE = ("the plant and perception columns of each run (docs/metrics.md): peak commanded velocity, "
+                   "acceleration, jerk and Cartesian speed over their limits, the share of steps the plant scaled "
+                   "down and of robot periods it clipped, the detection error and the frames missing.")
 
 
 def failures_table(records: list[dict]) -> Table:
