@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/twin_bench.py [--problem PATH ...] [--repeat 3] [--json OUT.json]
 
 Each problem (default: the ``twin`` suite, 320x240 images at 30 Hz) runs ``ibvs`` (gain 2) through
-``vservo.twin.loop.run_twin`` (``vservo.simulate`` on the twin): per period one MuJoCo render (OSMesa
+``vservo.twin.loop.run_twin`` (``vservo.simulate`` on the twin): per period one MuJoCo render (EGL, else OSMesa,
 unless ``MUJOCO_GL`` says otherwise), one detection, one controller step and 1 ms physics substeps.
 Reported per problem: the median over the repeats of the real-time factor (simulated s / wall s; the
 goal is >= 0.5) and of the time per period spent rendering + detecting, in the controller, and in
@@ -24,7 +24,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")
+from vservo.twin.gl import choose_backend  # noqa: E402 (before mujoco: EGL, then OSMesa, unless MUJOCO_GL is set)
+
+choose_backend()
 
 from vservo.controllers import make_controller  # noqa: E402
 from vservo.problem import load_problem  # noqa: E402

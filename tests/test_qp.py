@@ -265,7 +265,8 @@ def test_warm_start_does_not_change_the_steps(solver, problems_dir):
     cold = make_controller("qp", solver=solver, warm_start=False)
     warm.reset(problem)
     cold.reset(problem)
-    rel = 1e-3 if solver.startswith("osqp") else 1e-5  # OSQP (first order) stops at eps 1e-6 on residuals
+    # OSQP (first order) stops at eps 1e-6 on residuals, ProxQP at its own eps_abs (4e-5 relative seen here)
+    rel = 1e-3 if solver.startswith("osqp") else 2e-4 if solver == "proxqp" else 1e-5
     for k in range(traj.steps):
         args = (traj.measured_pixels[k], traj.q[k], traj.depth[k])
         # the command sent before this step (the acceleration rows are relative to it)

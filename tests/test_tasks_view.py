@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -17,6 +18,7 @@ from vservo.constraints import CONSTRAINT_TYPES, ViewAngleLimit
 from vservo.controllers import make_controller
 from vservo.errors import ProblemError
 from vservo.problem import load_problem
+from vservo.robots import FreeCamera
 from vservo.sensing import IdealSensor, TargetPlane
 from vservo.simulate import simulate
 from vservo.state import ServoState
@@ -58,7 +60,13 @@ def test_ideal_sensor_does_not_see_a_planar_target_from_behind() -> None:
 
 
 def test_a_run_that_starts_behind_the_target_ends_feature_lost() -> None:
-    problem = load_problem(ROTZ_90, {"start.camera": {"xyz": [0.0, 0.0, 1.0], "rpy": [math.pi, 0.0, 0.0]}})
+    behind = {"start.camera": {"xyz": [0.0, 0.0, 1.0], "rpy": [math.pi, 0.0, 0.0]}}
+    with pytest.raises(ProblemError, match="mirror image"):  # a file asking for it is refused at load time
+        load_problem(ROTZ_90, behind)
+    front = load_problem(ROTZ_90)
+    # the camera carried behind the target (as a run that crosses the plane would): lost, not servoed
+    problem = dataclasses.replace(front, q0=FreeCamera.configuration(pin.SE3(pin.rpy.rpyToMatrix(math.pi, 0.0, 0.0),
+                                                                              np.array([0.0, 0.0, 1.0]))))
     traj = simulate(problem, make_controller("ibvs"))
     assert traj.metrics.status == "feature_lost"
     assert traj.metrics.steps == problem.sim.max_missing_frames

@@ -177,3 +177,45 @@ def test_advance_refuses_a_non_finite_or_misshapen_command(panda: MujocoBody) ->
     with pytest.raises(ValueError, match="dt"):
         panda.advance(np.zeros(7), 0.0)
     assert np.array_equal(panda.q, panda.problem.q0)  # nothing moved
+
+
+@pytest.mark.parametrize("which", ["panda", "ur5"])
+def test_a_joint_driven_at_its_velocity_limit_stays_within_it(which: str, request: pytest.FixtureRequest) -> None:
+    """The velocity loop's catch-up is leashed: a joint that lags while accelerating to its limit does not
+    overshoot the data sheet to make up the lag (it did by up to 8.7 % before the leash)."""
+    from vservo.plant import Actuator
+
+    body: MujocoBody = request.getfixturevalue(which)
+    problem = body.problem.with_overrides({"plant.actuator": "clip"})
+    v_max = np.asarray(problem.actuator_limits.velocity, dtype=float)
+    robot, dt = problem.robot, problem.sim.dt
+    for j in range(robot.nv):
+        actuator = Actuator.from_problem(problem)
+        body.reset(problem.q0)
+        up = robot.position_upper[j] - problem.q0[j] > problem.q0[j] - robot.position_lower[j]
+        peak = 0.0
+        for k in range(40):
+            command = np.zeros(robot.nv)
+            command[j] = (v_max[j] if up else -v_max[j]) if k < 30 else 0.0
+            actuator.apply(command)
+            for row in actuator.profile:
+                body.advance(row, dt / len(actuator.profile))
+                peak = max(peak, abs(body.joint_velocity[j]) / v_max[j])
+        assert 0.95 < peak <= 1.0, (body.joint_names[j], peak)  # reaches the limit, never beyond
+
+
+def test_advance_profile_follows_each_robot_period(panda: MujocoBody) -> None:
+    n = panda.problem.robot.nv
+    ramp = np.linspace(0.0, 0.2, 10)[:, None] * np.ones(n)
+    panda.reset(panda.problem.q0)
+    panda.advance_profile(ramp, 0.01)
+    q_profile = panda.q.copy()
+    panda.reset(panda.problem.q0)
+    for row in ramp:
+        panda.advance(row, 0.001)
+    assert np.allclose(q_profile, panda.q, atol=1e-9)  # the same physics, one period at a time
+    panda.reset(panda.problem.q0)
+    panda.advance(ramp[-1], 0.01)
+    assert not np.allclose(q_profile, panda.q, atol=1e-5)  # holding the end of the ramp is not the ramp
+    with pytest.raises(ValueError, match="periods"):
+        panda.advance_profile(np.zeros((3, n - 1)), 0.01)

@@ -54,7 +54,7 @@ def test_mujoco_missing_entirely_exits_2(tmp_path) -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={"PYTHONPATH": str(ROOT / "src"), "PATH": "/usr/bin:/bin"})
     assert out.returncode == 2, out.stderr[-2000:]
-    assert "pip install mujoco" in out.stderr
+    assert "pip install 'vservo[twin]'" in out.stderr
 
 
 def test_run_plant_override_switches_to_the_kinematic_plant(capsys: pytest.CaptureFixture[str]) -> None:

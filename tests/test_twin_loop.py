@@ -59,7 +59,11 @@ def test_simulate_runs_the_twin_from_the_problem_alone() -> None:
     assert type(kin) is type(traj)
     assert set(kin.metrics.to_dict()) == set(traj.metrics.to_dict())
     assert kin.q.shape[1:] == traj.q.shape[1:] and kin.qdot.shape[1:] == traj.qdot.shape[1:]
-    assert np.max(np.abs(traj.qdot_executed - traj.qdot)) > np.max(np.abs(kin.qdot_executed - kin.qdot))
+    # the twin's velocity loop lags the command; the kinematic body follows what its actuator passes on
+    ideal = problem.with_overrides({"plant.model": "kinematic", "perception.mode": "ideal", "plant.actuator": "ideal"})
+    exact = vservo.simulate(ideal, vservo.make_controller("ibvs", gain=2.0))
+    assert np.max(np.abs(exact.qdot_executed - exact.qdot)) < 1e-9
+    assert np.max(np.abs(traj.qdot_executed - traj.qdot)) > 1e-2
 
 
 @pytest.mark.usefixtures("offscreen_gl")

@@ -286,6 +286,30 @@ def rate_scale(u: np.ndarray, previous: np.ndarray, max_change: np.ndarray) -> f
     return velocity_scale(np.asarray(u) - np.asarray(previous), max_change)
 
 
+def period_response(periods: int, substeps: int, tau: float, dt: float) -> np.ndarray:
+    """How one control period of :class:`KinematicBody` moves a joint, as a linear map (2, 3).
+
+    Row 0 is the travel, row 1 the velocity at the period's end, each as coefficients of (the command
+    ``u``, the previous command, the executed velocity at the period's start): the actuator's ramp from the
+    previous command to ``u`` over ``periods`` robot periods (held when 1), then the velocity loop's
+    first-order lag ``tau`` in the body's own substeps. The controllers plan with it (the plant they are
+    told about is the plant they plan with); the body is linear, so three unit runs give it exactly.
+    """
+    out = np.zeros((2, 3))
+    for col, (u, prev, v) in enumerate(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
+        rows = [prev + (i + 1) / periods * (u - prev) for i in range(periods)] if periods > 1 else [u]
+        sub = max(1, -(-substeps // len(rows))) if periods > 1 else substeps
+        h = dt / (len(rows) * sub)
+        alpha = 1.0 if tau == 0.0 else 1.0 - math.exp(-h / tau)
+        travel = 0.0
+        for row in rows:
+            for _ in range(sub):
+                v = v + alpha * (row - v)
+                travel += h * v
+        out[:, col] = travel, v
+    return out
+
+
 class KinematicBody:
     """Integrates the executed joint velocity; the robot's velocity loop is a first-order lag.
 

@@ -38,7 +38,11 @@ class JointPositionLimit(BoxConstraint):
     limit. With ``acceleration`` (the robot's limits, given when the controller also bounds the
     acceleration) the approach speed is also bounded by the braking distance,
     ``dt·q̇ + q̇²/(2a) <= upper − margin − q``, and the bound never asks for a change of velocity the
-    acceleration box forbids.
+    acceleration box forbids. The one-step travel is the plant's (``plant.period_response``: the ramp at the
+    robot's rate and the velocity loop's lag ``plant.tracking_time_constant_s``), from the last command and
+    the executed velocity the same model predicts from the commands sent; under a lag the bound also
+    counts the loop's run-on ``τ·v`` after the step, so a joint that still moves after a stop command stops
+    inside.
 
     MPC form (the same meaning at gain 1, stage by stage): ``q_k <= upper`` or ``u_k <= −recovery·v``
     (and the mirror for the lower bound), written ``fmin((q_k − upper)/dt, u_k + recovery·v) <= 0``:
@@ -74,7 +78,8 @@ class JointPositionLimit(BoxConstraint):
 
     def __init__(self, robot: Robot, margin_rad: float = 0.0, gain: float = 1.0, recovery: float = 0.5,
                  velocity: np.ndarray | None = None, acceleration: np.ndarray | None = None,
-                 jerk: np.ndarray | None = None, ramp_periods: int = 1, lag_s: float = 0.0) -> None:
+                 jerk: np.ndarray | None = None, ramp_periods: int = 1, lag_s: float = 0.0,
+                 substeps: int = 1) -> None:
         if not 0.0 < gain <= 1.0:
             raise ValueError(f"JointPositionLimit: gain must be in (0, 1], got {gain!r}")
         if not 0.0 < recovery <= 1.0:
@@ -104,6 +109,13 @@ class JointPositionLimit(BoxConstraint):
         #: the robot's velocity loop lags the command by this time constant: braking, it runs on τ·v farther
         #: than the command (∫(command − velocity) dt = −τ·v for a first-order lag that comes to rest)
         self.lag_s = float(lag_s)
+        if substeps < 1:
+            raise ValueError(f"JointPositionLimit: substeps must be >= 1, got {substeps!r}")
+        self.substeps = int(substeps)
+        self._response: tuple[float, np.ndarray] | None = None
+        #: the robot's executed velocity at the step's start, as the plant model predicts it from the commands
+        #: sent (None until the run's first step); it matters only under a lag
+        self._v_est: np.ndarray | None = None
         self._brake_dt: float | None = None
         self._brake: tuple = ()
         self._prev = np.zeros(self.index.size)
@@ -123,15 +135,23 @@ class JointPositionLimit(BoxConstraint):
             jerk = np.asarray(lim.jerk, dtype=float) * (dt / lim.robot_periods(dt)) / dt
         con = cls(problem.controller_robot, problem.limits.joint_margin_rad, velocity=lim.velocity,
                   acceleration=lim.acceleration if brake else None, jerk=jerk, ramp_periods=m,
-                  lag_s=problem.plant.tracking_time_constant_s if brake else 0.0, **options)
+                  lag_s=problem.plant.tracking_time_constant_s, substeps=problem.plant.substeps, **options)
         con.dt = dt
         return con
 
+    def response(self, dt: float) -> np.ndarray:
+        """(2, 3): one period's travel and end velocity as coefficients of (u, u_prev, executed velocity at
+        the start): the plant's ramp over ``ramp_periods`` robot periods and its lag (``plant.period_response``)."""
+        if self._response is None or self._response[0] != dt:
+            from ..plant import period_response
+
+            self._response = (dt, period_response(self.ramp_periods, self.substeps, self.lag_s, dt))
+        return self._response[1]
+
     def hold(self, dt: float) -> float:
-        """How far (s) the new command moves a joint over one period: the plant ramps it from the last one
-        over ``ramp_periods`` robot periods, so ``Δq = hold·u + (dt − hold)·u_prev`` (hold = dt: held)."""
-        m = self.ramp_periods
-        return dt if m == 1 else dt * (m + 1) / (2 * m)
+        """How far (s) the new command moves a joint over one period: ``Δq = hold·u + carry`` (hold = dt: held
+        without lag), the rest coming from the last command and the velocity the robot still has."""
+        return float(self.response(dt)[0, 0])
 
     def brake_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a, t_r, dv) per joint: the braking acceleration, the time to reach it under the jerk limit (2a/J) plus
@@ -155,7 +175,13 @@ class JointPositionLimit(BoxConstraint):
         return (not problem.controller_robot.is_free) and problem.controller_robot.bounded_joints[0].size > 0
 
     def set_previous(self, u_prev: np.ndarray) -> None:
-        self._prev = np.asarray(u_prev, dtype=float)[self.index]
+        u = np.asarray(u_prev, dtype=float)[self.index]
+        if self._v_est is None or self.lag_s == 0.0 or self.dt <= 0.0:
+            self._v_est = u.copy()  # a run's first step: at rest, or moving at u (assume_moving); no lag: u
+        else:  # the velocity loop's state after the period in which u was executed (ramped from _prev)
+            r = self.response(self.dt)[1]
+            self._v_est = r[0] * u + r[1] * self._prev + r[2] * self._v_est
+        self._prev = u
 
     def _braking(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """Per-dt constants of the braking bound: (a dt, (a dt)^2, 2 a, a dt or inf), a mask of finite a."""
@@ -171,20 +197,28 @@ class JointPositionLimit(BoxConstraint):
 
     def bounds(self, state: ServoState, dt: float) -> tuple[np.ndarray, np.ndarray]:
         q = state.q[self.iq]
-        c = self.hold(dt)
-        carry = (dt - c) * self._prev  # what the ramp from the last command moves whatever u is
+        (c, b, e), (cv, bv, ev) = self.response(dt)
+        v0 = self._prev if self._v_est is None else self._v_est
+        carry = b * self._prev + e * v0  # what the ramp from the last command and the lag move whatever u is
         room_up, room_dn = self.upper - q, q - self.lower
         up = (self.gain * room_up - carry) / c
         dn = -(self.gain * room_dn + carry) / c
+        if self.lag_s > 0.0:  # the lagging loop runs on τ·v_end after any stop command: count it (linear in u)
+            run_on = self.lag_s * (bv * self._prev + ev * v0)
+            c_lag = c + self.lag_s * cv
+            up = np.minimum(up, (self.gain * room_up - carry - run_on) / c_lag)
+            dn = np.maximum(dn, -(self.gain * room_dn + carry + run_on) / c_lag)
         if self.acceleration is not None:
             _, _, _, reach, fin = self._braking(dt)
-            a, tr, dv = self.brake_terms()
+            a = self.acceleration
             af = np.where(np.isfinite(a), a, 1.0)
-            # c·v + w·t_r + w²/(2a) <= room − carry, w = v + dv:
-            # w <= −a(t_r + c) + sqrt(a²(t_r + c)² + 2a(room' + c dv))
-            k = af * (tr + c)
-            brake_up = np.sqrt(k * k + 2.0 * af * np.maximum(room_up - carry + c * dv, 0.0)) - k - dv
-            brake_dn = np.sqrt(k * k + 2.0 * af * np.maximum(room_dn + carry + c * dv, 0.0)) - k - dv
+            tr = self.brake_terms()[1] - self.lag_s  # the jerk's delay; the lag is counted from the end velocity
+            # Travel this period, then braking from u (u·t_r + u²/(2a)), then the lag's run-on τ·v_end with
+            # v_end = cv·u + bv·u_prev + ev·v0:  u²/(2a) + u (c + t_r + τ cv) <= room − carry − τ (bv u_prev + ev v0)
+            run_on = self.lag_s * (bv * self._prev + ev * v0)
+            k = af * (tr + c + self.lag_s * cv)
+            brake_up = np.sqrt(k * k + 2.0 * af * np.maximum(room_up - carry - run_on, 0.0)) - k
+            brake_dn = np.sqrt(k * k + 2.0 * af * np.maximum(room_dn + carry + run_on, 0.0)) - k
             if fin is None:
                 up = np.minimum(up, brake_up)
                 dn = np.maximum(dn, -brake_dn)

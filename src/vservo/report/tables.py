@@ -160,8 +160,8 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
 
 
 RUN_COLUMNS = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
-               "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)",
-               "visibility violation (px)", "retreat violation (m)", "joint violation (rad)", "max view angle (deg)",
+               "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)", "max view angle (deg)",
+               "visibility violation (px)", "retreat violation (m)", "joint violation (rad)",
                *(t for _, _, t, _, _ in PLANT_COLUMNS), "step median (us)", "step spread (%)"]
 
 
@@ -180,17 +180,18 @@ def run_row(rec: dict) -> list[str]:
     return [rec["problem"], rec["controller"], rec["status"], "yes" if succeeded(rec) else "no",
             fmt(rec.get("time_to_converge_s"), 2), fmt(rec.get("final_error_px"), 2),
             fmt(rec.get("max_retreat_m"), 4), fmt(rec.get("min_image_margin_px"), 1),
-            fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("visibility_violation_px"), 2),
-            fmt(rec.get("retreat_violation_m"), 4), fmt(rec.get("joint_limit_violation_rad"), 4),
-            fmt(rec.get("max_view_angle_deg"), 1),
+            fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("max_view_angle_deg"), 1),
+            fmt(rec.get("visibility_violation_px"), 2), fmt(rec.get("retreat_violation_m"), 4),
+            fmt(rec.get("joint_limit_violation_rad"), 4),
             *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in PLANT_COLUMNS), *step_cells(rec)]
 
 
 # The HTML header of the runs tables: groups over RUN_COLUMNS and the headers under them.
-RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 3), ("[limits] violated by", 3),
+RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 4), ("[limits] violated by", 3),
               ("plant and perception, peak", len(PLANT_COLUMNS)), ("step time", 2)]
 RUN_SHORT = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
-             "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "visibility (px)", "retreat (m)",
+             "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "max view angle (°)",
+             "visibility (px)", "retreat (m)",
              "joints (rad)", *PLANT_SHORT, "median (µs)", "spread (%)"]
 
 

@@ -58,6 +58,7 @@ TIMING_COLUMNS = ("step_time_us_median", "step_time_us_p99", "step_time_us_max",
 ERROR_STATUS = "error"  # the run raised (a bad model, a failed reset...): a result of the code and its input
 FAILED_STATUS = "failed"  # the harness failed it (its worker died on every attempt): retried by a plain rerun
 LEASE_S = 600.0  # a claim expires this long after its last renewal (a sweep process renews its claims)
+LEASE_BUSY_TIMEOUT_S = 2.0  # the lease thread waits this long for a busy database (forks wait for it meanwhile)
 # The single-process step-time pass of a comparison report (one row per run).
 TIMING_TABLE: dict[str, str] = {
     "run_key": "TEXT PRIMARY KEY", "median_us": "REAL", "min_us": "REAL", "max_us": "REAL", "wall_median_us": "REAL",
@@ -107,6 +108,15 @@ def _owner_alive(owner: str) -> bool:
     return True
 
 
+# A process forked while another thread is inside SQLite inherits SQLite's allocator mutex held, and hangs on
+# its first SQLite call (compare forks its workers while a lease thread renews claims): the lease thread
+# touches SQLite only under this lock, and a fork waits for it.
+_IN_SQLITE = threading.Lock()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(before=_IN_SQLITE.acquire, after_in_parent=_IN_SQLITE.release,
+                        after_in_child=_IN_SQLITE.release)
+
+
 class LeaseKeeper:
     """Renews a store owner's claims from a background thread (its own connection) every
     ``interval_s``, so a long run keeps its lease; use as a context manager around the runs."""
@@ -119,16 +129,19 @@ class LeaseKeeper:
         self._thread = threading.Thread(target=self._loop, name="vservo-lease", daemon=True)
 
     def _loop(self) -> None:
-        conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+        with _IN_SQLITE:
+            conn = sqlite3.connect(self.path, timeout=LEASE_BUSY_TIMEOUT_S, isolation_level=None)
         try:
             while not self._stop.wait(self.interval_s):
-                try:
-                    conn.execute("UPDATE claims SET expires = ? WHERE owner = ?",
-                                 (time.time() + self.lease_s, self.owner))
-                except sqlite3.Error:  # busy for longer than the timeout: try again next time
-                    pass
+                with _IN_SQLITE:
+                    try:
+                        conn.execute("UPDATE claims SET expires = ? WHERE owner = ?",
+                                     (time.time() + self.lease_s, self.owner))
+                    except sqlite3.Error:  # busy for longer than the timeout: try again next time
+                        pass
         finally:
-            conn.close()
+            with _IN_SQLITE:
+                conn.close()
 
     def __enter__(self) -> LeaseKeeper:
         self._thread.start()

@@ -37,6 +37,7 @@ from .model import (
 from .scene import CAMERA_NAME, CV_TO_GL, TextureFn, add_camera, add_environment, camera_window
 
 FREE_BODY_NAME = "vservo_free_camera"
+SERVO_VELOCITY_MARGIN = 0.01  # the leashed catch-up aims this fraction below each velocity limit
 
 
 class MujocoBody:
@@ -144,12 +145,43 @@ class MujocoBody:
             self.q = self._read_q()
             self.velocity = pin.log6(start.actInv(self._free_pose)).vector / dt
             return
+        self._servo(np.tile(command, (n, 1)), dt)
+
+    def advance_profile(self, profile: np.ndarray, dt: float) -> None:
+        """Follow ``profile`` (periods, nv) over ``dt`` s: one velocity per robot period of ``dt / periods``
+        (the plant's ramp at ``plant.robot_rate_hz``), each in physics substeps of at most ``PHYSICS_STEP_S``."""
+        profile = np.asarray(profile, dtype=float)
+        if profile.ndim != 2 or profile.shape[1] != self.problem.robot.nv or not np.all(np.isfinite(profile)):
+            raise ValueError(f"MujocoBody.advance_profile: expected (periods, {self.problem.robot.nv}) finite "
+                             f"velocities, got shape {profile.shape}")
+        if self.is_free:  # the free camera's lag has no robot rate: hold the period's mean
+            self.advance(profile.mean(axis=0), dt)
+            return
+        sub = max(1, math.ceil(dt / profile.shape[0] / PHYSICS_STEP_S - 1e-9))
+        self._servo(np.repeat(profile, sub, axis=0), dt)
+
+    def _servo(self, rows: np.ndarray, dt: float) -> None:
+        """Physics steps of ``dt / len(rows)`` s, each tracking its row of velocity references.
+
+        Before each step the velocity servo's integrated position reference is leashed (anti-windup): the
+        catch-up it adds to the reference, ``kp / kd`` times the position error, may not ask a joint for more
+        than its velocity limit, so a joint that lagged while accelerating does not overshoot the data sheet.
+        """
+        mj = require_mujoco()
         q_start = self.q
-        self.model.opt.timestep = h
+        self.model.opt.timestep = dt / len(rows)
         n_j = len(self._qadr)
-        self.data.ctrl[:n_j] = command
-        self.data.ctrl[n_j:2 * n_j] = command
-        mj.mj_step(self.model, self.data, nstep=n)
+        cap = (1.0 - SERVO_VELOCITY_MARGIN) * np.asarray(self.problem.actuator_limits.velocity, dtype=float)
+        catch_up = self.kp / self.kd
+        for row in rows:
+            self.data.ctrl[:n_j] = row
+            self.data.ctrl[n_j:2 * n_j] = row
+            q = self.data.qpos[self._qadr]
+            ref = self.data.act[:n_j]
+            lo = q + (-cap - row) / catch_up
+            hi = q + (cap - row) / catch_up
+            self.data.act[:n_j] = np.clip(ref, lo, hi)
+            mj.mj_step(self.model, self.data)
         mj.mj_forward(self.model, self.data)  # camera and geoms at the final state, for rendering
         self.q = self._read_q()
         self.velocity = (self.q - q_start) / dt
