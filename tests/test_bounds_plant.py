@@ -133,3 +133,26 @@ def test_a_faster_robot_rate_than_the_data_sheet_is_taken():
     data.setdefault("plant", {})["robot_rate_hz"] = 500.0
     p = problem_from_dict(data, PANDA)
     assert p.actuator_limits.robot_periods(p.sim.dt) == 5
+
+
+@pytest.mark.parametrize("periods, substeps, tau", [(1, 1, 0.0), (10, 1, 0.0), (1, 4, 0.03), (10, 1, 0.05),
+                                                    (5, 3, 0.02)])
+def test_period_response_is_the_kinematic_body_s_motion(periods: int, substeps: int, tau: float) -> None:
+    """The linear map the controllers plan with moves a joint as the body does (ramp, then lag)."""
+    from vservo.plant import KinematicBody, period_response
+
+    problem = load_problem(PANDA)
+    body = KinematicBody(problem.robot, tau, substeps)
+    R = period_response(periods, substeps, tau, DT)
+    rng = np.random.default_rng(periods + substeps)
+    for _ in range(5):
+        u, prev, v0 = rng.uniform(-0.5, 0.5, size=(3, problem.robot.nv))
+        body.reset(problem.q0)
+        body.assume_moving(v0)
+        if periods > 1:
+            body.advance_profile(prev + (np.arange(1, periods + 1) / periods)[:, None] * (u - prev), DT)
+        else:
+            body.advance(u, DT)
+        travel = body.q - problem.q0  # revolute joints: q moves by the integrated velocity
+        assert np.allclose(travel, R[0, 0] * u + R[0, 1] * prev + R[0, 2] * v0, atol=1e-12)
+        assert np.allclose(body._v, R[1, 0] * u + R[1, 1] * prev + R[1, 2] * v0, atol=1e-12)
