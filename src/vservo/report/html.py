@@ -27,12 +27,15 @@ def write_replay(traj_or_npz: Trajectory | str | Path, out_path: str | Path) -> 
 
     return _write(traj_or_npz, out_path)
 
+WIDE_COLUMNS = 20  # a table with more columns is set in a smaller font (table.wide)
+
 CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 1.5em auto; max-width: 1400px;
        padding: 0 1em; color: #222; }
 h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; margin-top: 2em; } h3 { margin-top: 1.5em; }
 div.table { max-width: 100%; overflow-x: auto; }
 table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.76em; }
+table.wide { font-size: 0.7em; }  /* the runs tables' 24 columns within 1400 px */
 th, td { border: 1px solid #ccc; padding: 2px 3px; text-align: right; }
 td:first-child { min-width: 8.5em; }  /* problem names: one line unless long (they wrap at hyphens) */
 th { background: #f0f0f0; font-weight: 600; vertical-align: bottom; }
@@ -99,7 +102,8 @@ def html_table(t: Table, table_id: str = "") -> str:
     if not t.rows:
         body.append(f'<tr><td colspan="{len(t.columns)}">(none)</td></tr>')
     note = f'<p class="note">{escape(t.note)}</p>' if t.note else ""
-    return (f"<h3>{escape(t.title)}</h3>\n<div class=\"table\"><table{ident} data-title=\"{escape(t.title)}\">"
+    wide = ' class="wide"' if len(t.columns) > WIDE_COLUMNS else ""
+    return (f"<h3>{escape(t.title)}</h3>\n<div class=\"table\"><table{ident}{wide} data-title=\"{escape(t.title)}\">"
             f"{_head(t)}\n<tbody>\n" + "\n".join(body) + f"\n</tbody></table></div>\n{note}\n")
 
 

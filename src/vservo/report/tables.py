@@ -27,6 +27,7 @@ from ..sweep.summary import (
     STEP_SHIFT_US,
     TIME_SHIFT_S,
     controller_table,
+    hard_limits_kept,
     penalised_times,
     shifted_geometric_mean,
 )
@@ -159,10 +160,14 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
     ]
 
 
-RUN_COLUMNS = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
+# The runs tables show the plant columns up to the perception's; the four hard-limit columns (jerk, Cartesian,
+# clipped periods, largest clip) are summarised per run as "kept by the controller" (all in results.csv).
+RUN_PLANT_COLUMNS = PLANT_COLUMNS[:7]
+RUN_COLUMNS = ["problem", "controller", "status", "success", "hard limits kept by the controller",
+               "time to converge (s)", "final error (px)",
                "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)", "max view angle (deg)",
                "visibility violation (px)", "retreat violation (m)", "joint violation (rad)",
-               *(t for _, _, t, _, _ in PLANT_COLUMNS), "step median (us)", "step spread (%)"]
+               *(t for _, _, t, _, _ in RUN_PLANT_COLUMNS), "step median (us)", "step spread (%)"]
 
 
 def step_cells(rec: dict) -> list[str]:
@@ -178,28 +183,31 @@ def step_cells(rec: dict) -> list[str]:
 def run_row(rec: dict) -> list[str]:
     """One run as a table row (RUN_COLUMNS)."""
     return [rec["problem"], rec["controller"], rec["status"], "yes" if succeeded(rec) else "no",
+            "yes" if hard_limits_kept(rec) else "no",
             fmt(rec.get("time_to_converge_s"), 2), fmt(rec.get("final_error_px"), 2),
             fmt(rec.get("max_retreat_m"), 4), fmt(rec.get("min_image_margin_px"), 1),
             fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("max_view_angle_deg"), 1),
             fmt(rec.get("visibility_violation_px"), 2), fmt(rec.get("retreat_violation_m"), 4),
             fmt(rec.get("joint_limit_violation_rad"), 4),
-            *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in PLANT_COLUMNS), *step_cells(rec)]
+            *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in RUN_PLANT_COLUMNS), *step_cells(rec)]
 
 
 # The HTML header of the runs tables: groups over RUN_COLUMNS and the headers under them.
-RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 4), ("[limits] violated by", 3),
-              ("plant and perception, peak", len(PLANT_COLUMNS)), ("step time", 2)]
-RUN_SHORT = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
+RUN_GROUPS = [("", 5), ("outcome", 2), ("over the run", 4), ("[limits] violated by", 3),
+              ("plant and perception, peak", len(RUN_PLANT_COLUMNS)), ("step time", 2)]
+RUN_SHORT = ["problem", "controller", "status", "success", "limits kept", "time to converge (s)", "final error (px)",
              "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "max view angle (°)",
              "visibility (px)", "retreat (m)",
-             "joints (rad)", *PLANT_SHORT, "median (µs)", "spread (%)"]
+             "joints (rad)", *PLANT_SHORT[:len(RUN_PLANT_COLUMNS)], "median (µs)", "spread (%)"]
 
 
 def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller") -> Table:
     """Every run, in grid order; runs that did not succeed are marked."""
     return Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
                  ["ok" if succeeded(r) else "fail" for r in records], groups=list(RUN_GROUPS), short=list(RUN_SHORT),
-                 note="joint-limit margin: smallest distance of any joint to the model's limits over the run "
+                 note="limits kept: no command beyond a velocity, acceleration, jerk or Cartesian limit and none "
+                      "the plant repaired (the peaks and clipped periods are in results.csv and the summary); "
+                      "joint-limit margin: smallest distance of any joint to the model's limits over the run "
                       "(— for the free camera); violations: how far a [limits] bound was exceeded (0 if never); "
                       "step median: the controller's step (CPU time) in the single-process timing pass, median of "
                       "the passes' medians; spread: the range of the passes' medians over their median.")

@@ -62,16 +62,32 @@ def violation_flags(df: pd.DataFrame) -> pd.DataFrame:
                          "joints": over("joint_limit_violation_rad", JOINT_TOL_RAD)}, index=df.index)
 
 
+# What "kept by the controller" asks of a run (kept_by_controller, hard_limits_kept).
+KEPT_BAD_STATUSES = ("actuator_fault", "joint_limit", *NO_METRICS)
+KEPT_RATIOS = ("peak_velocity_ratio", "peak_acceleration_ratio", "peak_jerk_ratio", "peak_cartesian_ratio")
+KEPT_ZERO = ("clipped_fraction", "saturated_fraction")
+
+
 def kept_by_controller(df: pd.DataFrame) -> pd.Series:
     """Per run: the controller itself kept every hard limit of the robot: no command beyond a velocity,
     acceleration, jerk or Cartesian limit, none the plant had to repair (clipped or scaled), no actuator fault
     and no joint past its position limit. Where the plant repaired a command, the bound held only thanks to it."""
-    ok = ~df["status"].isin(["actuator_fault", "joint_limit", *NO_METRICS])
-    for col in ("peak_velocity_ratio", "peak_acceleration_ratio", "peak_jerk_ratio", "peak_cartesian_ratio"):
+    ok = ~df["status"].isin(KEPT_BAD_STATUSES)
+    for col in KEPT_RATIOS:
         ok &= _col(df, col).fillna(0.0) <= 1.0 + RATIO_TOL
-    for col in ("clipped_fraction", "saturated_fraction"):
+    for col in KEPT_ZERO:
         ok &= _col(df, col).fillna(0.0) == 0.0
     return ok
+
+
+def hard_limits_kept(rec: dict) -> bool:
+    """:func:`kept_by_controller` for one run's record (a missing metric counts as kept, as there)."""
+    def num(key: str) -> float:
+        v = rec.get(key)
+        return 0.0 if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
+
+    return (rec.get("status") not in KEPT_BAD_STATUSES and all(num(k) <= 1.0 + RATIO_TOL for k in KEPT_RATIOS)
+            and all(num(k) == 0.0 for k in KEPT_ZERO))
 
 
 def _col(g: pd.DataFrame, name: str) -> pd.Series:
