@@ -27,6 +27,7 @@ from ..sweep.summary import (
     STEP_SHIFT_US,
     TIME_SHIFT_S,
     controller_table,
+    hard_limits_kept,
     penalised_times,
     shifted_geometric_mean,
 )
@@ -180,10 +181,14 @@ def constrained_tables(records: list[dict], controllers: Sequence[str], problems
                        "bound it tests and why a classic law fails there.")]
 
 
-RUN_COLUMNS = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
+# The runs tables show the plant columns up to the perception's; the four hard-limit columns (jerk, Cartesian,
+# clipped periods, largest clip) are summarised per run as "kept by the controller" (all in results.csv).
+RUN_PLANT_COLUMNS = PLANT_COLUMNS[:7]
+RUN_COLUMNS = ["problem", "controller", "status", "success", "hard limits kept by the controller",
+               "time to converge (s)", "final error (px)",
                "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)", "max view angle (deg)",
                "path efficiency", "visibility violation (px)", "retreat violation (m)", "joint violation (rad)",
-               *(t for _, _, t, _, _ in PLANT_COLUMNS), "step median (us)", "step spread (%)"]
+               *(t for _, _, t, _, _ in RUN_PLANT_COLUMNS), "step median (us)", "step spread (%)"]
 
 
 def step_cells(rec: dict) -> list[str]:
@@ -199,69 +204,36 @@ def step_cells(rec: dict) -> list[str]:
 def run_row(rec: dict) -> list[str]:
     """One run as a table row (RUN_COLUMNS)."""
     return [rec["problem"], rec["controller"], rec["status"], "yes" if succeeded(rec) else "no",
+            "yes" if hard_limits_kept(rec) else "no",
             fmt(rec.get("time_to_converge_s"), 2), fmt(rec.get("final_error_px"), 2),
             fmt(rec.get("max_retreat_m"), 4), fmt(rec.get("min_image_margin_px"), 1),
             fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("max_view_angle_deg"), 1),
             fmt(rec.get("path_efficiency"), 2), fmt(rec.get("visibility_violation_px"), 2),
             fmt(rec.get("retreat_violation_m"), 4), fmt(rec.get("joint_limit_violation_rad"), 4),
-            *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in PLANT_COLUMNS), *step_cells(rec)]
+            *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in RUN_PLANT_COLUMNS), *step_cells(rec)]
 
 
 # The HTML header of the runs tables: groups over RUN_COLUMNS and the headers under them.
-RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 5), ("[limits] violated by", 3),
-              ("plant and perception, peak", len(PLANT_COLUMNS)), ("step time", 2)]
-RUN_SHORT = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
-             "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "max view angle (deg)",
+RUN_GROUPS = [("", 5), ("outcome", 2), ("over the run", 5), ("[limits] violated by", 3),
+              ("plant and perception, peak", len(RUN_PLANT_COLUMNS)), ("step time", 2)]
+RUN_SHORT = ["problem", "controller", "status", "success", "limits kept", "time to converge (s)", "final error (px)",
+             "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "max view angle (°)",
              "path efficiency", "visibility (px)", "retreat (m)",
-             "joints (rad)", *PLANT_SHORT, "median (µs)", "spread (%)"]
+             "joints (rad)", *PLANT_SHORT[:len(RUN_PLANT_COLUMNS)], "median (µs)", "spread (%)"]
 
 
-# Where the plant and perception columns sit in RUN_COLUMNS (the split tables of the report, which fit a
-# 1400 px page where the whole row does not).
-_PLANT_START = 4 + 2 + 5 + 3
-_PLANT_END = _PLANT_START + len(PLANT_COLUMNS)
-
-
-def _split(t: Table, part: str) -> Table:
-    """The columns of ``part`` of a full runs table: "outcome" (all but the plant and perception
-    columns) or "plant" (the first four, then the plant and perception columns)."""
-    if part == "outcome":
-        keep = [*range(_PLANT_START), *range(_PLANT_END, len(t.columns))]
-        groups = [g for g in t.groups if g[0] != "plant and perception, peak"]
-    else:
-        keep = [*range(4), *range(_PLANT_START, _PLANT_END)]
-        groups = [("", 4), ("plant and perception, peak", len(PLANT_COLUMNS))]
-    return Table(t.title, [t.columns[i] for i in keep], [[r[i] for i in keep] for r in t.rows], list(t.row_classes),
-                 note=t.note, groups=groups, short=[t.short[i] for i in keep])
-
-
-def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller",
-               part: str = "all") -> Table:
-    """Every run, in grid order; runs that did not succeed are marked. ``part``: "all" the columns,
-    "outcome" (without the plant and perception columns) or "plant" (problem, controller, status, success,
-    then the plant and perception columns)."""
-    if part not in ("all", "outcome", "plant"):
-        raise ValueError(f"part: expected 'all', 'outcome' or 'plant', got {part!r}")
-    full = Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
+def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller") -> Table:
+    """Every run, in grid order; runs that did not succeed are marked."""
+    return Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
                  ["ok" if succeeded(r) else "fail" for r in records], groups=list(RUN_GROUPS), short=list(RUN_SHORT),
-                 note="joint-limit margin: smallest distance of any joint to the model's limits over the run "
-                      "(— for the free camera); view angle: between the target plane's normal and the line of "
-                      "sight (90 or more: seen from behind); path efficiency: the straight start-to-end camera "
-                      "distance over the path travelled (1 = straight, — = the camera did not move); "
-                      "violations: how far a [limits] bound was exceeded (0 if never); "
+                 note="limits kept: no command beyond a velocity, acceleration, jerk or Cartesian limit and none "
+                      "the plant repaired (the peaks and clipped periods are in results.csv and the summary); "
+                      "joint-limit margin: smallest distance of any joint to the model's limits over the run "
+                      "(— for the free camera); path efficiency: the straight start-to-end camera distance over "
+                      "the path travelled (1 = straight, — = the camera did not move); violations: how far a "
+                      "[limits] bound was exceeded (0 if never); "
                       "step median: the controller's step (CPU time) in the single-process timing pass, median of "
                       "the passes' medians; spread: the range of the passes' medians over their median.")
-    if part == "all":
-        return full
-    split = _split(full, part)
-    if part == "plant":
-        split.note = PLANT_RUNS_NOTE
-    return split
-
-
-PLANT_RUNS_NOTE = ("the plant and perception columns of each run (docs/metrics.md): peak commanded velocity, "
-                   "acceleration, jerk and Cartesian speed over their limits, the share of steps the plant scaled "
-                   "down and of robot periods it clipped, the detection error and the frames missing.")
 
 
 def failures_table(records: list[dict]) -> Table:
