@@ -218,7 +218,7 @@ RUN_GROUPS = [("", 5), ("outcome", 2), ("over the run", 5), ("[limits] violated 
               ("plant and perception, peak", len(RUN_PLANT_COLUMNS)), ("step time", 2)]
 RUN_SHORT = ["problem", "controller", "status", "success", "limits kept", "time to converge (s)", "final error (px)",
              "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "max view angle (°)",
-             "path efficiency", "visibility (px)", "retreat (m)",
+             "path eff.", "visibility (px)", "retreat (m)",
              "joints (rad)", *PLANT_SHORT[:len(RUN_PLANT_COLUMNS)], "median (µs)", "spread (%)"]
 
 
