@@ -43,7 +43,7 @@ def no_bound_violated(m) -> bool:
 def test_prediction_matches_the_simulated_motion(problems_dir, model):
     """Stage 1 of the prediction equals one simulated step (global: exactly; local: to first order)."""
     p = load_problem(problems_dir / "bench" / "panda-bench.toml")
-    c = make_controller("mpc", model=model, horizon=3)
+    c = make_controller("mpc", model=model, horizon=3, horizon_s=0.03)  # one control period per stage
     c.reset(p)
     q = p.q0
     proj = p.camera.project(p.robot.camera_pose(q), p.target_points)

@@ -55,6 +55,7 @@ class Metrics:
     peak_cartesian_ratio: float
     clipped_fraction: float
     max_clip_excess: float
+    lookahead_s: float | None = None  # the MPC's prediction span (s); None for the other controllers
     final_error_reason: str | None = None  # why final_error_px is None
 
     def to_dict(self) -> dict[str, Any]:
@@ -195,4 +196,5 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
         **plant_metrics(traj), **perception_metrics(traj),
+        lookahead_s=None if traj.lookahead_s is None else float(traj.lookahead_s),
     )

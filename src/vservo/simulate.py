@@ -223,7 +223,8 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         twist_executed=np.array(rec.executed_twists).reshape(-1, 6),
         saturated=np.array(rec.saturated, dtype=bool), perception_time_us=np.array(rec.perception_us, dtype=float),
         detected_pixels=np.array(rec.detected).reshape(-1, n, 2),
-        clipped=_padded(rec.clipped, len(rec.qdots)), clip_excess=_padded(rec.clip_excess, len(rec.qdots)))
+        clipped=_padded(rec.clipped, len(rec.qdots)), clip_excess=_padded(rec.clip_excess, len(rec.qdots)),
+        lookahead_s=getattr(controller, "lookahead_s", None))
 
 
 def _padded(values: list, n: int) -> np.ndarray:

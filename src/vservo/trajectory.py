@@ -52,6 +52,8 @@ class Trajectory:
     # largest change it made to a component relative to its velocity limit (DESIGN §4)
     clipped: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__
     clip_excess: np.ndarray = None  # type: ignore[assignment]  # filled by __post_init__
+    #: the controller's prediction span in seconds (the MPC's; None for the other controllers)
+    lookahead_s: float | None = None
     _metrics: Metrics | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:

@@ -145,7 +145,7 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
 
 RUN_COLUMNS = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
                "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)",
-               "visibility violation (px)", "retreat violation (m)", "joint violation (rad)",
+               "visibility violation (px)", "retreat violation (m)", "joint violation (rad)", "look-ahead (s)",
                *(t for _, _, t, _, _ in PLANT_COLUMNS), "step median (us)", "step spread (%)"]
 
 
@@ -166,6 +166,7 @@ def run_row(rec: dict) -> list[str]:
             fmt(rec.get("max_retreat_m"), 4), fmt(rec.get("min_image_margin_px"), 1),
             fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("visibility_violation_px"), 2),
             fmt(rec.get("retreat_violation_m"), 4), fmt(rec.get("joint_limit_violation_rad"), 4),
+            fmt(rec.get("lookahead_s"), 2),
             *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in PLANT_COLUMNS), *step_cells(rec)]
 
 

@@ -38,6 +38,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "peak_angular_speed_rad_s": "REAL", "saturated_fraction": "REAL", "detection_error_px_median": "REAL",
     "detection_error_px_p99": "REAL", "detection_error_px_max": "REAL", "frames_missing": "INTEGER",
     "peak_jerk_ratio": "REAL", "peak_cartesian_ratio": "REAL", "clipped_fraction": "REAL", "max_clip_excess": "REAL",
+    "lookahead_s": "REAL",
     "final_error_reason": "TEXT",
 }
 # Metrics keys whose value is {"median", "p99", "max"}.

@@ -48,8 +48,13 @@ class MPC(Controller):
     PARAMS: ClassVar[dict[str, Param]] = {
         "gain": Param(1.0, "lambda, 1/s: the image error is to decay as exp(-gain t) (package docstring)",
                       minimum=1e-6),
-        "horizon": Param(10, "prediction horizon N (stages)", minimum=1),
-        "period_steps": Param(1, "prediction period Tp as a multiple of the control period", minimum=1),
+        "horizon": Param(10, "prediction horizon N: the number of decision intervals (stages)", minimum=1),
+        "horizon_s": Param(1.0, "look-ahead in seconds, at most sim.t_max: with period_steps = 0 each of the N "
+                                "inputs is held for Tp = round(horizon_s / (N dt)) control periods (at least 1; "
+                                "move blocking), so the look-ahead N Tp is horizon_s to within dt/2 per stage "
+                                "(reported as lookahead_s)"),
+        "period_steps": Param(0, "prediction period Tp as a multiple of the control period; 0: from horizon_s, "
+                                 "> 0: this Tp whatever horizon_s (look-ahead N Tp)", minimum=0),
         "model": Param("global", "prediction model", ("global", "local")),
         "solver": Param("sqp", "sqp (compiled Gauss-Newton SQP), ipopt, or CasADi's sqpmethod",
                         ("sqp", "ipopt", "sqpmethod")),
@@ -108,7 +113,9 @@ class MPC(Controller):
                                                              f"{', '.join(SQPMETHOD_QP_SOLVERS)}, got "
                                                              f"{self.qp_backend!r}")
         self.dt = self.ctx.dt
-        self.Tp = self.dt * p["period_steps"]
+        self.Tp = self.dt * self.period_steps()
+        #: the prediction's span (s): the run metric lookahead_s
+        self.lookahead_s = p["horizon"] * self.Tp
         limits = self.problem.actuator_limits
         # with acceleration limits every predicted state must keep a way to stop inside (viability)
         brake = bool(np.isfinite(limits.acceleration).any())
@@ -148,6 +155,23 @@ class MPC(Controller):
         # around each step then costs more (~0.2 ms here) than it saves.
         self._dense_products = not (isinstance(self.optimizer, SqpSolver) and self.optimizer.banded
                                     and not self.robot.is_free)
+
+    def period_steps(self) -> int:
+        """Control periods per prediction stage: ``period_steps``, or when 0 the whole number (at least 1) that
+        brings the look-ahead ``N Tp`` closest to ``horizon_s``. Raises ParameterError on a look-ahead that is
+        not positive or longer than the problem's ``sim.t_max``."""
+        p, t_max, dt = self.params, float(self.problem.sim.t_max), float(self.ctx.dt)
+        h = p["horizon_s"]
+        if not (h > 0.0 and h <= t_max):
+            raise ParameterError(self.name, "horizon_s", f"expected a look-ahead in seconds > 0 and <= sim.t_max "
+                                                         f"({t_max:g} s), got {h!r}")
+        m = int(p["period_steps"]) or max(1, round(h / (p["horizon"] * dt)))
+        if p["horizon"] * m * dt > t_max * (1.0 + 1e-9):
+            key = "period_steps" if p["period_steps"] else "horizon"
+            raise ParameterError(self.name, key, f"the look-ahead horizon x period_steps x sim.dt = "
+                                                 f"{p['horizon'] * m * dt:g} s is longer than sim.t_max "
+                                                 f"({t_max:g} s)")
+        return m
 
     def assume_moving(self, u: np.ndarray) -> None:
         super().assume_moving(u)
@@ -230,7 +254,7 @@ class MPC(Controller):
 
     # -- one step ---------------------------------------------------------------------------------
     def _shift(self) -> None:
-        m = self.params["period_steps"]
+        m = round(self.Tp / self.dt)
         U = self.U
         if m == 1:
             U[:-1] = U[1:].copy()

@@ -369,7 +369,7 @@ class NlpSolver:
         """The next step's warm-start multipliers: shifted by one stage like U, the last stage's kept."""
         S = self.model
         N, nv, m = S.N, S.nv, S.m
-        if self.params["period_steps"] != 1:
+        if round(S.Tp / S.dt) != 1:  # a stage of several control periods: the shift is partial
             return lam_x, lam_g
         lx = lam_x.copy()
         lx[:(N - 1) * nv] = lam_x[nv:N * nv]
