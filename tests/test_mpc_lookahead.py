@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pinocchio as pin
 import pytest
-from conftest import PROBLEMS, free_rotation_problem
 
+from conftest import PROBLEMS, free_rotation_problem
 from vservo import load_problem, make_controller, simulate
 from vservo.cli import main
 from vservo.errors import ParameterError
@@ -25,7 +25,7 @@ def test_default_lookahead_is_one_second_in_as_many_stages() -> None:
 
 @pytest.mark.parametrize("params, Tp, lookahead", [
     ({"horizon_s": 0.1}, 0.01, 0.1),  # N dt: one control period per stage (the former default)
-    ({"horizon_s": 0.5, "horizon": 20}, 0.03, 0.6),  # 0.5 / (20 x 0.01) = 2.5 rounds to 3 periods
+    ({"horizon_s": 0.55, "horizon": 20}, 0.03, 0.6),  # 0.55 / (20 x 0.01) = 2.75 rounds to 3 periods
     ({"horizon_s": 2.0, "period_steps": 2}, 0.02, 0.2),  # period_steps > 0 wins over horizon_s
     ({"horizon_s": 0.02}, 0.01, 0.1),  # at least one control period per stage
 ])
@@ -80,7 +80,8 @@ def test_free_camera_prediction_is_the_se3_motion_over_the_whole_horizon() -> No
     p = free_rotation_problem(2.5, 3.0)
     c = make_controller("mpc")
     c.reset(p)
-    state = c.ctx.observe(p.camera.to_pixels(p.camera.project(p.start_pose, p.target_points).xy), p.q0)
+    proj = p.camera.project(p.start_pose, p.target_points)
+    state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
     rng = np.random.default_rng(3)
     U = 0.3 * rng.standard_normal((c.model.N, 6))
     U[:, 5] += 2.0  # a fast turn about the optical axis: 2 rad over the horizon

@@ -1,4 +1,4 @@
-"""Trajectory -> Metrics: the run-metrics contract (DESIGN §4), exactly its keys."""
+"""Trajectory -> Metrics: the run-metrics contract (docs/metrics.md), exactly its keys."""
 
 from __future__ import annotations
 
@@ -10,14 +10,16 @@ import numpy as np
 
 from .features import interaction_matrix, perceptibility
 from .safety import json_safe
+from .sensing import TargetPlane
 
 if TYPE_CHECKING:  # annotations only: trajectory imports this module, never the other way round
     from .trajectory import Trajectory
 
-#: how a run can end (DESIGN §4 ``status``)
-STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault")
+#: how a run can end (docs/metrics.md ``status``)
+STATUSES = ("converged", "timeout", "feature_lost", "joint_limit", "diverged", "solver_failed", "actuator_fault",
+            "interrupted")
 
-# A bound counts as violated only beyond these (DESIGN §4).
+# A bound counts as violated only beyond these (docs/metrics.md).
 RETREAT_TOL_M = 1e-3
 MARGIN_TOL_PX = 0.5
 JOINT_TOL_RAD = 1e-3
@@ -55,6 +57,7 @@ class Metrics:
     peak_cartesian_ratio: float
     clipped_fraction: float
     max_clip_excess: float
+    max_view_angle_deg: float = 0.0  # largest view angle of the true camera over the run (vservo.sensing)
     lookahead_s: float | None = None  # the MPC's prediction span (s); None for the other controllers
     final_error_reason: str | None = None  # why final_error_px is None
 
@@ -93,7 +96,7 @@ def _peak_ratio(values: np.ndarray, limit: np.ndarray) -> float:
 
 
 def plant_metrics(traj: Trajectory) -> dict[str, Any]:
-    """The commanded-against-limits and executed-motion keys of DESIGN §4.
+    """The commanded-against-limits and executed-motion keys of docs/metrics.md.
 
     Ratios compare the controller's commands with ``problem.actuator_limits``: velocity per
     component, acceleration as the change of the command per period (from rest before the first
@@ -183,6 +186,8 @@ def compute_metrics(traj: Trajectory) -> Metrics:
     for k in range(len(xy)):
         if np.all(np.isfinite(xy[k])) and np.all(traj.depth[k] > 0):
             rho.append(perceptibility(interaction_matrix(xy[k], traj.depth[k])))
+    angles = TargetPlane.from_problem(p).view_angle_deg(pos) if len(pos) else np.zeros(0)
+    max_view = float(np.nanmax(angles)) if np.any(np.isfinite(angles)) else 0.0
     return Metrics(
         problem=p.name, controller=traj.controller, params=dict(traj.params), status=traj.status,
         converged=bool(converged),
@@ -195,6 +200,6 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         joint_limit_violation_rad=joint_violation, retreat_violation_m=_finite_or(retreat_violation, 1e9),
         camera_path_m=_finite_or(camera_path, 1e9), image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
-        **plant_metrics(traj), **perception_metrics(traj),
+        **plant_metrics(traj), **perception_metrics(traj), max_view_angle_deg=max_view,
         lookahead_s=None if traj.lookahead_s is None else float(traj.lookahead_s),
     )

@@ -1,4 +1,4 @@
-"""The robot as it executes commands (DESIGN §3b): actuator limits, velocity-loop lag, substeps.
+"""The robot as it executes commands (docs/plant.md): actuator limits, velocity-loop lag, substeps.
 
 One control period of the plant: the controller's command goes through the :class:`Actuator`
 (``ideal``: as given; ``clip``: scaled down as a whole to the velocity limits, then its change
@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from .errors import ProblemError
 from .problem import ACTUATOR_MODES
 
 if TYPE_CHECKING:
@@ -59,7 +58,7 @@ class ActuatorFault:
 
 
 class Actuator:
-    """The robot's own command handling: ``ideal``, ``clip`` or ``fault`` (DESIGN §3b).
+    """The robot's own command handling: ``ideal``, ``clip`` or ``fault`` (docs/plant.md).
 
     ``apply(command)`` returns the velocity the robot is asked to track this period and sets
     ``saturated`` (clip changed the command) and ``fault`` (an :class:`ActuatorFault`, fault mode).
@@ -349,19 +348,3 @@ class KinematicBody:
                 total += self._v
         self.velocity = total / (m * sub)
 
-
-def make_body(problem: Problem) -> Body:
-    """The body of ``problem.plant.model``: kinematic, or the MuJoCo twin (needs ``vservo.twin`` and mujoco)."""
-    plant = problem.plant
-    if plant.model == "kinematic":
-        return KinematicBody(problem.robot, plant.tracking_time_constant_s, plant.substeps)
-    if plant.model == "mujoco":
-        try:  # vservo.twin first: it picks MuJoCo's GL backend before mujoco is imported
-            from .twin import MujocoBody  # type: ignore[import-not-found,attr-defined,unused-ignore]
-        except ImportError as exc:
-            raise ProblemError(problem.source, "plant.model",
-                               f"model 'mujoco' needs the MuJoCo twin (vservo.twin) and the mujoco package "
-                               f"(pip install mujoco): {exc}") from None
-        body: Body = MujocoBody(problem)  # raises ProblemError naming plant.model without mujoco
-        return body
-    raise ProblemError(problem.source, "plant.model", f"expected one of kinematic, mujoco, got {plant.model!r}")

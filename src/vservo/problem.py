@@ -1,4 +1,4 @@
-"""Problem files (DESIGN §3): load, validate, resolve the robot, the start and the goal."""
+"""Problem files (docs/problem-files.md): load, validate, resolve the robot, the start and the goal."""
 
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ from .schema import (
     Pose,
     ProblemFile,
     SimSettings,
+    TaskSettings,
     UrdfRobot,
     check_value,
     choices,
@@ -64,6 +65,9 @@ MAX_TRAJECTORY_BYTES = 2 * 1024**3
 # estimate gives 2.6 kB per step for 4 points on the free camera, where tracemalloc measured a peak of
 # 2.3 kB per step (visp/trans-x-pure, 1000 steps).
 STEP_OVERHEAD_BYTES = 1500
+#: smallest anisotropy sqrt((mu20 - mu02)^2 + 4 mu11^2) / (mu20 + mu02) of the goal image for a 'moments'
+#: task: below it the orientation alpha (from the second moments) turns by degrees per pixel of noise
+MIN_ANISOTROPY = 0.05
 
 
 @dataclass(frozen=True)
@@ -116,6 +120,7 @@ class Problem:
     actuator_limits: ActuatorLimits
     plant: PlantSettings = field(default_factory=PlantSettings)
     perception: PerceptionSettings = field(default_factory=PerceptionSettings)
+    task: TaskSettings = field(default_factory=TaskSettings)
     _controller_robot: Robot | None = field(default=None, repr=False)
 
     def _repr_html_(self) -> str:
@@ -305,6 +310,25 @@ def _in_front(camera: PinholeCamera, oMc: pin.SE3, points: np.ndarray, file: str
     return z
 
 
+def _check_same_side(points: np.ndarray, start: pin.SE3, goal: pin.SE3, file: str, key: str) -> None:
+    """A planar target is seen from one side of its plane at the start; a goal that sees it from the other
+    side has its image mirrored (the points in the opposite cyclic order). A camera reaches that view only
+    by crossing the plane, where the target is seen edge-on and then from behind (not visible): refused."""
+    centre = points.mean(axis=0)
+    _, sv, vt = np.linalg.svd(points - centre)
+    if len(points) < 3 or sv[2] > 1e-6 * max(sv[0], 1e-12):
+        return  # not planar: the image of a 3D point set has no such mirror
+    normal = vt[2]
+    side_start = float(normal @ (start.translation - centre))
+    side_goal = float(normal @ (goal.translation - centre))
+    edge = 1e-9 * max(1.0, float(sv[0]))
+    if abs(side_start) > edge and abs(side_goal) > edge and (side_start > 0) != (side_goal > 0):
+        raise ProblemError(file, key, "unreachable goal: its image is the mirror image of the target as the start "
+                                      "sees it (the points in the opposite cyclic order, as seen only from behind "
+                                      "the target's plane); no rigid motion reaches it with the target in view. "
+                                      "Expected the goal image with the points in the start's cyclic order")
+
+
 def _check_q(robot: Robot, q: list, file: str, key: str) -> np.ndarray:
     if len(q) != robot.nq:
         raise ProblemError(file, key, f"expected {robot.nq} values (the model's nq), got {len(q)}")
@@ -331,7 +355,7 @@ def _camera(c: Any, file: str) -> PinholeCamera:
 
 
 def _check_feasible(f: ProblemFile, camera: PinholeCamera, robot: Robot, n_points: int, file: str) -> None:
-    """Cross-key ranges: what each key may hold given the others (DESIGN §3, issue 11.2-11.3)."""
+    """Cross-key ranges: what each key may hold given the others (docs/problem-files.md, issue 11.2-11.3)."""
     lim, sim = f.limits, f.sim
     half = min(camera.width, camera.height) / 2
     if lim.image_margin_px >= half:
@@ -374,6 +398,33 @@ def _check_feasible(f: ProblemFile, camera: PinholeCamera, robot: Robot, n_point
                                               f"({steps} steps x {n_points} points); expected at most "
                                               f"{MAX_TRAJECTORY_BYTES / 1e9:.1f} GB (reduce sim.t_max or "
                                               f"increase sim.dt)")
+
+
+def _check_task(f: ProblemFile, xy_goal: np.ndarray, file: str) -> None:
+    """The task's features must be defined at the goal; the view-angle bound must leave the target visible."""
+    bound = f.limits.view_angle_max_deg
+    if math.isfinite(bound) and bound >= 90.0:
+        raise ProblemError(file, "limits.view_angle_max_deg", f"expected an angle below 90 deg (a planar target "
+                                                              f"seen at 90 deg or more is not visible) or inf, "
+                                                              f"got {bound:g}")
+    kind = f.task.features
+    if kind == "polar":
+        rho = np.hypot(xy_goal[:, 0], xy_goal[:, 1])
+        i = int(np.argmin(rho))
+        if rho[i] * max(f.camera.fx, f.camera.fy) < 1.0:
+            raise ProblemError(file, "task.features", f"'polar': target point {i} lies within 1 px of the principal "
+                                                      f"point at the goal, where its angle theta is undefined; "
+                                                      f"expected 'points' or 'moments' for this goal")
+    elif kind == "moments":
+        from .features import point_moments
+
+        mv = point_moments(xy_goal, 1.0)
+        if mv.anisotropy < MIN_ANISOTROPY:
+            raise ProblemError(file, "task.features", f"'moments': the target's centred second moments are "
+                                                      f"isotropic at the goal (anisotropy {mv.anisotropy:.2g} < "
+                                                      f"{MIN_ANISOTROPY:g}, e.g. a square), so its orientation "
+                                                      f"alpha is undefined; expected 'points' or 'polar' for "
+                                                      f"this target")
 
 
 def problem_from_dict(data: dict, path: Path | None = None, name: str | None = None) -> Problem:
@@ -428,12 +479,15 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
             bad_fit = True
         if bad_fit:
             raise ProblemError(file, "goal.pixels", "no camera pose projects target.points onto these pixels "
-                                                    "(within 1 px); expected the image of the target at the goal")
+                                                    "(within 1 px); expected the image of the target at the goal, one "
+                                                    "pixel per target point in [target] order")
     goal_depth = _in_front(camera, goal_pose, points, file, f"goal.{given[0]}")
+    _check_same_side(points, robot.camera_pose(q0), goal_pose, file, f"goal.{given[0]}")
     goal_pixels = (np.asarray(goal.pixels, dtype=float) if goal.pixels is not None
                    else camera.to_pixels(camera.project(goal_pose, points).xy))
 
     _check_feasible(f, camera, robot, len(points), file)
+    _check_task(f, camera.to_normalised(goal_pixels), file)
     if robot.is_free:
         robot = FreeCamera(f.limits.v_max, f.limits.w_max)
     actuator_limits = _actuator_limits(robot, f.robot, file, f.plant.robot_rate_hz, f.sim.dt)
@@ -445,7 +499,7 @@ def problem_from_dict(data: dict, path: Path | None = None, name: str | None = N
         description=f.description, tags=list(f.tags), path=path, data=data,
         camera=camera, robot=robot, target_points=points, q0=q0, goal_pose=goal_pose, goal_q=goal_q,
         goal_pixels=goal_pixels, goal_depth=goal_depth, limits=f.limits, sim=f.sim,
-        actuator_limits=actuator_limits, plant=f.plant, perception=perception)
+        actuator_limits=actuator_limits, plant=f.plant, perception=perception, task=f.task)
 
 
 def _actuator_limits(robot: Robot, r: FreeRobot | ErdRobot | UrdfRobot, file: str, rate_hz: float | None = None,

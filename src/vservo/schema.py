@@ -1,4 +1,4 @@
-"""The declarative model of problem files (DESIGN §3, §3b, §3c): every key, its type and range, once.
+"""The declarative model of problem files (docs/problem-files.md): every key, its type and range, once.
 
 The sections are pydantic dataclasses: they validate the parsed TOML (unknown keys are refused,
 ``robot`` is a union on ``robot.type``), they are the settings objects a :class:`~vservo.problem.Problem`
@@ -70,7 +70,7 @@ class Pose:
     @property
     def se3(self) -> pin.SE3:
         """The transform as a Pinocchio SE3."""
-        from .robots import se3_from_xyz_rpy
+        from .pose import se3_from_xyz_rpy
 
         rpy = self.rpy if self.rpy is not None else [math.radians(a) for a in (self.rpy_deg or (0.0, 0.0, 0.0))]
         return se3_from_xyz_rpy(list(self.xyz), list(rpy))
@@ -182,7 +182,7 @@ class GoalSection:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class Limits:
-    """The bounds every controller is judged by (DESIGN §3 [limits])."""
+    """The bounds every controller is judged by (docs/problem-files.md [limits])."""
 
     image_margin_px: Annotated[F, Field(ge=0)] = _doc(
         "visibility bound, px", 0.0, expect="a number >= 0, below half the image")
@@ -197,11 +197,14 @@ class Limits:
     w_max: Annotated[FI, Field(gt=0)] = _doc(
         "free camera angular speed bound, rad/s (free camera only)", math.inf,
         expect="a positive number (inf: unbounded)")
+    view_angle_max_deg: Annotated[FI, Field(gt=0)] = _doc(
+        "largest angle between the target plane's normal and the line of sight to the target's centroid, deg",
+        math.inf, expect="a number of degrees in (0, 90) (inf: unbounded)")
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class SimSettings:
-    """Closed-loop settings (DESIGN §3 [sim]) plus calibration errors seen only by the controller."""
+    """Closed-loop settings (docs/problem-files.md [sim]) plus calibration errors seen only by the controller."""
 
     dt: Annotated[F, Field(ge=1e-5, le=1e3)] = _doc("control period, s", 0.01, expect="a control period >= 1e-5 s")
     t_max: Annotated[F, Field(gt=0)] = _doc("run length, s", 10.0, expect="a positive number of seconds")
@@ -221,7 +224,7 @@ class SimSettings:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class PlantSettings:
-    """How the simulated robot executes commands (DESIGN §3b [plant])."""
+    """How the simulated robot executes commands (docs/plant.md [plant])."""
 
     actuator: Literal["ideal", "clip", "fault"] = _doc("ideal | clip | fault", "clip")
     latency_steps: Annotated[I, Field(ge=0, le=1000)] = _doc(
@@ -237,8 +240,17 @@ class PlantSettings:
 
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
+class TaskSettings:
+    """What the controllers servo on ([task]: the features and their interaction matrices)."""
+
+    features: Literal["points", "polar", "moments"] = _doc(
+        "points (image coordinates) | polar (rho, theta of each point) | moments (centroid, area, orientation "
+        "of the point set)", "points")
+
+
+@dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class PerceptionSettings:
-    """How features are measured (DESIGN §3c [perception]); ``distortion`` is the true lens."""
+    """How features are measured (docs/perception.md [perception]); ``distortion`` is the true lens."""
 
     mode: Literal["ideal", "rendered"] = _doc("ideal | rendered", "ideal")
     pattern: Literal["aruco", "dots"] = _doc("what the target looks like", "aruco")
@@ -255,7 +267,7 @@ class PerceptionSettings:
 
 @dataclass(frozen=True, config=_CONFIG, kw_only=True)
 class ProblemFile:
-    """A problem file (DESIGN §3): one visual-servoing scenario."""
+    """A problem file (docs/problem-files.md): one visual-servoing scenario."""
 
     target: TargetSection = _doc("required: the target points")
     name: Str | None = _doc("the problem's name (default: the file's stem)", None)
@@ -269,11 +281,12 @@ class ProblemFile:
     sim: SimSettings = _doc("the closed loop", factory=SimSettings)
     plant: PlantSettings = _doc("the simulated robot", factory=PlantSettings)
     perception: PerceptionSettings = _doc("how features are measured", factory=PerceptionSettings)
+    task: TaskSettings = _doc("the features every controller servoes on", factory=TaskSettings)
 
 
 SECTIONS: dict[str, type] = {"camera": CameraSection, "target": TargetSection, "start": StartSection,
                              "goal": GoalSection, "limits": Limits, "sim": SimSettings, "plant": PlantSettings,
-                             "perception": PerceptionSettings}
+                             "perception": PerceptionSettings, "task": TaskSettings}
 TOP_KEYS = ("name", "description", "tags")
 
 
@@ -322,7 +335,8 @@ def _literal_values(ann: Any) -> tuple[str, ...]:
 def schema_table() -> dict[str, dict[str, str]]:
     """Every key by section ("" for the top level): its expectation in words."""
     out = {}
-    for section in ("", "camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception"):
+    for section in ("", "camera", "robot", "target", "start", "goal", "limits", "sim", "plant", "perception",
+                    "task"):
         classes = [ProblemFile] if not section else (
             list(ROBOT_CLASSES.values()) if section == "robot" else [SECTIONS[section]])
         meta = {f.name: f.metadata for cls in classes for f in dataclasses.fields(cls)}

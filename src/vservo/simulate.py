@@ -3,7 +3,7 @@
 Each period the sensor measures the target from the body's true pose; the controller gets the
 measurement of ``plant.latency_steps`` periods ago (the first frame until the delay has passed) and
 the current joint configuration; the actuator turns its command into what the robot executes
-(ideal, clip or fault, DESIGN §3b); the body integrates it over the period.
+(ideal, clip or fault, docs/plant.md); the body integrates it over the period.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 import traceback
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -18,14 +19,45 @@ import numpy as np
 
 from .camera import MIN_DEPTH_M
 from .controllers.base import Controller
-from .plant import Actuator, Body, make_body
+from .errors import ProblemError
+from .plant import Actuator, Body, KinematicBody
 from .problem import Problem
-from .sensing import Measurement, Sensor, make_sensor
+from .sensing import IdealSensor, Measurement, Sensor
 from .trajectory import Trajectory
 
 # A state this far from the target, or a command this large, counts as diverged.
 DIVERGED_DISTANCE_M = 1e3
 DIVERGED_COMMAND = 1e4
+
+
+
+def make_body(problem: Problem) -> Body:
+    """The body of ``problem.plant.model``: kinematic, or the MuJoCo twin (needs ``vservo.twin`` and mujoco)."""
+    plant = problem.plant
+    if plant.model == "kinematic":
+        return KinematicBody(problem.robot, plant.tracking_time_constant_s, plant.substeps)
+    if plant.model == "mujoco":
+        from .errors import require_extra
+
+        require_extra("mujoco", "twin", f"{problem.source or '<problem>'}: plant.model = 'mujoco'")
+        from .twin.body import MujocoBody  # the twin picks MuJoCo's GL backend before mujoco is imported
+        body: Body = MujocoBody(problem)  # raises ProblemError naming plant.model without mujoco
+        return body
+    raise ProblemError(problem.source, "plant.model", f"expected one of kinematic, mujoco, got {plant.model!r}")
+
+
+def make_sensor(problem: Problem) -> Sensor:
+    """The sensor of ``problem.perception.mode``: ideal, or the rendered sensor of ``vservo.perception``."""
+    if problem.perception.mode == "rendered":
+        from .errors import require_extra
+
+        for module in ("cv2", "numba"):  # checked first: the error names the extra, not an import chain
+            require_extra(module, "perception", f"{problem.source or '<problem>'}: perception.mode = 'rendered'")
+        from .perception import RenderedSensor  # type: ignore[import-not-found,attr-defined,unused-ignore]
+
+        sensor: Sensor = RenderedSensor(problem)
+        return sensor
+    return IdealSensor(problem)
 
 
 @dataclass
@@ -77,6 +109,7 @@ class _Record:
 
 def simulate(problem: Problem, controller: Controller, *, t_max: float | None = None, max_failures: int = 5,
              sensor: Sensor | None = None, body: Body | None = None,
+             on_step: Callable[[int, int], bool | None] | None = None,
              initial_velocity: np.ndarray | None = None) -> Trajectory:
     """Run ``controller`` on ``problem`` until convergence, ``t_max`` or a physical failure.
 
@@ -85,6 +118,8 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     ``sim.max_missing_frames`` consecutive frames the controller could not use end it as
     ``feature_lost``; a command the ``fault`` actuator rejects ends it as ``actuator_fault``.
     ``sensor`` and ``body`` default to the problem's (``[perception] mode``, ``[plant] model``).
+    ``on_step(k, n_steps)`` is called before each step (progress); returning False ends the run there
+    as ``interrupted`` (the CLI's Ctrl-C), with the steps run so far.
     ``initial_velocity`` (nv,): the run starts with the robot moving at it, as if it had been commanded so far
     (a kinematic body only).
     """
@@ -128,6 +163,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
         oMc = robot.camera_pose(q)
         meas = sensor.measure(oMc, twist_now)
         rec.state(q, oMc, meas)
+        if on_step is not None and on_step(k, n_steps) is False:
+            status, message = "interrupted", f"stopped by the user at t = {k * sim.dt:.2f} s"
+            break
         in_front = bool(np.all(meas.depth > MIN_DEPTH_M))
         if not in_front or np.min(camera.margins_px(meas.true_pixels)) < 0.0:
             status, message = "feature_lost", ("a feature went behind the camera" if not in_front
@@ -188,7 +226,7 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             rec.stopped(given, used, u, J, q, oMc, meas)
             break
         profile = actuator.profile
-        if profile.shape[0] > 1 and hasattr(body, "advance_profile"):  # the robot's own rate (DESIGN §3b)
+        if profile.shape[0] > 1 and hasattr(body, "advance_profile"):  # the robot's own rate (docs/plant.md)
             body.advance_profile(profile, sim.dt)
         else:
             body.advance(executed, sim.dt)

@@ -2,7 +2,7 @@
 
 Each step solves, over u (q̇ for an arm, the camera twist for the free camera)::
 
-    minimise  ½‖L J u + gain·e‖² + ½·damping·‖u‖²
+    minimise  ½‖L J u + gain·e‖² + ½·damping·‖u‖²     (L, e: the task's features, [task] features)
     s.t.      G u <= h          (the rows of every constraint object, vservo.constraints)
               lb <= u <= ub     (the box constraints: joint position, velocity and acceleration, camera twist)
 
@@ -33,7 +33,7 @@ bound with a nonzero multiplier, where the backend gives duals.
 Per step: the matrices are filled in place (each constraint writes its rows into views of one
 stacked G, h), so the work is a handful of small numpy operations plus the backend's solve.
 
-Missing features (DESIGN §3c): the step's state holds the m usable features; the image jacobian and
+Missing features (docs/perception.md): the step's state holds the m usable features; the image jacobian and
 error are over those, the visibility rows of a missing feature are inactive (zero, a large bound:
 the row count, and so the solver's sparsity, never changes) and the retreat row averages the usable
 features' depths. A frame with every feature takes the unchanged fast path.
@@ -53,10 +53,10 @@ from ..constraints import (
     JointAccelerationLimit,
     VisibilityLimit,
     constraints_for,
-    image_jacobian,
 )
 from ..constraints.feasible import CommandBoxes
 from ..errors import SolverError
+from ..features import TASK_FEATURES
 from ..qpsolve import BIG, QPSolution, UnknownBackend, available_backends, make_backend, with_slack
 from ..qpsolve import QP as QPProblem
 from ..state import ServoState
@@ -78,6 +78,7 @@ class QP(Controller):
     """Constrained IBVS as a QP per step (module docstring)."""
 
     name = "qp"
+    TASKS: ClassVar[tuple[str, ...]] = TASK_FEATURES
     summary = "QP: min |L J u + gain e|^2 + damping |u|^2 s.t. joint, velocity, visibility and retreat bounds"
     PARAMS: ClassVar[dict[str, Param]] = {
         "gain": Param(1.0, "lambda, 1/s: the task asks for e' = -gain e", minimum=0.0),
@@ -134,7 +135,7 @@ class QP(Controller):
         opts = {"joint_position": {"gain": p["joint_gain"], "brake": brake},
                 "visibility": {"activation_px": p["visibility_activation_px"] or math.inf,
                                "gain": damper},
-                "retreat": {"gain": damper}}
+                "retreat": {"gain": damper}, "view_angle": {"gain": damper}}
         cons = constraints_for(self.problem, names, options=opts)
         self.constraints: list[Constraint] = cons
         self.boxes: list[BoxConstraint] = [c for c in cons if isinstance(c, BoxConstraint)]
@@ -229,10 +230,10 @@ class QP(Controller):
 
     def compute(self, state: ServoState) -> np.ndarray:
         p = self.params
-        A = image_jacobian(state)
+        A = state.task_LJ  # the cost is the task's ([task] features); the image rows stay on the points
         P = A.T @ A
         P += p["damping"] * self.eye
-        q = p["gain"] * (A.T @ state.e)
+        q = p["gain"] * (A.T @ state.task_e)
         relaxed_solve = False
         prev = self.last_command if self.last_command is not None else np.zeros(self.nv)
         self._u2, self._u1 = self._u1, prev.copy()  # one compute per step: the commands sent, newest first

@@ -40,13 +40,20 @@ PACKAGES = ("numpy", "scipy", "pin", "example-robot-data-loaders", "casadi", "qp
 
 @dataclass
 class Table:
-    """A titled table of text cells; ``row_classes`` mark rows (``fail``) for the HTML styling."""
+    """A titled table of text cells; ``row_classes`` mark rows (``fail``) for the HTML styling.
+
+    ``groups`` (HTML only): (label, span) over consecutive columns, drawn as a header row above them ("":
+    ungrouped); ``short``: the column headers shown under their group (default: ``columns``), the full
+    name staying in each header's tooltip. Markdown and tests read ``columns``.
+    """
 
     title: str
     columns: list[str]
     rows: list[list[str]]
     row_classes: list[str] = field(default_factory=list)
     note: str = ""
+    groups: list[tuple[str, int]] = field(default_factory=list)
+    short: list[str] = field(default_factory=list)
 
 
 def fmt(x: Any, digits: int = 3) -> str:
@@ -67,7 +74,7 @@ def succeeded(rec: dict) -> bool:
     return bool(rec.get("converged"))
 
 
-# Plant and perception metrics (DESIGN §4): (summary column, summary title, runs-table title, record key, digits).
+# Plant and perception metrics (docs/metrics.md): (summary column, summary title, runs-table title, record key, digits).
 PLANT_COLUMNS = (
     ("peak_velocity_ratio_max", "peak velocity / limit, max", "peak velocity / limit", "peak_velocity_ratio", 2),
     ("peak_acceleration_ratio_max", "peak accel. / limit, max", "peak accel. / limit", "peak_acceleration_ratio", 2),
@@ -83,6 +90,10 @@ PLANT_COLUMNS = (
     ("clipped_fraction_mean", "clipped robot periods, mean (%)", "clipped robot periods (%)", "clipped_fraction", 2),
     ("max_clip_excess_max", "largest clip change, max", "largest clip change", "max_clip_excess", 3),
 )
+# Their headers under a "plant and perception" group of the HTML tables (same order).
+PLANT_SHORT = ("velocity / limit", "accel. / limit", "speed (m/s)", "angular speed (rad/s)", "saturated steps (%)",
+               "detection p99 (px)", "frames missing", "jerk / limit", "Cartesian / limit", "clipped periods (%)",
+               "largest clip")
 
 
 def _plant_cell(value: Any, key: str, digits: int) -> str:
@@ -135,7 +146,12 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
               ["controller", "success", "success rate (%)", "visibility violations", "retreat violations",
                "joint-limit violations", "hard limits kept by the controller",
                "time to converge, sgm (s)", "time norm.", "step time, sgm (us)",
-               "step time norm.", *(t for _, t, _, _, _ in PLANT_COLUMNS)], rows, note=note),
+               "step time norm.", *(t for _, t, _, _, _ in PLANT_COLUMNS)], rows, note=note,
+              groups=[("", 1), ("success", 2), ("runs violating", 3), ("hard limits", 1),
+                      ("time to converge, sgm", 2), ("step time, sgm", 2),
+                      ("plant and perception, worst run", len(PLANT_COLUMNS))],
+              short=["controller", "count", "rate (%)", "visibility", "retreat", "joint limits", "kept by controller",
+                     "s", "norm.", "µs", "norm.", *PLANT_SHORT[:4], "saturated steps, mean (%)", *PLANT_SHORT[5:]]),
         Table("Run status counts per controller", ["controller", *statuses], counts,
               note="status: how each run ended (metrics contract); 'error': the run raised before or outside "
                    "the controller's steps (see the run's message); 'failed': the harness lost the run (its "
@@ -145,7 +161,8 @@ def summary_tables(df: pd.DataFrame, controllers: list[str]) -> list[Table]:
 
 RUN_COLUMNS = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
                "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)",
-               "visibility violation (px)", "retreat violation (m)", "joint violation (rad)", "look-ahead (s)",
+               "visibility violation (px)", "retreat violation (m)", "joint violation (rad)", "max view angle (deg)",
+               "look-ahead (s)",
                *(t for _, _, t, _, _ in PLANT_COLUMNS), "step median (us)", "step spread (%)"]
 
 
@@ -166,14 +183,23 @@ def run_row(rec: dict) -> list[str]:
             fmt(rec.get("max_retreat_m"), 4), fmt(rec.get("min_image_margin_px"), 1),
             fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("visibility_violation_px"), 2),
             fmt(rec.get("retreat_violation_m"), 4), fmt(rec.get("joint_limit_violation_rad"), 4),
+            fmt(rec.get("max_view_angle_deg"), 1),
             fmt(rec.get("lookahead_s"), 2),
             *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in PLANT_COLUMNS), *step_cells(rec)]
+
+
+# The HTML header of the runs tables: groups over RUN_COLUMNS and the headers under them.
+RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 3), ("[limits] violated by", 3),
+              ("plant and perception, peak", len(PLANT_COLUMNS)), ("step time", 2)]
+RUN_SHORT = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
+             "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "visibility (px)", "retreat (m)",
+             "joints (rad)", *PLANT_SHORT, "median (µs)", "spread (%)"]
 
 
 def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller") -> Table:
     """Every run, in grid order; runs that did not succeed are marked."""
     return Table(title, list(RUN_COLUMNS), [run_row(r) for r in records],
-                 ["ok" if succeeded(r) else "fail" for r in records],
+                 ["ok" if succeeded(r) else "fail" for r in records], groups=list(RUN_GROUPS), short=list(RUN_SHORT),
                  note="joint-limit margin: smallest distance of any joint to the model's limits over the run "
                       "(— for the free camera); violations: how far a [limits] bound was exceeded (0 if never); "
                       "step median: the controller's step (CPU time) in the single-process timing pass, median of "

@@ -26,7 +26,7 @@ from ..errors import VservoError
 from ..metrics import Metrics
 
 SCHEMA_VERSION = 2
-# Metrics-contract columns (DESIGN §4) with their SQL types; step_time_us and detection_error_px are
+# Metrics-contract columns (docs/metrics.md) with their SQL types; step_time_us and detection_error_px are
 # split into one column per statistic. Keys a Metrics object lacks (an older plant) are stored as NULL.
 METRIC_COLUMNS: dict[str, str] = {
     "status": "TEXT", "converged": "INTEGER", "time_to_converge_s": "REAL", "final_error_px": "REAL",
@@ -38,8 +38,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "peak_angular_speed_rad_s": "REAL", "saturated_fraction": "REAL", "detection_error_px_median": "REAL",
     "detection_error_px_p99": "REAL", "detection_error_px_max": "REAL", "frames_missing": "INTEGER",
     "peak_jerk_ratio": "REAL", "peak_cartesian_ratio": "REAL", "clipped_fraction": "REAL", "max_clip_excess": "REAL",
-    "lookahead_s": "REAL",
-    "final_error_reason": "TEXT",
+    "final_error_reason": "TEXT", "max_view_angle_deg": "REAL", "lookahead_s": "REAL",
 }
 # Metrics keys whose value is {"median", "p99", "max"}.
 STAT_METRICS = ("step_time_us", "detection_error_px")
@@ -147,6 +146,7 @@ class ResultsStore:
         self.path = Path(path)
         if not create and not self.path.is_file():
             raise StoreError(f"{self.path}: no such results file")
+        _check_header(self.path, create)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.owner = owner_id()
         # isolation_level=None: explicit transactions, one per committed run.
@@ -155,9 +155,18 @@ class ResultsStore:
             self.conn.execute("PRAGMA journal_mode=WAL")
             self.conn.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable against process death
             self._init_schema(create)
+            # Overwritten pages show up here, not as a traceback in the middle of a sweep or a summary.
+            bad = [r[0] for r in self.conn.execute("PRAGMA quick_check(5)")]
+            if bad != ["ok"]:
+                raise StoreError(f"{self.path}: the results database is corrupt ({'; '.join(bad)[:200]}); expected "
+                                 "an intact SQLite file: restore it, or write to a new --out file")
         except sqlite3.DatabaseError as exc:
             self.conn.close()
-            raise StoreError(f"{self.path}: not a sweep results database ({exc})") from exc
+            raise StoreError(f"{self.path}: not a sweep results database, or a corrupt one ({exc}); expected a "
+                             "file written by `vservo sweep run` or `vservo compare`") from None
+        except StoreError:
+            self.conn.close()
+            raise
 
     def _init_schema(self, create: bool) -> None:
         tables = {r[0] for r in self.conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -289,7 +298,10 @@ class ResultsStore:
 
     def dataframe(self, keys: Iterable[str] | None = None) -> pd.DataFrame:
         """The runs (all, or those with the given keys) as a DataFrame, see :func:`read_results`."""
-        df = pd.read_sql_query("SELECT * FROM runs ORDER BY finished_at, run_key", self.conn)
+        try:
+            df = pd.read_sql_query("SELECT * FROM runs ORDER BY finished_at, run_key", self.conn)
+        except (sqlite3.DatabaseError, pd.errors.DatabaseError) as exc:
+            raise StoreError(f"{self.path}: cannot read the runs ({exc}); the results database is damaged") from None
         if keys is not None:
             order = {k: i for i, k in enumerate(keys)}
             df = df[df["run_key"].isin(order)].copy()
@@ -307,12 +319,35 @@ class ResultsStore:
         self.close()
 
 
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def _check_header(path: Path, create: bool) -> None:
+    """Refuse, before SQLite touches it, a file that is not an SQLite database: an empty file given to a
+    reader (``sweep summary``, ``export``) would otherwise be turned into one; any other file would be
+    reported half-way through the work."""
+    if not path.is_file():
+        return
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(SQLITE_HEADER))
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot read the results file ({exc.strerror or exc})") from None
+    if not head:
+        if not create:
+            raise StoreError(f"{path}: an empty file; expected a results database written by `vservo sweep run`")
+        return  # an empty file given as a sweep's --out: the new database goes there
+    if head != SQLITE_HEADER:
+        raise StoreError(f"{path}: not an SQLite database (its first bytes are {head[:8]!r}); expected a results "
+                         "database written by `vservo sweep run` or `vservo compare`")
+
+
 def decode(df: pd.DataFrame) -> pd.DataFrame:
     """Typed columns: converged as bool (NA when the run produced no metrics), and one column per
     varied key (``controller.gain``, ``sim.noise_px``...) from the ``varied`` JSON."""
     df = df.reset_index(drop=True)
     df["converged"] = df["converged"].map(lambda v: None if v is None or pd.isna(v) else bool(v)).astype("boolean")
-    varied = [json.loads(v) if isinstance(v, str) else {} for v in df.get("varied", [])]
+    varied: list[dict[str, Any]] = [json.loads(v) if isinstance(v, str) else {} for v in df.get("varied", [])]
     keys = list(dict.fromkeys(k for d in varied for k in d))
     for k in keys:
         df[k] = [d.get(k) for d in varied]

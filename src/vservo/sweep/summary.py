@@ -9,7 +9,6 @@ HTML page titled with the sweep's name.
 
 from __future__ import annotations
 
-import html
 import itertools
 import math
 from pathlib import Path
@@ -18,8 +17,10 @@ import numpy as np
 import pandas as pd
 
 from ..metrics import JOINT_TOL_RAD, MARGIN_TOL_PX, RETREAT_TOL_M
+from ..outputs import slug
+from ..plots.levels import _levels, _success
+from ..safety import atomic_path, atomic_write_text
 from ..trajectory import STATUSES
-from .paths import slug
 from .store import ERROR_STATUS, FAILED_STATUS
 
 PENALTY_FACTOR = 2.0  # a run that did not succeed counts as PENALTY_FACTOR * t_max in time to converge
@@ -27,20 +28,14 @@ TIME_SHIFT_S = 1.0  # shift of the geometric mean of times to converge
 STEP_SHIFT_US = 10.0  # shift of the geometric mean of step times
 NO_METRICS = (ERROR_STATUS, FAILED_STATUS)  # statuses of runs that produced no metrics
 ALL_STATUSES = (*STATUSES, *NO_METRICS)
-# Plant and perception metrics (DESIGN §4) summarised per controller: (column, aggregation).
+# Plant and perception metrics (docs/metrics.md) summarised per controller: (column, aggregation).
 PLANT_SUMMARY = (("peak_velocity_ratio", "max"), ("peak_acceleration_ratio", "max"), ("peak_speed_m_s", "max"),
                  ("peak_angular_speed_rad_s", "max"), ("saturated_fraction", "mean"),
                  ("detection_error_px_p99", "max"), ("frames_missing", "sum"), ("peak_jerk_ratio", "max"),
                  ("peak_cartesian_ratio", "max"), ("clipped_fraction", "mean"), ("max_clip_excess", "max"))
 #: a commanded ratio above 1 by more than this counts as asking beyond the limit (the projection's margin is 1e-6)
 RATIO_TOL = 1e-6
-MAX_LEVELS = 12  # a key with more distinct values than this is binned
-N_BINS = 8
 MAX_HEATMAPS = 6
-
-
-def _success(df: pd.DataFrame) -> pd.Series:
-    return df["converged"].astype("boolean").fillna(False).astype(bool)
 
 
 def shifted_geometric_mean(values: list[float] | np.ndarray, shift: float) -> float:
@@ -136,24 +131,6 @@ def controller_table(df: pd.DataFrame, controllers: list[str] | None = None,
     return table.set_index("controller")
 
 
-def _levels(values: pd.Series) -> tuple[pd.Series, list, bool]:
-    """Map a parameter column to plot levels: (level per row, ordered levels, numeric axis?)."""
-    present = values.dropna()
-    numeric = bool(len(present)) and all(isinstance(v, int | float) and not isinstance(v, bool) for v in present)
-    distinct = sorted(set(present), key=lambda v: (str(type(v)), v)) if len(present) else []
-    if numeric and len(distinct) > MAX_LEVELS:
-        num = pd.to_numeric(values, errors="coerce")
-        bins = pd.qcut(num, q=N_BINS, duplicates="drop")
-        centres = bins.map(lambda iv: float(num[(num > iv.left) & (num <= iv.right)].median())
-                           if isinstance(iv, pd.Interval) else None)
-        lev = sorted(set(centres.dropna()))
-        return centres, lev, True
-    if numeric:
-        return values, distinct, True
-    as_text = values.map(lambda v: None if v is None or (isinstance(v, float) and math.isnan(v)) else str(v))
-    return as_text, sorted(set(as_text.dropna())), False
-
-
 def param_table(df: pd.DataFrame, key: str) -> pd.DataFrame:
     """Per controller and value of ``key``: runs, success rate and the medians the plots show."""
     lev, _, _ = _levels(df[key])
@@ -164,16 +141,19 @@ def param_table(df: pd.DataFrame, key: str) -> pd.DataFrame:
     return agg.rename_axis(["controller", key])
 
 
-def _html_frame(frame: pd.DataFrame, **kw) -> str:
-    """A table as HTML with its index levels printed as given in the spec (fmt_value)."""
+def _shown_index(frame: pd.DataFrame) -> pd.DataFrame:
+    """The table with its index levels printed as given in the spec (fmt_value), for the page."""
     from ..plots.sweep import fmt_value
 
     if isinstance(frame.index, pd.MultiIndex):
-        frame = frame.set_axis(pd.MultiIndex.from_tuples([tuple(fmt_value(v) for v in t) for t in frame.index],
-                                                         names=frame.index.names))
-    else:
-        frame = frame.set_axis(pd.Index([fmt_value(v) for v in frame.index], name=frame.index.name))
-    return frame.to_html(float_format=lambda v: f"{v:.4g}", **kw)
+        return frame.set_axis(pd.MultiIndex.from_tuples([tuple(fmt_value(v) for v in t) for t in frame.index],
+                                                        names=frame.index.names))
+    return frame.set_axis(pd.Index([fmt_value(v) for v in frame.index], name=frame.index.name))
+
+
+def _write_csv(frame: pd.DataFrame, path: Path) -> None:
+    with atomic_path(path) as tmp:  # a reader never sees half a table
+        frame.to_csv(tmp)
 
 
 def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Path:
@@ -182,17 +162,18 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
     The page is titled with the sweep's name (from the results); ``title`` (e.g. the results file's
     name) is used only when the results carry none."""
     from ..plots.sweep import per_problem_table, plot_heatmap, plot_param, plot_per_problem
+    from .page import render_page
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     keys = [k for k in df.attrs.get("varied_keys", []) if k in df.columns and df[k].nunique(dropna=True) > 1]
     table = controller_table(df)
-    table.to_csv(out / "controllers.csv")
+    _write_csv(table, out / "controllers.csv")
     param_plots, param_tables = [], []
     for k in keys:
         param_plots.append((k, plot_param(df, k, out)))
         pt = param_table(df, k)
-        pt.to_csv(out / f"param-{slug(k)}.csv")
+        _write_csv(pt, out / f"param-{slug(k)}.csv")
         param_tables.append((k, pt))
     heatmaps = []
     for kx, ky in itertools.islice(itertools.combinations(keys, 2), MAX_HEATMAPS):
@@ -205,36 +186,14 @@ def write_summary(df: pd.DataFrame, out: str | Path, title: str = "sweep") -> Pa
         p = plot_per_problem(df, k, out)
         if p is not None:
             pp = per_problem_table(df, k)
-            pp.to_csv(out / f"problems-{slug(k)}.csv")
+            _write_csv(pp, out / f"problems-{slug(k)}.csv")
             per_problem.append((k, p, pp))
     names = sorted(set(df["sweep"].dropna().astype(str))) if "sweep" in df else []
     page_title = ", ".join(names) if names else title
-    versions = ", ".join(sorted(set(df["vservo_version"].dropna()))) if "vservo_version" in df else ""
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(page_title)}</title>",
-             "<style>body{font-family:sans-serif;margin:1.5em;max-width:110em}table{border-collapse:collapse;"
-             "font-size:0.85em}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
-             "img{max-width:100%;margin:0.5em 0}</style></head><body>",
-             f"<h1>Sweep summary: {html.escape(page_title)}</h1>",
-             f"<p>{len(df)} runs; problems: {html.escape(', '.join(sorted(set(df['problem']))))}; "
-             f"varied: {html.escape(', '.join(keys) or 'nothing')}; vservo {html.escape(versions)}</p>",
-             "<h2>Per controller</h2>", table.to_html(float_format=lambda v: f"{v:.4g}")]
-    errors = df[df["status"].isin(["error", "failed"])]
-    if len(errors):
-        parts.append(f"<h2>Runs without metrics ({len(errors)})</h2>")
-        parts.append(errors[["problem", "controller", "status", "varied", "error"]].head(50)
-                     .to_html(index=False))
-    for (k, p), (_, pt) in zip(param_plots, param_tables, strict=True):
-        parts.append(f"<h2>Against {html.escape(k)}</h2><img src='{p.name}' alt='metrics against {html.escape(k)}'>")
-        parts.append(_html_frame(pt))
-    for (kx, ky), p in heatmaps:
-        parts.append(f"<h2>Success rate: {html.escape(kx)} x {html.escape(ky)}</h2>"
-                     f"<img src='{p.name}' alt='success heatmap {html.escape(kx)} x {html.escape(ky)}'>")
-    for k, p, pp in per_problem:
-        parts.append(f"<h2>Per problem, against {html.escape(k)}</h2><p>Each problem on its own (pooling "
-                     "problems hides, e.g., the rotation angle a sweep varies).</p>"
-                     f"<img src='{p.name}' alt='per-problem success against {html.escape(k)}'>")
-        parts.append("<details><summary>table</summary>" + _html_frame(pp) + "</details>")
-    parts.append("</body></html>")
+    text = render_page(page_title, df, keys, table,
+                       [(k, p, _shown_index(pt), f"param-{slug(k)}.csv")
+                        for (k, p), (_, pt) in zip(param_plots, param_tables, strict=True)],
+                       heatmaps, [(k, p, _shown_index(pp), f"problems-{slug(k)}.csv") for k, p, pp in per_problem])
     index = out / "index.html"
-    index.write_text("\n".join(parts))
+    atomic_write_text(index, text)
     return index
