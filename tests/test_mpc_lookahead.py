@@ -25,7 +25,8 @@ def test_default_lookahead_is_one_second_in_as_many_stages() -> None:
 
 @pytest.mark.parametrize("params, Tp, lookahead", [
     ({"horizon_s": 0.1}, 0.01, 0.1),  # N dt: one control period per stage (the former default)
-    ({"horizon_s": 0.55, "horizon": 20}, 0.03, 0.6),  # 0.55 / (20 x 0.01) = 2.75 rounds to 3 periods
+    ({"horizon_s": 0.55, "horizon": 20}, 0.03, 0.6),  # 0.55 / (20 x 0.01) = 2.75: 3 periods (at least 0.55 s)
+    ({"horizon_s": 0.5, "horizon": 20}, 0.03, 0.6),  # 2.5 periods: 3, never less than horizon_s
     ({"horizon_s": 2.0, "period_steps": 2}, 0.02, 0.2),  # period_steps > 0 wins over horizon_s
     ({"horizon_s": 0.02}, 0.01, 0.1),  # at least one control period per stage
 ])
@@ -44,6 +45,22 @@ def test_bad_horizon_names_the_key(params: dict, key: str) -> None:
     with pytest.raises(ParameterError, match=key) as info:
         c.reset(free_rotation_problem(0.3, 3.0))
     assert "sim.t_max" in str(info.value)
+
+
+def test_the_default_lookahead_is_shortened_to_a_shorter_run() -> None:
+    """A problem of 0.6 s: the default 1 s becomes 0.6 s (6 periods per stage); a horizon_s given is checked."""
+    c = make_controller("mpc")
+    c.reset(free_rotation_problem(0.3, 0.6))
+    assert c.Tp == pytest.approx(0.06, abs=1e-12) and c.lookahead_s == pytest.approx(0.6, abs=1e-12)
+    with pytest.raises(ParameterError, match="horizon_s"):
+        make_controller("mpc", horizon_s=1.0).reset(free_rotation_problem(0.3, 0.6))
+
+
+def test_a_stage_length_rounded_past_t_max_is_rounded_down() -> None:
+    """horizon_s = t_max = 0.35 s over 10 stages: 3.5 periods round up to 4 (0.4 s > t_max), so 3 (0.3 s)."""
+    c = make_controller("mpc", horizon_s=0.35)
+    c.reset(free_rotation_problem(0.3, 0.35))
+    assert c.Tp == pytest.approx(0.03, abs=1e-12) and c.lookahead_s <= 0.35
 
 
 def test_cli_horizon_beyond_t_max_exits_2(capsys) -> None:
@@ -109,3 +126,74 @@ def test_arm_prediction_is_the_kinematic_motion_over_the_whole_horizon() -> None
         qk = p.robot.integrate(qk, U[k], c.Tp)
         true = p.camera.project(p.robot.camera_pose(qk), p.target_points).xy.ravel()
         assert np.max(np.abs(xy[k] - true)) * p.camera.fx < 1e-6
+
+
+def _panda_linearisation(**params):
+    p = load_problem(PROBLEMS / "bench" / "panda-bench.toml")
+    c = make_controller("mpc", **params)
+    c.reset(p)
+    q = p.q0
+    proj = p.camera.project(p.robot.camera_pose(q), p.target_points)
+    state = c.ctx.observe(p.camera.to_pixels(proj.xy), q, proj.depth)
+    U = 0.2 * np.random.default_rng(5).standard_normal((c.model.N, p.robot.nv))
+    P = c.model.params(state, c.history(), c.stage_params())
+    return p, c, U, c.model.linearise(U, P), proj
+
+
+def _mean_depth(p, q) -> float:
+    return float(p.camera.project(p.robot.camera_pose(q), p.target_points).depth.mean())
+
+
+def test_under_move_blocking_the_image_rows_of_stage_one_hold_after_the_executed_period() -> None:
+    """With stages of 0.1 s the first stage's image rows (here the retreat: the mean depth) are those at the end of
+    the one control period executed, q_0 + dt u_0, with that Jacobian; the joint rows stay at the block's end."""
+    p, c, U, lin, proj = _panda_linearisation()
+    rows = c.model.rows.row_names
+    sel = c.model.first_period_rows
+    assert c.Tp == pytest.approx(0.1, abs=1e-12)
+    assert sel[rows.index("retreat")] and not any(sel[i] for i, r in enumerate(rows) if r.startswith("joint"))
+    g = lin.g.reshape(c.model.N, -1)
+    i = rows.index("retreat")
+    after_dt = _mean_depth(p, p.robot.integrate(p.q0, U[0], c.dt))
+    after_tp = _mean_depth(p, p.robot.integrate(p.q0, U[0], c.Tp))
+    assert abs(after_dt - after_tp) > 1e-3  # the two points differ by millimetres: the test can tell them apart
+    assert g[0, i] == pytest.approx(after_dt, abs=1e-9) and c.model.g_now[i] == pytest.approx(proj.depth.mean(),
+                                                                                             abs=1e-9)
+    # d g / d u_0 = dt ∂g/∂q (the stage form's Cg is applied to δq_1 = Tp δu_0): against a central difference
+    h = 1e-6
+    e = np.zeros(p.robot.nv)
+    e[3] = h
+    fd = (_mean_depth(p, p.robot.integrate(p.q0, U[0] + e, c.dt))
+          - _mean_depth(p, p.robot.integrate(p.q0, U[0] - e, c.dt))) / (2 * h)
+    assert c.Tp * lin.Cg[0, i, 3] == pytest.approx(fd, rel=1e-5, abs=1e-9)
+    # a joint row stays at the block's end q_0 + Tp u_0 (its value there: the joint's distance to its limit,
+    # read off the row's own value at U = 0 and the block's motion, which enters linearly)
+    j = rows.index("joint_position[panda_joint1.upper]")
+    P = c.model.params(c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth), c.history(), c.stage_params())
+    g0 = c.model.linearise(np.zeros_like(U), P).g.reshape(c.model.N, -1)
+    moved = g[0, j] - g0[0, j]
+    assert moved == pytest.approx(c.Tp * lin.Cg[0, j] @ U[0], rel=1e-6, abs=1e-9) and abs(moved) > 1e-3
+
+
+def test_one_period_per_stage_leaves_every_row_at_its_stage() -> None:
+    _, c, _, _, _ = _panda_linearisation(horizon_s=0.1)
+    assert c.Tp == pytest.approx(0.01, abs=1e-12)
+    assert not c.model.first_period_rows.any() and c.model.g_now is None
+
+
+def test_the_first_period_damper_bounds_the_approach_now() -> None:
+    """The damped rows of stage 1 get the bounds (b + τ₁ g_now) / (1 + τ₁), τ₁ = damper_time_s / dt: the room to a
+    bound may shrink by at most 1 / (1 + τ₁) of itself in the period executed; the other rows keep theirs."""
+    p, c, U, lin, proj = _panda_linearisation()
+    opt = c.optimizer
+    glo, ghi = opt._stage_bounds()
+    m = c.model.m
+    i = c.model.rows.row_names.index("retreat")
+    tau1 = c.params["damper_time_s"] / c.dt
+    b = opt.ghi[i]
+    now = proj.depth.mean()
+    assert ghi[i] == pytest.approx((b + tau1 * now) / (1 + tau1), abs=1e-12)
+    assert now < ghi[i] < b
+    assert np.array_equal(ghi[m:], opt.ghi[m:]) and np.array_equal(glo[m:], opt.glo[m:])  # later stages
+    j = c.model.rows.row_names.index("joint_position[panda_joint1.upper]")
+    assert ghi[j] == opt.ghi[j]

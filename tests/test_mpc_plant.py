@@ -11,19 +11,23 @@ from vservo.problem import load_problem
 from vservo.simulate import simulate
 
 
-def test_input_changes_stay_within_the_acceleration_and_jerk_limits(problems_dir):
-    """panda-bench from rest: every command sent, and every stage of the plan, within a·dt (a·Tp) and j·dt²."""
+@pytest.mark.parametrize("horizon_s", [0.1, 1.0])
+def test_input_changes_stay_within_the_acceleration_and_jerk_limits(problems_dir, horizon_s):
+    """panda-bench from rest: every command sent, and every stage of the plan, within a·dt (a·Tp) and j·dt².
+    With one control period per stage (0.1 s) the acceleration bound is what limits the start; over the 1 s
+    default the plan starts more gently (measured: 90 % of a·dt), so only the bounds are checked there."""
     p = load_problem(problems_dir / "bench" / "panda-bench.toml").with_overrides({"plant.actuator": "ideal"})
     lim = p.actuator_limits
     assert np.all(np.isfinite(lim.acceleration)) and np.all(np.isfinite(lim.jerk))
-    c = make_controller("mpc", rti=True)
+    c = make_controller("mpc", rti=True, horizon_s=horizon_s)
     tr = simulate(p, c, t_max=0.3)
     assert not any(i["failed"] for i in tr.step_info)
     dt = p.sim.dt
     u = np.vstack([np.zeros((2, p.robot.nv)), tr.qdot])  # from rest
     du = np.diff(u, axis=0)
     assert np.all(np.abs(du) <= lim.acceleration * dt * (1 + 1e-6) + 1e-9)
-    assert np.max(np.abs(du) / (lim.acceleration * dt)) > 0.99  # the bound is what limits the start
+    if horizon_s == 0.1:
+        assert np.max(np.abs(du) / (lim.acceleration * dt)) > 0.99  # the bound is what limits the start
     assert np.all(np.abs(np.diff(du, axis=0)) <= lim.jerk * dt * dt * (1 + 1e-6) + 1e-9)
     plan = np.abs(np.diff(c.U, axis=0))  # the horizon's own changes, over one prediction period each
     assert np.all(plan <= lim.acceleration * c.Tp * (1 + 1e-6) + 1e-9)

@@ -37,6 +37,9 @@ def test_the_extreme_sequences_keep_every_rate_row(period, jerk):
 
 
 def test_the_recovery_bounds_ramp_up_to_the_recovery_rate(problems_dir):
+    """From rest the recovery bounds follow the most recovering ramp the acceleration and jerk rows allow (the
+    plain-float recursion below: a·dt or j·dt·h at stage 1, then a·Tp and j·Tp·h per stage), capped at the
+    recovery rate."""
     p = load_problem(problems_dir / "arms" / "panda-wrist-limit.toml")
     con = next(c for c in constraints_for(p) if isinstance(c, JointPositionLimit))
     c = make_controller("mpc")
@@ -44,12 +47,16 @@ def test_the_recovery_bounds_ramp_up_to_the_recovery_rate(problems_dir):
     C = c.stage_params()
     k = con.index.size
     rate = con.recovery_rate
-    assert C.shape == (10, 2 * k)
+    assert C.shape == (10, 2 * k) and c.Tp > p.sim.dt  # the default look-ahead: stages of several periods
     ceil, floor = C[:, :k], C[:, k:]
-    a = p.actuator_limits.acceleration[con.index]
-    # from rest: stage 1 may ask for no more than a·dt, then a·dt more per stage, capped at the recovery rate
-    expect = np.minimum(rate[None, :], a[None, :] * p.sim.dt * np.arange(1, 11)[:, None])
-    assert np.allclose(ceil, -expect) and np.allclose(floor, expect)
+    level = np.where(np.isfinite(c.recovery_level), c.recovery_level, 1e20)
+    zero = np.zeros(p.robot.nv)
+    # (under the jerk a ramp may overshoot the level before it turns round: the bound stays at the rate)
+    expect = np.minimum(rate[None, :], -_towards_one_by_one(c.rates, zero, zero, -level)[:, con.index])
+    assert np.abs(ceil + expect).max() <= 1e-9 and np.abs(floor - expect).max() <= 1e-9, np.abs(ceil + expect).max()
+    assert np.all(np.diff(expect, axis=0) >= 0) and np.all(expect <= rate[None, :] * (1 + 1e-12))
+    assert np.allclose(expect[-1], rate)  # the horizon is long enough to reach the recovery rate
+    assert np.all(expect[0] < 0.5 * rate)  # ... but not at once
     assert np.allclose(con.recovery_bounds(), np.concatenate([-rate, rate])[None, :])
 
 
@@ -60,7 +67,8 @@ def _towards_one_by_one(rates: InputRates, u1: np.ndarray, u2: np.ndarray, targe
         u, d = float(u1[j]), float(u1[j] - u2[j])
         for k in range(rates.N):
             step = rates.dt if k == 0 else rates.Tp
-            a, jm = rates._acc[j] * step, rates._jerk[j] * step * step
+            # the acceleration changes within the robot's period h (= dt here) or the stage, the shorter
+            a, jm = rates._acc[j] * step, rates._jerk[j] * step * min(rates.h, step)
             change = min(max(target[j] - u, -a), a)
             change = min(max(change, d - jm), d + jm)
             change = min(max(change, -a), a)

@@ -341,3 +341,16 @@ def test_step_time_pass_reports_the_machine_load(small_report):
     assert "the machine was idle" in TimingPass(timed=1, others_cores=0.0).describe()
     md = (small_report["out"] / "README.md").read_text()
     assert "| step times | single-process pass after the runs, 3 passes" in md
+
+
+def test_the_runs_table_headers_cover_its_columns():
+    """The grouped HTML header of the runs table: one short header per column and groups that span them all
+    (a column added to RUN_COLUMNS alone made every HTML report raise)."""
+    from vservo.report.tables import RUN_COLUMNS, RUN_GROUPS, RUN_SHORT, run_row
+
+    assert len(RUN_SHORT) == len(RUN_COLUMNS) == sum(n for _, n in RUN_GROUPS)
+    rec = {"problem": "p", "controller": "mpc", "status": "converged", "lookahead_s": 1.0, "max_view_angle_deg": 12.0}
+    row = run_row(rec)
+    assert len(row) == len(RUN_COLUMNS)
+    assert row[RUN_COLUMNS.index("look-ahead (s)")] == "1.00"
+    assert row[RUN_COLUMNS.index("max view angle (deg)")] == "12.0"

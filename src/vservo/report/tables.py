@@ -189,11 +189,11 @@ def run_row(rec: dict) -> list[str]:
 
 
 # The HTML header of the runs tables: groups over RUN_COLUMNS and the headers under them.
-RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 3), ("[limits] violated by", 3),
+RUN_GROUPS = [("", 4), ("outcome", 2), ("over the run", 3), ("[limits] violated by", 3), ("", 2),
               ("plant and perception, peak", len(PLANT_COLUMNS)), ("step time", 2)]
 RUN_SHORT = ["problem", "controller", "status", "success", "time to converge (s)", "final error (px)",
              "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "visibility (px)", "retreat (m)",
-             "joints (rad)", *PLANT_SHORT, "median (µs)", "spread (%)"]
+             "joints (rad)", "max view angle (deg)", "look-ahead (s)", *PLANT_SHORT, "median (µs)", "spread (%)"]
 
 
 def runs_table(records: list[dict], title: str = "Runs: one row per problem and controller") -> Table:

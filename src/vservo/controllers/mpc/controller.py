@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -49,10 +50,10 @@ class MPC(Controller):
         "gain": Param(1.0, "lambda, 1/s: the image error is to decay as exp(-gain t) (package docstring)",
                       minimum=1e-6),
         "horizon": Param(10, "prediction horizon N: the number of decision intervals (stages)", minimum=1),
-        "horizon_s": Param(1.0, "look-ahead in seconds, at most sim.t_max: with period_steps = 0 each of the N "
-                                "inputs is held for Tp = round(horizon_s / (N dt)) control periods (at least 1; "
-                                "move blocking), so the look-ahead N Tp is horizon_s to within dt/2 per stage "
-                                "(reported as lookahead_s)"),
+        "horizon_s": Param(1.0, "look-ahead in seconds, at most sim.t_max (the default is shortened to a shorter "
+                                "sim.t_max): with period_steps = 0 each of the N inputs is held for "
+                                "Tp = ceil(horizon_s / (N dt)) control periods (move blocking), so the look-ahead N Tp "
+                                "is horizon_s or up to one period per stage more (reported as lookahead_s)"),
         "period_steps": Param(0, "prediction period Tp as a multiple of the control period; 0: from horizon_s, "
                                  "> 0: this Tp whatever horizon_s (look-ahead N Tp)", minimum=0),
         "model": Param("global", "prediction model", ("global", "local")),
@@ -156,21 +157,32 @@ class MPC(Controller):
         self._dense_products = not (isinstance(self.optimizer, SqpSolver) and self.optimizer.banded
                                     and not self.robot.is_free)
 
+    def __init__(self, **params: Any) -> None:
+        super().__init__(**params)
+        #: horizon_s set by the caller (else the default, shortened to a problem's shorter sim.t_max)
+        self.horizon_s_given = "horizon_s" in params
+
     def period_steps(self) -> int:
-        """Control periods per prediction stage: ``period_steps``, or when 0 the whole number (at least 1) that
-        brings the look-ahead ``N Tp`` closest to ``horizon_s``. Raises ParameterError on a look-ahead that is
-        not positive or longer than the problem's ``sim.t_max``."""
+        """Control periods per prediction stage: ``period_steps``, or when 0 the fewest (at least 1) that make the
+        look-ahead ``N Tp`` at least ``horizon_s``, one fewer where that would pass ``sim.t_max``. The default
+        ``horizon_s`` is shortened to a shorter ``sim.t_max``; a ``horizon_s`` given that is not positive or
+        longer than ``sim.t_max``, or a look-ahead ``N Tp`` longer than it, raises ParameterError."""
         p, t_max, dt = self.params, float(self.problem.sim.t_max), float(self.ctx.dt)
-        h = p["horizon_s"]
+        h, N = float(p["horizon_s"]), int(p["horizon"])
+        if not self.horizon_s_given:
+            h = min(h, t_max)
         if not (h > 0.0 and h <= t_max):
             raise ParameterError(self.name, "horizon_s", f"expected a look-ahead in seconds > 0 and <= sim.t_max "
-                                                         f"({t_max:g} s), got {h!r}")
-        m = int(p["period_steps"]) or max(1, round(h / (p["horizon"] * dt)))
-        if p["horizon"] * m * dt > t_max * (1.0 + 1e-9):
+                                                         f"({t_max:g} s), got {p['horizon_s']!r}")
+        m = int(p["period_steps"])
+        if not m:  # the fewest whole periods per stage that look at least horizon_s ahead
+            m = max(1, math.ceil(h / (N * dt) * (1.0 - 1e-9)))
+            if N * m * dt > t_max * (1.0 + 1e-9):  # rounded up past the run's end: one period less per stage
+                m = max(1, m - 1)
+        if N * m * dt > t_max * (1.0 + 1e-9):
             key = "period_steps" if p["period_steps"] else "horizon"
             raise ParameterError(self.name, key, f"the look-ahead horizon x period_steps x sim.dt = "
-                                                 f"{p['horizon'] * m * dt:g} s is longer than sim.t_max "
-                                                 f"({t_max:g} s)")
+                                                 f"{N * m * dt:g} s is longer than sim.t_max ({t_max:g} s)")
         return m
 
     def assume_moving(self, u: np.ndarray) -> None:

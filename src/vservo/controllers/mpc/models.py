@@ -73,6 +73,10 @@ class PredictionModel(ABC):
         self.mask = np.tril(np.ones((horizon, horizon)))  # stage k depends on u_0 … u_k (state k+1)
         self.compiled: CompiledFunction | None = None
         self._caller: BufferedCall | None = None
+        self._first_rows: np.ndarray | None = None
+        #: (m,) the stage rows at the current configuration, from the last linearise() that evaluates
+        #: first_period_rows (None otherwise): the first period's velocity damper starts from them
+        self.g_now: np.ndarray | None = None
 
     @property
     @abstractmethod
@@ -225,8 +229,32 @@ class ArmGlobal(PredictionModel):
         Jxq = out[2].T.reshape(2 * n, N, nq).transpose(1, 0, 2)  # (N, 2n, nq)
         Jgq = out[3].T.reshape(m, N, nq).transpose(1, 0, 2)
         Jgu = out[4].T.reshape(m, N, nv).transpose(1, 0, 2)
+        sel = self.first_period_rows
+        if sel.any():  # those rows of stage 1 at the end of the executed period: q_0 + dt u_0
+            Q1 = Q.copy()
+            Q1[0] = P[:nq] + self.dt * U[0]
+            if N > 1:  # the same call gives those rows now, at q_0 (they depend on q only: image rows)
+                Q1[1] = P[:nq]
+            o1 = self._call(Q1, U, P[nq:self.n_model_params], self.stage_params(P))
+            self.g_now = o1[1][1].copy() if N > 1 else None
+            g = g.copy()
+            g[:m][sel] = o1[1][0, sel]  # stage 1's rows are the first m of g
+            Jgq[0, sel] = (self.dt / self.Tp) * o1[3].T.reshape(m, N, nq).transpose(1, 0, 2)[0, sel]
+            Jgu[0, sel] = o1[4].T.reshape(m, N, nv).transpose(1, 0, 2)[0, sel]
         B = np.broadcast_to(self.Tp * np.eye(nq, nv), (N, nq, nv))
         return Linearisation(xy, g, None, B, Jxq, Jgq, Jgu)
+
+    @property
+    def first_period_rows(self) -> np.ndarray:
+        """(m,) the stage rows evaluated, at stage 1, at the end of the first control period instead of the first
+        stage's (the image rows, soft, under move blocking: Tp > dt). Only that period of the plan is executed;
+        checked at the block's end alone, a camera path that bends within the block passed the bound in the
+        periods executed while every plan met it at the block's end (9 mm of retreat on the standard suite's
+        panda-rotz at the 1 s look-ahead). The joint rows, linear in q along a block, stay at its end."""
+        if self._first_rows is None:
+            soft = self.rows.slack_col >= 0
+            self._first_rows = soft if self.Tp > self.dt * (1 + 1e-9) else np.zeros(self.m, dtype=bool)
+        return self._first_rows
 
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
         return self.evaluate_blocks(U, P)[0]

@@ -224,7 +224,8 @@ class SqpSolver:
                 f = w * (Jw.T @ res[:-n2]) + PJ.T @ res[-n2:]
             f += r * Uf
             lb, ub = self.lb - Uf, self.ub - Uf
-            lo, hi = self.glo - g, self.ghi - g
+            glo, ghi = self._stage_bounds()
+            lo, hi = glo - g, ghi - g
             r_lo = r_hi = np.zeros(0)
             if self.rates is not None and rate_bounds is not None:
                 DU = self.rates.D @ Uf
@@ -272,6 +273,26 @@ class SqpSolver:
         self.soft_first = bool(relaxed)
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+
+    def _stage_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The stage rows' bounds (N m,) of this iteration. Under move blocking, with the damper, the damped rows of
+        stage 1 (evaluated at the end of the first control period: ``ArmGlobal.first_period_rows``) are damped
+        against their value now, ``g_1 + τ₁ (g_1 − g_now)`` within the bounds with τ₁ = damper_time / dt, written as
+        bounds on g_1: ``(b + τ₁ g_now) / (1 + τ₁)``. The stages' own damper starts only at stage 2, a block
+        later: without this row the first period approached a bound at any speed the plan could brake from over
+        the later blocks, and the robot, which executes that period, could not (the hard QP then infeasible)."""
+        model, d = self.model, self.damper
+        g_now = getattr(model, "g_now", None)
+        if d is None or g_now is None:
+            return self.glo, self.ghi
+        sel = np.flatnonzero(model.first_period_rows & d.damped)  # type: ignore[attr-defined]
+        if not sel.size:
+            return self.glo, self.ghi
+        tau1 = float(self.params.get("damper_time_s", 0.0)) / model.dt
+        glo, ghi = self.glo.copy(), self.ghi.copy()
+        glo[sel] = (glo[sel] + tau1 * g_now[sel]) / (1.0 + tau1)
+        ghi[sel] = (ghi[sel] + tau1 * g_now[sel]) / (1.0 + tau1)
+        return glo, ghi
 
     def _active_names(self, g_lin: np.ndarray, U: np.ndarray, duals: tuple[np.ndarray, np.ndarray] | None,
                       stage_duals: tuple[np.ndarray, np.ndarray] | None,
