@@ -57,7 +57,10 @@ def test_latency_compensation_converges_beyond_the_classic_bound(d, lam_dt):
     beyond the bound too); predicting over the delay from the commands sent, the MPC converges."""
     ibvs = delayed_loop(make_controller("ibvs"), d, lam_dt)
     assert np.nanmax(ibvs) > 10 * ibvs[0]  # (NaN: a feature went behind the camera)
-    blind = delayed_loop(make_controller("mpc", latency_compensation=False), d, lam_dt)
+    # one control period per stage, so that the MPC's first command is the gain's (under move blocking the
+    # first input is held for a whole block and the command is gentler: 1 - exp(-λ Tp) over Tp)
+    one = {"period_steps": 1}
+    blind = delayed_loop(make_controller("mpc", latency_compensation=False, **one), d, lam_dt)
     assert not blind[-1] < 0.5  # (NaN: diverged)
-    mpc = delayed_loop(make_controller("mpc"), d, lam_dt)
+    mpc = delayed_loop(make_controller("mpc", **one), d, lam_dt)
     assert mpc[-1] < 1e-3 and mpc.max() <= mpc[0] * (1 + 1e-6)
