@@ -12,7 +12,22 @@ Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over pr
               (``expr(q_k, u_{k-1}, {"xy": s_k, "depth": Z_k})``), the velocity boxes on every u_k,
               the acceleration and jerk rows on the changes of u (``rates``)
 
-with ``s`` the normalised features. Prediction models (``model``):
+with ``s`` the normalised features.
+
+Look-ahead (``horizon_s``, default 1 s; the run metric ``lookahead_s`` = N·Tp): with ``period_steps = 0``
+(the default) each of the ``horizon`` (N = 10) inputs is held for the fewest whole control periods that
+look ``horizon_s`` ahead, Tp = ceil(horizon_s / (N dt))·dt (move blocking: 10 × 0.1 s at 100 Hz), so the
+QP keeps N·nv unknowns whatever the look-ahead; ``period_steps > 0`` sets Tp directly. The default is
+shortened to a problem's shorter ``sim.t_max``; a ``horizon_s`` given beyond it is refused. Only the first
+control period of the plan is executed, so under move blocking (Tp > dt) the soft image rows of stage 1
+(visibility, retreat, view angle) are evaluated at the end of that period, ``q_0 + dt u_0`` (arm global
+model, ``ArmGlobal.first_period_rows``), and, with the damper, damped against their value now
+(``SqpSolver._stage_bounds``): at a block's end alone, a camera path that bends within the block passed
+the retreat bound in the periods executed while every plan met it at the block's end. The first command
+under a gain λ is ``(1 − exp(−λ Tp))/Tp`` times the classic law's direction: 0.95 λ at λ = 1/s, Tp = 0.1 s
+(at most 1/Tp); a fast gain wants a shorter ``horizon_s`` or ``period_steps = 1``.
+
+Prediction models (``model``):
 
 - ``global``: the target points in the camera frame are rebuilt each step from the measured
   features and the controller's depths, ``P_c0 = Z (x, y, 1)``; an arm moves them through its CasADi
@@ -100,10 +115,12 @@ failure of the solver commands zero velocity with ``StepInfo(failed=True)``; not
 Under acceleration rows the visibility and retreat rows are velocity dampers from the second stage
 on, as the ``qp``'s (``damper_time_s``, 0.2 s; ``sqp.SoftDamper``): ``g_k + τ (g_k − g_{k−1})`` within
 the bounds, τ = damper_time_s / Tp, so a feature or the mean depth approaches its bound at most at
-room / damper_time_s. The horizon (10 × 10 ms) is shorter than braking a 1.5 rad/s rotation at
-6 rad/s² takes (0.25 s); bounding each stage alone let the bound be reached at a speed the rate rows,
-kept hard before any slack, could not stop from, and the soft rows gave way (3–5 mm of retreat on
-the standard suite's free-camera rotations).
+room / damper_time_s. A horizon of 10 × 10 ms (the former default) is shorter than braking a 1.5 rad/s
+rotation at 6 rad/s² takes (0.25 s); bounding each stage alone let the bound be reached at a speed the
+rate rows, kept hard before any slack, could not stop from, and the soft rows gave way (3–5 mm of
+retreat on the standard suite's free-camera rotations). Under move blocking the stages' damper starts a
+block later, so stage 1 (at the end of the first control period) is damped against the rows' value now
+with τ₁ = damper_time_s / dt (above).
 """
 
 from __future__ import annotations

@@ -348,8 +348,9 @@ class SqpSolver:
         assert self.sparse is not None
         lin = self.model.linearise(U, P)
         Uf = U.reshape(-1)
+        glo, ghi = self._stage_bounds()
         qp = self.sparse.qp(lin, Uf, ref, weights.stage, weights.terminal, weights.input, self.lb, self.ub,
-                            self.glo, self.ghi, rate_bounds, weights.feature)
+                            glo, ghi, rate_bounds, weights.feature)
         try:
             sol = self.backend.solve(qp)
         except SolverError:
