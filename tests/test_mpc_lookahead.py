@@ -197,3 +197,17 @@ def test_the_first_period_damper_bounds_the_approach_now() -> None:
     assert np.array_equal(ghi[m:], opt.ghi[m:]) and np.array_equal(glo[m:], opt.glo[m:])  # later stages
     j = c.model.rows.row_names.index("joint_position[panda_joint1.upper]")
     assert ghi[j] == opt.ghi[j]
+
+
+@pytest.mark.slow
+def test_the_default_lookahead_keeps_the_retreat_bound_on_the_standard_panda_rotz() -> None:
+    """The standard suite's panda-rotz (its equal physical limits): with the image rows checked only at the ends of
+    the 0.1 s blocks the run passed the 0.1 m retreat bound by 9 mm (measured); with stage 1's rows at the end of
+    the executed period, damped against their value now, by 0.1 mm, and it converges."""
+    from vservo.suites import load_suite
+
+    p = next(p for p in load_suite("standard") if p.name == "panda-rotz")
+    c = make_controller("mpc")
+    m = simulate(p, c).metrics
+    assert c.lookahead_s == pytest.approx(1.0, abs=1e-12)
+    assert m.status == "converged" and m.retreat_violation_m <= 1e-3 and m.joint_limit_violation_rad <= 1e-6
