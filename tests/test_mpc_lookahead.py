@@ -121,11 +121,15 @@ def test_arm_prediction_is_the_kinematic_motion_over_the_whole_horizon() -> None
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), q, proj.depth)
     U = 0.1 * np.random.default_rng(4).standard_normal((c.model.N, p.robot.nv))
     xy = c.predict(state, U).xy
+    lin = make_controller("mpc", model="local")  # the frozen L J: pixels off by the horizon's end (3 px measured)
+    lin.reset(p)
+    xl = lin.predict(state, U).xy
     qk = q.copy()
     for k in range(c.model.N):
         qk = p.robot.integrate(qk, U[k], c.Tp)
         true = p.camera.project(p.robot.camera_pose(qk), p.target_points).xy.ravel()
         assert np.max(np.abs(xy[k] - true)) * p.camera.fx < 1e-6
+    assert np.max(np.abs(xl[-1] - true)) * p.camera.fx > 1.0
 
 
 def _panda_linearisation(**params):
