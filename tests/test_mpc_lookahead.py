@@ -215,3 +215,16 @@ def test_the_default_lookahead_keeps_the_retreat_bound_on_the_standard_panda_rot
     m = simulate(p, c).metrics
     assert c.lookahead_s == pytest.approx(1.0, abs=1e-12)
     assert m.status == "converged" and m.retreat_violation_m <= 1e-3 and m.joint_limit_violation_rad <= 1e-6
+
+
+@pytest.mark.slow
+def test_the_default_lookahead_does_not_stall_at_the_joint_limits_of_panda_rotz() -> None:
+    """panda-rotz (its own settings): at the former 0.1 s look-ahead the MPC stalls with panda_joint2, 3 and 7 at
+    their 0.05 rad margins and 18-21 px of error from 5 s to the 10 s timeout (measured); looking 1 s ahead it
+    keeps every joint at least 0.34 rad inside its limits (measured) and converges in 7.3 s."""
+    p = load_problem(PROBLEMS / "arms" / "panda-rotz.toml")
+    tr = simulate(p, make_controller("mpc"))
+    m = tr.metrics
+    assert m.status == "converged" and m.joint_limit_violation_rad <= 1e-6
+    margin = np.minimum(tr.q - p.robot.position_lower, p.robot.position_upper - tr.q).min()
+    assert margin > p.limits.joint_margin_rad + 0.1  # not at a limit, not grazing one
