@@ -150,7 +150,7 @@ def test_rotation_converges_like_the_sqp_path(solver, qp):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured: at 0.1 s both the sqp path and sqpmethod stall at panda-rotz's joint "
-                                      "limits (timeout, as on main); at the 1 s default the sqp path converges but "
+                                      "limits (timeout); at the 1 s default the sqp path converges but "
                                       "sqpmethod exceeds its 10 iterations on 5 steps in a row (solver_failed)")
 def test_panda_rotation_within_the_joint_limits(problems_dir):
     """The 150° turn of panda-rotz: velocity limits saturate at the start (a degenerate working set for
