@@ -27,7 +27,8 @@ def test_run_json_has_exactly_the_metrics_keys(capsys) -> None:
                         "steps", "step_time_us", "min_perceptibility", "peak_velocity_ratio",
                         "peak_acceleration_ratio", "peak_speed_m_s", "peak_angular_speed_rad_s", "saturated_fraction",
                         "detection_error_px", "frames_missing", "peak_jerk_ratio", "peak_cartesian_ratio",
-                        "clipped_fraction", "max_clip_excess", "max_view_angle_deg", "final_error_reason"}
+                        "clipped_fraction", "max_clip_excess", "max_view_angle_deg", "lookahead_s",
+                        "final_error_reason"}
     assert out["status"] == "converged" and out["params"]["gain"] == 1.5
     assert set(out["step_time_us"]) == {"median", "p99", "max"}
 
