@@ -58,6 +58,7 @@ class Metrics:
     clipped_fraction: float
     max_clip_excess: float
     max_view_angle_deg: float = 0.0  # largest view angle of the true camera over the run (vservo.sensing)
+    lookahead_s: float | None = None  # the MPC's prediction span (s); None for the other controllers
     final_error_reason: str | None = None  # why final_error_px is None
     path_efficiency: float | None = None  # straight start-to-end distance over the camera path; None: it did not move
 
@@ -219,4 +220,5 @@ def compute_metrics(traj: Trajectory) -> Metrics:
         image_path_px=_finite_or(image_path, 1e9),
         steps=traj.steps, step_time_us=step_time, min_perceptibility=float(min(rho)) if rho else 0.0,
         **plant_metrics(traj), **perception_metrics(traj), max_view_angle_deg=max_view,
+        lookahead_s=None if traj.lookahead_s is None else float(traj.lookahead_s),
     )

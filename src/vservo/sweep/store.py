@@ -38,7 +38,7 @@ METRIC_COLUMNS: dict[str, str] = {
     "peak_angular_speed_rad_s": "REAL", "saturated_fraction": "REAL", "detection_error_px_median": "REAL",
     "detection_error_px_p99": "REAL", "detection_error_px_max": "REAL", "frames_missing": "INTEGER",
     "peak_jerk_ratio": "REAL", "peak_cartesian_ratio": "REAL", "clipped_fraction": "REAL", "max_clip_excess": "REAL",
-    "final_error_reason": "TEXT", "max_view_angle_deg": "REAL", "path_efficiency": "REAL",
+    "final_error_reason": "TEXT", "max_view_angle_deg": "REAL", "lookahead_s": "REAL", "path_efficiency": "REAL",
 }
 # Metrics keys whose value is {"median", "p99", "max"}.
 STAT_METRICS = ("step_time_us", "detection_error_px")
