@@ -106,8 +106,12 @@ def test_run_metrics_carry_path_efficiency():
     assert m["path_efficiency"] is None or m["camera_path_m"] < 1e-3
 
 
-def test_runs_table_renders_with_view_angle_and_path_efficiency():
+def test_path_efficiency_reaches_the_store_and_results_csv():
+    import csv
+    import io
+
     from vservo.controllers import make_controller
+    from vservo.report import csv_columns, csv_text
     from vservo.report.html import html_table
     from vservo.report.tables import runs_table
     from vservo.simulate import simulate
@@ -117,12 +121,14 @@ def test_runs_table_renders_with_view_angle_and_path_efficiency():
     metrics = simulate(p, make_controller("ibvs")).metrics.to_dict()
     row = metrics_row(metrics)
     assert row["path_efficiency"] == pytest.approx(metrics["path_efficiency"])
-    table = runs_table([{**metrics, **row}])
+    assert "path_efficiency" in csv_columns()
+    rec = {**metrics, **row, "status": metrics["status"]}
+    first = next(csv.DictReader(io.StringIO(csv_text([rec]))))
+    assert float(first["path_efficiency"]) == pytest.approx(metrics["path_efficiency"])
+    table = runs_table([rec])
     cells = dict(zip(table.columns, table.rows[0], strict=True))
-    assert cells["path efficiency"] == f"{metrics['path_efficiency']:.2f}"
     assert cells["max view angle (deg)"] == f"{metrics['max_view_angle_deg']:.1f}"
-    html = html_table(table)  # the group header covers every column (it raises otherwise)
-    assert "path efficiency" in html and "max view angle" in html
+    html_table(table)  # the group header covers every column (it raises otherwise)
 
 
 def test_constrained_twin_suite_runs_the_constrained_arm_problems_on_the_twin():

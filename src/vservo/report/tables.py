@@ -187,8 +187,7 @@ RUN_PLANT_COLUMNS = PLANT_COLUMNS[:7]
 RUN_COLUMNS = ["problem", "controller", "status", "success", "hard limits kept by the controller",
                "time to converge (s)", "final error (px)",
                "max retreat (m)", "min image margin (px)", "joint-limit margin (rad)", "max view angle (deg)",
-               "path efficiency", "visibility violation (px)", "retreat violation (m)", "joint violation (rad)",
-               "look-ahead (s)",
+               "visibility violation (px)", "retreat violation (m)", "joint violation (rad)", "look-ahead (s)",
                *(t for _, _, t, _, _ in RUN_PLANT_COLUMNS), "step median (us)", "step spread (%)"]
 
 
@@ -209,18 +208,17 @@ def run_row(rec: dict) -> list[str]:
             fmt(rec.get("time_to_converge_s"), 2), fmt(rec.get("final_error_px"), 2),
             fmt(rec.get("max_retreat_m"), 4), fmt(rec.get("min_image_margin_px"), 1),
             fmt(rec.get("min_joint_margin_rad"), 3), fmt(rec.get("max_view_angle_deg"), 1),
-            fmt(rec.get("path_efficiency"), 2), fmt(rec.get("visibility_violation_px"), 2),
-            fmt(rec.get("retreat_violation_m"), 4), fmt(rec.get("joint_limit_violation_rad"), 4),
-            fmt(rec.get("lookahead_s"), 2),
+            fmt(rec.get("visibility_violation_px"), 2), fmt(rec.get("retreat_violation_m"), 4),
+            fmt(rec.get("joint_limit_violation_rad"), 4), fmt(rec.get("lookahead_s"), 2),
             *(_plant_cell(rec.get(k), k, d) for _, _, _, k, d in RUN_PLANT_COLUMNS), *step_cells(rec)]
 
 
 # The HTML header of the runs tables: groups over RUN_COLUMNS and the headers under them.
-RUN_GROUPS = [("", 5), ("outcome", 2), ("over the run", 5), ("[limits] violated by", 3), ("", 1),
+RUN_GROUPS = [("", 5), ("outcome", 2), ("over the run", 4), ("[limits] violated by", 3), ("", 1),
               ("plant and perception, peak", len(RUN_PLANT_COLUMNS)), ("step time", 2)]
 RUN_SHORT = ["problem", "controller", "status", "success", "limits kept", "time to converge (s)", "final error (px)",
              "max retreat (m)", "min image margin (px)", "min joint margin (rad)", "max view angle (°)",
-             "path eff.", "visibility (px)", "retreat (m)",
+             "visibility (px)", "retreat (m)",
              "joints (rad)", "look-ahead (s)", *PLANT_SHORT[:len(RUN_PLANT_COLUMNS)], "median (µs)", "spread (%)"]
 
 
@@ -231,9 +229,7 @@ def runs_table(records: list[dict], title: str = "Runs: one row per problem and 
                  note="limits kept: no command beyond a velocity, acceleration, jerk or Cartesian limit and none "
                       "the plant repaired (the peaks and clipped periods are in results.csv and the summary); "
                       "joint-limit margin: smallest distance of any joint to the model's limits over the run "
-                      "(— for the free camera); path efficiency: the straight start-to-end camera distance over "
-                      "the path travelled (1 = straight, — = the camera did not move); violations: how far a "
-                      "[limits] bound was exceeded (0 if never); "
+                      "(— for the free camera); violations: how far a [limits] bound was exceeded (0 if never); "
                       "step median: the controller's step (CPU time) in the single-process timing pass, median of "
                       "the passes' medians; spread: the range of the passes' medians over their median.")
 
