@@ -4,6 +4,7 @@ run that leaves a joint limit in time."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -219,10 +220,11 @@ def test_the_default_lookahead_keeps_the_retreat_bound_on_the_standard_panda_rot
 
 @pytest.mark.slow
 def test_the_default_lookahead_does_not_stall_at_the_joint_limits_of_panda_rotz() -> None:
-    """panda-rotz (its own settings): at the former 0.1 s look-ahead the MPC stalls with panda_joint2, 3 and 7 at
-    their 0.05 rad margins and 18-21 px of error from 5 s to the 10 s timeout (measured); looking 1 s ahead it
-    keeps every joint at least 0.34 rad inside its limits (measured) and converges in 7.3 s."""
-    p = load_problem(PROBLEMS / "arms" / "panda-rotz.toml")
+    """panda-rotz with the camera between the fingers (the file before the D435 mount, tests/data): at the former
+    0.1 s look-ahead the MPC stalls with panda_joint2, 3 and 7 at their 0.05 rad margins and 21 px of error at the
+    10 s timeout (measured); looking 1 s ahead it keeps every joint at least 0.34 rad inside its limits (measured)
+    and converges in 7.3 s."""
+    p = load_problem(Path(__file__).parent / "data" / "panda-rotz-finger-camera.toml")
     tr = simulate(p, make_controller("mpc"))
     m = tr.metrics
     assert m.status == "converged" and m.joint_limit_violation_rad <= 1e-6

@@ -251,13 +251,23 @@ class SqpSolver:
                     self._last_active = _active_count(sol)
                     dU, duals, soft_solve = sol.x, self._expand(sol.active()), False
             except SolverError as exc:
-                if not self.soft_cons:
-                    return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}")
-                try:
-                    dU, relaxed = self._solve_soft(iqp.full())
-                except SolverError as exc2:
-                    return StepInfo(failed=True, message=f"mpc/sqp: the QP failed (iteration {it}): {exc}; "
-                                                         f"relaxed: {exc2}")
+                failure = f"mpc/sqp: the QP failed (iteration {it}): {exc}"
+                if self.soft_cons:
+                    try:
+                        dU, relaxed = self._solve_soft(iqp.full())
+                    except SolverError as exc2:
+                        failure += f"; relaxed: {exc2}"
+                    else:
+                        failure = ""
+                if failure:
+                    if it == 1:
+                        return StepInfo(failed=True, message=failure)
+                    # A later linearisation failed: keep the last iterate, the solution of the previous QP (it met
+                    # that linearisation's rows, exact for the joint rows, which are linear along the plan).
+                    self.soft_first = bool(relaxed)
+                    return StepInfo(active=[], relaxed=relaxed, message=f"{failure}; kept iteration {it - 1}",
+                                    extra={"iterations": it - 1, "soft_solve": soft_solve, "predicted_xy": xy,
+                                           "qp_failed_at": it})
                 soft_solve = True
             dU = dU[:nU]
             U += dU.reshape(U.shape)
