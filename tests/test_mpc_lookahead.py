@@ -230,3 +230,43 @@ def test_the_default_lookahead_does_not_stall_at_the_joint_limits_of_panda_rotz(
     assert m.status == "converged" and m.joint_limit_violation_rad <= 1e-6
     margin = np.minimum(tr.q - p.robot.position_lower, p.robot.position_upper - tr.q).min()
     assert margin > p.limits.joint_margin_rad + 0.1  # not at a limit, not grazing one
+
+
+def test_a_later_sqp_iteration_whose_qp_fails_keeps_the_last_iterate(monkeypatch) -> None:
+    """The second QP of a step fails (hard and relaxed): the step keeps the first QP's solution, finite and
+    non-zero, and says so; a failure at the first QP still fails the step (the robot is stopped)."""
+    from vservo.controllers.mpc.sqp import SqpSolver
+    from vservo.errors import SolverError
+
+    p = load_problem(PROBLEMS / "seed" / "rotz-90.toml")
+    calls = {"n": 0, "fail_from": 2}
+    original = SqpSolver.solve
+
+    def solve(self, *args, **kwargs):  # count the QPs of one step through the solver's own entry points
+        calls["n"] = 0
+        return original(self, *args, **kwargs)
+
+    def failing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] >= calls["fail_from"]:
+            raise SolverError("test", "injected failure")
+        return real_dense(*args, **kwargs)
+
+    c = make_controller("mpc", rti=False)
+    c.reset(p)
+    opt = c.optimizer
+    assert isinstance(opt, SqpSolver)
+    real_dense = opt.backend.solve
+    monkeypatch.setattr(SqpSolver, "solve", solve)
+    monkeypatch.setattr(opt.backend, "solve", failing)
+    monkeypatch.setattr(opt, "_solve_banded", lambda *a, **k: None)  # every QP through the dense backend
+    monkeypatch.setattr(opt, "_solve_soft", lambda *a, **k: (_ for _ in ()).throw(SolverError("test", "relaxed too")))
+    pixels, depth = p.measure(p.q0)
+    state = c.ctx.observe(pixels, p.q0, depth)
+    u = c.compute(state)
+    info = c.last_info
+    assert not info.failed and info.extra["qp_failed_at"] == 2 and "kept iteration 1" in info.message
+    assert np.all(np.isfinite(u)) and np.linalg.norm(u) > 1e-3
+    calls["fail_from"] = 1
+    c.compute(state)
+    assert c.last_info.failed and "iteration 1" in c.last_info.message
