@@ -114,7 +114,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     """Run ``controller`` on ``problem`` until convergence, ``t_max`` or a physical failure.
 
     Never raises for a controller's failure: an exception inside the controller stops the robot and
-    ends the run as ``solver_failed``; so do ``max_failures`` consecutive failed steps.
+    ends the run as ``solver_failed``; so do ``max_failures`` consecutive failed steps. A failed step
+    executes the controller's stop command (the built-in controllers brake as fast as the robot's hard
+    boxes allow: ``Controller.braking_command``).
     ``sim.max_missing_frames`` consecutive frames the controller could not use end it as
     ``feature_lost``; a command the ``fault`` actuator rejects ends it as ``actuator_fault``.
     ``sensor`` and ``body`` default to the problem's (``[perception] mode``, ``[plant] model``).
@@ -202,9 +204,8 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             rec.stopped(given, given.depth, zero, J, q, oMc, meas)
             break
         rec.infos.append(info)
-        if controller.last_info.failed:
+        if controller.last_info.failed:  # the controller's own stop: the built-in ones brake within the hard boxes
             failures += 1
-            u = np.zeros(robot.nv)  # a failed step stops the robot
         else:
             failures = 0
         missing = missing + 1 if controller.last_info.unusable else 0

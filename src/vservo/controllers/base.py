@@ -151,9 +151,9 @@ class Controller(ABC):
             return u.copy()
         self.last_state = state
         u = np.asarray(self.compute(state), dtype=float)
-        if not np.all(np.isfinite(u)):  # never command a non-finite velocity: stop, count as failed
+        if not np.all(np.isfinite(u)):  # never command a non-finite velocity: brake, count as failed
             self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
-            u = np.zeros(self.robot.nv)
+            u = self.braking_command(state.J)
         self.ctx.commanded(state.J @ u)
         self.command_before = self.last_command if self.last_command is not None else np.zeros_like(u)
         self.last_command = np.array(u, dtype=float)
@@ -172,16 +172,25 @@ class Controller(ABC):
         out[np.asarray(index, dtype=int)] = state.depth
         return out
 
-    def braking_command(self) -> np.ndarray:
-        """The stop for a frame without enough features: the last command brought to zero as fast as the
-        acceleration limits allow (zero at once when they are unbounded), so that the command stays what
-        the robot can do and the next frame starts from the velocity the robot really has."""
+    def braking_command(self, J: np.ndarray | None = None) -> np.ndarray:
+        """The stop for a frame without enough features or a failed step: the last command brought toward zero
+        as fast as the robot's hard boxes allow from the last two commands (acceleration, jerk at its rate,
+        Cartesian with ``J``; ``constraints.feasible``), zero at once when they are unbounded, so that the
+        command stays what the robot can do and the next frame starts from the velocity the robot really has."""
         prev = self.last_command if self.last_command is not None else np.zeros(self.robot.nv)
-        acc = np.asarray(self.problem.actuator_limits.acceleration, dtype=float) * self.problem.sim.dt
         zero = np.zeros_like(prev)
-        if prev.shape != acc.shape or not np.any(prev):
+        if not np.any(prev):
             return zero
-        return prev + rate_scale(zero, prev, acc) * (zero - prev)
+        u, _ = self.hard_boxes().project(zero, prev, self.command_before, J)
+        return u
+
+    def hard_boxes(self) -> Any:
+        """The robot's hard boxes on one command (``constraints.feasible.CommandBoxes``), built on first use."""
+        if self._boxes is None:
+            from ..constraints.feasible import CommandBoxes
+
+            self._boxes = CommandBoxes.from_problem(self.problem)
+        return self._boxes
 
     def limit_command(self, u: np.ndarray, J: np.ndarray | None = None) -> np.ndarray:
         """``u`` scaled as a whole to the robot's velocity limits, then its change since the last command
@@ -205,12 +214,7 @@ class Controller(ABC):
         if a < 1.0:
             u = prev + a * (u - prev)
         if np.isfinite(limits.jerk).any():  # the jerk at the robot's rate: per component into the hard boxes
-            if self._boxes is None:
-                from ..constraints.feasible import CommandBoxes
-
-                self._boxes = CommandBoxes.from_problem(self.problem)
-            before = getattr(self, "command_before", None)
-            u, _ = self._boxes.project(u, prev, before if before is not None else np.zeros_like(u), J)
+            u, _ = self.hard_boxes().project(u, prev, self.command_before, J)
         return u
 
     def _cartesian_scaled(self, u: np.ndarray, J: np.ndarray) -> np.ndarray:

@@ -289,7 +289,6 @@ class MPC(Controller):
             return self._compute(state)
 
     def _compute(self, state: ServoState) -> np.ndarray:
-        nv = self.robot.nv
         try:
             self._shift()
             full, mask = self.complete(state)  # the features missing from this frame weigh nothing
@@ -309,7 +308,8 @@ class MPC(Controller):
             if not info.failed:
                 info = StepInfo(failed=True, message="mpc: non-finite solution")
             self.U[:] = 0.0
-            u = np.zeros(nv)
+            u = self.braking_command(state.J)  # stop as fast as the hard boxes allow, not at once
+            self.U[0] = u
         else:  # onto the robot's hard boxes with a margin rounding cannot eat (constraints.feasible)
             u, projection = self.command_boxes.project(u, self.sent[-1], self.sent[-2], state.J,
                                                        self.model.rows.lb_u, self.model.rows.ub_u)
