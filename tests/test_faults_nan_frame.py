@@ -65,7 +65,9 @@ def test_free_camera_recovers_after_a_nan_frame(name):
 @pytest.mark.parametrize("name", ["qp", "mpc"])
 def test_arm_with_acceleration_limits_recovers_after_a_nan_frame(name):
     # the panda brakes within its acceleration limits: the MPC's next QP starts from what the robot does
-    _check(*_pair("problems/arms/panda-rotz.toml", name))
+    # (panda-rotz with the finger camera: with the D435 mount and estimated depth qp times out at 15 px even
+    # without the NaN frame, measured)
+    _check(*_pair("tests/data/panda-rotz-finger-camera.toml", name))
 
 
 def test_braking_command_from_rest_is_zero_and_brakes_within_limits():

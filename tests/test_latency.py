@@ -31,7 +31,7 @@ def test_physical_suites_set_the_clip_actuator_and_the_free_cameras_limits():
     for p in problems:
         assert p.plant.actuator == "clip"
         assert np.all(np.isfinite(p.actuator_limits.velocity))
-        if p.robot.is_free:
+        if p.robot.is_free and "acceleration_max" not in p.data.get("robot", {}):  # a file's own limits stay
             np.testing.assert_array_equal(p.actuator_limits.acceleration, FREE_CAMERA_LIMITS["robot.acceleration_max"])
 
 

@@ -8,6 +8,8 @@ the redundant arm a different compromise, and the local model's frozen L J a dif
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -31,11 +33,14 @@ def _panda(problems_dir):
 
 
 def _panda_free_to_start(problems_dir):
-    """panda-wrist-limit with its acceleration and jerk limits lifted. From rest the data sheet's limits hold the
+    """panda-wrist-limit (the finger-camera version, tests/data, where these were measured; with the D435 mount
+    the sparse form's twist with point 0 missing is 39 % off) with its acceleration and jerk limits lifted.
+    From rest the data sheet's limits hold the
     first command at the acceleration and jerk rows (a few hundredths of a rad/s per joint, the jerk at the
     robot's 1 kHz), and which of them bind, not the image, then decides its direction: measured 5-18 % apart
     with a point missing at either look-ahead, against 0.1 % (0.1 s) and 6-8 % (1 s) with the limits lifted."""
-    return _panda(problems_dir).with_overrides({"robot.acceleration_max": [1e3] * 7, "robot.jerk_max": [1e6] * 7})
+    finger = load_problem(Path(__file__).parent / "data" / "panda-wrist-limit-finger-camera.toml")
+    return finger.with_overrides({"robot.acceleration_max": [1e3] * 7, "robot.jerk_max": [1e6] * 7})
 
 
 def _first_twist(problem, missing=None, **params):

@@ -175,7 +175,9 @@ def test_every_backend_servoes_the_same_rotation(solver, rotz):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["panda-rotz", "panda-wrist-limit", "ur5-elbow-fold"])
+# ur5-elbow-fold left out since the D435 mount: the blind classic law converges there without a joint limit
+# (measured; the arms problems' results before and after the mount are in the README)
+@pytest.mark.parametrize("name", ["panda-rotz", "panda-wrist-limit"])
 def test_arm_joint_limit_problems(name, problems_dir):
     problem = load_problem(problems_dir / "arms" / f"{name}.toml")
     # The classic law, blind to the limits (ideal plant, no saturation), drives a joint into its limit;

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from .camera import MIN_DEPTH_M
+from .constraints.feasible import CommandBoxes
 from .controllers.base import Controller
 from .errors import ProblemError
 from .plant import Actuator, Body, KinematicBody
@@ -115,8 +116,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
 
     Never raises for a controller's failure: an exception inside the controller stops the robot and
     ends the run as ``solver_failed``; so do ``max_failures`` consecutive failed steps. A failed step
-    executes the controller's stop command (the built-in controllers brake as fast as the robot's hard
-    boxes allow: ``Controller.braking_command``).
+    brakes as fast as the robot's hard boxes allow from the last two commands (``constraints.feasible``;
+    at once where the limits are unbounded), whatever the controller returned; the built-in controllers
+    return that same stop (``Controller.stop_command``).
     ``sim.max_missing_frames`` consecutive frames the controller could not use end it as
     ``feature_lost``; a command the ``fault`` actuator rejects ends it as ``actuator_fault``.
     ``sensor`` and ``body`` default to the problem's (``[perception] mode``, ``[plant] model``).
@@ -158,6 +160,9 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
     status, message = "timeout", ""
     failures = missing = 0
     zero = np.zeros(robot.nv)
+    # the last two commands given, from which a failed step brakes (the robot's hard boxes, built when needed)
+    sent = [zero.copy(), zero.copy()] if initial_velocity is None else [np.array(v0), np.array(v0)]
+    stop_boxes: CommandBoxes | None = None
     twist_now = np.zeros(6)
 
     for k in range(n_steps + 1):
@@ -204,10 +209,14 @@ def simulate(problem: Problem, controller: Controller, *, t_max: float | None = 
             rec.stopped(given, given.depth, zero, J, q, oMc, meas)
             break
         rec.infos.append(info)
-        if controller.last_info.failed:  # the controller's own stop: the built-in ones brake within the hard boxes
+        if controller.last_info.failed:  # brake as fast as the robot's hard boxes allow from the last commands
             failures += 1
+            if stop_boxes is None:
+                stop_boxes = CommandBoxes.from_problem(problem)
+            u = stop_boxes.project(zero, sent[0], sent[1], J)[0]
         else:
             failures = 0
+        sent = [u.copy(), sent[0]]
         missing = missing + 1 if controller.last_info.unusable else 0
         depth_used = controller.depth_used
         used = given.depth if depth_used is None else depth_used

@@ -153,7 +153,7 @@ class Controller(ABC):
         u = np.asarray(self.compute(state), dtype=float)
         if not np.all(np.isfinite(u)):  # never command a non-finite velocity: brake, count as failed
             self.last_info = StepInfo(failed=True, message=f"non-finite command {u.tolist()}; stopped")
-            u = self.braking_command(state.J)
+            u = self.stop_command(state.J)
         self.ctx.commanded(state.J @ u)
         self.command_before = self.last_command if self.last_command is not None else np.zeros_like(u)
         self.last_command = np.array(u, dtype=float)
@@ -172,16 +172,23 @@ class Controller(ABC):
         out[np.asarray(index, dtype=int)] = state.depth
         return out
 
-    def braking_command(self, J: np.ndarray | None = None) -> np.ndarray:
-        """The stop for a frame without enough features or a failed step: the last command brought toward zero
-        as fast as the robot's hard boxes allow from the last two commands (acceleration, jerk at its rate,
-        Cartesian with ``J``; ``constraints.feasible``), zero at once when they are unbounded, so that the
-        command stays what the robot can do and the next frame starts from the velocity the robot really has."""
+    def braking_command(self) -> np.ndarray:
+        """The stop for a frame without enough features: the last command brought to zero as fast as the
+        acceleration limits allow (zero at once when they are unbounded), so that the command stays what
+        the robot can do and the next frame starts from the velocity the robot really has."""
         prev = self.last_command if self.last_command is not None else np.zeros(self.robot.nv)
+        acc = np.asarray(self.problem.actuator_limits.acceleration, dtype=float) * self.problem.sim.dt
         zero = np.zeros_like(prev)
-        if not np.any(prev):
+        if prev.shape != acc.shape or not np.any(prev):
             return zero
-        u, _ = self.hard_boxes().project(zero, prev, self.command_before, J)
+        return prev + rate_scale(zero, prev, acc) * (zero - prev)
+
+    def stop_command(self, J: np.ndarray | None = None) -> np.ndarray:
+        """The stop after a failed step, as the simulator executes it: zero projected onto the robot's hard
+        boxes from the last two commands (acceleration, jerk at its rate, Cartesian with ``J``;
+        ``constraints.feasible``), so the controller's record of what it sent is what the robot got."""
+        prev = self.last_command if self.last_command is not None else np.zeros(self.robot.nv)
+        u, _ = self.hard_boxes().project(np.zeros_like(prev), prev, self.command_before, J)
         return u
 
     def hard_boxes(self) -> Any:

@@ -11,7 +11,7 @@ Without constraints the minimiser is the damped least-squares IBVS law, so the c
 (visibility, retreat) get one slack each (``G u − unit·s <= h``, ``s >= 0``, penalty
 ``slack_weight·(s² + s)``) and the step records, per relaxed row, by how much the linearised bound
 is exceeded (``StepInfo.relaxed``, in the row's units: px, m). Joint limits stay hard. A failed solve
-brakes (``Controller.braking_command``) and sets ``StepInfo.failed``; the simulator ends the run after
+brakes (``Controller.stop_command``) and sets ``StepInfo.failed``; the simulator ends the run after
 ``max_failures`` consecutive failures (an argument of ``simulate``).
 
 Under the robot's acceleration limits (``[robot] acceleration_max``, the data sheets' defaults) the
@@ -278,7 +278,7 @@ class QP(Controller):
     def _fail(self, message: str) -> np.ndarray:
         self.last_info = StepInfo(failed=True, message=message)
         state = self.last_state
-        return self.braking_command(None if state is None else state.J)  # as fast as the hard boxes allow
+        return self.stop_command(None if state is None else state.J)  # as fast as the hard boxes allow
 
     def _info(self, u: np.ndarray, relaxed_solve: bool, slack: np.ndarray | None, sol: QPSolution | None,
               partial: bool = False) -> StepInfo:

@@ -308,7 +308,7 @@ class MPC(Controller):
             if not info.failed:
                 info = StepInfo(failed=True, message="mpc: non-finite solution")
             self.U[:] = 0.0
-            u = self.braking_command(state.J)  # stop as fast as the hard boxes allow, not at once
+            u = self.stop_command(state.J)  # stop as fast as the hard boxes allow, as the simulator does
             self.U[0] = u
         else:  # onto the robot's hard boxes with a margin rounding cannot eat (constraints.feasible)
             u, projection = self.command_boxes.project(u, self.sent[-1], self.sent[-2], state.J,
