@@ -34,7 +34,7 @@ def _assert_kept(traj, what: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("suite", ["standard", "arms"])
+@pytest.mark.parametrize("suite", ["standard", "arms", "constrained"])
 @pytest.mark.parametrize("controller", ["qp", "mpc"])
 def test_the_fault_actuator_never_trips_under_qp_and_mpc(suite, controller):
     for p in load_suite(suite, PROBLEMS):
