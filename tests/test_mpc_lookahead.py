@@ -270,3 +270,33 @@ def test_a_later_sqp_iteration_whose_qp_fails_keeps_the_last_iterate(monkeypatch
     calls["fail_from"] = 1
     c.compute(state)
     assert c.last_info.failed and "iteration 1" in c.last_info.message
+
+
+def test_the_free_camera_s_stage_one_image_rows_hold_after_the_executed_period() -> None:
+    """As on the arm: with 0.1 s stages the free camera's first-stage retreat row is the mean depth after one
+    control period of u_0 (the SE(3) exponential over dt), its Jacobian against a central difference; before,
+    the turns of the constrained suite ended 0.5-1.8 px inside the image margin (measured)."""
+    p = load_problem(PROBLEMS / "seed" / "rotz-90.toml", {"limits.retreat_max_m": 0.1})
+    c = make_controller("mpc")
+    c.reset(p)
+    proj = p.camera.project(p.start_pose, p.target_points)
+    state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
+    U = 0.3 * np.random.default_rng(3).standard_normal((c.model.N, 6))
+    P = c.model.params(state, c.history(), c.stage_params())
+    lin = c.model.linearise(U, P)
+    rows = c.model.rows.row_names
+    i = rows.index("retreat")
+    assert c.model.first_period_rows[i] and c.Tp > c.dt
+
+    def depth_after(u: np.ndarray, t: float) -> float:
+        oMc = p.start_pose * pin.exp6(pin.Motion(t * u))
+        return float(p.camera.project(oMc, p.target_points).depth.mean())
+
+    g = lin.g.reshape(c.model.N, -1)
+    assert abs(depth_after(U[0], c.dt) - depth_after(U[0], c.Tp)) > 1e-3  # the test tells the two apart
+    assert g[0, i] == pytest.approx(depth_after(U[0], c.dt), abs=1e-9)
+    assert c.model.g_now[i] == pytest.approx(proj.depth.mean(), abs=1e-9)
+    h, e = 1e-6, np.zeros(6)
+    e[2] = h
+    fd = (depth_after(U[0] + e, c.dt) - depth_after(U[0] - e, c.dt)) / (2 * h)
+    assert lin.Dg[0, i, 2] == pytest.approx(fd, rel=1e-5, abs=1e-9) and not lin.Cg[0, i].any()

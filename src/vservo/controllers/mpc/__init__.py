@@ -21,7 +21,7 @@ QP keeps N·nv unknowns whatever the look-ahead; ``period_steps > 0`` sets Tp di
 shortened to a problem's shorter ``sim.t_max``; a ``horizon_s`` given beyond it is refused. Only the first
 control period of the plan is executed, so under move blocking (Tp > dt) the soft image rows of stage 1
 (visibility, retreat, view angle) are evaluated at the end of that period, ``q_0 + dt u_0`` (arm global
-model, ``ArmGlobal.first_period_rows``), and, with the damper, damped against their value now
+model, ``PredictionModel.first_period_rows``), and, with the damper, damped against their value now
 (``SqpSolver._stage_bounds``): at a block's end alone, a camera path that bends within the block passed
 the retreat bound in the periods executed while every plan met it at the block's end. The first command
 under a gain λ is ``(1 − exp(−λ Tp))/Tp`` times the classic law's direction: 0.95 λ at λ = 1/s, Tp = 0.1 s

@@ -162,6 +162,19 @@ class PredictionModel(ABC):
             self._caller = BufferedCall(self.compiled.function)
         return self._caller(*args)
 
+    @property
+    def first_period_rows(self) -> np.ndarray:
+        """(m,) the stage rows evaluated, at stage 1, at the end of the first control period instead of the first
+        stage's (the image rows, soft, under move blocking: Tp > dt). Only that period of the plan is executed;
+        checked at the block's end alone, a camera path that bends within the block passed the bound in the
+        periods executed while every plan met it at the block's end (9 mm of retreat on the standard suite's
+        panda-rotz at the 1 s look-ahead; 0.5-1.8 px of image margin on the constrained suite's free-camera turns).
+        The joint rows, linear in q along a block, stay at its end."""
+        if self._first_rows is None:
+            soft = self.rows.slack_col >= 0
+            self._first_rows = soft if self.Tp > self.dt * (1 + 1e-9) else np.zeros(self.m, dtype=bool)
+        return self._first_rows
+
     def _cumsum_matrix(self) -> cs.DM:
         """(U @ acc)[:, k] = Σ_{j<=k} u_j, structurally sparse."""
         return cs.sparsify(cs.DM(np.triu(np.ones((self.N, self.N)))))
@@ -244,18 +257,6 @@ class ArmGlobal(PredictionModel):
         B = np.broadcast_to(self.Tp * np.eye(nq, nv), (N, nq, nv))
         return Linearisation(xy, g, None, B, Jxq, Jgq, Jgu)
 
-    @property
-    def first_period_rows(self) -> np.ndarray:
-        """(m,) the stage rows evaluated, at stage 1, at the end of the first control period instead of the first
-        stage's (the image rows, soft, under move blocking: Tp > dt). Only that period of the plan is executed;
-        checked at the block's end alone, a camera path that bends within the block passed the bound in the
-        periods executed while every plan met it at the block's end (9 mm of retreat on the standard suite's
-        panda-rotz at the 1 s look-ahead). The joint rows, linear in q along a block, stay at its end."""
-        if self._first_rows is None:
-            soft = self.rows.slack_col >= 0
-            self._first_rows = soft if self.Tp > self.dt * (1 + 1e-9) else np.zeros(self.m, dtype=bool)
-        return self._first_rows
-
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
         return self.evaluate_blocks(U, P)[0]
 
@@ -332,6 +333,12 @@ class FreeGlobal(PredictionModel):
             return cs.Function("mpc_free_acc_h", [Us, P0, Cs], _outputs(fa(P0, Us, Cs)))
 
         self.compiled = load_or_compile("mpc_free_acc_h", key, builder, compile=compile)
+        if self.first_period_rows.any():  # stage 1's image rows after one control period (first_period_rows)
+            R1, t1 = se3_exp(self.dt * u[:3], self.dt * u[3:])
+            P1 = cs.vec(R1.T @ (cs.reshape(Pk, 3, n) - cs.repmat(t1, 1, n)))
+            xy1, Z1 = project_points(cs.reshape(P1, 3, n))
+            g1 = self.rows.stage(cs.SX.zeros(self.nq), u, xy1, Z1, c)
+            self._first = cs.Function("mpc_free_first", [Pk, u, c], [g1, cs.jacobian(g1, u)])
         return self.compiled
 
     def linearise(self, U: np.ndarray, P: np.ndarray) -> Linearisation:
@@ -345,6 +352,17 @@ class FreeGlobal(PredictionModel):
         Cx = out[5].T.reshape(2 * n, N, n3).transpose(1, 0, 2)
         Cg = out[6].T.reshape(m, N, n3).transpose(1, 0, 2)
         Dg = out[7].T.reshape(m, N, nv).transpose(1, 0, 2)
+        sel = self.first_period_rows
+        if sel.any():  # those rows depend on u_0 alone (the points now are a parameter): all in Dg
+            P0, c0 = P[:self.n_model_params], self.stage_params(P)[0]
+            g1, J1 = self._first(P0, U[0], c0)
+            now, _ = self._first(P0, np.zeros(nv), c0)  # at the points now: the first period's damper
+            self.g_now = np.asarray(now, dtype=float).reshape(-1)
+            g = g.copy()
+            g[:m][sel] = np.asarray(g1, dtype=float).reshape(-1)[sel]
+            Cg, Dg = Cg.copy(), Dg.copy()
+            Cg[0, sel] = 0.0
+            Dg[0, sel] = np.asarray(J1, dtype=float)[sel]
         return Linearisation(xy, g, A, Bm, Cx, Cg, Dg)
 
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:

@@ -286,7 +286,7 @@ class SqpSolver:
 
     def _stage_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The stage rows' bounds (N m,) of this iteration. Under move blocking, with the damper, the damped rows of
-        stage 1 (evaluated at the end of the first control period: ``ArmGlobal.first_period_rows``) are damped
+        stage 1 (evaluated at the end of the first control period: ``PredictionModel.first_period_rows``) are damped
         against their value now, ``g_1 + τ₁ (g_1 − g_now)`` within the bounds with τ₁ = damper_time / dt, written as
         bounds on g_1: ``(b + τ₁ g_now) / (1 + τ₁)``. The stages' own damper starts only at stage 2, a block
         later: without this row the first period approached a bound at any speed the plan could brake from over
@@ -295,7 +295,7 @@ class SqpSolver:
         g_now = getattr(model, "g_now", None)
         if d is None or g_now is None:
             return self.glo, self.ghi
-        sel = np.flatnonzero(model.first_period_rows & d.damped)  # type: ignore[attr-defined]
+        sel = np.flatnonzero(model.first_period_rows & d.damped)
         if not sel.size:
             return self.glo, self.ghi
         tau1 = float(self.params.get("damper_time_s", 0.0)) / model.dt
