@@ -177,9 +177,7 @@ def test_infeasible_step_is_relaxed_and_recorded():
 
 # ------------------------------------------------------------------------------------------------ closed loop
 @pytest.mark.slow
-@pytest.mark.parametrize("angle", [*ROTATIONS[:-1], pytest.param(ROTATIONS[-1], marks=pytest.mark.xfail(
-    strict=True, reason="rti at the 1 s default look-ahead on the 3.1 rad turn: 14.5 px left at the 10 s timeout "
-                        "(measured; the full solve converges in 8.3 m of path, rti at 0.1 s in 8.5 m)"))])
+@pytest.mark.parametrize("angle", ROTATIONS)
 def test_rotation_about_the_optical_axis(angle):
     """mpc converges within every bound. Its gain means what qp's does (docs/conventions.md: the error decays at
     gain while no bound is active), and on these turns both ride the retreat bound: the same time to
