@@ -13,7 +13,8 @@ import pytest
 
 from conftest import ROOT
 from vservo.metrics import Metrics
-from vservo.schema import json_schema, schema_table
+from vservo.schema import schema_table
+from vservo.schema_export import json_schema
 
 DOCS = ROOT / "docs"
 PAGES = sorted(DOCS.glob("*.md"))

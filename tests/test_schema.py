@@ -14,7 +14,7 @@ from vservo.cli import main
 from vservo.controllers.base import Param
 from vservo.errors import ParameterError, ProblemError
 from vservo.problem import CHOICES, SCHEMA, apply_overrides, check_value, find_problems, key_kind
-from vservo.schema import json_schema
+from vservo.schema_export import json_schema
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEMA_FILE = ROOT / "docs/problem.schema.json"

@@ -126,7 +126,8 @@ with τ₁ = damper_time_s / dt (above).
 from __future__ import annotations
 
 from .controller import MPC, SQP_DEFAULT_QP, SQPMETHOD_QP_SOLVERS
-from .models import ArmGlobal, FreeGlobal, Local, Prediction, PredictionModel, StageRows
+from .local_model import Local
+from .models import ArmGlobal, FreeGlobal, Prediction, PredictionModel, StageRows
 from .sqp import Weights
 
 __all__ = ["MPC", "SQPMETHOD_QP_SOLVERS", "SQP_DEFAULT_QP", "ArmGlobal", "FreeGlobal", "Local", "Prediction",

@@ -22,7 +22,8 @@ from ...robots import Robot
 from ...state import ServoState
 from .. import register
 from ..base import Controller, Param, StepInfo
-from .models import Prediction, PredictionModel, StageRows, make_model
+from .local_model import Local
+from .models import ArmGlobal, FreeGlobal, Prediction, PredictionModel, StageRows
 from .nlp import NlpSolver
 from .rates import InputRates
 from .sqp import SqpSolver, Weights
@@ -318,6 +319,21 @@ class MPC(Controller):
         self.sent.append(u.copy())
         self.last_info = info
         return u
+
+
+def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float
+               ) -> PredictionModel:
+    """The prediction model ``kind`` ("global" | "local") for this robot."""
+    if not robot.is_free and robot.nq != robot.nv:
+        raise ParameterError(controller, "model", f"the MPC predicts q_(k+1) = q_k + Tp u_k, which needs nq == nv; "
+                                                  f"this arm has nq={robot.nq}, nv={robot.nv} (continuous or "
+                                                  f"floating joints)")
+    if kind == "local":
+        return Local(robot, rows, horizon, Tp, dt)
+    if kind == "global":
+        cls = FreeGlobal if robot.is_free else ArmGlobal
+        return cls(robot, rows, horizon, Tp, dt)
+    raise ParameterError(controller, "model", f"expected 'global' or 'local', got {kind!r}")
 
 
 #: the least depth (m) a missing feature's point is given in front of the camera (MPC.complete)
