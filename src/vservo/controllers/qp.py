@@ -30,6 +30,17 @@ rate, Cartesian speeds) shrunk by a margin rounding cannot eat, and ``StepInfo.e
 says whether and by how much that changed the solver's answer. The active rows are those at their
 bound with a nonzero multiplier, where the backend gives duals.
 
+Saturation (``scale_task``): where the actuator's boxes (velocity, acceleration; not the joint-position
+rows) cut the command, the least squares trades the saturated components for others that still lower
+the residual: on a polar-task turn in place by 3 rad under a 1.5 rad/s limit, a lateral detour of 0.84 m.
+With ``scale_task`` each step first solves the QP without those boxes (every other row kept), then the
+full QP for the task's rate scaled by the largest s in (0, 1] for which s times that command fits (the
+task slowed down, its direction kept; 0.000 m on that turn): one more small solve. ``auto`` (the default)
+scales the polar and moments tasks, whose straight line in feature space is the path wanted, and not the
+points task, whose straight line through the image centre on a large turn is what the QP must leave: on
+the standard suite's panda-rotz the scaled points task stalls at the retreat bound (64 px left at 10 s;
+unscaled it converges in 6.9 s).
+
 Per step: the matrices are filled in place (each constraint writes its rows into views of one
 stacked G, h), so the work is a handful of small numpy operations plus the backend's solve.
 
@@ -49,8 +60,10 @@ import numpy as np
 from ..constraints import (
     CONSTRAINT_TYPES,
     BoxConstraint,
+    CameraTwistLimit,
     Constraint,
     JointAccelerationLimit,
+    JointVelocityLimit,
     VisibilityLimit,
     constraints_for,
 )
@@ -97,6 +110,10 @@ class QP(Controller):
                                   "set (DAQP)"),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |h|)",
                             minimum=0.0),
+        "scale_task": Param("auto", "on: slow the task's rate e' = -gain e down until the command the QP gives "
+                                    "without the actuator's boxes fits them (velocity; acceleration, with its rows), "
+                                    "keeping a saturated command's direction; auto: on for the polar and moments "
+                                    "tasks, off for points (module docstring)", ("auto", "on", "off")),
     }
 
     @classmethod
@@ -182,9 +199,14 @@ class QP(Controller):
             k += c.n_rows
         self.lb = np.empty(nv)
         self.ub = np.empty(nv)
+        # the boxes without the actuator's (the task scaling's first solve)
+        self.lb_task, self.ub_task = np.empty(nv), np.empty(nv)
+        self._actuator_box = [isinstance(c, JointVelocityLimit | JointAccelerationLimit | CameraTwistLimit)
+                              for c in self.boxes]
         self.eye = np.eye(nv)
         try:
             self.backend = make_backend(p["solver"], p["warm_start"])
+            self.task_backend = make_backend(p["solver"], p["warm_start"]) if task_scaling(self) else None
         except UnknownBackend as exc:
             raise ParameterError(self.name, "solver", str(exc)) from exc
         self._no_rows = np.full(m, -BIG)
@@ -211,7 +233,10 @@ class QP(Controller):
         lb, ub = self.lb, self.ub
         lb.fill(-BIG)
         ub.fill(BIG)
-        for c, idx, full, h_up, h_lo in self.box_views:
+        lbt, ubt = self.lb_task, self.ub_task
+        lbt.fill(-BIG)
+        ubt.fill(BIG)
+        for (c, idx, full, h_up, h_lo), actuator in zip(self.box_views, self._actuator_box, strict=True):
             lo, hi = c.bounds(state, dt)
             h_up[:] = hi
             np.negative(lo, out=h_lo)
@@ -221,6 +246,9 @@ class QP(Controller):
             else:
                 lb[idx] = np.maximum(lb[idx], lo)
                 ub[idx] = np.minimum(ub[idx], hi)
+            if not actuator:
+                lbt[idx] = np.maximum(lbt[idx], lo)
+                ubt[idx] = np.minimum(ubt[idx], hi)
         if self.command_boxes is not None:  # the rate boxes win where the others leave them (feasible.py)
             lo, hi = self.command_boxes.box(prev, self._u2, lb, ub)
             lb[:], ub[:] = lo, hi
@@ -238,6 +266,8 @@ class QP(Controller):
         prev = self.last_command if self.last_command is not None else np.zeros(self.nv)
         self._u2, self._u1 = self._u1, prev.copy()  # one compute per step: the commands sent, newest first
         lb, ub = self._build(state)
+        if self.task_backend is not None:
+            q *= self._task_scale(P, q, prev)
         hard = QPProblem(P, q, self.G, self._no_rows, self.h, lb, ub)
         try:
             try:
@@ -266,6 +296,27 @@ class QP(Controller):
         if projection is not None:
             self.last_info.extra["projection"] = projection.as_dict()
         return u
+
+    def _task_scale(self, P: np.ndarray, q: np.ndarray, prev: np.ndarray) -> float:
+        """The task rate's scale (module docstring): the largest s in (0, 1] for which s·u0 is within the velocity
+        limits and, with acceleration rows, this step's acceleration box around the last command, u0 the QP's
+        command without those boxes (every other row kept; 1 when that QP fails: the full QP decides). A
+        component whose box excludes zero (a command that cannot reverse in one step) is left to the QP."""
+        assert self.task_backend is not None
+        try:
+            u0 = self.task_backend.solve(QPProblem(P, q, self.G, self._no_rows, self.h, self.lb_task,
+                                                   self.ub_task)).x[:self.nv]
+        except SolverError:
+            return 1.0
+        lim = self.problem.actuator_limits
+        lo, hi = -lim.velocity, lim.velocity
+        if self.command_boxes is not None:
+            step = lim.acceleration * self.dt
+            lo, hi = np.maximum(lo, prev - step), np.minimum(hi, prev + step)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(u0 > 0, hi / u0, np.where(u0 < 0, lo / u0, np.inf))
+        ratio = ratio[np.isfinite(ratio) & (ratio > 0)]
+        return float(min(1.0, ratio.min())) if ratio.size else 1.0
 
     def _soft_problem(self, hard: QPProblem) -> QPProblem:
         """The problem with one slack per soft constraint: G u − unit·s <= h, s >= 0, + w (s² + s)."""
@@ -314,3 +365,9 @@ class QP(Controller):
             if slack is not None:
                 extra["slack"] = {c.name: float(c.slack_unit * s_j) for c, s_j in zip(self.soft, slack, strict=True)}
         return StepInfo(active=active, relaxed=relaxed, extra=extra)
+
+
+def task_scaling(controller: Controller) -> bool:
+    """``scale_task`` of a controller on its problem: on, off, or auto (on for the polar and moments tasks)."""
+    mode = controller.params["scale_task"]
+    return mode == "on" or (mode == "auto" and controller.problem.task.features != "points")

@@ -16,17 +16,19 @@ from ...constraints import constraints_for, image_jacobian
 from ...constraints.feasible import CommandBoxes
 from ...constraints.joints import JointPositionLimit
 from ...errors import ParameterError
-from ...features import interaction_matrix
+from ...features import TASK_FEATURES, interaction_matrix, solve_least_squares
 from ...qpsolve import UnknownBackend, make_backend
 from ...robots import Robot
 from ...state import ServoState
 from .. import register
 from ..base import Controller, Param, StepInfo
+from ..qp import task_scaling
 from .local_model import Local
 from .models import ArmGlobal, FreeGlobal, Prediction, PredictionModel, StageRows
 from .nlp import NlpSolver
 from .rates import InputRates
 from .sqp import SqpSolver, Weights
+from .task_map import TaskMap
 
 SQP_DEFAULT_QP = "daqp-native"
 SPARSE_DEFAULT_QP = "piqp"
@@ -46,6 +48,7 @@ class MPC(Controller):
     """
 
     name = "mpc"
+    TASKS: ClassVar[tuple[str, ...]] = TASK_FEATURES
     summary = "model predictive IBVS (CasADi, compiled Gauss-Newton SQP / RTI, or ipopt) under the qp constraints"
     PARAMS: ClassVar[dict[str, Param]] = {
         "gain": Param(1.0, "lambda, 1/s: the image error is to decay as exp(-gain t) (package docstring)",
@@ -82,6 +85,11 @@ class MPC(Controller):
         "compile": Param(True, "generate C code and compile it (cached); false: interpreted CasADi"),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |bound|)",
                             minimum=0.0),
+        "scale_task": Param("auto", "on: where the classic law's command now exceeds the velocity limits by 1/s, the "
+                                    "reference decays at the rate s·gain·|e| until it meets the exponential (the "
+                                    "saturated classic path, a straight line in task space) instead of at gain·|e|, "
+                                    "which only a detour could follow; auto: on for the polar and moments tasks, "
+                                    "off for points (as qp's scale_task)", ("auto", "on", "off")),
     }
 
     model: PredictionModel
@@ -98,6 +106,11 @@ class MPC(Controller):
             raise ParameterError(self.name, "rti", f"real-time iteration needs solver='sqp', got {p['solver']!r}")
         if p["qp_form"] == "sparse" and (p["solver"] != "sqp" or p["model"] != "global"):
             raise ParameterError(self.name, "qp_form", "the sparse stage form needs solver='sqp' and model='global'")
+        task = self.problem.task.features
+        if task != "points" and p["solver"] != "sqp":
+            raise ParameterError(self.name, "solver", f"[task] features = {task!r} needs solver='sqp' (the nlpsol "
+                                                      f"paths track the points only), got {p['solver']!r}; "
+                                                      f"expected 'sqp', or features = 'points'")
         if p["solver"] == "sqp":
             default = SPARSE_DEFAULT_QP if p["qp_form"] == "sparse" else SQP_DEFAULT_QP
             self.qp_backend = p["qp_solver"] or default
@@ -125,6 +138,8 @@ class MPC(Controller):
         self.command_boxes = CommandBoxes.from_problem(self.problem)
         rows = StageRows(self.name, self.robot, self.constraints, self.ctx.n)
         self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp, self.dt)
+        if self.problem.task.features != "points":
+            self.model.task = TaskMap(self.ctx.task, self.ctx.n)
         nv = self.robot.nv
         self.U = np.zeros((p["horizon"], nv))
         self.rates = InputRates(p["horizon"], nv, self.dt, self.Tp, limits.acceleration, limits.jerk,
@@ -138,8 +153,9 @@ class MPC(Controller):
         #: the commands sent, newest last: the delay's (latency compensation) and the two the rate rows need
         self.sent: deque[np.ndarray] = deque([np.zeros(nv)] * max(self.latency, 2), maxlen=max(self.latency, 2))
         self.xy_star = self.ctx.s_star
-        self._ones = np.ones(2 * self.ctx.n)
+        self._ones = np.ones(self.model.ns)
         self._decay: np.ndarray | None = None
+        self._scale_task = task_scaling(self)
         t0 = time.perf_counter()
         if self.rates.rows and rows.nc:  # stage_params calls InputRates.extremes every step
             self.rates.build(p["compile"])
@@ -241,13 +257,51 @@ class MPC(Controller):
         d = self.latency
         return np.array(list(self.sent)[-d:]) if d else np.zeros((0, self.robot.nv))
 
-    def reference(self, xy_now: np.ndarray) -> np.ndarray:
-        """The features (N, 2n) the horizon tracks: s* + e·exp(−gain·t_k) at t_k = k Tp, e the error now."""
-        if self._decay is None:  # exp(−gain t_k), constant over a run
-            t = self.Tp * np.arange(1, self.params["horizon"] + 1)
-            self._decay = np.exp(-self.params["gain"] * t)[:, None]
-        e = xy_now - self.xy_star
-        return self.xy_star[None, :] + self._decay * e[None, :]
+    def reference(self, xy_now: np.ndarray, decay: np.ndarray | None = None) -> np.ndarray:
+        """The task features (N, ns) the horizon tracks: s* + e·h(t_k) at t_k = k Tp, e the task's error now
+        from the points the model sees now ``xy_now`` (2n,), h = ``decay`` (N,) (:meth:`task_progress`; None:
+        exp(−gain·t_k)). Angles are on the branch of their values now (``TaskMap``): the reference runs from
+        s to s − e."""
+        if decay is None:
+            if self._decay is None:  # exp(−gain t_k), constant over a run
+                t = self.Tp * np.arange(1, self.params["horizon"] + 1)
+                self._decay = np.exp(-self.params["gain"] * t)
+            decay = self._decay
+        h = decay[:, None]
+        if self.model.task is None:
+            e = xy_now - self.xy_star
+            return self.xy_star[None, :] + h * e[None, :]
+        s, e = self.model.task.now(xy_now)
+        return (s - e)[None, :] + h * e[None, :]
+
+    def task_progress(self, state: ServoState) -> np.ndarray | None:
+        """The saturated classic path's h(t_k) (N,) (``scale_task``; None when the task is not scaled or nothing
+        saturates): the task's error e·h(t), h = 1 − p, its progress p moving stage by stage (held as the inputs
+        are) at ṗ = min(gain (1 − p), ṗ_max, ṗ_now + p̈_max t) (the exponential's rate over a stage), where the classic law's direction d = (L J)⁺ e (the command per unit of ṗ) meets the
+        velocity limits at ṗ_max = min |v_max / d| and the acceleration limits at p̈_max; ṗ_now is the last
+        command's component along d. The horizon then asks for what the robot can follow along the straight
+        line in task space, where the exponential alone asks for more than the limits give and only a detour
+        could lower the residual (1.2 m of lateral path on a polar-task turn by 3 rad)."""
+        if not self._scale_task:
+            return None
+        lim = self.problem.actuator_limits
+        d = solve_least_squares(state.task_LJ, state.task_e)
+        g = float(self.params["gain"])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v_max = float(np.min(np.where(d != 0, lim.velocity / np.abs(d), np.inf)))
+            a_max = float(np.min(np.where(d != 0, lim.acceleration / np.abs(d), np.inf)))
+        if v_max >= g and not np.isfinite(a_max):
+            return None
+        dd = float(d @ d)
+        rate = max(0.0, float(-self.sent[-1] @ d) / dd) if dd > 0 else 0.0
+        out = np.empty(int(self.params["horizon"]))
+        p_, tp = 0.0, self.Tp
+        shrink = -math.expm1(-g * tp) / tp  # the exponential's rate over one stage, per unit of error left
+        for k in range(out.size):  # stage by stage, as the inputs are held: u_0 changes over dt, later ones over Tp
+            rate = min(shrink * (1.0 - p_), v_max, rate + a_max * (self.dt if k == 0 else tp))
+            p_ += rate * tp
+            out[k] = 1.0 - p_
+        return out
 
     def weights(self, state: ServoState, feature: np.ndarray | None = None) -> Weights:
         """The cost weights of this step: ``Tp`` per stage, ``terminal_weight / (2 gain)`` on the last
@@ -256,7 +310,7 @@ class MPC(Controller):
         singular values over the features of ``state`` (small: it only picks the least motion among
         equal image paths). ``feature`` (2n,): each feature coordinate's weight (:meth:`complete`; None: all 1)."""
         p = self.params
-        B = image_jacobian(state)
+        B = image_jacobian(state) if self.model.task is None else state.task_LJ
         sv = np.linalg.svd(B, compute_uv=False)
         rank = min(B.shape[0], B.shape[1], 6)
         sigma = max(float(sv[rank - 1]), 1e-3 * float(sv[0]))
@@ -294,8 +348,10 @@ class MPC(Controller):
             self._shift()
             full, mask = self.complete(state)  # the features missing from this frame weigh nothing
             P = self.model.params(full, self.history(), self.stage_params())
-            ref = self.reference(self.model.features(P))
-            weights = self.weights(state, None if state.index.size == self.ctx.n else mask)
+            ref = self.reference(self.model.features(P), self.task_progress(state))
+            # the moments of every predicted point have no per-feature mask
+            partial = state.index.size < self.ctx.n and self.model.ns == mask.size
+            weights = self.weights(state, mask if partial else None)
             rate_bounds = self.rates.bounds(self.sent[-1], self.sent[-2]) if self.rates.rows else None
             if isinstance(self.optimizer, SqpSolver):
                 info = self.optimizer.solve(self.U, P, ref, weights, rate_bounds)

@@ -100,8 +100,8 @@ class Local(PredictionModel):
         GZ = out[4].T.reshape(m, N, n).transpose(1, 0, 2)
         Geff = self.Tp * (Gx @ B + GZ @ D + (0.0 if free else Gq))  # (N, m, nv)
         mask = self.mask[:, None, :, None]
-        Js = np.broadcast_to(self.Tp * B, (N, 2 * n, nv))
-        Jx = (Js[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+        xy, Js = self._task(xy, np.broadcast_to(self.Tp * B, (N, 2 * n, nv)))
+        Jx = (Js[:, :, None, :] * mask).reshape(N * self.ns, N * nv)
         Jg4 = Geff[:, :, None, :] * mask
         idx = np.arange(N)
         Jg4[idx, :, idx, :] += Gu

@@ -31,12 +31,14 @@ from ...mpc_codegen import BufferedCall, CompiledFunction, load_or_compile, stru
 from ...robots import ArmCamera, Robot
 from ...state import ServoState
 from .rows import BIG, StageRows
+from .task_map import TaskMap
 
 __all__ = ["BIG", "ArmGlobal", "FreeGlobal", "Linearisation", "Prediction", "PredictionModel", "StageRows"]
 
 
 class Prediction(NamedTuple):
-    """The horizon at inputs U: features (N, 2n), their Jacobian (2nN, nvN), stage rows (mN,) and theirs."""
+    """The horizon at inputs U: task features (N, ns), their Jacobian (ns N, nv N), stage rows (mN,) and theirs
+    (ns = 2n for the points task)."""
 
     xy: np.ndarray
     Jx: np.ndarray
@@ -48,11 +50,11 @@ class Linearisation(NamedTuple):
     """The horizon in stage form at inputs U: states x_(k+1) = x_k + δ with δx_(k+1) = A_k δx_k + B_k δu_k
     (A_k None: the identity), features xy_k + Cx_k δx_(k+1), stage rows g_k + Cg_k δx_(k+1) + Dg_k δu_k."""
 
-    xy: np.ndarray  # (N, 2n)
+    xy: np.ndarray  # (N, ns): the task features
     g: np.ndarray  # (N m,)
     A: np.ndarray | None  # (N, nx, nx)
     B: np.ndarray  # (N, nx, nv)
-    Cx: np.ndarray  # (N, 2n, nx)
+    Cx: np.ndarray  # (N, ns, nx)
     Cg: np.ndarray  # (N, m, nx)
     Dg: np.ndarray  # (N, m, nv)
 
@@ -74,6 +76,17 @@ class PredictionModel(ABC):
         #: (m,) the stage rows at the current configuration, from the last linearise() that evaluates
         #: first_period_rows (None otherwise): the first period's velocity damper starts from them
         self.g_now: np.ndarray | None = None
+        #: the task features the cost tracks, from the predicted points (None: the points themselves)
+        self.task: TaskMap | None = None
+
+    @property
+    def ns(self) -> int:
+        """Number of task features per stage (2n for points and polar, 4 for moments)."""
+        return 2 * self.n if self.task is None else self.task.size
+
+    def _task(self, xy: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The stages' task features and their Jacobian from the points ``xy`` (N, 2n) and theirs ``J`` (N, 2n, k)."""
+        return (xy, J) if self.task is None else self.task.chain(xy, J)
 
     @property
     @abstractmethod
@@ -253,17 +266,18 @@ class ArmGlobal(PredictionModel):
             Jgq[0, sel] = (self.dt / self.Tp) * o1[3].T.reshape(m, N, nq).transpose(1, 0, 2)[0, sel]
             Jgu[0, sel] = o1[4].T.reshape(m, N, nv).transpose(1, 0, 2)[0, sel]
         B = np.broadcast_to(self.Tp * np.eye(nq, nv), (N, nq, nv))
+        xy, Jxq = self._task(xy, Jxq)
         return Linearisation(xy, g, None, B, Jxq, Jgq, Jgu)
 
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
         return self.evaluate_blocks(U, P)[0]
 
     def evaluate_blocks(self, U: np.ndarray, P: np.ndarray) -> tuple[Prediction, np.ndarray | None]:
-        n, N, nv, m = self.n, self.N, self.nv, self.m
+        N, nv, m = self.N, self.nv, self.m
         xy, g, _, _, Jxq, Jgq, Jgu = self.linearise(U, P)
         mask = self.mask[:, None, :, None]
-        Js = self.Tp * Jxq  # (N, 2n, nq = nv): q_k moves by Tp with each earlier input
-        Jx = (Js[:, :, None, :] * mask).reshape(N * 2 * n, N * nv)
+        Js = self.Tp * Jxq  # (N, ns, nq = nv): q_k moves by Tp with each earlier input
+        Jx = (Js[:, :, None, :] * mask).reshape(N * self.ns, N * nv)
         Jg4 = self.Tp * Jgq[:, :, None, :] * mask
         idx = np.arange(N)
         Jg4[idx, :, idx, :] += Jgu
@@ -364,6 +378,7 @@ class FreeGlobal(PredictionModel):
             Cg, Dg = Cg.copy(), Dg.copy()
             Cg[0, sel] = 0.0
             Dg[0, sel] = np.asarray(J1, dtype=float)[sel]
+        xy, Cx = self._task(xy, Cx)
         return Linearisation(xy, g, A, Bm, Cx, Cg, Dg)
 
     def evaluate(self, U: np.ndarray, P: np.ndarray) -> Prediction:
@@ -372,12 +387,13 @@ class FreeGlobal(PredictionModel):
         xy, g, A, Bm, Cx, Cg, Dg = self.linearise(U, P)
         assert A is not None
         Sens = np.zeros((n3, N * nv))  # d P_(k+1) / d U
-        Jx = np.zeros((N * 2 * n, N * nv))
+        ns = self.ns
+        Jx = np.zeros((N * ns, N * nv))
         Jg = np.zeros((N * m, N * nv))
         for k in range(N):
             Sens = A[k] @ Sens
             Sens[:, k * nv:(k + 1) * nv] += Bm[k]
-            Jx[k * 2 * n:(k + 1) * 2 * n] = Cx[k] @ Sens
+            Jx[k * ns:(k + 1) * ns] = Cx[k] @ Sens
             Jg[k * m:(k + 1) * m] = Cg[k] @ Sens
             Jg[k * m:(k + 1) * m, k * nv:(k + 1) * nv] += Dg[k]
         return Prediction(xy, Jx, g, Jg)

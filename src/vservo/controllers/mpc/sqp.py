@@ -174,7 +174,7 @@ class SqpSolver:
         ``rate_bounds``: the bounds of the rate rows this step (``InputRates.bounds``)."""
         p, model = self.params, self.model
         w, PT, r = weights.stage, weights.terminal, weights.input
-        n2 = 2 * model.n
+        n2 = model.ns  # task features per stage
         iters = 1 if p["rti"] else p["max_iter"]
         nU = U.size
         mN = self.glo.size
