@@ -1,5 +1,6 @@
 """Every controller on the task's features ([task] features): a turn about the optical axis in place
-with polar and moment features, refusals that name the key, and the classic law at a singular L."""
+with polar and moment features, refusals that name the key, and the classic law at a singular L
+(the MPC's tasks: tests/test_tasks_mpc.py)."""
 
 from __future__ import annotations
 
@@ -68,9 +69,11 @@ def test_moments_on_an_isotropic_target_and_partitioned_on_moments_are_refused()
         make_controller("partitioned").reset(problem)
 
 
-def test_mpc_refuses_a_task_other_than_points() -> None:
-    with pytest.raises(ProblemError, match="task.features.*'mpc'.*'polar'"):
-        make_controller("mpc").reset(load_problem(ROTZ_180, {"task.features": "polar"}))
+def test_mpc_on_another_task_needs_its_own_sqp() -> None:
+    from vservo.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="solver.*'polar'.*'sqp'"):
+        make_controller("mpc", solver="ipopt").reset(load_problem(ROTZ_180, {"task.features": "polar"}))
 
 
 def test_pbvs_accepts_every_task() -> None:  # its error is the pose, whatever the features

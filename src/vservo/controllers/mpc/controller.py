@@ -277,14 +277,16 @@ class MPC(Controller):
     def task_progress(self, state: ServoState) -> np.ndarray | None:
         """The saturated classic path's h(t_k) (N,) (``scale_task``; None when the task is not scaled or nothing
         saturates): the task's error e·h(t), h = 1 − p, its progress p moving stage by stage (held as the inputs
-        are) at ṗ = min(gain (1 − p), ṗ_max, ṗ_now + p̈_max t) (the exponential's rate over a stage), where the classic law's direction d = (L J)⁺ e (the command per unit of ṗ) meets the
-        velocity limits at ṗ_max = min |v_max / d| and the acceleration limits at p̈_max; ṗ_now is the last
-        command's component along d. The horizon then asks for what the robot can follow along the straight
+        are) at ṗ = min(gain (1 − p), ṗ_max, ṗ_now + p̈_max t) (the exponential's rate over a stage), where the
+        classic law's direction d = (L J)⁺ e (the command per unit of ṗ) meets the velocity limits at
+        ṗ_max = min |v_max / d| and the acceleration limits at p̈_max; ṗ_now is the last command's component
+        along d. The horizon then asks for what the robot can follow along the straight
         line in task space, where the exponential alone asks for more than the limits give and only a detour
         could lower the residual (1.2 m of lateral path on a polar-task turn by 3 rad)."""
         if not self._scale_task:
             return None
         lim = self.problem.actuator_limits
+        assert state.task_e is not None
         d = solve_least_squares(state.task_LJ, state.task_e)
         g = float(self.params["gain"])
         with np.errstate(divide="ignore", invalid="ignore"):
