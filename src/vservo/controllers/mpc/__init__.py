@@ -1,7 +1,7 @@
 """Model predictive visual servoing: predicted image trajectories under the QP's constraint objects.
 
-The package: ``models`` (the prediction models), ``rows`` (the constraints split into boxes and stage
-rows), ``sqp`` (the Gauss–Newton SQP), ``nlp`` (the ``casadi.nlpsol`` path), ``rates`` (the input-rate
+The package: ``models`` (the prediction models), ``task_map`` (the task's features of the predicted
+points), ``rows`` (the constraints split into boxes and stage rows), ``sqp`` (the Gauss–Newton SQP), ``nlp`` (the ``casadi.nlpsol`` path), ``rates`` (the input-rate
 rows) and ``controller`` (the ``mpc`` controller).
 
 Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over prediction periods of
@@ -12,7 +12,17 @@ Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over pr
               (``expr(q_k, u_{k-1}, {"xy": s_k, "depth": Z_k})``), the velocity boxes on every u_k,
               the acceleration and jerk rows on the changes of u (``rates``)
 
-with ``s`` the normalised features.
+with ``s`` the task's features (``[task] features``): the normalised image points, or their polar
+coordinates or the point set's moments computed from the predicted points (``task_map.TaskMap``, with
+their Jacobian chained onto the points'), so the prediction and the image rows are those of the points
+whatever the task, and on ``polar`` or ``moments`` a turn about the optical axis is a straight line in
+the cost. Those tasks need ``solver = "sqp"`` (the nlpsol paths track the points only).
+
+Saturation (``scale_task``; ``auto``: on for the polar and moments tasks): the reference ``r_k`` then
+follows the classic law's path as the robot can (``MPC.task_progress``): along the same straight line in
+task space, at a rate the velocity and acceleration limits allow, stage by stage as the inputs are held.
+An exponential decay faster than the limits give leaves residuals that only a detour lowers (1.22 m of
+lateral camera path on a polar turn by 3 rad under the standard suite's limits; 0.000 m scaled).
 
 Look-ahead (``horizon_s``, default 1 s; the run metric ``lookahead_s`` = N·Tp): with ``period_steps = 0``
 (the default) each of the ``horizon`` (N = 10) inputs is held for the fewest whole control periods that
