@@ -4,8 +4,9 @@
 
 Each problem of ``load_suite("standard")`` (its physical limits) runs with ``task.features`` overridden;
 a problem that refuses a task (a goal point at the image centre for ``polar``, an isotropic target for
-``moments``) is counted as refused. Prints, per task and controller: successes (converged with every [limits] bound respected), refusals, and the median
-and largest camera path of the successful runs, then the runs that did not succeed.
+``moments``) is counted as refused. Prints, per task and controller: successes (converged with every
+[limits] bound respected), refusals, and the median and largest camera path of the successful runs, then
+the runs that did not succeed.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def run(tasks: list[str], controllers: list[str]) -> list[dict[str, Any]]:
 
 def summary(rows: list[dict[str, Any]]) -> str:
     """The table of successes and camera paths, then the runs that did not succeed."""
-    lines = ["| task | controller | successes | refused | median path (m) | largest path (m) |", "|---|---|---|---|---|---|"]
+    lines = ["| task | controller | successes | refused | median path (m) | largest path (m) |",
+             "|---|---|---|---|---|---|"]
     keys = sorted({(r["task"], r["controller"]) for r in rows}, key=lambda k: (k[0] != "points", k))
     for task, c in keys:
         sel = [r for r in rows if r["task"] == task and r["controller"] == c]

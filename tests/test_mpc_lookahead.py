@@ -300,3 +300,42 @@ def test_the_free_camera_s_stage_one_image_rows_hold_after_the_executed_period()
     e[2] = h
     fd = (depth_after(U[0] + e, c.dt) - depth_after(U[0] - e, c.dt)) / (2 * h)
     assert lin.Dg[0, i, 2] == pytest.approx(fd, rel=1e-5, abs=1e-9) and not lin.Cg[0, i].any()
+
+
+def test_when_the_iterations_run_out_the_best_iterate_by_the_exact_penalty_is_kept(monkeypatch) -> None:
+    """The full solve evaluates its final iterate too; beyond 0.1 slack units of violation it gives way: a cycle
+    of the full steps (seen on the standard suite's ur5-joint-near-limit, one iterate 0.56 px past the image margin)
+    cannot end on the violating one. Here the final iterate is made to violate a row and the second to be the
+    cheapest of the others."""
+    from vservo.controllers.mpc import sqp as S
+
+    p = load_problem(PROBLEMS / "seed" / "rotz-90.toml")
+    c = make_controller("mpc", max_iter=4, tol=0.0)
+    c.reset(p)
+    seen: list[np.ndarray] = []
+    real = S.SqpSolver._merit
+
+    def ranked(self, res, Uf, *rest):  # noqa: ANN001, ANN202
+        violation, cost = real(self, res, Uf, *rest)
+        assert violation == 0.0 and np.isfinite(cost)
+        seen.append(Uf.copy())
+        # the final iterate made to violate a row by a pixel; the second made the cheapest of the others
+        return (1.0 if len(seen) == 5 else 0.0), (1.0 if len(seen) == 2 else 5.0)
+
+    monkeypatch.setattr(S.SqpSolver, "_merit", ranked)
+    pixels, depth = p.measure(p.q0)
+    u = c.step(pixels, p.q0, depth)
+    assert len(seen) == 5 and c.last_info.extra["iterations"] == 4  # four iterates and the final one
+    assert not np.allclose(seen[1], seen[-1])
+    np.testing.assert_allclose(c.U.reshape(-1), seen[1], atol=1e-12)
+    np.testing.assert_allclose(u, seen[1][:6], atol=1e-12)
+
+
+@pytest.mark.slow
+def test_the_full_solve_keeps_the_image_margin_on_the_standard_ur5_joint_near_limit() -> None:
+    from vservo.suites import load_suite
+
+    p = next(p for p in load_suite("standard") if p.name == "ur5-joint-near-limit")
+    m = simulate(p, make_controller("mpc")).metrics
+    assert m.status == "converged" and m.converged
+    assert m.min_image_margin_px >= p.limits.image_margin_px - 1e-3

@@ -138,3 +138,34 @@ def test_max_view_angle_reaches_the_store_and_the_runs_table() -> None:
     table = runs_table([{**metrics, **row}])
     cell = dict(zip(table.columns, table.rows[0], strict=True))["max view angle (deg)"]
     assert cell == f"{metrics['max_view_angle_deg']:.1f}"
+
+
+def test_a_target_with_rounded_coordinates_is_planar() -> None:
+    """Coordinates rounded to 10 µm leave this 10 cm square 1.35e-5 of its size off its plane: still planar, so it
+    is not seen from behind (it was taken for a solid target below a 1e-6 tolerance)."""
+    problem = load_problem(ROOT / "problems/arms/ur5-elbow-fold.toml")
+    assert TargetPlane.from_problem(problem).planar
+
+
+def test_qp_and_mpc_keep_a_planar_target_in_front_without_a_bound() -> None:
+    from vservo.constraints import constraints_for
+    from vservo.constraints.view import VISIBLE_VIEW_ANGLE_DEG
+
+    problem = load_problem(ROOT / "problems/seed/rotz-180.toml")
+    assert not np.isfinite(problem.limits.view_angle_max_deg)
+    view = [c for c in constraints_for(problem) if isinstance(c, ViewAngleLimit)]
+    assert len(view) == 1 and view[0].max_deg == VISIBLE_VIEW_ANGLE_DEG
+    solid = load_problem(ROOT / "problems/seed/rotz-180.toml",
+                         {"target.points": [[-0.1, -0.1, 0.0], [0.1, -0.1, 0.05], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.1]]})
+    assert not any(isinstance(c, ViewAngleLimit) for c in constraints_for(solid))
+
+
+@pytest.mark.slow
+def test_qp_no_longer_orbits_to_the_target_s_back_on_the_standard_rotz_180() -> None:
+    """On the points the one-step law cannot leave the pi turn's saddle (it times out short of the goal), but it
+    no longer ends seen from behind (93 deg before the implied bound)."""
+    from vservo.suites import suite_files, suite_overrides
+
+    path = next(p for p in suite_files("standard") if p.stem == "rotz-180")
+    m = simulate(load_problem(path, suite_overrides("standard").get(path)), make_controller("qp")).metrics
+    assert m.status != "feature_lost" and m.max_view_angle_deg <= 85.5

@@ -23,8 +23,10 @@ if TYPE_CHECKING:
 
 
 #: a target is planar when its points' smallest spread (singular value of the centred points) is below this
-#: fraction of the largest
-PLANAR_TOL = 1e-6
+#: fraction of the largest. Problem files round coordinates (5 decimals, 10 µm: a 10 cm square turned in space
+#: ends 1e-5 off its plane), so 1e-6 took such targets for solid ones, seen from behind without being lost;
+#: 1e-3 is 0.1 mm on 10 cm, far below any relief a real target has.
+PLANAR_TOL = 1e-3
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,12 @@ goal) and the line of sight from the target's centroid to the camera's optical c
 (:class:`~vservo.sensing.TargetPlane`). It depends on the camera's position only, not on where it looks.
 The bound is kept on its cosine, ``cos(angle) >= cos(view_angle_max_deg)``, which is smooth head-on
 where the angle itself is not.
+
+A planar target seen at 90° or more is not visible (``TargetPlane``), so where a problem gives no
+``view_angle_max_deg`` the constraint still keeps a planar target's front in view, at
+:data:`VISIBLE_VIEW_ANGLE_DEG`: without it qp's and mpc's visibility rows, which see only where the
+features project, let the camera orbit to the target's back (the standard suite's ``seed/rotz-180`` for
+qp, ``arms/ur5-elbow-fold`` for mpc, 93° and 113°).
 """
 
 from __future__ import annotations
@@ -21,6 +27,11 @@ from .base import RowConstraint
 if TYPE_CHECKING:
     from ..problem import Problem
     from ..state import ServoState
+
+
+#: the view angle qp and mpc keep on a planar target when the problem bounds none: 5° short of edge-on,
+#: where its image degenerates to a line and the interaction matrix is singular
+VISIBLE_VIEW_ANGLE_DEG = 85.0
 
 
 class ViewAngleLimit(RowConstraint):
@@ -64,12 +75,14 @@ class ViewAngleLimit(RowConstraint):
 
     @classmethod
     def from_problem(cls, problem: Problem, **options: Any) -> ViewAngleLimit:
-        return cls(TargetPlane.from_problem(problem), problem.target_points, problem.limits.view_angle_max_deg,
-                   problem.controller_robot.nv, **options)
+        bound = problem.limits.view_angle_max_deg
+        return cls(TargetPlane.from_problem(problem), problem.target_points,
+                   bound if math.isfinite(bound) else VISIBLE_VIEW_ANGLE_DEG, problem.controller_robot.nv, **options)
 
     @classmethod
     def applies_to(cls, problem: Problem) -> bool:
-        return bool(math.isfinite(problem.limits.view_angle_max_deg))
+        """With ``limits.view_angle_max_deg``, or on a planar target (kept in front at VISIBLE_VIEW_ANGLE_DEG)."""
+        return bool(math.isfinite(problem.limits.view_angle_max_deg)) or TargetPlane.from_problem(problem).planar
 
     @property
     def row_names(self) -> list[str]:

@@ -1,8 +1,9 @@
 """Model predictive visual servoing: predicted image trajectories under the QP's constraint objects.
 
 The package: ``models`` (the prediction models), ``task_map`` (the task's features of the predicted
-points), ``rows`` (the constraints split into boxes and stage rows), ``sqp`` (the Gauss–Newton SQP), ``nlp`` (the ``casadi.nlpsol`` path), ``rates`` (the input-rate
-rows) and ``controller`` (the ``mpc`` controller).
+points), ``rows`` (the constraints split into boxes and stage rows), ``sqp`` (the Gauss–Newton SQP),
+``nlp`` (the ``casadi.nlpsol`` path), ``rates`` (the input-rate rows) and ``controller`` (the ``mpc``
+controller).
 
 Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over prediction periods of
 ``Tp = period_steps·dt`` (q̇ for an arm, the camera twist for the free camera)::

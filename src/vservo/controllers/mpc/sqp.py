@@ -33,6 +33,10 @@ RATE_SLACK_UNIT = 1e-3  # the rate rows' slack unit (rad/s or m/s per unit of sl
 _EMPTY = np.zeros((0, 0))  # a QP's Hessian not assembled yet (the banded route needs only its stage blocks)
 
 
+#: slack units (px, mm) of stage-row violation beyond which the SQP's final iterate gives way to a better one
+ITERATE_VIOLATION = 0.1
+
+
 @dataclass(frozen=True)
 class Weights:
     """The cost of one step: ``Σ_{k<N} w|e_k|²_F + e_Nᵀ P_T e_N + r|U|²`` (halved in the QP), ``F`` the
@@ -182,7 +186,12 @@ class SqpSolver:
         relaxed: dict[str, float] = {}
         ref_f = np.asarray(ref, dtype=float).reshape(-1)
         it = 0
-        for it in range(1, iters + 1):  # noqa: B007 (it is reported)
+        # Without a line search the full steps can cycle: on ur5-joint-near-limit two iterates alternated, one
+        # 0.56 px beyond the image margin at stage 1, the other inside it, and the 10th step ended on the first.
+        # So when the iterations run out, the final iterate is evaluated too (_pick_iterate).
+        iterates: list[tuple[float, float, np.ndarray]] = []
+        final = iters > 1 and self.sparse is None
+        for it in range(1, iters + 1 + final):  # noqa: B007 (it is reported)
             if self.sparse is not None:
                 step = self._sparse_step(U, P, ref, weights, rate_bounds)
                 if step is not None:  # else: the condensed QP, with its relaxed form
@@ -210,6 +219,13 @@ class SqpSolver:
                     top[...] = Jg
             res = xy.reshape(-1) - ref_f
             Uf = U.reshape(-1)
+            glo, ghi = self._stage_bounds()
+            if final:
+                iterates.append((*self._merit(res, Uf, g, glo, ghi, weights), U.copy()))
+                if it > iters:  # the final iterate, evaluated only to be compared
+                    it = iters
+                    U[...] = self._pick_iterate(iterates)
+                    break
             Hk: np.ndarray | None = None
             if Jx_stage is not None:
                 Hk, f = gauss_newton_blocks(Jx_stage, res.reshape(model.N, n2), weights)
@@ -224,7 +240,6 @@ class SqpSolver:
                 f = w * (Jw.T @ res[:-n2]) + PJ.T @ res[-n2:]
             f += r * Uf
             lb, ub = self.lb - Uf, self.ub - Uf
-            glo, ghi = self._stage_bounds()
             lo, hi = glo - g, ghi - g
             r_lo = r_hi = np.zeros(0)
             if self.rates is not None and rate_bounds is not None:
@@ -283,6 +298,39 @@ class SqpSolver:
         self.soft_first = bool(relaxed)
         return StepInfo(active=active, relaxed=relaxed,
                         extra={"iterations": it, "soft_solve": soft_solve, "predicted_xy": xy})
+
+    def _merit(self, res: np.ndarray, Uf: np.ndarray, g: np.ndarray, glo: np.ndarray, ghi: np.ndarray,
+               weights: Weights) -> tuple[float, float]:
+        """(violation, cost) of an iterate: the slack units by which its first stage's rows (as the QP bounds them,
+        dampers included) are violated beyond rounding, and the QP's cost (halved, as the QP's). The boxes and the
+        rate rows are linear, so every iterate meets them."""
+        n2 = self.model.ns
+        head, tail = res[:-n2], res[-n2:]
+        fw = head if weights.feature is None else head * np.tile(weights.feature, self.model.N - 1)
+        cost = 0.5 * (weights.stage * float(fw @ head) + float(tail @ (weights.terminal @ tail))
+                      + weights.input * float(Uf @ Uf))
+        m = self.rows.m  # stage 1's rows: what the robot executes next (the later stages are re-planned, and a
+        if not m:        # relaxed QP may plan them beyond a soft bound on purpose)
+            return 0.0, cost
+        lo, hi, g1 = glo[:m], ghi[:m], g[:m]
+        # a row counts beyond rounding only: active_tol (1 + |bound|), as for the active rows
+        tol = self.params["active_tol"] * (1.0 + np.minimum(np.abs(lo), np.abs(hi)))
+        over = np.maximum(np.maximum(lo - g1, g1 - hi) - tol, 0.0) / self.units[:m]
+        return float(over.sum()), cost
+
+    @staticmethod
+    def _pick_iterate(iterates: list[tuple[float, float, np.ndarray]]) -> np.ndarray:
+        """The iterate kept when the iterations run out: the final one unless its first stage's rows are violated
+        by more than ITERATE_VIOLATION slack units (0.1 px, 0.1 mm): then the cheapest of those within it, or the least
+        violating. Only stage 1 counts, and only beyond that threshold: an exact penalty with slack_weight over every
+        stage made the iterates' second-order violations, and the later stages a relaxed QP plans beyond a soft
+        bound, outweigh the cost; the pick then fired on 891 steps of arms/ur5-elbow-fold and the run stalled."""
+        if iterates[-1][0] <= ITERATE_VIOLATION:
+            return iterates[-1][2]
+        within = [it for it in iterates if it[0] <= ITERATE_VIOLATION]
+        if within:
+            return min(within, key=lambda it: it[1])[2]
+        return min(iterates, key=lambda it: it[0])[2]
 
     def _stage_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """The stage rows' bounds (N m,) of this iteration. Under move blocking, with the damper, the damped rows of
