@@ -39,6 +39,7 @@ ROUTES: dict[str, dict[str, Any]] = {
     "condensed-daqp": {"qp_form": "condensed", "qp_solver": "daqp-native"},
     "condensed-daqp-warm": {"qp_form": "condensed", "qp_solver": "daqp-native", "qp_warm_start": True},
     "banded": {"qp_form": "banded"},
+    "sparse-piqp-native": {"qp_form": "sparse", "qp_solver": "piqp-native"},
     "sparse-piqp": {"qp_form": "sparse", "qp_solver": "piqp"},
     "sparse-clarabel": {"qp_form": "sparse", "qp_solver": "clarabel"},
     "sparse-osqp": {"qp_form": "sparse", "qp_solver": "osqp"},

@@ -221,7 +221,7 @@ def test_rti_and_full_solve_agree_on_a_rotation():
 
 
 @pytest.mark.parametrize("where", ["free", "panda"])
-@pytest.mark.parametrize("qp_solver", ["clarabel", "piqp"])
+@pytest.mark.parametrize("qp_solver", ["clarabel", "piqp", "piqp-native"])
 def test_the_sparse_stage_form_gives_the_condensed_step(problems_dir, where, qp_solver):
     """Same QP in another form (stage-wise, sparse): the same first step, to the interior point's accuracy."""
     if where == "free":

@@ -8,7 +8,9 @@ Every QP here is::
 
 A backend is made by name from a registry (:func:`make_backend`): ``daqp-native`` (DAQP's dense
 call, warm-started from the previous active set), ``osqp-native`` (OSQP set up once per shape, then
-updated and warm-started), and every ``qpsolvers`` backend installed (through
+updated and warm-started), ``piqp-native`` (PIQP's sparse interior point with its multistage KKT solver,
+set up once per sparsity pattern: the MPC's stage-form QP in time linear in the horizon), and every
+``qpsolvers`` backend installed (through
 ``qpsolvers.solve_problem``, which also returns the duals). Optional backends register themselves
 when their package imports; an unknown or missing name raises :class:`UnknownBackend`, whose
 message lists the installed backends and says how to install the one asked for.
@@ -231,12 +233,73 @@ class OsqpNative(Backend):
         return QPSolution(np.asarray(res.x, dtype=float), y[:nz].copy(), y[nz:].copy())
 
 
+# ------------------------------------------------------------------------------------------------ PIQP
+PIQP_SETTINGS: dict[str, float] = {"eps_abs": 1e-8, "eps_rel": 1e-9}
+
+
+class PiqpNative(Backend):
+    """PIQP's sparse interior point, set up once per sparsity pattern and then updated in place, with its multistage
+    KKT solver: on a QP in stage form (the MPC's ``qp_form = "sparse"``: states and inputs, the dynamics as
+    equality rows) the KKT matrix is block-banded and it factorises it in time linear in the horizon. Two-sided
+    rows and boxes as they are (PIQP takes both); no warm start (an interior point starts from the centre)."""
+
+    name = "piqp-native"
+
+    def __init__(self, warm: bool = True) -> None:
+        import piqp
+        from scipy import sparse
+
+        self._piqp, self._sparse = piqp, sparse
+        self._solver: Any = None
+        self._pattern: tuple[Any, ...] | None = None
+
+    def _solve(self, qp: QP) -> QPSolution:
+        sp = self._sparse
+        P = sp.triu(sp.csc_matrix(qp.H), format="csc")  # PIQP reads the upper triangle
+        G = sp.csc_matrix(qp.A)
+        A = None if qp.Aeq is None else sp.csc_matrix(qp.Aeq)
+        b = None if qp.beq is None else np.asarray(qp.beq, dtype=float)
+
+        def inf(a: np.ndarray) -> np.ndarray:  # an absent bound as inf (PIQP fails on 1e20)
+            a = np.asarray(a, dtype=float)
+            return np.where(a <= -_FINITE, -np.inf, np.where(a >= _FINITE, np.inf, a))
+
+        args = {"P": P, "c": np.asarray(qp.f, dtype=float), "A": A, "b": b, "G": G, "h_l": inf(qp.lo),
+                "h_u": inf(qp.hi), "x_l": inf(qp.lb), "x_u": inf(qp.ub)}
+        pattern = tuple((m.shape, m.indptr.tobytes(), m.indices.tobytes()) if m is not None else None
+                        for m in (P, G, A))
+        if self._solver is None or pattern != self._pattern:  # a new structure: set up (and analyse) again
+            solver = self._piqp.SparseSolver()
+            solver.settings.verbose = False
+            multistage = getattr(self._piqp.KKTSolver, "sparse_multistage", None)  # PIQP >= 0.7
+            if multistage is not None:
+                solver.settings.kkt_solver = multistage
+            for key, value in PIQP_SETTINGS.items():
+                setattr(solver.settings, key, value)
+            solver.setup(**args)
+            self._solver, self._pattern = solver, pattern
+        else:
+            self._solver.update(**args)
+        status = self._solver.solve()
+        piqp = self._piqp
+        if status in (piqp.PIQP_PRIMAL_INFEASIBLE, piqp.PIQP_DUAL_INFEASIBLE):
+            raise QPInfeasible(self.name, str(status))
+        if status != piqp.PIQP_SOLVED:
+            raise QPFailed(self.name, str(status))
+        r = self._solver.result
+        lam_rows = np.asarray(r.z_u, dtype=float) - np.asarray(r.z_l, dtype=float)
+        lam_box = np.asarray(r.z_bu, dtype=float) - np.asarray(r.z_bl, dtype=float)
+        return QPSolution(np.array(r.x, dtype=float), lam_box, lam_rows)
+
+
 # ------------------------------------------------------------------------------------------------ qpsolvers
 # Backends whose qpsolvers interface uses a primal start (the others ignore or warn about it).
 _WARM_START = {"osqp", "proxqp", "daqp", "qpoases", "highs", "piqp", "qpalm", "scs"}
 # qpsolvers backends that expect scipy.sparse matrices.
 _SPARSE = {"osqp", "clarabel", "scs", "qpalm", "piqp", "highs", "mosek", "gurobi", "ecos", "cvxopt"}
+# piqp at its defaults (1e-8, 1e-9) stopped 2 % away on the MPC's stage-form QP with its variables stage by stage
 _SETTINGS: dict[str, dict[str, Any]] = {"osqp": OSQP_SETTINGS, "proxqp": {"eps_abs": 1e-9},
+                                      "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
                                       "qpalm": {"eps_abs": 1e-8, "eps_rel": 1e-8}}
 
 
@@ -306,7 +369,8 @@ class _Entry:
 _REGISTRY: dict[str, _Entry] = {}
 # pip commands of the backends vservo knows how to use (qpsolvers names, and the native ones).
 INSTALL: dict[str, str] = {
-    "daqp-native": "pip install daqp", "osqp-native": "pip install osqp", "daqp": "pip install daqp",
+    "daqp-native": "pip install daqp", "osqp-native": "pip install osqp", "piqp-native": "pip install piqp",
+    "daqp": "pip install daqp",
     "osqp": "pip install osqp", "proxqp": "pip install proxsuite", "clarabel": "pip install clarabel",
     "piqp": "pip install piqp", "qpalm": "pip install qpalm", "highs": "pip install highspy",
     "scs": "pip install scs", "ecos": "pip install ecos", "cvxopt": "pip install cvxopt",
@@ -343,6 +407,7 @@ def _qpsolvers_backend(name: str, warm: bool) -> Backend:
 
 register_backend("daqp-native", DaqpNative, "daqp")
 register_backend("osqp-native", OsqpNative, "osqp")
+register_backend("piqp-native", PiqpNative, "piqp")
 try:
     import qpsolvers as _qps
 

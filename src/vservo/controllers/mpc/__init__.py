@@ -88,8 +88,12 @@ Solvers (``solver``):
     the commands agree with ``condensed`` to 1e-8.
   - ``condensed``: the same QP with its dense Hessian, to ``qp_solver``; O(N³).
   - ``sparse``: the QP in stage form (states and inputs, the dynamics as equality rows; its size
-    linear in N) to a sparse backend (piqp by default, clarabel, osqp, qpalm). Each call through
-    qpsolvers rebuilds and refactorises the problem: at N <= 40 it is 10-50x slower than the others.
+    linear in N), its variables stage by stage, to ``piqp-native`` by default (PIQP set up once per
+    sparsity pattern, its multistage KKT solver factorising the block-banded KKT matrix in O(N)) or a
+    qpsolvers backend (piqp, clarabel, osqp, qpalm), which rebuilds the problem at every call. On the
+    free camera's global model, whose condensed Hessian has no band, measured with
+    ``benchmarks/mpc_routes.py`` on ``seed/rotz-90``: rti 30×, 46×, 86× the ibvs step at N = 10, 20,
+    40 (condensed DAQP: 11×, 27×, 127×); at the default N = 10 the condensed QP stays the faster.
 
   ``benchmarks/mpc_routes.py`` measures the routes side by side (and CasADi's HPIPM, whose BLASFEO is
   the generic C build here: milliseconds per QP at these sizes). Jerk rows that the acceleration rows

@@ -31,7 +31,9 @@ from .sqp import SqpSolver, Weights
 from .task_map import TaskMap
 
 SQP_DEFAULT_QP = "daqp-native"
-SPARSE_DEFAULT_QP = "piqp"
+SPARSE_DEFAULT_QP = "piqp-native"
+#: the native backends that take the stage form's sparse matrices
+SPARSE_NATIVE_QP = ("piqp-native",)
 #: the input regularisation relative to the weakest image direction (see MPC.weights)
 INPUT_REGULARISATION = 1e-3
 # sqpmethod's conic backends for the condensed (dense) QP; hpipm is absent: CasADi's interface takes only
@@ -114,9 +116,11 @@ class MPC(Controller):
         if p["solver"] == "sqp":
             default = SPARSE_DEFAULT_QP if p["qp_form"] == "sparse" else SQP_DEFAULT_QP
             self.qp_backend = p["qp_solver"] or default
-            if p["qp_form"] == "sparse" and self.qp_backend.endswith("-native"):
-                raise ParameterError(self.name, "qp_solver", f"the sparse stage form needs a qpsolvers backend "
-                                                             f"(e.g. piqp, clarabel, osqp), got {self.qp_backend!r}")
+            if p["qp_form"] == "sparse" and self.qp_backend.endswith("-native") \
+                    and self.qp_backend not in SPARSE_NATIVE_QP:
+                raise ParameterError(self.name, "qp_solver", f"the sparse stage form needs piqp-native or a qpsolvers "
+                                                             f"backend (e.g. piqp, clarabel, osqp), got "
+                                                             f"{self.qp_backend!r}")
             try:
                 backend = make_backend(self.qp_backend, warm=p["qp_warm_start"])
             except UnknownBackend as exc:

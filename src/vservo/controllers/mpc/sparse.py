@@ -58,6 +58,12 @@ class SparseForm:
             cols.append(Dc.col)
             self._rate = (rate_D, Dc.data)
         self._g_rows, self._g_cols = np.concatenate(rows), np.concatenate(cols)
+        # The solver sees the variables stage by stage, (δu_0, δx_1, δu_1, δx_2, …): the KKT matrix is then
+        # block-banded, which a multistage solver (PIQP's) factorises in O(N); `pos` maps z to that order.
+        self.pos = np.concatenate([(k[:, None] * (nv + nx) + np.arange(nv)).ravel(),
+                                   (k[:, None] * (nv + nx) + nv + np.arange(nx)).ravel()])
+        self._h_rows, self._h_cols = self.pos[self._h_rows], self.pos[self._h_cols]
+        self._e_cols, self._g_cols = self.pos[self._e_cols], self.pos[self._g_cols]
         self.n_rows = N * m + n_rate
         if damper is not None:  # the damper on the stage rows, the rate rows as they are
             self._T_full = sparse.block_diag([damper, sparse.identity(n_rate)], format="csr") if n_rate \
@@ -67,8 +73,9 @@ class SparseForm:
     def qp(self, lin: Linearisation, Uf: np.ndarray, ref: np.ndarray, w: float, PT: np.ndarray, r: float,
            lb: np.ndarray, ub: np.ndarray, glo: np.ndarray, ghi: np.ndarray,
            rate_bounds: tuple[np.ndarray, np.ndarray] | None, feature: np.ndarray | None = None) -> QP:
-        """The QP in δz = (δU, δX) at inputs Uf (N nv,) towards the reference features ref (N, 2n);
-        ``feature`` (2n,): each feature coordinate's weight on the stages before the last (None: 1)."""
+        """The QP in δz = (δU, δX) at inputs Uf (N nv,) towards the reference features ref (N, 2n), its variables
+        in the solver's order (:meth:`natural` reads a solution back); ``feature`` (2n,): each feature coordinate's
+        weight on the stages before the last (None: 1)."""
         N, nx, nU = self.N, self.nx, self.nU
         Cx = lin.Cx
         res = lin.xy - ref  # (N, 2n)
@@ -103,8 +110,18 @@ class SparseForm:
         # interior-point solver's absolute tolerances (the minimiser does not change).
         c = self.nz / max(float(H.diagonal().sum()), 1e-300)
         H, f = H * c, f * c
-        return QP(H, f, A, lo, hi, np.concatenate([lb - Uf, np.full(nX, -BIG)]),
-                  np.concatenate([ub - Uf, np.full(nX, BIG)]), E, np.zeros(N * nx))
+        return QP(H, self.staged(f), A, lo, hi, self.staged(np.concatenate([lb - Uf, np.full(nX, -BIG)])),
+                  self.staged(np.concatenate([ub - Uf, np.full(nX, BIG)])), E, np.zeros(N * nx))
+
+    def staged(self, z: np.ndarray) -> np.ndarray:
+        """A vector over z = (δU, δX) in the solver's order, stage by stage (``pos``)."""
+        out = np.empty_like(z)
+        out[self.pos] = z
+        return out
+
+    def natural(self, z: np.ndarray) -> np.ndarray:
+        """A vector in the solver's order (a solution, its box duals) back in the order z = (δU, δX)."""
+        return z[self.pos]
 
     def stage_rows(self, lin: Linearisation, z: np.ndarray) -> np.ndarray:
         """The stage rows (N m,) linearised at the step z."""

@@ -414,9 +414,10 @@ class SqpSolver:
         except SolverError:
             return None
         nU = Uf.size
+        x = self.sparse.natural(sol.x)
         signs = sol.active()
-        duals = None if signs is None else (signs[0][:nU], signs[1])
-        return sol.x[:nU], self.sparse.stage_rows(lin, sol.x), lin.xy, duals
+        duals = None if signs is None else (self.sparse.natural(signs[0])[:nU], signs[1])
+        return x[:nU], self.sparse.stage_rows(lin, x), lin.xy, duals
 
     def _solve_soft(self, qp: QP) -> tuple[np.ndarray, dict[str, float]]:
         """The QP with one slack per soft constraint, the rate rows hard; when that fails, with one slack for the
