@@ -19,6 +19,7 @@ from vservo.constraints import (
     constraints_for,
 )
 from vservo.problem import load_problem
+from vservo.sensing import TargetPlane
 from vservo.state import ServoContext, ServoState
 
 DT = 1e-3  # small step: the rows are first-order predictions, exact up to O(dt^2)
@@ -167,12 +168,14 @@ def test_rows_out_writes_in_place(panda):
 
 
 def test_constraints_for_selects_what_applies(panda, free, problems_dir):
-    assert [c.name for c in constraints_for(panda)] == ["joint_position", "joint_velocity", "visibility", "retreat"]
-    assert [c.name for c in constraints_for(free)] == ["camera_twist", "visibility", "retreat"]
+    # the panda's target is planar: qp and mpc keep its front in view (view_angle, at 85 deg without a bound)
+    assert [c.name for c in constraints_for(panda)] == ["joint_position", "joint_velocity", "visibility", "retreat",
+                                                        "view_angle"]
+    assert [c.name for c in constraints_for(free)] == ["camera_twist", "visibility", "retreat", "view_angle"]
     seed = load_problem(problems_dir / "rotz" / "rotz-2p0.toml")  # no v_max / w_max: no twist limit
-    assert [c.name for c in constraints_for(seed)] == ["visibility", "retreat"]
+    assert [c.name for c in constraints_for(seed)] == ["visibility", "retreat", "view_angle"]
     assert [c.name for c in constraints_for(panda, ["retreat", "joint_velocity"])] == ["joint_velocity", "retreat"]
-    assert [c.soft for c in constraints_for(panda)] == [False, False, True, True]
+    assert [c.soft for c in constraints_for(panda)] == [False, False, True, True, True]
     with pytest.raises(ValueError, match="unknown constraint name.*'nope'"):
         constraints_for(panda, ["nope"])
 
@@ -212,7 +215,12 @@ def test_casadi_expressions_evaluate_the_bounded_quantities(panda):
         elif con.name == "visibility":
             assert np.allclose(val, state.pixels.reshape(-1))
             assert np.allclose(lower, 10.0) and np.allclose(upper, np.tile([630.0, 470.0], n))
+        elif con.name == "view_angle":  # the panda's planar target kept in front at the implied 85 deg
+            cos = TargetPlane.from_problem(panda).cos_view_angle(state.oMc.translation)
+            assert val == pytest.approx([cos], rel=1e-9)
+            assert lower == pytest.approx([np.cos(np.radians(85.0))]) and upper[0] == np.inf
         else:
+            assert con.name == "retreat"
             assert val == pytest.approx([state.depth.mean()])
             assert upper == pytest.approx([panda.retreat_reference_m + 0.1]) and lower[0] == -np.inf
 

@@ -110,6 +110,8 @@ class MPC(Controller):
             raise ParameterError(self.name, "qp_form", "the sparse stage form needs solver='sqp' and model='global'")
         task = self.problem.task.features
         if task != "points" and p["solver"] != "sqp":
+            # Tried: the polar residual as a CasADi graph (angles by atan2 of the turn from the reference) stalled
+            # sqpmethod with qpOASES at its first QP and left ipopt's plans 0.57 px short on seed/rotz-90.
             raise ParameterError(self.name, "solver", f"[task] features = {task!r} needs solver='sqp' (the nlpsol "
                                                       f"paths track the points only), got {p['solver']!r}; "
                                                       f"expected 'sqp', or features = 'points'")
@@ -314,7 +316,7 @@ class MPC(Controller):
         stage (the cost-to-go of an error decaying at ``gain`` beyond the horizon), and the input
         regularisation ``r = input_weight · 1e-3 · σ² · Tp`` with σ the smallest of ``L J``'s leading
         singular values over the features of ``state`` (small: it only picks the least motion among
-        equal image paths). ``feature`` (2n,): each feature coordinate's weight (:meth:`complete`; None: all 1)."""
+        equal image paths). ``feature`` (ns,): each feature coordinate's weight (:meth:`complete`; None: all 1)."""
         p = self.params
         B = image_jacobian(state) if self.model.task is None else state.task_LJ
         sv = np.linalg.svd(B, compute_uv=False)
