@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vservo.controllers import make_controller
-from vservo.controllers.mpc.sqp import SoftDamper
+from vservo.controllers.mpc.damper import SoftDamper
 from vservo.metrics import MARGIN_TOL_PX, RETREAT_TOL_M
 from vservo.problem import load_problem, read_toml
 from vservo.simulate import simulate

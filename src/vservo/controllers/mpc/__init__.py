@@ -2,8 +2,8 @@
 
 The package: ``models`` (the prediction models), ``task_map`` (the task's features of the predicted
 points), ``rows`` (the constraints split into boxes and stage rows), ``sqp`` (the Gauss–Newton SQP),
-``nlp`` (the ``casadi.nlpsol`` path), ``rates`` (the input-rate rows) and ``controller`` (the ``mpc``
-controller).
+``damper`` (the soft rows as velocity dampers), ``nlp`` (the ``casadi.nlpsol`` path), ``rates`` (the
+input-rate rows) and ``controller`` (the ``mpc`` controller).
 
 Each control step solves, over the inputs ``U = (u_0 … u_{N-1})`` held over prediction periods of
 ``Tp = period_steps·dt`` (q̇ for an arm, the camera twist for the free camera)::
@@ -128,7 +128,7 @@ one goes first, since its ℓ1 penalty is exact and an NLP solver is slow to pro
 failure of the solver commands zero velocity with ``StepInfo(failed=True)``; nothing raises.
 
 Under acceleration rows the visibility and retreat rows are velocity dampers from the second stage
-on, as the ``qp``'s (``damper_time_s``, 0.2 s; ``sqp.SoftDamper``): ``g_k + τ (g_k − g_{k−1})`` within
+on, as the ``qp``'s (``damper_time_s``, 0.2 s; ``damper.SoftDamper``): ``g_k + τ (g_k − g_{k−1})`` within
 the bounds, τ = damper_time_s / Tp, so a feature or the mean depth approaches its bound at most at
 room / damper_time_s. A horizon of 10 × 10 ms (the former default) is shorter than braking a 1.5 rad/s
 rotation at 6 rad/s² takes (0.25 s); bounding each stage alone let the bound be reached at a speed the

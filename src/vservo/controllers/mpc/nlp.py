@@ -32,9 +32,10 @@ from ...mpc_codegen import load_or_compile, structure_key
 from ...qpsolve import slack_rows
 from ...state import ServoState
 from ..base import StepInfo
+from .damper import SoftDamper
 from .models import BIG, PredictionModel
 from .rates import InputRates
-from .sqp import SoftDamper, Weights
+from .sqp import Weights
 
 NLP_TOL_PR = 1e-6  # primal feasibility of nlpsol solutions, in the rows' units (px, m, rad)
 IPOPT_ITER_PER_SQP_ITER = 10  # ipopt's iteration budget per unit of max_iter (interior point takes more)

@@ -6,7 +6,7 @@ equality rows ``δx_(k+1) − A_k δx_k − B_k δu_k = 0`` (``δx_0 = 0``). The
 reads one stage's state and input, the rate rows the inputs of neighbouring stages. A sparse
 solver (an interior point: piqp, clarabel; or OSQP) then costs O(N) per iteration where the
 condensed QP costs O(N³): the condensed Hessian is dense in U, since every feature depends on
-every earlier input. A velocity damper on the soft rows (``sqp.SoftDamper``, given as its sparse
+every earlier input. A velocity damper on the soft rows (``damper.SoftDamper``, given as its sparse
 matrix ``damper`` over the N m stage rows) couples each of them to the stage before.
 """
 
