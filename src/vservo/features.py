@@ -210,20 +210,25 @@ def polar_features(xy: np.ndarray) -> np.ndarray:
     return np.stack([rho, np.arctan2(xy[:, 1], xy[:, 0])], axis=1).ravel()
 
 
+def polar_jacobian(xy: np.ndarray) -> np.ndarray:
+    """(n, 2, 2): the derivatives of each point's (rho, theta) with respect to its (x, y): rows (x, y) / rho and
+    (-y, x) / rho^2 (rho floored at :data:`RHO_MIN`)."""
+    x, y = xy[:, 0], xy[:, 1]
+    rho = np.maximum(np.hypot(x, y), RHO_MIN)
+    out = np.empty((xy.shape[0], 2, 2))
+    out[:, 0, 0], out[:, 0, 1] = x / rho, y / rho
+    out[:, 1, 0], out[:, 1, 1] = -y / (rho * rho), x / (rho * rho)
+    return out
+
+
 def polar_interaction(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """Interaction matrix (2n, 6) of :func:`polar_features` (P. Corke, RVC, the IBVS chapter's polar form).
 
-    From the point rows L_x, L_y: L_rho = (x L_x + y L_y) / rho, L_theta = (x L_y - y L_x) / rho^2
-    (rho floored at :data:`RHO_MIN`). A rotation w_z about the optical axis gives theta' = -w_z and
+    From the point rows L_x, L_y (:func:`polar_jacobian`): L_rho = (x L_x + y L_y) / rho,
+    L_theta = (x L_y - y L_x) / rho^2. A rotation w_z about the optical axis gives theta' = -w_z and
     rho' = 0: a turn in place is a straight line in this feature space.
     """
-    L = interaction_matrix(xy, depth).reshape(-1, 2, 6)
-    x, y = xy[:, 0:1], xy[:, 1:2]
-    rho = np.maximum(np.hypot(x, y), RHO_MIN)
-    out = np.empty_like(L)
-    out[:, 0] = (x * L[:, 0] + y * L[:, 1]) / rho
-    out[:, 1] = (x * L[:, 1] - y * L[:, 0]) / (rho * rho)
-    return out.reshape(-1, 6)
+    return (polar_jacobian(xy) @ interaction_matrix(xy, depth).reshape(-1, 2, 6)).reshape(-1, 6)
 
 
 def polar_error(s: np.ndarray, s_star: np.ndarray) -> np.ndarray:

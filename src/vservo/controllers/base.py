@@ -253,6 +253,13 @@ class Controller(ABC):
         """Velocity command (nv,) for this state; sets ``self.last_info``."""
 
 
+def task_scaling(controller: Controller) -> bool:
+    """``scale_task`` of a controller on its problem (qp, mpc): on, off, or auto (on for the polar and moments
+    tasks, whose straight line in feature space is the path wanted)."""
+    mode = controller.params["scale_task"]
+    return mode == "on" or (mode == "auto" and controller.problem.task.features != "points")
+
+
 class TwistController(Controller):
     """A law that computes a camera twist; arms realise it through the camera Jacobian."""
 

@@ -74,7 +74,7 @@ from ..qpsolve import BIG, QPSolution, UnknownBackend, available_backends, make_
 from ..qpsolve import QP as QPProblem
 from ..state import ServoState
 from . import register
-from .base import Controller, Param, StepInfo
+from .base import Controller, Param, StepInfo, task_scaling
 
 SOLVERS: tuple[str, ...] = available_backends()
 NATIVE_BACKENDS: tuple[str, ...] = tuple(s for s in SOLVERS if s.endswith("-native"))
@@ -233,9 +233,11 @@ class QP(Controller):
         lb, ub = self.lb, self.ub
         lb.fill(-BIG)
         ub.fill(BIG)
+        scaling = self.task_backend is not None
         lbt, ubt = self.lb_task, self.ub_task
-        lbt.fill(-BIG)
-        ubt.fill(BIG)
+        if scaling:
+            lbt.fill(-BIG)
+            ubt.fill(BIG)
         for (c, idx, full, h_up, h_lo), actuator in zip(self.box_views, self._actuator_box, strict=True):
             lo, hi = c.bounds(state, dt)
             h_up[:] = hi
@@ -246,7 +248,7 @@ class QP(Controller):
             else:
                 lb[idx] = np.maximum(lb[idx], lo)
                 ub[idx] = np.minimum(ub[idx], hi)
-            if not actuator:
+            if scaling and not actuator:
                 lbt[idx] = np.maximum(lbt[idx], lo)
                 ubt[idx] = np.minimum(ubt[idx], hi)
         if self.command_boxes is not None:  # the rate boxes win where the others leave them (feasible.py)
@@ -366,8 +368,3 @@ class QP(Controller):
                 extra["slack"] = {c.name: float(c.slack_unit * s_j) for c, s_j in zip(self.soft, slack, strict=True)}
         return StepInfo(active=active, relaxed=relaxed, extra=extra)
 
-
-def task_scaling(controller: Controller) -> bool:
-    """``scale_task`` of a controller on its problem: on, off, or auto (on for the polar and moments tasks)."""
-    mode = controller.params["scale_task"]
-    return mode == "on" or (mode == "auto" and controller.problem.task.features != "points")

@@ -21,8 +21,7 @@ from ...qpsolve import UnknownBackend, make_backend
 from ...robots import Robot
 from ...state import ServoState
 from .. import register
-from ..base import Controller, Param, StepInfo
-from ..qp import task_scaling
+from ..base import Controller, Param, StepInfo, task_scaling
 from .local_model import Local
 from .models import ArmGlobal, FreeGlobal, Prediction, PredictionModel, StageRows
 from .nlp import NlpSolver

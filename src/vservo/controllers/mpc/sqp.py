@@ -308,8 +308,10 @@ class SqpSolver:
         fw = head if weights.feature is None else head * np.tile(weights.feature, self.model.N - 1)
         cost = 0.5 * (weights.stage * float(fw @ head) + float(tail @ (weights.terminal @ tail))
                       + weights.input * float(Uf @ Uf))
-        m = self.rows.m  # stage 1's rows: what the robot executes next (the later stages are re-planned, and a
-        if not m:        # relaxed QP may plan them beyond a soft bound on purpose)
+        # stage 1's rows only: what the robot executes next (the later stages are re-planned, and a relaxed QP may
+        # plan them beyond a soft bound on purpose)
+        m = self.rows.m
+        if not m:
             return 0.0, cost
         lo, hi, g1 = glo[:m], ghi[:m], g[:m]
         # a row counts beyond rounding only: active_tol (1 + |bound|), as for the active rows

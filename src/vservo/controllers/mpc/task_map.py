@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...features import RHO_MIN, moments_error, point_moments, polar_error, wrap_to
+from ...features import moments_error, point_moments, polar_error, polar_features, polar_jacobian, wrap_to
 from ...state import Task
 
 __all__ = ["TaskMap"]
@@ -46,7 +46,7 @@ class TaskMap:
         for this step's :meth:`apply` at their values now."""
         xy = np.asarray(xy_now, dtype=float).reshape(self.n, 2)
         if self.kind == "polar":
-            s = np.stack([np.hypot(xy[:, 0], xy[:, 1]), np.arctan2(xy[:, 1], xy[:, 0])], axis=1).ravel()
+            s = polar_features(xy)
             self._anchor = s[1::2].copy()
             return s, polar_error(s.copy(), self.s_star)
         if self.kind == "moments":
@@ -65,16 +65,13 @@ class TaskMap:
             raise RuntimeError("TaskMap.now() fixes the angles' branch before apply()")
         N, n = xy.shape[0], self.n
         if self.kind == "polar":
-            P = xy.reshape(N, n, 2)
-            x, y = P[..., 0], P[..., 1]
-            rho = np.hypot(x, y)
-            theta = self._anchor + wrap_to(np.arctan2(y, x) - self._anchor, 2.0 * np.pi)
-            r = np.maximum(rho, RHO_MIN)
-            D = np.zeros((N, n, 2, n, 2))
+            pts = xy.reshape(N * n, 2)
+            s = polar_features(pts).reshape(N, n, 2)
+            s[..., 1] = self._anchor + wrap_to(s[..., 1] - self._anchor, 2.0 * np.pi)
+            D = np.zeros((N, n, 2, n, 2))  # block diagonal: each point's 2 x 2 block
             idx = np.arange(n)
-            D[:, idx, 0, idx, 0], D[:, idx, 0, idx, 1] = x / r, y / r
-            D[:, idx, 1, idx, 0], D[:, idx, 1, idx, 1] = -y / (r * r), x / (r * r)
-            return np.stack([rho, theta], axis=2).reshape(N, 2 * n), D.reshape(N, 2 * n, 2 * n)
+            D[:, idx, :, idx, :] = polar_jacobian(pts).reshape(N, n, 2, 2).transpose(1, 0, 2, 3)
+            return s.reshape(N, 2 * n), D.reshape(N, 2 * n, 2 * n)
         s = np.empty((N, 4))
         D = np.empty((N, 4, 2 * n))
         for k in range(N):
