@@ -4,16 +4,22 @@
 
 Each case moves the camera, 1 m from a 0.2 m square and looking at its centre, to a goal seen from a
 direction tilted by 15-40 deg, turned about its optical axis by 100-160 deg (seeded), under the standard
-suite's free-camera limits and the clip actuator. Prints each controller's status and final error per case.
-Measured here (seed 7, one run each): ibvs, qp and mpc stop at the same 7-13 px on 11 of 12 cases (qp and mpc
-converge on the twelfth), where pbvs, which servoes on the pose, converges on 8 of 12 (it loses the
-features on the other 4): a stationary point of the points' image error (L+ e = 0 with e != 0) that the
-MPC's 1 s look-ahead does not leave either.
+suite's free-camera limits and the clip actuator. Prints each controller's status and final error per case;
+a controller is ``name`` or ``name:key=value:...``.
+
+Measured here (seed 7, one run each, ``--controllers ibvs,pbvs,qp:rotation_weight=0,qp,mpc:reference=image,mpc``):
+ibvs converges on 0 of 12, the image error alone (qp with ``rotation_weight = 0``, mpc with ``reference =
+"image"``) on 1 of 12, all three stopping at the same 7-13 px on the others: a stationary point of the points'
+error (L+ e = 0 with e != 0) that the MPC's 1 s look-ahead does not leave either. pbvs, which servoes on the
+pose, converges on 9 (it loses the features on 3). With their defaults qp (the camera's rotation error as
+rows below the task) and mpc (the reference along the camera's straight path, the centroid on the image line)
+converge on 12 of 12.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 from typing import Any
 
 import numpy as np
@@ -50,22 +56,38 @@ def case(rng: np.random.Generator) -> tuple[dict[str, Any], float, float]:
     return data, float(np.degrees(turn)), float(np.degrees(tilt))
 
 
+def controller_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """``name`` or ``name:key=value:key=value`` (values as Python literals, else strings) -> (name, params)."""
+    name, *pairs = spec.split(":")
+    params: dict[str, Any] = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        try:
+            params[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            params[key] = value
+    return name, params
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", type=int, default=12)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--controllers", default="ibvs,qp,mpc,pbvs")
+    ap.add_argument("--controllers", default="ibvs,qp,mpc,pbvs",
+                    help="comma-separated: name or name:key=value:... (e.g. qp:rotation_weight=0)")
     a = ap.parse_args(argv)
     rng = np.random.default_rng(a.seed)
-    names = a.controllers.split(",")
+    specs = a.controllers.split(",")
+    names = specs
     print("| case | turn (deg) | tilt (deg) | " + " | ".join(names) + " |")
     print("|---|---|---|" + "---|" * len(names))
     for i in range(a.cases):
         data, turn, tilt = case(rng)
         problem = problem_from_dict(data)
         cells = []
-        for name in names:
-            m = simulate(problem, make_controller(name)).metrics
+        for spec in specs:
+            name, params = controller_spec(spec)
+            m = simulate(problem, make_controller(name, **params)).metrics
             cells.append(f"{m.status} {m.final_error_px:.1f} px")
         print(f"| {i} | {turn:.0f} | {tilt:.0f} | " + " | ".join(cells) + " |", flush=True)
     return 0

@@ -32,6 +32,9 @@ PANDA = problem_from_dict({
 }, name="panda-missing")
 PROBLEMS = {"free": FREE, "panda": PANDA}
 CONTROLLERS = ("ibvs", "partitioned", "pbvs", "qp")
+#: the controllers' parameters that leave their step on the image alone (qp: no rotation rows, whose pose estimate
+#: of the goal comes from every goal point)
+IMAGE_ONLY: dict[str, dict[str, Any]] = {"qp": {"rotation_weight": 0.0}}
 
 
 def _controller(name: str, problem: Problem, **params: Any):
@@ -72,10 +75,12 @@ def test_the_command_is_that_of_the_subset_alone(name: str, pname: str, missing:
     problem = PROBLEMS[pname]
     keep = [i for i in range(4) if i != missing]
     px, d = _hidden(problem, [missing])
-    u = _controller(name, problem).step(px, problem.q0, d)
+    # qp's rotation rows estimate the goal pose from the whole goal image, which a subset problem cannot
+    params = IMAGE_ONLY.get(name, {})
+    u = _controller(name, problem, **params).step(px, problem.q0, d)
     sub = _subset(problem, keep)
     px_s, d_s = sub.measure(sub.q0)
-    u_s = _controller(name, sub).step(px_s, sub.q0, d_s)
+    u_s = _controller(name, sub, **params).step(px_s, sub.q0, d_s)
     np.testing.assert_allclose(px_s, px[keep], atol=1e-9)
     np.testing.assert_allclose(u, u_s, rtol=1e-5, atol=1e-7 * max(1.0, float(np.abs(u_s).max())))
 
@@ -86,14 +91,14 @@ def test_qp_visibility_rows_bind_on_the_usable_features_only() -> None:
     problem = FREE.with_overrides({"limits.image_margin_px": 70.0})
     assert np.all(problem.camera.margins_px(problem.measure(problem.q0)[0])[2:] < 70.0)
     px, d = _hidden(problem, [2])
-    c = _controller("qp", problem)
+    c = _controller("qp", problem, **IMAGE_ONLY["qp"])
     u = c.step(px, problem.q0, d)
     assert np.all(np.isfinite(u)) and not c.last_info.failed, c.last_info.message
     assert "visibility[p3.bottom]" in c.last_info.active
     assert not any("[p2." in r for r in c.last_info.active + list(c.last_info.relaxed))
     sub = _subset(problem, [0, 1, 3])
     px_s, d_s = sub.measure(sub.q0)
-    u_s = _controller("qp", sub).step(px_s, sub.q0, d_s)
+    u_s = _controller("qp", sub, **IMAGE_ONLY["qp"]).step(px_s, sub.q0, d_s)
     np.testing.assert_allclose(u, u_s, rtol=1e-5, atol=1e-7)
 
 

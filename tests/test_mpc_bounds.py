@@ -56,16 +56,17 @@ def test_mpc_keeps_the_retreat_and_margin_bounds_under_acceleration_limits(probl
 
 @pytest.mark.slow
 def test_without_the_damper_the_retreat_bound_gives_way(problems_dir):
-    """damper_time_s = 0 (the plain stage rows) on rotz-90: at the former 0.1 s look-ahead, shorter than braking
-    takes, the bound is overrun beyond the tolerance; at the 1 s look-ahead too, now that stage 1's image rows
-    hold after the executed control period (1.8 mm measured): nothing then limits how fast that period
-    approaches the bound. With the default damper it holds."""
+    """damper_time_s = 0 (the plain stage rows) on rotz-90 along the straight image line: at the former 0.1 s
+    look-ahead, shorter than braking takes, the bound is overrun beyond the tolerance; at the 1 s look-ahead
+    too, now that stage 1's image rows hold after the executed control period (1.8 mm measured): nothing then
+    limits how fast that period approaches the bound. With the default damper it holds."""
     p = standard(problems_dir, "seed/rotz-90.toml")
-    m = simulate(p, make_controller("mpc", damper_time_s=0.0, horizon_s=0.1)).metrics
+    line = {"reference": "image"}  # the straight image line retreats; the pose path turns in place
+    m = simulate(p, make_controller("mpc", damper_time_s=0.0, horizon_s=0.1, **line)).metrics
     assert m.retreat_violation_m > RETREAT_TOL_M
-    m = simulate(p, make_controller("mpc", damper_time_s=0.0)).metrics
+    m = simulate(p, make_controller("mpc", damper_time_s=0.0, **line)).metrics
     assert m.retreat_violation_m > RETREAT_TOL_M
-    m = simulate(p, make_controller("mpc")).metrics
+    m = simulate(p, make_controller("mpc", **line)).metrics
     assert m.retreat_violation_m <= RETREAT_TOL_M
 
 

@@ -46,7 +46,7 @@ def state_of(problem, controller, q, pixels=None):
 
 def test_unconstrained_step_is_damped_least_squares(solver, rotz):
     problem = rotz["1p0"]
-    c = make_controller("qp", solver=solver, gain=0.7)
+    c = make_controller("qp", solver=solver, gain=0.7, rotation_weight=0.0)  # the task alone
     c.reset(problem)
     # Near the start no bound is close, so the QP gives the unconstrained minimiser.
     q = problem.q0.copy()
@@ -248,7 +248,7 @@ def test_without_constraints_the_qp_is_the_classic_law(rotz):
     # Like for like: with no bound to respect, the QP step is the least-squares IBVS step.
     problem = rotz["1p0"]
     # No v_max/w_max here, so "camera_twist" leaves no constraint at all; L has full rank: no damping needed.
-    traj_qp, m_qp = run(problem, constraints="camera_twist", damping=0.0)
+    traj_qp, m_qp = run(problem, constraints="camera_twist", damping=0.0, rotation_weight=0.0)
     traj_ibvs, m_ibvs = run(problem, "ibvs")
     assert m_qp.status == m_ibvs.status == "converged" and m_qp.steps == m_ibvs.steps
     assert np.allclose(traj_qp.twist, traj_ibvs.twist, atol=1e-4)

@@ -103,7 +103,10 @@ def test_a_170_degree_turn_costs_little_camera_path_under_the_standard_limits(co
     assert limited.status == "converged" and limited.converged
     assert limited.camera_path_m < 0.3 and limited.max_retreat_m < 0.01
     assert limited.peak_angular_speed_rad_s <= 1.5 * (1 + 1e-6)  # the velocity limit held, by the controller
-    unscaled = simulate(load_problem(TURN_170, LIMITED), make_controller(controller, scale_task="off")).metrics
+    # qp's rotation rows alone keep it turning in place (0.000 m unscaled): the scaling is shown without them
+    alone = {"rotation_weight": 0.0} if controller == "qp" else {}
+    unscaled = simulate(load_problem(TURN_170, LIMITED),
+                        make_controller(controller, scale_task="off", **alone)).metrics
     assert unscaled.camera_path_m > 0.5  # without scaling: a lateral detour of about a metre
 
 

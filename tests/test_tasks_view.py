@@ -103,18 +103,26 @@ def test_row_and_expression_agree_with_finite_differences() -> None:
     assert lo[0] == pytest.approx(math.cos(math.radians(30.0))) and hi[0] == np.inf
 
 
+#: the image line alone: with their defaults (rotation rows, pose path) qp and mpc never pass this run's start angle
+IMAGE_LINE = {"qp": {"rotation_weight": 0.0}, "mpc": {"reference": "image"}}
+
+
 def test_qp_keeps_the_view_angle_bound() -> None:
-    free = simulate(load_problem(MC), make_controller("qp")).metrics
+    free = simulate(load_problem(MC), make_controller("qp", **IMAGE_LINE["qp"])).metrics
     assert free.max_view_angle_deg > 12.0  # without the bound qp swings the camera out to about 14.6 deg
-    bounded = simulate(load_problem(MC, {"limits.view_angle_max_deg": 10.0}), make_controller("qp")).metrics
+    bounded = simulate(load_problem(MC, {"limits.view_angle_max_deg": 10.0}),
+                       make_controller("qp", **IMAGE_LINE["qp"])).metrics
     assert bounded.status == "converged" and bounded.converged
     assert bounded.max_view_angle_deg <= 10.0 + 0.05  # the linearised row over one step: 0.05 deg
 
 
 def test_mpc_keeps_the_view_angle_bound() -> None:  # the constraint's CasADi expression in the MPC's stages
-    m = simulate(load_problem(MC, {"limits.view_angle_max_deg": 10.0}), make_controller("mpc")).metrics
+    free = simulate(load_problem(MC), make_controller("mpc", **IMAGE_LINE["mpc"])).metrics
+    assert free.max_view_angle_deg > 8.0  # about 8.9 deg without the bound
+    m = simulate(load_problem(MC, {"limits.view_angle_max_deg": 7.5}),
+                 make_controller("mpc", **IMAGE_LINE["mpc"])).metrics
     assert m.status == "converged" and m.converged
-    assert m.max_view_angle_deg <= 10.0 + 0.05
+    assert m.max_view_angle_deg <= 7.5 + 0.05
 
 
 def test_run_json_reports_max_view_angle(tmp_path: Path) -> None:

@@ -129,15 +129,17 @@ class CommandBoxes:
     def project(self, u: np.ndarray, u1: np.ndarray, u2: np.ndarray, J: np.ndarray | None = None,
                 lb: np.ndarray | None = None, ub: np.ndarray | None = None) -> tuple[np.ndarray, Projection]:
         """``u`` clipped into :meth:`box`, then, if the hand's speeds (``J`` (6, nv) @ u, camera frame) exceed the
-        Cartesian limits, moved back along the segment towards the box's point nearest zero (which the box
-        holds) until they do not. Returns the command and what changed."""
+        Cartesian limits (under jerk limits: as the jerk lets them be approached, :func:`cartesian_ceiling`),
+        moved back along the segment towards the box's point nearest zero (which the box holds) until they do
+        not. Returns the command and what changed."""
         u = np.asarray(u, dtype=float)
         lo, hi = self.box(u1, u2, lb, ub)
         out = np.minimum(np.maximum(u, lo), hi)
         cscale = 1.0
         if self.has_cartesian and J is not None:
             anchor = np.minimum(np.maximum(np.zeros_like(u), lo), hi)
-            s = _segment_scale(J, anchor, out - anchor, self.cartesian)
+            limit = cartesian_ceiling(J, u1, self.cartesian, self._js) if self._has_jerk else self.cartesian
+            s = _segment_scale(J, anchor, out - anchor, limit)
             if s < 1.0:
                 out = anchor + s * (out - anchor)
                 cscale = s
@@ -153,6 +155,28 @@ class CommandBoxes:
             rel = float(max(np.max(r[finite]) if finite.any() else 0.0,
                             np.max(diff[~finite]) / ref if (~finite).any() else 0.0))
         return out, Projection(changed, max_change, rel, cscale)
+
+
+def cartesian_ceiling(J: np.ndarray, u1: np.ndarray, cartesian: np.ndarray, jerk_step: np.ndarray) -> np.ndarray:
+    """The hand's speed limits (2,) for the next command as the jerk lets them be approached from the last
+    command ``u1``: a speed s rising by d per period can shrink its rise by only about js per period (js: the
+    joints' jerk steps ``jerk_step`` seen through J, shared among them), so it rises by up to d²/(2 js) more and
+    is capped at s₁ − js + sqrt(js² + 2 js (c − s₁)); unbounded jerk steps leave ``cartesian`` as it is. Without
+    it a command that stopped accelerating the hand at its limit overshot it (2.71 rad/s against 2.5 on the
+    panda: the jerk box kept the acceleration up for several periods)."""
+    out = np.asarray(cartesian, dtype=float).copy()
+    js_all = np.asarray(jerk_step, dtype=float)
+    if not np.isfinite(js_all).all():
+        return out
+    tw1 = J @ u1
+    for i, part in enumerate((slice(0, 3), slice(3, 6))):
+        c = float(out[i])
+        if not np.isfinite(c):
+            continue
+        js = float(np.linalg.norm(J[part] @ js_all)) / max(1, js_all.size)
+        s1 = float(np.linalg.norm(tw1[part]))
+        out[i] = min(c, s1 - js + float(np.sqrt(js * js + 2.0 * js * max(c - s1, 0.0))))
+    return out
 
 
 def _segment_scale(J: np.ndarray, base: np.ndarray, step: np.ndarray, limit: np.ndarray) -> float:

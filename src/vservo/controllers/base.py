@@ -229,22 +229,20 @@ class Controller(ABC):
         them be approached: a speed s rising by d per period can shrink its rise by only about js per period
         (js: the joints' jerk steps j·dt·h seen through J, shared among them), so it is capped at
         s₁ − js + sqrt(js² + 2 js (c − s₁)) from the last command's s₁ (the velocity box's rule)."""
+        from ..constraints.feasible import cartesian_ceiling
+
         limits = self.problem.actuator_limits
         dt = self.problem.sim.dt
         h = dt / limits.robot_periods(dt)
         jstep = np.where(np.isfinite(limits.jerk), limits.jerk * dt * h, np.inf)
         prev = self.last_command if self.last_command is not None else np.zeros_like(u)
-        tw, tw1 = J @ u, J @ prev
+        ceilings = cartesian_ceiling(J, prev, limits.cartesian, jstep)
+        tw = J @ u
         worst = 0.0
-        for part, c in ((slice(0, 3), float(limits.cartesian[0])), (slice(3, 6), float(limits.cartesian[1]))):
-            if not np.isfinite(c):
+        for i, part in enumerate((slice(0, 3), slice(3, 6))):
+            if not np.isfinite(limits.cartesian[i]):
                 continue
-            ceiling = c
-            if np.isfinite(jstep).all():
-                js = float(np.linalg.norm(J[part] @ jstep)) / max(1, u.size)
-                s1 = float(np.linalg.norm(tw1[part]))
-                ceiling = min(c, s1 - js + float(np.sqrt(js * js + 2.0 * js * max(c - s1, 0.0))))
-            ceiling = max(ceiling, 1e-12) * (1.0 - 1e-6)
+            ceiling = max(float(ceilings[i]), 1e-12) * (1.0 - 1e-6)
             worst = max(worst, float(np.linalg.norm(tw[part])) / ceiling)
         return u / worst if worst > 1.0 else u
 

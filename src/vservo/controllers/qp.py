@@ -2,17 +2,24 @@
 
 Each step solves, over u (q̇ for an arm, the camera twist for the free camera)::
 
-    minimise  ½‖L J u + gain·e‖² + ½·damping·‖u‖²     (L, e: the task's features, [task] features)
+    minimise  ½‖L J u + gain·e‖² + ½‖A_θ u + gain·e_θ‖² + ½·damping·‖u‖²
+              (L, e: the task's features, [task] features; A_θ, e_θ: the camera's rotation error, below)
     s.t.      G u <= h          (the rows of every constraint object, vservo.constraints)
               lb <= u <= ub     (the box constraints: joint position, velocity and acceleration, camera twist)
 
-Without constraints the minimiser is the damped least-squares IBVS law, so the comparison with
-``ibvs`` is like for like. When that (hard) problem is infeasible, the soft constraints
-(visibility, retreat) get one slack each (``G u − unit·s <= h``, ``s >= 0``, penalty
-``slack_weight·(s² + s)``) and the step records, per relaxed row, by how much the linearised bound
-is exceeded (``StepInfo.relaxed``, in the row's units: px, m). Joint limits stay hard. A failed solve
-brakes (``Controller.stop_command``) and sets ``StepInfo.failed``; the simulator ends the run after
-``max_failures`` consecutive failures (an argument of ``simulate``).
+Without constraints and with ``rotation_weight = 0`` the minimiser is the damped least-squares IBVS law, so
+the comparison with ``ibvs`` is like for like. The rotation rows (``rotation_weight``, default 1;
+``controllers.rotation_rows``) add the rotation error θu of the camera, estimated from the image by PnP as
+``pbvs`` does, weighted as the arc the points sweep: the points' error alone has stationary points away from
+the goal (the π turn's saddle, the local minima of large 3-D rotations), which they lead the law out of. On the
+standard suite's limits they took qp from 17/18 to 18/18 (seed/rotz-180: 0.198 m of camera path, the retreat
+bound's 0.1 m out and back) and from 1/12 to 12/12 on ``benchmarks/large_rotations.py``.
+
+When the (hard) problem is infeasible, the soft constraints (visibility, retreat) get one slack each
+(``G u − unit·s <= h``, ``s >= 0``, penalty ``slack_weight·(s² + s)``) and the step records, per relaxed row,
+by how much the linearised bound is exceeded (``StepInfo.relaxed``, in the row's units: px, m). Joint
+limits stay hard. A failed solve brakes (``Controller.stop_command``) and sets ``StepInfo.failed``; the
+simulator ends the run after ``max_failures`` consecutive failures (an argument of ``simulate``).
 
 Under the robot's acceleration limits (``[robot] acceleration_max``, the data sheets' defaults) the
 ``joint_acceleration`` rows bound the change of the command from the last one sent,
@@ -75,6 +82,7 @@ from ..qpsolve import QP as QPProblem
 from ..state import ServoState
 from . import register
 from .base import Controller, Param, StepInfo, task_scaling
+from .rotation_rows import RotationRows, stacked_task
 
 SOLVERS: tuple[str, ...] = available_backends()
 NATIVE_BACKENDS: tuple[str, ...] = tuple(s for s in SOLVERS if s.endswith("-native"))
@@ -110,6 +118,10 @@ class QP(Controller):
                                   "set (DAQP)"),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |h|)",
                             minimum=0.0),
+        "rotation_weight": Param(1.0, "weight w of the rows w r theta u of the camera's rotation error (estimated from "
+                                      "the image, as pbvs) below the task, r the goal points' spread: they lead the "
+                                      "law out of the points' stationary points (a turn by pi, large 3-D rotations; "
+                                      "controllers.rotation_rows); 0: the task alone", minimum=0.0),
         "scale_task": Param("auto", "on: slow the task's rate e' = -gain e down until the command the QP gives "
                                     "without the actuator's boxes fits them (velocity; acceleration, with its rows), "
                                     "keeping a saturated command's direction; auto: on for the polar and moments "
@@ -210,6 +222,8 @@ class QP(Controller):
         except UnknownBackend as exc:
             raise ParameterError(self.name, "solver", str(exc)) from exc
         self._no_rows = np.full(m, -BIG)
+        weight = p["rotation_weight"]
+        self.rotation = RotationRows(self.ctx, self.problem.target_points, weight) if weight > 0 else None
         # The robot's hard boxes (velocity, acceleration, jerk at its rate, Cartesian): in the QP's bounds and
         # the final projection (constraints.feasible); with the acceleration rows only (as asked for).
         self.command_boxes = CommandBoxes.from_problem(self.problem) if brake else None
@@ -260,10 +274,11 @@ class QP(Controller):
 
     def compute(self, state: ServoState) -> np.ndarray:
         p = self.params
-        A = state.task_LJ  # the cost is the task's ([task] features); the image rows stay on the points
+        # the cost is the task's ([task] features) and the rotation rows; the image rows stay on the points
+        A, e = stacked_task(state, self.rotation)
         P = A.T @ A
         P += p["damping"] * self.eye
-        q = p["gain"] * (A.T @ state.task_e)
+        q = p["gain"] * (A.T @ e)
         relaxed_solve = False
         prev = self.last_command if self.last_command is not None else np.zeros(self.nv)
         self._u2, self._u1 = self._u1, prev.copy()  # one compute per step: the commands sent, newest first

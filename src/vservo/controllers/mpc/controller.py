@@ -25,6 +25,7 @@ from ..base import Controller, Param, StepInfo, task_scaling
 from .local_model import Local
 from .models import ArmGlobal, FreeGlobal, Prediction, PredictionModel, StageRows
 from .nlp import NlpSolver
+from .pose_path import PosePath
 from .rates import InputRates
 from .sqp import SqpSolver, Weights
 from .task_map import TaskMap
@@ -86,11 +87,17 @@ class MPC(Controller):
         "compile": Param(True, "generate C code and compile it (cached); false: interpreted CasADi"),
         "active_tol": Param(1e-6, "a row is active when its bound is met within active_tol (1 + |bound|)",
                             minimum=0.0),
+        "reference": Param("pose", "what the horizon tracks: pose, the image of the camera's straight path to the goal "
+                                   "(estimated from the image; it leaves the points' stationary points: a turn by pi, "
+                                   "large 3-D rotations; mpc.pose_path), or image, the straight line in feature "
+                                   "space s* + e h(t)", ("pose", "image")),
         "scale_task": Param("auto", "on: where the classic law's command now exceeds the velocity limits by 1/s, the "
                                     "reference decays at the rate s·gain·|e| until it meets the exponential (the "
                                     "saturated classic path, a straight line in task space) instead of at gain·|e|, "
                                     "which only a detour could follow; auto: on for the polar and moments tasks, "
-                                    "off for points (as qp's scale_task)", ("auto", "on", "off")),
+                                    "and for the free camera's pose reference, off for the points otherwise "
+                                    "(controller module)",
+                            ("auto", "on", "off")),
     }
 
     model: PredictionModel
@@ -160,7 +167,8 @@ class MPC(Controller):
         self.xy_star = self.ctx.s_star
         self._ones = np.ones(self.model.ns)
         self._decay: np.ndarray | None = None
-        self._scale_task = task_scaling(self)
+        self.path = PosePath(self.ctx, self.problem.target_points) if p["reference"] == "pose" else None
+        self._scale_task = task_scaling(self) or (p["scale_task"] == "auto" and self.path is not None)
         t0 = time.perf_counter()
         if self.rates.rows and rows.nc:  # stage_params calls InputRates.extremes every step
             self.rates.build(p["compile"])
@@ -262,16 +270,24 @@ class MPC(Controller):
         d = self.latency
         return np.array(list(self.sent)[-d:]) if d else np.zeros((0, self.robot.nv))
 
-    def reference(self, xy_now: np.ndarray, decay: np.ndarray | None = None) -> np.ndarray:
-        """The task features (N, ns) the horizon tracks: s* + e·h(t_k) at t_k = k Tp, e the task's error now
-        from the points the model sees now ``xy_now`` (2n,), h = ``decay`` (N,) (:meth:`task_progress`; None:
-        exp(−gain·t_k)). Angles are on the branch of their values now (``TaskMap``): the reference runs from
-        s to s − e."""
+    def reference(self, xy_now: np.ndarray, decay: np.ndarray | None = None, pose: bool = False) -> np.ndarray:
+        """The task features (N, ns) the horizon tracks, h = ``decay`` (N,) (:meth:`task_progress`; None:
+        exp(−gain·t_k)) at t_k = k Tp: with ``pose`` the task of the points along the camera's straight path
+        to the goal, a fraction 1 − h of the way at stage k (``pose_path``, after its ``update`` this step);
+        otherwise s* + e·h(t_k), e the task's error now from the points the model sees now ``xy_now`` (2n,).
+        Angles are on the branch of their values now (``TaskMap``): the reference runs from s to s − e."""
         if decay is None:
             if self._decay is None:  # exp(−gain t_k), constant over a run
                 t = self.Tp * np.arange(1, self.params["horizon"] + 1)
                 self._decay = np.exp(-self.params["gain"] * t)
             decay = self._decay
+        if pose:
+            assert self.path is not None
+            points = self.path.reference(xy_now, 1.0 - decay)
+            if self.model.task is None:
+                return points
+            self.model.task.now(xy_now)
+            return self.model.task.apply(points)[0]
         h = decay[:, None]
         if self.model.task is None:
             e = xy_now - self.xy_star
@@ -279,7 +295,7 @@ class MPC(Controller):
         s, e = self.model.task.now(xy_now)
         return (s - e)[None, :] + h * e[None, :]
 
-    def task_progress(self, state: ServoState) -> np.ndarray | None:
+    def task_progress(self, state: ServoState, pose: bool = False) -> np.ndarray | None:
         """The saturated classic path's h(t_k) (N,) (``scale_task``; None when the task is not scaled or nothing
         saturates): the task's error e·h(t), h = 1 − p, its progress p moving stage by stage (held as the inputs
         are) at ṗ = min(gain (1 − p), ṗ_max, ṗ_now + p̈_max t) (the exponential's rate over a stage), where the
@@ -287,20 +303,34 @@ class MPC(Controller):
         ṗ_max = min |v_max / d| and the acceleration limits at p̈_max; ṗ_now is the last command's component
         along d. The horizon then asks for what the robot can follow along the straight
         line in task space, where the exponential alone asks for more than the limits give and only a detour
-        could lower the residual (1.2 m of lateral path on a polar-task turn by 3 rad)."""
+        could lower the residual (1.2 m of lateral path on a polar-task turn by 3 rad). With ``pose`` the path is
+        the camera's straight one (:meth:`reference`), d = −J⁺ ξ with ξ its twist per unit of progress."""
         if not self._scale_task:
             return None
         lim = self.problem.actuator_limits
         assert state.task_e is not None
-        d = solve_least_squares(state.task_LJ, state.task_e)
         g = float(self.params["gain"])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            v_max = float(np.min(np.where(d != 0, lim.velocity / np.abs(d), np.inf)))
-            a_max = float(np.min(np.where(d != 0, lim.acceleration / np.abs(d), np.inf)))
-        if v_max >= g and not np.isfinite(a_max):
+        now = self.sent[-1]
+        if pose and not self.robot.is_free:  # the hand's twist along the path, under the Cartesian limits
+            assert self.path is not None
+            d = -self.path.twist()
+            now = state.J @ now
+            with np.errstate(divide="ignore", invalid="ignore"):
+                v_max = float(min(lim.cartesian[0] / np.linalg.norm(d[:3]), lim.cartesian[1] / np.linalg.norm(d[3:])))
+            a_max = math.inf
+        else:
+            if pose:  # the free camera's command is the twist
+                assert self.path is not None
+                d = -self.path.twist()
+            else:
+                d = solve_least_squares(state.task_LJ, state.task_e)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                v_max = float(np.min(np.where(d != 0, lim.velocity / np.abs(d), np.inf)))
+                a_max = float(np.min(np.where(d != 0, lim.acceleration / np.abs(d), np.inf)))
+        if not v_max < g and not np.isfinite(a_max):
             return None
         dd = float(d @ d)
-        rate = max(0.0, float(-self.sent[-1] @ d) / dd) if dd > 0 else 0.0
+        rate = max(0.0, float(-now @ d) / dd) if dd > 0 else 0.0
         out = np.empty(int(self.params["horizon"]))
         p_, tp = 0.0, self.Tp
         shrink = -math.expm1(-g * tp) / tp  # the exponential's rate over one stage, per unit of error left
@@ -355,7 +385,8 @@ class MPC(Controller):
             self._shift()
             full, mask = self.complete(state)  # the features missing from this frame weigh nothing
             P = self.model.params(full, self.history(), self.stage_params())
-            ref = self.reference(self.model.features(P), self.task_progress(state))
+            pose = self.path is not None and self.path.update(state)
+            ref = self.reference(self.model.features(P), self.task_progress(state, pose), pose)
             # the moments of every predicted point have no per-feature mask
             partial = state.index.size < self.ctx.n and self.model.ns == mask.size
             weights = self.weights(state, mask if partial else None)

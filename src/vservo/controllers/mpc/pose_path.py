@@ -1,0 +1,86 @@
+"""The MPC's reference along the camera's straight path to the goal (``reference = "pose"``).
+
+The image reference ``s* + e·h(t)`` is a straight line in feature space, and the points' error has stationary
+points on the way: the π turn's saddle, the local minima of large 3-D rotations (``controllers.rotation_rows``).
+A look-ahead that tracks that line stops where it does. Here the reference is instead the image of the camera
+moving to the goal as ``pbvs`` would: its centre on the straight line, its orientation on the geodesic, a
+fraction ``p = 1 − h(t_k)`` of the way at stage k, with the pose of now and the goal's estimated from the image
+(PnP on the target model, ``rotation_rows.PoseEstimate``)::
+
+    c0Mc(p) = (p·t*, exp(p·log R*))      with c0Mc* = (t*, R*) the goal in the camera frame now
+    r_k     = π(c0Mc(p_k)⁻¹ X_c0) + (1 − p_k)(s_now − π(X_c0)) + p_k (s* − π(c0Mc*⁻¹ X_c0))
+
+``X_c0`` the target points in the camera frame now; the last two terms make the reference start at the image
+the model sees now and end at the goal image exactly whatever the estimate's error. A turn in place is then a
+turn in the reference, and the constraints (visibility, retreat, joints) bend the path where it must.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from ...state import ServoContext, ServoState
+from ..rotation_rows import PoseEstimate
+
+__all__ = ["PosePath"]
+
+#: nearest depth (m) a reference point is projected at (a path that would pass a point behind the camera)
+MIN_DEPTH = 1e-3
+
+
+def _project(P: np.ndarray) -> np.ndarray:
+    z = np.maximum(P[..., 2], MIN_DEPTH)
+    return P[..., :2] / z[..., None]
+
+
+class PosePath:
+    """The reference points along the estimated straight camera path (module docstring)."""
+
+    def __init__(self, ctx: ServoContext, target_points: np.ndarray) -> None:
+        self.pose = PoseEstimate(ctx, target_points)
+        self.xy_star = np.asarray(ctx.xy_star, dtype=float).reshape(-1)
+        self._goal: pin.SE3 | None = None  # c0Mc* of this step
+        self._points: np.ndarray | None = None  # X_c0 (n, 3)
+
+    def update(self, state: ServoState) -> bool:
+        """Estimate this frame's pose; False when it fixes none (the caller falls back to the image reference)."""
+        oMc = self.pose.current(state)
+        if oMc is None:
+            self._goal = self._points = None
+            return False
+        self._goal = oMc.actInv(self.pose.oMc_star)
+        self._points = (self.pose.target_points - oMc.translation) @ oMc.rotation
+        return True
+
+    def twist(self) -> np.ndarray:
+        """The camera twist (6,) per unit of progress at the path's start (the command direction d of
+        ``MPC.task_progress``)."""
+        assert self._goal is not None
+        return np.concatenate([self._goal.translation, pin.log3(self._goal.rotation)])
+
+    def reference(self, xy_now: np.ndarray, progress: np.ndarray) -> np.ndarray:
+        """The points (N, 2n) at the path's progress ``progress`` (N,) in [0, 1] stage by stage, from the points the
+        model sees now ``xy_now`` (2n,) to the goal image."""
+        assert self._goal is not None and self._points is not None
+        X = self._points
+        w = pin.log3(self._goal.rotation)
+        t = self._goal.translation
+        N = progress.size
+        out = np.empty((N, X.shape[0], 2))
+        for k, p_ in enumerate(progress):
+            R = pin.exp3(p_ * w)
+            out[k] = _project((X - p_ * t) @ R)
+        start = _project(X).reshape(-1)
+        end = _project((X - t) @ self._goal.rotation).reshape(-1)
+        p = progress[:, None]
+        ref = out.reshape(N, -1) + (1.0 - p) * (xy_now - start)[None, :] + p * (self.xy_star - end)[None, :]
+        # the centroid on the straight image line from now to the goal: both ends are in the image, so the
+        # path's middle keeps the target in view where the camera's straight path can lose it (a large tilt)
+        n = X.shape[0]
+        pts = ref.reshape(N, n, 2)
+        c_now = xy_now.reshape(n, 2).mean(axis=0)
+        c_star = self.xy_star.reshape(n, 2).mean(axis=0)
+        centre = (1.0 - p) * c_now[None, :] + p * c_star[None, :]
+        pts += (centre - pts.mean(axis=1))[:, None, :]
+        return pts.reshape(N, -1)
