@@ -49,7 +49,7 @@ class PoseEstimate:
         guess = self._last if self._last is not None or state.index.size >= 4 else self.oMc_star
         try:
             oMc = estimate_pose(state.xy, self.target_points[state.index], guess)
-        except ValueError:
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):  # a degenerate view: no pose this frame
             return None
         if not (np.all(np.isfinite(oMc.translation)) and np.all(np.isfinite(oMc.rotation))):
             return None
