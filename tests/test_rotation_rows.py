@@ -152,3 +152,31 @@ def test_the_unconstrained_qp_step_is_the_least_squares_of_task_and_rotation_row
     alone = make_controller("qp", constraints="camera_twist", gain=0.7, rotation_weight=0.0)
     alone.reset(turn_170)
     assert np.abs(alone.compute(state) - u).max() > 1e-3 * np.abs(u).max()  # the rows do change the step
+
+
+def test_pose_path_backs_off_where_a_turn_in_place_would_leave_the_image() -> None:
+    from vservo.report.breaking import _square_px
+    from vservo.suites import FREE_CAMERA_LIMITS
+
+    border = ROOT / "problems/constrained/free-border-turn-100.toml"
+    problem = load_problem(border, {**FREE_CAMERA_LIMITS, "target.points": _square_px(258.0)})  # -28 px of room
+    ctx = ServoContext(problem)
+    path = PosePath(ctx, problem.target_points, problem.limits.image_margin_px)
+    state = _state(problem, ctx, problem.start_pose)
+    assert path.update(state)
+    ref = path.reference(state.xy.ravel(), np.linspace(0.0, 1.0, 21)).reshape(21, -1, 2)
+    lo, hi = path.inside
+    assert np.all(ref >= lo - 1e-12) and np.all(ref <= hi + 1e-12)  # every stage inside the margin
+    radius = np.linalg.norm(ref, axis=2).max(axis=1)
+    assert radius[10] < 0.97 * radius[0]  # mid-turn the corners are pulled in: the image of backing off
+    np.testing.assert_allclose(ref[-1].ravel(), ctx.s_star, atol=1e-12)  # and the goal image is reached
+
+
+@pytest.mark.slow
+def test_mpc_turns_with_a_back_off_where_the_margin_blocks_a_turn_in_place() -> None:
+    from vservo.report.breaking import _square_px
+
+    border = ROOT / "problems/constrained/free-border-turn-100.toml"
+    problem = load_problem(border, {**LIMITED, "target.points": _square_px(258.0)})
+    m = simulate(problem, make_controller("mpc")).metrics
+    assert m.converged and m.max_retreat_m > 0.05  # it backs off (0.13 m measured) within the 0.15 m bound

@@ -167,7 +167,8 @@ class MPC(Controller):
         self.xy_star = self.ctx.s_star
         self._ones = np.ones(self.model.ns)
         self._decay: np.ndarray | None = None
-        self.path = PosePath(self.ctx, self.problem.target_points) if p["reference"] == "pose" else None
+        self.path = PosePath(self.ctx, self.problem.target_points, self.problem.limits.image_margin_px) \
+            if p["reference"] == "pose" else None
         self._scale_task = task_scaling(self) or (p["scale_task"] == "auto" and self.path is not None)
         t0 = time.perf_counter()
         if self.rates.rows and rows.nc:  # stage_params calls InputRates.extremes every step

@@ -11,8 +11,14 @@ fraction ``p = 1 − h(t_k)`` of the way at stage k, with the pose of now and th
     r_k     = π(c0Mc(p_k)⁻¹ X_c0) + (1 − p_k)(s_now − π(X_c0)) + p_k (s* − π(c0Mc*⁻¹ X_c0))
 
 ``X_c0`` the target points in the camera frame now; the last two terms make the reference start at the image
-the model sees now and end at the goal image exactly whatever the estimate's error. A turn in place is then a
-turn in the reference, and the constraints (visibility, retreat, joints) bend the path where it must.
+the model sees now and end at the goal image exactly whatever the estimate's error. The points' centroid is then
+put on the straight image line from now to the goal (both ends are in view: a large tilt's straight camera path
+lost the target, 298 px left on one of ``benchmarks/large_rotations.py``'s cases), and a stage whose points
+leave the image inside the margin is shrunk about the principal point until they fit, the image of backing off
+along the optical axis: a turn in place that the margin blocks otherwise crept along it without using the
+retreat budget (the border axis of the standard report at -28 px: 70 px left at 10 s; shrunk, converged). A
+turn in place is then a turn in the reference, and the constraints (visibility, retreat, joints) bend the path
+where they must.
 """
 
 from __future__ import annotations
@@ -37,9 +43,14 @@ def _project(P: np.ndarray) -> np.ndarray:
 class PosePath:
     """The reference points along the estimated straight camera path (module docstring)."""
 
-    def __init__(self, ctx: ServoContext, target_points: np.ndarray) -> None:
+    def __init__(self, ctx: ServoContext, target_points: np.ndarray, margin_px: float = 0.0) -> None:
         self.pose = PoseEstimate(ctx, target_points)
         self.xy_star = np.asarray(ctx.xy_star, dtype=float).reshape(-1)
+        cam = ctx.camera
+        corners = cam.to_normalised(np.array([[margin_px, margin_px],
+                                              [cam.width - margin_px, cam.height - margin_px]], dtype=float))
+        #: the image inside the margin, normalised: (lo, hi) of x and y
+        self.inside = (corners[0], corners[1])
         self._goal: pin.SE3 | None = None  # c0Mc* of this step
         self._points: np.ndarray | None = None  # X_c0 (n, 3)
 
@@ -75,12 +86,18 @@ class PosePath:
         end = _project((X - t) @ self._goal.rotation).reshape(-1)
         p = progress[:, None]
         ref = out.reshape(N, -1) + (1.0 - p) * (xy_now - start)[None, :] + p * (self.xy_star - end)[None, :]
-        # the centroid on the straight image line from now to the goal: both ends are in the image, so the
-        # path's middle keeps the target in view where the camera's straight path can lose it (a large tilt)
+        # the centroid on the straight image line from now to the goal (module docstring)
         n = X.shape[0]
         pts = ref.reshape(N, n, 2)
         c_now = xy_now.reshape(n, 2).mean(axis=0)
         c_star = self.xy_star.reshape(n, 2).mean(axis=0)
         centre = (1.0 - p) * c_now[None, :] + p * c_star[None, :]
         pts += (centre - pts.mean(axis=1))[:, None, :]
+        # a stage beyond the margin shrunk about the principal point: the image of backing off (module docstring)
+        lo, hi = self.inside
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.where(pts > hi, hi / pts, np.where(pts < lo, lo / pts, 1.0))
+        shrink = room.reshape(N, -1).min(axis=1)
+        if np.any(shrink < 1.0):
+            pts *= shrink[:, None, None]
         return pts.reshape(N, -1)
