@@ -54,7 +54,9 @@ def test_twin_report_command_writes_the_folder(tmp_path, capsys: pytest.CaptureF
     problem.write_text((ROOT / "problems" / "twin" / "panda-look-down.toml").read_text()
                        .replace("t_max = 6.0", "t_max = 0.2"))
     out = tmp_path / "report"
+    (out / "frames").mkdir(parents=True)
+    (out / "frames" / "short-ibvs-9999.png").write_bytes(b"a former report's frame")
     assert main(["twin-report", str(problem), "--controllers", "ibvs", "--param", "gain=2.0", "--out", str(out)]) == 0
     assert "wrote" in capsys.readouterr().out
     assert {p.name for p in out.iterdir()} == {"index.html", "README.md", "metrics.json", "frames"}
-    assert len(list((out / "frames").glob("short-ibvs-*.png"))) == 3
+    assert len(list((out / "frames").glob("short-ibvs-*.png"))) == 3  # the former report's frame removed

@@ -152,6 +152,10 @@ def write_twin_report(out_dir: str | Path, problems: Sequence[Problem], controll
     comparisons = [compare_plants(p, c, **params) for p in problems for c in controllers]
     wall = time.perf_counter() - t0
     frames = [_write_frames(c, out) for c in comparisons]
+    written = {out / rel for rows in frames for _, _, rel in rows}
+    for stale in (out / "frames").glob("*.png"):  # a former report's frames: no page links them any more
+        if stale not in written:
+            stale.unlink()
     shown = ", ".join(f"{k}={v}" for k, v in params.items()) or "defaults"
     note = (f"{len(problems)} problem(s) x {len(controllers)} controller(s), parameters: {shown}. Both plants run "
             f"through vservo.simulate: kinematic = [plant] model 'kinematic' with ideal perception; twin = "
