@@ -1,7 +1,7 @@
 """The routes to an MPC step linear in the horizon, measured side by side (issue 14).
 
     OMP_NUM_THREADS=... .venv/bin/python benchmarks/mpc_routes.py [--problem PATH] [--steps 60]
-        [--horizons 10,20,40] [--json OUT.json]
+        [--horizons 10,20,40] [--record-with ibvs|mpc] [--json OUT.json]
 
 Three parts, each timed in one run so that the ratios hold on a loaded machine:
 
@@ -68,9 +68,10 @@ def blas_part(horizons: list[int], n: int = 4, nv: int = 7, repeat: int = 30) ->
     return out
 
 
-def routes_part(problem_path: Path, horizons: list[int], steps: int, only: list[str] | None) -> dict[str, Any]:
+def routes_part(problem_path: Path, horizons: list[int], steps: int, only: list[str] | None,
+                record_with: str = "ibvs") -> dict[str, Any]:
     problem = load_problem(problem_path)
-    states = record_states(problem, steps)
+    states = record_states(problem, steps, record_with)
     rows: dict[str, tuple[str, dict[str, Any]]] = {"ibvs": ("ibvs", {})}
     for route, params in ROUTES.items():
         if only and route not in only:
@@ -205,10 +206,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizons", default="10,20,40")
     ap.add_argument("--only", nargs="*", choices=list(ROUTES))
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--record-with", default="ibvs",
+                    help="the controller whose closed-loop run gives the replayed states (mpc: its own states; on "
+                         "an ibvs run the pose reference's plans depart from the recorded motion)")
     args = ap.parse_args(argv)
     horizons = [int(h) for h in args.horizons.split(",")]
     result = {"omp_num_threads": os.environ.get("OMP_NUM_THREADS", "unset"), "blas": blas_part(horizons),
-              "routes": routes_part(args.problem, horizons, args.steps, args.only), "hpipm": hpipm_part(horizons)}
+              "routes": routes_part(args.problem, horizons, args.steps, args.only, args.record_with),
+              "hpipm": hpipm_part(horizons)}
     print(format_report(result))
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))

@@ -234,8 +234,12 @@ def test_the_sparse_stage_form_gives_the_condensed_step(problems_dir, where, qp_
     u = {}
     for form, solver in (("condensed", "daqp-native"), ("sparse", qp_solver)):
         # one control period per stage: at the 1 s default (6 x 0.17 s here) clarabel and piqp report the panda's
-        # first QP infeasible where DAQP solves it (not investigated)
-        c = make_controller("mpc", horizon=6, horizon_s=0.06, qp_form=form, qp_solver=solver, rti=True)
+        # first QP infeasible where DAQP solves it (not investigated). Along the image line: on the panda's pose
+        # reference (backing off at the margin) the optimum is flat in the arm's nearly free directions, and the
+        # interior points stop 9e-3 (piqp-native) and 6e-2 rad/s (clarabel) from DAQP's step (measured), which the
+        # banded route meets exactly
+        c = make_controller("mpc", horizon=6, horizon_s=0.06, qp_form=form, qp_solver=solver, rti=True,
+                            reference="image")
         c.reset(p)
         u[form] = c.step(px, p.q0, proj.depth)
         assert not c.last_info.failed, c.last_info.message

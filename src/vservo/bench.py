@@ -19,9 +19,11 @@ from .simulate import simulate
 DEFAULT_BENCH_PROBLEM = bundled_problem("bench/panda-bench.toml")
 
 
-def record_states(problem: Problem, steps: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(pixels, q, depths) along an ``ibvs`` run: the states every controller is timed on."""
-    traj = simulate(problem, make_controller("ibvs"), t_max=steps * problem.sim.dt)
+def record_states(problem: Problem, steps: int, controller: str = "ibvs"
+                  ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(pixels, q, depths) along a run of ``controller`` (default ``ibvs``, with its defaults): the states every
+    controller is timed on."""
+    traj = simulate(problem, make_controller(controller), t_max=steps * problem.sim.dt)
     n = min(steps, traj.steps)
     return [(traj.measured_pixels[k], traj.q[k], traj.depth[k]) for k in range(n)]
 

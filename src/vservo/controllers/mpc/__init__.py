@@ -102,8 +102,9 @@ Solvers (``solver``):
     sparsity pattern, its multistage KKT solver factorising the block-banded KKT matrix in O(N)) or a
     qpsolvers backend (piqp, clarabel, osqp, qpalm), which rebuilds the problem at every call. On the
     free camera's global model, whose condensed Hessian has no band, measured with
-    ``benchmarks/mpc_routes.py`` on ``seed/rotz-90``: rti 30×, 46×, 86× the ibvs step at N = 10, 20,
-    40 (condensed DAQP: 11×, 27×, 127×); at the default N = 10 the condensed QP stays the faster.
+    ``benchmarks/mpc_routes.py --record-with mpc`` on ``seed/rotz-90``: rti 34×, 51×, 83× the ibvs step at
+    N = 10, 20, 40 (condensed DAQP: 15×, 21×, 51×; along the image line, ``reference = "image"``, the condensed
+    rti was 129× at N = 40); at the default N = 10 the condensed QP stays the faster.
 
   ``benchmarks/mpc_routes.py`` measures the routes side by side (and CasADi's HPIPM, whose BLASFEO is
   the generic C build here: milliseconds per QP at these sizes). Jerk rows that the acceleration rows
