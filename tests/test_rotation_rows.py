@@ -180,3 +180,14 @@ def test_mpc_turns_with_a_back_off_where_the_margin_blocks_a_turn_in_place() -> 
     problem = load_problem(border, {**LIMITED, "target.points": _square_px(258.0)})
     m = simulate(problem, make_controller("mpc")).metrics
     assert m.converged and m.max_retreat_m > 0.05  # it backs off (0.13 m measured) within the 0.15 m bound
+
+
+def test_pose_path_keeps_its_ends_where_they_lie_beyond_the_margin(turn_170: Problem) -> None:
+    ctx = ServoContext(turn_170)
+    wide = 0.5 * turn_170.camera.height - 5.0  # a margin the goal image and the start both lie beyond
+    path = PosePath(ctx, turn_170.target_points, wide)
+    state = _state(turn_170, ctx, turn_170.start_pose)
+    assert path.update(state)
+    ref = path.reference(state.xy.ravel(), np.array([0.0, 1.0]))
+    np.testing.assert_allclose(ref[0], state.xy.ravel(), atol=1e-12)
+    np.testing.assert_allclose(ref[1], ctx.s_star, atol=1e-12)

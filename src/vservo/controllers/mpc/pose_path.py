@@ -94,7 +94,9 @@ class PosePath:
         centre = (1.0 - p) * c_now[None, :] + p * c_star[None, :]
         pts += (centre - pts.mean(axis=1))[:, None, :]
         # a stage beyond the margin shrunk about the principal point: the image of backing off (module docstring)
-        lo, hi = self.inside
+        # (the bounds widened to the images now and at the goal, which the reference must keep as they are)
+        ends = np.vstack([xy_now.reshape(n, 2), self.xy_star.reshape(n, 2)])
+        lo, hi = np.minimum(self.inside[0], ends.min(axis=0)), np.maximum(self.inside[1], ends.max(axis=0))
         with np.errstate(divide="ignore", invalid="ignore"):
             room = np.where(pts > hi, hi / pts, np.where(pts < lo, lo / pts, 1.0))
         shrink = room.reshape(N, -1).min(axis=1)
