@@ -179,7 +179,7 @@ def test_mpc_turns_with_a_back_off_where_the_margin_blocks_a_turn_in_place() -> 
     border = ROOT / "problems/constrained/free-border-turn-100.toml"
     problem = load_problem(border, {**LIMITED, "target.points": _square_px(258.0)})
     m = simulate(problem, make_controller("mpc")).metrics
-    assert m.converged and m.max_retreat_m > 0.05  # it backs off (0.13 m measured) within the 0.15 m bound
+    assert m.converged and m.max_retreat_m > 0.05  # it backs off to the 0.15 m bound (measured)
 
 
 def test_pose_path_keeps_its_ends_where_they_lie_beyond_the_margin(turn_170: Problem) -> None:

@@ -14,11 +14,11 @@ fraction ``p = 1 − h(t_k)`` of the way at stage k, with the pose of now and th
 the model sees now and end at the goal image exactly whatever the estimate's error. The points' centroid is then
 put on the straight image line from now to the goal (both ends are in view: a large tilt's straight camera path
 lost the target, 298 px left on one of ``benchmarks/large_rotations.py``'s cases), and a stage whose points
-leave the image inside the margin is shrunk about the principal point until they fit, the image of backing off
-along the optical axis: a turn in place that the margin blocks otherwise crept along it without using the
-retreat budget (the border axis of the standard report at -28 px: 70 px left at 10 s; shrunk, converged). A
-turn in place is then a turn in the reference, and the constraints (visibility, retreat, joints) bend the path
-where they must.
+leave the image inside the margin (and ``CLEARANCE_PX`` more) is shrunk about the principal point until they
+fit, the image of backing off along the optical axis: a turn in place that the margin blocks otherwise crept
+along it without using the retreat budget (the border axis of the standard report at -28 px: 70 px left at
+10 s; shrunk, converged). A turn in place is then a turn in the reference, and the constraints (visibility,
+retreat, joints) bend the path where they must.
 """
 
 from __future__ import annotations
@@ -33,6 +33,10 @@ __all__ = ["PosePath"]
 
 #: nearest depth (m) a reference point is projected at (a path that would pass a point behind the camera)
 MIN_DEPTH = 1e-3
+#: how far (px) inside the image margin the back-off keeps the reference's points: a plan that rides the margin
+#: leaves no room for the robot's tracking lag (on the MuJoCo twin, constrained/xarm7-border-turn reached -0.1 px
+#: and ended feature_lost; with 10 px it converged 12.1 px inside, and so did the panda's and the UR5's)
+CLEARANCE_PX = 10.0
 
 
 def _project(P: np.ndarray) -> np.ndarray:
@@ -47,9 +51,9 @@ class PosePath:
         self.pose = PoseEstimate(ctx, target_points)
         self.xy_star = np.asarray(ctx.xy_star, dtype=float).reshape(-1)
         cam = ctx.camera
-        corners = cam.to_normalised(np.array([[margin_px, margin_px],
-                                              [cam.width - margin_px, cam.height - margin_px]], dtype=float))
-        #: the image inside the margin, normalised: (lo, hi) of x and y
+        keep = min(margin_px + CLEARANCE_PX, 0.45 * min(cam.width, cam.height))
+        corners = cam.to_normalised(np.array([[keep, keep], [cam.width - keep, cam.height - keep]], dtype=float))
+        #: the image inside the margin and the clearance, normalised: (lo, hi) of x and y
         self.inside = (corners[0], corners[1])
         self._goal: pin.SE3 | None = None  # c0Mc* of this step
         self._points: np.ndarray | None = None  # X_c0 (n, 3)
