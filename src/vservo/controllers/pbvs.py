@@ -8,10 +8,10 @@ import numpy as np
 import pinocchio as pin
 
 from ..features import TASK_FEATURES
-from ..pose import estimate_pose
 from ..state import ServoState
 from . import register
 from .base import Param, TwistController
+from .rotation_rows import PoseEstimate
 
 
 @register
@@ -27,18 +27,14 @@ class PBVS(TwistController):
     }
 
     def setup(self) -> None:
-        ctx = self.ctx
         # The desired pose as the controller sees it: from the goal image and its own intrinsics.
-        self.oMc_star = estimate_pose(ctx.xy_star, self.problem.target_points)
-        self._estimate: pin.SE3 | None = None
+        self.pose = PoseEstimate(self.ctx, self.problem.target_points)
 
     def twist(self, state: ServoState) -> np.ndarray:
-        guess = self._estimate
-        if guess is None and state.index.size < 4:  # too few points for the linear initial pose
-            guess = self.oMc_star
-        oMc = estimate_pose(state.xy, self.problem.target_points[state.index], guess)
-        self._estimate = oMc
-        cdMc = self.oMc_star.actInv(oMc)
+        cdMc = self.pose.to_goal(state)
+        if cdMc is None:  # no pose from this frame's points: stop for this step
+            self._stop = ("pbvs: no pose estimate from this frame's points", {})
+            return np.zeros(6)
         t, R = cdMc.translation, cdMc.rotation
         gain = self.params["gain"]
         return np.concatenate([-gain * (R.T @ t), -gain * pin.log3(R)])

@@ -94,9 +94,9 @@ class MPC(Controller):
         "scale_task": Param("auto", "on: where the classic law's command now exceeds the velocity limits by 1/s, the "
                                     "reference decays at the rate s·gain·|e| until it meets the exponential (the "
                                     "saturated classic path, a straight line in task space) instead of at gain·|e|, "
-                                    "which only a detour could follow; auto: on for the polar and moments tasks, "
-                                    "and for the free camera's pose reference, off for the points otherwise "
-                                    "(controller module)",
+                                    "which only a detour could follow; auto: on for the polar and moments tasks "
+                                    "and for the pose reference (an arm's under the hand's Cartesian limits), off "
+                                    "for the points' image line (MPC.task_progress)",
                             ("auto", "on", "off")),
     }
 

@@ -56,6 +56,7 @@ class PosePath:
         #: the image inside the margin and the clearance, normalised: (lo, hi) of x and y
         self.inside = (corners[0], corners[1])
         self._goal: pin.SE3 | None = None  # c0Mc* of this step
+        self._turn = np.zeros(3)  # log3 of its rotation
         self._points: np.ndarray | None = None  # X_c0 (n, 3)
 
     def update(self, state: ServoState) -> bool:
@@ -65,6 +66,7 @@ class PosePath:
             self._goal = self._points = None
             return False
         self._goal = oMc.actInv(self.pose.oMc_star)
+        self._turn = pin.log3(self._goal.rotation)
         self._points = (self.pose.target_points - oMc.translation) @ oMc.rotation
         return True
 
@@ -72,14 +74,14 @@ class PosePath:
         """The camera twist (6,) per unit of progress at the path's start (the command direction d of
         ``MPC.task_progress``)."""
         assert self._goal is not None
-        return np.concatenate([self._goal.translation, pin.log3(self._goal.rotation)])
+        return np.concatenate([self._goal.translation, self._turn])
 
     def reference(self, xy_now: np.ndarray, progress: np.ndarray) -> np.ndarray:
         """The points (N, 2n) at the path's progress ``progress`` (N,) in [0, 1] stage by stage, from the points the
         model sees now ``xy_now`` (2n,) to the goal image."""
         assert self._goal is not None and self._points is not None
         X = self._points
-        w = pin.log3(self._goal.rotation)
+        w = self._turn
         t = self._goal.translation
         N = progress.size
         out = np.empty((N, X.shape[0], 2))
