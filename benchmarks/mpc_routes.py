@@ -39,6 +39,10 @@ ROUTES: dict[str, dict[str, Any]] = {
     "condensed-daqp": {"qp_form": "condensed", "qp_solver": "daqp-native"},
     "condensed-daqp-warm": {"qp_form": "condensed", "qp_solver": "daqp-native", "qp_warm_start": True},
     "banded": {"qp_form": "banded"},
+    # the free camera's inputs as chained body twists (free_inputs = "twists"; the default chart has an arm's
+    # stage form, so the rows above are its banded and condensed routes): measured on a free camera only
+    "twists-condensed-daqp": {"free_inputs": "twists", "qp_form": "condensed", "qp_solver": "daqp-native"},
+    "twists-sparse-piqp-native": {"free_inputs": "twists", "qp_form": "sparse", "qp_solver": "piqp-native"},
     "sparse-piqp-native": {"qp_form": "sparse", "qp_solver": "piqp-native"},
     "sparse-piqp": {"qp_form": "sparse", "qp_solver": "piqp"},
     "sparse-clarabel": {"qp_form": "sparse", "qp_solver": "clarabel"},
@@ -69,16 +73,19 @@ def blas_part(horizons: list[int], n: int = 4, nv: int = 7, repeat: int = 30) ->
 
 
 def routes_part(problem_path: Path, horizons: list[int], steps: int, only: list[str] | None,
-                record_with: str = "ibvs") -> dict[str, Any]:
+                record_with: str = "ibvs", common: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The routes' rows; ``common``: mpc parameters every row gets (``--params``), the recording too."""
     problem = load_problem(problem_path)
-    states = record_states(problem, steps, record_with)
+    common = dict(common or {})
+    states = record_states(problem, steps, record_with, common if record_with == "mpc" else None)
     rows: dict[str, tuple[str, dict[str, Any]]] = {"ibvs": ("ibvs", {})}
     for route, params in ROUTES.items():
-        if only and route not in only:
+        if (only and route not in only) or (route.startswith("twists-") and not problem.robot.is_free):
             continue
         for rti in (False, True):
             for h in horizons:
-                rows[f"{route}/{'rti' if rti else 'full'}@{h}"] = ("mpc", {**params, "rti": rti, "horizon": h})
+                rows[f"{route}/{'rti' if rti else 'full'}@{h}"] = ("mpc", {**common, **params, "rti": rti,
+                                                                            "horizon": h})
     timed = time_controllers(problem, rows, states)
     base = timed["ibvs"].get("median_us")
     for name, r in timed.items():
@@ -206,13 +213,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizons", default="10,20,40")
     ap.add_argument("--only", nargs="*", choices=list(ROUTES))
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--params", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="mpc parameters every row gets (and the recording with --record-with mpc), e.g. "
+                         "reference=image")
     ap.add_argument("--record-with", default="ibvs",
                     help="the controller whose closed-loop run gives the replayed states (mpc: its own states; on "
                          "an ibvs run the pose reference's plans depart from the recorded motion)")
     args = ap.parse_args(argv)
     horizons = [int(h) for h in args.horizons.split(",")]
+    common: dict[str, Any] = {}
+    for kv in args.params:
+        key, sep, value = kv.partition("=")
+        if not sep:
+            ap.error(f"--params: expected KEY=VALUE, got {kv!r}")
+        common[key] = json.loads(value) if value[:1] in "0123456789-[{" or value in ("true", "false") else value
     result = {"omp_num_threads": os.environ.get("OMP_NUM_THREADS", "unset"), "blas": blas_part(horizons),
-              "routes": routes_part(args.problem, horizons, args.steps, args.only, args.record_with),
+              "params": common,
+              "routes": routes_part(args.problem, horizons, args.steps, args.only, args.record_with, common),
               "hpipm": hpipm_part(horizons)}
     print(format_report(result))
     if args.json:

@@ -68,9 +68,14 @@ def test_prediction_matches_the_simulated_motion(problems_dir, model):
         np.testing.assert_allclose((gp - gm) / (2 * eps), Jg[:, j], atol=1e-4 * (1 + np.abs(Jg[:, j]).max()))
 
 
-def test_free_camera_prediction_and_jacobian():
+@pytest.mark.parametrize("free_inputs", ["twists", "chart"])
+def test_free_camera_prediction_and_jacobian(free_inputs):
+    """twists: stage k is the camera moved by each twist in turn; chart: by Exp(Tp Σ_(j<=k) u_j) from the pose
+    now (mpc.free_chart), so that stage 1 is the first twist's screw motion in both."""
+    import pinocchio as pin
+
     p = rotz_problem(1.0)
-    c = make_controller("mpc", horizon=4)
+    c = make_controller("mpc", horizon=4, free_inputs=free_inputs)
     c.reset(p)
     proj = p.camera.project(p.start_pose, p.target_points)
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
@@ -79,9 +84,14 @@ def test_free_camera_prediction_and_jacobian():
     xy, Jx, g, Jg = c.predict(state, U)
     q = p.q0
     for k in range(4):
-        q = p.robot.integrate(q, U[k], c.Tp)
-        true = p.camera.project(p.robot.camera_pose(q), p.target_points).xy.ravel()
+        if free_inputs == "twists":
+            pose = p.robot.camera_pose(q := p.robot.integrate(q, U[k], c.Tp))
+        else:
+            pose = p.start_pose * pin.exp6(pin.Motion(c.Tp * U[:k + 1].sum(axis=0)))
+        true = p.camera.project(pose, p.target_points).xy.ravel()
         assert np.max(np.abs(xy[k] - true)) < 1e-10
+    first = p.camera.project(p.robot.camera_pose(p.robot.integrate(p.q0, U[0], c.Tp)), p.target_points).xy.ravel()
+    assert np.max(np.abs(xy[0] - first)) < 1e-10
     eps = 1e-6
     for j in range(U.size):
         dU = np.zeros(U.size)

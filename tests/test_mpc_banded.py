@@ -118,6 +118,46 @@ def test_the_banded_route_gives_the_dense_routes_commands(bench_states, rti):
     assert c.optimizer.banded
 
 
+@pytest.fixture(scope="module")
+def free_turn_states():
+    """A free-camera turn at the image border of the constrained suite (its limits), states 1-1.4 s of the MPC's own
+    run: there its QPs have active rows (before, accelerating from rest, more than the banded route takes on)."""
+    from vservo.suites import load_suite
+
+    problem = next(p for p in load_suite("constrained") if p.name == "free-border-turn-100")
+    return problem, record_states(problem, 140, "mpc")[100:]
+
+
+@pytest.mark.parametrize("rti", [False, True])
+def test_the_free_camera_in_its_chart_takes_the_banded_route(free_turn_states, rti, monkeypatch):
+    """free_inputs = "chart" (the default) gives the free camera an arm's stage form: the banded route solves most
+    of its QPs and gives the condensed route's commands."""
+    problem, states = free_turn_states
+    dense, _ = _commands(problem, states, rti=rti, qp_form="condensed")
+    solved: list[bool] = []  # per banded solve: whether a constraint was active at its solution
+
+    def counting(*args, **kwargs):
+        out = solve_dual_active_set(*args, **kwargs)
+        solved.append(bool(np.any(out.lam_rows) or np.any(out.lam_box)))
+        return out
+
+    monkeypatch.setattr(sqp, "solve_dual_active_set", counting)
+    band, c = _commands(problem, states, rti=rti)
+    assert c.params["free_inputs"] == "chart" and c.optimizer.banded
+    assert len(solved) > len(states) / 2 and sum(solved) > 5
+    np.testing.assert_allclose(band, dense, atol=1e-6)
+
+
+def test_the_chart_and_the_chained_twists_agree_from_a_zero_warm_start(free_turn_states):
+    """At U = 0 both parametrisations have the same linearisation (stage k's points are the points now, and
+    d Exp(q) at q = 0 is the twist's), so a fresh controller's first real-time iteration commands the same twist."""
+    problem, states = free_turn_states
+    first = {fi: _commands(problem, states[:1], rti=True, qp_form="condensed", free_inputs=fi)[0][0]
+             for fi in ("chart", "twists")}
+    np.testing.assert_allclose(first["chart"], first["twists"], atol=1e-9)
+    assert np.abs(first["chart"]).max() > 1e-3
+
+
 def test_a_hand_over_falls_back_to_the_dense_backend(bench_states, monkeypatch):
     problem, states = bench_states
     dense, _ = _commands(problem, states[:10], qp_form="condensed")

@@ -81,22 +81,30 @@ def test_lookahead_is_reported_for_the_mpc_only(capsys) -> None:
     assert json.loads(capsys.readouterr().out)["lookahead_s"] is None
 
 
-def _rollout_free(p, xy0: np.ndarray, Z0: np.ndarray, U: np.ndarray, Tp: float) -> list[np.ndarray]:
-    """The points' projections after each input held for Tp, the camera moved by pinocchio's SE(3) exponential."""
-    Pc = np.column_stack([xy0 * Z0[:, None], Z0])
+def _rollout_free(p, xy0: np.ndarray, Z0: np.ndarray, U: np.ndarray, Tp: float, chart: bool = False
+                  ) -> list[np.ndarray]:
+    """The points' projections after each input held for Tp, the camera moved by pinocchio's SE(3) exponential:
+    of each twist in turn, or (chart) of the summed inputs from the start, ``Exp(Tp Σ u_j)`` (mpc.free_chart)."""
+    P0 = np.column_stack([xy0 * Z0[:, None], Z0])
+    Pc = P0
     out = []
-    for u in U:
-        M = pin.exp6(pin.Motion(Tp * u))
-        Pc = (Pc - M.translation) @ M.rotation
+    for k, u in enumerate(U):
+        if chart:
+            M = pin.exp6(pin.Motion(Tp * U[:k + 1].sum(axis=0)))
+            Pc = (P0 - M.translation) @ M.rotation
+        else:
+            M = pin.exp6(pin.Motion(Tp * u))
+            Pc = (Pc - M.translation) @ M.rotation
         out.append((Pc[:, :2] / Pc[:, 2:3]).ravel())
     return out
 
 
-def test_free_camera_prediction_is_the_se3_motion_over_the_whole_horizon() -> None:
+@pytest.mark.parametrize("free_inputs", ["chart", "twists"])
+def test_free_camera_prediction_is_the_se3_motion_over_the_whole_horizon(free_inputs: str) -> None:
     """The global model moves the camera in SE(3) and projects the points at every stage: over the 1 s
     look-ahead its pixels are those of the camera moved by the same inputs, not of a linearisation."""
     p = free_rotation_problem(2.5, 3.0)
-    c = make_controller("mpc")
+    c = make_controller("mpc", free_inputs=free_inputs)
     c.reset(p)
     proj = p.camera.project(p.start_pose, p.target_points)
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
@@ -104,7 +112,7 @@ def test_free_camera_prediction_is_the_se3_motion_over_the_whole_horizon() -> No
     U = 0.3 * rng.standard_normal((c.model.N, 6))
     U[:, 5] += 2.0  # a fast turn about the optical axis: 2 rad over the horizon
     xy = c.predict(state, U).xy
-    true = _rollout_free(p, state.xy, state.depth, U, c.Tp)
+    true = _rollout_free(p, state.xy, state.depth, U, c.Tp, chart=free_inputs == "chart")
     err_px = max(np.max(np.abs(xy[k] - t)) for k, t in enumerate(true)) * p.camera.fx
     assert err_px < 1e-6
     lin = make_controller("mpc", model="local")  # the frozen interaction matrix drifts by many pixels
@@ -272,12 +280,13 @@ def test_a_later_sqp_iteration_whose_qp_fails_keeps_the_last_iterate(monkeypatch
     assert c.last_info.failed and "iteration 1" in c.last_info.message
 
 
-def test_the_free_camera_s_stage_one_image_rows_hold_after_the_executed_period() -> None:
+@pytest.mark.parametrize("free_inputs", ["chart", "twists"])
+def test_the_free_camera_s_stage_one_image_rows_hold_after_the_executed_period(free_inputs: str) -> None:
     """As on the arm: with 0.1 s stages the free camera's first-stage retreat row is the mean depth after one
     control period of u_0 (the SE(3) exponential over dt), its Jacobian against a central difference; before,
     the turns of the constrained suite ended 0.5-1.8 px inside the image margin (measured)."""
     p = load_problem(PROBLEMS / "seed" / "rotz-90.toml", {"limits.retreat_max_m": 0.1})
-    c = make_controller("mpc")
+    c = make_controller("mpc", free_inputs=free_inputs)
     c.reset(p)
     proj = p.camera.project(p.start_pose, p.target_points)
     state = c.ctx.observe(p.camera.to_pixels(proj.xy), p.q0, proj.depth)
@@ -299,7 +308,9 @@ def test_the_free_camera_s_stage_one_image_rows_hold_after_the_executed_period()
     h, e = 1e-6, np.zeros(6)
     e[2] = h
     fd = (depth_after(U[0] + e, c.dt) - depth_after(U[0] - e, c.dt)) / (2 * h)
-    assert lin.Dg[0, i, 2] == pytest.approx(fd, rel=1e-5, abs=1e-9) and not lin.Cg[0, i].any()
+    # d g_1 / d u_0 in stage form: through the state x_1 (the chart's q_1 = Tp u_0) and directly (the twists)
+    total = lin.Cg[0, i] @ lin.B[0] + lin.Dg[0, i]
+    assert total[2] == pytest.approx(fd, rel=1e-5, abs=1e-9)
 
 
 def test_when_the_iterations_run_out_the_best_iterate_by_the_exact_penalty_is_kept(monkeypatch) -> None:

@@ -1,15 +1,21 @@
 """acados SQP-RTI on vservo's free-camera MPC problem (run in the ACADOS venv, /work/acados-venv).
 
     /work/acados-venv/bin/python benchmarks/acados_peer/acados_rti.py [--data benchmarks/acados_peer/data]
-        [--reference pose] [--horizons 10,20,40] [--qp PARTIAL_CONDENSING_HPIPM,FULL_CONDENSING_HPIPM,...]
+        [--reference pose] [--inputs chart|twists] [--horizons 10,20,40]
+        [--qp PARTIAL_CONDENSING_HPIPM,FULL_CONDENSING_HPIPM,...]
         [--repeat 5] [--json OUT.json]
 
 Reads the steps ``export.py`` wrote (``<data>/rotz90_<reference>_N<N>.npz``) and builds, per horizon and QP
 route, the same OCP with acados_template:
 
-- state x = the target points in the camera frame (3n = 12), input u = the camera twist (6);
-  discrete dynamics x_(k+1) = R^T (P - t) per point, (R, t) the SE(3) exponential of (Tp v, Tp w)
-  (the formula of ``vservo.casadi_kinematics.se3_exp``, re-implemented in acados' own CasADi);
+- ``--inputs twists`` (``free_inputs = "twists"``): state x = the target points in the camera frame (3n = 12),
+  input u = the camera twist (6); discrete dynamics x_(k+1) = R^T (P - t) per point, (R, t) the SE(3)
+  exponential of (Tp v, Tp w) (the formula of ``vservo.casadi_kinematics.se3_exp``, re-implemented in acados'
+  own CasADi);
+- ``--inputs chart`` (vservo's default, ``controllers/mpc/free_chart.py``): state x = the camera's exponential
+  coordinates about its pose now (6, zero at stage 0), input u their rate, x_(k+1) = x_k + Tp u_k; the points
+  now P0 are a stage parameter, seen from Exp(x) (the same exponential); everything below reads the points
+  seen at x where it reads the points x of the twists' OCP;
 - NONLINEAR_LS cost y = (xy(x), u): W = diag(w I, r I) on stages 1..N-1, diag(0, r I) on stage 0, W_e = P_T on
   the normalised projections of x_N (acados' 0.5·||y - yref||²_W is vservo's cost, which is halved in its QP
   too); tf = N so that acados' cost scaling by the time step is 1; r is set per step (vservo's r changes);
@@ -109,6 +115,10 @@ def rows_of(x, d):  # noqa: ANN001, ANN201
     return cs.vertcat(pix, meanZ, cosv)
 
 
+def is_chart(d) -> bool:  # noqa: ANN001
+    return str(d.get("free_inputs", "twists")) == "chart"
+
+
 def row_bounds(d):  # noqa: ANN001, ANN201
     lo = np.clip(np.asarray(d["g_lo"], dtype=float), -OPEN, OPEN)
     hi = np.clip(np.asarray(d["g_hi"], dtype=float), -OPEN, OPEN)
@@ -118,16 +128,25 @@ def row_bounds(d):  # noqa: ANN001, ANN201
 def build(d, qp: str, cond_n: int | None, tag: str, hpipm_mode: str, interface: str = "ctypes"  # noqa: ANN001
           ) -> AcadosOcpSolver:
     n, N, Tp, dt = int(d["n"]), int(d["N"]), float(d["Tp"]), float(d["dt"])
-    nx, nu = 3 * n, 6
+    chart = is_chart(d)
+    nx, nu = (6 if chart else 3 * n), 6
     x, u, s = cs.SX.sym("x", nx), cs.SX.sym("u", nu), cs.SX.sym("s", 1)
     model = AcadosModel()
     model.name = f"vs_{tag}"
-    model.x, model.u, model.p = x, u, s
-    model.disc_dyn_expr = move(x, u, Tp, n)
-    model.cost_y_expr = cs.vertcat(xy_of(x, n), u)
-    model.cost_y_expr_e = xy_of(x, n)
-    model.con_h_expr = rows_of(move(x, u, s, n), d)
-    model.con_h_expr_e = rows_of(x, d)
+    if chart:  # the points now are a parameter, seen from Exp(x)
+        Pn = cs.SX.sym("Pn", 3 * n)
+        model.p = cs.vertcat(s, Pn)
+        seen, seen_next = move(Pn, x, 1.0, n), move(Pn, x + s * u, 1.0, n)
+        model.disc_dyn_expr = x + Tp * u
+    else:
+        model.p = s
+        seen, seen_next = x, move(x, u, s, n)
+        model.disc_dyn_expr = move(x, u, Tp, n)
+    model.x, model.u = x, u
+    model.cost_y_expr = cs.vertcat(xy_of(seen, n), u)
+    model.cost_y_expr_e = xy_of(seen, n)
+    model.con_h_expr = rows_of(seen_next, d)
+    model.con_h_expr_e = rows_of(seen, d)
     ocp = AcadosOcp()
     ocp.model = model
     ocp.dims.N = N
@@ -153,8 +172,8 @@ def build(d, qp: str, cond_n: int | None, tag: str, hpipm_mode: str, interface: 
     lo, hi = row_bounds(d)
     ocp.constraints.lh, ocp.constraints.uh = lo, hi
     ocp.constraints.lh_e, ocp.constraints.uh_e = lo, hi
-    ocp.constraints.x0 = np.asarray(d["P0"][0], dtype=float)
-    ocp.parameter_values = np.zeros(1)
+    ocp.constraints.x0 = np.zeros(6) if chart else np.asarray(d["P0"][0], dtype=float)
+    ocp.parameter_values = np.zeros(1 + (3 * n if chart else 0))
     out = HERE / "_build" / tag
     shutil.rmtree(out, ignore_errors=True)
     ocp.code_export_directory = str(out / "c_generated_code")
@@ -170,16 +189,19 @@ def build(d, qp: str, cond_n: int | None, tag: str, hpipm_mode: str, interface: 
         solver = mod.AcadosOcpSolverCython(model.name, "SQP_RTI", N)
     else:
         solver = AcadosOcpSolver(ocp, json_file=str(out / "ocp.json"), verbose=False)
-    solver.set(0, "p", np.array([dt]))
+    P0 = np.asarray(d["P0"][0], dtype=float) if chart else np.zeros(0)
+    solver.set(0, "p", np.concatenate([[dt], P0]))
     for k in range(1, N + 1):
-        solver.set(k, "p", np.zeros(1))
+        solver.set(k, "p", np.concatenate([[0.0], P0]))
     solver.constraints_set(1, "lh", np.full(lo.size, -OPEN_STAGE1))  # stage 1: vservo's rows are the first period's
     solver.constraints_set(1, "uh", np.full(hi.size, OPEN_STAGE1))
     return solver
 
 
-def forward(P0: np.ndarray, U: np.ndarray, Tp: float, n: int) -> np.ndarray:
-    """The states x_0 … x_N under the inputs U (numpy, the same exponential)."""
+def forward(P0: np.ndarray, U: np.ndarray, Tp: float, n: int, chart: bool = False) -> np.ndarray:
+    """The states x_0 … x_N under the inputs U (numpy, the same exponential; chart: the coordinates)."""
+    if chart:
+        return np.vstack([np.zeros(6), Tp * np.cumsum(U, axis=0)])
     X = [P0]
     for uk in U:
         v, w = Tp * uk[:3], Tp * uk[3:]
@@ -202,7 +224,9 @@ class Runner:
         self.consistent = consistent
         self.U: np.ndarray | None = None
         self.N, self.n = int(d["N"]), int(d["n"])
+        self.chart = is_chart(d)
         self.a = float(d["dt"]) / float(d["Tp"])
+        self.p = np.zeros(1 + 3 * self.n)  # the chart's stage parameter (s, P0)
         self.W0 = np.zeros((2 * self.n + 6, 2 * self.n + 6))
         self.W = np.zeros_like(self.W0)
         self.W[:2 * self.n, :2 * self.n] = COST_SCALE * float(d["w"][0]) * np.eye(2 * self.n)
@@ -211,7 +235,7 @@ class Runner:
     def reset(self, P0: np.ndarray, U: np.ndarray | None = None) -> None:
         U = np.zeros((self.N, 6)) if U is None else U
         self.U = U.copy() if self.consistent else None
-        X = forward(P0, U, float(self.d["Tp"]), self.n)
+        X = forward(P0, U, float(self.d["Tp"]), self.n, self.chart)
         for k in range(self.N):
             self.s.set(k, "u", U[k])
         for k in range(self.N + 1):
@@ -221,14 +245,23 @@ class Runner:
         """One control step on exported step i: returns (u0, status, solve ns, acados time_tot s)."""
         s, d, N = self.s, self.d, self.N
         P0 = d["P0"][i]
-        s.constraints_set(0, "lbx", P0)
-        s.constraints_set(0, "ubx", P0)
+        if self.chart:  # x0 = 0 always; the points now are every stage's parameter
+            p = self.p
+            p[1:] = P0
+            p[0] = float(d["dt"])
+            s.set(0, "p", p)
+            p[0] = 0.0
+            for k in range(1, N + 1):
+                s.set(k, "p", p)
+        else:
+            s.constraints_set(0, "lbx", P0)
+            s.constraints_set(0, "ubx", P0)
         if self.consistent and self.U is not None:
-            X = forward(P0, self.U, float(d["Tp"]), self.n)
+            X = forward(P0, self.U, float(d["Tp"]), self.n, self.chart)
             for k in range(N + 1):
                 s.set(k, "x", X[k])
         else:
-            s.set(0, "x", P0)
+            s.set(0, "x", np.zeros(6) if self.chart else P0)
         r = float(d["r"][i]) * COST_SCALE
         W, W0 = self.W, self.W0
         idx = np.arange(2 * self.n, 2 * self.n + 6)
@@ -313,6 +346,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=HERE / "data")
     ap.add_argument("--reference", default="pose")
+    ap.add_argument("--inputs", default="chart", choices=("chart", "twists"),
+                    help="the OCP exported with vservo's free_inputs: chart (its default) or twists")
     ap.add_argument("--horizons", default="10,20,40")
     ap.add_argument("--qp", default="PARTIAL_CONDENSING_HPIPM,FULL_CONDENSING_HPIPM,FULL_CONDENSING_QPOASES,"
                                     "FULL_CONDENSING_DAQP")
@@ -329,10 +364,11 @@ def main() -> None:
     a = ap.parse_args()
     results = []
     for N in (int(h) for h in a.horizons.split(",")):
-        d = dict(np.load(a.data / f"rotz90_{a.reference}_N{N}.npz"))
+        d = dict(np.load(a.data / f"rotz90_{a.reference}{'_chart' if a.inputs == 'chart' else ''}_N{N}.npz"))
         for qp in a.qp.split(","):
-            tag = f"{a.reference}_N{N}_{qp.lower()}"
-            row = {"N": N, "qp": qp, "reference": a.reference, "ibvs_median_us(export)": float(d["ibvs_median_us"]),
+            tag = f"{a.reference}{'_chart' if a.inputs == 'chart' else ''}_N{N}_{qp.lower()}"
+            row = {"N": N, "qp": qp, "reference": a.reference, "inputs": a.inputs,
+                   "ibvs_median_us(export)": float(d["ibvs_median_us"]),
                    "vservo_rti_median_us(export)": float(d["vservo_rti_median_us"])}
             try:
                 solver = build(d, qp, a.cond_n, tag + ("_cy" if a.interface == "cython" else ""), a.hpipm_mode,

@@ -1,7 +1,7 @@
 """Export vservo's free-camera MPC problem, step by step, for the acados peer benchmark (main venv).
 
     .venv/bin/python benchmarks/acados_peer/export.py [--horizons 10,20,40] [--steps 40]
-        [--reference pose|image] [--out benchmarks/acados_peer/data] [--repeat 5]
+        [--reference pose|image] [--free-inputs chart|twists] [--out benchmarks/acados_peer/data] [--repeat 5]
 
 For each horizon N: runs vservo's ``mpc`` (rti=True, horizon=N, otherwise default parameters) in closed loop
 on ``problems/seed/rotz-90.toml`` for ``--steps`` control periods, replays the recorded states through a fresh
@@ -10,7 +10,10 @@ needs: the initial points P0 (3n), the warm start U vservo linearised at, the re
 (stage w, terminal P_T, input r), vservo's solution U and its first input u0, and vservo's stage rows at P0
 (to check acados' row expressions). Then times ``ibvs`` and vservo's ``mpc-rti`` at that horizon on the same
 states (``vservo.bench.time_controllers``, interleaved in blocks) and stores their medians.
-Writes ``<out>/rotz90_<reference>_N<N>.npz``.
+Writes ``<out>/rotz90_<reference>_N<N>.npz`` (``free_inputs = "twists"``: the inputs are the body twists of every
+stage, the points the state) or ``<out>/rotz90_<reference>_chart_N<N>.npz`` (``"chart"``, vservo's default: the
+inputs are the rates of the camera's exponential coordinates about its pose now, ``controllers/mpc/free_chart.py``;
+P0 is then the parameter of the OCP, its state the chart's coordinates, zero at the start).
 """
 
 from __future__ import annotations
@@ -32,9 +35,15 @@ ROOT = Path(__file__).resolve().parents[2]
 PROBLEM = ROOT / "problems" / "seed" / "rotz-90.toml"
 
 
-def export(N: int, steps: int, reference: str, out: Path, repeat: int) -> dict:
+def data_name(reference: str, free_inputs: str, N: int) -> str:
+    """The export's file name (the twists' keeps the name it had before the chart)."""
+    return f"rotz90_{reference}{'_chart' if free_inputs == 'chart' else ''}_N{N}.npz"
+
+
+def export(N: int, steps: int, reference: str, out: Path, repeat: int, free_inputs: str = "chart") -> dict:
     problem = load_problem(PROBLEM)
-    params = {"rti": True, "horizon": N, "reference": reference}
+    params = {"rti": True, "horizon": N, "reference": reference, "free_inputs": free_inputs}
+    head = 6 if free_inputs == "chart" else 0  # the chart's coordinates come first in the model's parameters
     traj = simulate(problem, make_controller("mpc", **params), t_max=steps * problem.sim.dt)
     n_steps = min(steps, len(traj.measured_pixels))
     states = [(traj.measured_pixels[k], traj.q[k], traj.depth[k]) for k in range(n_steps)]
@@ -64,7 +73,7 @@ def export(N: int, steps: int, reference: str, out: Path, repeat: int) -> dict:
     g_fun = cs.Function("g", [xy_s, Z_s], [rows.stage(cs.SX.zeros(rows.nq), u_s, xy_s, Z_s, c_s)])
 
     def rows_at(P: np.ndarray) -> np.ndarray:
-        Pc = P[:3 * rows.n].reshape(rows.n, 3)
+        Pc = P[head:head + 3 * rows.n].reshape(rows.n, 3)
         return np.asarray(g_fun((Pc[:, :2] / Pc[:, 2:3]).ravel(), Pc[:, 2])).ravel()
 
     view = next(con for con in c.constraints if con.name == "view_angle")
@@ -74,8 +83,8 @@ def export(N: int, steps: int, reference: str, out: Path, repeat: int) -> dict:
     t = time_controllers(problem, {"ibvs": ("ibvs", {}), "mpc-rti": ("mpc", params)}, states, repeat=repeat)
 
     data = {
-        "N": N, "dt": c.dt, "Tp": c.Tp, "n": rows.n,
-        "P0": np.array([r["P"][:3 * rows.n] for r in rec]),
+        "N": N, "dt": c.dt, "Tp": c.Tp, "n": rows.n, "free_inputs": free_inputs,
+        "P0": np.array([r["P"][head:head + 3 * rows.n] for r in rec]),
         "U_ws": np.array([r["U_ws"] for r in rec]),
         "U_sol": np.array([r["U_sol"] for r in rec]),
         "u0": np.array([r["U_sol"][0] for r in rec]),
@@ -94,7 +103,7 @@ def export(N: int, steps: int, reference: str, out: Path, repeat: int) -> dict:
         "active_json": json.dumps([r["active"] for r in rec]),
     }
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"rotz90_{reference}_N{N}.npz"
+    path = out / data_name(reference, free_inputs, N)
     np.savez(path, **data)
     n_active = sum(bool(r["active"]) for r in rec)
     return {"N": N, "Tp": c.Tp, "steps": len(rec), "replay_max_err": replay_err, "steps_with_active_rows": n_active,
@@ -107,12 +116,13 @@ def main() -> None:
     ap.add_argument("--horizons", default="10,20,40")
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--reference", default="pose", choices=("pose", "image"))
+    ap.add_argument("--free-inputs", default="chart", choices=("chart", "twists"))
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "data")
     a = ap.parse_args()
     print(json.dumps({"machine": platform.processor() or platform.machine(), "python": platform.python_version()}))
     for N in (int(h) for h in a.horizons.split(",")):
-        print(json.dumps(export(N, a.steps, a.reference, a.out, a.repeat)))
+        print(json.dumps(export(N, a.steps, a.reference, a.out, a.repeat, a.free_inputs)))
 
 
 if __name__ == "__main__":

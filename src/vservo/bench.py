@@ -19,11 +19,11 @@ from .simulate import simulate
 DEFAULT_BENCH_PROBLEM = bundled_problem("bench/panda-bench.toml")
 
 
-def record_states(problem: Problem, steps: int, controller: str = "ibvs"
+def record_states(problem: Problem, steps: int, controller: str = "ibvs", params: dict[str, Any] | None = None
                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """(pixels, q, depths) along a run of ``controller`` (default ``ibvs``, with its defaults): the states every
-    controller is timed on."""
-    traj = simulate(problem, make_controller(controller), t_max=steps * problem.sim.dt)
+    """(pixels, q, depths) along a run of ``controller`` (default ``ibvs``) with ``params`` (None: its defaults):
+    the states every controller is timed on."""
+    traj = simulate(problem, make_controller(controller, **(params or {})), t_max=steps * problem.sim.dt)
     n = min(steps, traj.steps)
     return [(traj.measured_pixels[k], traj.q[k], traj.depth[k]) for k in range(n)]
 

@@ -234,7 +234,9 @@ class OsqpNative(Backend):
 
 
 # ------------------------------------------------------------------------------------------------ PIQP
-PIQP_SETTINGS: dict[str, float] = {"eps_abs": 1e-8, "eps_rel": 1e-9}
+# (1e-8, 1e-9) left the free camera's first step in the exponential chart (mpc.free_chart, its states O(Tp u))
+# 1.4e-4 m/s from DAQP's; 1e-10 meets it to 1e-6 at the same median step time at N = 40 (measured)
+PIQP_SETTINGS: dict[str, float] = {"eps_abs": 1e-10, "eps_rel": 1e-11}
 
 
 class PiqpNative(Backend):

@@ -272,7 +272,9 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
             if inv_norm is None:
                 row_norm = ops.norms() if m else np.zeros(0)
                 inv_norm = 1.0 / np.maximum(np.concatenate([row_norm, row_norm, np.ones(2 * n)]), 1e-300)
-            i = int(np.argmax(np.where(violated, v * inv_norm, -np.inf)))
+            score = np.full(v.size, -np.inf)  # only where violated: a row of zero normal has 1e300 (the view
+            score[violated] = v[violated] * inv_norm[violated]  # angle's cosine at its extremum) and overflows
+            i = int(np.argmax(score))
             side, j = divmod(i, m) if i < 2 * m else divmod(i - 2 * m, n)
             p = (0 if i < 2 * m else 1, j, 1 if side == 0 else -1)
         if p is None:

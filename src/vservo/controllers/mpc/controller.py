@@ -22,6 +22,7 @@ from ...robots import Robot
 from ...state import ServoState
 from .. import register
 from ..base import Controller, Param, StepInfo, task_scaling
+from .free_chart import FreeChart
 from .local_model import Local
 from .models import ArmGlobal, FreeGlobal, Prediction, PredictionModel, StageRows
 from .nlp import NlpSolver
@@ -63,6 +64,11 @@ class MPC(Controller):
         "period_steps": Param(0, "prediction period Tp as a multiple of the control period; 0: from horizon_s, "
                                  "> 0: this Tp whatever horizon_s (look-ahead N Tp)", minimum=0),
         "model": Param("global", "prediction model", ("global", "local")),
+        "free_inputs": Param("chart", "free camera, global model: the inputs are the rates of the camera's exponential "
+                                      "coordinates about its pose now (chart: the first is its twist, and the model "
+                                      "has an arm's stage form, so qp_form = banded applies, linear in the horizon; "
+                                      "mpc.free_chart) or the body twists of every stage, chained (twists: a dense "
+                                      "condensed Hessian)", ("chart", "twists")),
         "solver": Param("sqp", "sqp (compiled Gauss-Newton SQP), ipopt, or CasADi's sqpmethod",
                         ("sqp", "ipopt", "sqpmethod")),
         "qp_solver": Param("", f"QP backend: sqp: any of vservo.qpsolve ({SQP_DEFAULT_QP} by default); "
@@ -149,7 +155,8 @@ class MPC(Controller):
         self.constraints = constraints_for(self.problem, options={"joint_position": {"brake": brake}})
         self.command_boxes = CommandBoxes.from_problem(self.problem)
         rows = StageRows(self.name, self.robot, self.constraints, self.ctx.n)
-        self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp, self.dt)
+        self.model = make_model(p["model"], self.name, self.robot, rows, p["horizon"], self.Tp, self.dt,
+                                free_inputs=p["free_inputs"])
         if self.problem.task.features != "points":
             self.model.task = TaskMap(self.ctx.task, self.ctx.n)
         nv = self.robot.nv
@@ -186,7 +193,7 @@ class MPC(Controller):
         # The banded route has no product large enough for BLAS's threads; switching them off and on again
         # around each step then costs more (~0.2 ms here) than it saves.
         self._dense_products = not (isinstance(self.optimizer, SqpSolver) and self.optimizer.banded
-                                    and not self.robot.is_free)
+                                    and isinstance(self.model, ArmGlobal))
 
     def __init__(self, **params: Any) -> None:
         super().__init__(**params)
@@ -416,9 +423,10 @@ class MPC(Controller):
         return u
 
 
-def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float
-               ) -> PredictionModel:
-    """The prediction model ``kind`` ("global" | "local") for this robot."""
+def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizon: int, Tp: float, dt: float,
+               free_inputs: str = "chart") -> PredictionModel:
+    """The prediction model ``kind`` ("global" | "local") for this robot; ``free_inputs`` ("chart" | "twists"):
+    the free camera's global model (the ``free_inputs`` parameter)."""
     if not robot.is_free and robot.nq != robot.nv:
         raise ParameterError(controller, "model", f"the MPC predicts q_(k+1) = q_k + Tp u_k, which needs nq == nv; "
                                                   f"this arm has nq={robot.nq}, nv={robot.nv} (continuous or "
@@ -426,8 +434,9 @@ def make_model(kind: str, controller: str, robot: Robot, rows: StageRows, horizo
     if kind == "local":
         return Local(robot, rows, horizon, Tp, dt)
     if kind == "global":
-        cls = FreeGlobal if robot.is_free else ArmGlobal
-        return cls(robot, rows, horizon, Tp, dt)
+        if not robot.is_free:
+            return ArmGlobal(robot, rows, horizon, Tp, dt)
+        return (FreeChart if free_inputs == "chart" else FreeGlobal)(robot, rows, horizon, Tp, dt)
     raise ParameterError(controller, "model", f"expected 'global' or 'local', got {kind!r}")
 
 

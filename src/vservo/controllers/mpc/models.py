@@ -213,6 +213,10 @@ class ArmGlobal(PredictionModel):
         Pc = (P[self.nq:self.n_model_params].reshape(self.n, 3) - oMc.translation) @ oMc.rotation
         return (Pc[:, :2] / Pc[:, 2:3]).ravel()
 
+    def rows_q(self, q: cs.SX) -> cs.SX:
+        """What the stage rows read as the robot's configuration at the model's configuration q."""
+        return q
+
     def observe(self, q: cs.SX, Pw: cs.SX) -> tuple[cs.SX, cs.SX]:
         """Features and depths at configuration q of world points Pw (3n, 1)."""
         robot = self.robot
@@ -229,7 +233,7 @@ class ArmGlobal(PredictionModel):
         q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
         c = cs.SX.sym("c", self.rows.nc)
         xy, Z = self.observe(q, Pw)
-        g = self.rows.stage(q, u, xy, Z, c)
+        g = self.rows.stage(self.rows_q(q), u, xy, Z, c)
         base = cs.Function("mpc_stage", [q, u, Pw, c], [xy, g])
         key = structure_key({**self.structure_parts(), "form": "stage", "f": base.serialize()})
 
@@ -288,7 +292,7 @@ class ArmGlobal(PredictionModel):
         q, u, Pw = cs.SX.sym("q", nq), cs.SX.sym("u", nv), cs.SX.sym("Pw", 3 * n)
         c = cs.SX.sym("c", self.rows.nc)
         xy, Z = self.observe(q, Pw)
-        F = cs.Function("mpc_nlp_stage", [q, u, Pw, c], [xy, self.rows.stage(q, u, xy, Z, c)])
+        F = cs.Function("mpc_nlp_stage", [q, u, Pw, c], [xy, self.rows.stage(self.rows_q(q), u, xy, Z, c)])
         Q = cs.repmat(P[:nq], 1, N) + self.Tp * (U @ self._cumsum_matrix())  # q_1 … q_N
         xs, gs = F.map(N)(Q, U, cs.repmat(P[nq:self.n_model_params], 1, N), self._stage_params_mx(P))
         return xs, gs
@@ -307,11 +311,7 @@ class FreeGlobal(PredictionModel):
         return 3 * self.n
 
     def model_params(self, state: ServoState, history: np.ndarray | None = None) -> np.ndarray:
-        Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])
-        for u in history if history is not None else ():  # the camera's motion since the image
-            M = pin.exp6(pin.Motion(self.dt * np.asarray(u, dtype=float)))
-            Pc = (Pc - M.translation) @ M.rotation
-        return Pc.ravel()
+        return points_now(state, history, self.dt).ravel()
 
     def features(self, P: np.ndarray) -> np.ndarray:
         Pc = P[:3 * self.n].reshape(self.n, 3)
@@ -405,6 +405,16 @@ class FreeGlobal(PredictionModel):
         F = cs.Function("mpc_nlp_step", [Pk, u, c], [Pn, xy, self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z, c)])
         _, xs, gs = F.mapaccum(self.N)(P[:self.n_model_params], U, self._stage_params_mx(P))
         return xs, gs
+
+
+def points_now(state: ServoState, history: np.ndarray | None, dt: float) -> np.ndarray:
+    """The free camera's target points (n, 3) in its frame now: those of the image moved by the twists
+    ``history`` (d, 6) sent since it was taken, each held for ``dt`` (latency compensation)."""
+    Pc = np.column_stack([state.xy * state.depth[:, None], state.depth])
+    for u in history if history is not None else ():
+        M = pin.exp6(pin.Motion(dt * np.asarray(u, dtype=float)))
+        Pc = (Pc - M.translation) @ M.rotation
+    return Pc
 
 
 def _outputs(res: Any) -> Sequence[cs.MX]:

@@ -44,6 +44,18 @@ def _project(P: np.ndarray) -> np.ndarray:
     return P[..., :2] / z[..., None]
 
 
+def _turns(w: np.ndarray, fractions: np.ndarray) -> np.ndarray:
+    """``exp3(f·w)`` (K, 3, 3) for each fraction f (K,): Rodrigues' formula about w's one axis."""
+    theta = float(np.linalg.norm(w))
+    R = np.broadcast_to(np.eye(3), (fractions.size, 3, 3)).copy()
+    if theta < 1e-12:
+        return R
+    a = w / theta
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    angle = fractions * theta
+    return R + np.sin(angle)[:, None, None] * K + (1.0 - np.cos(angle))[:, None, None] * (K @ K)
+
+
 class PosePath:
     """The reference points along the estimated straight camera path (module docstring)."""
 
@@ -84,10 +96,7 @@ class PosePath:
         w = self._turn
         t = self._goal.translation
         N = progress.size
-        out = np.empty((N, X.shape[0], 2))
-        for k, p_ in enumerate(progress):
-            R = pin.exp3(p_ * w)
-            out[k] = _project((X - p_ * t) @ R)
+        out = _project(np.einsum("kni,kij->knj", X[None] - progress[:, None, None] * t, _turns(w, progress)))
         start = _project(X).reshape(-1)
         end = _project((X - t) @ self._goal.rotation).reshape(-1)
         p = progress[:, None]
