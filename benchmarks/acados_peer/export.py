@@ -19,8 +19,10 @@ P0 is then the parameter of the OCP, its state the chart's coordinates, zero at 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import platform
+import time
 from pathlib import Path
 
 import casadi as cs
@@ -38,6 +40,36 @@ PROBLEM = ROOT / "problems" / "seed" / "rotz-90.toml"
 def data_name(reference: str, free_inputs: str, N: int) -> str:
     """The export's file name (the twists' keeps the name it had before the chart)."""
     return f"rotz90_{reference}{'_chart' if free_inputs == 'chart' else ''}_N{N}.npz"
+
+
+def solve_times(problem, params: dict, states: list, repeat: int) -> tuple[float, float]:  # noqa: ANN001
+    """Medians (µs) of vservo's SQP step alone (``optimizer.solve``: linearise, QP, update) and of its whole
+    ``step`` in the same loop, over ``repeat`` replays of ``states`` by a fresh controller: the part of the step
+    that acados' solve stands for (the rest is the state from pixels, the pose estimate, the reference, the
+    weights and the final projection, which acados' step leaves out)."""
+    solve_ns: list[int] = []
+    step_ns: list[int] = []
+    gc.disable()
+    try:
+        for _ in range(repeat):
+            c = make_controller("mpc", **params)
+            c.reset(problem)
+            orig = c.optimizer.solve
+
+            def timed(*args, _orig=orig, **kwargs):  # noqa: ANN002, ANN003, ANN202
+                t0 = time.perf_counter_ns()
+                out = _orig(*args, **kwargs)
+                solve_ns.append(time.perf_counter_ns() - t0)
+                return out
+
+            c.optimizer.solve = timed
+            for s in states:
+                t0 = time.perf_counter_ns()
+                c.step(*s)
+                step_ns.append(time.perf_counter_ns() - t0)
+    finally:
+        gc.enable()
+    return float(np.median(solve_ns)) / 1e3, float(np.median(step_ns)) / 1e3
 
 
 def export(N: int, steps: int, reference: str, out: Path, repeat: int, free_inputs: str = "chart") -> dict:
@@ -81,6 +113,7 @@ def export(N: int, steps: int, reference: str, out: Path, repeat: int, free_inpu
 
     # timings on the same states, interleaved block by block
     t = time_controllers(problem, {"ibvs": ("ibvs", {}), "mpc-rti": ("mpc", params)}, states, repeat=repeat)
+    solve_us, step_us = solve_times(problem, params, states, repeat)
 
     data = {
         "N": N, "dt": c.dt, "Tp": c.Tp, "n": rows.n, "free_inputs": free_inputs,
@@ -99,6 +132,7 @@ def export(N: int, steps: int, reference: str, out: Path, repeat: int, free_inpu
         "view_tri": np.array(view.tri), "view_sign": view.sign, "view_cos_max": view.cos_max,
         "cam": np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height]),
         "ibvs_median_us": t["ibvs"]["median_us"], "vservo_rti_median_us": t["mpc-rti"]["median_us"],
+        "vservo_solve_median_us": solve_us, "vservo_step_median_us(solve loop)": step_us,
         "timings_json": json.dumps(t),
         "active_json": json.dumps([r["active"] for r in rec]),
     }
@@ -108,7 +142,9 @@ def export(N: int, steps: int, reference: str, out: Path, repeat: int, free_inpu
     n_active = sum(bool(r["active"]) for r in rec)
     return {"N": N, "Tp": c.Tp, "steps": len(rec), "replay_max_err": replay_err, "steps_with_active_rows": n_active,
             "ibvs_median_us": t["ibvs"]["median_us"], "vservo_rti_median_us": t["mpc-rti"]["median_us"],
-            "ratio": t["mpc-rti"]["median_us"] / t["ibvs"]["median_us"], "file": str(path)}
+            "ratio": t["mpc-rti"]["median_us"] / t["ibvs"]["median_us"], "vservo_solve_median_us": solve_us,
+            "solve_ratio": solve_us / t["ibvs"]["median_us"], "vservo_step_median_us(solve loop)": step_us,
+            "file": str(path)}
 
 
 def main() -> None:

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg import lapack
 
 from .features import interaction_matrix
+
+_dgels = lapack.dgels
 
 
 def se3_from_xyz_rpy(xyz, rpy) -> pin.SE3:
@@ -72,24 +75,37 @@ def estimate_pose(xy: np.ndarray, points_o: np.ndarray, guess: pin.SE3 | None = 
     if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(points_o))):
         raise ValueError("estimate_pose: expected finite image points and target points (drop the missing ones)")
     oMc = _initial_pose(xy, points_o) if guess is None else guess.copy()
+    R, t = oMc.rotation.copy(), oMc.translation.copy()
     target = xy.ravel()
     for _ in range(iterations):
-        pc = (points_o - oMc.translation) @ oMc.rotation
+        pc = (points_o - t) @ R
         z = pc[:, 2]
-        if np.any(z <= 1e-9):
+        if z.min() <= 1e-9:
             if guess is not None:
                 return estimate_pose(xy, points_o, None, iterations, tol)
             break
         proj = pc[:, :2] / z[:, None]
         e = proj.ravel() - target
-        L = interaction_matrix(proj, z)
         try:
-            step = -np.linalg.lstsq(L, e, rcond=None)[0]
+            step = _gauss_newton_step(interaction_matrix(proj, z), e)
         except np.linalg.LinAlgError:  # a degenerate view: keep the last pose
             break
         if not np.all(np.isfinite(step)):
             break
-        oMc = oMc * pin.exp6(pin.Motion(step))
+        M = pin.exp6(step)
+        t = t + R @ M.translation
+        R = R @ M.rotation
         if float(step @ step) < tol:
             break
-    return oMc
+    return pin.SE3(R, t)
+
+
+def _gauss_newton_step(L: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """−L⁺e by Householder QR (LAPACK dgels: 2 µs on 8 x 6 here, against 9 µs for ``np.linalg.lstsq``'s SVD), the
+    SVD's minimum-norm solution where QR's triangle is near singular (a degenerate view)."""
+    if L.shape[0] >= L.shape[1]:
+        qr, x, info = _dgels(L, e)
+        d = np.abs(np.diag(qr[:L.shape[1]]))
+        if info == 0 and d.min() > 1e-10 * d.max():
+            return -x[:L.shape[1]]
+    return -np.linalg.lstsq(L, e, rcond=None)[0]

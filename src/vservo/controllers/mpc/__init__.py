@@ -43,7 +43,11 @@ Prediction models (``model``):
 - ``global``: the target points in the camera frame are rebuilt each step from the measured
   features and the controller's depths, ``P_c0 = Z (x, y, 1)``; an arm moves them through its CasADi
   kinematics (``c0Mck = oMc(q_0)⁻¹ oMc(q_k)``, ``q_{k+1} = q_k + Tp u_k``), the free camera
-  through the exact SE(3) exponential of the twist; then the full perspective projection.
+  through the exact SE(3) exponential; then the full perspective projection. The free camera's inputs
+  (``free_inputs``): by default (``chart``) the rates of its exponential coordinates about the pose now,
+  ``c0Mck = Exp(q_k)``, ``q_0 = 0``, ``q_{k+1} = q_k + Tp u_k`` (``free_chart.FreeChart``): a six-joint arm,
+  whose first input is the camera's twist itself and whose QP has the arm's banded structure; ``twists``
+  chains the body twist of every stage, ``c0Mck = Exp(Tp u_0) … Exp(Tp u_(k-1))``.
 - ``local``: the interaction matrix (and the camera Jacobian) of the current step frozen over the
   horizon: ``s_{k+1} = s_k + Tp L J u_k``, ``Z_{k+1} = Z_k + Tp Ż(u_k)``.
 
@@ -85,7 +89,8 @@ Solvers (``solver``):
   (real-time iteration, as acados does); otherwise it iterates to convergence (``max_iter``, ``tol``).
   ``qp_form`` chooses how that QP is solved:
 
-  - ``banded`` (default): for the arm models and the local model, the condensed Hessian is
+  - ``banded`` (default): for the arm models, the free camera in its chart and the local model, the
+    condensed Hessian is
     ``Cᵀ blockdiag(H_k) C + r I`` (C the cumulative sum over the stages), block tridiagonal in the
     summed inputs, so it is factorised as a band in O(N) (``banded.BandedHessian``) and the QP solved
     by Goldfarb and Idnani's dual active set over that factor (``banded.solve_dual_active_set``); the
@@ -94,8 +99,9 @@ Solvers (``solver``):
     dense ``qp_solver`` (DAQP) takes over when the last QP had more than ``BANDED_ACTIVE_LIMIT``
     active constraints, when the dual active set hands over (iteration or active-set cap, an
     ill-conditioned active set), for the relaxed QPs (a slack couples every stage) and for the free
-    camera's global model (its chained sensitivities have no such structure). The QP is the same:
-    the commands agree with ``condensed`` to 1e-8.
+    camera's chained twists (``free_inputs = "twists"``: their sensitivities multiply from stage to stage,
+    and the condensed Hessian has no band). The QP is the same: the commands agree with ``condensed`` to
+    1e-8 (to 1e-6 on the free camera's border turn, ``tests/test_mpc_banded.py``).
   - ``condensed``: the same QP with its dense Hessian, to ``qp_solver``; O(N³).
   - ``sparse``: the QP in stage form (states and inputs, the dynamics as equality rows; its size
     linear in N), its variables stage by stage, to ``piqp-native`` by default (PIQP set up once per

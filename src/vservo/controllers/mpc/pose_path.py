@@ -70,6 +70,7 @@ class PosePath:
         self._goal: pin.SE3 | None = None  # c0Mc* of this step
         self._turn = np.zeros(3)  # log3 of its rotation
         self._points: np.ndarray | None = None  # X_c0 (n, 3)
+        self._ends = (np.zeros(0), np.zeros(0))  # π(X_c0) and π(c0Mc*⁻¹ X_c0), flat (2n,)
 
     def update(self, state: ServoState) -> bool:
         """Estimate this frame's pose; False when it fixes none (the caller falls back to the image reference)."""
@@ -79,7 +80,8 @@ class PosePath:
             return False
         self._goal = oMc.actInv(self.pose.oMc_star)
         self._turn = pin.log3(self._goal.rotation)
-        self._points = (self.pose.target_points - oMc.translation) @ oMc.rotation
+        X = self._points = (self.pose.target_points - oMc.translation) @ oMc.rotation
+        self._ends = (_project(X).reshape(-1), _project((X - self._goal.translation) @ self._goal.rotation).reshape(-1))
         return True
 
     def twist(self) -> np.ndarray:
@@ -97,8 +99,7 @@ class PosePath:
         t = self._goal.translation
         N = progress.size
         out = _project(np.einsum("kni,kij->knj", X[None] - progress[:, None, None] * t, _turns(w, progress)))
-        start = _project(X).reshape(-1)
-        end = _project((X - t) @ self._goal.rotation).reshape(-1)
+        start, end = self._ends
         p = progress[:, None]
         ref = out.reshape(N, -1) + (1.0 - p) * (xy_now - start)[None, :] + p * (self.xy_star - end)[None, :]
         # the centroid on the straight image line from now to the goal (module docstring)
