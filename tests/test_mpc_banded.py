@@ -87,6 +87,52 @@ def test_the_dual_active_set_agrees_with_daqp_on_random_qps():
     assert solved > 100 and infeasible >= 5
 
 
+def test_a_warm_start_from_any_guess_reaches_daqp_s_solution():
+    """The dual method started from a guessed active set (banded.active_constraints of a solution, that set
+    perturbed, or constraints never active) ends at the solution DAQP finds, and from the solution's own active
+    set it needs no iteration beyond the start."""
+    from vservo.controllers.mpc.banded import active_constraints
+
+    rng = np.random.default_rng(5)
+    N, nv = 8, 3
+    n = N * nv
+    checked = 0
+    for _trial in range(120):
+        Hk = _stage_blocks(rng, N, nv)
+        m = int(rng.integers(5, 30))
+        A = rng.normal(size=(m, n))
+        lo, hi = -np.abs(rng.normal(size=m)), np.abs(rng.normal(size=m))
+        qp = QP(np.zeros((0, 0)), 3 * rng.normal(size=n), A, lo, hi, -2 * np.abs(rng.normal(size=n)),
+                2 * np.abs(rng.normal(size=n)))
+        H = BandedHessian(Hk, 0.05)
+        x_ref, flag, _ = _daqp(qp, _dense(Hk, 0.05))
+        if flag < 1:
+            continue
+        cold = solve_dual_active_set(qp, H, max_iter=1000, max_active=1000)
+        exact = active_constraints(cold)
+        wrong = [(0, int(i), int(rng.choice([-1, 1]))) for i in rng.choice(m, 4, replace=False)] \
+            + [(1, int(i), -1) for i in rng.choice(n, 3, replace=False)]
+        for guess in (exact, exact[: len(exact) // 2] + wrong, wrong):
+            sol = solve_dual_active_set(qp, H, max_iter=1000, max_active=1000, warm=guess)
+            np.testing.assert_allclose(sol.x, x_ref, atol=1e-8)
+        if exact:  # no iteration at all from the solution's own active set
+            np.testing.assert_allclose(solve_dual_active_set(qp, H, max_iter=0, warm=exact).x, x_ref, atol=1e-8)
+            checked += 1
+    assert checked > 50
+
+
+def test_a_warm_guess_with_dependent_normals_starts_cold():
+    rng = np.random.default_rng(2)
+    Hk = _stage_blocks(rng, 4, 2)
+    A = np.vstack([np.eye(8)[0], np.eye(8)[0]])  # the same row twice
+    qp = QP(np.zeros((0, 0)), np.full(8, 5.0), A, np.full(2, -0.1), np.full(2, 0.1), np.full(8, -1.0),
+            np.full(8, 1.0))
+    H = BandedHessian(Hk, 0.1)
+    cold = solve_dual_active_set(qp, H)
+    warm = solve_dual_active_set(qp, H, warm=[(0, 0, 1), (0, 1, 1)])
+    np.testing.assert_allclose(warm.x, cold.x, atol=1e-10)
+
+
 def test_the_active_set_cap_hands_over():
     rng = np.random.default_rng(1)
     Hk = _stage_blocks(rng, 4, 2)

@@ -25,6 +25,7 @@ where the caller takes the dense solver.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import numpy as np
 from scipy.linalg import lapack
@@ -34,7 +35,8 @@ from ...qpsolve import QP, QPInfeasible, QPSolution
 
 SOLVER_NAME = "banded-dual-active-set"
 MAX_ITER = 60  # iterations of one solve before it hands over to the dense solver
-MAX_ACTIVE = 30  # active constraints beyond which it hands over
+MAX_ACTIVE = 120  # active constraints beyond which it hands over (3 rows a stage at N = 40: the image line keeps
+# the retreat row active at every stage; warm-started, 40 of them cost 0.4 ms at N = 40, measured)
 _FINITE = 1e19  # a bound at or beyond this is absent (as in qpsolve)
 
 
@@ -157,6 +159,25 @@ class CondensedRows:
             r[k - 1] += self.corr[k - 1, self._damped_row[a]]
         return r.reshape(-1)
 
+    def rows(self, idx: np.ndarray) -> np.ndarray:
+        """Rows ``idx`` (k,) as a dense (k, N nv) matrix (:meth:`row` for many at once)."""
+        N, m, nv = self.N, self.m, self.nv
+        idx = np.asarray(idx, dtype=int)
+        out = np.zeros((idx.size, N, nv))
+        stage = idx < N * m
+        j = np.flatnonzero(stage)
+        if j.size:
+            k, a = np.divmod(idx[j], m)
+            out[j] = self.below[k, a][:, None, :] * (np.arange(N)[None, :, None] < k[:, None, None])
+            out[j, k] = self.diag[k, a]
+            if self.corr is not None:
+                d = (k >= 1) & (self._damped_row[a] >= 0)
+                out[j[d], k[d] - 1] += self.corr[k[d] - 1, self._damped_row[a[d]]]
+        out = out.reshape(idx.size, N * nv)
+        if not stage.all():
+            out[~stage] = self.extra[idx[~stage] - N * m]
+        return out
+
     def norms(self) -> np.ndarray:
         """The Euclidean norm of every row."""
         b2 = np.einsum("kai,kai->ka", self.below, self.below)
@@ -190,6 +211,9 @@ class DenseRows:
     def row(self, i: int) -> np.ndarray:
         return self.A[i]
 
+    def rows(self, idx: np.ndarray) -> np.ndarray:
+        return self.A[np.asarray(idx, dtype=int)]
+
     def norms(self) -> np.ndarray:
         return np.sqrt(np.einsum("ij,ij->i", self.A, self.A))
 
@@ -217,15 +241,37 @@ def _slot(c: tuple[int, int, int], m: int, n: int) -> int:
     return (i if sgn > 0 else m + i) if kind == 0 else 2 * m + (i if sgn > 0 else n + i)
 
 
+Constraint = tuple[int, int, int]  # (kind, index, sign): kind 0 a row, 1 a variable; sign +1 its lower side, −1 upper
+
+
+def active_constraints(sol: QPSolution) -> list[Constraint]:
+    """The constraints with a nonzero multiplier at ``sol`` (QPSolution's signs: + at an upper bound), as
+    :func:`solve_dual_active_set` names them: its ``warm`` start for the next QP of the same layout."""
+    if sol.lam_rows is None or sol.lam_box is None:
+        return []
+    out: list[Constraint] = []
+    for kind, lam in ((0, sol.lam_rows), (1, sol.lam_box)):
+        for i in np.flatnonzero(lam):
+            out.append((kind, int(i), -1 if lam[i] > 0 else 1))
+    return out
+
+
 def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, max_active: int = MAX_ACTIVE,
-                          tol: float = 1e-10, rows: CondensedRows | DenseRows | None = None) -> QPSolution:
+                          tol: float = 1e-10, rows: CondensedRows | DenseRows | None = None,
+                          warm: list[Constraint] | None = None) -> QPSolution:
     """The QP (``qp.H`` unused: ``H`` is its Hessian) by Goldfarb–Idnani's dual method (module docstring).
 
     Constraints are read as ``s_i = ±(row or variable) − bound >= 0``; ``tol (1 + |bound|)`` is the violation
     accepted at the end. The duals follow :class:`~vservo.qpsolve.QPSolution`'s sign convention. More than
     ``max_iter`` iterations or ``max_active`` active constraints hand over (:class:`StructuredFallback`): the
     Schur complement is dense in the active set, and a dense solver is faster there. ``rows``: the QP's rows
-    as an operator (``qp.A`` unused then)."""
+    as an operator (``qp.A`` unused then).
+
+    ``warm``: a guess of the active set (the last QP's, :func:`active_constraints`). The method may start from
+    any active set whose equality-constrained minimiser has nonnegative multipliers; the guess is cut down to
+    one (the most negative multiplier dropped at a time), so that a plan whose rows stay active from step to
+    step (the retreat at every stage along the image line: 40 and more) costs one Schur complement instead of
+    one iteration per constraint. A guess with dependent normals is dropped whole (a cold start)."""
     n = qp.f.size
     ops = DenseRows(qp.A) if rows is None else rows
     m = ops.shape[0]
@@ -260,6 +306,12 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
     lam = np.zeros(0)  # their multipliers (>= 0)
     NW, HNW = np.zeros((0, n)), np.zeros((0, n))  # their normals n_i and H⁻¹ n_i, one per row
     L: np.ndarray | None = None  # Cholesky factor of NW H⁻¹ NWᵀ, None once the active set changes
+    if warm:
+        start = _warm_start(warm, x, ops, H, bound, m, n, absent, max_active)
+        if start is not None:
+            x, active, lam, NW, HNW = start
+            for c in active:
+                was_active[_slot(c, m, n)] = True
     it = 0
     while True:
         # The most violated constraint, relative to its tolerance: over [rows low, rows high, x low, x high].
@@ -333,3 +385,42 @@ def solve_dual_active_set(qp: QP, H: BandedHessian, max_iter: int = MAX_ITER, ma
     for (kind, i, sgn), lj in zip(active, lam, strict=True):
         (lam_rows if kind == 0 else lam_box)[i] = -sgn * lj  # + at an upper bound, − at a lower one
     return QPSolution(x, lam_box, lam_rows)
+
+
+def _warm_start(warm: list[Constraint], x0: np.ndarray, ops: CondensedRows | DenseRows, H: BandedHessian,
+                bound: Callable[[Constraint], float], m: int, n: int, absent: np.ndarray, max_active: int
+                ) -> tuple[np.ndarray, list[Constraint], np.ndarray, np.ndarray, np.ndarray] | None:
+    """(x, active, multipliers, normals, H⁻¹ normals) of the largest part of ``warm`` found by dropping the most
+    negative multiplier at a time whose equality-constrained minimiser (from the unconstrained ``x0``) is dual
+    feasible; None when nothing of it is usable (dependent normals, nothing left)."""
+    cons = [c for c in dict.fromkeys(warm) if c[1] < (m if c[0] == 0 else n) and not absent[_slot(c, m, n)]]
+    if not cons or len(cons) > max_active:
+        return None
+    kinds = np.array([c[0] for c in cons])
+    idx = np.array([c[1] for c in cons])
+    sgn = np.array([c[2] for c in cons], dtype=float)
+    NW = np.zeros((len(cons), n))
+    on_rows = kinds == 0
+    if on_rows.any():
+        NW[on_rows] = ops.rows(idx[on_rows])
+    NW[np.flatnonzero(~on_rows), idx[~on_rows]] = 1.0
+    NW *= sgn[:, None]
+    HNW = H.solve(NW.T).T
+    b = np.array([bound(c) for c in cons])
+    keep = np.arange(len(cons))
+    while keep.size:
+        S = NW[keep] @ HNW[keep].T
+        try:
+            Lc = np.linalg.cholesky(0.5 * (S + S.T))
+        except np.linalg.LinAlgError:
+            return None
+        d = np.diag(Lc)
+        if d.min() <= 1e-6 * d.max():  # dependent normals: the Schur complement is ill-conditioned
+            return None
+        lam = np.linalg.solve(Lc.T, np.linalg.solve(Lc, b[keep] - NW[keep] @ x0))
+        worst = int(np.argmin(lam))
+        if lam[worst] >= 0.0:
+            x = x0 + HNW[keep].T @ lam
+            return x, [cons[i] for i in keep], lam, NW[keep], HNW[keep]
+        keep = np.delete(keep, worst)
+    return None

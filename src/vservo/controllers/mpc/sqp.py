@@ -22,7 +22,7 @@ import numpy as np
 from ...errors import SolverError
 from ...qpsolve import QP, Backend, QPInfeasible, QPSolution, with_slack
 from ..base import StepInfo
-from .banded import BandedHessian, CondensedRows, StructuredFallback, solve_dual_active_set
+from .banded import BandedHessian, CondensedRows, StructuredFallback, active_constraints, solve_dual_active_set
 from .damper import SoftDamper
 from .models import ArmGlobal, PredictionModel
 from .rates import InputRates
@@ -163,6 +163,8 @@ class SqpSolver:
         self.banded = params.get("qp_form") == "banded"
         self.banded_fallbacks = 0  # steps the banded solver handed over to the dense backend
         self._last_active = 0  # active constraints at the last hard QP's solution (when known)
+        #: the last hard QP's active set (banded.active_constraints): the banded route's warm start
+        self._warm: list[tuple[int, int, int]] | None = None
         self.soft_first = False  # the last step needed slack: start from the relaxed QP
         self.damper = SoftDamper.make(model, self.rates, params)
         self.sparse: SparseForm | None = None
@@ -258,11 +260,12 @@ class SqpSolver:
                     soft_solve = True
                 else:
                     sol = None
-                    if self.banded and Hk is not None and self._last_active <= BANDED_ACTIVE_LIMIT:
+                    if self.banded and Hk is not None and (self._last_active <= BANDED_ACTIVE_LIMIT or self._warm):
                         sol = self._solve_banded(iqp.hard, Hk, r, ops)
                     if sol is None:
                         sol = self.backend.solve(iqp.dense(iqp.hard))
                     self._last_active = _active_count(sol)
+                    self._warm = active_constraints(sol) if self.banded else None
                     dU, duals, soft_solve = sol.x, self._expand(sol.active()), False
             except SolverError as exc:
                 failure = f"mpc/sqp: the QP failed (iteration {it}): {exc}"
@@ -373,12 +376,13 @@ class SqpSolver:
         """The hard QP through its banded Hessian (``banded``; ``rows``: its rows in stage form, else ``qp.A``);
         None when that solver hands over to the dense one. Raises QPInfeasible when the rows cannot all hold."""
         try:
-            return solve_dual_active_set(qp, BandedHessian(Hk, r), rows=rows)
+            return solve_dual_active_set(qp, BandedHessian(Hk, r), rows=rows, warm=self._warm)
         except StructuredFallback:
             self.banded_fallbacks += 1
             return None
         except QPInfeasible:
             self._last_active = 0
+            self._warm = None
             raise
 
     def _rows_buffer(self, nU: int) -> np.ndarray:
