@@ -254,3 +254,6 @@ def test_the_rows_kept_in_stage_form_equal_the_damped_dense_ones(bench_states):
         np.testing.assert_allclose(rows.norms(), np.linalg.norm(full, axis=1), rtol=1e-10)
         for i in (0, 7, 15, 30, 38, 135, full.shape[0] - 7, full.shape[0] - 1):  # 15, 38, 135: damped rows
             np.testing.assert_allclose(rows.row(i), full[i], rtol=1e-12, atol=1e-12)
+        picked = np.array([0, 7, 15, 30, 38, 135, full.shape[0] - 7, full.shape[0] - 1])
+        np.testing.assert_allclose(rows.rows(picked), full[picked], rtol=1e-12, atol=1e-12)  # the warm start's
+        np.testing.assert_allclose(rows.rows(np.arange(full.shape[0])), full, rtol=1e-12, atol=1e-12)

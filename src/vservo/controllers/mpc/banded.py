@@ -173,10 +173,10 @@ class CondensedRows:
             if self.corr is not None:
                 d = (k >= 1) & (self._damped_row[a] >= 0)
                 out[j[d], k[d] - 1] += self.corr[k[d] - 1, self._damped_row[a[d]]]
-        out = out.reshape(idx.size, N * nv)
+        dense = out.reshape(idx.size, N * nv)
         if not stage.all():
-            out[~stage] = self.extra[idx[~stage] - N * m]
-        return out
+            dense[~stage] = self.extra[idx[~stage] - N * m]
+        return dense
 
     def norms(self) -> np.ndarray:
         """The Euclidean norm of every row."""
