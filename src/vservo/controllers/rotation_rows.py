@@ -28,6 +28,12 @@ from ..state import ServoContext, ServoState
 __all__ = ["PoseEstimate", "RotationRows"]
 
 
+#: the per-frame estimate stops once a Gauss–Newton step is below 1e-4 (squared: 1e-8): from the last frame's pose
+#: the steps shrink quadratically (9e-3, 4e-5, 1.6e-9 on seed/rotz-90 under the mpc, measured), so the third
+#: iteration, which estimate_pose's default 1e-12 waits for, moves the pose by about 1e-9 (pixel noise is 1e-4)
+FRAME_TOL = 1e-8
+
+
 class PoseEstimate:
     """The camera pose estimated from each frame's points (PnP, warm-started from the last frame's estimate) and
     the goal pose estimated once from the goal image, both in the controller's own (possibly miscalibrated)
@@ -48,7 +54,7 @@ class PoseEstimate:
             return None
         guess = self._last if self._last is not None or state.index.size >= 4 else self.oMc_star
         try:
-            oMc = estimate_pose(state.xy, self.target_points[state.index], guess)
+            oMc = estimate_pose(state.xy, self.target_points[state.index], guess, tol=FRAME_TOL)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):  # a degenerate view: no pose this frame
             return None
         if not (np.all(np.isfinite(oMc.translation)) and np.all(np.isfinite(oMc.rotation))):
