@@ -106,11 +106,12 @@ Solvers (``solver``):
   - ``sparse``: the QP in stage form (states and inputs, the dynamics as equality rows; its size
     linear in N), its variables stage by stage, to ``piqp-native`` by default (PIQP set up once per
     sparsity pattern, its multistage KKT solver factorising the block-banded KKT matrix in O(N)) or a
-    qpsolvers backend (piqp, clarabel, osqp, qpalm), which rebuilds the problem at every call. On the
-    free camera's global model, whose condensed Hessian has no band, measured with
-    ``benchmarks/mpc_routes.py --record-with mpc`` on ``seed/rotz-90``: rti 34×, 51×, 83× the ibvs step at
-    N = 10, 20, 40 (condensed DAQP: 15×, 21×, 51×; along the image line, ``reference = "image"``, the condensed
-    rti was 129× at N = 40); at the default N = 10 the condensed QP stays the faster.
+    qpsolvers backend (piqp, clarabel, osqp, qpalm), which rebuilds the problem at every call. Measured
+    with ``benchmarks/mpc_routes.py --record-with mpc`` on ``seed/rotz-90`` (the free camera, rti, the ibvs
+    step's multiples at N = 10, 20, 40): the banded route 8.8×, 9.2×, 10.4× in the chart (15.8× at N = 40
+    along the image line, its retreat row active at every stage), the stage form 24×, 31×, 46× (twists:
+    35×, 51×, 84×), the condensed DAQP 10×, 13×, 31× (twists: 14×, 20×, 48×); README, "The free camera's MPC
+    at longer horizons".
 
   ``benchmarks/mpc_routes.py`` measures the routes side by side (and CasADi's HPIPM, whose BLASFEO is
   the generic C build here: milliseconds per QP at these sizes). Jerk rows that the acceleration rows
