@@ -257,3 +257,25 @@ def test_the_rows_kept_in_stage_form_equal_the_damped_dense_ones(bench_states):
         picked = np.array([0, 7, 15, 30, 38, 135, full.shape[0] - 7, full.shape[0] - 1])
         np.testing.assert_allclose(rows.rows(picked), full[picked], rtol=1e-12, atol=1e-12)  # the warm start's
         np.testing.assert_allclose(rows.rows(np.arange(full.shape[0])), full, rtol=1e-12, atol=1e-12)
+
+
+def test_after_a_hand_over_the_warm_start_rests(problems_dir, monkeypatch):
+    """Along the image line at N = 40 every QP has some 40 active rows: the banded route takes them only
+    warm-started. Where it hands over, it is not tried again for sqp.WARM_COOLDOWN QPs (each try would cost a
+    failed solve before the dense one)."""
+    problem = load_problem(problems_dir / "seed" / "rotz-90.toml")
+    params = {"reference": "image", "horizon": 40, "rti": True}
+    states = record_states(problem, 30, "mpc", params)
+    tries: list[int] = []
+
+    def refuse(qp, H, *args, **kwargs):
+        tries.append(1)
+        raise StructuredFallback("refused by the test")
+
+    monkeypatch.setattr(sqp, "solve_dual_active_set", refuse)
+    c = make_controller("mpc", **params)
+    c.reset(problem)
+    for px, q, d in states:
+        c.step(px, q, d)
+    assert c.optimizer._last_active > sqp.BANDED_ACTIVE_LIMIT  # the premise: many active rows
+    assert 1 <= len(tries) <= 1 + len(states) // sqp.WARM_COOLDOWN + 1

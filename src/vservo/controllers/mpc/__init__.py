@@ -96,10 +96,12 @@ Solvers (``solver``):
     by Goldfarb and Idnani's dual active set over that factor (``banded.solve_dual_active_set``); the
     stage rows are condensed straight from the arm model's stage form, and the Gauss–Newton blocks
     come from suffix sums, so nothing in the step grows faster than the N·m × N·nv row matrix. The
-    dense ``qp_solver`` (DAQP) takes over when the last QP had more than ``BANDED_ACTIVE_LIMIT``
-    active constraints, when the dual active set hands over (iteration or active-set cap, an
-    ill-conditioned active set), for the relaxed QPs (a slack couples every stage) and for the free
-    camera's chained twists (``free_inputs = "twists"``: their sensitivities multiply from stage to stage,
+    dual active set starts from the last QP's active set (a plan whose rows stay active from step to step
+    costs one Schur complement, not one iteration per row); the dense ``qp_solver`` (DAQP) takes over when
+    there is no such start and the last QP had more than ``BANDED_ACTIVE_LIMIT`` active constraints, when
+    the dual active set hands over (iteration or active-set cap, an ill-conditioned active set; its warm
+    start then rests for ``sqp.WARM_COOLDOWN`` QPs), for the relaxed QPs (a slack couples every stage) and
+    for the free camera's chained twists (``free_inputs = "twists"``: their sensitivities multiply from stage to stage,
     and the condensed Hessian has no band). The QP is the same: the commands agree with ``condensed`` to
     1e-8 (to 1e-6 on the free camera's border turn, ``tests/test_mpc_banded.py``).
   - ``condensed``: the same QP with its dense Hessian, to ``qp_solver``; O(N³).

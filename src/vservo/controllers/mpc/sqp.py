@@ -74,9 +74,14 @@ def gauss_newton(Js: np.ndarray, res: np.ndarray, weights: Weights) -> tuple[np.
     return condensed_hessian(Hk), f
 
 
-#: the banded route is tried while the last hard QP had at most this many active constraints: beyond, its
-#: Python-level iterations cost more than DAQP's, and the active set of the next QP is much the same
+#: without a warm start the banded route is tried while the last hard QP had at most this many active constraints:
+#: beyond, its Python-level iterations (one per constraint) cost more than DAQP's; warm-started from the last
+#: QP's active set it takes any number (banded.solve_dual_active_set)
 BANDED_ACTIVE_LIMIT = 8
+#: QPs after a hand-over during which the banded route is not warm-started (only tried under BANDED_ACTIVE_LIMIT):
+#: where the dual active set keeps handing over (ill-conditioned active sets, its caps), trying it first at every
+#: QP doubled the step (ur5-elbow-fold along the image line: a 3.7 ms median step against 0.9 ms, measured)
+WARM_COOLDOWN = 20
 
 
 def _active_count(sol: QPSolution) -> int:
@@ -165,6 +170,7 @@ class SqpSolver:
         self._last_active = 0  # active constraints at the last hard QP's solution (when known)
         #: the last hard QP's active set (banded.active_constraints): the banded route's warm start
         self._warm: list[tuple[int, int, int]] | None = None
+        self._cooldown = 0  # QPs left without the warm start after a hand-over (WARM_COOLDOWN)
         self.soft_first = False  # the last step needed slack: start from the relaxed QP
         self.damper = SoftDamper.make(model, self.rates, params)
         self.sparse: SparseForm | None = None
@@ -260,7 +266,9 @@ class SqpSolver:
                     soft_solve = True
                 else:
                     sol = None
-                    if self.banded and Hk is not None and (self._last_active <= BANDED_ACTIVE_LIMIT or self._warm):
+                    warm = bool(self._warm) and self._cooldown == 0
+                    self._cooldown = max(0, self._cooldown - 1)
+                    if self.banded and Hk is not None and (self._last_active <= BANDED_ACTIVE_LIMIT or warm):
                         sol = self._solve_banded(iqp.hard, Hk, r, ops)
                     if sol is None:
                         sol = self.backend.solve(iqp.dense(iqp.hard))
@@ -379,6 +387,7 @@ class SqpSolver:
             return solve_dual_active_set(qp, BandedHessian(Hk, r), rows=rows, warm=self._warm)
         except StructuredFallback:
             self.banded_fallbacks += 1
+            self._cooldown = WARM_COOLDOWN
             return None
         except QPInfeasible:
             self._last_active = 0
