@@ -79,8 +79,8 @@ def gauss_newton(Js: np.ndarray, res: np.ndarray, weights: Weights) -> tuple[np.
 #: QP's active set it takes any number (banded.solve_dual_active_set)
 BANDED_ACTIVE_LIMIT = 8
 #: QPs after a hand-over during which the banded route is not warm-started (only tried under BANDED_ACTIVE_LIMIT):
-#: where the dual active set keeps handing over (ill-conditioned active sets, its caps), trying it first at every
-#: QP doubled the step (ur5-elbow-fold along the image line: a 3.7 ms median step against 0.9 ms, measured)
+#: where the dual active set keeps handing over (ill-conditioned active sets, its caps), each try costs a failed
+#: solve before the dense one (2.3-2.6 ms at N = 40 with some 40 active rows when it ran into its cap, measured)
 WARM_COOLDOWN = 20
 
 
