@@ -6,7 +6,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import lapack
 
-from .features import interaction_matrix
+from .features import interaction_matrix, solve_least_squares
 
 _dgels = lapack.dgels
 
@@ -102,10 +102,11 @@ def estimate_pose(xy: np.ndarray, points_o: np.ndarray, guess: pin.SE3 | None = 
 
 def _gauss_newton_step(L: np.ndarray, e: np.ndarray) -> np.ndarray:
     """−L⁺e by Householder QR (LAPACK dgels: 2 µs on 8 x 6 here, against 9 µs for ``np.linalg.lstsq``'s SVD), the
-    SVD's minimum-norm solution where QR's triangle is near singular (a degenerate view)."""
+    SVD's minimum-norm solution (``features.solve_least_squares``) where QR's triangle is near singular (a
+    degenerate view)."""
     if L.shape[0] >= L.shape[1]:
         qr, x, info = _dgels(L, e)
         d = np.abs(np.diag(qr[:L.shape[1]]))
         if info == 0 and d.min() > 1e-10 * d.max():
             return -x[:L.shape[1]]
-    return -np.linalg.lstsq(L, e, rcond=None)[0]
+    return -solve_least_squares(L, e)

@@ -24,7 +24,7 @@ import numpy as np
 from ...casadi_kinematics import project_points, se3_exp
 from ...robots import Robot
 from ...state import ServoState
-from .models import ArmGlobal, points_now
+from .models import ArmGlobal, in_frame, points_now
 from .rows import StageRows
 
 CHART_DIM = 6  # (ρ, φ): the twist coordinates of the camera's displacement from its pose now
@@ -52,7 +52,7 @@ class FreeChart(ArmGlobal):
     def observe(self, q: cs.SX, Pw: cs.SX) -> tuple[cs.SX, cs.SX]:
         """Features and depths of the points Pw (3n, 1), given in the camera frame now, seen from Exp(q)."""
         R, t = se3_exp(q[:3], q[3:])
-        return project_points(R.T @ (cs.reshape(Pw, 3, self.n) - cs.repmat(t, 1, self.n)))
+        return project_points(in_frame(R, t, Pw, self.n))
 
     def structure_parts(self) -> dict[str, object]:
         return {**super().structure_parts(), "chart": "se3-exp"}

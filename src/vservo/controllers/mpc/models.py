@@ -223,8 +223,7 @@ class ArmGlobal(PredictionModel):
         assert isinstance(robot, ArmCamera)
         # an SX q gives SX expressions (camera_pose_expr's union covers MX and numeric q too)
         R, p = cast(tuple[cs.SX, cs.SX], camera_pose_expr(robot.model, robot.frame_id, None, q))
-        P = R.T @ (cs.reshape(Pw, 3, self.n) - cs.repmat(p, 1, self.n))
-        return project_points(P)
+        return project_points(in_frame(R, p, Pw, self.n))
 
     def build(self, compile: bool) -> CompiledFunction:
         # Per stage: q_k enters linearly in U (q_k = q_0 + Tp Σ u_j), so the Jacobians wrt q_k and
@@ -322,7 +321,7 @@ class FreeGlobal(PredictionModel):
         n = self.n
         Pk, u = cs.SX.sym("P", 3 * n), cs.SX.sym("u", self.nv)
         R, t = se3_exp(self.Tp * u[:3], self.Tp * u[3:])
-        return Pk, u, cs.vec(R.T @ (cs.reshape(Pk, 3, n) - cs.repmat(t, 1, n)))
+        return Pk, u, cs.vec(in_frame(R, t, Pk, n))
 
     def build(self, compile: bool) -> CompiledFunction:
         # The points' recursion P_(k+1) = f(P_k, u_k) per stage with its Jacobians, accumulated over
@@ -350,8 +349,7 @@ class FreeGlobal(PredictionModel):
         self.compiled = load_or_compile("mpc_free_acc_h", key, builder, compile=compile)
         if self.first_period_rows.any():  # stage 1's image rows after one control period (first_period_rows)
             R1, t1 = se3_exp(self.dt * u[:3], self.dt * u[3:])
-            P1 = cs.vec(R1.T @ (cs.reshape(Pk, 3, n) - cs.repmat(t1, 1, n)))
-            xy1, Z1 = project_points(cs.reshape(P1, 3, n))
+            xy1, Z1 = project_points(in_frame(R1, t1, Pk, n))
             g1 = self.rows.stage(cs.SX.zeros(self.nq), u, xy1, Z1, c)
             self._first = cs.Function("mpc_free_first", [Pk, u, c], [g1, cs.jacobian(g1, u)])
         return self.compiled
@@ -405,6 +403,11 @@ class FreeGlobal(PredictionModel):
         F = cs.Function("mpc_nlp_step", [Pk, u, c], [Pn, xy, self.rows.stage(cs.SX.zeros(self.nq), u, xy, Z, c)])
         _, xs, gs = F.mapaccum(self.N)(P[:self.n_model_params], U, self._stage_params_mx(P))
         return xs, gs
+
+
+def in_frame(R: cs.SX, t: cs.SX, P: cs.SX, n: int) -> cs.SX:
+    """The points ``P`` (3n, 1), point by point, expressed in the frame of rotation R and origin t: (3, n)."""
+    return R.T @ (cs.reshape(P, 3, n) - cs.repmat(t, 1, n))
 
 
 def points_now(state: ServoState, history: np.ndarray | None, dt: float) -> np.ndarray:
